@@ -1,0 +1,308 @@
+"""Configuration: TOML in, validated, resolved; Params pytrees and SimConfig out.
+
+A ``Config`` holds plain numbers (numpy arrays, never traced) in the sections
+of MODEL.md sec. 6.  Every check happens here, before anything is compiled:
+an unknown section or key, a wrong number of per-joint values, a value out of
+its range, a duration that is not a whole number of steps, or a dt too large
+for the gains, each raises ``ConfigError`` naming the key and what is allowed.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Mapping
+
+import jax.numpy as jnp
+import numpy as np
+import tomli_w
+
+from .closed_loop import SimConfig
+from .controllers import ESAT_MODES, ControllerOptions
+from .params import SCHEMA, VARIANTS, Gains, Params, PlantParams, ScenarioParams, Variant
+from .plant import ARMS, get_arm
+
+__all__ = ["ConfigError", "Config", "load_config", "default_config", "SIM_DEFAULTS",
+           "RK4_REAL_LIMIT", "DT_MARGIN", "rate_gains"]
+
+RK4_REAL_LIMIT = 2.785  # |lambda dt| where RK4's stability region ends on the real axis
+DT_MARGIN = 0.5  # fraction of that limit a gain may use (headroom for coupling and noise)
+# Gains that set a closed-loop rate [1/s]: each times dt must stay inside the margin.
+RATE_GAINS = ("k1", "k2", "k3", "ke", "wo1", "wo2", "wc1", "wc2")
+
+SIM_DEFAULTS: dict[str, Any] = {
+    "duration": 20.0, "dt": 1e-4, "seed": 0, "noise": True, "record_every": 1,
+    "arm": "two_link", "esat_mode": "clamp", "filter_rate": "state", "hidden2": 10,
+    "hidden3": 13, "pressure_limits": True, "dtype": "float64",
+}
+_SIM_TYPES = {"duration": float, "dt": float, "seed": int, "noise": bool, "record_every": int,
+              "arm": str, "esat_mode": str, "filter_rate": str, "hidden2": int, "hidden3": int,
+              "pressure_limits": bool, "dtype": str}
+_SIM_CHOICES = {"arm": tuple(ARMS), "esat_mode": ESAT_MODES, "filter_rate": ("state", "exact"),
+                "dtype": ("float64", "float32")}
+CONTROLLERS = tuple(VARIANTS)
+
+
+class ConfigError(ValueError):
+    """A configuration value is unknown, malformed or out of its allowed range."""
+
+
+def rate_gains():
+    return RATE_GAINS
+
+
+def _shape_of(kind, n):
+    return () if kind == "scalar" else (n,) if kind == "joint" else (kind,)
+
+
+def _coerce(section: str, key: str, value, kind, n: int) -> np.ndarray:
+    """A TOML value as an array of the key's shape (a scalar broadcasts to every joint)."""
+    where = f"[{section}] {key}"
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{where} = {value!r}: expected a number or a list of numbers") from None
+    shape = _shape_of(kind, n)
+    if arr.ndim == 0 and kind == "joint":
+        arr = np.full(shape, float(arr))
+    if arr.shape != shape:
+        what = ("a single number" if kind == "scalar" else
+                f"{n} per-joint values (or one number for all joints)" if kind == "joint" else
+                f"a list of exactly {kind} numbers")
+        raise ConfigError(f"{where} has {arr.size} value(s); expected {what}")
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{where} = {value!r}: values must be finite")
+    return arr
+
+
+def _check_range(section, key, arr, check):
+    if check == "pos" and np.any(arr <= 0):
+        raise ConfigError(f"[{section}] {key} = {arr.tolist()}: must be > 0")
+    if check == "nonneg" and np.any(arr < 0):
+        raise ConfigError(f"[{section}] {key} = {arr.tolist()}: must be >= 0")
+
+
+def _default_section(section: str, n: int) -> dict[str, np.ndarray]:
+    out = {}
+    for key, (kind, default, _) in SCHEMA[section].items():
+        d = np.asarray(default, float)
+        if kind == "joint":
+            d = d[:n] if n <= d.size else np.resize(d, n)
+        out[key] = d.copy()
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """A fully resolved configuration (plain numbers), validated on creation.
+
+    plant, nominal, scenario, gains: name -> numpy array; controllers: C1/C2/C3
+    gain overrides on top of ``gains``; sim: the ``[sim]`` table.
+    """
+
+    plant: Mapping[str, np.ndarray]
+    nominal: Mapping[str, np.ndarray]
+    scenario: Mapping[str, np.ndarray]
+    gains: Mapping[str, np.ndarray]
+    controllers: Mapping[str, Mapping[str, np.ndarray]]
+    sim: Mapping[str, Any]
+
+    def __post_init__(self):
+        _validate(self)
+
+    # -- views -----------------------------------------------------------
+    @property
+    def n_joints(self) -> int:
+        return get_arm(self.sim["arm"]).n
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.sim["duration"] / self.sim["dt"]))
+
+    @property
+    def dtype(self):
+        return jnp.float64 if self.sim["dtype"] == "float64" else jnp.float32
+
+    def gains_for(self, controller: str) -> dict[str, np.ndarray]:
+        if controller not in CONTROLLERS:
+            raise ConfigError(f"controller {controller!r} is unknown; allowed: {', '.join(CONTROLLERS)}")
+        return {**self.gains, **self.controllers.get(controller, {})}
+
+    def params(self, controller: str = "C1", dtype=None) -> Params:
+        """The Params pytree of one controller (arrays of ``dtype``, default sim.dtype)."""
+        dt = self.dtype if dtype is None else dtype
+
+        def arr(d):
+            return {k: jnp.asarray(v, dt) for k, v in d.items()}
+
+        flags = VARIANTS[controller]["flags"]
+        return Params(plant=PlantParams(**arr(self.plant)), nominal=PlantParams(**arr(self.nominal)),
+                      scenario=ScenarioParams(**arr(self.scenario)),
+                      gains=Gains(**arr(self.gains_for(controller))),
+                      variant=Variant(**{k: jnp.asarray(v, dt) for k, v in flags.items()}))
+
+    def sim_config(self, **overrides) -> SimConfig:
+        """The static SimConfig; keyword arguments override its fields."""
+        s = self.sim
+        kw = dict(arm=s["arm"], dt=float(s["dt"]), n_steps=self.n_steps,
+                  record_every=int(s["record_every"]), noise=bool(s["noise"]),
+                  pressure_limits=bool(s["pressure_limits"]),
+                  controller=ControllerOptions(esat_mode=s["esat_mode"],
+                                               exact_filter_rate=s["filter_rate"] == "exact",
+                                               hidden2=int(s["hidden2"]), hidden3=int(s["hidden3"])))
+        kw.update(overrides)
+        return SimConfig(**kw)
+
+    # -- edits -----------------------------------------------------------
+    def with_values(self, table: Mapping[str, Mapping[str, Any]]) -> "Config":
+        """A new Config with TOML-style ``{section: {key: value}}`` applied (validated)."""
+        return _apply(self, table)
+
+    def with_sim(self, **kv) -> "Config":
+        return self.with_values({"sim": kv})
+
+    # -- TOML ------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        def lst(d):
+            return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in d.items()}
+
+        from . import __version__
+        out = {"hydrojax": {"version": __version__}, "sim": dict(self.sim)}
+        for sec in ("plant", "nominal", "scenario", "gains"):
+            out[sec] = lst(getattr(self, sec))
+        for c, ov in self.controllers.items():
+            if ov:
+                out[c] = lst(ov)
+        return out
+
+    def to_toml(self) -> str:
+        return tomli_w.dumps(self.to_dict())
+
+
+def default_config(arm: str = "two_link") -> Config:
+    """MODEL.md's defaults (the paper's scenario) for ``arm``."""
+    n = get_arm(arm).n
+    sections = {s: _default_section(s, n) for s in SCHEMA}
+    controllers = {}
+    for c, spec in VARIANTS.items():
+        controllers[c] = {k: _coerce(c, k, np.asarray(v)[:n], "joint", n) for k, v in spec["gains"].items()}
+    return Config(plant=sections["plant"], nominal=sections["nominal"], scenario=sections["scenario"],
+                  gains=sections["gains"], controllers=controllers, sim={**SIM_DEFAULTS, "arm": arm})
+
+
+_TOP_SECTIONS = ("hydrojax", "sim", "plant", "nominal", "scenario", "gains") + CONTROLLERS
+
+
+def _apply(base: Config, table: Mapping[str, Mapping[str, Any]]) -> Config:
+    for sec in table:
+        if sec not in _TOP_SECTIONS:
+            raise ConfigError(f"unknown section [{sec}]; allowed: {', '.join('[%s]' % s for s in _TOP_SECTIONS)}")
+        if not isinstance(table[sec], Mapping):
+            raise ConfigError(f"[{sec}] must be a table of key = value")
+    sim = dict(base.sim)
+    for key, value in table.get("sim", {}).items():
+        if key not in SIM_DEFAULTS:
+            raise ConfigError(f"unknown key [sim] {key}; allowed: {', '.join(SIM_DEFAULTS)}")
+        typ = _SIM_TYPES[key]
+        if typ is bool and not isinstance(value, bool):
+            raise ConfigError(f"[sim] {key} = {value!r}: expected true or false")
+        if typ is int and (isinstance(value, bool) or not float(value).is_integer()):
+            raise ConfigError(f"[sim] {key} = {value!r}: expected a whole number")
+        if typ is str and not isinstance(value, str):
+            raise ConfigError(f"[sim] {key} = {value!r}: expected a string")
+        sim[key] = typ(value)
+    # A different arm changes n: rebuild per-joint defaults before applying values.
+    if sim["arm"] != base.sim["arm"]:
+        if sim["arm"] not in ARMS:
+            raise ConfigError(f"[sim] arm = {sim['arm']!r}; allowed: {', '.join(ARMS)}")
+        base = default_config(sim["arm"])
+    n = get_arm(sim["arm"]).n
+    sections = {s: dict(getattr(base, s)) for s in SCHEMA}
+    for sec in SCHEMA:
+        for key, value in table.get(sec, {}).items():
+            if key not in SCHEMA[sec]:
+                raise ConfigError(f"unknown key [{sec}] {key}; allowed: {', '.join(SCHEMA[sec])}")
+            kind, _, check = SCHEMA[sec][key]
+            sections[sec][key] = _coerce(sec, key, value, kind, n)
+    controllers = {c: dict(v) for c, v in base.controllers.items()}
+    for c in CONTROLLERS:
+        for key, value in table.get(c, {}).items():
+            if key not in SCHEMA["gains"]:
+                raise ConfigError(f"unknown key [{c}] {key}; a controller table overrides [gains] keys: "
+                                  f"{', '.join(SCHEMA['gains'])}")
+            kind, _, _ = SCHEMA["gains"][key]
+            controllers[c][key] = _coerce(c, key, value, kind, n)
+    return Config(plant=sections["plant"], nominal=sections["nominal"], scenario=sections["scenario"],
+                  gains=sections["gains"], controllers=controllers, sim=sim)
+
+
+def _validate(cfg: Config) -> None:
+    s = cfg.sim
+    for key, choices in _SIM_CHOICES.items():
+        if s[key] not in choices:
+            raise ConfigError(f"[sim] {key} = {s[key]!r}; allowed: {', '.join(map(str, choices))}")
+    if not (s["dt"] > 0 and math.isfinite(s["dt"])):
+        raise ConfigError(f"[sim] dt = {s['dt']!r}: must be > 0")
+    if not (s["duration"] > 0 and math.isfinite(s["duration"])):
+        raise ConfigError(f"[sim] duration = {s['duration']!r}: must be > 0")
+    steps = s["duration"] / s["dt"]
+    if abs(steps - round(steps)) > 1e-6 * max(1.0, steps) or round(steps) < 1:
+        raise ConfigError(f"[sim] duration = {s['duration']} is not a whole number of steps of "
+                          f"dt = {s['dt']} ({steps:.6g} steps); choose a duration that is a multiple of dt")
+    for key in ("record_every", "hidden2", "hidden3"):
+        if s[key] < 1:
+            raise ConfigError(f"[sim] {key} = {s[key]}: must be >= 1")
+    n = cfg.n_joints
+    for sec in SCHEMA:
+        d = getattr(cfg, sec)
+        for key, (kind, _, check) in SCHEMA[sec].items():
+            if key not in d:
+                raise ConfigError(f"[{sec}] {key} is missing")
+            if np.shape(d[key]) != _shape_of(kind, n):
+                raise ConfigError(f"[{sec}] {key} has shape {np.shape(d[key])}; expected {_shape_of(kind, n)}")
+            _check_range(sec, key, np.asarray(d[key]), check)
+    for sec in ("plant", "nominal"):
+        d = getattr(cfg, sec)
+        if not d["Ps"] > d["Pr"]:
+            raise ConfigError(f"[{sec}] Ps = {d['Ps']} must exceed Pr = {d['Pr']}")
+    for c in CONTROLLERS:
+        g = cfg.gains_for(c)
+        where = "[gains]" if not cfg.controllers.get(c) else f"[gains] with [{c}]"
+        for key, (kind, _, check) in SCHEMA["gains"].items():
+            _check_range(c if key in cfg.controllers.get(c, {}) else "gains", key, np.asarray(g[key]), check)
+        if np.any(g["u_hi"] <= g["u_lo"]):
+            raise ConfigError(f"{where} u_lo = {g['u_lo'].tolist()}, u_hi = {g['u_hi'].tolist()}: "
+                              "need u_lo < u_hi")
+        limit = DT_MARGIN * RK4_REAL_LIMIT
+        for key in RATE_GAINS:
+            worst = float(np.max(g[key])) * s["dt"]
+            if worst > limit:
+                raise ConfigError(
+                    f"{where} {key} = {g[key].tolist()} with [sim] dt = {s['dt']}: {key}*dt = {worst:.3g} "
+                    f"exceeds {limit:.3g} ({DT_MARGIN} x the RK4 stability limit {RK4_REAL_LIMIT}); "
+                    f"use dt <= {limit / float(np.max(g[key])):.3g} s or a smaller {key}")
+
+
+def load_config(path: str | Path | None = None, overrides: Mapping[str, Mapping[str, Any]] | None = None,
+                base: Config | None = None) -> Config:
+    """Defaults, then the TOML file at ``path``, then ``overrides`` (same layout)."""
+    cfg = base if base is not None else default_config()
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file {str(p)!r} does not exist")
+        with open(p, "rb") as f:
+            try:
+                table = tomllib.load(f)
+            except tomllib.TOMLDecodeError as exc:
+                raise ConfigError(f"config file {str(p)!r} is not valid TOML: {exc}") from None
+        table.pop("hydrojax", None)
+        # the arm goes first, so per-joint defaults match its n
+        if "sim" in table and "arm" in table["sim"]:
+            cfg = _apply(cfg, {"sim": {"arm": table["sim"]["arm"]}})
+        cfg = _apply(cfg, table)
+    if overrides:
+        cfg = _apply(cfg, copy.deepcopy(dict(overrides)))
+    return cfg

@@ -1,0 +1,253 @@
+"""Parameter pytrees: the true plant, the controller's nominal model, the
+scenario, the gains and the controller variant.
+
+Every field is an array leaf (never a Python float closed over by the step),
+so any of them can be perturbed, vmapped over and differentiated.  Per-joint
+fields have shape ``(n,)``; the others are 0-d unless stated.
+
+The tables at the bottom (``SCHEMA``) are the single source of the names of
+MODEL.md sec. 6, their shapes, defaults and allowed ranges; ``config`` reads
+and writes TOML through them.
+"""
+from __future__ import annotations
+
+import math
+
+from ._pytree import pytree_dataclass
+
+__all__ = ["PlantParams", "ScenarioParams", "Gains", "Variant", "Params", "SCHEMA", "VARIANTS"]
+
+
+@pytree_dataclass
+class PlantParams:
+    """Physical constants of an electro-hydraulic arm (true plant or nominal model).
+
+    g: gravity [m/s^2]; Jm1, Jm2, JL: link and payload masses [kg];
+    JI1, JI2: link inertias [kg m^2]; S1, S2: link lengths [m];
+    Sc1, Sc2: centre-of-mass distances [m]; L10, L11, L12: cylinder mounting
+    lengths [m]; theta0: mounting angle offset [rad]; Ps, Pr: supply and return
+    pressure [Pa]; beta: effective bulk modulus [Pa];
+    Aa, Ab: (n,) chamber areas [m^2, or m^3/rad for a vane motor];
+    Ctl: (n,) internal leakage [m^3/s/Pa]; kq: (n,) valve flow gain
+    [m^3/s/V/sqrt(Pa)]; Va0, Vb0: (n,) dead volumes [m^3]; kw: valve spool
+    direction sharpness [1/V]; Bv: (n,) viscous friction [N m s/rad];
+    Fc: (n,) Coulomb friction [N m].
+    """
+
+    g: object
+    Jm1: object
+    Jm2: object
+    JL: object
+    JI1: object
+    JI2: object
+    S1: object
+    S2: object
+    Sc1: object
+    Sc2: object
+    L10: object
+    L11: object
+    L12: object
+    theta0: object
+    Ps: object
+    Pr: object
+    beta: object
+    Aa: object
+    Ab: object
+    Ctl: object
+    kq: object
+    Va0: object
+    Vb0: object
+    kw: object
+    Bv: object
+    Fc: object
+
+
+@pytree_dataclass
+class ScenarioParams:
+    """Disturbances, uncertainties, sensors, command and initial state.
+
+    fd_amp: (n,) joint disturbance amplitude [N m]; fd_freq: (n,) [rad/s];
+    fd_phase: (n,) [rad]; Qd_amp: (2,) flow disturbance into chamber A, B
+    [m^3/s]; Qd_freq [rad/s]; Qd_phase [rad]; Fe_coef: (6,) unmodelled torque
+    coefficients; Qe1_coef, Qe2_coef: (3,) unmodelled flow coefficients;
+    sigma_q: encoder noise std [rad]; sigma_P: pressure noise std [Pa];
+    q0, qdot0: (n,) initial state [rad, rad/s]; cmd_amp, cmd_freq,
+    cmd_offset: (n,) command [rad, rad/s, rad]; cmd_rate: command fade-in
+    rate [1/s].
+    """
+
+    fd_amp: object
+    fd_freq: object
+    fd_phase: object
+    Qd_amp: object
+    Qd_freq: object
+    Qd_phase: object
+    Fe_coef: object
+    Qe1_coef: object
+    Qe2_coef: object
+    sigma_q: object
+    sigma_P: object
+    q0: object
+    qdot0: object
+    cmd_amp: object
+    cmd_freq: object
+    cmd_offset: object
+    cmd_rate: object
+
+
+@pytree_dataclass
+class Gains:
+    """Controller gains (Table 2).
+
+    k1, k2, k3, ke: (n,) backstepping and auxiliary-system gains [1/s];
+    wo1, wo2: (n,) observer bandwidths [rad/s]; wc1, wc2: (n,) command-filter
+    bandwidths [rad/s]; G_W2, G_V2, G_W3, G_V3: adaptation rates;
+    G_dc: (n,) jump-network adaptation rates; g_*: leakages [-];
+    e0: (n,) auxiliary-system threshold; u_lo, u_hi: (n,) valve input range
+    [V]; M_*: Frobenius radii of the projection.
+    """
+
+    k1: object
+    k2: object
+    k3: object
+    ke: object
+    wo1: object
+    wo2: object
+    wc1: object
+    wc2: object
+    G_W2: object
+    G_V2: object
+    G_W3: object
+    G_V3: object
+    G_dc: object
+    g_W2: object
+    g_V2: object
+    g_W3: object
+    g_V3: object
+    g_dc: object
+    e0: object
+    u_lo: object
+    u_hi: object
+    M_W2: object
+    M_V2: object
+    M_W3: object
+    M_V3: object
+    M_Wdc: object
+
+
+@pytree_dataclass
+class Variant:
+    """Which parts of C1 are active, as 0/1 data so C1, C2, C3 share one compile.
+
+    use_nn: networks and their adaptation; use_zhate: the extended states in
+    the control laws a2 and v; use_esat: the saturation auxiliary system.
+    """
+
+    use_nn: object
+    use_zhate: object
+    use_esat: object
+
+
+@pytree_dataclass
+class Params:
+    """Everything a closed-loop run reads that is data, not structure."""
+
+    plant: PlantParams
+    nominal: PlantParams
+    scenario: ScenarioParams
+    gains: Gains
+    variant: Variant
+
+
+# ---------------------------------------------------------------------------
+# Schema.  kind: "scalar" (0-d), "joint" (n,), or an int m (fixed (m,)).
+# check: "pos" (> 0), "nonneg" (>= 0), "any".  Defaults are MODEL.md's for
+# the 2-DOF arm; other arms take the first len(q) entries of per-joint ones.
+# ---------------------------------------------------------------------------
+_PLANT = {
+    "g": ("scalar", 9.81, "pos"),
+    "Jm1": ("scalar", 5.2, "pos"),
+    "Jm2": ("scalar", 6.2, "pos"),
+    "JL": ("scalar", 15.2, "nonneg"),
+    "JI1": ("scalar", 2.25, "pos"),
+    "JI2": ("scalar", 1.25, "pos"),
+    "S1": ("scalar", 0.5, "pos"),
+    "S2": ("scalar", 0.2, "pos"),
+    "Sc1": ("scalar", 0.2, "pos"),
+    "Sc2": ("scalar", 0.15, "pos"),
+    "L10": ("scalar", 0.2, "pos"),
+    "L11": ("scalar", 0.2, "pos"),
+    "L12": ("scalar", 0.2, "pos"),
+    "theta0": ("scalar", 0.6, "any"),
+    "Ps": ("scalar", 5e6, "pos"),
+    "Pr": ("scalar", 0.0, "nonneg"),
+    "beta": ("scalar", 1.26e9, "pos"),
+    "Aa": ("joint", (1e-3, 1.22e-4), "pos"),
+    "Ab": ("joint", (5e-4, 1.22e-4), "pos"),
+    "Ctl": ("joint", (2.8e-12, 2.8e-12), "nonneg"),
+    "kq": ("joint", (3.2e-8, 2.2e-8), "pos"),
+    "Va0": ("joint", (4e-5, 1.6e-4), "pos"),
+    "Vb0": ("joint", (1.2e-4, 2.2e-4), "pos"),
+    "kw": ("scalar", 50.0, "pos"),
+    "Bv": ("joint", (30.0, 10.0), "nonneg"),
+    "Fc": ("joint", (5.0, 2.0), "nonneg"),
+}
+
+_SCENARIO = {
+    "fd_amp": ("joint", (200.0, 150.0), "any"),
+    "fd_freq": ("joint", (1.0, 1.0), "nonneg"),
+    "fd_phase": ("joint", (0.0, 0.0), "any"),
+    "Qd_amp": (2, (1.2e-6, 8e-6), "any"),
+    "Qd_freq": ("scalar", 1.0, "nonneg"),
+    "Qd_phase": ("scalar", 0.0, "any"),
+    "Fe_coef": (6, (0.5, 2.0, 1.5, 0.5, 2.0, 1.5), "any"),
+    "Qe1_coef": (3, (1e-6, 6e-20, 3.5e-9), "any"),
+    "Qe2_coef": (3, (8e-6, 1e-20, 3.5e-9), "any"),
+    "sigma_q": ("scalar", 2e-5, "nonneg"),
+    "sigma_P": ("scalar", 2e4, "nonneg"),
+    "q0": ("joint", (math.pi / 3, 0.2), "any"),
+    "qdot0": ("joint", (0.0, 0.0), "any"),
+    "cmd_amp": ("joint", (0.42, 0.22), "any"),
+    "cmd_freq": ("joint", (1.25, 2.2), "nonneg"),
+    "cmd_offset": ("joint", (1.05, 0.5), "any"),
+    "cmd_rate": ("scalar", 0.5, "pos"),
+}
+
+_GAINS = {
+    "k1": ("joint", (80.0, 500.0), "pos"),
+    "k2": ("joint", (200.0, 500.0), "pos"),
+    "k3": ("joint", (300.0, 300.0), "pos"),
+    "ke": ("joint", (5.0, 5.0), "pos"),
+    "wo1": ("joint", (350.0, 350.0), "pos"),
+    "wo2": ("joint", (500.0, 500.0), "pos"),
+    "wc1": ("joint", (3000.0, 3000.0), "pos"),
+    "wc2": ("joint", (3200.0, 3200.0), "pos"),
+    "G_W2": ("scalar", 1e2, "pos"),
+    "G_V2": ("scalar", 1e4, "pos"),
+    "G_W3": ("scalar", 8e1, "pos"),
+    "G_V3": ("scalar", 1e4, "pos"),
+    "G_dc": ("joint", (1e3, 5e2), "pos"),
+    "g_W2": ("scalar", 0.1, "nonneg"),
+    "g_V2": ("scalar", 0.1, "nonneg"),
+    "g_W3": ("scalar", 0.1, "nonneg"),
+    "g_V3": ("scalar", 0.1, "nonneg"),
+    "g_dc": ("scalar", 0.1, "nonneg"),
+    "e0": ("joint", (0.1, 0.1), "pos"),
+    "u_lo": ("joint", (-10.0, -10.0), "any"),
+    "u_hi": ("joint", (10.0, 10.0), "any"),
+    "M_W2": ("scalar", 50.0, "pos"),
+    "M_V2": ("scalar", 20.0, "pos"),
+    "M_W3": ("scalar", 1e5, "pos"),
+    "M_V3": ("scalar", 20.0, "pos"),
+    "M_Wdc": ("scalar", 1e5, "pos"),
+}
+
+SCHEMA = {"plant": _PLANT, "nominal": _PLANT, "scenario": _SCENARIO, "gains": _GAINS}
+
+# MODEL.md sec. 3: C2 and C3 are data on top of C1: variant flags plus gain
+# overrides (C2's k3).  A config's [C1]/[C2]/[C3] tables add overrides.
+VARIANTS = {
+    "C1": {"flags": {"use_nn": 1.0, "use_zhate": 1.0, "use_esat": 1.0}, "gains": {}},
+    "C2": {"flags": {"use_nn": 1.0, "use_zhate": 0.0, "use_esat": 1.0}, "gains": {"k3": (350.0, 350.0)}},
+    "C3": {"flags": {"use_nn": 0.0, "use_zhate": 0.0, "use_esat": 0.0}, "gains": {}},
+}

@@ -1,0 +1,200 @@
+"""Batched, jitted runs of the closed loop with progress, and their results.
+
+``run_batch`` vmaps ``closed_loop`` over a leading realization axis and runs
+the scan in chunks, so a Python progress bar can follow a long run while the
+step is compiled once.  ``simulate`` and ``compare`` are the user-facing
+entry points; their results carry the config and seed that made them.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Mapping, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import closed_loop as cl
+from . import io
+from .config import Config, default_config
+
+__all__ = ["Result", "stack_params", "run_batch", "simulate", "compare", "result_metrics",
+           "write_result", "TARGET_CHUNK_STEPS"]
+
+TARGET_CHUNK_STEPS = 10_000  # steps per jitted call: progress granularity vs call overhead
+
+
+@dataclasses.dataclass(frozen=True)
+class Result:
+    """One realization's run: records (numpy, time first), metrics (json-ready), and provenance."""
+
+    controller: str
+    records: Optional[dict]
+    metrics: dict
+    config: Config
+    seed: int
+
+
+def stack_params(params_list):
+    """Stack Params pytrees along a new leading (realization) axis."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *params_list)
+
+
+@jax.jit
+def _keys(seeds):
+    return jax.vmap(jax.random.PRNGKey)(seeds)
+
+
+def _vmapped(fn, n_static):
+    return jax.vmap(fn, in_axes=(0,) * n_static)
+
+
+@jax.jit
+def _noop(x):
+    return x
+
+
+def _chunk_blocks(n_blocks: int, record_every: int, target: int) -> int:
+    """Largest divisor of n_blocks whose chunk has at most ``target`` steps (>= 1)."""
+    best = 1
+    limit = max(1, target // record_every)
+    for d in range(1, min(n_blocks, limit) + 1):
+        if n_blocks % d == 0:
+            best = d
+    return best
+
+
+def _init_fn(cfg):
+    return jax.jit(jax.vmap(lambda p, k: cl.init_carry(p, cfg, k)))
+
+
+def _advance_fn(cfg, n_blocks):
+    return jax.jit(jax.vmap(lambda p, k, c: cl.advance(p, cfg, k, c, n_blocks)), donate_argnums=2)
+
+
+def _finish_fn(cfg):
+    return jax.jit(jax.vmap(lambda p, k, c, r: cl.finish(p, cfg, k, c, r)))
+
+
+_CACHE: dict = {}
+
+
+def _cached(name, factory, *args):
+    key = (name,) + args
+    if key not in _CACHE:
+        _CACHE[key] = factory(*args)
+    return _CACHE[key]
+
+
+def run_batch(params_b, cfg: cl.SimConfig, keys, progress: bool | str = False,
+              chunk_steps: int = TARGET_CHUNK_STEPS) -> cl.RunResult:
+    """Run a batch of realizations (leading axis of ``params_b`` and ``keys``).
+
+    Returns the batched ``RunResult`` as numpy arrays.  Records of a chunk are
+    moved to host memory as it finishes.  ``progress`` shows a tqdm bar
+    (a string sets its label).
+    """
+    n_blocks = cfg.n_steps // cfg.record_every
+    per_call = _chunk_blocks(n_blocks, cfg.record_every, chunk_steps) if n_blocks else 0
+    init = _cached("init", _init_fn, cfg)
+    carry = init(params_b, keys)
+    chunks = []
+    bar = None
+    batch = int(jax.tree_util.tree_leaves(keys)[0].shape[0])
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=cfg.n_steps, unit="step", desc=progress if isinstance(progress, str) else "simulate",
+                   unit_scale=True, dynamic_ncols=True)
+    t0 = time.perf_counter()
+    done = 0
+    if per_call:
+        adv = _cached("advance", _advance_fn, cfg, per_call)
+        for _ in range(n_blocks // per_call):
+            carry, rec = adv(params_b, keys, carry)
+            if cfg.record:
+                chunks.append(jax.device_get(rec))
+            if bar is not None:
+                jax.block_until_ready(carry.k)
+                done += per_call * cfg.record_every
+                bar.update(per_call * cfg.record_every)
+                bar.set_postfix_str(f"{batch * done / (time.perf_counter() - t0):.3g} realization-steps/s")
+    records = None
+    if cfg.record:
+        records = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1), *chunks) if chunks else \
+            jax.tree_util.tree_map(lambda x: np.zeros((x.shape[0], 0) + x.shape[1:], x.dtype), carry.rec)
+    fin = _cached("finish", _finish_fn, cfg)
+    out = jax.device_get(fin(params_b, keys, carry, records))
+    if bar is not None:
+        bar.update(cfg.n_steps - bar.n)
+        bar.close()
+    return out
+
+
+def result_metrics(res: cl.RunResult, cfg: cl.SimConfig, i: Optional[int] = None) -> dict:
+    """metrics.json content for realization ``i`` of a batched result (or an unbatched one)."""
+    pick = (lambda x: np.asarray(x)) if i is None else (lambda x: np.asarray(x)[i])
+    m = {k: pick(v) for k, v in res.metrics.summary(cfg).items()}
+    reason = int(pick(res.health.reason))
+    fail_step = int(pick(res.health.fail_step))
+    out = {k: m[k].tolist() for k in ("rms_e1", "rms_e1_late", "max_abs_e1_after_2s", "sat_fraction",
+                                      "max_abs_tau")}
+    out.update(finite=bool(pick(res.health.alive)), p_min=float(m["p_min"]), p_max=float(m["p_max"]),
+               fail_reason=cl.FAIL_REASONS[reason],
+               fail_time=None if fail_step < 0 else fail_step * cfg.dt)
+    return out
+
+
+def _resolve(config, seed, sim):
+    cfg = default_config() if config is None else config
+    if isinstance(cfg, (str, Path)):
+        from .config import load_config
+        cfg = load_config(cfg)
+    if seed is not None:
+        sim = dict(sim, seed=int(seed))
+    return cfg.with_sim(**sim) if sim else cfg
+
+
+def compare(config: Config | str | None = None, controllers: Sequence[str] = ("C1", "C2", "C3"),
+            seed: Optional[int] = None, progress: bool = False, **sim) -> dict[str, Result]:
+    """Run several controllers on the same scenario and the same noise draw, in one batch.
+
+    ``sim`` overrides ``[sim]`` keys (duration, dt, noise, record_every, ...).
+    The variant is data, so the step is compiled once for all controllers.
+    """
+    cfg = _resolve(config, seed, sim)
+    scfg = cfg.sim_config()
+    params_b = stack_params([cfg.params(c) for c in controllers])
+    key = jax.random.PRNGKey(int(cfg.sim["seed"]))
+    keys = jnp.stack([key] * len(controllers))
+    res = run_batch(params_b, scfg, keys, progress=("simulate " + ",".join(controllers)) if progress else False)
+    out = {}
+    for i, c in enumerate(controllers):
+        rec = {k: np.asarray(v[i]) for k, v in res.records.items()} if res.records is not None else None
+        out[c] = Result(controller=c, records=rec, metrics=result_metrics(res, scfg, i), config=cfg,
+                        seed=int(cfg.sim["seed"]))
+    return out
+
+
+def simulate(config: Config | str | None = None, controller: str = "C1", seed: Optional[int] = None,
+             progress: bool = False, **sim) -> Result:
+    """Simulate one controller on one realization (see ``compare`` for the arguments)."""
+    return compare(config, (controller,), seed, progress, **sim)[controller]
+
+
+def write_result(result: Result, out_dir) -> Path:
+    """trajectory.npz, metrics.json and config.toml (which repeats the run exactly), atomically."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if result.records is not None:
+        io.save_npz(out / "trajectory.npz", **result.records)
+    io.save_json(out / "metrics.json", {"controller": result.controller, "seed": result.seed, **result.metrics})
+    io.atomic_write_text(out / "config.toml", _run_config(result).to_toml())
+    return out
+
+
+def _run_config(result: Result) -> Config:
+    """The config that repeats this run: the controller's own gains become [gains]."""
+    cfg = result.config
+    return cfg

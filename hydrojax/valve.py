@@ -1,0 +1,43 @@
+"""Servo valve: saturated flows into the chambers and the valve gain Ru (MODEL.md 1.4, 2.3)."""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .numerics import rt
+from .params import PlantParams
+
+__all__ = ["ORIFICE_D", "spool_weight", "flows", "valve_gain"]
+
+ORIFICE_D = 1e4  # [Pa] smoothing width of the orifice root rt (sec. 1.4)
+
+
+def spool_weight(kw, u):
+    """w(u) = (1 + tanh(kw u)) / 2: 1 for an opening to supply on side A, 0 for the reverse."""
+    return 0.5 * (1.0 + jnp.tanh(kw * u))
+
+
+def _orifice_terms(p: PlantParams, w, Pa, Pb):
+    """Pressure-drop roots seen by chambers A and B for spool direction weight w."""
+    ra = w * rt(p.Ps - Pa, ORIFICE_D) + (1.0 - w) * rt(Pa - p.Pr, ORIFICE_D)
+    rb = w * rt(Pb - p.Pr, ORIFICE_D) + (1.0 - w) * rt(p.Ps - Pb, ORIFICE_D)
+    return ra, rb
+
+
+def flows(p: PlantParams, usat, Pa, Pb):
+    """Load flows (Qa into A, Qb out of B) [m^3/s] for the saturated input ``usat`` [V]."""
+    ra, rb = _orifice_terms(p, spool_weight(p.kw, usat), Pa, Pb)
+    return p.kq * usat * ra, p.kq * usat * rb
+
+
+def valve_gain(p: PlantParams, w, Pa, Pb, Va, Vb, floor=1e-3):
+    """Ru(w) [N/s/V per joint]: d zeta3/dt per volt of valve input (eq. 6).
+
+    Floored at ``floor`` times its value at Pa = Pb = Ps/2 with the same w
+    and volumes, so tau = v / Ru never divides by a vanishing or negative gain.
+    """
+    ra, rb = _orifice_terms(p, w, Pa, Pb)
+    ru = p.beta * p.kq * (p.Aa / Va * ra + p.Ab / Vb * rb)
+    half = 0.5 * p.Ps
+    ra0, rb0 = _orifice_terms(p, w, half, half)
+    ru_ref = p.beta * p.kq * (p.Aa / Va * ra0 + p.Ab / Vb * rb0)
+    return jnp.maximum(ru, floor * ru_ref)
