@@ -33,14 +33,14 @@ DT_MARGIN = 0.5  # fraction of that limit a gain may use (headroom for coupling 
 RATE_GAINS = ("k1", "k2", "k3", "ke", "wo1", "wo2", "wc1", "wc2")
 
 SIM_DEFAULTS: dict[str, Any] = {
-    "duration": 20.0, "dt": 1e-4, "seed": 0, "noise": True, "record_every": 1,
+    "controller": "C1", "duration": 20.0, "dt": 1e-4, "seed": 0, "noise": True, "record_every": 1,
     "arm": "two_link", "esat_mode": "clamp", "filter_rate": "state", "hidden2": 10,
     "hidden3": 13, "pressure_limits": True, "dtype": "float64",
 }
-_SIM_TYPES = {"duration": float, "dt": float, "seed": int, "noise": bool, "record_every": int,
+_SIM_TYPES = {"controller": str, "duration": float, "dt": float, "seed": int, "noise": bool, "record_every": int,
               "arm": str, "esat_mode": str, "filter_rate": str, "hidden2": int, "hidden3": int,
               "pressure_limits": bool, "dtype": str}
-_SIM_CHOICES = {"arm": tuple(ARMS), "esat_mode": ESAT_MODES, "filter_rate": ("state", "exact"),
+_SIM_CHOICES = {"controller": ("C1", "C2", "C3"), "arm": tuple(ARMS), "esat_mode": ESAT_MODES, "filter_rate": ("state", "exact"),
                 "dtype": ("float64", "float32")}
 CONTROLLERS = tuple(VARIANTS)
 

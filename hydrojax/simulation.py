@@ -177,14 +177,25 @@ def compare(config: Config | str | None = None, controllers: Sequence[str] = ("C
     return out
 
 
-def simulate(config: Config | str | None = None, controller: str = "C1", seed: Optional[int] = None,
-             progress: bool = False, **sim) -> Result:
-    """Simulate one controller on one realization (see ``compare`` for the arguments)."""
-    return compare(config, (controller,), seed, progress, **sim)[controller]
+def simulate(config: Config | str | None = None, controller: Optional[str] = None,
+             seed: Optional[int] = None, progress: bool = False, **sim) -> Result:
+    """Simulate one controller (default: the config's [sim] controller) on one realization.
+
+    See ``compare`` for the other arguments.
+    """
+    if controller is not None:
+        sim = dict(sim, controller=controller)
+    cfg = _resolve(config, seed, sim)
+    c = cfg.sim["controller"]
+    return compare(cfg, (c,), None, progress)[c]
 
 
 def write_result(result: Result, out_dir) -> Path:
-    """trajectory.npz, metrics.json and config.toml (which repeats the run exactly), atomically."""
+    """trajectory.npz, metrics.json and config.toml (which repeats the run exactly), atomically.
+
+    config.toml names the controller in [sim] controller, so
+    ``hydrojax simulate --config DIR/config.toml`` reruns this very run.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if result.records is not None:
@@ -195,6 +206,4 @@ def write_result(result: Result, out_dir) -> Path:
 
 
 def _run_config(result: Result) -> Config:
-    """The config that repeats this run: the controller's own gains become [gains]."""
-    cfg = result.config
-    return cfg
+    return result.config.with_sim(controller=result.controller, seed=result.seed)
