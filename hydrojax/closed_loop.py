@@ -208,8 +208,8 @@ def _post_step(params: Params, cfg: SimConfig, x: ClosedLoopState) -> ClosedLoop
 def _check(params: Params, cfg: SimConfig, x: ClosedLoopState):
     """Failure reason of a state (0 = healthy)."""
     p, pl = params.plant, x.plant
-    leaves = jax.tree_util.tree_leaves(x)
-    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(l)) for l in leaves]))
+    flat = jnp.concatenate([jnp.ravel(l) for l in jax.tree_util.tree_leaves(x)])
+    finite = jnp.all(jnp.isfinite(flat))
     tol = 1e-6 * p.Ps
     p_ok = jnp.all((pl.Pa >= p.Pr - tol) & (pl.Pa <= p.Ps + tol) & (pl.Pb >= p.Pr - tol)
                    & (pl.Pb <= p.Ps + tol))

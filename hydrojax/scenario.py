@@ -8,7 +8,7 @@ import numpy as np
 from ._pytree import pytree_dataclass
 from .params import ScenarioParams
 
-__all__ = ["Command", "command", "Noise", "draw_noise", "zero_noise"]
+__all__ = ["Command", "command", "Noise", "counter_normals", "draw_noise", "zero_noise"]
 
 
 @pytree_dataclass
@@ -51,9 +51,46 @@ class Noise:
     Pb: object
 
 
+def _fmix32(h):
+    """MurmurHash3's 32-bit finalizer: a bijective avalanche mix of uint32."""
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x85EBCA6B)
+    h = h ^ (h >> 13)
+    h = h * jnp.uint32(0xC2B2AE35)
+    return h ^ (h >> 16)
+
+
+def _key_words(key):
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    key = key.astype(jnp.uint32).reshape(-1)
+    return key[0], key[-1]
+
+
+def counter_normals(key, k, m: int, dtype):
+    """m standard normals that depend only on (key, k): a counter-based hash + Box-Muller.
+
+    The step's noise is hashed from the realization key and the step index,
+    so it is the same whatever the scan blocking, batch size or device
+    count.  A threefry draw per step (``jax.random.normal(fold_in(key, k))``)
+    gives the same statistics but costs more than the rest of the closed-loop
+    step on CPU; this costs a few integer mixes per number.  Uniforms have 32
+    random bits (normals reach 6.6 sigma).
+    """
+    k0, k1 = _key_words(key)
+    base = _fmix32(k0 ^ _fmix32(k1 ^ _fmix32(k.astype(jnp.uint32) * jnp.uint32(0x9E3779B9) + jnp.uint32(1))))
+    pairs = (m + 1) // 2
+    j = jnp.arange(2 * pairs, dtype=jnp.uint32)
+    h = _fmix32(_fmix32(base + j * jnp.uint32(0x632BE5AB)) ^ k1)
+    u = (h.astype(dtype) + 0.5) * (1.0 / 4294967296.0)  # in (0, 1): log never sees 0
+    r = jnp.sqrt(-2.0 * jnp.log(u[:pairs]))
+    ang = (2.0 * np.pi) * u[pairs:]
+    return jnp.concatenate([r * jnp.cos(ang), r * jnp.sin(ang)])[:m]
+
+
 def draw_noise(sc: ScenarioParams, key, k, n: int, dtype):
     """Noise of step ``k``: depends only on (key, k), so any blocking of the scan gives the same draw."""
-    z = jax.random.normal(jax.random.fold_in(key, k), (3, n), dtype=dtype)
+    z = counter_normals(key, k, 3 * n, dtype).reshape(3, n)
     return Noise(q=sc.sigma_q * z[0], Pa=sc.sigma_P * z[1], Pb=sc.sigma_P * z[2])
 
 

@@ -38,6 +38,8 @@ def valve_gain(p: PlantParams, w, Pa, Pb, Va, Vb, floor=1e-3):
     ra, rb = _orifice_terms(p, w, Pa, Pb)
     ru = p.beta * p.kq * (p.Aa / Va * ra + p.Ab / Vb * rb)
     half = 0.5 * p.Ps
-    ra0, rb0 = _orifice_terms(p, w, half, half)
+    r_sup, r_ret = rt(p.Ps - half, ORIFICE_D), rt(half - p.Pr, ORIFICE_D)  # _orifice_terms at Pa = Pb = Ps/2
+    ra0 = w * r_sup + (1.0 - w) * r_ret
+    rb0 = w * r_ret + (1.0 - w) * r_sup
     ru_ref = p.beta * p.kq * (p.Aa / Va * ra0 + p.Ab / Vb * rb0)
     return jnp.maximum(ru, floor * ru_ref)
