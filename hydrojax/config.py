@@ -208,10 +208,13 @@ def _apply(base: Config, table: Mapping[str, Mapping[str, Any]]) -> Config:
         typ = _SIM_TYPES[key]
         if typ is bool and not isinstance(value, bool):
             raise ConfigError(f"[sim] {key} = {value!r}: expected true or false")
-        if typ is int and (isinstance(value, bool) or not float(value).is_integer()):
-            raise ConfigError(f"[sim] {key} = {value!r}: expected a whole number")
         if typ is str and not isinstance(value, str):
             raise ConfigError(f"[sim] {key} = {value!r}: expected a string")
+        if typ in (int, float):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(f"[sim] {key} = {value!r}: expected a number")
+            if typ is int and not float(value).is_integer():
+                raise ConfigError(f"[sim] {key} = {value!r}: expected a whole number")
         sim[key] = typ(value)
     # A different arm changes n: rebuild per-joint defaults before applying values.
     if sim["arm"] != base.sim["arm"]:

@@ -107,8 +107,9 @@ def run_batch(params_b, cfg: cl.SimConfig, keys, progress: bool | str = False,
         from tqdm.auto import tqdm
         bar = tqdm(total=cfg.n_steps, unit="step", desc=progress if isinstance(progress, str) else "simulate",
                    unit_scale=True, dynamic_ncols=True)
-    t0 = time.perf_counter()
-    done = 0
+    if bar is not None:
+        bar.set_postfix_str("compiling")
+    t0, done = None, 0  # the clock starts after the first chunk, which includes the compile
     if per_call:
         adv = _cached("advance", _advance_fn, cfg, per_call)
         for _ in range(n_blocks // per_call):
@@ -117,9 +118,12 @@ def run_batch(params_b, cfg: cl.SimConfig, keys, progress: bool | str = False,
                 chunks.append(jax.device_get(rec))
             if bar is not None:
                 jax.block_until_ready(carry.k)
-                done += per_call * cfg.record_every
                 bar.update(per_call * cfg.record_every)
-                bar.set_postfix_str(f"{batch * done / (time.perf_counter() - t0):.3g} realization-steps/s")
+                if t0 is None:
+                    t0 = time.perf_counter()
+                else:
+                    done += per_call * cfg.record_every
+                    bar.set_postfix_str(f"{batch * done / (time.perf_counter() - t0):.3g} realization-steps/s")
     records = None
     if cfg.record:
         records = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1), *chunks) if chunks else \
