@@ -1,0 +1,393 @@
+"""The command line (hydrojax.cli): files, array names and shapes, numbers that agree
+with each other, bitwise repeats from a written config.toml, and one-line errors
+with exit status 2 for every bad input, before anything is compiled.
+
+``main([...])`` runs in-process (one compile per distinct static SimConfig, which
+the tests share); durations are 0.02 s = 200 steps of dt = 1e-4.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import types
+
+import numpy as np
+import pytest
+
+import hydrojax as hj
+from hydrojax import cli, io
+
+DT = 1e-4
+DURATION = 0.02
+N = int(round(DURATION / DT))
+ARRAYS = ("t", "q", "qdot", "Pa", "Pb", "q_d", "e1", "tau", "usat", "zhat2", "zhat3", "zhate2", "zhate3",
+          "F2hat", "F3hat", "Fdchat", "lumped2", "lumped3")
+METRIC_KEYS = ("rms_e1", "rms_e1_late", "max_abs_e1_after_2s", "sat_fraction", "max_abs_tau", "finite",
+               "p_min", "p_max")
+PER_JOINT = ("rms_e1", "rms_e1_late", "max_abs_e1_after_2s", "sat_fraction", "max_abs_tau")
+
+
+def _simulate(out, *extra):
+    return cli.main(["simulate", "--duration", str(DURATION), "--out", str(out), "-q", *extra])
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """C1, noise on, seed 3, every step recorded."""
+    out = tmp_path_factory.mktemp("cli") / "c1"
+    assert _simulate(out, "--controller", "C1", "--seed", "3", "--noise") == 0
+    return out
+
+
+def _json(path):
+    return json.loads(path.read_text())
+
+
+def test_simulate_writes_the_named_arrays_in_time_joint_layout(run_dir):
+    assert sorted(p.name for p in run_dir.iterdir()) == ["config.toml", "metrics.json", "trajectory.npz"]
+    tr = io.load_npz(run_dir / "trajectory.npz")
+    assert set(tr) == set(ARRAYS) == set(hj.RECORD_FIELDS)
+    assert tr["t"].shape == (N + 1,)
+    for name in ARRAYS[1:]:
+        assert tr[name].shape == (N + 1, 2), name
+        assert tr[name].dtype == np.float64, name
+        assert np.all(np.isfinite(tr[name])), name
+    np.testing.assert_allclose(tr["t"], np.arange(N + 1) * DT, rtol=0, atol=1e-15)
+    # e1 is the true error q - q_d; q_d is the command of MODEL.md 1.7 at t_k
+    assert np.array_equal(tr["e1"], tr["q"] - tr["q_d"])
+    t = tr["t"]
+    q1d = 0.42 * np.sin(1.25 * t) * (1 - np.exp(-0.5 * t)) + 1.05
+    q2d = 0.22 * np.cos(2.2 * t) * (1 - np.exp(-0.5 * t)) + 0.5
+    np.testing.assert_allclose(tr["q_d"], np.stack([q1d, q2d], 1), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(tr["q"][0], [np.pi / 3, 0.2], rtol=0, atol=1e-15)
+    # usat is tau clipped to the valve's +-10 V
+    assert np.array_equal(tr["usat"], np.clip(tr["tau"], -10.0, 10.0))
+    assert np.all((tr["Pa"] >= 0) & (tr["Pa"] <= 5e6) & (tr["Pb"] >= 0) & (tr["Pb"] <= 5e6))
+
+
+def test_simulate_metrics_agree_with_the_trajectory(run_dir):
+    """Recorded at every step, the trajectory must reproduce the per-step metrics."""
+    m = _json(run_dir / "metrics.json")
+    assert set(METRIC_KEYS) <= set(m)
+    assert m["controller"] == "C1" and m["seed"] == 3
+    for key in PER_JOINT:
+        assert len(m[key]) == 2, key
+    tr = io.load_npz(run_dir / "trajectory.npz")
+    e1, tau, usat = tr["e1"], tr["tau"][:-1], tr["usat"][:-1]  # inputs applied at steps 0 .. N-1
+    np.testing.assert_allclose(m["rms_e1"], np.sqrt(np.mean(e1 ** 2, axis=0)), rtol=1e-12)
+    k_late = (N + 1) // 2
+    np.testing.assert_allclose(m["rms_e1_late"], np.sqrt(np.mean(e1[k_late:] ** 2, axis=0)), rtol=1e-12)
+    # shorter than 2 s: the window "t >= 2 s" is the final state alone
+    np.testing.assert_allclose(m["max_abs_e1_after_2s"], np.abs(e1[-1]), rtol=1e-12)
+    np.testing.assert_allclose(m["sat_fraction"], np.mean(usat != tau, axis=0), rtol=0, atol=0)
+    np.testing.assert_allclose(m["max_abs_tau"], np.max(np.abs(tau), axis=0), rtol=1e-15)
+    p = np.concatenate([tr["Pa"], tr["Pb"]], axis=1)
+    assert m["p_min"] == pytest.approx(p.min(), rel=1e-15) and m["p_max"] == pytest.approx(p.max(), rel=1e-15)
+    assert m["finite"] is True and m["fail_reason"] == "ok" and m["fail_time"] is None
+
+
+def test_written_config_resolves_every_value_and_the_run(run_dir):
+    cfg = hj.load_config(run_dir / "config.toml")
+    assert cfg.sim["controller"] == "C1" and cfg.sim["seed"] == 3 and cfg.sim["noise"] is True
+    assert cfg.sim["duration"] == DURATION and cfg.sim["dt"] == DT and cfg.sim["record_every"] == 1
+    assert cfg.to_dict() == hj.load_config(run_dir / "config.toml").to_dict()
+    assert "version" in (run_dir / "config.toml").read_text()
+
+
+def test_repeat_from_written_config_is_bitwise_identical(run_dir, tmp_path):
+    again = tmp_path / "again"
+    assert cli.main(["simulate", "--config", str(run_dir / "config.toml"), "--out", str(again), "-q"]) == 0
+    a, b = io.load_npz(run_dir / "trajectory.npz"), io.load_npz(again / "trajectory.npz")
+    assert set(a) == set(b)
+    for name in a:
+        assert np.array_equal(a[name], b[name]), name
+    assert _json(run_dir / "metrics.json") == _json(again / "metrics.json")
+    assert (run_dir / "config.toml").read_text() == (again / "config.toml").read_text()
+    # an option given on the command line overrides the file: another seed, another noise draw
+    other = tmp_path / "seed4"
+    assert cli.main(["simulate", "--config", str(run_dir / "config.toml"), "--seed", "4", "--out", str(other),
+                     "-q"]) == 0
+    c = io.load_npz(other / "trajectory.npz")
+    assert not np.array_equal(a["tau"], c["tau"])
+    assert hj.load_config(other / "config.toml").sim["seed"] == 4
+
+
+def test_record_every_decimates_the_trajectory_not_the_metrics(run_dir, tmp_path):
+    k = 5
+    out = tmp_path / "dec"
+    assert _simulate(out, "--controller", "C1", "--seed", "3", "--record-every", str(k)) == 0
+    dec, full = io.load_npz(out / "trajectory.npz"), io.load_npz(run_dir / "trajectory.npz")
+    assert dec["t"].shape == (N // k + 1,) and dec["q"].shape == (N // k + 1, 2)
+    np.testing.assert_allclose(dec["t"], np.arange(N // k + 1) * k * DT, rtol=0, atol=1e-15)
+    for name in ARRAYS:
+        np.testing.assert_allclose(dec[name], full[name][::k], rtol=1e-12, atol=1e-12 * np.max(np.abs(full[name])),
+                                   err_msg=name)
+    md, mf = _json(out / "metrics.json"), _json(run_dir / "metrics.json")
+    for key in PER_JOINT:
+        np.testing.assert_allclose(md[key], mf[key], rtol=1e-12, err_msg=key)
+
+
+def test_simulate_prints_the_metrics_table(run_dir, tmp_path, capsys):
+    assert _simulate(tmp_path / "p", "--controller", "C1", "--seed", "5") == 0
+    out = capsys.readouterr().out
+    m = _json(tmp_path / "p" / "metrics.json")
+    assert "| metric | link | C1 |" in out
+    assert f"{m['rms_e1'][0]:.3e}" in out and f"{m['rms_e1'][1]:.3e}" in out
+    assert str(tmp_path / "p" / "trajectory.npz") in out
+
+
+def test_cli_options_map_onto_sim_keys(tmp_path):
+    """Unspecified options come from the config file, given ones override it."""
+    f = tmp_path / "c.toml"
+    f.write_text("[sim]\ncontroller = 'C3'\nduration = 0.5\nseed = 9\nnoise = false\n[gains]\nk1 = [90, 400]\n")
+    parser = cli.build_parser()
+    cfg = cli.config_from_args(parser.parse_args(["simulate", "--config", str(f), "--out", "x"]))
+    assert (cfg.sim["controller"], cfg.sim["duration"], cfg.sim["seed"], cfg.sim["noise"]) == ("C3", 0.5, 9, False)
+    assert cfg.gains["k1"].tolist() == [90.0, 400.0]
+    args = parser.parse_args(["simulate", "--config", str(f), "--out", "x", "--controller", "C2", "--duration",
+                              "0.1", "--dt", "5e-5", "--seed", "2", "--noise", "--record-every", "7",
+                              "--dtype", "float32"])
+    cfg = cli.config_from_args(args)
+    assert cfg.sim == {**cfg.sim, "controller": "C2", "duration": 0.1, "dt": 5e-5, "seed": 2, "noise": True,
+                       "record_every": 7, "dtype": "float32"}
+    assert cfg.params("C2").plant.beta.dtype == np.float32
+    assert cli.config_from_args(parser.parse_args(["simulate", "--out", "x", "--no-noise"])).sim["noise"] is False
+    # compare prefers record_every = 100, unless the file or the command line sets it
+    assert cli.config_from_args(parser.parse_args(["compare"]), {"record_every": 100}).sim["record_every"] == 100
+    g = tmp_path / "g.toml"
+    g.write_text("[sim]\nrecord_every = 20\n")
+    args = parser.parse_args(["compare", "--config", str(g)])
+    assert cli.config_from_args(args, {"record_every": 100}).sim["record_every"] == 20
+    args = parser.parse_args(["compare", "--config", str(g), "--record-every", "4"])
+    assert cli.config_from_args(args, {"record_every": 100}).sim["record_every"] == 4
+
+
+def test_compare_writes_metrics_by_controller_table_and_figures(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    assert cli.main(["compare", "--duration", str(DURATION), "--out", str(out), "-q"]) == 0
+    printed = capsys.readouterr().out
+    m = _json(out / "metrics.json")
+    assert list(m) == ["C1", "C2", "C3"]
+    for c in m:
+        assert set(METRIC_KEYS) <= set(m[c]), c
+        assert m[c]["finite"] is True
+    # the three controllers really differ (C2 and C3 drop terms and change k3)
+    assert len({m[c]["max_abs_tau"][0] for c in m}) == 3
+    md = (out / "metrics.md").read_text()
+    assert "| metric | link | C1 | C2 | C3 |" in md and "| metric | link | C1 | C2 | C3 |" in printed
+    assert f"{m['C2']['rms_e1_late'][1]:.3e}" in md
+    assert "not checked" in md  # 0.02 s is far too short for the paper's claim about t >= 2 s
+    for c in m:
+        tr = io.load_npz(out / c / "trajectory.npz")
+        assert tr["t"].shape == (N // 100 + 1,)  # compare's default record_every = 100
+        assert _json(out / c / "metrics.json") == {"controller": c, "seed": 0, **m[c]}
+        assert hj.load_config(out / c / "config.toml").sim["controller"] == c
+    assert hj.load_config(out / "config.toml").sim["record_every"] == 100
+    pngs = sorted(p.name for p in out.glob("*.png"))
+    assert pngs == sorted(f"{s}.png" for s in hj.plots.FIGURES) and len(pngs) == 9
+    for name in pngs:
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n", name
+        width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+        assert width >= 800 and height >= 500, name
+    # the written config.toml repeats the whole comparison
+    again = tmp_path / "again"
+    assert cli.main(["compare", "--config", str(out / "config.toml"), "--out", str(again), "-q"]) == 0
+    assert _json(again / "metrics.json") == m
+    for c in m:
+        a, b = io.load_npz(out / c / "trajectory.npz"), io.load_npz(again / c / "trajectory.npz")
+        assert all(np.array_equal(a[k], b[k]) for k in a), c
+
+
+def test_paper_claim_check():
+    good = {c: {"rms_e1_late": [v, v], "max_abs_e1_after_2s": [2 * v, 2 * v], "finite": True,
+                "p_min": 0.0, "p_max": 5e6} for c, v in (("C1", 1.0), ("C2", 2.0), ("C3", 3.0))}
+    assert cli.paper_claim(good, 0.0, 5e6) == (True, [])
+    bad = json.loads(json.dumps(good))
+    bad["C2"]["max_abs_e1_after_2s"][1] = 1.0
+    bad["C3"]["p_max"] = 5.1e6
+    holds, why = cli.paper_claim(bad, 0.0, 5e6)
+    assert not holds and len(why) == 2
+    assert "max_abs_e1_after_2s link 2: C1" in why[0] and "C3 pressures" in why[1]
+
+
+# --- bad input: exit status 2, one line naming the key, nothing written -------------------
+
+BAD_TOML = [
+    ("unknown section", "[plantt]\nbeta = 1.0e9\n", "[plantt]"),
+    ("unknown key", "[gains]\nk9 = 1.0\n", "k9"),
+    ("unknown sim key", "[sim]\nduratoin = 1.0\n", "duratoin"),
+    ("wrong number of per-joint values", "[gains]\nk1 = [80, 500, 3]\n", "k1"),
+    ("per-joint values in plant", "[plant]\nAa = [1e-3]\n", "Aa"),
+    ("zero gain", "[gains]\nk2 = [0, 500]\n", "k2"),
+    ("negative controller gain", "[C2]\nk3 = -350\n", "k3"),
+    ("negative leakage", "[gains]\ng_W2 = -0.1\n", "g_W2"),
+    ("zero dt", "[sim]\ndt = 0.0\n", "dt"),
+    ("negative duration", "[sim]\nduration = -1.0\n", "duration"),
+    ("not a whole number of steps", "[sim]\nduration = 0.00015\n", "duration"),
+    ("dt too large for the gains", "[sim]\ndt = 1e-3\nduration = 0.01\n", "dt"),
+    ("zero record_every", "[sim]\nrecord_every = 0\n", "record_every"),
+    ("unknown controller", "[sim]\ncontroller = 'C4'\n", "controller"),
+    ("not TOML", "[sim\nduration = 1\n", "not valid TOML"),
+]
+
+BAD_FLAGS = [
+    ("zero dt", ["--dt", "0"], "dt"),
+    ("negative dt", ["--dt=-1e-4"], "dt"),
+    ("zero duration", ["--duration", "0"], "duration"),
+    ("negative duration", ["--duration=-0.01"], "duration"),
+    ("not a whole number of steps", ["--duration", "0.00015"], "duration"),
+    ("dt too large for the gains", ["--dt", "1e-3", "--duration", "0.01"], "wc1"),
+    ("zero record_every", ["--record-every", "0"], "record_every"),
+    ("missing config file", ["--config", "/nonexistent/x.toml"], "/nonexistent/x.toml"),
+]
+
+
+def _expect_exit_2(capsys, argv, needle, out):
+    with pytest.raises(SystemExit) as info:
+        cli.main(argv)
+    assert info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err
+    assert "\n" not in err and "Traceback" not in err
+    assert not out.exists()  # rejected before anything ran or was written
+
+
+@pytest.mark.parametrize("what, text, needle", BAD_TOML, ids=[b[0] for b in BAD_TOML])
+def test_bad_config_file_exits_2_naming_the_key(tmp_path, capsys, what, text, needle):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    out = tmp_path / "out"
+    _expect_exit_2(capsys, ["simulate", "--config", str(f), "--out", str(out), "-q"], needle, out)
+
+
+@pytest.mark.parametrize("what, flags, needle", BAD_FLAGS, ids=[b[0] for b in BAD_FLAGS])
+def test_bad_option_exits_2_naming_the_key(tmp_path, capsys, what, flags, needle):
+    out = tmp_path / "out"
+    _expect_exit_2(capsys, ["simulate", "--controller", "C1", "--out", str(out), "-q", *flags], needle, out)
+    _expect_exit_2(capsys, ["compare", "--out", str(out), "-q", *flags], needle, out)
+
+
+@pytest.mark.parametrize("argv", [["simulate", "--controller", "C4", "--out", "x"], ["simulate"],
+                                  ["simulate", "--out", "x", "--duration", "abc"], ["nosuchcommand"], []])
+def test_bad_command_line_exits_2(argv, capsys):
+    with pytest.raises(SystemExit) as info:
+        cli.main(argv)
+    assert info.value.code == 2
+    assert "usage:" in capsys.readouterr().err
+
+
+def test_python_dash_m_help():
+    r = subprocess.run([sys.executable, "-m", "hydrojax", "--help"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "usage: hydrojax" in r.stdout and "simulate" in r.stdout and "compare" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "hydrojax", "simulate", "--help"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "--controller" in r.stdout and "--record-every" in r.stdout and "--no-noise" in r.stdout
+
+
+def test_installed_command_runs_in_float64_in_a_fresh_process(tmp_path):
+    """The CLI enables x64 itself (no conftest in a user's shell)."""
+    out = tmp_path / "fresh"
+    r = subprocess.run([sys.executable, "-m", "hydrojax", "simulate", "--duration", "0.0005", "--no-noise", "-q",
+                        "--out", str(out)], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    tr = io.load_npz(out / "trajectory.npz")
+    assert tr["q"].dtype == np.float64 and tr["q"].shape == (6, 2)
+    assert "| metric | link | C1 |" in r.stdout
+
+
+# --- plug-in subcommands (sweep, tune) ----------------------------------------------------
+
+def test_plugins_register_without_editing_the_cli(monkeypatch, capsys):
+    seen = {}
+
+    def handler(args):
+        seen["cfg"] = cli.config_from_args(args)
+        return 3
+
+    def add_fake_parser(sub):
+        p = sub.add_parser("fake", help="a plug-in")
+        cli.add_sim_options(p, ("duration", "seed"))
+        p.set_defaults(func=handler)
+        return p
+
+    good = types.ModuleType("fake_plugin_mod")
+    good.add_fake_parser = add_fake_parser
+    monkeypatch.setitem(sys.modules, "fake_plugin_mod", good)
+    monkeypatch.setattr(cli, "PLUGINS", (("fake_plugin_mod", "add_fake_parser", "fake"),
+                                         ("hydrojax._no_such_module", "add_x_parser", "absent"),
+                                         ("json", "add_json_parser", "broken")))
+    with pytest.raises(SystemExit) as info:  # the handler's status is the exit status
+        cli.main(["fake", "--duration", "0.5", "--seed", "11"])
+    assert info.value.code == 3
+    assert seen["cfg"].sim["duration"] == 0.5 and seen["cfg"].sim["seed"] == 11
+    helptext = cli.build_parser().format_help()
+    assert "fake" in helptext and "broken" in helptext and "absent" not in helptext
+    with pytest.raises(SystemExit) as info:  # a plug-in that fails to load says so, exit 1
+        cli.main(["broken"])
+    assert info.value.code == 1 and "json" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as info:  # a bad config in a plug-in: exit 2 like everywhere
+        cli.main(["fake", "--duration", "0"])
+    assert info.value.code == 2 and "duration" in capsys.readouterr().err
+
+
+# --- figures (hydrojax.plots) on synthetic records: they draw the arrays they claim to ---------
+
+def _fake_results(n=2, T=301, controllers=("C1", "C2", "C3")):
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 3.0, T)
+    cfg = hj.default_config() if n == 2 else hj.default_config("one_link")
+    out = {}
+    for i, c in enumerate(controllers):
+        rec = {k: rng.normal(size=(T, n)) for k in ARRAYS if k != "t"}
+        rec["t"] = t
+        rec["tau"] = 30.0 * rec["tau"]
+        rec["usat"] = np.clip(rec["tau"], -10.0, 10.0)
+        metrics = {"max_abs_tau": np.abs(rec["tau"]).max(0).tolist()}
+        out[c] = hj.Result(controller=c, records=rec, metrics=metrics, config=cfg, seed=0)
+    return out
+
+
+def test_figures_plot_the_named_signals():
+    from hydrojax import plots
+    rs = _fake_results()
+    r = rs["C1"].records
+    fig = plots.figure_tracking_error(rs, 1)
+    top, low = fig.axes[0], fig.axes[1]
+    for line, c in zip(top.lines, ("C1", "C2", "C3")):
+        assert np.array_equal(line.get_ydata(), rs[c].records["e1"][:, 1])
+    m = r["t"] >= 2.0  # 3 s run: zoom after 2 s
+    assert np.array_equal(low.lines[0].get_xdata(), r["t"][m])
+    fig = plots.figure_state_estimates(rs["C1"], 0)
+    p = rs["C1"].config.plant
+    zeta3 = p["Aa"][0] * r["Pa"][:, 0] - p["Ab"][0] * r["Pb"][:, 0]
+    assert np.array_equal(fig.axes[2].lines[0].get_ydata(), zeta3)
+    assert np.array_equal(fig.axes[3].lines[0].get_ydata(), (r["zhat3"][:, 0] - zeta3)[m])
+    fig = plots.figure_disturbance_estimates(rs["C1"], 1)
+    assert np.array_equal(fig.axes[0].lines[1].get_ydata(), r["F2hat"][:, 1] + r["zhate2"][:, 1])
+    assert np.array_equal(fig.axes[2].lines[1].get_ydata(),
+                          r["F3hat"][:, 1] + r["Fdchat"][:, 1] + r["zhate3"][:, 1])
+    assert np.array_equal(fig.axes[2].lines[0].get_ydata(), r["lumped3"][:, 1])
+    fig = plots.figure_control_inputs(rs["C1"])
+    assert fig.axes[0].get_ylim() == (-13.0, 13.0)
+    assert f"{rs['C1'].metrics['max_abs_tau'][0]:.3g} V over every step" in fig.axes[0].lines[0].get_label()
+    # zeta3 is a force on the cylinder of link 1 and a torque on the vane motor of link 2
+    assert plots.figure_state_estimates(rs["C1"], 0).axes[2].get_ylabel().endswith("[N]")
+    assert plots.figure_state_estimates(rs["C1"], 1).axes[2].get_ylabel().endswith("[N m]")
+
+
+def test_paper_figures_writes_nine_pngs_and_checks_its_input(tmp_path):
+    from hydrojax import plots
+    paths = plots.paper_figures(_fake_results(), tmp_path / "f")
+    assert [p.stem for p in paths] == list(plots.FIGURES)
+    assert all(p.read_bytes()[:4] == b"\x89PNG" for p in paths)
+    assert not list((tmp_path / "f").glob(".*"))  # no temp files left behind
+    one = plots.paper_figures(_fake_results(n=1), tmp_path / "one")  # a one-joint arm has no link 2
+    assert [p.stem for p in one] == [s for s in plots.FIGURES if not s.endswith("link2")]
+    with pytest.raises(ValueError, match="C1"):
+        plots.paper_figures(_fake_results(controllers=("C2", "C3")), tmp_path / "x")
+    with pytest.raises(ValueError, match="fig99"):
+        plots.paper_figures(_fake_results(), tmp_path / "x", names=["fig99"])

@@ -1,0 +1,63 @@
+"""Every notebook in notebooks/ runs top to bottom, at a small size, and is committed clean.
+
+Convention for notebook authors (one for all notebooks, so this test needs no
+per-notebook code):
+
+* The first code cell holds the notebook's size parameters (DURATION, number
+  of realizations, iterations, ...) with their full-size defaults, and then
+  reads the environment variable ``HYDROJAX_NB_SMALL``: when it is set
+  (to "1"), the cell shrinks every parameter to a smoke-test size that
+  runs in well under a minute on 2 CPU cores (e.g. ``DURATION = 0.1``).
+  A notebook may also honour its own finer overrides (notebook 01 reads
+  ``HYDROJAX_NB_DURATION``).
+* The notebook writes its files relative to its working directory (this test
+  runs it in a temporary folder) and enables float64 itself.
+* It shows at least one figure as an ``image/png`` output (``IPython.display.Image``
+  of a saved PNG, or an inline matplotlib figure).
+* It is committed without outputs or execution counts.
+"""
+from __future__ import annotations
+
+import base64
+from pathlib import Path
+
+import nbclient
+import nbformat
+import pytest
+
+NOTEBOOKS = sorted((Path(__file__).resolve().parent.parent / "notebooks").glob("*.ipynb"))
+TIMEOUT_PER_CELL = 600  # [s] a compile on a loaded 2-core machine can take a minute or two
+
+
+def _ids(paths):
+    return [p.stem for p in paths]
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=_ids(NOTEBOOKS))
+def test_notebook_is_committed_without_outputs(path):
+    nb = nbformat.read(path, as_version=4)
+    nbformat.validate(nb)
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert code, "a notebook without code"
+    for i, c in enumerate(code):
+        assert c.outputs == [] and c.execution_count is None, f"code cell {i} has outputs: clear them"
+    assert "HYDROJAX_NB_SMALL" in code[0].source, "the first code cell must read HYDROJAX_NB_SMALL"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=_ids(NOTEBOOKS))
+def test_notebook_runs_at_small_size(path, tmp_path, monkeypatch):
+    monkeypatch.setenv("HYDROJAX_NB_SMALL", "1")
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    nb = nbformat.read(path, as_version=4)
+    client = nbclient.NotebookClient(nb, timeout=TIMEOUT_PER_CELL, kernel_name="python3",
+                                     resources={"metadata": {"path": str(tmp_path)}})
+    client.execute()  # raises CellExecutionError with the failing cell's traceback
+    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs]
+    errors = [o for o in outputs if o.output_type == "error"]
+    assert not errors, errors[0].get("evalue") if errors else ""
+    images = [o for o in outputs if o.output_type in ("display_data", "execute_result")
+              and "image/png" in o.get("data", {})]
+    assert images, "the notebook showed no figure"
+    for o in images:
+        png = base64.b64decode(o["data"]["image/png"])
+        assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000, "an empty or broken figure"
