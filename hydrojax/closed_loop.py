@@ -334,6 +334,8 @@ def finish(params: Params, cfg: SimConfig, key, carry: Carry, records=None,
     if rem:
         carry, _ = jax.lax.scan(lambda c, _: (step(params, cfg, key, c, extra_fn), None), carry,
                                 None, length=rem)
+        if cfg.record:  # the partial block's first step, k = (N // R) R, is a record too
+            records = jax.tree_util.tree_map(lambda r, l: jnp.concatenate([r, l[None]]), records, carry.rec)
     dtype = carry.x.plant.q.dtype
     t_end = carry.k.astype(dtype) * cfg.dt
     metrics = _accumulate_state(cfg, carry.metrics, carry.k, carry.x.plant,

@@ -133,6 +133,7 @@ class Config:
     def params(self, controller: str = "C1", dtype=None) -> Params:
         """The Params pytree of one controller (arrays of ``dtype``, default sim.dtype)."""
         dt = self.dtype if dtype is None else dtype
+        gains = self.gains_for(controller)  # raises ConfigError for an unknown controller
 
         def arr(d):
             return {k: jnp.asarray(v, dt) for k, v in d.items()}
@@ -140,7 +141,7 @@ class Config:
         flags = VARIANTS[controller]["flags"]
         return Params(plant=PlantParams(**arr(self.plant)), nominal=PlantParams(**arr(self.nominal)),
                       scenario=ScenarioParams(**arr(self.scenario)),
-                      gains=Gains(**arr(self.gains_for(controller))),
+                      gains=Gains(**arr(gains)),
                       variant=Variant(**{k: jnp.asarray(v, dt) for k, v in flags.items()}))
 
     def sim_config(self, **overrides) -> SimConfig:
