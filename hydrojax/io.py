@@ -5,11 +5,12 @@ import io as _io
 import json
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "save_json", "save_npz", "load_npz"]
+__all__ = ["atomic_write_bytes", "atomic_write_text", "jsonable", "save_json", "npz_bytes", "save_npz", "load_npz"]
 
 
 def atomic_write_bytes(path, data: bytes) -> Path:
@@ -36,11 +37,12 @@ def atomic_write_text(path, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def _jsonable(x):
+def jsonable(x):
+    """Plain-Python (JSON-ready) copy of nested dicts/lists of arrays and numpy scalars."""
     if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     if isinstance(x, np.ndarray) or hasattr(x, "__array__"):
         a = np.asarray(x)
         return a.item() if a.ndim == 0 else a.tolist()
@@ -50,13 +52,29 @@ def _jsonable(x):
 
 
 def save_json(path, obj) -> Path:
-    return atomic_write_text(path, json.dumps(_jsonable(obj), indent=2, allow_nan=True) + "\n")
+    return atomic_write_text(path, json.dumps(jsonable(obj), indent=2, allow_nan=True) + "\n")
+
+
+def npz_bytes(arrays) -> bytes:
+    """A compressed .npz whose bytes depend only on the arrays (fixed zip timestamps, sorted names),
+    so a repeated run or a resumed sweep writes byte-identical files."""
+    buf = _io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name in sorted(arrays):
+            arr = np.asarray(arrays[name])
+            if arr.dtype == object:
+                raise TypeError(f"{name}: object arrays are not stored")
+            b = _io.BytesIO()
+            np.lib.format.write_array(b, arr, allow_pickle=False)
+            info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, b.getvalue())
+    return buf.getvalue()
 
 
 def save_npz(path, **arrays) -> Path:
-    buf = _io.BytesIO()
-    np.savez_compressed(buf, **{k: np.asarray(v) for k, v in arrays.items()})
-    return atomic_write_bytes(path, buf.getvalue())
+    return atomic_write_bytes(path, npz_bytes(arrays))
 
 
 def load_npz(path) -> dict:
