@@ -1,0 +1,173 @@
+"""Throughput of the Monte Carlo sweep engine against the numba baseline (a benchmark, not a test).
+
+Prints realization-steps per second of the C1 closed loop (robustness
+distribution, sensor noise on) by dtype, device count and block size, the
+numba baseline (``benchmarks/numba_baseline.py``, ``prange`` over
+realizations) with 1 and 2 threads in the same run, the ratio JAX / numba
+at the same number of cores, and the deviation of float32 metrics from
+float64 on the same realizations.
+
+    python benchmarks/bench_sweep.py                      # default: 2000 steps, a few minutes
+    python benchmarks/bench_sweep.py --steps 500 --blocks 64,256 --devices 1,2   # quick check
+    python benchmarks/bench_sweep.py --steps 20000 --blocks 256,1024 --reps 2    # longer, steadier
+
+Each device count runs in its own subprocess, because the host device count
+(``XLA_FLAGS=--xla_force_host_platform_device_count``) must be set before
+JAX starts.  Timings exclude compilation (reported separately) and include
+everything else a sweep does per block (drawing, transfers, metrics).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def _cpu_name() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def worker(args) -> None:
+    """Runs inside a subprocess whose XLA_FLAGS fix the device count."""
+    from hydrojax import montecarlo as mc
+    mc.configure_host(devices=args.ndev, allow_fma=args.allow_fma)
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    duration = args.steps * 1e-4
+    rows, metrics = [], {}
+    for dtype in args.dtypes.split(","):
+        for block in [int(b) for b in args.blocks.split(",")]:
+            r = mc.sweep(controllers="C1", n=block * args.reps, block=block, duration=duration, dtype=dtype,
+                         seed=args.seed, traces=False, plots=False)
+            t = r.timing
+            rows.append({"dtype": dtype, "devices": t["devices"], "block": t["block"],
+                         "compile_s": t["compile_s"], "run_s": t["run_s"],
+                         "rate": t["realization_steps"] / max(t["run_s"], 1e-9),
+                         "failure_rate": r.summary["C1"]["failure_rate"]})
+            print(f"  [{t['devices']} device(s)] {dtype} block {block}: {rows[-1]['rate']:.3g} realization-steps/s "
+                  f"(compile {t['compile_s']:.1f} s)", file=sys.stderr, flush=True)
+            if block == int(args.blocks.split(",")[0]):
+                metrics[dtype] = {m: np.asarray(r.metrics["C1"][m]).tolist() for m in mc.METRICS}
+    out = {"rows": rows, "metrics": metrics, "numerics": mc._numerics(),
+           "jax": jax.__version__, "devices": [str(d) for d in jax.devices()]}
+    Path(args.json).write_text(json.dumps(out))
+
+
+def numba_rates(steps: int, n_real: int, threads=(1, 2)) -> dict:
+    import numba
+    sys.path.insert(0, str(HERE))
+    import numba_baseline as nbl
+    nbl.simulate_batch(2, 10, controller="C1")  # compile (cached on disk after the first run)
+    out = {}
+    for nt in threads:
+        if nt > numba.config.NUMBA_NUM_THREADS:
+            continue
+        numba.set_num_threads(nt)
+        best = float("inf")
+        for _ in range(2):
+            t0 = time.perf_counter()
+            nbl.simulate_batch(n_real, steps, controller="C1", noise=True)
+            best = min(best, time.perf_counter() - t0)
+        out[nt] = n_real * steps / best
+    return out
+
+
+def f32_deviation(metrics: dict) -> dict:
+    import numpy as np
+    if "float32" not in metrics or "float64" not in metrics:
+        return {}
+    out = {}
+    for m in ("rms_e1_late", "max_abs_e1_after_2s", "rms_e1", "max_abs_tau", "p_min", "p_max"):
+        a, b = np.asarray(metrics["float64"][m], float), np.asarray(metrics["float32"][m], float)
+        ok = np.isfinite(a) & np.isfinite(b) & (np.abs(a) > 0)
+        rel = np.abs(b[ok] / a[ok] - 1)
+        out[m] = (float(np.max(rel)), float(np.median(rel))) if rel.size else (float("nan"), float("nan"))
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--steps", type=int, default=2000, help="RK4 steps per realization (dt = 1e-4 s)")
+    p.add_argument("--blocks", default="64,256,1024", help="block sizes (realizations per block, all devices)")
+    p.add_argument("--devices", default="1,2", help="host device counts (one subprocess each)")
+    p.add_argument("--dtypes", default="float64,float32")
+    p.add_argument("--reps", type=int, default=1, help="blocks per measurement")
+    p.add_argument("--numba-n", type=int, default=256, help="realizations of the numba baseline")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--allow-fma", action="store_true", help="let XLA:CPU use FMA (not bitwise across blocks)")
+    p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--ndev", type=int, default=1, help=argparse.SUPPRESS)
+    p.add_argument("--json", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.worker:
+        worker(args)
+        return 0
+
+    import tempfile
+    results = []
+    metrics = {}
+    meta = {}
+    t_all = time.perf_counter()
+    for ndev in [int(d) for d in args.devices.split(",")]:
+        with tempfile.TemporaryDirectory() as tmp:
+            js = Path(tmp) / "out.json"
+            cmd = [sys.executable, __file__, "--worker", "--ndev", str(ndev), "--json", str(js),
+                   "--steps", str(args.steps), "--blocks", args.blocks, "--dtypes", args.dtypes,
+                   "--reps", str(args.reps), "--seed", str(args.seed)] + (["--allow-fma"] if args.allow_fma else [])
+            env = dict(os.environ)
+            env.pop("XLA_FLAGS", None)
+            env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={ndev}"
+            subprocess.run(cmd, env=env, check=True)
+            d = json.loads(js.read_text())
+        results += d["rows"]
+        if ndev == 1 or not metrics:
+            metrics = d["metrics"]
+        meta = d
+    print("numba baseline ...", file=sys.stderr, flush=True)
+    nb = numba_rates(args.steps, args.numba_n)
+
+    print(f"\nmachine: {_cpu_name()}, {os.cpu_count()} logical cores; jax {meta.get('jax')}; "
+          f"XLA numerics {meta.get('numerics')}; load average {os.getloadavg()[0]:.1f}")
+    print(f"C1 closed loop, robustness distribution, noise on, {args.steps} steps of 1e-4 s per realization, "
+          f"{args.reps} block(s) per measurement\n")
+    print(f"| dtype | devices | block | compile [s] | realization-steps/s | JAX / numba ({'same cores'}) |")
+    print("|---|---|---|---|---|---|")
+    for r in results:
+        base = nb.get(r["devices"])
+        ratio = f"{r['rate'] / base:.2f}" if base else "-"
+        print(f"| {r['dtype']} | {r['devices']} | {r['block']} | {r['compile_s']:.1f} | {r['rate']:.3g} | {ratio} |")
+    for nt, rate in nb.items():
+        print(f"| numba float64 | {nt} thread(s) | {args.numba_n} | - | {rate:.3g} | 1 |")
+    best = {dt: max((r["rate"] for r in results if r["dtype"] == dt), default=0.0)
+            for dt in args.dtypes.split(",")}
+    if best.get("float64") and best.get("float32"):
+        print(f"\nfloat32 / float64 best throughput: {best['float32'] / best['float64']:.2f}")
+    if best.get("float64"):
+        t = 800e6 / best["float64"]
+        print(f"4096 x 20 s sweep of C1 (8e8 realization-steps) at the best float64 rate: {t / 60:.1f} min")
+    dev = f32_deviation(metrics)
+    if dev:
+        print(f"\nfloat32 vs float64 metrics on the same realizations (first block size; relative, max / median):")
+        for m, (mx, md) in dev.items():
+            print(f"  {m}: {mx:.2e} / {md:.2e}")
+    print(f"\n(total benchmark time {time.perf_counter() - t_all:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

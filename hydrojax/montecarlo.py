@@ -1,0 +1,1238 @@
+"""Monte Carlo robustness sweeps: thousands of perturbed plants, every core and device.
+
+A sweep draws ``n`` realizations of the true plant and scenario from a
+distribution (``hydrojax.distributions``; the controller keeps its nominal
+model), runs every requested controller on each of them -- the same draws and
+the same sensor-noise keys for every controller (common random numbers) --
+and reports per-realization metrics, their statistics and failure rates::
+
+    import jax; jax.config.update("jax_enable_x64", True)
+    from hydrojax import montecarlo as mc
+    res = mc.sweep(controllers=("C1", "C2"), n=1024, distribution="robustness",
+                   duration=5.0, out="results/sweep")
+    res.summary["C1"]["rms_e1_late"]["p95"]          # per-joint list [rad]
+
+or from the shell: ``hydrojax sweep --controller C1,C2 --n 1024 --duration 5 --out results/sweep``.
+
+Engine.  One realization is ``closed_loop.run`` without records: its metrics
+are accumulated in the scan carry, so memory grows with ``n``, never with
+``n x steps``.  Realizations run in blocks (``block``, default 256) vmapped
+together; blocks run one after another; each block is split over every
+device of ``jax.devices()`` with ``shard_map`` (both CPU cores as two host
+devices, one or several GPUs, or several hosts).  Decimated trajectories are
+kept only for a few chosen realizations (the worst, the median and the first
+failure of each controller), re-simulated after the sweep.
+
+Reproducibility.  Realization ``i`` depends only on (seed, i): its draws and
+its noise key come from ``fold_in(PRNGKey(seed), i)``.  Its metrics are
+bitwise the same for any block size and any number of devices: the last
+block is padded with the realizations after ``n`` (then dropped), and on CPU
+the sweep caps XLA's instruction set at AVX (``--xla_cpu_max_isa=AVX``),
+because XLA:CPU always allows fused multiply-add contraction and LLVM
+contracts differently for different batch shapes, which would change the
+last bits of a realization with the block size.  ``configure_host()`` (which
+the CLI calls first) sets this, with one host device per core, before JAX
+starts its backend; ``allow_fma=True`` (``--allow-fma``) trades that
+guarantee for the wider vectors.
+
+Failures.  A realization that goes non-finite, leaves [Pr, Ps], runs out of
+stroke or runs away (``closed_loop.FAIL_REASONS``) is frozen by the core; one
+whose link 1 is driven over centre (a cylinder's moment arm H(q) <= 0, where
+MODEL.md's actuator geometry no longer holds -- the core does not bound the
+joint angles) is caught by the sweep's own check.  Either is flagged with its
+time and reason, its metrics set to NaN, excluded from the statistics and
+counted in ``failure_rate``; it never stops the sweep or touches another
+realization.
+
+Resume.  Each finished block is written atomically to ``DIR/blocks/`` with
+the digest of the sweep's definition (config, distribution, seed,
+controllers, n, block, numerics).  Run the same command again after an
+interruption and it continues from the finished blocks, ending with the same
+files as an uninterrupted run; a ``DIR`` holding blocks of a different sweep
+is refused (``overwrite=True`` / ``--overwrite`` discards them).
+
+Several hosts.  Start one process per host with the same command and
+``--coordinator HOST0:PORT --num-processes P --process-id I`` (or, under
+SLURM or on a TPU pod, ``--distributed`` alone): each calls
+``jax.distributed.initialize``, ``jax.devices()`` then spans every host,
+blocks are split over all of them, and process 0 writes ``DIR`` (which must
+be reachable by process 0; resume decisions are broadcast from it)::
+
+    host0$ hydrojax sweep --controller C1 --n 65536 --out /shared/sw \\
+               --coordinator host0:8476 --num-processes 2 --process-id 0
+    host1$ hydrojax sweep --controller C1 --n 65536 --out /shared/sw \\
+               --coordinator host0:8476 --num-processes 2 --process-id 1
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import hashlib
+import io as _io
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping, Optional, Sequence
+
+import numpy as np
+
+__all__ = ["DEFAULT_BLOCK", "METRICS", "STATS", "SweepResult", "SweepError", "configure_host", "sweep",
+           "resimulate", "summarize", "load_sweep", "write_plots", "plot_cdf", "plot_sensitivity", "plot_worst",
+           "add_sweep_parser", "main"]
+
+DEFAULT_BLOCK = 256  # realizations per block (all devices together)
+CHUNK_STEPS = 2000  # target steps per jitted call: progress granularity vs call overhead
+TRACE_EVERY = 100  # steps per record of the re-simulated trajectories
+METRICS = ("rms_e1", "rms_e1_late", "max_abs_e1_after_2s", "sat_fraction", "max_abs_tau", "p_min", "p_max")
+JOINT_METRICS = METRICS[:5]
+STATS = ("mean", "std", "p5", "p50", "p95", "p99", "worst")
+_LOWER_IS_WORSE = ("p_min",)  # every other metric is worse when larger
+_FORMAT = 1
+_NO_FMA_ISA = "AVX"
+
+
+class SweepError(RuntimeError):
+    """A sweep cannot run as asked (e.g. DIR holds blocks of a different sweep)."""
+
+
+# ----------------------------------------------------------------------------- host setup
+def _backend_started() -> bool:
+    try:
+        from jax._src import xla_bridge
+        return bool(xla_bridge.backends_are_initialized())
+    except Exception:  # private API moved: assume the worst only if jax is imported
+        return "jax" in sys.modules
+
+
+def configure_host(devices: Optional[int] = None, allow_fma: bool = False) -> dict:
+    """Set ``XLA_FLAGS`` for sweeps before JAX starts its backend.
+
+    Adds ``--xla_force_host_platform_device_count`` (``devices``, default
+    ``os.cpu_count()``) and, unless ``allow_fma``, ``--xla_cpu_max_isa=AVX``
+    (see the module docstring), each only when ``XLA_FLAGS`` does not already
+    set it.  Returns ``{"xla_flags": ..., "applied": bool}``; ``applied`` is
+    False (and nothing changes) once the backend has started.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if _backend_started():
+        return {"xla_flags": flags, "applied": False}
+    add = []
+    if "xla_force_host_platform_device_count" not in flags:
+        add.append(f"--xla_force_host_platform_device_count={int(devices or os.cpu_count() or 1)}")
+    if not allow_fma and "xla_cpu_max_isa" not in flags:
+        add.append(f"--xla_cpu_max_isa={_NO_FMA_ISA}")
+    if add:
+        os.environ["XLA_FLAGS"] = " ".join([flags] + add).strip()
+    return {"xla_flags": os.environ.get("XLA_FLAGS", ""), "applied": True}
+
+
+def _numerics() -> str:
+    """What decides the last bits of a realization's arithmetic (part of the resume digest)."""
+    import jax
+    platform = jax.default_backend()
+    if platform != "cpu":
+        return platform
+    import re
+    isa = re.findall(r"--xla_cpu_max_isa=(\S+)", os.environ.get("XLA_FLAGS", ""))
+    return "cpu-no-fma" if isa and isa[-1].upper() in ("SSE4_2", "AVX") else "cpu-fma"
+
+
+# ----------------------------------------------------------------------------- results
+@dataclasses.dataclass(frozen=True)
+class SweepResult:
+    """A finished sweep.
+
+    params: key -> (n,) or (n, m) float64 drawn values; metrics: controller ->
+    metric -> (n, joints) or (n,) (NaN where the realization failed);
+    finite: controller -> (n,) bool; fail_reason: controller -> (n,) str;
+    fail_time: controller -> (n,) [s] (NaN when healthy); summary: as
+    summary.json; traces: dict of decimated trajectories or None; out: DIR.
+    """
+
+    controllers: tuple
+    n: int
+    seed: int
+    params: dict
+    metrics: dict
+    finite: dict
+    fail_reason: dict
+    fail_time: dict
+    summary: dict
+    traces: Optional[dict]
+    config: Any
+    distribution: Any
+    out: Optional[Path]
+    timing: Optional[dict] = None
+    pins: Optional[dict] = None
+
+    def failure_rate(self, controller: str) -> float:
+        return float(self.summary[controller]["failure_rate"])
+
+
+def _percentile(x, q):
+    return np.percentile(x, q, axis=0)
+
+
+def _none_if_nan(a):
+    a = np.asarray(a, dtype=float)
+    if a.ndim == 0:
+        return None if not np.isfinite(a) else float(a)
+    return [None if not np.isfinite(v) else float(v) for v in a]
+
+
+def summarize(metrics: Mapping[str, np.ndarray], finite: np.ndarray, fail_reason=None) -> dict:
+    """Statistics of one controller's per-realization metrics over its healthy realizations.
+
+    For each metric: mean, std (numpy's, ddof = 0), p5, p50, p95, p99
+    (numpy's linear percentiles), worst (max; min for p_min) and worst_index
+    (realization), per joint for per-joint metrics; then failure_rate, n,
+    n_failed and the failures by reason.
+    """
+    finite = np.asarray(finite, bool)
+    n = int(finite.size)
+    ok = np.flatnonzero(finite)
+    out: dict[str, Any] = {}
+    for name in METRICS:
+        x = np.asarray(metrics[name], float)[ok]
+        st: dict[str, Any] = {}
+        if ok.size:
+            st["mean"] = np.mean(x, axis=0)
+            st["std"] = np.std(x, axis=0)
+            for q in (5, 50, 95, 99):
+                st[f"p{q}"] = _percentile(x, q)
+            w = np.argmin(x, axis=0) if name in _LOWER_IS_WORSE else np.argmax(x, axis=0)
+            st["worst"] = np.take_along_axis(x, np.asarray(w)[None, ...], axis=0)[0] if x.ndim > 1 else x[w]
+            st["worst_index"] = ok[w]
+        else:
+            shape = np.shape(metrics[name])[1:]
+            for s in STATS:
+                st[s] = np.full(shape, np.nan)
+            st["worst_index"] = np.full(shape, -1)
+        out[name] = {k: (_none_if_nan(v) if k != "worst_index" else np.asarray(v).tolist()) for k, v in st.items()}
+    n_failed = n - int(ok.size)
+    out["failure_rate"] = n_failed / n if n else 0.0
+    out["n"] = n
+    out["n_failed"] = n_failed
+    if fail_reason is not None:
+        reasons, counts = np.unique(np.asarray(fail_reason)[~finite], return_counts=True)
+        out["failures"] = {str(r): int(c) for r, c in zip(reasons, counts)}
+    return out
+
+
+def _spearman(x, y):
+    """Spearman rank correlation of two 1-d samples (None when either is constant)."""
+    if x.size < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return None
+    rx = np.argsort(np.argsort(x, kind="stable"), kind="stable").astype(float)
+    ry = np.argsort(np.argsort(y, kind="stable"), kind="stable").astype(float)
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+def _columns(name: str, a: np.ndarray):
+    """(column name, 1-d values) of one array; a trailing axis becomes _1, _2, ... (joint numbers)."""
+    a = np.asarray(a)
+    if a.ndim == 1:
+        return [(name, a)]
+    return [(f"{name}_{j + 1}", a[:, j]) for j in range(a.shape[1])]
+
+
+def _sensitivity(params, metrics, finite) -> dict:
+    """metric -> param column -> Spearman rho per metric joint (over healthy realizations)."""
+    ok = np.asarray(finite, bool)
+    out = {}
+    for m in METRICS:
+        y = np.asarray(metrics[m])[ok]
+        ycols = _columns(m, y)
+        tab = {}
+        for key, v in params.items():
+            for pname, px in _columns(key, np.asarray(v)[ok]):
+                rho = [_spearman(px, yc) for _, yc in ycols]
+                tab[pname] = rho if len(rho) > 1 else rho[0]
+        out[m] = tab
+    return out
+
+
+# ----------------------------------------------------------------------------- deterministic files
+def _save_npz(path, arrays):
+    from . import io
+    return io.atomic_write_bytes(path, io.npz_bytes(arrays))
+
+
+def _save_json(path, obj):
+    from . import io
+    return io.atomic_write_text(path, json.dumps(io.jsonable(obj), indent=2, allow_nan=False) + "\n")
+
+
+def _csv_text(cols: Sequence[tuple[str, np.ndarray]]) -> str:
+    buf = _io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow([c for c, _ in cols])
+    n = len(cols[0][1]) if cols else 0
+
+    def fmt(v):
+        if isinstance(v, (bool, np.bool_)):
+            return "true" if v else "false"
+        if isinstance(v, (float, np.floating)):
+            return "nan" if not np.isfinite(v) else repr(float(v))
+        return str(v)
+
+    for i in range(n):
+        w.writerow([fmt(c[1][i]) for c in cols])
+    return buf.getvalue()
+
+
+# ----------------------------------------------------------------------------- engine
+def _mesh(devices):
+    import jax
+    from jax.sharding import Mesh
+    return Mesh(np.asarray(devices), ("r",))
+
+
+def _put(x: np.ndarray, sharding):
+    """A global array from a host array that every process holds in full."""
+    import jax
+    x = np.asarray(x)
+    return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+
+def _to_host(x) -> np.ndarray:
+    import jax
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(jax.device_get(x))
+
+
+_FN_CACHE: dict = {}
+
+
+def _engine(scfg, mesh, n_calls: int):
+    """Jitted, shard_mapped (init, advance, finish) of a block; per device a plain vmap.
+
+    The per-device program is the vmapped core step whatever the device
+    count, so realizations see the same arithmetic on 1 or many devices.
+    """
+    key = (scfg, mesh, n_calls)
+    if key in _FN_CACHE:
+        return _FN_CACHE[key]
+    import jax
+    import jax.numpy as jnp
+    from jax.sharding import PartitionSpec as P
+
+    from . import closed_loop as cl
+    from .params import Params
+    from .plant import get_arm
+
+    arm = get_arm(scfg.arm)
+
+    def _range_check(params, k, t, x, aux, first):
+        """First step k at which an actuator's moment arm H(q) is <= 0 (-1 while never)."""
+        _, H = arm.geometry(params.plant, x.plant.q)
+        bad = jnp.any(H <= 0)
+        return jnp.where((first < 0) & bad, k, first)
+
+    def params_of(pl, sc, rest):
+        nominal, gains, variant = rest
+        return Params(plant=pl, nominal=nominal, scenario=sc, gains=gains, variant=variant)
+
+    def init_one(pl, sc, rest, k):
+        return cl.init_carry(params_of(pl, sc, rest), scfg, k, extra_init=jnp.int32(-1))
+
+    def adv_one(pl, sc, rest, k, c):
+        c, _ = cl.advance(params_of(pl, sc, rest), scfg, k, c, 1, extra_fn=_range_check)
+        return c
+
+    def fin_one(pl, sc, rest, k, c):
+        r = cl.finish(params_of(pl, sc, rest), scfg, k, c, extra_fn=_range_check)
+        return r.metrics.summary(scfg), r.health, r.extra
+
+    def adv_rec_one(pl, sc, rest, k, c):  # record=True: every block of the run in one call
+        return cl.advance(params_of(pl, sc, rest), scfg, k, c, scfg.n_steps // scfg.record_every,
+                          extra_fn=_range_check)
+
+    def fin_rec_one(pl, sc, rest, k, c, recs):
+        r = cl.finish(params_of(pl, sc, rest), scfg, k, c, recs, extra_fn=_range_check)
+        return r.records, r.metrics.summary(scfg), r.health, r.extra
+
+    # The controller's model, gains and variant are shared by the block (in_axes None):
+    # the batching pattern is part of the arithmetic (XLA simplifies products with
+    # broadcast operands), so the sweep and its re-simulations keep this one pattern.
+    ax = (0, 0, None, 0)
+    spec_in = (P("r"), P("r"), P(), P("r"))
+
+    def sm(fn, axes, specs):
+        return jax.shard_map(jax.vmap(fn, in_axes=axes), mesh=mesh, in_specs=specs, out_specs=P("r"),
+                             check_vma=False)
+
+    init = jax.jit(sm(init_one, ax, spec_in))
+    if scfg.record:
+        adv = jax.jit(sm(adv_rec_one, ax + (0,), spec_in + (P("r"),)), donate_argnums=4)
+        fin = jax.jit(sm(fin_rec_one, ax + (0, 0), spec_in + (P("r"), P("r"))))
+    else:
+        adv = jax.jit(sm(adv_one, ax + (0,), spec_in + (P("r"),)), donate_argnums=4)
+        fin = jax.jit(sm(fin_one, ax + (0,), spec_in + (P("r"),)))
+    _FN_CACHE[key] = (init, adv, fin)
+    return _FN_CACHE[key]
+
+
+def _chunking(n_steps: int) -> tuple[int, int]:
+    """(steps per call, calls): a function of n_steps only, never of the block or devices."""
+    calls = max(1, math.ceil(n_steps / CHUNK_STEPS))
+    # prefer a divisor of n_steps close to the target (no remainder scan to compile)
+    for c in range(min(CHUNK_STEPS, n_steps), max(CHUNK_STEPS // 2, 1) - 1, -1):
+        if n_steps % c == 0:
+            return c, n_steps // c
+    return n_steps // calls, calls
+
+
+def _resolve_config(config, duration, dtype, seed):
+    from .config import Config, default_config, load_config
+    if config is None:
+        cfg = default_config()
+    elif isinstance(config, Config):
+        cfg = config
+    else:
+        cfg = load_config(config)
+    sim = {}
+    if duration is not None:
+        sim["duration"] = float(duration)
+    if dtype is not None:
+        sim["dtype"] = str(dtype)
+    if seed is not None:
+        sim["seed"] = int(seed)
+    return cfg.with_sim(**sim) if sim else cfg
+
+
+def _check_controllers(controllers) -> tuple:
+    from .config import ConfigError
+    from .params import VARIANTS
+    if isinstance(controllers, str):
+        controllers = tuple(c.strip() for c in controllers.split(",") if c.strip())
+    controllers = tuple(controllers)
+    if not controllers:
+        raise ConfigError("--controller needs at least one of " + ", ".join(VARIANTS))
+    for c in controllers:
+        if c not in VARIANTS:
+            raise ConfigError(f"--controller {c!r} is unknown; allowed: {', '.join(VARIANTS)}")
+    if len(set(controllers)) != len(controllers):
+        raise ConfigError(f"--controller lists a controller twice: {','.join(controllers)}")
+    return controllers
+
+
+def _check_pins(pin, dist, n):
+    from .config import ConfigError
+    out = {}
+    for i, vals in (pin or {}).items():
+        i = int(i)
+        if not 0 <= i < n:
+            raise ConfigError(f"pin: realization {i} is outside 0..{n - 1}")
+        row = {}
+        for key, v in vals.items():
+            if key not in dist.names:
+                raise ConfigError(f"pin: {key!r} is not drawn by the distribution (drawn: {', '.join(dist.names)})")
+            shape = dist.entry(key).shape
+            a = np.asarray(v, float)
+            if a.ndim == 0 and shape:
+                a = np.full(shape, float(a))
+            if a.shape != shape:
+                raise ConfigError(f"pin: {key} of realization {i} has shape {a.shape}; expected {shape}")
+            row[key] = a
+        out[i] = row
+    return out
+
+
+def _block_inputs(cfg, dist, seed, idx, dtype, pins):
+    """Draws, batched plant/scenario fields (host arrays) and noise keys of realizations ``idx``."""
+    from . import distributions as dd
+    from .params import PlantParams, ScenarioParams
+    idx = np.asarray(idx, dtype=np.int64)
+    size = idx.size
+    draws = dd.draw(dist, cfg, seed, idx)
+    for i, row in pins.items():
+        for pos in np.flatnonzero(idx == i):
+            for key, v in row.items():
+                draws[key][pos] = v
+    npdt = np.float64 if dtype == "float64" else np.float32
+
+    def fields(section, cls):
+        base = getattr(cfg, section)
+        out = {}
+        for f in dataclasses.fields(cls):
+            v = draws[f.name] if f.name in draws and f.name in {e.key for e in dist.entries
+                                                                 if e.section == section} \
+                else np.broadcast_to(np.asarray(base[f.name], float), (size,) + np.shape(base[f.name]))
+            out[f.name] = np.ascontiguousarray(v, dtype=npdt)
+        return out
+
+    keys = dd.noise_keys(dist, seed, idx)
+    return draws, fields("plant", PlantParams), fields("scenario", ScenarioParams), keys
+
+
+RANGE_FAIL_CODE = 10  # the sweep's own check (codes 0-4 are the core's FAIL_REASONS)
+RANGE_FAIL_REASON = "joint out of range (actuator moment arm H(q) <= 0)"
+
+
+def fail_reasons() -> dict:
+    """Failure code -> reason: the core's ``closed_loop.FAIL_REASONS`` plus the sweep's range check."""
+    from .closed_loop import FAIL_REASONS
+    return {**FAIL_REASONS, RANGE_FAIL_CODE: RANGE_FAIL_REASON}
+
+
+def _combined_health(alive, fail_step, reason, range_step) -> dict:
+    """The core's health and the sweep's joint-range check: the earlier failure wins.
+
+    The core freezes a realization that goes non-finite, leaves [Pr, Ps], runs
+    out of stroke or runs away; it does not bound the joint angles, so a link
+    driven over centre (its cylinder's moment arm through zero, where the
+    actuator geometry of MODEL.md 1.2 no longer holds) is flagged here, from
+    the first state x_k with H(q_k) <= 0.
+    """
+    alive, fail_step = np.asarray(alive, bool), np.asarray(fail_step, np.int64)
+    reason, range_step = np.asarray(reason, np.int64), np.asarray(range_step, np.int64)
+    by_range = (range_step >= 0) & (~alive & (range_step < fail_step) | alive)
+    return {"alive": alive & (range_step < 0),
+            "fail_step": np.where(by_range, range_step, fail_step),
+            "reason": np.where(by_range, RANGE_FAIL_CODE, reason)}
+
+
+def _device_inputs(shard, repl, pl, sc, rest, keys):
+    import jax
+    from .params import PlantParams, ScenarioParams
+    return (PlantParams(**{k: _put(v, shard) for k, v in pl.items()}),
+            ScenarioParams(**{k: _put(v, shard) for k, v in sc.items()}),
+            jax.tree_util.tree_map(lambda x: _put(np.asarray(x), repl), rest),
+            _put(keys, shard))
+
+
+_COMPILED: dict = {}
+
+
+def _compiled_key(engine, args):
+    import jax
+    return id(engine), tuple((x.shape, str(x.dtype), x.sharding) for x in jax.tree_util.tree_leaves(args))
+
+
+def _is_compiled(engine, args) -> bool:
+    return _compiled_key(engine, args) in _COMPILED
+
+
+def _compile(engine, args):
+    """Ahead-of-time compile (init, advance, finish) for the block shapes of ``args`` (cached)."""
+    import jax
+    key = _compiled_key(engine, args)
+    if key not in _COMPILED:
+        init, adv, fin = engine
+        c0 = jax.eval_shape(init, *args)
+        _COMPILED[key] = (engine, init.lower(*args).compile(), adv.lower(*args, c0).compile(),
+                          fin.lower(*args, c0).compile())
+    return _COMPILED[key][1:]
+
+
+def _run_block(compiled, args, n_calls, on_chunk):
+    import jax
+    init, adv, fin = compiled
+    carry = init(*args)
+    for _ in range(n_calls):
+        carry = adv(*args, carry)
+        if on_chunk is not None:
+            jax.block_until_ready(carry.k)
+            on_chunk()
+    summ, health, range_step = fin(*args, carry)
+    return ({k: _to_host(v) for k, v in summ.items()},
+            _combined_health(_to_host(health.alive), _to_host(health.fail_step), _to_host(health.reason),
+                             _to_host(range_step)))
+
+
+def _manifest(cfg, dist, seed, controllers, n, block, numerics, pins) -> dict:
+    from . import __version__
+    pin_txt = json.dumps({str(i): {k: np.asarray(v).tolist() for k, v in sorted(r.items())}
+                          for i, r in sorted(pins.items())}, sort_keys=True)
+    return {"format": _FORMAT, "hydrojax": __version__,
+            # the seed is a field of its own (it also sits in [sim]): name it, not "config differs"
+            "config_sha256": hashlib.sha256(cfg.with_sim(seed=0).to_toml().encode()).hexdigest(),
+            "distribution_sha256": dist.digest(), "seed": int(seed), "controllers": list(controllers),
+            "n": int(n), "block": int(block), "numerics": numerics,
+            "pins_sha256": hashlib.sha256(pin_txt.encode()).hexdigest()}
+
+
+def _digest(manifest: dict) -> str:
+    return hashlib.sha256(json.dumps(manifest, sort_keys=True).encode()).hexdigest()
+
+
+_WHAT = {"config_sha256": "config (--config/--duration/--dtype)", "distribution_sha256": "distribution",
+         "seed": "seed", "controllers": "controllers", "n": "n", "block": "block size",
+         "numerics": "numerics (XLA FMA setting / platform)", "hydrojax": "hydrojax version",
+         "format": "file format", "pins_sha256": "pinned values"}
+
+
+def _prepare_blocks_dir(bdir: Path, manifest: dict, overwrite: bool, is_main: bool) -> None:
+    mpath = bdir / "manifest.json"
+    if mpath.exists() and not overwrite:
+        old = json.loads(mpath.read_text())
+        diff = [k for k in sorted(set(old) | set(manifest)) if old.get(k) != manifest.get(k)]
+        if diff:
+            detail = "; ".join(f"{_WHAT.get(k, k)}: stored {old.get(k)!r}, now {manifest.get(k)!r}"
+                               if k in ("seed", "controllers", "n", "block", "numerics", "hydrojax")
+                               else f"{_WHAT.get(k, k)} differs" for k in diff)
+            raise SweepError(f"{bdir} holds blocks of a different sweep ({detail}). Resume needs the same "
+                             "config, distribution, seed, controllers, n, block and dtype; use another --out "
+                             "or pass --overwrite to discard the stored blocks")
+    if is_main:
+        if overwrite and bdir.exists():
+            for p in bdir.glob("block_*.npz"):
+                p.unlink()
+        _save_json(mpath, manifest)
+
+
+def _load_block(path: Path, digest: str, start: int, count: int) -> Optional[dict]:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except Exception:
+        return None  # unreadable (should not happen: blocks are written atomically): recompute
+    if str(d.get("_digest", "")) != digest:
+        raise SweepError(f"{path} was written by a different sweep (its digest does not match "
+                         f"{path.parent / 'manifest.json'}); use another --out or pass --overwrite")
+    if int(d["_start"]) != start or d["index"].shape[0] != count:
+        return None
+    return d
+
+
+def _block_record(controllers, scfg, index, draws, runs) -> dict:
+    """The stored arrays of one block (realizations index only, padding dropped)."""
+    reasons = fail_reasons()
+    m = len(index)
+    rec: dict[str, np.ndarray] = {"index": np.asarray(index, np.int64)}
+    for k, v in draws.items():
+        rec[f"param_{k}"] = np.asarray(v[:m], np.float64)
+    for c in controllers:
+        summ, health = runs[c]
+        alive = np.asarray(health["alive"][:m], bool)
+        for name in METRICS:
+            v = np.asarray(summ[name][:m], np.float64)
+            mask = alive.reshape((m,) + (1,) * (v.ndim - 1))
+            rec[f"{c}_{name}"] = np.where(mask, v, np.nan)
+        step = np.asarray(health["fail_step"][:m], np.int64)
+        code = np.asarray(health["reason"][:m], np.int64)
+        rec[f"{c}_finite"] = alive
+        rec[f"{c}_fail_code"] = code
+        width = max(len(v) for v in reasons.values())  # one string dtype whatever fails
+        rec[f"{c}_fail_reason"] = np.asarray([reasons[int(r)] for r in code], dtype=f"<U{width}")
+        rec[f"{c}_fail_time"] = np.where(step >= 0, step * scfg.dt, np.nan)
+    return rec
+
+
+def sweep(config=None, distribution="robustness", controllers: Sequence[str] | str = ("C1",), n: int = 4096,
+          seed: Optional[int] = None, block: int = DEFAULT_BLOCK, out=None, duration: Optional[float] = None,
+          dtype: Optional[str] = None, progress: bool = False, traces: bool = True,
+          trace_every: Optional[int] = None, plots: bool = True, overwrite: bool = False,
+          pin: Optional[Mapping[int, Mapping[str, Any]]] = None, devices=None,
+          after_block: Optional[Callable[[int], None]] = None) -> SweepResult:
+    """Run a Monte Carlo sweep (see the module docstring).
+
+    config: Config, TOML path or None (defaults); distribution: packaged name,
+    TOML path, table or Distribution; controllers: names or "C1,C2"; n:
+    realizations; seed: default the config's [sim] seed; block: realizations
+    per block over all devices (at most n, rounded up to a multiple of
+    the device count); out: DIR for files (None: nothing written, no resume);
+    duration [s], dtype: override [sim]; traces: re-simulate the worst,
+    median and first failed realization of each controller with a record
+    every ``trace_every`` steps (default: 100, or fewer so that a short run
+    keeps about 200 records); pin: {i: {key: value}} replaces drawn values
+    of chosen realizations (e.g. to reproduce or force a case); devices:
+    default ``jax.devices()``; after_block(j): called after block j is stored.
+    All input errors raise ConfigError before anything is compiled.
+    """
+    import jax
+
+    from . import distributions as dd
+    from .config import ConfigError
+
+    t_start = time.perf_counter()
+    cfg = _resolve_config(config, duration, dtype, seed)
+    seed = int(cfg.sim["seed"])
+    if not 0 <= seed < 2 ** 31:
+        raise ConfigError(f"--seed {seed}: expected a whole number in [0, 2^31)")
+    controllers = _check_controllers(controllers)
+    dist = dd.load_distribution(distribution, cfg)
+    if isinstance(n, bool) or int(n) != n or n < 1:
+        raise ConfigError(f"--n {n!r}: expected a whole number >= 1")
+    if isinstance(block, bool) or int(block) != block or block < 1:
+        raise ConfigError(f"--block {block!r}: expected a whole number >= 1")
+    if trace_every is not None and int(trace_every) < 1:
+        raise ConfigError(f"trace_every {trace_every!r}: expected a whole number >= 1")
+    n, block = int(n), int(block)
+    pins = _check_pins(pin, dist, n)
+    dd.require_x64()
+
+    devs = list(jax.devices() if devices is None else devices)
+    ndev = len(devs)
+    B = -(-min(block, n) // ndev) * ndev  # no block larger than the sweep; whole blocks per device
+    n_blocks = -(-n // B)
+    noise = dist.noise_enabled(cfg)
+    cfg = cfg.with_sim(noise=noise)  # DIR/config.toml then states what ran
+    C, n_calls = _chunking(cfg.n_steps)
+    scfg = cfg.sim_config(record=False, noise=noise, record_every=C)
+    numerics = _numerics()
+    manifest = _manifest(cfg, dist, seed, controllers, n, B, numerics, pins)
+    digest = _digest(manifest)
+    is_main = jax.process_index() == 0
+
+    out_dir = Path(out) if out is not None else None
+    bdir = out_dir / "blocks" if out_dir is not None else None
+    done: dict[int, dict] = {}
+    if bdir is not None:
+        if is_main:
+            _prepare_blocks_dir(bdir, manifest, overwrite, is_main)
+            for j in range(n_blocks):
+                p = bdir / f"block_{j:06d}.npz"
+                if p.exists():
+                    d = _load_block(p, digest, j * B, min(B, n - j * B))
+                    if d is not None:
+                        done[j] = d
+        if jax.process_count() > 1:  # every process must skip the same blocks
+            from jax.experimental import multihost_utils
+            mask = np.zeros(n_blocks, np.int32)
+            mask[list(done)] = 1
+            mask = np.asarray(multihost_utils.broadcast_one_to_all(mask))
+            todo_mask = mask
+        else:
+            todo_mask = np.isin(np.arange(n_blocks), list(done)).astype(np.int32)
+    else:
+        todo_mask = np.zeros(n_blocks, np.int32)
+
+    from jax.sharding import NamedSharding, PartitionSpec as P
+    mesh = _mesh(devs)
+    shard, repl = NamedSharding(mesh, P("r")), NamedSharding(mesh, P())
+    engine = _engine(scfg, mesh, n_calls)
+    bases = {c: cfg.params(c) for c in controllers}
+
+    def log(msg):
+        if progress and is_main:
+            print(msg, file=sys.stderr, flush=True)
+
+    todo = [j for j in range(n_blocks) if not todo_mask[j]]
+    log(f"hydrojax sweep: {n} realizations x {len(controllers)} controller(s) ({','.join(controllers)}) x "
+        f"{cfg.n_steps} steps, block {B} over {ndev} device(s) ({devs[0].platform}), numerics {numerics}"
+        + (f"; resuming {n_blocks - len(todo)} of {n_blocks} blocks from {bdir}" if len(todo) < n_blocks else ""))
+    done_real = sum(min(B, n - j * B) for j in range(n_blocks) if todo_mask[j])
+    state = {"bar": None, "steps": 0, "t0": None}
+    per_chunk_frac = 1.0 / (n_calls * len(controllers))
+
+    def on_chunk(count):
+        state["steps"] += count * C
+        bar = state["bar"]
+        if bar is not None:
+            bar.update(count * per_chunk_frac)
+            rate = state["steps"] / max(time.perf_counter() - state["t0"], 1e-9)
+            bar.set_postfix_str(f"{rate:.3g} realization-steps/s", refresh=False)
+
+    new_records: dict[int, dict] = {}
+    compiled = None
+    for j in todo:
+        start, count = j * B, min(B, n - j * B)
+        draws, pl, sc, keys = _block_inputs(cfg, dist, seed, np.arange(start, start + B), cfg.sim["dtype"], pins)
+        runs = {}
+        for c in controllers:
+            base = bases[c]
+            args = _device_inputs(shard, repl, pl, sc, (base.nominal, base.gains, base.variant), keys)
+            if compiled is None:
+                t_c = time.perf_counter()
+                cached = _is_compiled(engine, args)
+                if not cached:
+                    log(f"compiling the closed loop for blocks of {B} ({B // ndev} per device) ...")
+                compiled = _compile(engine, args)
+                state["compile_s"] = time.perf_counter() - t_c
+                if not cached:
+                    log(f"compiled in {state['compile_s']:.1f} s")
+                state["t0"] = time.perf_counter()
+                if progress and is_main:
+                    from tqdm.auto import tqdm
+                    state["bar"] = tqdm(
+                        total=n, initial=done_real, unit="realization", dynamic_ncols=True, desc="sweep",
+                        bar_format="{l_bar}{bar}| {n:.0f}/{total} realizations [{elapsed}<{remaining}{postfix}]")
+            runs[c] = _run_block(compiled, args, n_calls, lambda count=count: on_chunk(count))
+            state["steps"] += count * (cfg.n_steps - n_calls * C)  # the remainder run by finish
+        rec = _block_record(controllers, scfg, np.arange(start, start + count), draws, runs)
+        rec["_digest"] = np.asarray(digest)
+        rec["_start"] = np.asarray(start, np.int64)
+        if bdir is not None and is_main:
+            _save_npz(bdir / f"block_{j:06d}.npz", rec)
+        new_records[j] = rec
+        if after_block is not None:
+            after_block(j)
+    if state["bar"] is not None:
+        state["bar"].close()
+    timing = {"compile_s": state.get("compile_s", 0.0), "run_s": 0.0, "realization_steps": state["steps"],
+              "devices": ndev, "block": B}
+    if state["t0"] is not None:
+        el = time.perf_counter() - state["t0"]
+        timing["run_s"] = el
+        log(f"simulated {state['steps']:.4g} realization-steps in {el:.1f} s: "
+            f"{state['steps'] / max(el, 1e-9):.3g} realization-steps/s")
+
+    if not is_main:
+        return None  # type: ignore[return-value]
+    blocks = [done[j] if j in done else new_records[j] for j in range(n_blocks)]
+    allrec = {k: np.concatenate([b[k] for b in blocks]) for k in blocks[0] if not k.startswith("_")}
+    res = dataclasses.replace(_assemble(cfg, dist, seed, controllers, n, allrec, out_dir), timing=timing,
+                              pins=pins)
+    if traces:
+        every = int(trace_every) if trace_every is not None else _auto_every(cfg.n_steps)
+        res = dataclasses.replace(res, traces=_traces(res, every))
+    if out_dir is not None:
+        _write_outputs(res, manifest, B, plots)
+        log(f"done in {time.perf_counter() - t_start:.1f} s; results in {out_dir}")
+    return res
+
+
+def _assemble(cfg, dist, seed, controllers, n, rec, out_dir) -> SweepResult:
+    params = {k: rec[f"param_{k}"] for k in dist.names}
+    metrics, finite, reason, ftime, summary = {}, {}, {}, {}, {}
+    for c in controllers:
+        metrics[c] = {m: rec[f"{c}_{m}"] for m in METRICS}
+        finite[c] = rec[f"{c}_finite"]
+        reason[c] = rec[f"{c}_fail_reason"]
+        ftime[c] = rec[f"{c}_fail_time"]
+        s = summarize(metrics[c], finite[c], reason[c])
+        s["sensitivity"] = _sensitivity(params, metrics[c], finite[c])
+        summary[c] = s
+    return SweepResult(controllers=tuple(controllers), n=n, seed=seed, params=params, metrics=metrics,
+                       finite=finite, fail_reason=reason, fail_time=ftime, summary=summary, traces=None,
+                       config=cfg, distribution=dist, out=out_dir)
+
+
+def _chosen(res: SweepResult, c: str) -> list[tuple[str, int]]:
+    """(role, index) of the realizations whose trajectories are kept: worst, median, first failure."""
+    ok = np.flatnonzero(res.finite[c])
+    out = []
+    if ok.size:
+        score = np.sqrt(np.sum(np.asarray(res.metrics[c]["rms_e1_late"])[ok] ** 2, axis=-1))
+        order = np.argsort(score, kind="stable")
+        out.append(("worst", int(ok[order[-1]])))
+        out.append(("median", int(ok[order[(len(order) - 1) // 2]])))
+    bad = np.flatnonzero(~np.asarray(res.finite[c], bool))
+    if bad.size:
+        out.append(("first_failure", int(bad[0])))
+    return out
+
+
+def _auto_every(n_steps: int) -> int:
+    """Default steps per trace record: 100, or fewer so that a short run keeps about 200 records."""
+    return min(TRACE_EVERY, max(1, n_steps // 200))
+
+
+def resimulate(res: "SweepResult", controller: str, indices, record_every: Optional[int] = None,
+               devices=None) -> dict:
+    """Trajectories of chosen realizations of a sweep, bit for bit the sweep's realizations.
+
+    Returns ``{"index": (k,), field: (k, T, ...) for field in RECORD_FIELDS,
+    "metrics": {metric: (k, ...)}, "finite": (k,), "fail_time": (k,)}``
+    with a record every ``record_every`` steps (default as the sweep's
+    traces: 100, fewer for short runs) and the final state.  The
+    run uses the sweep's engine (same batching pattern, same numerics), so
+    its metrics equal the sweep's.
+    """
+    import jax
+    from jax.sharding import NamedSharding, PartitionSpec as P
+
+    from . import closed_loop as cl
+    controllers = _check_controllers(controller)
+    c = controllers[0]
+    cfg, dist = res.config, res.distribution
+    idx = np.asarray(indices, np.int64).reshape(-1)
+    if idx.size == 0:
+        raise ValueError("resimulate: no realization given")
+    if idx.min() < 0 or idx.max() >= res.n:
+        raise ValueError(f"resimulate: realization indices must lie in 0..{res.n - 1}")
+    if devices is None:
+        devices = jax.devices() if jax.process_count() == 1 else jax.local_devices()
+    devs = list(devices)
+    k = idx.size
+    B = -(-k // len(devs)) * len(devs)
+    padded = np.concatenate([idx, np.full(B - k, idx[-1])])
+    every = _auto_every(cfg.n_steps) if record_every is None else max(1, min(int(record_every), cfg.n_steps))
+    noise = dist.noise_enabled(cfg)
+    scfg = cfg.sim_config(record=True, noise=noise, record_every=every)
+    mesh = _mesh(devs)
+    shard, repl = NamedSharding(mesh, P("r")), NamedSharding(mesh, P())
+    init, adv, fin = _engine(scfg, mesh, 1)
+    _, pl, sc, keys = _block_inputs(cfg, dist, res.seed, padded, cfg.sim["dtype"], res.pins or {})
+    base = cfg.params(c)
+    args = _device_inputs(shard, repl, pl, sc, (base.nominal, base.gains, base.variant), keys)
+    carry, recs = adv(*args, init(*args))
+    records, summ, health, range_step = fin(*args, carry, recs)
+    h = _combined_health(*(np.asarray(jax.device_get(v)) for v in (health.alive, health.fail_step,
+                                                                   health.reason, range_step)))
+    out: dict[str, Any] = {"index": idx}
+    for f in cl.RECORD_FIELDS:
+        out[f] = np.asarray(jax.device_get(records[f]))[:k]
+    out["metrics"] = {m: np.asarray(jax.device_get(v))[:k] for m, v in summ.items()}
+    step = h["fail_step"][:k]
+    out["finite"] = h["alive"][:k]
+    out["fail_time"] = np.where(step >= 0, step * scfg.dt, np.nan)
+    return out
+
+
+def _traces(res: "SweepResult", every: int) -> dict:
+    """Re-simulate the chosen realizations (worst, median, first failure) of every controller."""
+    from . import closed_loop as cl
+    out: dict[str, np.ndarray] = {}
+    for c in res.controllers:
+        picks = _chosen(res, c)
+        if not picks:
+            continue
+        idx = [i for _, i in picks]
+        r = resimulate(res, c, idx, every)
+        out[f"{c}_index"] = np.asarray(idx, np.int64)
+        out[f"{c}_role"] = np.asarray([role for role, _ in picks])
+        for f in cl.RECORD_FIELDS:
+            out[f"{c}_{f}"] = r[f]
+        out[f"{c}_fail_time"] = r["fail_time"]
+        ref = np.stack([np.asarray(res.metrics[c]["rms_e1_late"][i]) for i in idx])
+        got = r["metrics"]["rms_e1_late"]
+        good = np.isfinite(ref)
+        if not np.array_equal(got[good], ref[good]):
+            import warnings
+            warnings.warn(f"{c}: the re-simulated trajectories differ from the sweep's realizations (max rel "
+                          f"{np.max(np.abs(got[good] / ref[good] - 1)):.2e} in rms_e1_late); the sweep's "
+                          "numbers stand", RuntimeWarning)
+    return out
+
+
+# ----------------------------------------------------------------------------- outputs
+def _realization_arrays(res: SweepResult) -> dict:
+    out: dict[str, np.ndarray] = {"index": np.arange(res.n, dtype=np.int64)}
+    for k, v in res.params.items():
+        out[f"param_{k}"] = v
+    for c in res.controllers:
+        for m in METRICS:
+            out[f"{c}_{m}"] = res.metrics[c][m]
+        out[f"{c}_finite"] = res.finite[c]
+        out[f"{c}_fail_reason"] = res.fail_reason[c]
+        out[f"{c}_fail_time"] = res.fail_time[c]
+    return out
+
+
+def _csv_columns(arrays: dict):
+    cols = []
+    for k, v in arrays.items():
+        cols += _columns(k, v)
+    return cols
+
+
+def _fmt(v, digits=4):
+    if v is None:
+        return "-"
+    if isinstance(v, list):
+        return ", ".join(_fmt(x, digits) for x in v)
+    return f"{v:.{digits}g}"
+
+
+_UNITS = {"rms_e1": "rad", "rms_e1_late": "rad", "max_abs_e1_after_2s": "rad", "sat_fraction": "-",
+          "max_abs_tau": "V", "p_min": "Pa", "p_max": "Pa"}
+
+
+def _summary_md(res: SweepResult, manifest: dict, block: int) -> str:
+    dist = res.distribution
+    lines = [f"# Monte Carlo sweep: {', '.join(res.controllers)}", "",
+             f"{res.n} realizations of distribution `{dist.name}`, seed {res.seed}, "
+             f"{res.config.sim['duration']} s at dt = {res.config.sim['dt']} s, {res.config.sim['dtype']}, "
+             f"noise {'on' if dist.noise_enabled(res.config) else 'off'}. Statistics are over the healthy "
+             "realizations; std is numpy's (ddof = 0), percentiles numpy's linear ones; per-joint values "
+             "are listed joint 1, joint 2.", "",
+             "Regenerate (bitwise, any block size or device count):", "",
+             "    hydrojax sweep --config config.toml --distribution distribution.toml "
+             f"--controller {','.join(res.controllers)} --n {res.n} --seed {res.seed} --out NEW_DIR", ""]
+    lines += ["## Failure rate", "", "| controller | failure rate | failed | reasons |", "|---|---|---|---|"]
+    for c in res.controllers:
+        s = res.summary[c]
+        why = ", ".join(f"{k}: {v}" for k, v in s.get("failures", {}).items()) or "-"
+        lines.append(f"| {c} | {s['failure_rate']:.4g} | {s['n_failed']} / {s['n']} | {why} |")
+    for c in res.controllers:
+        s = res.summary[c]
+        lines += ["", f"## {c}", "", "| metric | unit | " + " | ".join(STATS) + " | worst realization |",
+                  "|---|---|" + "---|" * len(STATS) + "---|"]
+        for m in METRICS:
+            st = s[m]
+            lines.append(f"| {m} | {_UNITS[m]} | " + " | ".join(_fmt(st[k]) for k in STATS)
+                         + f" | {_fmt(st['worst_index'])} |")
+        sens = s["sensitivity"]["rms_e1_late"]
+        ranked = sorted(((k, v) for k, v in sens.items()),
+                        key=lambda kv: -max((abs(x) for x in np.atleast_1d(kv[1]) if x is not None), default=0))
+        if ranked:
+            lines += ["", f"Sensitivity of rms_e1_late (Spearman rank correlation, joint 1, joint 2), "
+                      "largest first:", "", "| parameter | rho |", "|---|---|"]
+            for k, v in ranked:
+                lines.append(f"| {k} | {_fmt(v, 3)} |")
+    lines += ["", f"Definition digest: config {manifest['config_sha256'][:12]}, distribution "
+              f"{manifest['distribution_sha256'][:12]}, numerics {manifest['numerics']}, block {block}.", ""]
+    return "\n".join(lines)
+
+
+def _write_outputs(res: SweepResult, manifest: dict, block: int, plots: bool) -> None:
+    from . import io
+    out = res.out
+    arrays = _realization_arrays(res)
+    _save_npz(out / "realizations.npz", arrays)
+    io.atomic_write_text(out / "realizations.csv", _csv_text(_csv_columns(arrays)))
+    _save_json(out / "summary.json", {c: res.summary[c] for c in res.controllers})
+    io.atomic_write_text(out / "summary.md", _summary_md(res, manifest, block))
+    io.atomic_write_text(out / "config.toml", res.config.to_toml())
+    io.atomic_write_text(out / "distribution.toml", res.distribution.to_toml())
+    _save_json(out / "sweep.json", {"controllers": list(res.controllers), "n": res.n, "seed": res.seed,
+                                    "distribution": res.distribution.name, "manifest": manifest,
+                                    "pins": {str(i): {k: np.asarray(v).tolist() for k, v in row.items()}
+                                             for i, row in sorted((res.pins or {}).items())},
+                                    "command": f"hydrojax sweep --config config.toml --distribution "
+                                               f"distribution.toml --controller {','.join(res.controllers)} "
+                                               f"--n {res.n} --seed {res.seed} --out NEW_DIR"})
+    if res.traces:
+        _save_npz(out / "traces.npz", res.traces)
+    if plots:
+        write_plots(res, out)
+
+
+def load_sweep(out) -> SweepResult:
+    """Read a finished sweep back from DIR (realizations.npz, summary.json, traces.npz, config, distribution)."""
+    from . import distributions as dd
+    from .config import load_config
+    out = Path(out)
+    with np.load(out / "realizations.npz", allow_pickle=False) as z:
+        rec = {k: z[k] for k in z.files}
+    info = json.loads((out / "sweep.json").read_text())
+    cfg = load_config(out / "config.toml")
+    dist = dd.load_distribution(out / "distribution.toml", cfg)
+    res = _assemble(cfg, dist, int(info["seed"]), tuple(info["controllers"]), int(info["n"]), rec, out)
+    tr = None
+    if (out / "traces.npz").exists():
+        with np.load(out / "traces.npz", allow_pickle=False) as z:
+            tr = {k: z[k] for k in z.files}
+    pins = {int(i): {k: np.asarray(v, float) for k, v in row.items()} for i, row in info.get("pins", {}).items()}
+    return dataclasses.replace(res, traces=tr, pins=pins)
+
+
+# ----------------------------------------------------------------------------- plots
+def _plt():
+    import matplotlib
+    if matplotlib.get_backend().lower() not in ("agg", "module://matplotlib_inline.backend_inline"):
+        try:
+            matplotlib.use("Agg")
+        except Exception:
+            pass
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _save_fig(fig, path):
+    from . import io
+    buf = _io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})
+    io.atomic_write_bytes(path, buf.getvalue())
+
+
+def plot_cdf(res: SweepResult, metric: str = "rms_e1_late"):
+    """Empirical CDF of a metric per controller (healthy realizations), one panel per joint."""
+    plt = _plt()
+    y0 = np.asarray(res.metrics[res.controllers[0]][metric])
+    nj = y0.shape[1] if y0.ndim > 1 else 1
+    fig, axes = plt.subplots(1, nj, figsize=(4.2 * nj, 3.4), squeeze=False)
+    for j in range(nj):
+        ax = axes[0, j]
+        for c in res.controllers:
+            y = np.asarray(res.metrics[c][metric])[np.asarray(res.finite[c], bool)]
+            y = y[:, j] if y.ndim > 1 else y
+            if y.size:
+                ys = np.sort(y)
+                ax.step(np.r_[ys[0], ys], np.r_[0.0, np.arange(1, ys.size + 1) / ys.size], where="post",
+                        label=f"{c} (fail {res.summary[c]['failure_rate']:.1%})")
+        allv = np.concatenate([np.ravel(np.asarray(res.metrics[c][metric])[np.asarray(res.finite[c], bool)])
+                               for c in res.controllers])
+        if allv.size and np.all(allv > 0) and allv.max() > 10 * allv.min():  # log only over a decade or more
+            ax.set_xscale("log")
+        ax.set_xlabel(f"{metric}" + (f", joint {j + 1}" if nj > 1 else "") + f" [{_UNITS.get(metric, '')}]")
+        ax.set_ylabel("fraction of realizations")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"CDF of {metric} over {res.n} realizations ({res.distribution.name})", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
+    """The metric against every perturbed value (one panel each), per controller (colour) and joint (marker)."""
+    plt = _plt()
+    cols = []
+    for k, v in res.params.items():
+        cols += _columns(k, np.asarray(v))
+    if not cols:
+        fig, ax = plt.subplots(figsize=(4, 2))
+        ax.text(0.5, 0.5, "no perturbed parameters", ha="center")
+        return fig
+    ncol = min(4, len(cols))
+    nrow = -(-len(cols) // ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(3.3 * ncol, 2.6 * nrow), squeeze=False)
+    markers = ("o", "x", "^", "s")
+    for a, (pname, px) in enumerate(cols):
+        ax = axes[a // ncol, a % ncol]
+        for ci, c in enumerate(res.controllers):
+            ok = np.asarray(res.finite[c], bool)
+            y = np.asarray(res.metrics[c][metric])
+            ys = [y[:, j] for j in range(y.shape[1])] if y.ndim > 1 else [y]
+            for j, yj in enumerate(ys):
+                ax.scatter(px[ok], yj[ok], s=6, alpha=0.5, marker=markers[j % 4], color=f"C{ci}",
+                           label=f"{c}" + (f" j{j + 1}" if len(ys) > 1 else ""))
+            if np.any(~ok):
+                ax.scatter(px[~ok], np.full(np.sum(~ok), np.nanmax(y) if np.any(np.isfinite(y)) else 0.0),
+                           s=14, marker="v", color="k", label="failed" if ci == 0 else None)
+        rho = res.summary[res.controllers[0]]["sensitivity"][metric].get(pname)
+        ax.set_title(f"{pname}  rho({res.controllers[0]}) = {_fmt(rho, 2)}", fontsize=8)
+        ax.tick_params(labelsize=7)
+        allv = np.concatenate([np.ravel(np.asarray(res.metrics[c][metric])[np.asarray(res.finite[c], bool)])
+                               for c in res.controllers])
+        if allv.size and np.all(allv > 0) and allv.max() > 10 * allv.min():
+            ax.set_yscale("log")
+    for a in range(len(cols), nrow * ncol):
+        axes[a // ncol, a % ncol].axis("off")
+    h, lab = axes[0, 0].get_legend_handles_labels()
+    fig.legend(h, lab, loc="upper right", fontsize=7, markerscale=2)
+    fig.suptitle(f"{metric} [{_UNITS.get(metric, '')}] against each perturbed value", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 0.92, 0.97))
+    return fig
+
+
+def plot_worst(res: SweepResult):
+    """Trajectory of each controller's worst realization (tracking error, valve input, pressures)."""
+    plt = _plt()
+    tr = res.traces or {}
+    cs = [c for c in res.controllers if f"{c}_index" in tr]
+    fig, axes = plt.subplots(3, max(1, len(cs)), figsize=(4.6 * max(1, len(cs)), 7.5), squeeze=False)
+    for k, c in enumerate(cs):
+        roles = list(tr[f"{c}_role"])
+        r = roles.index("worst") if "worst" in roles else 0
+        t = tr[f"{c}_t"][r]
+        e1, u, Pa, Pb = (tr[f"{c}_{f}"][r] for f in ("e1", "usat", "Pa", "Pb"))
+        i = int(tr[f"{c}_index"][r])
+        for j in range(e1.shape[-1]):
+            axes[0, k].plot(t, e1[:, j], label=f"joint {j + 1}")
+            axes[1, k].plot(t, u[:, j], label=f"joint {j + 1}")
+            axes[2, k].plot(t, Pa[:, j] / 1e6, label=f"Pa{j + 1}")
+            axes[2, k].plot(t, Pb[:, j] / 1e6, "--", label=f"Pb{j + 1}")
+        ft = tr[f"{c}_fail_time"][r]
+        failed = "" if not np.isfinite(ft) else f", failed at t = {ft:.4g} s"
+        axes[0, k].set_title(f"{c}: {roles[r]} realization {i}{failed}", fontsize=9)
+        axes[0, k].set_ylabel("e1 = q - q_d [rad]")
+        axes[1, k].set_ylabel("usat (applied valve input) [V]")
+        axes[2, k].set_ylabel("pressure [MPa]")
+        axes[2, k].set_xlabel("t [s]")
+        for a in axes[:, k]:
+            a.grid(True, alpha=0.3)
+            a.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def write_plots(res: SweepResult, out) -> list[Path]:
+    """cdf_rms_e1_late.png, sensitivity_<metric>.png for every metric, worst_trajectory.png."""
+    plt = _plt()
+    out = Path(out)
+    paths = []
+    figs = [("cdf_rms_e1_late.png", plot_cdf(res, "rms_e1_late"))]
+    figs += [(f"sensitivity_{m}.png", plot_sensitivity(res, m)) for m in METRICS]
+    if res.traces:
+        figs.append(("worst_trajectory.png", plot_worst(res)))
+    for name, fig in figs:
+        _save_fig(fig, out / name)
+        plt.close(fig)
+        paths.append(out / name)
+    return paths
+
+
+# ----------------------------------------------------------------------------- CLI
+def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
+    """Register ``hydrojax sweep`` on an argparse subparsers object (handler in ``func``)."""
+    p = subparsers.add_parser(
+        "sweep", help="Monte Carlo robustness sweep over perturbed plants",
+        description="Run controllers on n realizations of a perturbed plant (common random numbers) and "
+                    "write per-realization metrics, statistics, failure rates and plots to --out. "
+                    "Run the same command again to resume an interrupted sweep.")
+    p.add_argument("--controller", default="C1", help="controllers, comma separated, e.g. C1,C2,C3 (default C1)")
+    p.add_argument("--n", type=int, default=4096, help="number of realizations (default 4096)")
+    p.add_argument("--distribution", default="robustness",
+                   help="packaged distribution name or TOML file (default robustness)")
+    p.add_argument("--config", default=None, help="config TOML (default: MODEL.md's paper scenario)")
+    p.add_argument("--duration", type=float, default=None, help="simulated time [s] (default: the config's)")
+    p.add_argument("--seed", type=int, default=None, help="sweep seed (default: the config's [sim] seed)")
+    p.add_argument("--dtype", choices=("float32", "float64"), default=None, help="floating-point type (default: the config's, float64)")
+    p.add_argument("--block", type=int, default=DEFAULT_BLOCK,
+                   help=f"realizations per block over all devices (default {DEFAULT_BLOCK}; results do not depend on it)")
+    p.add_argument("--out", required=True, help="output directory (resumes the sweep stored there)")
+    p.add_argument("--trace-every", type=int, default=None,
+                   help="steps per record of the re-simulated worst/median/failed trajectories "
+                        f"(default {TRACE_EVERY}, fewer for short runs)")
+    p.add_argument("--no-traces", action="store_true", help="skip the re-simulated trajectories")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--overwrite", action="store_true", help="discard blocks of a different sweep in --out")
+    p.add_argument("--devices", type=int, default=None,
+                   help="host (CPU) devices when XLA_FLAGS does not set them (default: os.cpu_count())")
+    p.add_argument("--allow-fma", action="store_true",
+                   help="let XLA:CPU contract multiply-adds (FMA): results then depend on the block size in the last bits")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    g = p.add_argument_group("several hosts (jax.distributed)")
+    g.add_argument("--distributed", action="store_true",
+                   help="call jax.distributed.initialize() with auto-detected settings (SLURM, TPU pods)")
+    g.add_argument("--coordinator", default=None, help="HOST:PORT of process 0")
+    g.add_argument("--num-processes", type=int, default=None)
+    g.add_argument("--process-id", type=int, default=None)
+    p.set_defaults(func=sweep_command)
+    return p
+
+
+def sweep_command(args) -> int:
+    """Handler of ``hydrojax sweep``: returns the exit code."""
+    configure_host(devices=args.devices, allow_fma=args.allow_fma)
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    if args.distributed or args.coordinator:
+        try:  # CPU processes need a collectives backend (GPUs and TPUs bring their own)
+            jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        except Exception:
+            pass
+        kw = {}
+        if args.coordinator:
+            kw = dict(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                      process_id=args.process_id)
+        jax.distributed.initialize(**kw)
+    from .config import ConfigError
+    try:
+        res = sweep(config=args.config, distribution=args.distribution, controllers=args.controller,
+                    n=args.n, seed=args.seed, block=args.block, out=args.out, duration=args.duration,
+                    dtype=args.dtype, progress=not args.quiet, traces=not args.no_traces,
+                    trace_every=args.trace_every, plots=not args.no_plots, overwrite=args.overwrite)
+    except (ConfigError, SweepError) as exc:
+        print(f"hydrojax sweep: error: {exc}", file=sys.stderr)
+        return 2
+    if res is not None and not args.quiet:
+        for c in res.controllers:
+            s = res.summary[c]
+            print(f"{c}: rms_e1_late p50 {_fmt(s['rms_e1_late']['p50'])} p95 {_fmt(s['rms_e1_late']['p95'])} "
+                  f"rad, failure rate {s['failure_rate']:.4g}")
+        print(f"wrote {args.out}/summary.md")
+    return 0
+
+
+def main(argv=None) -> int:
+    """``python -m hydrojax.montecarlo sweep ...`` (the same command as ``hydrojax sweep``)."""
+    parser = argparse.ArgumentParser(prog="python -m hydrojax.montecarlo")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_sweep_parser(sub)
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

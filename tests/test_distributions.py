@@ -1,0 +1,204 @@
+"""Distribution files: parsing, every error naming its key, and the draws themselves."""
+import math
+import tomllib
+
+import numpy as np
+import pytest
+
+import hydrojax as hj
+from hydrojax import ConfigError
+from hydrojax import distributions as dd
+
+CFG = hj.default_config()
+
+
+def _dist(table):
+    return dd.load_distribution(table, CFG)
+
+
+def _law(**kw):
+    return {"plant": {"beta": kw}}
+
+
+# ----------------------------------------------------------------------------- errors
+@pytest.mark.parametrize("table, needle", [
+    ({"plant": {"betta": {"law": "scale", "lo": 0.5, "hi": 2}}}, r"\[plant.betta\]"),
+    ({"scenario": {"fd_ampl": {"law": "scale", "lo": 0.5, "hi": 2}}}, r"\[scenario.fd_ampl\]"),
+    ({"plants": {"beta": {"law": "scale", "lo": 0.5, "hi": 2}}}, r"\[plants\]"),
+    ({"nominal": {"beta": {"law": "scale", "lo": 0.5, "hi": 2}}}, r"\[nominal\] cannot be perturbed"),
+    ({"gains": {"k1": {"law": "scale", "lo": 0.5, "hi": 2}}}, r"\[gains\] cannot be perturbed"),
+    (_law(law="gaussian", mean=1, std=1), r"\[plant.beta\] law = 'gaussian' is unknown"),
+    (_law(lo=0.5, hi=2), r"\[plant.beta\] needs law"),
+    (_law(law="scale", lo=1.3, hi=0.7), r"\[plant.beta\] scale: lo = 1.3 must be < hi = 0.7"),
+    (_law(law="uniform", lo=1e9, hi=1e9), r"\[plant.beta\] uniform: lo = 1e\+09 must be < hi"),
+    (_law(law="normal", mean=1e9, std=-1), r"\[plant.beta\] normal: std = -1 must be >= 0"),
+    (_law(law="normal", mean=1e9, std=1e7, min=2e9, max=1e9), r"\[plant.beta\] normal: min"),
+    (_law(law="lognormal", mu=20, sigma=-0.1), r"\[plant.beta\] lognormal: sigma = -0.1"),
+    (_law(law="scale", lo=0.5), r"\[plant.beta\] law 'scale' needs lo and hi; hi is missing"),
+    (_law(law="scale", lo=0.5, hi=2, std=1), r"\[plant.beta\] has unknown field 'std'"),
+    (_law(law="scale", lo="a", hi=2), r"\[plant.beta\] lo = 'a': expected a number"),
+    (_law(law="scale", lo=[0.5, 0.6], hi=2), r"\[plant.beta\] lo has 2 values; the key is a single number"),
+    ({"plant": {"Bv": {"law": "scale", "lo": [0.5, 0.6, 0.7], "hi": 2}}}, r"\[plant.Bv\] lo has 3 values"),
+    ({"plant": {"Bv": {"law": "scale", "lo": [0.5, 3.0], "hi": 2}}},
+     r"\[plant.Bv\] \[element 1\] scale: lo = 3 must be < hi = 2"),
+    ({"plant": {"Bv": {"per_joint": [{"law": "nominal"}]}}}, r"\[plant.Bv\] per_joint has 1 laws"),
+    ({"plant": {"Bv": {"per_joint": [{"law": "nominal"}, {"law": "scale", "lo": 2, "hi": 1}]}}},
+     r"\[plant.Bv\] per_joint\[1\] scale: lo = 2"),
+    ({"plant": {"Bv": {"per_joint": [{"law": "nominal"}] * 2, "law": "scale"}}}, r"\[plant.Bv\] has both"),
+    ({"plant": {"beta": {"per_joint": [{"law": "nominal"}]}}}, r"\[plant.beta\] is a single number"),
+    ({"plant": {"Bv": {"law": "scale", "lo": 0.5, "hi": 2, "common": "yes"}}}, r"\[plant.Bv\] common"),
+    ({"plant": {"JL": {"law": "uniform", "lo": -1, "hi": 25}}}, r"\[plant.JL\] uniform can draw -1 .* >= 0"),
+    ({"plant": {"beta": {"law": "scale", "lo": -0.1, "hi": 1.3}}}, r"\[plant.beta\] scale can draw .* > 0"),
+    ({"plant": {"beta": {"law": "normal", "mean": 1e9, "std": 5e8}}}, r"\[plant.beta\] normal .* min ="),
+    ({"plant": {"Ps": {"law": "uniform", "lo": 1e5, "hi": 1e6}, "Pr": {"law": "uniform", "lo": 0, "hi": 2e5}}},
+     r"\[plant.Ps\] / \[plant.Pr\]"),
+    ({"noise": {"enabled": "on"}}, r"\[noise\] enabled"),
+    ({"noise": {"seed": -3}}, r"\[noise\] seed"),
+    ({"noise": {"sigma": 1}}, r"\[noise\] has unknown field 'sigma'"),
+    ({"distribution": {"title": "x"}}, r"\[distribution\] has unknown field 'title'"),
+    ({"plant": {"beta": 1.0}}, r"\[plant.beta\] must be a table"),
+])
+def test_every_error_names_its_key(table, needle):
+    with pytest.raises(ConfigError, match=needle):
+        _dist(table)
+
+
+def test_errors_from_files_and_names(tmp_path):
+    with pytest.raises(ConfigError, match="'nope'"):
+        dd.load_distribution("nope")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[plant.beta\nlaw = 1")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        dd.load_distribution(bad)
+    bad.write_text('[plant.beta]\nlaw = "scale"\nlo = 2.0\nhi = 1.0\n')
+    with pytest.raises(ConfigError, match=r"\[plant.beta\] scale: lo = 2"):
+        dd.load_distribution(bad)
+
+
+def test_per_joint_count_follows_the_arm():
+    cfg1 = hj.default_config("one_link")
+    table = {"plant": {"Bv": {"law": "scale", "lo": [0.5, 0.6], "hi": 2.0}}}
+    with pytest.raises(ConfigError, match=r"\[plant.Bv\] lo has 2 values; expected .* \(1\)"):
+        dd.load_distribution(table, cfg1)
+    d2 = dd.load_distribution(table)  # read for the 2-DOF arm ...
+    with pytest.raises(ConfigError, match=r"\[plant.Bv\] was read for 2"):
+        d2.check(cfg1)  # ... then checked against a 1-DOF config
+
+
+# ----------------------------------------------------------------------------- the packaged default
+def test_robustness_distribution_is_the_documented_one():
+    d = dd.load_distribution("robustness", CFG)
+    expect = {"beta": ("scale", 0.7, 1.3), "JL": ("uniform", 5.0, 25.0), "Ctl": ("scale", 0.5, 2.0),
+              "kq": ("scale", 0.9, 1.1), "Bv": ("scale", 0.5, 2.0), "Fc": ("scale", 0.5, 2.0),
+              "fd_amp": ("scale", 0.5, 1.5), "fd_freq": ("uniform", 0.5, 2.0),
+              "fd_phase": ("uniform", 0.0, 2 * math.pi), "Qd_amp": ("scale", 0.5, 1.5),
+              "q0": ("offset", -0.05, 0.05)}
+    for key, (law, lo, hi) in expect.items():
+        for el in d.entry(key).laws:
+            assert (el.law, el.a, el.b) == (law, lo, hi), key
+    assert d.noise.enabled is True
+    assert "robustness" in dd.packaged_distributions()
+    assert "cheap_encoder" not in dd.packaged_distributions()  # a config, not a distribution
+
+
+def test_round_trip_and_digest():
+    d = dd.load_distribution("robustness", CFG)
+    again = _dist(tomllib.loads(d.to_toml()))
+    assert again.entries == d.entries and again.noise == d.noise and again.digest() == d.digest()
+    table = tomllib.loads(d.to_toml())
+    table["plant"]["beta"]["hi"] = 1.31
+    assert _dist(table).digest() != d.digest()
+    pj = _dist({"plant": {"Bv": {"per_joint": [{"law": "scale", "lo": 0.5, "hi": 2.0}, {"law": "nominal"}]}}})
+    assert _dist(tomllib.loads(pj.to_toml())).entries == pj.entries
+
+
+# ----------------------------------------------------------------------------- draws
+def test_laws_draw_what_they_say():
+    n = 4000
+    d = _dist({"plant": {
+        "beta": {"law": "scale", "lo": 0.7, "hi": 1.3},
+        "JL": {"law": "uniform", "lo": 5.0, "hi": 25.0},
+        "Bv": {"law": "normal", "mean": [30.0, 10.0], "std": [3.0, 1.0]},
+        "Fc": {"law": "normal", "mean": 5.0, "std": 2.0, "min": 4.0, "max": 9.0},
+        "Ctl": {"law": "lognormal", "mu": -26.6, "sigma": 0.25},
+        "kq": {"per_joint": [{"law": "nominal"}, {"law": "offset", "lo": -1e-9, "hi": 1e-9}]}},
+        "scenario": {"q0": {"law": "offset", "lo": -0.05, "hi": 0.05}}})
+    x = dd.draw(d, CFG, 3, np.arange(n))
+    r = x["beta"] / 1.26e9
+    assert r.min() >= 0.7 and r.max() <= 1.3 and abs(r.mean() - 1.0) < 0.01
+    assert x["JL"].min() >= 5 and x["JL"].max() <= 25 and abs(x["JL"].mean() - 15) < 0.3
+    np.testing.assert_allclose(x["Bv"].mean(0), [30, 10], rtol=0.01)
+    np.testing.assert_allclose(x["Bv"].std(0), [3, 1], rtol=0.05)
+    assert x["Fc"].min() >= 4.0 and x["Fc"].max() <= 9.0
+    # a normal N(5, 2) truncated to [4, 9] has mean 5 + 2 (phi(-0.5) - phi(2)) / (Phi(2) - Phi(-0.5))
+    phi = lambda z: math.exp(-z * z / 2) / math.sqrt(2 * math.pi)  # noqa: E731
+    Phi = lambda z: 0.5 * (1 + math.erf(z / math.sqrt(2)))  # noqa: E731
+    m = 5 + 2 * (phi(-0.5) - phi(2.0)) / (Phi(2.0) - Phi(-0.5))
+    assert abs(x["Fc"].mean() - m) < 0.05
+    ln = np.log(x["Ctl"])
+    assert abs(ln.mean() + 26.6) < 0.02 and abs(ln.std() - 0.25) < 0.02
+    assert np.array_equal(x["kq"][:, 0], np.full(n, 3.2e-8))
+    assert np.abs(x["kq"][:, 1] - 2.2e-8).max() <= 1e-9 and np.ptp(x["kq"][:, 1]) > 1.9e-9
+    dq = x["q0"] - np.array([math.pi / 3, 0.2])
+    assert np.abs(dq).max() <= 0.05 and abs(np.corrcoef(dq.T)[0, 1]) < 0.05  # joints independent
+    assert all(v.dtype == np.float64 for v in x.values())
+
+
+def test_common_draws_one_variate_for_all_joints():
+    d = _dist({"plant": {"Bv": {"law": "scale", "lo": 0.5, "hi": 2.0, "common": True}}})
+    r = dd.draw(d, CFG, 0, np.arange(50))["Bv"] / np.array([30.0, 10.0])
+    np.testing.assert_allclose(r[:, 0], r[:, 1], rtol=1e-15)
+    assert np.ptp(r[:, 0]) > 1.0
+
+
+def test_draw_depends_only_on_seed_and_index():
+    d = dd.load_distribution("robustness", CFG)
+    a = dd.draw(d, CFG, 7, np.arange(64))
+    b = dd.draw(d, CFG, 7, np.array([40, 3, 63]))
+    for k in a:
+        assert np.array_equal(a[k][[40, 3, 63]], b[k]), k
+    c = dd.draw(d, CFG, 8, np.arange(64))
+    assert all(not np.any(a[k] == c[k]) for k in a)
+    # adding a key changes no other key's draws
+    t = tomllib.loads(d.to_toml())
+    t["plant"]["Jm1"] = {"law": "scale", "lo": 0.9, "hi": 1.1}
+    e = dd.draw(_dist(t), CFG, 7, np.arange(64))
+    assert all(np.array_equal(a[k], e[k]) for k in a) and "Jm1" in e
+
+
+def test_scale_and_offset_use_the_configs_plant_value():
+    cfg = CFG.with_values({"plant": {"beta": 1.0e9}, "nominal": {"beta": 2.0e9}})
+    d = dd.load_distribution({"plant": {"beta": {"law": "scale", "lo": 0.9, "hi": 1.1}}}, cfg)
+    x = dd.draw(d, cfg, 0, np.arange(100))["beta"]
+    assert x.min() >= 0.9e9 and x.max() <= 1.1e9
+
+
+def test_noise_keys():
+    d = dd.load_distribution("robustness", CFG)
+    k = dd.noise_keys(d, 0, np.arange(4))
+    assert len({tuple(r) for r in k}) == 4
+    import jax
+    ref = np.asarray(jax.random.split(jax.random.fold_in(jax.random.PRNGKey(0), 2))[1])
+    assert np.array_equal(k[2], ref)
+    common = _dist({"noise": {"common": True}})
+    kc = dd.noise_keys(common, 0, np.arange(4))
+    assert (kc == kc[0]).all()
+    seeded = _dist({"noise": {"seed": 9}})
+    ks = dd.noise_keys(seeded, 0, np.arange(4))
+    assert not (ks == k).all(axis=1).any()
+    assert np.array_equal(ks, dd.noise_keys(d, 9, np.arange(4)))
+    # the parameter key is the other half: noise and parameter draws are independent streams
+    assert not np.array_equal(np.asarray(dd.realization_keys(0, np.arange(4))[0]), k)
+
+
+def test_noise_default_follows_the_config():
+    d = _dist({})
+    assert d.noise_enabled(CFG) is True and d.noise_enabled(CFG.with_sim(noise=False)) is False
+    assert _dist({"noise": {"enabled": False}}).noise_enabled(CFG) is False
+
+
+def test_draws_need_x64():
+    import jax
+    with jax.enable_x64(False):
+        with pytest.raises(ConfigError, match="x64"):
+            dd.draw(dd.load_distribution("robustness", CFG), CFG, 0, np.arange(2))

@@ -1,0 +1,323 @@
+"""Monte Carlo engine: bitwise reproducibility, failures, statistics, resume, CLI.
+
+Bitwise comparisons need the sweep's XLA settings (no FMA contraction, N host
+devices), which must be set before JAX starts, so the sweeps run in two
+subprocesses (1 and 2 host devices, started together) and the tests below
+check what they wrote.  Sizes are tiny (10 realizations x 200 steps).
+"""
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hydrojax import montecarlo as mc
+
+N, DURATION, PINNED, OVER = 10, 0.02, 3, 7
+CTRL = ("C1", "C2")
+
+SCRIPT = textwrap.dedent(r'''
+    import json, sys
+    from pathlib import Path
+    from hydrojax import montecarlo as mc
+    assert mc.configure_host()["applied"]
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    root, mode = Path(sys.argv[1]), sys.argv[2]
+    common = dict(controllers=("C1", "C2"), n=10, duration=0.02, traces=False, plots=False)
+    # an absurd bulk modulus: realization 3 must fail; realization 7 starts with link 1 over centre
+    pin = {3: {"beta": 1e14}, 7: {"q0": [2.6, 0.2]}}
+    info = {"devices": len(jax.devices())}
+    if mode == "two":
+        mc.sweep(block=4, out=root / "b4", pin=pin, **common)        # 2 per device, last block padded
+        mc.sweep(block=8, out=root / "b8", pin=pin, **common)        # 4 per device
+        mc.sweep(block=4, out=root / "b4_nopin", **common)
+        class Stop(Exception):
+            pass
+        def stop(j):
+            if j == 1:
+                raise Stop
+        try:
+            mc.sweep(block=4, out=root / "resumed", pin=pin, after_block=stop, **common)
+        except Stop:
+            pass
+        info["after_interrupt"] = sorted(p.name for p in (root / "resumed" / "blocks").glob("block_*"))
+        ran = []
+        mc.sweep(block=4, out=root / "resumed", pin=pin, after_block=ran.append, **common)
+        info["resumed_ran"] = ran
+    else:
+        mc.sweep(block=4, out=root / "one_b4", pin=pin, **common)    # 4 per device
+        dist = root / "custom.toml"
+        dist.write_text("""
+    [plant.beta]
+    law = "normal"
+    mean = 1.2e9
+    std = 2e8
+    min = 6e8
+    [plant.Ctl]
+    law = "lognormal"
+    mu = -26.6
+    sigma = 0.3
+    [plant.Bv]
+    per_joint = [{ law = "scale", lo = 0.5, hi = 2.0 }, { law = "nominal" }]
+    [scenario.fd_amp]
+    law = "scale"
+    lo = [0.5, 0.8]
+    hi = [1.5, 1.2]
+    common = true
+    [scenario.q0]
+    law = "offset"
+    lo = -0.05
+    hi = 0.05
+    [noise]
+    enabled = true
+    seed = 5
+    """)
+        argv = ["sweep", "--controller", "C1,C3", "--n", "10", "--duration", "0.02", "--block", "4",
+                "--distribution", str(dist), "--seed", "11", "--quiet"]
+        info["cli_rc"] = mc.main(argv + ["--out", str(root / "cli")])
+        # regenerate from the files the sweep wrote
+        info["regen_rc"] = mc.main(["sweep", "--controller", "C1,C3", "--n", "10", "--block", "4", "--seed", "11",
+                                    "--config", str(root / "cli" / "config.toml"), "--distribution",
+                                    str(root / "cli" / "distribution.toml"), "--no-plots", "--no-traces",
+                                    "--quiet", "--out", str(root / "regen")])
+        # re-simulation through the sweep's engine reproduces its realizations bit for bit
+        res = mc.load_sweep(root / "cli")
+        r = mc.resimulate(res, "C3", [8, 2], record_every=1)
+        info["resim_equal"] = all(np.array_equal(r["metrics"][m], res.metrics["C3"][m][[8, 2]])
+                                  for m in mc.METRICS)
+        info["resim_shape"] = list(r["e1"].shape)
+        # realization 6 of the CLI sweep, rebuilt through the Config path and run by the core
+        import hydrojax as hj
+        z = np.load(root / "cli" / "realizations.npz")
+        cfg = hj.load_config(root / "cli" / "config.toml")
+        i = 6
+        plant = {k: z["param_" + k][i].tolist() for k in ("beta", "Ctl", "Bv")}
+        scen = {k: z["param_" + k][i].tolist() for k in ("fd_amp", "q0")}
+        p = cfg.with_values({"plant": plant, "scenario": scen}).params("C3")
+        key = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(5), i))[1]  # [noise] seed = 5
+        r = hj.run_batch(hj.stack_params([p]), cfg.sim_config(record=False, noise=True), key[None])
+        info["direct"] = hj.result_metrics(r, cfg.sim_config(record=False), 0)
+    (root / f"info_{mode}.json").write_text(json.dumps(info))
+''')
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mc")
+    script = root / "run.py"
+    script.write_text(SCRIPT)
+    procs = {}
+    for mode, ndev in (("two", 2), ("one", 1)):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={ndev}",
+                   JAX_PLATFORMS="cpu")
+        procs[mode] = subprocess.Popen([sys.executable, str(script), str(root), mode], env=env,
+                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    for mode, p in procs.items():
+        out, _ = p.communicate(timeout=900)
+        assert p.returncode == 0, f"{mode}:\n{out[-4000:]}"
+    info = {m: json.loads((root / f"info_{m}.json").read_text()) for m in procs}
+    assert info["two"]["devices"] == 2 and info["one"]["devices"] == 1
+    return root, info
+
+
+def _npz(path):
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _assert_same_arrays(a, b, rows=None):
+    assert a.keys() == b.keys()
+    for k in a:
+        x, y = (a[k], b[k]) if rows is None else (a[k][rows], b[k][rows])
+        assert x.dtype == y.dtype and np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), k
+
+
+def test_bitwise_across_block_sizes(runs):
+    root, _ = runs
+    _assert_same_arrays(_npz(root / "b4" / "realizations.npz"), _npz(root / "b8" / "realizations.npz"))
+
+
+def test_bitwise_across_device_counts(runs):
+    root, _ = runs
+    one, two = _npz(root / "one_b4" / "realizations.npz"), _npz(root / "b4" / "realizations.npz")
+    _assert_same_arrays(one, two)
+    # and not trivially: the realizations differ from each other
+    assert np.unique(two["C1_rms_e1_late"][:, 0][np.isfinite(two["C1_rms_e1_late"][:, 0])]).size == N - 2
+
+
+def test_forced_failures_are_flagged_and_excluded(runs):
+    root, _ = runs
+    z = _npz(root / "b4" / "realizations.npz")
+    s = json.loads((root / "b4" / "summary.json").read_text())
+    for c in CTRL:
+        assert z["param_beta"][PINNED] == 1e14 and z["param_q0"][OVER, 0] == 2.6
+        assert not z[f"{c}_finite"][[PINNED, OVER]].any() and z[f"{c}_finite"].sum() == N - 2
+        assert z[f"{c}_fail_reason"][PINNED] in set(mc.fail_reasons().values()) - {"ok"}
+        assert z[f"{c}_fail_reason"][OVER] == mc.RANGE_FAIL_REASON and z[f"{c}_fail_time"][OVER] == 0.0
+        assert set(z[f"{c}_fail_reason"][z[f"{c}_finite"]]) == {"ok"}
+        t = z[f"{c}_fail_time"][PINNED]
+        assert 0 < t <= DURATION and np.isnan(np.delete(z[f"{c}_fail_time"], [PINNED, OVER])).all()
+        assert np.isnan(z[f"{c}_rms_e1_late"][[PINNED, OVER]]).all()
+        assert s[c]["failure_rate"] == pytest.approx(2 / N) and s[c]["n_failed"] == 2
+        assert sum(s[c]["failures"].values()) == 2 and s[c]["failures"][mc.RANGE_FAIL_REASON] >= 1
+        assert all(v is not None for v in s[c]["rms_e1_late"]["mean"])  # NaN never reaches the statistics
+
+
+def test_combined_health_takes_the_earlier_failure():
+    h = mc._combined_health(alive=np.array([True, False, False, True, False]),
+                            fail_step=np.array([-1, 50, 50, -1, 50]), reason=np.array([0, 2, 1, 0, 4]),
+                            range_step=np.array([-1, 20, 80, 30, -1]))
+    assert h["alive"].tolist() == [True, False, False, False, False]
+    assert h["fail_step"].tolist() == [-1, 20, 50, 30, 50]
+    assert h["reason"].tolist() == [0, mc.RANGE_FAIL_CODE, 1, mc.RANGE_FAIL_CODE, 4]
+
+
+def test_failure_leaves_other_realizations_bitwise_untouched(runs):
+    root, _ = runs
+    a, b = _npz(root / "b4" / "realizations.npz"), _npz(root / "b4_nopin" / "realizations.npz")
+    others = np.delete(np.arange(N), [PINNED, OVER])
+    _assert_same_arrays(a, b, rows=others)
+    assert a["param_beta"][PINNED] != b["param_beta"][PINNED]
+    assert a["param_q0"][OVER, 0] != b["param_q0"][OVER, 0]
+    assert b["C1_finite"].all()
+
+
+def test_summary_statistics_equal_numpys(runs):
+    root, _ = runs
+    z = _npz(root / "b4" / "realizations.npz")
+    s = json.loads((root / "b4" / "summary.json").read_text())
+    for c in CTRL:
+        ok = z[f"{c}_finite"]
+        for m in mc.METRICS:
+            x = z[f"{c}_{m}"][ok]
+            st = s[c][m]
+            ref = {"mean": np.mean(x, 0), "std": np.std(x, 0), "p5": np.percentile(x, 5, 0),
+                   "p50": np.percentile(x, 50, 0), "p95": np.percentile(x, 95, 0),
+                   "p99": np.percentile(x, 99, 0), "worst": np.min(x, 0) if m == "p_min" else np.max(x, 0)}
+            for k, v in ref.items():
+                assert np.array_equal(np.asarray(st[k], float), v), (c, m, k)
+            wi = np.asarray(st["worst_index"])
+            at = z[f"{c}_{m}"][wi, np.arange(wi.size)] if wi.ndim else z[f"{c}_{m}"][wi]
+            assert np.array_equal(at, ref["worst"]), (c, m)
+
+
+def test_resume_after_interruption_gives_the_same_files(runs):
+    root, info = runs
+    assert info["two"]["after_interrupt"] == ["block_000000.npz", "block_000001.npz"]
+    assert info["two"]["resumed_ran"] == [2]  # the finished blocks were not recomputed
+    a, b = root / "b4", root / "resumed"
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    assert Path("blocks/block_000002.npz") in files and Path("summary.md") in files
+    for f in files:
+        assert (a / f).read_bytes() == (b / f).read_bytes(), f
+
+
+def test_resume_refuses_a_different_sweep(runs, tmp_path):
+    import shutil
+    root, _ = runs
+    shutil.copytree(root / "b4", tmp_path / "b4")
+    before = sorted((tmp_path / "b4" / "blocks").iterdir())
+    with pytest.raises(mc.SweepError, match="seed: stored 0, now 1"):
+        mc.sweep(controllers=CTRL, n=N, duration=DURATION, block=4, seed=1, out=tmp_path / "b4",
+                 pin={PINNED: {"beta": 1e14}, OVER: {"q0": [2.6, 0.2]}}, traces=False, plots=False)
+    with pytest.raises(mc.SweepError, match="distribution differs"):
+        mc.sweep(controllers=CTRL, n=N, duration=DURATION, block=4, out=tmp_path / "b4",
+                 distribution={"plant": {"beta": {"law": "scale", "lo": 0.9, "hi": 1.1}}},
+                 pin={PINNED: {"beta": 1e14}}, traces=False, plots=False)
+    assert sorted((tmp_path / "b4" / "blocks").iterdir()) == before
+
+
+def test_cli_outputs(runs):
+    root, info = runs
+    assert info["one"]["cli_rc"] == 0
+    d = root / "cli"
+    z = _npz(d / "realizations.npz")
+    assert z["param_Bv"].shape == (N, 2) and z["param_beta"].shape == (N,)
+    assert z["C1_rms_e1"].shape == (N, 2) and z["C3_p_min"].shape == (N,)
+    assert (z["param_beta"] >= 6e8).all()  # the truncated normal
+    assert np.array_equal(z["param_Bv"][:, 1], np.full(N, 10.0))  # per_joint: joint 2 "nominal"
+    ratio = z["param_fd_amp"] / np.array([200.0, 150.0])
+    u = (ratio - np.array([0.5, 0.8])) / np.array([1.0, 0.4])  # common = true: one variate for both joints
+    np.testing.assert_allclose(u[:, 0], u[:, 1], rtol=1e-12)
+    header = (d / "realizations.csv").read_text().splitlines()[0].split(",")
+    assert header[0] == "index" and len(header) == len(set(header))
+    for col in ("C1_rms_e1_late_1", "C1_rms_e1_late_2", "C3_p_min", "C1_finite", "C1_fail_reason", "param_beta",
+                "param_Bv_1", "param_Bv_2", "C3_fail_time"):
+        assert col in header
+    assert len((d / "realizations.csv").read_text().splitlines()) == N + 1
+    s = json.loads((d / "summary.json").read_text())
+    assert set(s) == {"C1", "C3"}
+    for c in ("C1", "C3"):
+        assert set(mc.STATS) <= set(s[c]["rms_e1_late"]) and len(s[c]["rms_e1_late"]["p95"]) == 2
+        assert s[c]["failure_rate"] == 0.0
+    for f in ["cdf_rms_e1_late.png", "worst_trajectory.png"] + [f"sensitivity_{m}.png" for m in mc.METRICS]:
+        assert (d / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", f
+    tr = _npz(d / "traces.npz")
+    assert "worst" in list(tr["C1_role"]) and tr["C1_e1"].shape[0] == tr["C1_index"].size
+    # the worst trace is the realization with the largest rms_e1_late
+    score = np.sqrt((z["C1_rms_e1_late"] ** 2).sum(1))
+    assert tr["C1_index"][list(tr["C1_role"]).index("worst")] == np.argmax(score)
+
+
+def test_regenerated_sweep_is_bitwise_identical(runs):
+    root, info = runs
+    assert info["one"]["regen_rc"] == 0
+    _assert_same_arrays(_npz(root / "cli" / "realizations.npz"), _npz(root / "regen" / "realizations.npz"))
+
+
+def test_resimulate_reproduces_realizations_bitwise(runs):
+    _, info = runs
+    assert info["one"]["resim_equal"]
+    assert info["one"]["resim_shape"] == [2, int(round(DURATION / 1e-4)) + 1, 2]
+
+
+def test_sweep_realization_equals_a_direct_core_run(runs):
+    """Wiring: realization 6, rebuilt from its stored values through Config, run by run_batch."""
+    root, info = runs
+    z = _npz(root / "cli" / "realizations.npz")
+    direct = info["one"]["direct"]
+    for m in mc.METRICS:
+        np.testing.assert_allclose(z[f"C3_{m}"][6], direct[m], rtol=1e-12, atol=0, err_msg=m)
+    assert direct["finite"]
+
+
+def test_input_errors_are_raised_before_compiling(monkeypatch):
+    from hydrojax import ConfigError
+
+    def boom(*a, **k):
+        raise AssertionError("compiled before validating")
+
+    monkeypatch.setattr(mc, "_engine", boom)
+    cases = [(dict(controllers="C1,C9"), "C9"), (dict(n=0), "--n"), (dict(block=0), "--block"),
+             (dict(distribution={"plant": {"betaa": {"law": "scale", "lo": 0.5, "hi": 2}}}), "betaa"),
+             (dict(pin={99: {"beta": 1.0}}), "realization 99"), (dict(pin={0: {"JL": 1.0}}), "'JL'"),
+             (dict(distribution="no_such_distribution"), "no_such_distribution")]
+    for kw, needle in cases:
+        args = dict(controllers="C1", n=4, duration=0.01, distribution={"plant": {"beta": {
+            "law": "scale", "lo": 0.5, "hi": 2}}}, traces=False, plots=False)
+        args.update(kw)
+        with pytest.raises(ConfigError, match=needle):
+            mc.sweep(**args)
+
+
+def test_summarize_handles_all_failed_and_reasons():
+    metrics = {m: np.full((3, 2) if m in mc.JOINT_METRICS else (3,), np.nan) for m in mc.METRICS}
+    s = mc.summarize(metrics, np.zeros(3, bool), np.array(["runaway joint rate"] * 3))
+    assert s["failure_rate"] == 1.0 and s["failures"] == {"runaway joint rate": 3}
+    assert s["rms_e1_late"]["mean"] == [None, None] and s["p_min"]["worst"] is None
+    json.dumps(s, allow_nan=False)
+
+
+def test_configure_host_does_not_touch_a_started_backend(monkeypatch):
+    import jax
+    jax.devices()
+    monkeypatch.setenv("XLA_FLAGS", "")
+    assert mc.configure_host()["applied"] is False
+    assert os.environ["XLA_FLAGS"] == ""
