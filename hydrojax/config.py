@@ -252,7 +252,7 @@ def _validate(cfg: Config) -> None:
     if not (s["duration"] > 0 and math.isfinite(s["duration"])):
         raise ConfigError(f"[sim] duration = {s['duration']!r}: must be > 0")
     steps = s["duration"] / s["dt"]
-    if abs(steps - round(steps)) > 1e-6 * max(1.0, steps) or round(steps) < 1:
+    if abs(steps - round(steps)) > 1e-9 * max(1.0, steps) or round(steps) < 1:
         raise ConfigError(f"[sim] duration = {s['duration']} is not a whole number of steps of "
                           f"dt = {s['dt']} ({steps:.6g} steps); choose a duration that is a multiple of dt")
     for key in ("record_every", "hidden2", "hidden3"):

@@ -1,0 +1,431 @@
+"""The closed loop (MODEL.md sec. 4) as a JAX program: jit = eager, vmap = loop,
+float32 against float64, determinism of the noise, gradients against finite
+differences, failure flagging, metrics accumulated every step, and the 1-joint arm.
+
+Compiles are the cost here (~10-20 s each on this machine), so every test
+reuses a few module-level static configurations:
+  SHORT  noise on, 0.02 s, records every 10 steps  (jit(run) and run_batch, batch 3)
+  GOLD   noise off, 0.1 s, records every 10 steps  (the golden case; shared with test_golden)
+"""
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hydrojax as hj
+from hydrojax import closed_loop as cl
+from hydrojax.scenario import draw_noise
+
+BASE = hj.default_config()
+SHORT_CFG = BASE.with_sim(duration=0.02, record_every=10)
+SHORT = SHORT_CFG.sim_config()
+GOLD_CFG = BASE.with_sim(duration=0.1, noise=False, record_every=10)
+P1 = SHORT_CFG.params("C1")
+
+
+@jax.jit
+def _jrun(params, key):
+    return cl.run(params, SHORT, key)
+
+
+def _keys(*seeds):
+    return jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+
+
+def _compare_once(cfg):
+    """C1, C2, C3 on one key in ONE jit(vmap(run)) (run_batch compiles init, advance and
+    finish separately: three compiles where one does)."""
+    sim = cfg.sim_config()
+    pb = hj.stack_params([cfg.params(c) for c in ("C1", "C2", "C3")])
+    key = jax.random.PRNGKey(int(cfg.sim["seed"]))
+    res = jax.device_get(jax.jit(jax.vmap(lambda p, k: cl.run(p, sim, k)))(pb, jnp.stack([key] * 3)))
+    return {c: (jax.tree_util.tree_map(lambda x: np.asarray(x)[i], res.records),
+                hj.result_metrics(res, sim, i)) for i, c in enumerate(("C1", "C2", "C3"))}
+
+
+def _leaves_equal(a, b):
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(la) == len(lb)
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+
+
+@pytest.fixture(scope="module")
+def single_runs():
+    """jit(run) for seeds 0, 1, 2 and seed 0 a second time."""
+    runs = [jax.device_get(_jrun(P1, jax.random.PRNGKey(s))) for s in (0, 1, 2, 0)]
+    return runs
+
+
+@pytest.fixture(scope="module")
+def batch_run():
+    """run_batch (vmap) of C1 over seeds 0, 1, 2."""
+    pb = hj.stack_params([P1, P1, P1])
+    return hj.run_batch(pb, SHORT, _keys(0, 1, 2))
+
+
+# --------------------------------------------------------------------------
+# program transformations
+# --------------------------------------------------------------------------
+
+# Relative tolerance (to each field's largest magnitude) for two programs that compute
+# the same arithmetic with different rounding (jit fuses and contracts, eager does not).
+# In the paper's start-up the force-level adaptation loop chatters from step to step
+# (F3hat alternates between about -1e5 and -3e5 within the first millisecond), which
+# amplifies last-bit differences in F3hat and what it feeds; measured jit - eager after
+# 10 steps (two noise generators): tau <= 5e-9, zhat3 <= 4e-8, zhate3 <= 1.1e-7,
+# F3hat <= 1.6e-5; every other field <= 6e-15. vmap - loop: F3hat 3e-7, others <= 2e-15.
+CHATTER_TOL = {"tau": 1e-7, "zhat3": 1e-6, "zhate3": 2e-6, "F3hat": 3e-4}
+
+
+def test_jit_equals_eager(single_runs):
+    """10 eager steps (jax.disable_jit) against the jitted run: the records at
+    k = 0 and k = 10 (stage-1 values of x_0, x_10) agree to rounding."""
+    eager_cfg = dataclasses.replace(SHORT, n_steps=10, record_every=1)
+    with jax.disable_jit():
+        eager = cl.run(P1, eager_cfg, jax.random.PRNGKey(0))
+    jitted = single_runs[0].records
+    assert eager.records["q"].shape == (11, 2)
+    for name in hj.RECORD_FIELDS:
+        e = np.asarray(eager.records[name])[[0, 10]]
+        j = np.asarray(jitted[name])[[0, 1]]
+        scale = max(np.abs(j).max(), 1e-300)
+        tol = CHATTER_TOL.get(name, 1e-13)
+        np.testing.assert_allclose(e, j, rtol=0, atol=tol * scale, err_msg=name)
+    # the plant states agree bitwise or to the last bits
+    np.testing.assert_allclose(np.asarray(eager.final.plant.Pa), np.asarray(jitted["Pa"][1]), rtol=1e-15)
+    np.testing.assert_allclose(np.asarray(eager.final.plant.q), np.asarray(jitted["q"][1]), rtol=1e-15)
+    _check_metrics_against_records(eager, eager_cfg)
+
+
+def _check_metrics_against_records(res, cfg):
+    """Metrics are accumulated per step; with record_every = 1 the records hold every
+    x_k (k = 0..N) and every applied input (k = 0..N-1), so they can be recomputed."""
+    rec = {k: np.asarray(v) for k, v in res.records.items()}
+    N = cfg.n_steps
+    e1 = rec["e1"]
+    np.testing.assert_allclose(rec["t"], np.arange(N + 1) * cfg.dt, rtol=1e-15)
+    np.testing.assert_allclose(e1, rec["q"] - rec["q_d"], rtol=0, atol=0)
+    m = res.metrics
+    np.testing.assert_allclose(np.asarray(m.sum_e2), (e1 ** 2).sum(0), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(m.sum_e2_late), (e1[cfg.k_late:] ** 2).sum(0), rtol=1e-12)
+    tau, usat = rec["tau"][:N], rec["usat"][:N]
+    np.testing.assert_array_equal(np.asarray(m.sat_count), (usat != tau).sum(0))
+    np.testing.assert_allclose(np.asarray(m.max_tau), np.abs(tau).max(0), rtol=1e-15)
+    assert float(m.p_min) == min(rec["Pa"].min(), rec["Pb"].min())
+    assert float(m.p_max) == max(rec["Pa"].max(), rec["Pb"].max())
+    s = m.summary(cfg)
+    np.testing.assert_allclose(np.asarray(s["rms_e1"]), np.sqrt((e1 ** 2).mean(0)), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(s["rms_e1_late"]), np.sqrt((e1[cfg.k_late:] ** 2).mean(0)), rtol=1e-12)
+    assert np.all(np.asarray(s["sat_fraction"]) == (usat != tau).mean(0))
+
+
+def test_vmap_over_seeds_equals_a_python_loop(single_runs, batch_run):
+    for i in range(3):
+        one = single_runs[i]
+        for name in hj.RECORD_FIELDS:
+            a, b = np.asarray(batch_run.records[name][i]), np.asarray(one.records[name])
+            scale = max(np.abs(b).max(), 1e-300)
+            tol = CHATTER_TOL.get(name, 1e-14)
+            np.testing.assert_allclose(a, b, rtol=0, atol=tol * scale, err_msg=f"{name} seed {i}")
+        for a, b in zip(jax.tree_util.tree_leaves(batch_run.final.plant), jax.tree_util.tree_leaves(one.final.plant)):
+            a, b = np.asarray(a)[i], np.asarray(b)
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-14 * max(np.abs(b).max(), 1e-300))
+        assert bool(batch_run.health.alive[i]) and bool(one.health.alive)
+
+
+def test_same_seed_is_bitwise_reproducible(single_runs):
+    assert _leaves_equal(single_runs[0], single_runs[3])
+
+
+def test_different_seeds_draw_different_noise(single_runs):
+    r0, r1 = single_runs[0].records, single_runs[1].records
+    # the controller sees the noise at once: the first applied input differs ...
+    assert np.all(r0["tau"][0] != r1["tau"][0])
+    # ... and the true trajectory follows
+    assert np.abs(r0["zhat2"][1:] - r1["zhat2"][1:]).max() > 1e-6
+    # but the plant starts at the same (noise-free) state
+    np.testing.assert_array_equal(r0["q"][0], r1["q"][0])
+
+
+def test_noise_depends_only_on_key_and_step():
+    sc = P1.scenario
+    key = jax.random.PRNGKey(3)
+    a = draw_noise(sc, key, jnp.int32(7), 2, jnp.float64)
+    b = draw_noise(sc, key, jnp.int32(7), 2, jnp.float64)
+    c = draw_noise(sc, key, jnp.int32(8), 2, jnp.float64)
+    assert _leaves_equal(a, b)
+    assert np.all(np.asarray(a.q) != np.asarray(c.q))
+
+
+@pytest.mark.parametrize("key", [jax.random.PRNGKey(3), jax.random.split(jax.random.PRNGKey(0), 5)[4]],
+                         ids=["seed3", "split"])
+def test_noise_statistics(key):
+    """MODEL.md 1.8: sigma_q = 2e-5 rad, sigma_P = 2e4 Pa, zero-mean Gaussian, independent
+    between channels, joints, steps and keys (the draw is a counter-based hash of (key, k))."""
+    sc = P1.scenario
+    N = 20000
+    ks = jnp.arange(N, dtype=jnp.int32)
+    draw = jax.jit(jax.vmap(lambda k, key: draw_noise(sc, key, k, 2, jnp.float64), in_axes=(0, None)))
+    z = draw(ks, key)
+    chans = {"q0": np.asarray(z.q)[:, 0] / 2e-5, "q1": np.asarray(z.q)[:, 1] / 2e-5,
+             "Pa0": np.asarray(z.Pa)[:, 0] / 2e4, "Pb1": np.asarray(z.Pb)[:, 1] / 2e4}
+    se = 1 / math.sqrt(N)
+    for name, x in chans.items():
+        assert abs(x.mean()) < 4.5 * se, name
+        assert abs(x.std() - 1) < 4.5 * se * math.sqrt(0.5), name
+        # Gaussian shape: tail mass beyond 2 sigma (4.55 %) and kurtosis 3
+        assert abs(np.mean(np.abs(x) > 2) - 0.0455) < 4.5 * math.sqrt(0.0455 * 0.9545 / N), name
+        assert abs(np.mean(x ** 4) - 3) < 4.5 * math.sqrt(96 / N), name
+        for lag in (1, 2, 10):
+            assert abs(np.corrcoef(x[lag:], x[:-lag])[0, 1]) < 4.5 * se, (name, lag)
+    names = list(chans)
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            assert abs(np.corrcoef(chans[names[i]], chans[names[j]])[0, 1]) < 4.5 * se, (names[i], names[j])
+    # a neighbouring key draws an independent sequence
+    other = key + jnp.asarray(1, key.dtype)
+    zo = np.asarray(draw(ks, other).q)[:, 0] / 2e-5
+    assert abs(np.corrcoef(chans["q0"], zo)[0, 1]) < 4.5 * se
+
+
+def test_step_zero_noise_initialises_the_controller(single_runs):
+    """zhat3(0) = zeta3 of the step-0 measured pressures (sec. 2.2 and 1.8)."""
+    sc, nom = P1.scenario, P1.nominal
+    n = draw_noise(sc, jax.random.PRNGKey(0), jnp.int32(0), 2, jnp.float64)
+    rec = single_runs[0].records
+    Pa, Pb = rec["Pa"][0], rec["Pb"][0]
+    expect = np.asarray(nom.Aa * (Pa + n.Pa) - nom.Ab * (Pb + n.Pb))
+    np.testing.assert_allclose(rec["zhat3"][0], expect, rtol=0, atol=1e-12)  # a difference of ~1e3 N terms
+    assert np.abs(rec["zhat3"][0] - np.asarray(nom.Aa * Pa - nom.Ab * Pb)).max() > 1.0
+
+
+@pytest.fixture(scope="module")
+def gold64():
+    return hj.compare(GOLD_CFG)
+
+
+def test_float32_within_tolerance_of_float64(gold64):
+    """float32 has eps = 1.2e-7 and resolves 5 MPa only to 0.5 Pa; the saturated start-up
+    amplifies rounding (golden README: up to 1e9 after 0.1 s, far less before). Over the first
+    0.1 s float32 stays within 1e-5 rad of float64 in q (measured 2e-6 rad, 0.2 % of the
+    tracking error scale of 1e-3 rad) and within 1e-3 relative in tau and zhat2 (measured 1e-4)."""
+    r32 = _compare_once(GOLD_CFG.with_sim(dtype="float32"))
+    for c in ("C1", "C2", "C3"):
+        (a, m32), b = r32[c], gold64[c].records
+        assert a["q"].dtype == np.float32 and b["q"].dtype == np.float64
+        assert m32["finite"]
+        assert np.abs(a["q"] - b["q"]).max() < 1e-5, c
+        for f in ("tau", "zhat2"):
+            rel = np.abs(a[f] - b[f]).max() / np.abs(b[f]).max()
+            assert rel < 1e-3, (c, f, rel)
+        assert np.abs(a["Pa"] - b["Pa"]).max() < 20.0  # Pa: 40 float32 ulps at 5 MPa
+        # the difference is real float32 rounding, not a bitwise copy
+        assert np.abs(a["q"] - b["q"]).max() > 0
+
+
+def test_pressure_limits_hold(gold64, batch_run):
+    """Pr <= P <= Ps at every record, and the relief limit is reached (the clip is active
+    from ~1.2 ms on, when chamber A of link 1 fills to supply pressure: without it the
+    chamber would overshoot Ps, MODEL.md 1.3)."""
+    for c, r in gold64.items():
+        rec = r.records
+        for f in ("Pa", "Pb"):
+            assert rec[f].min() >= 0.0 and rec[f].max() <= 5e6, (c, f)
+        assert r.metrics["p_max"] == 5e6 and r.metrics["p_min"] >= 0.0
+        assert np.sum(rec["Pa"] == 5e6) >= 3  # sits exactly on the limit at several records
+    rec = batch_run.records
+    assert rec["Pa"].min() >= 0.0 and rec["Pb"].max() <= 5e6
+    assert float(np.min(batch_run.metrics.p_min)) >= 0.0 and float(np.max(batch_run.metrics.p_max)) <= 5e6
+
+
+def test_records_are_stage_one_values_at_t_k(single_runs):
+    rec = single_runs[0].records
+    assert rec["t"].shape == (21,)
+    np.testing.assert_allclose(rec["t"], np.arange(21) * 10 * 1e-4, rtol=1e-14)
+    np.testing.assert_array_equal(rec["q"][0], np.asarray(P1.scenario.q0))
+    # the true lumped terms at t = 0 (sec. 4): lumped2 = qddot - B(q_d) zeta3,
+    # lumped3 = zeta3' - beta (Aa Qa / Va + Ab Qb / Vb), from the true plant
+    from hydrojax import plant as pl
+    arm, p = pl.TwoLinkArm(), P1.plant
+    x0 = pl.init_plant(arm, p, P1.scenario)
+    dx, info = pl.plant_derivative(arm, p, P1.scenario, x0, jnp.asarray(rec["usat"][0]), jnp.asarray(0.0))
+    qd0 = jnp.asarray(rec["q_d"][0])
+    _, Hd = arm.geometry(p, qd0)
+    zeta3 = p.Aa * x0.Pa - p.Ab * x0.Pb
+    l2 = dx.qdot - jnp.linalg.solve(arm.inertia(p, qd0), Hd * zeta3)
+    l3 = (p.Aa * dx.Pa - p.Ab * dx.Pb) - p.beta * (p.Aa * info["Qa"] / info["Va"] + p.Ab * info["Qb"] / info["Vb"])
+    np.testing.assert_allclose(rec["lumped2"][0], np.asarray(l2), rtol=1e-10)
+    np.testing.assert_allclose(rec["lumped3"][0], np.asarray(l3), rtol=1e-9, atol=1e-6 * np.abs(np.asarray(l3)).max())
+    # at rest the chambers balance gravity, so qddot ~ 0 (up to the unmodelled torque) and
+    # lumped2 is about -B(q_d) zeta3: gravity over inertia, ~7 rad/s^2 on each link
+    Bz = np.asarray(jnp.linalg.solve(arm.inertia(p, qd0), Hd * zeta3))
+    assert np.abs(rec["lumped2"][0] + Bz).max() < 0.5 and np.abs(rec["lumped2"][0]).min() > 5
+    final = single_runs[0].final
+    np.testing.assert_array_equal(rec["q"][-1], np.asarray(final.plant.q))
+    np.testing.assert_array_equal(rec["zhat2"][-1], np.asarray(final.ctrl.obs.zhat2))
+
+
+# --------------------------------------------------------------------------
+# failure flagging
+# --------------------------------------------------------------------------
+
+def _absurd(p):
+    """An observer bandwidth far beyond RK4's stability at dt = 1e-4 (wo1 dt = 5), set on
+    Params directly (the config would refuse it): the observer diverges within steps."""
+    return dataclasses.replace(p, gains=dataclasses.replace(p.gains, wo1=jnp.array([5e4, 350.0])))
+
+
+def test_failing_realization_is_flagged_and_does_not_touch_the_others(batch_run):
+    bad = hj.run_batch(hj.stack_params([P1, _absurd(P1), P1]), SHORT, _keys(0, 1, 2))
+    assert not bool(bad.health.alive[1])
+    assert int(bad.health.reason[1]) in cl.FAIL_REASONS and int(bad.health.reason[1]) != 0
+    fs = int(bad.health.fail_step[1])
+    assert 1 <= fs <= SHORT.n_steps
+    # frozen at its last healthy state: everything finite, records included
+    for leaf in jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda x: np.asarray(x)[1], bad.final)):
+        assert np.all(np.isfinite(leaf))
+    for name, arr in bad.records.items():
+        assert np.all(np.isfinite(arr[1])), name
+    # after the failure the state does not move
+    k_rec = np.arange(bad.records["q"].shape[1]) * SHORT.record_every
+    after = k_rec > fs
+    assert after.sum() >= 2
+    for name in ("q", "qdot", "Pa", "Pb", "zhat2", "zhat3"):
+        x = bad.records[name][1][after]
+        np.testing.assert_array_equal(x, x[:1].repeat(x.shape[0], 0), err_msg=name)
+    m = hj.result_metrics(bad, SHORT, 1)
+    assert m["finite"] is False and m["fail_reason"] != "ok"
+    assert m["fail_time"] == pytest.approx(fs * SHORT.dt)
+    # the healthy realizations of the batch are bitwise those of a batch without it
+    for i in (0, 2):
+        for name in hj.RECORD_FIELDS:
+            np.testing.assert_array_equal(bad.records[name][i], batch_run.records[name][i], err_msg=name)
+        assert _leaves_equal(jax.tree_util.tree_map(lambda x: np.asarray(x)[i], bad.final),
+                             jax.tree_util.tree_map(lambda x: np.asarray(x)[i], batch_run.final))
+        assert bool(bad.health.alive[i]) and int(bad.health.fail_step[i]) == -1
+
+
+def test_healthy_run_reports_no_failure(batch_run):
+    np.testing.assert_array_equal(np.asarray(batch_run.health.alive), True)
+    np.testing.assert_array_equal(np.asarray(batch_run.health.reason), 0)
+    np.testing.assert_array_equal(np.asarray(batch_run.health.fail_step), -1)
+    m = hj.result_metrics(batch_run, SHORT, 0)
+    assert m["finite"] is True and m["fail_reason"] == "ok" and m["fail_time"] is None
+
+
+# --------------------------------------------------------------------------
+# gradients
+# --------------------------------------------------------------------------
+# The paper's start-up saturates the valve for ~0.1 s (tau ~ 1e4 V against a 10 V limit),
+# where d(cost)/d(gain) is exactly 0: a finite-difference check there cannot fail.  So the
+# check starts the arm on its command (q0 = q_d(0)), noise off, where the valve is free
+# (sat_fraction = 0).  C3 is checked over 0.05 s.  C1 is checked over 0.02 s: from
+# t ~ 24 ms on, its F3 hidden-layer adaptation (G_V3 = 1e4 with |W3| ~ 700) makes the
+# linearised loop locally unstable (real eigenvalues ~ +900 1/s in the V3 directions), so
+# the exact derivative of the discrete map grows like e^{900 t} and a cost's derivative
+# becomes dominated by rounding-scale structure that no finite difference resolves.
+
+GRAD_CFG = BASE.with_values({"sim": {"duration": 0.05, "noise": False}, "scenario": {"q0": [1.05, 0.5]}})
+GRAD_SIM = GRAD_CFG.sim_config(record=False, record_every=50)
+
+
+def _grad_acc(params, k, t, x, aux, acc):
+    total, k_max = acc
+    e1 = x.plant.q - aux["cmd"].q
+    return total + jnp.where(k < k_max, jnp.sum(e1 * e1), 0.0), k_max
+
+
+def _cost(k1, wo1, params, k_max):
+    """Mean of |e1|^2 over steps k < k_max [rad^2]."""
+    p = dataclasses.replace(params, gains=dataclasses.replace(params.gains, k1=k1, wo1=wo1))
+    r = cl.run(p, GRAD_SIM, jax.random.PRNGKey(0), extra_init=(jnp.zeros(()), k_max), extra_fn=_grad_acc)
+    return r.extra[0] / k_max.astype(r.extra[0].dtype)
+
+
+_value_and_grad = jax.jit(jax.vmap(jax.value_and_grad(_cost, argnums=(0, 1))))
+
+
+def test_gradient_equals_central_finite_differences():
+    pb = hj.stack_params([GRAD_CFG.params("C1"), GRAD_CFG.params("C3")])
+    k_max = jnp.array([200, 500], dtype=jnp.int32)  # C1: 0.02 s, C3: 0.05 s
+    k1, wo1 = pb.gains.k1, pb.gains.wo1
+    value, (g_k1, g_wo1) = _value_and_grad(k1, wo1, pb, k_max)
+    assert np.all(np.isfinite(np.asarray(value))) and np.all(np.asarray(value) > 0)
+    f = lambda a, b: np.asarray(_value_and_grad(a, b, pb, k_max)[0])  # noqa: E731
+    # Central differences with a relative step of 1e-5.  The loop is only piecewise smooth
+    # (the valve gain switches with sign(v), Ru(w=1) vs Ru(w=0)), so inside one RK4 step the
+    # switch leaves micro-kinks that make FD noisy below that step (measured error 4e-5 at
+    # 1e-6) and curvature/kinks dominate above it (4e-5 at 1e-4); at 1e-5 the worst of the
+    # eight derivatives agrees to 5e-6.  Tolerance 2e-5.
+    rel_h = 1e-5
+    for name, base, grad in (("k1", k1, g_k1), ("wo1", wo1, g_wo1)):
+        for j in range(2):
+            h = rel_h * base[:, j]
+            e = jnp.zeros((2, 2)).at[:, j].set(h)
+            if name == "k1":
+                fd = (f(base + e, wo1) - f(base - e, wo1)) / (2 * np.asarray(h))
+            else:
+                fd = (f(k1, base + e) - f(k1, base - e)) / (2 * np.asarray(h))
+            ad = np.asarray(grad[:, j])
+            assert np.all(np.abs(ad) > 0), (name, j)
+            np.testing.assert_allclose(ad, fd, rtol=2e-5, err_msg=f"d cost / d {name}[{j}] (C1, C3)")
+
+
+@pytest.mark.slow
+def test_gradient_is_finite_over_one_second():
+    """Reverse mode through 10,000 steps of the paper scenario (noise on) with
+    checkpointed blocks: finite and non-zero (the valve leaves saturation at ~0.1 s)."""
+    cfg = BASE.with_sim(duration=1.0)
+    sim = cfg.sim_config(record=False, checkpoint=True, record_every=100)
+    p0 = cfg.params("C1")
+
+    def acc(params, k, t, x, aux, a):
+        e1 = x.plant.q - aux["cmd"].q
+        return a + jnp.sum(e1 * e1)
+
+    def cost(k1, wo1):
+        p = dataclasses.replace(p0, gains=dataclasses.replace(p0.gains, k1=k1, wo1=wo1))
+        r = cl.run(p, sim, jax.random.PRNGKey(0), extra_init=jnp.zeros(()), extra_fn=acc)
+        return r.extra / sim.n_steps, r.health.alive
+
+    (v, alive), (gk, gw) = jax.jit(jax.value_and_grad(cost, argnums=(0, 1), has_aux=True))(p0.gains.k1, p0.gains.wo1)
+    assert bool(alive) and np.isfinite(float(v))
+    for g in (gk, gw):
+        g = np.asarray(g)
+        assert np.all(np.isfinite(g)) and np.all(g != 0)
+
+
+# --------------------------------------------------------------------------
+# any number of joints: the 1-joint arm
+# --------------------------------------------------------------------------
+
+def test_one_link_arm_closes_the_loop():
+    """Plant, controllers and closed loop for n = 1: start 0.1 rad below the command;
+    every controller brings the error down by an order of magnitude within 0.2 s."""
+    cfg = hj.load_config(overrides={"sim": {"arm": "one_link", "duration": 0.2, "record_every": 20},
+                                    "scenario": {"q0": [0.95]}})
+    assert cfg.n_joints == 1
+    runs = _compare_once(cfg)
+    for c, (rec, m) in runs.items():
+        assert rec["q"].shape == (101, 1) and m["finite"], c
+        for f in ("q", "qdot", "Pa", "Pb", "tau", "zhat2", "F3hat"):
+            assert np.all(np.isfinite(rec[f])), (c, f)
+        assert rec["Pa"].min() >= 0 and rec["Pa"].max() <= 5e6 and rec["Pb"].min() >= 0 and rec["Pb"].max() <= 5e6
+        e = np.abs(rec["e1"][:, 0])
+        assert e[0] == pytest.approx(0.1, rel=1e-12)
+        assert e[-1] < 0.1 * e[0], (c, e[-1])
+        assert e[-25:].max() < 0.1 * e[0], c  # and stays down over the last 50 ms
+        # the arm really moved 0.1 rad (plus the command's own motion)
+        assert rec["q"][-1, 0] - rec["q"][0, 0] == pytest.approx(0.1 + rec["q_d"][-1, 0] - 1.05, abs=0.01)
+    # the observer follows the true rate (C2, without the extended states in its laws,
+    # chatters on this arm: its valve input jumps by +-1e3 V, so it is left out here)
+    for c in ("C1", "C3"):
+        rec = runs[c][0]
+        err = rec["zhat2"][-50:, 0] - rec["qdot"][-50:, 0]
+        assert np.sqrt(np.mean(err ** 2)) < 0.03, c
+    # the networks' compensation pays off already on this short run: C1 beats C3 late
+    assert runs["C1"][1]["rms_e1_late"][0] < 0.5 * runs["C3"][1]["rms_e1_late"][0]
+    np.testing.assert_array_equal(runs["C3"][0]["F3hat"], 0.0)

@@ -1,0 +1,324 @@
+"""Configuration (MODEL.md sec. 6): every bad input is refused, with the key named,
+before anything is compiled; TOML round trips; scalars broadcast to joints.
+
+All of these are pure-numpy checks (no closed-loop compile), so they are fast.
+"""
+import math
+
+import numpy as np
+import pytest
+
+import hydrojax as hj
+from hydrojax.config import DT_MARGIN, RK4_REAL_LIMIT
+from hydrojax.params import SCHEMA
+
+
+def _raises(overrides, *needles, base=None):
+    """load_config(overrides) raises ConfigError whose message contains every needle."""
+    with pytest.raises(hj.ConfigError) as exc:
+        hj.load_config(overrides=overrides, base=base)
+    msg = str(exc.value)
+    for n in needles:
+        assert n in msg, f"error message {msg!r} does not mention {n!r}"
+    return msg
+
+
+# --------------------------------------------------------------------------
+# bad inputs
+# --------------------------------------------------------------------------
+
+def test_unknown_section_is_named_with_the_allowed_ones():
+    msg = _raises({"gain": {"k1": 90}}, "[gain]")
+    assert "[gains]" in msg  # the allowed sections are listed
+
+
+@pytest.mark.parametrize("section,key", [("gains", "k4"), ("plant", "Jm3"), ("nominal", "betta"),
+                                         ("scenario", "fd"), ("sim", "durration"), ("C2", "k9")])
+def test_unknown_key_is_named(section, key):
+    _raises({section: {key: 1.0}}, key)
+
+
+@pytest.mark.parametrize("section,key,value", [("gains", "k1", [80.0, 500.0, 3.0]), ("gains", "wo1", []),
+                                               ("plant", "Aa", [1e-3, 1e-4, 1e-4]),
+                                               ("scenario", "Fe_coef", [0.5, 2.0]),
+                                               ("scenario", "Qd_amp", [1e-6]), ("C2", "k3", [1.0, 2.0, 3.0])])
+def test_wrong_number_of_values_is_named(section, key, value):
+    msg = _raises({section: {key: value}}, key, f"{len(value)} value")
+    assert "expected" in msg
+
+
+@pytest.mark.parametrize("key", ["k1", "k2", "k3", "ke", "wo1", "wo2", "wc1", "wc2", "G_W2", "G_dc", "e0", "M_V3"])
+@pytest.mark.parametrize("bad", [0.0, -1.0])
+def test_non_positive_gain_is_refused(key, bad):
+    kind = SCHEMA["gains"][key][0]
+    value = bad if kind == "scalar" else [bad, 1.0]
+    _raises({"gains": {key: value}}, key, "> 0")
+
+
+def test_non_positive_gain_in_a_controller_table_names_that_table():
+    _raises({"C2": {"k3": [350.0, -1.0]}}, "[C2]", "k3", "> 0")
+
+
+def test_negative_leakage_and_physical_constants_are_refused():
+    _raises({"gains": {"g_W2": -0.1}}, "g_W2", ">= 0")
+    _raises({"plant": {"beta": 0.0}}, "beta", "> 0")
+    _raises({"nominal": {"Va0": [4e-5, -1e-5]}}, "[nominal]", "Va0")
+    _raises({"scenario": {"sigma_q": -1e-5}}, "sigma_q", ">= 0")
+
+
+@pytest.mark.parametrize("key", ["dt", "duration"])
+@pytest.mark.parametrize("bad", [0.0, -1e-4, math.nan, math.inf])
+def test_non_positive_dt_or_duration(key, bad):
+    _raises({"sim": {key: bad}}, key)
+
+
+@pytest.mark.parametrize("duration,dt", [(0.00015, 1e-4), (1.00005, 1e-4), (0.01, 3e-4)])
+def test_duration_not_a_whole_number_of_steps(duration, dt):
+    _raises({"sim": {"duration": duration, "dt": dt}}, "duration", "whole number of steps")
+
+
+@pytest.mark.parametrize("duration", [100.00005, 20.00001])
+def test_long_duration_off_by_a_fraction_of_a_step_is_refused(duration):
+    _raises({"sim": {"duration": duration}}, "duration", "whole number of steps")
+
+
+def test_duration_that_is_a_multiple_up_to_rounding_is_accepted():
+    # 0.3 / 1e-4 = 2999.9999999999995 in floating point: still 3000 steps.
+    cfg = hj.load_config(overrides={"sim": {"duration": 0.3}})
+    assert cfg.n_steps == 3000
+    assert hj.load_config(overrides={"sim": {"duration": 20.0}}).n_steps == 200_000
+
+
+def test_dt_the_gains_cannot_support():
+    msg = _raises({"gains": {"wc2": 3e4}}, "wc2", "dt")
+    # it says which dt would do: wc2 * dt <= DT_MARGIN * RK4 limit
+    assert f"{DT_MARGIN * RK4_REAL_LIMIT / 3e4:.3g}" in msg
+    # the same gain is fine at a dt it can support ...
+    hj.load_config(overrides={"gains": {"wc2": 3e4}, "sim": {"dt": 2e-5, "duration": 0.02}})
+    # ... and a too-large dt is refused for the default gains (wc1 = 3000: limit 4.64e-4 s)
+    _raises({"sim": {"dt": 5e-4, "duration": 0.5}}, "wc1", "dt")
+
+
+def test_dt_check_sees_controller_overrides():
+    _raises({"C2": {"k3": [2e4, 350.0]}}, "[C2]", "k3", "dt")
+
+
+@pytest.mark.parametrize("key,value", [("controller", "C4"), ("arm", "three_link"), ("esat_mode", "hard"),
+                                       ("filter_rate", "exactly"), ("dtype", "float16")])
+def test_unknown_choice_is_named_with_the_allowed_ones(key, value):
+    msg = _raises({"sim": {key: value}}, key, value)
+    assert "allowed" in msg
+
+
+@pytest.mark.parametrize("key,value", [("noise", 1), ("record_every", 2.5), ("seed", True),
+                                       ("record_every", 0), ("hidden2", 0)])
+def test_sim_type_and_range_errors(key, value):
+    _raises({"sim": {key: value}}, key)
+
+
+@pytest.mark.parametrize("key,value", [("dt", "a"), ("duration", [1.0]), ("duration", True), ("seed", "3")])
+def test_non_numeric_sim_value_is_a_config_error(key, value):
+    _raises({"sim": {key: value}}, key)
+
+
+def test_non_numeric_and_non_finite_gain():
+    _raises({"gains": {"k1": "abc"}}, "k1")
+    _raises({"gains": {"k1": [math.inf, 1.0]}}, "k1", "finite")
+
+
+def test_section_must_be_a_table():
+    _raises({"gains": [1.0]}, "[gains]")
+
+
+def test_valve_range_and_pressures_must_be_ordered():
+    _raises({"gains": {"u_lo": [10.0, -10.0], "u_hi": [-10.0, 10.0]}}, "u_lo", "u_hi")
+    _raises({"plant": {"Pr": 6e6}}, "Ps", "Pr")
+
+
+def test_params_of_unknown_controller_is_a_config_error():
+    with pytest.raises(hj.ConfigError, match="C4"):
+        hj.default_config().params("C4")
+
+
+def test_gains_for_unknown_controller_is_a_config_error():
+    with pytest.raises(hj.ConfigError, match="C4"):
+        hj.default_config().gains_for("C4")
+
+
+def test_missing_and_malformed_files(tmp_path):
+    with pytest.raises(hj.ConfigError, match="does not exist"):
+        hj.load_config(tmp_path / "nope.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[gains\nk1 = 3\n")
+    with pytest.raises(hj.ConfigError, match="not valid TOML"):
+        hj.load_config(bad)
+    unknown = tmp_path / "unknown.toml"
+    unknown.write_text("[gains]\nk1 = [90.0, 500.0]\nkk = 1\n")
+    with pytest.raises(hj.ConfigError, match="kk"):
+        hj.load_config(unknown)
+
+
+def test_a_refused_edit_leaves_the_config_unchanged():
+    cfg = hj.default_config()
+    with pytest.raises(hj.ConfigError):
+        cfg.with_values({"gains": {"k1": [-1.0, 1.0]}})
+    np.testing.assert_array_equal(cfg.gains["k1"], [80.0, 500.0])
+
+
+# --------------------------------------------------------------------------
+# values, broadcasting, round trip
+# --------------------------------------------------------------------------
+
+def test_defaults_are_model_md_tables():
+    cfg = hj.default_config()
+    g = cfg.gains
+    for key, val in {"k1": (80, 500), "k2": (200, 500), "k3": (300, 300), "ke": (5, 5), "wo1": (350, 350),
+                     "wo2": (500, 500), "wc1": (3000, 3000), "wc2": (3200, 3200), "G_dc": (1e3, 5e2),
+                     "e0": (0.1, 0.1), "u_lo": (-10, -10), "u_hi": (10, 10)}.items():
+        np.testing.assert_array_equal(g[key], val, err_msg=key)
+    assert (float(g["G_W2"]), float(g["G_V2"]), float(g["G_W3"]), float(g["G_V3"])) == (1e2, 1e4, 8e1, 1e4)
+    assert (float(g["M_W2"]), float(g["M_V2"]), float(g["M_W3"]), float(g["M_V3"]), float(g["M_Wdc"])) == \
+        (50.0, 20.0, 1e5, 20.0, 1e5)
+    np.testing.assert_array_equal(cfg.gains_for("C2")["k3"], (350, 350))  # sec. 3
+    np.testing.assert_array_equal(cfg.gains_for("C3")["k3"], (300, 300))
+    p = cfg.plant
+    assert float(p["Ps"]) == 5e6 and float(p["beta"]) == 1.26e9 and float(p["theta0"]) == 0.6
+    np.testing.assert_array_equal(p["kq"], (3.2e-8, 2.2e-8))
+    # [nominal] defaults to the paper's values (and so, by default, equals [plant])
+    for k in p:
+        np.testing.assert_array_equal(cfg.nominal[k], p[k], err_msg=k)
+    s = cfg.scenario
+    np.testing.assert_allclose(s["q0"], (math.pi / 3, 0.2), rtol=0, atol=0)
+    assert cfg.sim["duration"] == 20.0 and cfg.sim["dt"] == 1e-4 and cfg.sim["noise"] is True
+    assert cfg.n_steps == 200_000 and cfg.n_joints == 2
+
+
+def test_plant_override_does_not_touch_nominal():
+    cfg = hj.default_config().with_values({"plant": {"beta": 1.0e9}})
+    assert float(cfg.plant["beta"]) == 1.0e9
+    assert float(cfg.nominal["beta"]) == 1.26e9
+    p = cfg.params("C1")
+    assert float(p.plant.beta) == 1.0e9 and float(p.nominal.beta) == 1.26e9
+
+
+def test_scalar_broadcasts_to_every_joint():
+    cfg = hj.load_config(overrides={"gains": {"k1": 90, "wo1": 400.0}, "plant": {"Bv": 12.0}})
+    np.testing.assert_array_equal(cfg.gains["k1"], [90.0, 90.0])
+    np.testing.assert_array_equal(cfg.gains["wo1"], [400.0, 400.0])
+    np.testing.assert_array_equal(cfg.plant["Bv"], [12.0, 12.0])
+    one = hj.load_config(overrides={"sim": {"arm": "one_link"}, "gains": {"k1": 90}})
+    assert one.n_joints == 1
+    np.testing.assert_array_equal(one.gains["k1"], [90.0])
+    # a fixed-length vector key is not a per-joint key: a scalar is refused there
+    _raises({"scenario": {"Fe_coef": 1.0}}, "Fe_coef")
+
+
+def test_params_have_the_right_shapes_and_dtypes():
+    import jax.numpy as jnp
+    cfg = hj.default_config()
+    p = cfg.params("C2")
+    assert p.gains.k1.shape == (2,) and p.gains.G_W2.shape == () and p.scenario.Fe_coef.shape == (6,)
+    assert p.gains.k1.dtype == jnp.float64
+    np.testing.assert_array_equal(p.gains.k3, [350.0, 350.0])
+    assert (float(p.variant.use_nn), float(p.variant.use_zhate), float(p.variant.use_esat)) == (1.0, 0.0, 1.0)
+    p3 = cfg.params("C3")
+    assert (float(p3.variant.use_nn), float(p3.variant.use_zhate), float(p3.variant.use_esat)) == (0.0, 0.0, 0.0)
+    p32 = cfg.params("C1", dtype=jnp.float32)
+    assert p32.plant.beta.dtype == jnp.float32 and p32.gains.k1.dtype == jnp.float32
+    assert cfg.with_sim(dtype="float32").params("C1").gains.k1.dtype == jnp.float32
+
+
+def test_sim_config_maps_the_sim_table():
+    cfg = hj.default_config().with_sim(duration=0.5, dt=5e-5, record_every=20, noise=False, esat_mode="linear",
+                                       filter_rate="exact", hidden2=6, pressure_limits=False, arm="one_link")
+    s = cfg.sim_config(record=False)
+    assert (s.arm, s.dt, s.n_steps, s.record_every, s.noise, s.pressure_limits, s.record) == \
+        ("one_link", 5e-5, 10_000, 20, False, False, False)
+    assert s.controller.esat_mode == "linear" and s.controller.exact_filter_rate is True
+    assert s.controller.hidden2 == 6 and s.controller.hidden3 == 13
+    assert s.n_joints == 1
+    hash(s)  # static: must be hashable for jit
+
+
+def _assert_same(a: hj.Config, b: hj.Config):
+    for sec in ("plant", "nominal", "scenario", "gains"):
+        da, db = getattr(a, sec), getattr(b, sec)
+        assert set(da) == set(db)
+        for k in da:
+            np.testing.assert_array_equal(da[k], db[k], err_msg=f"[{sec}] {k}")
+            assert np.shape(da[k]) == np.shape(db[k])
+    assert dict(a.sim) == dict(b.sim)
+    for c in ("C1", "C2", "C3"):
+        ga, gb = a.gains_for(c), b.gains_for(c)
+        for k in ga:
+            np.testing.assert_array_equal(ga[k], gb[k], err_msg=f"{c} {k}")
+
+
+@pytest.mark.parametrize("arm", ["two_link", "one_link"])
+def test_toml_round_trip(tmp_path, arm):
+    cfg = hj.load_config(overrides={
+        "sim": {"arm": arm, "duration": 0.7, "seed": 12, "noise": False, "record_every": 7, "dtype": "float32",
+                "esat_mode": "linear", "controller": "C3"},
+        "gains": {"k1": 91.25, "G_V3": 1.5e3}, "plant": {"beta": 1.1e9, "Aa": 1.1e-3},
+        "nominal": {"kq": 3.0e-8}, "scenario": {"sigma_q": 1e-4, "q0": 1.0 if arm == "one_link" else [1.0, 0.3]},
+        "C2": {"k3": 360.0}, "C1": {"wo1": 300.0}})
+    path = tmp_path / "cfg.toml"
+    path.write_text(cfg.to_toml())
+    back = hj.load_config(path)
+    _assert_same(cfg, back)
+    # values that are not exactly representable in decimal survive too
+    assert float(back.scenario["q0"].ravel()[0]) == 1.0
+    assert float(hj.load_config(tmp_path / "cfg.toml").gains["k1"][0]) == 91.25
+    d = tomllib_load(path)
+    assert d["hydrojax"]["version"] == hj.__version__
+
+
+def tomllib_load(path):
+    import tomllib
+    with open(path, "rb") as f:
+        return tomllib.load(f)
+
+
+def test_default_round_trip_keeps_pi_over_3_bit_exact(tmp_path):
+    cfg = hj.default_config()
+    (tmp_path / "d.toml").write_text(cfg.to_toml())
+    back = hj.load_config(tmp_path / "d.toml")
+    _assert_same(cfg, back)
+    assert back.scenario["q0"][0] == math.pi / 3
+
+
+def test_load_config_of_a_file_then_overrides(tmp_path):
+    path = tmp_path / "my.toml"
+    path.write_text("[sim]\nduration = 0.5\nnoise = false\n\n[gains]\nk1 = [90.0, 450.0]\nG_W2 = 50\n\n"
+                    "[plant]\nbeta = 1.0e9\n\n[C2]\nk3 = 400\n")
+    cfg = hj.load_config(path)
+    assert cfg.sim["duration"] == 0.5 and cfg.sim["noise"] is False and cfg.n_steps == 5000
+    np.testing.assert_array_equal(cfg.gains["k1"], [90.0, 450.0])
+    assert float(cfg.gains["G_W2"]) == 50.0
+    assert float(cfg.plant["beta"]) == 1.0e9 and float(cfg.nominal["beta"]) == 1.26e9
+    np.testing.assert_array_equal(cfg.gains_for("C2")["k3"], [400.0, 400.0])
+    np.testing.assert_array_equal(cfg.gains_for("C1")["k3"], [300.0, 300.0])
+    # overrides come after the file
+    cfg2 = hj.load_config(path, overrides={"sim": {"duration": 0.2}, "gains": {"k1": 100}})
+    assert cfg2.n_steps == 2000
+    np.testing.assert_array_equal(cfg2.gains["k1"], [100.0, 100.0])
+    assert float(cfg2.gains["G_W2"]) == 50.0
+
+
+def test_file_with_one_link_arm_takes_one_value_per_joint(tmp_path):
+    path = tmp_path / "one.toml"
+    path.write_text("[sim]\narm = \"one_link\"\nduration = 0.1\n\n[gains]\nk1 = [70.0]\n")
+    cfg = hj.load_config(path)
+    assert cfg.n_joints == 1
+    np.testing.assert_array_equal(cfg.gains["k1"], [70.0])
+    assert cfg.plant["Aa"].shape == (1,) and float(cfg.plant["Aa"][0]) == 1e-3
+    path.write_text("[sim]\narm = \"one_link\"\n\n[gains]\nk1 = [70.0, 80.0]\n")
+    with pytest.raises(hj.ConfigError, match="k1"):
+        hj.load_config(path)
+
+
+def test_with_sim_returns_a_new_config():
+    cfg = hj.default_config()
+    c2 = cfg.with_sim(duration=0.5, seed=3)
+    assert cfg.sim["duration"] == 20.0 and cfg.sim["seed"] == 0
+    assert c2.sim["duration"] == 0.5 and c2.sim["seed"] == 3 and c2.n_steps == 5000

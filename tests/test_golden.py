@@ -1,0 +1,129 @@
+"""Fidelity against the independent implementation of MODEL.md in
+../shared/spec/golden/ (noise off, dt = 1e-4 s, RK4), with the agreement its README
+says to expect, and a time-step convergence check that puts that agreement in scale."""
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hydrojax as hj
+from hydrojax import closed_loop as cl
+
+GOLDEN_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "spec" / "golden"
+GOLDEN = GOLDEN_DIR / "paper_noise_off.npz"
+CONTROLLERS = ("C1", "C2", "C3")
+GOLD_CFG = hj.default_config().with_sim(duration=0.1, noise=False, record_every=10)  # as test_closed_loop
+
+
+@pytest.fixture(scope="module")
+def ref():
+    if not GOLDEN.is_file():
+        pytest.skip(f"golden data not found at {GOLDEN} (it lives beside the checkout in shared/spec/golden)")
+    with np.load(GOLDEN, allow_pickle=False) as d:
+        return {k: d[k] for k in d.files}
+
+
+@pytest.fixture(scope="module")
+def runs():
+    return hj.compare(GOLD_CFG)
+
+
+def test_golden_conventions(ref):
+    meta = json.loads(str(ref["meta"]))
+    assert meta["dt"] == 1e-4 and meta["record_every"] == 10 and meta["noise"] is False
+    for c in CONTROLLERS:
+        np.testing.assert_allclose(ref[f"{c}_t"], np.arange(5001) * 1e-3, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("c", CONTROLLERS)
+def test_first_100ms_pointwise(ref, runs, c):
+    """README: over t <= 0.1 s, max|q - q_ref| <= 1e-9 rad and max|x - x_ref| / max|x_ref| <= 1e-8
+    for tau and zhat2 (records are stage-1 values at t_k; the last record is the final state)."""
+    rec = runs[c].records
+    n = rec["t"].shape[0]
+    assert n == 101  # k = 0, 10, ..., 1000
+    np.testing.assert_allclose(rec["t"], ref[f"{c}_t"][:n], rtol=0, atol=1e-15)
+    dq = np.abs(rec["q"] - ref[f"{c}_q"][:n]).max()
+    assert dq <= 1e-9, dq
+    for f in ("tau", "zhat2", "Pa", "Pb"):
+        r = ref[f"{c}_{f}"][:n]
+        rel = np.abs(rec[f] - r).max() / np.abs(r).max()
+        assert rel <= 1e-8, (f, rel)
+    # the comparison has teeth: the three controllers differ from each other by far more
+    other = ref[f"{'C2' if c != 'C2' else 'C1'}_tau"][:n]
+    assert np.abs(other - ref[f"{c}_tau"][:n]).max() / np.abs(ref[f"{c}_tau"][:n]).max() > 1e-4
+
+
+def test_golden_run_is_healthy_and_saturated(runs):
+    """The paper's start-up: the valve saturates at once (|tau| in the 1e3-1e4 V range)."""
+    for c, r in runs.items():
+        assert r.metrics["finite"] and r.metrics["fail_reason"] == "ok"
+        assert min(r.metrics["sat_fraction"]) > 0.9
+        assert r.records["usat"].max() == 10.0 and r.records["usat"].min() >= -10.0
+
+
+@pytest.fixture(scope="module")
+def half_step():
+    """The first 0.02 s again at dt / 2 (records every 1 ms, as the golden run), in one
+    jit(vmap(run)) compile."""
+    cfg = GOLD_CFG.with_sim(duration=0.02, dt=5e-5, record_every=20)
+    sim = cfg.sim_config()
+    pb = hj.stack_params([cfg.params(c) for c in CONTROLLERS])
+    keys = jnp.stack([jax.random.PRNGKey(0)] * 3)
+    rec = jax.device_get(jax.jit(jax.vmap(lambda p, k: cl.run(p, sim, k)))(pb, keys).records)
+    return {c: {k: np.asarray(v[i]) for k, v in rec.items()} for i, c in enumerate(CONTROLLERS)}
+
+
+def test_halving_dt_changes_q_by_a_tiny_amount(ref, runs, half_step):
+    """Over the first 0.02 s (before the saturated start-up amplifies rounding; README)
+    halving dt moves q by ~1.5e-6 rad: tiny against the 0.3 rad initial error of link 2
+    and the 1e-3 rad scale of the tracking error, and 1e9 times the implementation
+    difference to the reference, which therefore is not a matter of time-step error."""
+    for c in CONTROLLERS:
+        a = half_step[c]
+        b = runs[c].records
+        np.testing.assert_allclose(a["t"], b["t"][:21], rtol=1e-12, atol=1e-15)
+        dq = np.abs(a["q"] - b["q"][:21]).max()
+        assert 1e-8 < dq < 5e-6, (c, dq)
+        # first record identical (same initial state), differences grow from there
+        np.testing.assert_array_equal(a["q"][0], b["q"][0])
+        d1 = np.abs(a["q"][1] - b["q"][1]).max()  # after 1 ms
+        assert 1e-10 < d1 < 1e-7, (c, d1)
+        golden_dq = np.abs(b["q"][:21] - ref[f"{c}_q"][:21]).max()
+        assert golden_dq < 1e-6 * dq
+
+
+@pytest.mark.slow
+def test_convergence_order_is_at_least_two():
+    """E(h) = max|q_h - q_{h/2}| over 0.006 s for h = 2e-4, 1e-4: E(2e-4) / E(1e-4) ~ 5
+    (measured 4.2-5.3, order ~2.3). Not RK4's 16: within 1 ms link 1's chambers reach
+    tank and supply pressure, where the orifice root's slope is 1/sqrt(d) (d = 1e4 Pa)
+    and beta/V kq u / sqrt(d) dt ~ 4 at dt = 1e-4, the edge of RK4's stability, and the
+    pressure clip cuts the trajectory there: a stiff, non-smooth stretch that caps the order."""
+    base = hj.default_config().with_sim(noise=False, duration=0.006, controller="C3")
+    q = {}
+    for dt, every in ((2e-4, 5), (1e-4, 10), (5e-5, 20)):  # records every 1 ms
+        q[dt] = hj.simulate(base.with_sim(dt=dt, record_every=every)).records["q"]
+    e_big = np.abs(q[2e-4] - q[1e-4]).max()
+    e_small = np.abs(q[1e-4] - q[5e-5]).max()
+    assert e_small < 5e-6
+    assert e_big / e_small > 4.0, e_big / e_small
+
+
+@pytest.mark.slow
+def test_20s_metrics(ref):
+    """README: the four 20 s metrics (rms over t >= 10 s, max |e1| over t >= 2 s, per link)
+    within 1e-4 relative, for all three controllers (one batched run, ~1 min)."""
+    out = hj.compare(hj.default_config(), noise=False, record_every=1000)
+    for c in CONTROLLERS:
+        m = out[c].metrics
+        got = np.array(m["rms_e1_late"] + m["max_abs_e1_after_2s"])
+        np.testing.assert_allclose(got, ref[f"{c}_metrics_20s"], rtol=1e-4, err_msg=c)
+        assert m["finite"] and 0.0 <= m["p_min"] and m["p_max"] <= 5e6
+    # the paper's claim (noise off): C1 < C2 < C3 on both links, on both metrics
+    for key in ("rms_e1_late", "max_abs_e1_after_2s"):
+        for j in range(2):
+            assert out["C1"].metrics[key][j] < out["C2"].metrics[key][j] < out["C3"].metrics[key][j], (key, j)

@@ -1,0 +1,165 @@
+"""Batched runs and results (hydrojax.simulation): record counts, chunking,
+compare()'s shared noise draw, and a run repeated from its written config.toml."""
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import tomllib
+
+import hydrojax as hj
+from hydrojax import io
+from hydrojax.scenario import draw_noise
+
+BASE = hj.default_config()
+SHORT_CFG = BASE.with_sim(duration=0.02, record_every=10)  # as test_closed_loop: shares its compile
+SHORT = SHORT_CFG.sim_config()
+
+
+def _keys(*seeds):
+    return jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+
+
+@pytest.fixture(scope="module")
+def compared():
+    return hj.compare(SHORT_CFG), hj.compare(SHORT_CFG, seed=1)
+
+
+@pytest.fixture(scope="module")
+def chunk_runs():
+    pb = hj.stack_params([SHORT_CFG.params(c) for c in ("C1", "C2", "C3")])
+    keys = _keys(4, 5, 6)
+    whole = hj.run_batch(pb, SHORT, keys)  # one chunk of 20 blocks
+    chunked = hj.run_batch(pb, SHORT, keys, chunk_steps=50)  # four chunks of 5 blocks
+    return whole, chunked
+
+
+def test_run_batch_records_length(chunk_runs):
+    # N a multiple of R: N / R + 1 records (k = 0, R, ..., N), as "20 s with record_every = 100
+    # keeps 2,001 samples"
+    whole, _ = chunk_runs
+    rec = whole.records
+    assert set(rec) == set(hj.RECORD_FIELDS)
+    assert rec["t"].shape == (3, 21)
+    np.testing.assert_allclose(rec["t"][0], np.arange(21) * 10 * 1e-4, rtol=1e-14)
+    for name in hj.RECORD_FIELDS:
+        if name != "t":
+            assert rec[name].shape == (3, 21, 2), name
+        assert isinstance(rec[name], np.ndarray), name  # moved to the host
+    # the last record is the final state
+    np.testing.assert_array_equal(rec["q"][:, -1], whole.final.plant.q)
+    np.testing.assert_array_equal(rec["zhat2"][:, -1], whole.final.ctrl.obs.zhat2)
+    assert whole.health.alive.shape == (3,) and bool(np.all(whole.health.alive))
+
+
+def _eager_records_t(n_steps, record_every):
+    cfg = dataclasses.replace(SHORT, n_steps=n_steps, record_every=record_every)
+    with jax.disable_jit():  # 5 steps eagerly: no compile
+        res = hj.closed_loop.run(SHORT_CFG.params("C1"), cfg, jax.random.PRNGKey(0))
+    return np.asarray(res.records["t"]), res
+
+
+def test_remainder_steps_end_in_the_final_record():
+    t, res = _eager_records_t(5, 2)
+    assert t[0] == 0.0 and t[1] == pytest.approx(2e-4) and t[-1] == pytest.approx(5e-4)
+    np.testing.assert_array_equal(np.asarray(res.records["q"][-1]), np.asarray(res.final.plant.q))
+
+
+def test_records_every_multiple_of_r_when_n_is_not_a_multiple():
+    # k = 0, R, 2R, ... and the final step N (the partial block's first step included)
+    t, _ = _eager_records_t(5, 2)
+    np.testing.assert_allclose(t, [0.0, 2e-4, 4e-4, 5e-4], rtol=1e-12)
+
+
+def test_chunking_does_not_change_results(chunk_runs):
+    whole, chunked = chunk_runs
+    la, lb = jax.tree_util.tree_leaves(whole), jax.tree_util.tree_leaves(chunked)
+    assert len(la) == len(lb)
+    for a, b in zip(la, lb):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # and the realizations (C1, C2, C3; different seeds) really differ
+    assert np.abs(whole.records["tau"][0] - whole.records["tau"][2]).max() > 1.0
+
+
+def test_metrics_window_uses_every_step(chunk_runs):
+    whole, _ = chunk_runs
+    s = whole.metrics.summary(SHORT)
+    # rms over k = 0..N (N + 1 states), late window from k = (N+1)//2
+    assert SHORT.k_late == 100
+    r = np.asarray(s["rms_e1"])
+    assert r.shape == (3, 2) and np.all(r > 0)
+    sat = np.asarray(s["sat_fraction"])
+    assert np.all((sat >= 0) & (sat <= 1)) and np.all(sat > 0.5)  # the start-up saturates
+    m = hj.result_metrics(whole, SHORT, 1)
+    assert set(m) == {"rms_e1", "rms_e1_late", "max_abs_e1_after_2s", "sat_fraction", "max_abs_tau", "finite",
+                      "p_min", "p_max", "fail_reason", "fail_time"}
+    assert m["rms_e1"] == pytest.approx(r[1].tolist(), rel=1e-15)
+    json.dumps(m)
+
+
+def test_compare_gives_every_controller_the_same_noise(compared):
+    """The controllers' first state zhat3(0) = zeta3 of the step-0 measured pressures:
+    equal for C1, C2, C3 (nominal models are equal), equal to the draw of the config's
+    seed, and different for another seed."""
+    runs, runs1 = compared
+    nom = SHORT_CFG.params("C1").nominal
+    z = {c: runs[c].records["zhat3"][0] for c in runs}
+    np.testing.assert_array_equal(z["C1"], z["C2"])
+    np.testing.assert_array_equal(z["C1"], z["C3"])
+    rec = runs["C1"].records
+    n = draw_noise(SHORT_CFG.params("C1").scenario, jax.random.PRNGKey(0), jnp.int32(0), 2, jnp.float64)
+    expect = np.asarray(nom.Aa * (rec["Pa"][0] + n.Pa) - nom.Ab * (rec["Pb"][0] + n.Pb))
+    np.testing.assert_allclose(z["C1"], expect, rtol=0, atol=1e-12)
+    assert np.all(runs1["C1"].records["zhat3"][0] != z["C1"])
+    # the same plant start, different controllers: their inputs differ at once
+    np.testing.assert_array_equal(runs["C1"].records["q"][0], runs["C3"].records["q"][0])
+    assert runs["C1"].seed == 0 and runs1["C1"].seed == 1
+    assert runs["C2"].controller == "C2" and runs["C2"].config.sim["duration"] == 0.02
+
+
+def test_compare_results_carry_metrics(compared):
+    runs, _ = compared
+    for c, r in runs.items():
+        m = r.metrics
+        assert m["finite"] is True and m["fail_reason"] == "ok"
+        assert len(m["rms_e1"]) == 2 and all(v > 0 for v in m["rms_e1"])
+        assert 0 <= m["p_min"] <= m["p_max"] <= 5e6
+        assert r.records["q"].shape == (21, 2)
+
+
+def test_run_repeated_from_written_config_is_bitwise_identical(tmp_path, compared):
+    """write_result's config.toml names the controller and seed: loading it and running
+    again gives the same trajectory bit for bit (repeated here through compare(), which
+    shares the compiled batch; hydrojax simulate --config is covered by test_cli)."""
+    runs, runs1 = compared
+    r = runs1["C2"]  # seed 1
+    out = hj.write_result(r, tmp_path / "run")
+    for f in ("trajectory.npz", "metrics.json", "config.toml"):
+        assert (out / f).is_file(), f
+    with open(out / "config.toml", "rb") as fh:
+        toml = tomllib.load(fh)
+    assert toml["sim"]["controller"] == "C2" and toml["sim"]["seed"] == 1
+    assert toml["hydrojax"]["version"] == hj.__version__
+    cfg = hj.load_config(out / "config.toml")
+    assert cfg.sim["controller"] == "C2" and cfg.sim["seed"] == 1 and cfg.n_steps == 200
+    again = hj.compare(cfg)["C2"]
+    assert again.controller == "C2" and again.seed == 1
+    traj = io.load_npz(out / "trajectory.npz")
+    assert set(traj) == set(hj.RECORD_FIELDS)
+    for name in hj.RECORD_FIELDS:
+        np.testing.assert_array_equal(again.records[name], r.records[name], err_msg=name)
+        np.testing.assert_array_equal(traj[name], r.records[name], err_msg=name)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["controller"] == "C2" and metrics["seed"] == 1
+    assert metrics["rms_e1"] == again.metrics["rms_e1"]
+    # the written seed matters: seed 0 is a different run
+    assert np.abs(runs["C2"].records["tau"] - r.records["tau"]).max() > 0
+
+
+def test_stack_params_adds_a_leading_axis():
+    pb = hj.stack_params([BASE.params("C1"), BASE.params("C2"), BASE.params("C3")])
+    assert pb.gains.k1.shape == (3, 2) and pb.gains.G_W2.shape == (3,)
+    np.testing.assert_array_equal(np.asarray(pb.gains.k3[:, 0]), [300.0, 350.0, 300.0])
+    np.testing.assert_array_equal(np.asarray(pb.variant.use_nn), [1.0, 1.0, 0.0])
