@@ -1,0 +1,353 @@
+"""Gain tuning (issue 4): gradients, bounds, robustness to diverging realizations,
+exact resume, and that a few iterations lower the loss.
+
+Every closed-loop test shares ONE short problem (0.05 s = 500 steps, batch 2,
+float64, noise on, robustness realizations) so the file compiles three
+closed-loop programs in all: the jitted update (its gradient checkpointed in
+blocks of 25 steps), the forward pass, and the un-checkpointed gradient.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hydrojax as hj
+from hydrojax.config import DT_MARGIN, RATE_GAINS, RK4_REAL_LIMIT
+from tuning import objective as ob
+from tuning import optimize as opt
+from tuning import report as rp
+from tuning.config import load_tuning
+from tuning.problem import make_problem
+from tuning.realizations import draw
+from tuning.space import DEFAULT_KEYS, make_space
+
+T = 0.05  # [s] 500 steps
+# The paper's start (q2 0.3 rad off the command) saturates the valve for ~0.5 s,
+# where the error cannot depend on the gains; starting on the command keeps
+# every gain in play in 0.05 s.  A few robustness perturbations (the tuning
+# fallback's format, so these tests do not depend on the Monte Carlo module).
+Q0_ON_COMMAND = {"scenario": {"q0": [1.05, 0.5]}}
+DIST = (("plant", "beta", "scale", 0.7, 1.3), ("plant", "JL", "uniform", 5.0, 25.0),
+        ("plant", "Bv", "scale", 0.5, 2.0), ("scenario", "fd_phase", "uniform", 0.0, 2 * math.pi))
+BLOCK = 25
+ITERS = 4  # every train() here uses the same schedule length, so they share one compiled update
+OC = opt.OptimizerConfig(learning_rate=0.05, warmup=0, schedule="cosine")
+
+
+# ---------------------------------------------------------------------------
+# pure pieces (no closed loop)
+# ---------------------------------------------------------------------------
+def test_space_box_defaults_and_rk4_limit():
+    cfg = hj.default_config()
+    space = make_space(cfg, "C1")
+    assert space.keys == DEFAULT_KEYS
+    dt = cfg.sim["dt"]
+    for k in space.keys:
+        g0 = np.asarray(cfg.gains[k])
+        assert np.all(space.lo[k] < g0) and np.all(g0 < space.hi[k]), k
+        if k in RATE_GAINS:
+            # the integrator's limit with the config's margin, and no more
+            assert np.all(space.hi[k] * dt <= DT_MARGIN * RK4_REAL_LIMIT * (1 + 1e-15)), k
+            np.testing.assert_allclose(space.lo[k], g0 / 10)
+    # wc1 = 3000 x 10 would break RK4: its box is cut at 0.5 * 2.785 / 1e-4
+    np.testing.assert_allclose(space.hi["wc1"], DT_MARGIN * RK4_REAL_LIMIT / dt)
+    np.testing.assert_allclose(space.hi["G_W2"], 1e4)  # adaptation rates: x 100
+    # C2 starts from its own k3 (350)
+    np.testing.assert_array_equal(make_space(cfg, "C2").init["k3"], [350.0, 350.0])
+
+
+def test_huge_steps_never_leave_the_box():
+    space = make_space(hj.default_config(), "C1")
+    theta = space.init_theta()
+    lo, hi = space.log_bounds()
+    for big in (1e6, -1e6, 1e300, -1e300):
+        far = {k: v + big for k, v in theta.items()}
+        g = space.gains(far)
+        p = space.project(far)
+        for k in space.keys:
+            assert np.all(np.asarray(g[k]) >= space.lo[k]) and np.all(np.asarray(g[k]) <= space.hi[k]), k
+            np.testing.assert_array_equal(p[k], hi[k] if big > 0 else lo[k])
+    # on a bound the gradient is the unconstrained one (not 1/2, not 0): projected
+    # gradient descent, so the optimizer can move back inside
+    at_hi = space.project({k: v + 1e6 for k, v in theta.items()})
+    d = jax.grad(lambda t: jnp.sum(jnp.log(space.gains(t)["k1"])))(at_hi)
+    np.testing.assert_allclose(d["k1"], [1.0, 1.0], rtol=1e-15)
+    assert float(jnp.sum(jnp.abs(d["k2"]))) == 0.0
+
+
+def test_space_errors_name_the_key():
+    cfg = hj.default_config()
+    with pytest.raises(hj.ConfigError, match="u_hi"):
+        make_space(cfg, "C1", keys=["k1", "u_hi"])
+    with pytest.raises(hj.ConfigError, match="nope"):
+        make_space(cfg, "C1", keys=["nope"])
+    with pytest.raises(hj.ConfigError, match=r"\[bounds\] k1 .*does not contain"):
+        make_space(cfg, "C1", keys=["k1"], bounds={"k1": [100.0, 200.0]})
+    with pytest.raises(hj.ConfigError, match=r"k1 lower bound .* RK4"):
+        make_space(cfg, "C1", keys=["k1"], bounds={"k1": [2e4, 3e4]})
+    with pytest.raises(hj.ConfigError, match=r"\[bounds\] wo1: not a tuned key"):
+        make_space(cfg, "C1", keys=["k1"], bounds={"wo1": [1.0, 1e3]})
+
+
+def test_tuning_config_errors_name_the_key():
+    with pytest.raises(hj.ConfigError, match=r"\[tuning\] batch"):
+        load_tuning(overrides={"tuning": {"batch": 0}})
+    with pytest.raises(hj.ConfigError, match=r"unknown key \[objective\] lambda"):
+        load_tuning(overrides={"objective": {"lambda": 1.0}})
+    with pytest.raises(hj.ConfigError, match=r"startup"):
+        load_tuning(overrides={"tuning": {"duration": 1.0, "startup": 1.0}})
+    with pytest.raises(hj.ConfigError, match=r"aggregate"):
+        load_tuning(overrides={"objective": {"aggregate": "max"}})
+    quick = load_tuning(preset="quick")
+    assert quick["tuning"]["duration"] < 5 and quick["evaluation"]["n"] >= 256
+
+
+def test_cvar_weights_are_the_empirical_cvar():
+    rng = np.random.default_rng(0)
+    losses = rng.lognormal(size=13)
+    ok = np.ones(13, bool)
+    for alpha in (0.1, 0.25, 0.5, 1.0):
+        spec = ob.ObjectiveSpec(n_steps=10, n_startup=0, aggregate="cvar", alpha=alpha)
+        w = np.asarray(ob.aggregate_weights(spec, jnp.asarray(losses), jnp.asarray(ok)))
+        assert np.all(w >= 0) and abs(w.sum() - 1) < 1e-14
+        assert abs(float(w @ losses) - ob.cvar_numpy(losses, alpha)) < 1e-12
+    np.testing.assert_allclose(w, 1 / 13)  # alpha = 1 is the mean
+    # an unusable realization gets no weight, even if it is the worst
+    ok[np.argmax(losses)] = False
+    spec = ob.ObjectiveSpec(n_steps=10, n_startup=0, aggregate="cvar", alpha=0.25)
+    w = np.asarray(ob.aggregate_weights(spec, jnp.asarray(losses), jnp.asarray(ok)))
+    assert w[~ok] == 0 and abs(float(w @ losses) - ob.cvar_numpy(losses[ok], 0.25)) < 1e-12
+
+
+def test_loss_terms_and_lost_or_failed_realizations():
+    spec = ob.ObjectiveSpec(n_steps=11, n_startup=1, joint_weights=(1.0, 3.0), lambda_sat=2.0,
+                            lambda_effort=0.5, lambda_chatter=0.25, fail_penalty=7.0, lost_threshold=1.0)
+    refs = ob.Refs(track=jnp.asarray([4.0, 2.0]), sat=jnp.asarray(0.5), effort=jnp.asarray(2.0),
+                   chatter=jnp.asarray(4.0))
+    acc = ob.Acc(track=jnp.asarray([10.0, 40.0]), sat=jnp.asarray([11.0, 33.0]), effort=jnp.asarray([5.0, 15.0]),
+                 chatter=jnp.asarray([9.0, 27.0]), prev_u=jnp.zeros(2), emax=jnp.asarray([0.5, 0.9]))
+    loss, raw, excluded = ob.realization_loss(spec, refs, acc, jnp.asarray(False))
+    # track 1, 4 -> /ref 0.25, 2 -> weighted (0.25 + 3 * 2) / 4; sat 1, 3 -> 2 * 2 / 0.5;
+    # effort 0.5, 1.5 -> 0.5 * 1 / 2; chatter 1, 3 -> 0.25 * 2 / 4
+    assert abs(float(loss) - (6.25 / 4 + 8.0 + 0.25 + 0.125)) < 1e-14 and not bool(excluded)
+    np.testing.assert_allclose(raw["track"], [1.0, 4.0])
+    lost = acc._replace(emax=jnp.asarray([0.5, 1.5]))
+    for a, failed in ((lost, False), (acc, True)):
+        loss, _, excluded = ob.realization_loss(spec, refs, a, jnp.asarray(failed))
+        assert float(loss) == 7.0 and bool(excluded)
+
+
+def test_realizations_depend_only_on_seed_and_index():
+    cfg = hj.default_config()
+    a, ka = draw("robustness", cfg, 5, [0, 1, 2, 3])
+    b, kb = draw("robustness", cfg, 5, [3, 1])
+    c, _ = draw("robustness", cfg, 6, [3])
+    for f in ("beta", "JL", "Ctl"):
+        np.testing.assert_array_equal(np.asarray(getattr(a.plant, f))[[3, 1]], getattr(b.plant, f))
+    np.testing.assert_array_equal(np.asarray(ka)[[3, 1]], kb)
+    assert float(c.plant.beta[0]) != float(a.plant.beta[3])
+    # the controller keeps its nominal model
+    np.testing.assert_array_equal(a.nominal.beta, np.full(4, cfg.nominal["beta"]))
+
+
+def test_tuned_gains_toml_is_a_config_that_reproduces_the_gains(tmp_path):
+    cfg = hj.default_config()
+    tuned = {"k1": np.array([123.456789012345, 654.321]), "k3": np.array([333.3, 444.4]), "G_W2": np.array(77.7)}
+    for c in ("C1", "C2"):
+        p = rp.write_tuned_gains(tmp_path / f"{c}.toml", cfg, c, tuned, ["test"])
+        back = hj.load_config(p)
+        g = back.gains_for(c)
+        for k, v in tuned.items():
+            np.testing.assert_array_equal(g[k], v)  # bitwise: TOML floats round-trip
+        assert set(back.to_dict()) >= {"gains"}
+
+
+def test_cheap_encoder_is_a_named_config():
+    from importlib import resources
+    path = resources.files("hydrojax").joinpath("data", "cheap_encoder.toml")
+    cfg = hj.load_config(str(path))
+    assert float(cfg.scenario["sigma_q"]) == 1e-4
+    d = hj.default_config()
+    for sec in ("plant", "nominal", "gains"):
+        for k, v in getattr(d, sec).items():
+            np.testing.assert_array_equal(getattr(cfg, sec)[k], v)
+
+
+# ---------------------------------------------------------------------------
+# the closed loop: one shared short problem
+# ---------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = hj.default_config().with_values(Q0_ON_COMMAND).with_sim(duration=T)
+    space = make_space(cfg, "C1")
+    spec = ob.ObjectiveSpec(n_steps=cfg.n_steps, n_startup=200, lambda_sat=1.0, lambda_effort=0.1,
+                            lambda_chatter=0.1)
+    prob = make_problem(cfg, "C1", space, spec, block=BLOCK)
+    params_b, keys = draw(DIST, cfg, 0, range(2))
+    theta0 = space.init_theta()
+    refs = opt.auto_refs(prob, theta0, params_b, keys)  # every term ~1 for Table 2
+    update = opt._cached_update(prob, OC, ITERS, opt.make_optimizer(OC, ITERS))
+    state0 = opt.make_optimizer(OC, ITERS).init(theta0)
+    return dataclasses.make_dataclass("Tiny", ["cfg", "space", "prob", "params_b", "keys", "theta0", "refs",
+                                               "update", "state0"])(
+        cfg, space, prob, params_b, keys, theta0, refs, update, state0)
+
+
+def _mean_loss(t, theta, params_b=None, keys=None):
+    losses, _ = t.prob.forward_fn()(theta, t.params_b if params_b is None else params_b,
+                                    t.keys if keys is None else keys, t.refs)
+    return float(jnp.mean(losses))
+
+
+def test_gradient_matches_central_finite_differences(tiny):
+    t = tiny
+    _, _, info = t.update(t.theta0, t.state0, t.params_b, t.keys, t.refs)
+    g = info["grad"]
+    assert bool(info["applied"]) and np.isfinite(float(info["grad_norm"])) and float(info["grad_norm"]) > 0
+    assert abs(float(info["loss"]) - _mean_loss(t, t.theta0)) < 1e-12
+    space = t.space
+    flat_g = np.asarray(space.ravel(g))
+    gnorm = np.linalg.norm(flat_g)
+    rng = np.random.default_rng(1)
+    directions = [rng.normal(size=space.size)]
+    names = space.names()
+    # Coordinates across every kind of gain.  (The F3-network rates G_W3, G_V3, g_V3
+    # are left to the random direction: they move v through zero, where tau = v/Ru
+    # has a kink, so their one-coordinate differences are kink-limited at ~1e-3.)
+    for name in ("k1[0]", "k2[1]", "k3[1]", "wo1[0]", "wo2[1]", "wc1[1]", "wc2[0]", "G_W2", "G_dc[1]", "g_dc"):
+        e = np.zeros(space.size)
+        e[names.index(name)] = 1.0
+        directions.append(e)
+    for d in directions:
+        d = d / np.linalg.norm(d)
+        dd = space.unravel(jnp.asarray(d))
+        ad = float(flat_g @ d)
+        errs = []
+        # Two steps (in log-gain units): a kink or the closed loop's amplified rounding
+        # can spoil one difference quotient, rarely both.
+        for h in (1e-5, 1e-6):
+            plus = {k: t.theta0[k] + h * dd[k] for k in space.keys}
+            minus = {k: t.theta0[k] - h * dd[k] for k in space.keys}
+            errs.append(abs((_mean_loss(t, plus) - _mean_loss(t, minus)) / (2 * h) - ad))
+        assert min(errs) <= 1e-4 * abs(ad) + 1e-7 * gnorm, (names[int(np.argmax(np.abs(d)))], ad, errs)
+
+
+@pytest.mark.slow  # a second gradient compile (~1-2 min here)
+def test_gradient_with_and_without_checkpointing_agree(tiny):
+    t = tiny
+    _, _, info = t.update(t.theta0, t.state0, t.params_b, t.keys, t.refs)
+    nock = dataclasses.replace(t.prob, checkpoint=False)
+    assert nock.sim.checkpoint is False and t.prob.sim.checkpoint is True
+    (losses, _), grads = nock.grad_fn()(t.theta0, t.params_b, t.keys, t.refs)
+    g_nock = np.asarray(t.space.ravel(jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), grads)))
+    g_ck = np.asarray(t.space.ravel(info["grad"]))
+    assert np.max(np.abs(g_nock - g_ck)) <= 1e-12 * np.max(np.abs(g_ck))
+    assert abs(float(jnp.mean(losses)) - float(info["loss"])) <= 1e-14 * abs(float(info["loss"]))
+
+
+def test_update_on_the_bound_stays_in_the_box(tiny):
+    t = tiny
+    lo, hi = t.space.log_bounds()
+    for edge in (hi, lo):
+        theta, _, info = t.update(edge, t.state0, t.params_b, t.keys, t.refs)
+        assert bool(info["applied"])
+        for k in t.space.keys:
+            th = np.asarray(theta[k])
+            assert np.all(th <= np.asarray(hi[k])) and np.all(th >= np.asarray(lo[k])), k
+        moved = any(np.any(np.asarray(theta[k]) != np.asarray(edge[k])) for k in t.space.keys)
+        assert moved  # the coordinates whose gradient points inside did move
+
+
+def _poison(params_b, i, beta=1e16):
+    b = np.asarray(params_b.plant.beta).copy()
+    b[i] = beta
+    return dataclasses.replace(params_b, plant=dataclasses.replace(params_b.plant, beta=jnp.asarray(b)))
+
+
+def test_a_diverging_realization_never_poisons_the_gains(tiny):
+    t = tiny
+    bad = _poison(t.params_b, 1)
+    theta, state, info = t.update(t.theta0, t.state0, bad, t.keys, t.refs)
+    assert int(info["n_failed"]) == 1
+    flat = np.asarray(t.space.ravel(theta))
+    assert np.all(np.isfinite(flat))
+    if bool(info["applied"]):
+        assert np.isfinite(float(info["grad_norm"]))
+        # realization 0 alone decides the step when realization 1's gradient was dropped
+        if int(info["n_dropped"]):
+            assert int(info["n_dropped"]) == 1
+    else:
+        np.testing.assert_array_equal(flat, np.asarray(t.space.ravel(t.theta0)))
+    # every realization diverging: nothing usable, the update is skipped, theta unchanged
+    worst = _poison(bad, 0)
+    theta2, state2, info2 = t.update(t.theta0, t.state0, worst, t.keys, t.refs)
+    assert int(info2["n_failed"]) == 2
+    assert np.all(np.isfinite(np.asarray(t.space.ravel(theta2))))
+    if not bool(info2["applied"]):
+        np.testing.assert_array_equal(np.asarray(t.space.ravel(theta2)), np.asarray(t.space.ravel(t.theta0)))
+        for a, b in zip(jax.tree_util.tree_leaves(state2), jax.tree_util.tree_leaves(t.state0)):
+            np.testing.assert_array_equal(a, b)
+
+
+class _Crash(Exception):
+    pass
+
+
+def _setup(t, draw_batch, patience=0, fingerprint="tiny"):
+    return opt.TrainSetup(problem=t.prob, optimizer=OC, draw_batch=draw_batch, params_v=t.params_b, keys_v=t.keys,
+                          refs=t.refs, iterations=ITERS, val_every=2, patience=patience, checkpoint_every=2,
+                          fingerprint=fingerprint)
+
+
+def _strip(history):
+    """The history without its timings, as text (NaN == NaN there)."""
+    return json.dumps([{k: v for k, v in r.items() if "seconds" not in k} for r in history], sort_keys=True)
+
+
+def test_resume_equals_an_uninterrupted_run(tiny, tmp_path):
+    t = tiny
+
+    def batches(i):
+        return draw(DIST, t.cfg, 0, range(2 * i, 2 * i + 2))
+
+    full = opt.train(_setup(t, batches), t.theta0, checkpoint_dir=tmp_path / "a")
+
+    def crashing(i):
+        if i == 3:
+            raise _Crash  # after the checkpoint of iteration 2, before iteration 4
+        return batches(i)
+
+    with pytest.raises(_Crash):
+        opt.train(_setup(t, crashing), t.theta0, checkpoint_dir=tmp_path / "b")
+    with pytest.raises(ValueError, match="different tuning setup"):
+        opt.train(_setup(t, batches, fingerprint="other"), t.theta0, checkpoint_dir=tmp_path / "b", resume=True)
+    resumed = opt.train(_setup(t, batches), t.theta0, checkpoint_dir=tmp_path / "b", resume=True)
+    assert resumed.iterations_done == full.iterations_done == ITERS
+    for name in ("best_theta", "theta", "opt_state"):
+        for a, b in zip(jax.tree_util.tree_leaves(getattr(full, name)),
+                        jax.tree_util.tree_leaves(getattr(resumed, name))):
+            np.testing.assert_array_equal(a, b)  # bitwise
+    assert resumed.best_val == full.best_val and resumed.best_iteration == full.best_iteration
+    assert _strip(resumed.history) == _strip(full.history)
+
+
+def test_a_few_iterations_lower_the_training_loss(tiny):
+    t = tiny
+    res = opt.train(_setup(t, lambda i: (t.params_b, t.keys)), t.theta0)
+    before = _mean_loss(t, t.theta0)
+    after = _mean_loss(t, res.theta)
+    assert res.skipped == []
+    assert after < 0.9 * before, (before, after)
+    # the best-validation gains (validation = the same batch here) are no worse than the start
+    assert res.best_val <= res.history[0]["val_objective"]
+    # and they are inside the box
+    g = t.space.gains(res.best_theta)
+    for k in t.space.keys:
+        assert np.all(np.asarray(g[k]) >= t.space.lo[k]) and np.all(np.asarray(g[k]) <= t.space.hi[k])
+    assert math.isfinite(res.best_val)

@@ -1,0 +1,84 @@
+"""Held-out evaluation of gains: per-realization metrics over a sweep, their
+statistics, and one realization's trajectories for a before/after plot."""
+from __future__ import annotations
+
+from typing import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hydrojax import closed_loop as cl
+
+from .objective import unit_refs
+from .problem import Problem
+
+__all__ = ["sweep_metrics", "statistics", "trajectories"]
+
+
+def sweep_metrics(problem: Problem, theta, params_all, keys_all, chunk: int) -> dict:
+    """Metrics of ``theta`` on every realization of ``params_all`` (leading axis n).
+
+    Runs ``problem.forward_fn`` in chunks of ``chunk`` realizations (the last
+    chunk padded by repeating realization 0 and trimmed), so a sweep reuses the
+    validation batch's compiled function.  Returns numpy arrays:
+    rms_e1_late (n, joints), sat_fraction (n, joints), max_abs_e1 (n, joints) after
+    the start-up window, failed (n,), lost (n,), fail_reason (n,).
+    """
+    n = int(keys_all.shape[0])
+    fwd = problem.forward_fn()
+    refs = unit_refs(problem.cfg.n_joints, problem.dtype)
+    out = {"rms_e1_late": [], "sat_fraction": [], "max_abs_e1": [], "failed": [], "lost": [], "fail_reason": []}
+    for start in range(0, n, chunk):
+        idx = np.arange(start, min(start + chunk, n))
+        pad = chunk - idx.size
+        take = np.concatenate([idx, np.zeros(pad, int)]) if pad else idx
+        pb = jax.tree_util.tree_map(lambda x: x[take], params_all)
+        _, aux = fwd(theta, pb, keys_all[take], refs)
+        aux = jax.device_get(aux)
+        for k in out:
+            out[k].append(np.asarray(aux[k])[: idx.size])
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def statistics(m: Mapping[str, np.ndarray]) -> dict:
+    """Statistics of a sweep's metrics.
+
+    rms_e1_late: mean, p50, p95, worst per joint over the realizations that did
+    not fail the core's health check (what a Monte Carlo sweep reports; a
+    realization that lost the arm counts, with its large error);
+    rms_e1_late_tracking: the same over the realizations that neither failed
+    nor lost the arm; sat_fraction: mean and p95; failure_rate; lost_rate.
+    """
+    failed = np.asarray(m["failed"], bool)
+    lost = np.asarray(m["lost"], bool) & ~failed
+    r_all = np.asarray(m["rms_e1_late"])
+    s_all = np.asarray(m["sat_fraction"])
+
+    def pct(r):
+        if r.shape[0] == 0:
+            nan = [float("nan")] * r_all.shape[1]
+            return {"mean": nan, "p50": nan, "p95": nan, "worst": nan}
+        return {"mean": r.mean(0).tolist(), "p50": np.percentile(r, 50, axis=0).tolist(),
+                "p95": np.percentile(r, 95, axis=0).tolist(), "worst": r.max(0).tolist()}
+
+    s = s_all[~failed]
+    return {"rms_e1_late": pct(r_all[~failed]), "rms_e1_late_tracking": pct(r_all[~failed & ~lost]),
+            "sat_fraction": {"mean": (s.mean(0) if s.size else np.full(s_all.shape[1], np.nan)).tolist(),
+                             "p95": (np.percentile(s, 95, axis=0) if s.size
+                                     else np.full(s_all.shape[1], np.nan)).tolist()},
+            "failure_rate": float(failed.mean()), "lost_rate": float(lost.mean()), "n": int(failed.size)}
+
+
+def trajectories(problem: Problem, thetas: list, params_one, key, record_every: int) -> list[dict]:
+    """Decimated records (numpy, RECORD_FIELDS) of one realization under each theta."""
+    sim = problem.cfg.sim_config(record=True, record_every=record_every)
+    space = problem.space
+
+    @jax.jit
+    def run(theta):
+        return cl.run(space.apply(params_one, theta), sim, key).records
+
+    th = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *thetas)
+    recs = jax.device_get(jax.vmap(run)(th))
+    return [{k: np.asarray(v[i]) for k, v in recs.items()} for i in range(len(thetas))]

@@ -1,0 +1,360 @@
+"""Gradient descent on the gains: one jitted update, validation, early stopping,
+atomic checkpoints and exact resume.
+
+The update (``make_update``) is ONE jitted function::
+
+    theta, opt_state, info = update(theta, opt_state, params_b, keys, refs)
+
+It computes every realization's loss and gradient, drops the realizations
+whose loss or gradient is not finite (a diverging plant) and those that
+failed or lost the arm (``objective.realization_loss``: their loss counts,
+their gradient does not; all counted in ``info['n_dropped']``), aggregates the rest (mean or CVaR weights), and
+applies optax (global-norm clipping, Adam, warm-up + cosine schedule) and the
+box projection.  If the aggregated gradient is still not finite, or every
+realization was dropped, the update is skipped -- theta and the optimizer
+state are returned unchanged and ``info['applied']`` is False -- never applied.
+
+``train`` runs the loop.  The training batch of iteration i is realizations
+i*B .. (i+1)*B-1 of the training seed, so it depends only on (seed, i); a
+checkpoint holds theta, the whole optimizer state, the best-validation
+gains, the early-stopping counters and the history, so ``resume=True``
+continues from it and ends with bitwise the result of an uninterrupted run.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from pathlib import Path
+from typing import Callable, Mapping, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from hydrojax import io
+
+from .objective import Refs, aggregate_weights, unit_refs
+from .problem import Problem
+from .space import tree_where
+
+__all__ = ["OptimizerConfig", "make_optimizer", "make_update", "TrainSetup", "TrainResult", "train",
+           "validate", "auto_refs", "CHECKPOINT_NAME"]
+
+CHECKPOINT_NAME = "checkpoint.npz"
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizerConfig:
+    """learning_rate: peak step in log-gain units (0.05 = 5 % per step at most, after
+    Adam's normalization); warmup: iterations of linear warm-up from 10 % of it;
+    schedule: 'cosine' (decay to final_fraction x peak over the run) or
+    'constant'; clip_norm: global-norm clip of the gradient; b1, b2: Adam."""
+
+    learning_rate: float = 0.05
+    warmup: int = 5
+    schedule: str = "cosine"
+    final_fraction: float = 0.1
+    clip_norm: float = 1.0
+    b1: float = 0.9
+    b2: float = 0.999
+
+
+def make_optimizer(oc: OptimizerConfig, total_steps: int) -> optax.GradientTransformation:
+    lr = oc.learning_rate
+    warm = max(0, min(int(oc.warmup), max(total_steps - 1, 0)))
+    if oc.schedule == "cosine":
+        sched = optax.warmup_cosine_decay_schedule(init_value=0.1 * lr, peak_value=lr, warmup_steps=warm,
+                                                   decay_steps=max(total_steps, warm + 1),
+                                                   end_value=oc.final_fraction * lr)
+    elif oc.schedule == "constant":
+        sched = optax.join_schedules([optax.linear_schedule(0.1 * lr, lr, max(warm, 1)), optax.constant_schedule(lr)],
+                                     [max(warm, 1)])
+    else:
+        raise ValueError(f"[optimizer] schedule = {oc.schedule!r}; allowed: cosine, constant")
+    return optax.chain(optax.clip_by_global_norm(oc.clip_norm), optax.scale_by_adam(b1=oc.b1, b2=oc.b2),
+                       optax.scale_by_learning_rate(sched))
+
+
+def _tree_all_finite(tree, axis_keep=None):
+    leaves = jax.tree_util.tree_leaves(tree)
+    if axis_keep is None:
+        return jnp.all(jnp.stack([jnp.all(jnp.isfinite(l)) for l in leaves]))
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(l.reshape(l.shape[0], -1)), axis=1) for l in leaves]), axis=0)
+
+
+def make_update(problem: Problem, optimizer: optax.GradientTransformation):
+    """The jitted update (see the module docstring).
+
+    info: loss (batch objective over the finite losses), grad_norm (before
+    clipping), applied, n_dropped, n_failed, rms_e1_late (B, n), sat_fraction
+    (B, n), losses (B,), grad (aggregated, a theta-shaped dict).
+    """
+    vg = problem.per_realization_grad()
+    spec, space = problem.spec, problem.space
+
+    def update(theta, opt_state, params_b, keys, refs):
+        (losses, aux), grads = vg(theta, params_b, keys, refs)
+        finite_loss = jnp.isfinite(losses)
+        ok = finite_loss & _tree_all_finite(grads, axis_keep=0) & ~aux["excluded"]
+        w_loss = aggregate_weights(spec, losses, finite_loss)
+        w_grad = aggregate_weights(spec, losses, ok)
+        loss = jnp.sum(jnp.where(finite_loss, w_loss * losses, 0.0))
+        grad = jax.tree_util.tree_map(
+            lambda g: jnp.tensordot(w_grad, jnp.where(ok.reshape((-1,) + (1,) * (g.ndim - 1)), g, 0.0), axes=1),
+            grads)
+        gnorm = optax.tree.norm(grad)
+        applied = jnp.isfinite(gnorm) & jnp.any(ok)
+        safe_grad = jax.tree_util.tree_map(lambda g: jnp.where(applied, g, 0.0), grad)
+        # optax mixes Python floats with its int32 step count: let it promote as it expects.
+        with jax.numpy_dtype_promotion("standard"):
+            upd, new_opt = optimizer.update(safe_grad, opt_state, theta)
+            new_theta = space.project(optax.apply_updates(theta, upd))
+        theta_out = tree_where(applied, new_theta, theta)
+        opt_out = tree_where(applied, new_opt, opt_state)
+        info = {"loss": loss, "grad_norm": gnorm, "applied": applied, "n_dropped": jnp.sum(~ok),
+                "n_failed": jnp.sum(aux["failed"]), "n_lost": jnp.sum(aux["lost"]), "rms_e1_late": aux["rms_e1_late"],
+                "sat_fraction": aux["sat_fraction"], "losses": losses, "grad": grad}
+        return theta_out, opt_out, info
+
+    return jax.jit(update)
+
+
+# ---------------------------------------------------------------------------
+# Validation and reference scales
+# ---------------------------------------------------------------------------
+def _summaries(losses, aux, spec):
+    losses = np.asarray(losses)
+    failed = np.asarray(aux["failed"])
+    lost = np.asarray(aux["lost"])
+    ok = np.isfinite(losses)
+    w = np.asarray(aggregate_weights(spec, jnp.asarray(losses), jnp.asarray(ok)))
+    good = ok & ~failed & ~lost
+    rms = np.asarray(aux["rms_e1_late"])
+    sat = np.asarray(aux["sat_fraction"])
+    return {"objective": float(np.sum(np.where(ok, w * losses, 0.0))),
+            "rms_e1_late": (rms[good].mean(axis=0) if good.any() else np.full(rms.shape[1:], np.nan)).tolist(),
+            "sat_fraction": (sat[good].mean(axis=0) if good.any() else np.full(sat.shape[1:], np.nan)).tolist(),
+            "failure_rate": float(failed.mean()), "lost_rate": float(lost.mean())}
+
+
+def validate(problem: Problem, theta, params_v, keys_v, refs) -> dict:
+    """Objective and metrics of ``theta`` on the validation realizations (forward only)."""
+    losses, aux = problem.forward_fn()(theta, params_v, keys_v, refs)
+    return _summaries(losses, aux, problem.spec)
+
+
+def auto_refs(problem: Problem, theta0, params_v, keys_v, track_scale=None, sat_ref=None) -> Refs:
+    """Normalizers that make each term 1 for ``theta0`` (Table 2) on average over the validation
+    realizations that neither fail nor lose the arm.
+
+    track_scale: per-joint RMS [rad] to use instead of the measured one;
+    sat_ref: a number to use instead of the measured saturation term.
+    A term that is 0 for theta0 (e.g. no saturation at all) is normalized by 1.
+    """
+    n = problem.cfg.n_joints
+    dtype = problem.dtype
+    _, aux = problem.forward_fn()(theta0, params_v, keys_v, unit_refs(n, dtype))
+    good = ~np.asarray(aux["excluded"])
+    if not good.any():
+        raise RuntimeError("every validation realization fails or loses the arm with the starting gains: "
+                           "no reference scale can be measured (set [objective] ref_scale and sat_ref)")
+    raw = {k: np.asarray(v)[good] for k, v in aux["raw"].items()}
+
+    def scalar(x):
+        v = float(np.mean(x))
+        return v if v > 1e-300 else 1.0
+
+    track = np.mean(raw["track"], axis=0) if track_scale is None else np.asarray(track_scale, float) ** 2
+    track = np.where(track > 1e-300, track, 1.0)
+    return Refs(track=jnp.asarray(track, dtype),
+                sat=jnp.asarray(scalar(raw["sat"]) if sat_ref is None else float(sat_ref), dtype),
+                effort=jnp.asarray(scalar(raw["effort"]), dtype),
+                chatter=jnp.asarray(scalar(raw["chatter"]), dtype))
+
+
+# ---------------------------------------------------------------------------
+# The loop
+# ---------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True, eq=False)
+class TrainSetup:
+    """Everything ``train`` needs.
+
+    draw_batch(i) -> (params_b, keys): the training batch of iteration i (a
+    function of (seed, i) only); params_v, keys_v: validation realizations;
+    refs: objective normalizers; iterations; val_every; patience (validations
+    without improvement before stopping, 0 = never stop early); min_delta:
+    relative improvement that counts; checkpoint_every (iterations; 0 = only
+    at the end); fingerprint: identifies the setup so a checkpoint of another
+    setup is refused.
+    """
+
+    problem: Problem
+    optimizer: OptimizerConfig
+    draw_batch: Callable
+    params_v: object
+    keys_v: object
+    refs: Refs
+    iterations: int
+    val_every: int = 5
+    patience: int = 0
+    min_delta: float = 0.0
+    checkpoint_every: int = 10
+    fingerprint: str = ""
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """best_theta: best-validation theta; best_val: its validation objective;
+    best_iteration; theta: last theta; history: list of row dicts (one per
+    iteration, plus iteration 0 = the start); skipped: iterations whose update
+    was skipped; stopped_early; iterations_done; opt_state."""
+
+    best_theta: dict
+    best_val: float
+    best_iteration: int
+    theta: dict
+    opt_state: object
+    history: list
+    skipped: list
+    stopped_early: bool
+    iterations_done: int
+    n_validations: int
+
+
+def fingerprint(*parts) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        h.update(repr(p).encode())
+    return h.hexdigest()[:16]
+
+
+def _save_checkpoint(path: Path, st: dict):
+    arrays = {}
+    for name in ("theta", "opt_state", "best_theta"):
+        for j, leaf in enumerate(jax.tree_util.tree_leaves(st[name])):
+            arrays[f"{name}/{j}"] = np.asarray(leaf)
+    meta = {k: st[k] for k in ("iteration", "best_val", "best_iteration", "bad", "stopped_early", "history",
+                               "skipped", "fingerprint", "n_validations")}
+    arrays["meta"] = np.asarray(json.dumps(meta, allow_nan=True))
+    io.save_npz(path, **arrays)
+
+
+def _load_checkpoint(path: Path, templates: dict) -> dict:
+    data = io.load_npz(path)
+    meta = json.loads(str(data["meta"]))
+    st = dict(meta)
+    for name, tmpl in templates.items():
+        leaves, treedef = jax.tree_util.tree_flatten(tmpl)
+        loaded = []
+        for j, leaf in enumerate(leaves):
+            a = data[f"{name}/{j}"]
+            if a.shape != np.shape(leaf):
+                raise ValueError(f"checkpoint {path}: {name} leaf {j} has shape {a.shape}, expected {np.shape(leaf)}")
+            loaded.append(jnp.asarray(a, dtype=jnp.asarray(leaf).dtype))
+        st[name] = jax.tree_util.tree_unflatten(treedef, loaded)
+    return st
+
+
+def _jsonable(v):
+    a = np.asarray(v)
+    return a.item() if a.ndim == 0 else a.tolist()
+
+
+def train(setup: TrainSetup, theta0: Mapping, checkpoint_dir: Optional[Path] = None, resume: bool = False,
+          progress: bool = False, log: Optional[Callable[[str], None]] = None) -> TrainResult:
+    """Run (or resume) the gradient descent; see the module docstring."""
+    prob = setup.problem
+    opt = make_optimizer(setup.optimizer, setup.iterations)
+    update = _cached_update(prob, setup.optimizer, setup.iterations, opt)
+    theta0 = {k: jnp.asarray(v) for k, v in theta0.items()}
+    ckpt = None if checkpoint_dir is None else Path(checkpoint_dir) / CHECKPOINT_NAME
+    st = None
+    if resume and ckpt is not None and ckpt.is_file():
+        templates = {"theta": theta0, "opt_state": opt.init(theta0), "best_theta": theta0}
+        st = _load_checkpoint(ckpt, templates)
+        if st["fingerprint"] != setup.fingerprint:
+            raise ValueError(f"checkpoint {ckpt} was written by a different tuning setup "
+                             f"({st['fingerprint']} != {setup.fingerprint}); use a fresh --out or drop --resume")
+        if log:
+            log(f"resuming from {ckpt} at iteration {st['iteration']}")
+    if st is None:
+        t0 = time.perf_counter()
+        val = validate(prob, theta0, setup.params_v, setup.keys_v, setup.refs)
+        row = {"iteration": 0, "loss": float("nan"), "grad_norm": float("nan"), "applied": True, "n_dropped": 0,
+               "n_failed": 0, "n_lost": 0, "val_objective": val["objective"], "val_rms_e1_late": val["rms_e1_late"],
+               "val_sat_fraction": val["sat_fraction"], "val_failure_rate": val["failure_rate"],
+               "val_lost_rate": val["lost_rate"], "seconds": time.perf_counter() - t0}
+        st = {"theta": theta0, "opt_state": opt.init(theta0), "best_theta": theta0, "iteration": 0,
+              "best_val": val["objective"], "best_iteration": 0, "bad": 0, "stopped_early": False,
+              "history": [row], "skipped": [], "fingerprint": setup.fingerprint, "n_validations": 1}
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=setup.iterations, initial=st["iteration"], desc="tune", unit="it", dynamic_ncols=True)
+    theta, opt_state = st["theta"], st["opt_state"]
+    i = st["iteration"]
+    while i < setup.iterations and not st["stopped_early"]:
+        t0 = time.perf_counter()
+        params_b, keys = setup.draw_batch(i)
+        t_u = time.perf_counter()
+        theta, opt_state, info = update(theta, opt_state, params_b, keys, setup.refs)
+        info = jax.device_get(info)
+        t_u = time.perf_counter() - t_u
+        i += 1
+        applied = bool(info["applied"])
+        row = {"iteration": i, "loss": float(info["loss"]), "grad_norm": float(info["grad_norm"]),
+               "applied": applied, "n_dropped": int(info["n_dropped"]), "n_failed": int(info["n_failed"]),
+               "n_lost": int(info["n_lost"]), "train_rms_e1_late": np.mean(np.asarray(info["rms_e1_late"]), axis=0).tolist(),
+               "update_seconds": t_u}
+        if not applied:
+            st["skipped"].append(i)
+            if log:
+                log(f"iteration {i}: non-finite gradient ({int(info['n_dropped'])} realizations dropped); "
+                    "update skipped")
+        if i % setup.val_every == 0 or i == setup.iterations:
+            val = validate(prob, theta, setup.params_v, setup.keys_v, setup.refs)
+            st["n_validations"] += 1
+            row.update(val_objective=val["objective"], val_rms_e1_late=val["rms_e1_late"],
+                       val_sat_fraction=val["sat_fraction"], val_failure_rate=val["failure_rate"],
+                       val_lost_rate=val["lost_rate"])
+            if np.isfinite(val["objective"]) and val["objective"] < st["best_val"] * (1.0 - setup.min_delta):
+                st["best_val"], st["best_iteration"], st["best_theta"], st["bad"] = val["objective"], i, theta, 0
+            else:
+                st["bad"] += 1
+                if setup.patience and st["bad"] >= setup.patience:
+                    st["stopped_early"] = True
+        row["seconds"] = time.perf_counter() - t0
+        st["history"].append(row)
+        st["iteration"] = i
+        st["theta"], st["opt_state"] = theta, opt_state
+        last = i >= setup.iterations or st["stopped_early"]
+        if ckpt is not None and ((setup.checkpoint_every and i % setup.checkpoint_every == 0) or last):
+            _save_checkpoint(ckpt, st)
+        if bar is not None:
+            post = {"loss": f"{row['loss']:.4g}", "|g|": f"{row['grad_norm']:.3g}",
+                    "val": f"{st['history'][-1].get('val_objective', float('nan')):.4g}" if "val_objective" in row
+                    else "-", "best": f"{st['best_val']:.4g}", "s/it": f"{row['seconds']:.2f}"}
+            bar.set_postfix(post, refresh=False)
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    return TrainResult(best_theta=st["best_theta"], best_val=st["best_val"], best_iteration=st["best_iteration"],
+                       theta=theta, opt_state=opt_state, history=st["history"], skipped=list(st["skipped"]),
+                       stopped_early=bool(st["stopped_early"]), iterations_done=i,
+                       n_validations=int(st["n_validations"]))
+
+
+_UPDATE_CACHE: dict = {}
+
+
+def _cached_update(prob, oc, total, opt):
+    key = (id(prob), oc, total)
+    hit = _UPDATE_CACHE.get(key)
+    if hit is None or hit[0] is not prob:
+        hit = (prob, make_update(prob, opt))
+        _UPDATE_CACHE[key] = hit
+    return hit[1]

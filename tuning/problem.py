@@ -1,0 +1,144 @@
+"""A tuning problem: gain space + objective + simulation settings, and the
+batched, jitted functions every optimizer uses (forward losses, per-realization
+gradients).
+
+One realization's loss is ``closed_loop.run`` with ``record=False`` and the
+cost accumulated by ``extra_fn`` in the scan carry, so a forward pass stores
+nothing per step.  Its gradient is reverse mode through the whole trajectory;
+``SimConfig(checkpoint=True, record_every=B)`` rematerializes each block of B
+steps, so the gradient stores one carry per block plus one block's residuals:
+memory ~ N/B + B steps' worth instead of N (B ~ sqrt(N) minimizes it).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+
+from hydrojax import closed_loop as cl
+from hydrojax.config import Config
+
+from .objective import ObjectiveSpec, Refs, init_acc, make_extra_fn, realization_loss
+from .space import GainSpace
+
+__all__ = ["Problem", "default_block", "make_problem", "GRAD_MODES"]
+
+GRAD_MODES = ("reverse", "forward")
+
+
+def default_block(n_steps: int) -> int:
+    """A checkpoint block near sqrt(N), rounded to a 'nice' size (>= 10)."""
+    b = max(10, int(round(math.sqrt(n_steps))))
+    nice = (10, 20, 25, 50, 100, 200, 250, 500, 1000, 2000, 2500, 5000)
+    return min(nice, key=lambda v: abs(math.log(v / b)))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Problem:
+    """cfg: base config (its [sim] gives dt, duration, noise, dtype); controller;
+    space: the tuned gains; spec: the objective; block: checkpoint block (steps);
+    checkpoint: rematerialize blocks in the gradient (False only for tests)."""
+
+    cfg: Config
+    controller: str
+    space: GainSpace
+    spec: ObjectiveSpec
+    block: int
+    checkpoint: bool = True
+    grad_mode: str = "reverse"
+
+    def __post_init__(self):
+        if self.grad_mode not in GRAD_MODES:
+            raise ValueError(f"grad_mode = {self.grad_mode!r}; allowed: {', '.join(GRAD_MODES)}")
+
+    @property
+    def sim(self) -> cl.SimConfig:
+        return self.cfg.sim_config(record=False, checkpoint=self.checkpoint, record_every=self.block)
+
+    @property
+    def dtype(self):
+        return self.cfg.dtype
+
+    # -- one realization --------------------------------------------------
+    def run_one(self, theta, params, key) -> cl.RunResult:
+        p = self.space.apply(params, theta)
+        acc0 = init_acc(self.cfg.n_joints, self.dtype)
+        return cl.run(p, self.sim, key, extra_init=acc0, extra_fn=make_extra_fn(self.spec))
+
+    def loss_one(self, theta, params, key, refs: Refs):
+        """(loss, aux) of one realization; aux: raw terms, failed flag, metrics summary."""
+        res = self.run_one(theta, params, key)
+        failed = ~res.health.alive
+        loss, raw, excluded = realization_loss(self.spec, refs, res.extra, failed)
+        summ = res.metrics.summary(self.sim)
+        aux = {"raw": raw, "failed": failed, "excluded": excluded, "lost": excluded & ~failed,
+               "max_abs_e1": res.extra.emax, "rms_e1_late": summ["rms_e1_late"],
+               "sat_fraction": summ["sat_fraction"], "fail_reason": res.health.reason}
+        return loss, aux
+
+    # -- batched, jitted --------------------------------------------------
+    def forward_fn(self):
+        """jit(theta, params_b, keys, refs) -> (losses (B,), aux batch)."""
+        if "_fwd" not in self.__dict__:
+            f = jax.vmap(self.loss_one, in_axes=(None, 0, 0, None))
+            object.__setattr__(self, "_fwd", jax.jit(f))
+        return self.__dict__["_fwd"]
+
+    def population_forward_fn(self):
+        """jit(thetas (P, ...), params_b, keys, refs) -> losses (P, B): every candidate
+        on the same realizations (common random numbers)."""
+        if "_pop" not in self.__dict__:
+            per_r = jax.vmap(self.loss_one, in_axes=(None, 0, 0, None))
+            f = jax.vmap(lambda th, p, k, r: per_r(th, p, k, r)[0], in_axes=(0, None, None, None))
+            object.__setattr__(self, "_pop", jax.jit(f))
+        return self.__dict__["_pop"]
+
+    def value_and_grad_one(self):
+        """(theta, params, key, refs) -> ((loss, aux), grad) of one realization.
+
+        'reverse': ``jax.value_and_grad`` through the (checkpointed) scan.
+        'forward': one ``jax.jvp`` per tuned scalar, vmapped (the primal is
+        computed once): memory independent of the horizon, no checkpointing,
+        cost growing with the number of tuned scalars instead.
+        """
+        if self.grad_mode == "reverse":
+            return jax.value_and_grad(self.loss_one, has_aux=True)
+        space = self.space
+
+        def vg(theta, params, key, refs):
+            flat = space.ravel(theta)
+
+            def f(fl):
+                return self.loss_one(space.unravel(fl), params, key, refs)
+
+            def push(tangent):
+                loss, dloss, aux = jax.jvp(f, (flat,), (tangent,), has_aux=True)
+                return loss, aux, dloss
+
+            basis = jnp.eye(flat.shape[0], dtype=flat.dtype)
+            loss, aux, dl = jax.vmap(push, out_axes=(None, None, 0))(basis)
+            return (loss, aux), space.unravel(dl)
+
+        return vg
+
+    def per_realization_grad(self):
+        """Unjitted vmap of ``value_and_grad_one``: (theta, params_b, keys, refs) ->
+        ((losses (B,), aux), grads with a leading B axis)."""
+        return jax.vmap(self.value_and_grad_one(), in_axes=(None, 0, 0, None))
+
+    def grad_fn(self):
+        """jit of ``per_realization_grad``."""
+        if "_grad" not in self.__dict__:
+            object.__setattr__(self, "_grad", jax.jit(self.per_realization_grad()))
+        return self.__dict__["_grad"]
+
+
+def make_problem(cfg: Config, controller: str, space: GainSpace, spec: ObjectiveSpec,
+                 block: Optional[int] = None, checkpoint: bool = True, grad_mode: str = "reverse") -> Problem:
+    """A Problem; ``block`` None picks ``default_block(N)``."""
+    return Problem(cfg=cfg, controller=controller, space=space, spec=spec,
+                   block=default_block(cfg.n_steps) if block is None else int(block), checkpoint=checkpoint,
+                   grad_mode=grad_mode)

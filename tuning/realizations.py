@@ -1,0 +1,166 @@
+"""Where tuning gets its realizations: the ONE seam to the Monte Carlo distribution.
+
+Everything in ``tuning`` draws realizations through ``draw``::
+
+    params_b, keys = draw(dist, base_cfg, seed, indices, controller)
+
+params_b: a ``Params`` batch (leading axis len(indices)) whose plant and
+scenario are perturbed and whose nominal model and gains are the config's;
+keys: (len(indices), 2) uint32 noise keys.  Realization i depends only on
+(dist, base_cfg, seed, i) -- never on the other indices or the batch size --
+so the training batch of iteration j is a pure function of (seed, j) and
+resumed runs redraw exactly the same realizations.
+
+``draw`` uses ``hydrojax.distributions`` (``load_distribution``, ``draw``,
+``noise_keys``) when it can resolve the distribution; otherwise the local
+fallback below, which implements the ``robustness`` distribution of issue 3:
+  beta x U(0.7, 1.3); JL ~ U(5, 25) kg; Ctl x U(0.5, 2); kq x U(0.9, 1.1);
+  Bv, Fc x U(0.5, 2); fd_amp x U(0.5, 1.5), fd_freq ~ U(0.5, 2) rad/s,
+  fd_phase ~ U(0, 2 pi); Qd_amp x U(0.5, 1.5); q0 + U(-0.05, 0.05) rad;
+  noise on (a per-realization key).  Per-joint keys draw per joint.
+and ``nominal`` (only the noise key varies).  Once hydrojax ships its
+``robustness`` distribution the fallback is no longer used for it; to drop
+the fallback entirely, delete it from ``resolve`` (nothing else in
+``tuning`` reads a distribution).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hydrojax.config import Config, ConfigError
+
+__all__ = ["draw", "resolve", "noise_enabled", "FALLBACK_DISTRIBUTIONS", "LOCAL_ROBUSTNESS", "backend"]
+
+# (section, key, law, a, b): "scale" multiplies by U(a, b); "uniform" replaces by U(a, b);
+# "offset" adds U(a, b).
+LOCAL_ROBUSTNESS = (
+    ("plant", "beta", "scale", 0.7, 1.3),
+    ("plant", "JL", "uniform", 5.0, 25.0),
+    ("plant", "Ctl", "scale", 0.5, 2.0),
+    ("plant", "kq", "scale", 0.9, 1.1),
+    ("plant", "Bv", "scale", 0.5, 2.0),
+    ("plant", "Fc", "scale", 0.5, 2.0),
+    ("scenario", "fd_amp", "scale", 0.5, 1.5),
+    ("scenario", "fd_freq", "uniform", 0.5, 2.0),
+    ("scenario", "fd_phase", "uniform", 0.0, 2.0 * math.pi),
+    ("scenario", "Qd_amp", "scale", 0.5, 1.5),
+    ("scenario", "q0", "offset", -0.05, 0.05),
+)
+FALLBACK_DISTRIBUTIONS = {"robustness": LOCAL_ROBUSTNESS, "nominal": ()}
+_NOISE_STREAM = 1_000_000  # fold_in index of the noise key, apart from every perturbation's
+
+
+def _external():
+    """hydrojax.distributions if it offers the API used here (load_distribution, draw, noise_keys)."""
+    try:
+        from hydrojax import distributions as d  # written in parallel (issue 3)
+    except ImportError:
+        return None
+    if all(callable(getattr(d, n, None)) for n in ("load_distribution", "draw", "noise_keys")):
+        return d
+    return None
+
+
+def resolve(dist, cfg: Config):
+    """(backend name, resolved distribution) for ``dist`` (a name, TOML path, table or object).
+
+    Uses hydrojax.distributions when it can resolve ``dist``; a name it does not
+    (yet) ship that the fallback knows ('robustness', 'nominal') uses the fallback.
+    """
+    d = _external()
+    if d is not None and not (isinstance(dist, tuple)):
+        try:
+            return "hydrojax.distributions", d.load_distribution(dist, config=cfg)
+        except (ConfigError, OSError):
+            if not (isinstance(dist, str) and dist in FALLBACK_DISTRIBUTIONS):
+                raise
+    if isinstance(dist, str):
+        if dist not in FALLBACK_DISTRIBUTIONS:
+            raise ConfigError(f"[tuning] distribution = {dist!r}; allowed here: {', '.join(FALLBACK_DISTRIBUTIONS)} "
+                              "(hydrojax.distributions is not available)")
+        return "tuning fallback", FALLBACK_DISTRIBUTIONS[dist]
+    if isinstance(dist, tuple):
+        return "tuning fallback", dist
+    raise ConfigError(f"[tuning] distribution = {dist!r}: hydrojax.distributions is not available to read it")
+
+
+def noise_enabled(dist, cfg: Config) -> bool:
+    """Whether the distribution's realizations have sensor noise (default: the config's [sim] noise)."""
+    kind, d = resolve(dist, cfg)
+    if kind == "hydrojax.distributions":
+        return bool(d.noise_enabled(cfg))
+    return bool(cfg.sim["noise"])
+
+
+def backend(dist="robustness", cfg: Config | None = None) -> str:
+    """Which implementation ``draw`` uses for ``dist``."""
+    from hydrojax.config import default_config
+    return resolve(dist, cfg or default_config())[0]
+
+
+def _perturb_one(params, key, spec):
+    plant = {}
+    scen = {}
+    for j, (section, name, law, a, b) in enumerate(spec):
+        src = params.plant if section == "plant" else params.scenario
+        base = getattr(src, name)
+        u = jax.random.uniform(jax.random.fold_in(key, j), base.shape, dtype=base.dtype)
+        r = jnp.asarray(a, base.dtype) + jnp.asarray(b - a, base.dtype) * u
+        val = base * r if law == "scale" else r if law == "uniform" else base + r
+        (plant if section == "plant" else scen)[name] = val
+    return dataclasses.replace(params, plant=dataclasses.replace(params.plant, **plant),
+                               scenario=dataclasses.replace(params.scenario, **scen))
+
+
+@jax.jit
+def _keys_for(seed, indices):
+    root = jax.random.PRNGKey(seed)
+    return jax.vmap(lambda i: jax.random.fold_in(root, i))(indices)
+
+
+def draw(dist, base_cfg: Config, seed: int, indices: Sequence[int], controller: str = "C1"):
+    """Realizations ``indices`` of ``dist`` around ``base_cfg`` for ``controller``.
+
+    dist: a distribution name ('robustness', 'nominal'), a TOML path or table
+    (read by hydrojax.distributions), or a resolved distribution.  Returns
+    ``(params_b, keys)``; see the module docstring.
+    """
+    idx = np.asarray(list(indices) if not isinstance(indices, np.ndarray) else indices, dtype=np.int64)
+    if idx.ndim != 1 or idx.size == 0 or np.any(idx < 0) or np.any(idx >= 2 ** 31 - _NOISE_STREAM):
+        raise ValueError(f"indices must be a non-empty 1-d list of realization numbers in [0, 2^31), got {indices!r}")
+    kind, d = resolve(dist, base_cfg)
+    base = base_cfg.params(controller)
+    if kind == "hydrojax.distributions":
+        ext = _external()
+        vals = ext.draw(d, base_cfg, int(seed), idx)
+        keys = jnp.asarray(ext.noise_keys(d, int(seed), idx))
+        params_b = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (idx.size,) + x.shape), base)
+        plant, scen = {}, {}
+        for e in d.entries:
+            dtype = getattr(getattr(base, e.section), e.key).dtype
+            (plant if e.section == "plant" else scen)[e.key] = jnp.asarray(vals[e.key], dtype)
+        params_b = dataclasses.replace(params_b, plant=dataclasses.replace(params_b.plant, **plant),
+                                       scenario=dataclasses.replace(params_b.scenario, **scen))
+        return params_b, keys
+    roots = _keys_for(jnp.asarray(int(seed) % (2 ** 31), jnp.int32), jnp.asarray(idx, jnp.int32))
+    params_b = _perturb_batch(base, roots, d)
+    noise_keys = jax.vmap(lambda k: jax.random.fold_in(k, _NOISE_STREAM))(roots)
+    return params_b, noise_keys
+
+
+_PERTURB_CACHE: dict = {}
+
+
+def _perturb_batch(base, roots, spec):
+    """vmap of ``_perturb_one`` over the realization keys (one compile per spec)."""
+    fn = _PERTURB_CACHE.get(spec)
+    if fn is None:
+        fn = jax.jit(jax.vmap(lambda k, p: _perturb_one(p, k, spec), in_axes=(0, None)))
+        _PERTURB_CACHE[spec] = fn
+    return fn(roots, base)

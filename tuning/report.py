@@ -1,0 +1,180 @@
+"""What a tuning run leaves behind: tuned_gains.toml, history.csv, report.md, plots."""
+from __future__ import annotations
+
+import csv
+import io as _io
+import json
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+import tomli_w
+
+from hydrojax import io
+from hydrojax.config import Config
+
+__all__ = ["gains_table", "write_tuned_gains", "write_history", "plot_curves", "plot_tracking", "plot_cdf",
+           "write_report"]
+
+
+def gains_table(cfg: Config, controller: str, tuned: Mapping[str, np.ndarray]) -> dict:
+    """TOML tables that make ``controller`` use ``tuned`` on top of ``cfg``'s gains.
+
+    [gains] holds every gain of the controller (so the file stands alone); a
+    [C2]-style table repeats the tuned keys the controller overrides by
+    default (C2's k3), which would otherwise shadow [gains].
+    """
+    g = {k: np.asarray(v, float) for k, v in cfg.gains_for(controller).items()}
+    g.update({k: np.asarray(v, float) for k, v in tuned.items()})
+    out = {"gains": {k: (v.tolist() if v.ndim else float(v)) for k, v in g.items()}}
+    over = {k: out["gains"][k] for k in cfg.controllers.get(controller, {}) if k in tuned}
+    if over:
+        out[controller] = over
+    return out
+
+
+def write_tuned_gains(path, cfg: Config, controller: str, tuned: Mapping[str, np.ndarray], header: Sequence[str]):
+    tables = gains_table(cfg, controller, tuned)
+    text = "".join(f"# {h}\n" for h in header) + "\n" + tomli_w.dumps(tables)
+    return io.atomic_write_text(path, text)
+
+
+def write_tuned_config(path, cfg: Config, controller: str, tuned: Mapping[str, np.ndarray], header: Sequence[str]):
+    """The full base config with the tuned gains (and [sim] controller), reloadable as is."""
+    new = cfg.with_values({**gains_table(cfg, controller, tuned), "sim": {"controller": controller}})
+    return io.atomic_write_text(path, "".join(f"# {h}\n" for h in header) + "\n" + new.to_toml())
+
+
+_COLUMNS = ("iteration", "loss", "grad_norm", "applied", "n_dropped", "n_failed", "n_lost", "val_objective",
+            "val_failure_rate", "val_lost_rate", "update_seconds", "seconds")
+
+
+def _flat(row, n_joints):
+    out = {}
+    for c in _COLUMNS:
+        v = row.get(c, "")
+        out[c] = v
+    for name in ("train_rms_e1_late", "val_rms_e1_late", "val_sat_fraction"):
+        v = row.get(name)
+        for j in range(n_joints):
+            out[f"{name}_{j + 1}"] = "" if v is None else v[j]
+    return out
+
+
+def write_history(path, history: list, n_joints: int):
+    buf = _io.StringIO()
+    rows = [_flat(r, n_joints) for r in history]
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items()})
+    return io.atomic_write_text(path, buf.getvalue())
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _save(fig, path):
+    buf = _io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    io.atomic_write_bytes(path, buf.getvalue())
+
+
+def plot_curves(path, history: list, best_iteration: int):
+    plt = _plt()
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
+    it = [r["iteration"] for r in history if r["iteration"] > 0]
+    loss = [r["loss"] for r in history if r["iteration"] > 0]
+    ax[0].semilogy(it, loss, ".-", lw=0.8, label="training batch")
+    vi = [r["iteration"] for r in history if "val_objective" in r]
+    vv = [r["val_objective"] for r in history if "val_objective" in r]
+    ax[0].semilogy(vi, vv, "o-", label="validation")
+    ax[0].axvline(best_iteration, color="k", ls=":", lw=1, label=f"best (it {best_iteration})")
+    ax[0].set_xlabel("iteration")
+    ax[0].set_ylabel("objective (Table 2 = 1 per term)")
+    ax[0].legend()
+    vr = np.array([r["val_rms_e1_late"] for r in history if "val_rms_e1_late" in r])
+    for j in range(vr.shape[1] if vr.size else 0):
+        ax[1].semilogy(vi, vr[:, j], "o-", label=f"joint {j + 1}")
+    ax[1].set_xlabel("iteration")
+    ax[1].set_ylabel("validation mean rms_e1_late [rad]")
+    ax[1].legend()
+    fig.suptitle("gain tuning: loss and validation")
+    _save(fig, path)
+    plt.close(fig)
+
+
+def plot_tracking(path, recs: Sequence[dict], labels: Sequence[str], title: str):
+    plt = _plt()
+    n = recs[0]["e1"].shape[1]
+    fig, ax = plt.subplots(2, n, figsize=(5.5 * n, 6), squeeze=False, sharex=True)
+    for rec, lab in zip(recs, labels):
+        t = rec["t"]
+        for j in range(n):
+            ax[0, j].semilogy(t, np.abs(rec["e1"][:, j]) + 1e-12, lw=0.6, label=lab)
+            ax[1, j].plot(t, rec["usat"][:, j], lw=0.6, label=lab)
+    for j in range(n):
+        ax[0, j].set_title(f"joint {j + 1}")
+        ax[0, j].set_ylabel("|e1| [rad] (true)")
+        ax[1, j].set_ylabel("usat [V]")
+        ax[1, j].set_xlabel("t [s]")
+        ax[0, j].legend()
+    fig.suptitle(title)
+    _save(fig, path)
+    plt.close(fig)
+
+
+def plot_cdf(path, metrics: Mapping[str, dict], title: str):
+    plt = _plt()
+    first = next(iter(metrics.values()))
+    n = first["rms_e1_late"].shape[1]
+    fig, ax = plt.subplots(1, n, figsize=(5.5 * n, 3.8), squeeze=False)
+    for lab, m in metrics.items():
+        good = ~np.asarray(m["failed"], bool)  # lost realizations stay: they are the right tail
+        for j in range(n):
+            v = np.sort(m["rms_e1_late"][good, j])
+            ax[0, j].semilogx(v, np.arange(1, v.size + 1) / max(v.size, 1), label=f"{lab} (n={v.size})")
+    for j in range(n):
+        ax[0, j].set_xlabel(f"rms_e1_late joint {j + 1} [rad]")
+        ax[0, j].set_ylabel("fraction of realizations")
+        ax[0, j].grid(True, which="both", alpha=0.3)
+        ax[0, j].legend(fontsize=8)
+    fig.suptitle(title)
+    _save(fig, path)
+    plt.close(fig)
+
+
+def _fmt(v):
+    if isinstance(v, (list, tuple)):
+        return ", ".join(_fmt(x) for x in v)
+    if isinstance(v, float):
+        return f"{v:.3g}"
+    return str(v)
+
+
+def results_table(stats: Mapping[str, dict], base: str = "Table 2") -> str:
+    """Markdown: per gain set, mean and p95 of rms_e1_late per joint (all realizations that
+    did not fail), mean / Table 2, the mean over realizations that kept tracking, the lost
+    and failure rates and the mean saturated fraction."""
+    lines = ["| gains | mean rms_e1_late [rad] | p95 [rad] | mean / Table 2 | mean, tracking only [rad] | "
+             "lost | failed | mean sat_fraction |", "|---|---|---|---|---|---|---|---|"]
+    b = np.asarray(stats[base]["rms_e1_late"]["mean"])
+    for name, s in stats.items():
+        m = np.asarray(s["rms_e1_late"]["mean"])
+        lines.append(f"| {name} | {_fmt(m.tolist())} | {_fmt(s['rms_e1_late']['p95'])} | "
+                     f"{_fmt((m / b).tolist())} | {_fmt(s['rms_e1_late_tracking']['mean'])} | "
+                     f"{s['lost_rate']:.3g} | {s['failure_rate']:.3g} | {_fmt(s['sat_fraction']['mean'])} |")
+    return "\n".join(lines)
+
+
+def write_report(path, sections: Sequence[tuple[str, str]]):
+    text = "".join(f"## {h}\n\n{body.rstrip()}\n\n" if h else f"{body.rstrip()}\n\n" for h, body in sections)
+    return io.atomic_write_text(path, text)
+
+
+def dumps(obj) -> str:
+    return json.dumps(obj, indent=2, default=lambda o: np.asarray(o).tolist())

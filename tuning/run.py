@@ -1,0 +1,281 @@
+"""The whole tuning run behind ``hydrojax tune``: set up, train, baselines,
+held-out evaluation, files.
+
+``tune(cfg, tcfg, out_dir)`` writes into out_dir:
+  tuned_gains.toml   [gains] (+ a controller table if needed) with the best-validation gains
+  tuned_config.toml  the base config with those gains and [sim] controller
+  history.csv        one row per iteration (loss, gradient norm, validation metrics, timings)
+  checkpoint.npz     the resumable training state (atomic, every K iterations)
+  heldout.npz        per-realization held-out metrics of every gain set
+  summary.json       everything in report.md as data
+  report.md          the comparison, the measured gradient cost, the commands
+  loss.png, tracking.png, cdf_rms_e1_late.png
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import platform
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Optional
+
+import jax
+import numpy as np
+
+from hydrojax import io
+from hydrojax.config import Config, ConfigError
+
+from . import baselines as bl
+from . import evaluate as ev
+from . import report as rp
+from .config import TuningConfig
+from .objective import ObjectiveSpec
+from .optimize import OptimizerConfig, TrainSetup, auto_refs, fingerprint, train
+from .problem import make_problem
+from .realizations import draw, noise_enabled, resolve
+from .space import make_space
+
+__all__ = ["TuneContext", "build", "tune", "measure_ratio"]
+
+
+@dataclasses.dataclass(eq=False)
+class TuneContext:
+    """The built pieces of a run (see ``build``)."""
+
+    cfg: Config
+    tcfg: TuningConfig
+    problem: object
+    setup: TrainSetup
+    theta0: dict
+    seeds: dict
+    dist: object
+    backend: str
+
+
+def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> TuneContext:
+    """Validate everything, draw the validation set and measure the reference scales."""
+    t = tcfg["tuning"]
+    dist = t["distribution"]
+    backend, _ = resolve(dist, cfg)
+    cfg_t = tcfg.sim_config(cfg)
+    cfg_t = cfg_t.with_sim(noise=noise_enabled(dist, cfg_t))
+    n = cfg_t.n_joints
+    ob = tcfg["objective"]
+    if len(ob["joint_weights"]) != n:
+        raise ConfigError(f"[objective] joint_weights has {len(ob['joint_weights'])} values; the arm has {n} joints")
+    if ob["ref_scale"] != "auto" and len(np.atleast_1d(ob["ref_scale"])) not in (1, n):
+        raise ConfigError(f"[objective] ref_scale = {ob['ref_scale']!r}: expected 1 or {n} values")
+    bounds = dict(tcfg["bounds"])
+    factors = {k: bounds.pop(k) for k in list(bounds) if k.endswith("_factor")}
+    space = make_space(cfg_t, t["controller"], t["keys"], bounds, factors)
+    dt = float(cfg_t.sim["dt"])
+    n_startup = int(round(t["startup"] / dt))
+    spec = ObjectiveSpec(n_steps=cfg_t.n_steps, n_startup=n_startup, joint_weights=tuple(map(float, ob["joint_weights"])),
+                         lambda_sat=ob["lambda_sat"], lambda_effort=ob["lambda_effort"],
+                         lambda_chatter=ob["lambda_chatter"], sat_scale=ob["sat_scale"],
+                         fail_penalty=ob["fail_penalty"], aggregate=ob["aggregate"], alpha=float(ob["alpha"]),
+                         lost_threshold=ob["lost_threshold"], transform=ob["transform"])
+    problem = make_problem(cfg_t, t["controller"], space, spec, block=t["block"] or None,
+                           grad_mode=t["grad_mode"])
+    seeds = tcfg.seeds()
+    V = tcfg["validation"]["n"]
+    params_v, keys_v = draw(dist, cfg_t, seeds["validation"], range(V), t["controller"])
+    theta0 = space.init_theta(cfg_t.dtype)
+    if log:
+        log(f"realizations: {backend} ({dist}); training horizon {cfg_t.sim['duration']} s = {cfg_t.n_steps} steps, "
+            f"checkpoint block {problem.block}; measuring Table 2 reference scales on {V} validation realizations")
+    ref_scale = None if ob["ref_scale"] == "auto" else np.broadcast_to(np.asarray(ob["ref_scale"], float), (n,))
+    sat_ref = None if ob["sat_ref"] == "auto" else float(ob["sat_ref"])
+    refs = auto_refs(problem, theta0, params_v, keys_v, ref_scale, sat_ref)
+    B = t["batch"]
+    controller = t["controller"]
+
+    def draw_batch(i):
+        return draw(dist, cfg_t, seeds["train"], range(i * B, (i + 1) * B), controller)
+
+    fp = fingerprint(cfg_t.to_toml(), sorted((s, sorted(v.items())) for s, v in tcfg.to_dict().items()
+                                             if s not in ("evaluation", "baseline")), backend)
+    setup = TrainSetup(problem=problem, optimizer=OptimizerConfig(**tcfg["optimizer"]), draw_batch=draw_batch,
+                       params_v=params_v, keys_v=keys_v, refs=refs, iterations=t["iterations"],
+                       val_every=tcfg["validation"]["every"], patience=tcfg["validation"]["patience"],
+                       min_delta=tcfg["validation"]["min_delta"], checkpoint_every=t["checkpoint_every"],
+                       fingerprint=fp)
+    return TuneContext(cfg=cfg_t, tcfg=tcfg, problem=problem, setup=setup, theta0=theta0, seeds=seeds, dist=dist,
+                       backend=backend)
+
+
+def measure_ratio(ctx: TuneContext, history: list) -> dict:
+    """Time of one jitted update over one jitted forward pass on a training batch (same size)."""
+    prob, setup = ctx.problem, ctx.setup
+    params_b, keys = setup.draw_batch(0)
+    fwd = prob.forward_fn()
+    jax.block_until_ready(fwd(ctx.theta0, params_b, keys, setup.refs))  # compile
+    times = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fwd(ctx.theta0, params_b, keys, setup.refs))
+        times.append(time.perf_counter() - t0)
+    t_fwd = float(np.min(times))
+    upd = [r["update_seconds"] for r in history if r.get("iteration", 0) > 1 and "update_seconds" in r]
+    t_grad = float(np.median(upd)) if upd else float("nan")
+    return {"forward_seconds": t_fwd, "gradient_seconds": t_grad,
+            "ratio": (t_grad / t_fwd) if upd else float("nan"), "batch": int(len(keys))}
+
+
+def _stats_and_metrics(ctx, gainsets: dict, n_eval: int, eval_problem, log):
+    params_h, keys_h = draw(ctx.dist, eval_problem.cfg, ctx.seeds["heldout"], range(n_eval), ctx.problem.controller)
+    chunk = min(ctx.tcfg["evaluation"]["chunk"], n_eval)
+    metrics, stats = {}, {}
+    for name, th in gainsets.items():
+        t0 = time.perf_counter()
+        m = ev.sweep_metrics(eval_problem, th, params_h, keys_h, chunk)
+        metrics[name] = m
+        stats[name] = ev.statistics(m)
+        if log:
+            log(f"held-out {name}: mean rms_e1_late {stats[name]['rms_e1_late']['mean']} "
+                f"({time.perf_counter() - t0:.1f} s)")
+    return params_h, keys_h, metrics, stats
+
+
+def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progress: bool = True,
+         log: Optional[Callable] = None, command: Optional[str] = None, config_path: Optional[str] = None) -> dict:
+    """The full run (see the module docstring).  Returns summary.json's content."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    ctx = build(cfg, tcfg, log)
+    prob, setup = ctx.problem, ctx.setup
+    n = ctx.cfg.n_joints
+    res = train(setup, ctx.theta0, checkpoint_dir=out, resume=resume, progress=progress, log=log)
+    rp.write_history(out / "history.csv", res.history, n)
+    t_train = time.perf_counter() - t_start
+    tuned = {k: np.asarray(v) for k, v in prob.space.gains(res.best_theta).items()}
+    header = [f"hydrojax tune: best-validation gains of {prob.controller} (iteration {res.best_iteration}, "
+              f"validation objective {res.best_val:.6g}; Table 2 = {res.history[0]['val_objective']:.6g})",
+              f"command: {command or '(python API)'}",
+              f"training: seed {tcfg['tuning']['seed']}, distribution {ctx.dist} ({ctx.backend}), "
+              f"{ctx.cfg.sim['duration']} s horizon, batch {tcfg['tuning']['batch']}",
+              "use: hydrojax simulate --config tuned_gains.toml (gains only; tuned_config.toml has the whole scenario)"]
+    rp.write_tuned_gains(out / "tuned_gains.toml", ctx.cfg, prob.controller, tuned, header)
+    rp.write_tuned_config(out / "tuned_config.toml", cfg, prob.controller, tuned, header)
+
+    # -- equal-budget baselines -------------------------------------------
+    cost = measure_ratio(ctx, res.history)
+    B = tcfg["tuning"]["batch"]
+    ratio = cost["ratio"] if math.isfinite(cost["ratio"]) else 1.0
+    units = res.iterations_done * B * ratio
+    methods = tcfg["baseline"]["methods"]
+    base_results = {}
+    if "random" in methods:
+        n_cand = max(1, int(round(units / B)))
+        base_results["random search"] = bl.random_search(prob, ctx.theta0, n_cand, res.n_validations,
+                                                         setup.draw_batch(0), setup.params_v, setup.keys_v,
+                                                         setup.refs, ctx.seeds["baseline"], log)
+    if "cem" in methods:
+        P, E = tcfg["baseline"]["cem_population"], tcfg["baseline"]["cem_elite"]
+        gens = max(1, int(round(units / (P * B))))
+        base_results["CEM"] = bl.cem(prob, ctx.theta0, gens, P, E, tcfg["baseline"]["cem_init_std"],
+                                     res.n_validations, setup.draw_batch, setup.params_v, setup.keys_v, setup.refs,
+                                     ctx.seeds["baseline"] + 1, log)
+
+    # -- held-out evaluation -----------------------------------------------
+    d_eval = tcfg.eval_duration()
+    if abs(d_eval - float(ctx.cfg.sim["duration"])) < 1e-12:
+        eval_problem = prob
+    else:
+        cfg_e = ctx.cfg.with_sim(duration=d_eval)
+        spec_e = dataclasses.replace(prob.spec, n_steps=cfg_e.n_steps,
+                                     n_startup=min(prob.spec.n_startup, cfg_e.n_steps - 2))
+        eval_problem = make_problem(cfg_e, prob.controller, prob.space, spec_e, block=None, grad_mode=prob.grad_mode)
+    gainsets = {"Table 2": ctx.theta0, "tuned (gradient)": res.best_theta}
+    for name, r in base_results.items():
+        gainsets[name] = r.best_theta
+    n_eval = tcfg["evaluation"]["n"]
+    rp.plot_curves(out / "loss.png", res.history, res.best_iteration)
+    stats, metrics = {}, {}
+    if n_eval:
+        params_h, keys_h, metrics, stats = _stats_and_metrics(ctx, gainsets, n_eval, eval_problem, log)
+        io.save_npz(out / "heldout.npz", **{f"{name.split(' ')[0].lower()}_{k}": v for name, m in metrics.items()
+                                            for k, v in m.items()})
+        rp.plot_cdf(out / "cdf_rms_e1_late.png", metrics,
+                    f"held-out sweep: {n_eval} realizations of {ctx.dist}, {d_eval} s, seed {ctx.seeds['heldout']}")
+        p_one, k_one, which = jax.tree_util.tree_map(lambda x: x[0], params_h), keys_h[0], "held-out"
+    else:  # [evaluation] n = 0: no held-out sweep; the trajectories of validation realization 0
+        p_one, k_one, which = jax.tree_util.tree_map(lambda x: x[0], setup.params_v), setup.keys_v[0], "validation"
+    rec_every = max(1, eval_problem.cfg.n_steps // 4000)
+    recs = ev.trajectories(eval_problem, [ctx.theta0, res.best_theta], p_one, k_one, rec_every)
+    rp.plot_tracking(out / "tracking.png", recs, ["Table 2", "tuned"],
+                     f"{which} realization 0, {prob.controller}, {d_eval} s")
+
+    # -- report -----------------------------------------------------------------
+    budget = {"iterations": res.iterations_done, "batch": B, "gradient_over_forward": cost["ratio"],
+              "training_units": units, "validations": res.n_validations,
+              "validation_n": tcfg["validation"]["n"],
+              **{name: {"n_forward": r.n_forward, "n_validations": r.n_validations, "seconds": r.seconds,
+                        "best_val": r.best_val} for name, r in base_results.items()}}
+    summary = {"controller": prob.controller, "command": command, "seeds": ctx.seeds, "distribution": str(ctx.dist),
+               "backend": ctx.backend, "train_duration": float(ctx.cfg.sim["duration"]), "eval_duration": d_eval,
+               "best_iteration": res.best_iteration, "best_val": res.best_val,
+               "table2_val": res.history[0]["val_objective"], "stopped_early": res.stopped_early,
+               "skipped_updates": res.skipped, "iterations_done": res.iterations_done, "cost": cost,
+               "budget": budget, "heldout": stats, "tuned_gains": {k: v.tolist() for k, v in tuned.items()},
+               "train_seconds": t_train, "total_seconds": time.perf_counter() - t_start,
+               "machine": f"{platform.machine()} {platform.processor() or ''} jax {jax.__version__} "
+                          f"{jax.devices()[0].platform} x{len(jax.devices())}",
+               "tuning": tcfg.to_dict()}
+    io.save_json(out / "summary.json", summary)
+    _write_report(out / "report.md", ctx, res, stats, summary, tuned)
+    return summary
+
+
+def _write_report(path, ctx, res, stats, summary, tuned):
+    prob = ctx.problem
+    tc = ctx.tcfg
+    cost = summary["cost"]
+    b = summary["budget"]
+    sp = prob.space
+    bounds = "\n".join(["| gain | lower | Table 2 | upper | tuned |", "|---|---|---|---|---|"] +
+                       [f"| {k} | {rp._fmt(lo)} | {rp._fmt(g0)} | {rp._fmt(hi)} | {rp._fmt(np.asarray(tuned[k]).tolist())} |"
+                        for k, lo, g0, hi in sp.describe()])
+    base = [f"| {name} | {d['n_forward']} | {d['n_validations']} | {d['seconds']:.1f} | {d['best_val']:.4g} |"
+            for name, d in b.items() if isinstance(d, dict)]
+    sections = [
+        ("", f"# Gain tuning report: {prob.controller}\n\n"
+             f"Command: `{summary['command'] or '(python API)'}`\n\n"
+             f"Realizations: `{ctx.dist}` ({ctx.backend}); training horizon {summary['train_duration']} s "
+             f"(start-up window {tc['tuning']['startup']} s excluded from tracking), held-out horizon "
+             f"{summary['eval_duration']} s; seeds {summary['seeds']}. Noise {'on' if ctx.cfg.sim['noise'] else 'off'}.\n\n"
+             f"Machine: {summary['machine']}. Total time {summary['total_seconds']:.0f} s "
+             f"(training {summary['train_seconds']:.0f} s)."),
+        ("Held-out comparison", (f"{tc['evaluation']['n']} held-out realizations (seed {ctx.seeds['heldout']}), "
+                                 f"{summary['eval_duration']} s each, never used for training or validation. "
+                                 "Mean and p95 over the realizations that did not fail the core's health check; "
+                                 "'tracking only' also leaves out those that lost the arm (|e1| > "
+                                 f"{prob.spec.lost_threshold} rad after the start-up window), whose share is "
+                                 "'lost'.\n\n" + rp.results_table(stats)) if stats else
+         "skipped ([evaluation] n = 0)"),
+        ("Training", f"{res.iterations_done} iterations of batch {tc['tuning']['batch']} "
+                     f"({'stopped early on validation' if res.stopped_early else 'no early stop'}); best validation "
+                     f"objective {res.best_val:.4g} at iteration {res.best_iteration} (Table 2: "
+                     f"{summary['table2_val']:.4g}). Skipped updates (non-finite gradient): "
+                     f"{res.skipped or 'none'}. Aggregation: {prob.spec.aggregate}"
+                     f"{' alpha = %g' % prob.spec.alpha if prob.spec.aggregate == 'cvar' else ''}."),
+        ("Cost and equal budget", f"One jitted gradient update of batch {cost['batch']} took "
+                                  f"{cost['gradient_seconds']:.3g} s, one forward pass {cost['forward_seconds']:.3g} s: "
+                                  f"a gradient costs {cost['ratio']:.3g} forward runs. The gradient run used "
+                                  f"{b['training_units']:.0f} training realization-trajectories (forward-equivalent) "
+                                  f"and {b['validations']} validations of {b['validation_n']}; the baselines got the "
+                                  "same.\n\n| baseline | training trajectories | validations | seconds | best validation |\n"
+                                  "|---|---|---|---|---|\n" + "\n".join(base)),
+        ("Gains and bounds", bounds),
+        ("Files", "tuned_gains.toml, tuned_config.toml, history.csv, checkpoint.npz, heldout.npz, summary.json, "
+                  "loss.png, tracking.png, cdf_rms_e1_late.png"),
+    ]
+    rp.write_report(path, sections)
+
+
+def command_line() -> str:
+    return " ".join(shlex.quote(a) for a in ["hydrojax"] + sys.argv[1:])

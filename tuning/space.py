@@ -1,0 +1,232 @@
+"""The tuned parameters: a box in log space around a controller's gains.
+
+``theta`` is a dict ``{gain name: array}`` of natural logarithms of the
+physical gains, the same shapes as ``Params.gains`` fields ((n,) per joint,
+() scalar).  The map theta -> gains is ``exp(clip(theta, log_lo, log_hi))``:
+positive by construction and never outside the box, whatever an optimizer
+does to theta.  ``project`` puts theta itself back into the box after every
+update (projected gradient descent); the clip inside ``gains`` is a
+straight-through one (gradient 1), so the gradient on a bound is the
+unconstrained one and the projection decides.
+
+Default box, per key, relative to the starting gain g0:
+  rate gains (``hydrojax.config.RATE_GAINS``: k1, k2, k3, ke, wo1, wo2, wc1,
+  wc2): [g0 / rate_factor, g0 * rate_factor], and the upper end never above
+  ``DT_MARGIN * RK4_REAL_LIMIT / dt`` -- the fixed-step integrator's stability
+  limit with the config's margin, so the tuner cannot win by breaking RK4;
+  adaptation rates G_*: [g0 / adapt_factor, g0 * adapt_factor];
+  leakages g_*: [g0 / leak_factor, g0 * leak_factor];
+  any other positive gain: [g0 / other_factor, g0 * other_factor].
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hydrojax.config import DT_MARGIN, RATE_GAINS, RK4_REAL_LIMIT, Config, ConfigError
+from hydrojax.params import SCHEMA, Params
+
+__all__ = ["DEFAULT_KEYS", "GainSpace", "make_space", "rate_limit"]
+
+DEFAULT_KEYS = ("k1", "k2", "k3", "ke", "wo1", "wo2", "wc1", "wc2",
+                "G_W2", "G_V2", "G_W3", "G_V3", "G_dc", "g_W2", "g_V2", "g_W3", "g_V3", "g_dc")
+# Gains that are limits or structure rather than loop gains: never tuned.
+_NOT_TUNABLE = {"u_lo": "a valve input limit (hardware), not a gain",
+                "u_hi": "a valve input limit (hardware), not a gain"}
+DEFAULT_FACTORS = {"rate_factor": 10.0, "adapt_factor": 100.0, "leak_factor": 100.0, "other_factor": 10.0}
+
+
+def rate_limit(dt: float) -> float:
+    """Largest rate gain [1/s] that the fixed RK4 step integrates with the config's margin."""
+    return DT_MARGIN * RK4_REAL_LIMIT / dt
+
+
+def _clip_straight_through(x, lo, hi):
+    """clip(x, lo, hi) in value, the identity in gradient (projected-gradient semantics).
+
+    ``sg(clip(x)) + (x - sg(x))`` rather than min/max or where: the value is
+    exactly the clipped one (x - sg(x) is exactly 0 for finite x), and the
+    gradient is 1 on a bound and beyond it (min/max give 1/2 on a tie), so an
+    optimizer sitting on a bound sees the full gradient and the projection
+    after its step decides.
+    """
+    sg = jax.lax.stop_gradient
+    return sg(jnp.clip(x, lo, hi)) + (x - sg(x))
+
+
+@dataclasses.dataclass(frozen=True)
+class GainSpace:
+    """A log-space box over some of a controller's gains.
+
+    keys: tuned gain names (order fixed); lo, hi: name -> numpy array of
+    physical bounds (same shape as the gain); init: name -> starting gain.
+    Hashable by identity only; use it as a closure constant, not a jit argument.
+    """
+
+    keys: tuple
+    lo: Mapping[str, np.ndarray]
+    hi: Mapping[str, np.ndarray]
+    init: Mapping[str, np.ndarray]
+
+    # -- theta <-> gains ---------------------------------------------------
+    def init_theta(self, dtype=jnp.float64) -> dict:
+        """log of the starting gains, clipped into the box."""
+        return self.project({k: jnp.log(jnp.asarray(self.init[k], dtype)) for k in self.keys})
+
+    def log_bounds(self, dtype=jnp.float64):
+        return ({k: jnp.log(jnp.asarray(self.lo[k], dtype)) for k in self.keys},
+                {k: jnp.log(jnp.asarray(self.hi[k], dtype)) for k in self.keys})
+
+    def project(self, theta: Mapping) -> dict:
+        """theta clipped into the box (use after every optimizer update)."""
+        out = {}
+        for k in self.keys:
+            t = jnp.asarray(theta[k])
+            out[k] = jnp.clip(t, jnp.log(jnp.asarray(self.lo[k], t.dtype)), jnp.log(jnp.asarray(self.hi[k], t.dtype)))
+        return out
+
+    def gains(self, theta: Mapping) -> dict:
+        """Physical gains exp(clip(theta)): name -> array, always inside [lo, hi]."""
+        out = {}
+        for k in self.keys:
+            t = jnp.asarray(theta[k])
+            lo = jnp.log(jnp.asarray(self.lo[k], t.dtype))
+            hi = jnp.log(jnp.asarray(self.hi[k], t.dtype))
+            g = jnp.exp(_clip_straight_through(t, lo, hi))
+            # exp(log(hi)) can round one ulp above hi: clip the value too.
+            out[k] = _clip_straight_through(g, jnp.asarray(self.lo[k], t.dtype), jnp.asarray(self.hi[k], t.dtype))
+        return out
+
+    def apply(self, params: Params, theta: Mapping) -> Params:
+        """Params with the tuned gains replaced (broadcast over any leading batch axis of params)."""
+        g = self.gains(theta)
+        new = {}
+        for k, v in g.items():
+            old = getattr(params.gains, k)
+            new[k] = jnp.broadcast_to(v.astype(old.dtype), old.shape)
+        return dataclasses.replace(params, gains=dataclasses.replace(params.gains, **new))
+
+    # -- flat views (random search, CEM) -----------------------------------
+    @property
+    def size(self) -> int:
+        return int(sum(np.size(self.init[k]) for k in self.keys))
+
+    def ravel(self, theta: Mapping):
+        """theta as one flat vector (keys in order)."""
+        return jnp.concatenate([jnp.ravel(jnp.asarray(theta[k])) for k in self.keys])
+
+    def unravel(self, flat) -> dict:
+        out, i = {}, 0
+        for k in self.keys:
+            shape = np.shape(self.init[k])
+            m = int(np.prod(shape, dtype=int))
+            out[k] = jnp.reshape(flat[..., i:i + m], flat.shape[:-1] + shape)
+            i += m
+        return out
+
+    def flat_log_bounds(self, dtype=jnp.float64):
+        lo, hi = self.log_bounds(dtype)
+        return self.ravel(lo), self.ravel(hi)
+
+    def names(self) -> list[str]:
+        """Flat labels, e.g. ['k1[0]', 'k1[1]', 'G_W2', ...]."""
+        out = []
+        for k in self.keys:
+            shape = np.shape(self.init[k])
+            out += [k] if shape == () else [f"{k}[{j}]" for j in range(int(np.prod(shape)))]
+        return out
+
+    def to_numpy(self, theta: Mapping) -> dict:
+        return {k: np.asarray(v) for k, v in self.gains(theta).items()}
+
+    def describe(self) -> list[tuple]:
+        """(name, lo, init, hi) rows for a report."""
+        return [(k, np.asarray(self.lo[k]).tolist(), np.asarray(self.init[k]).tolist(),
+                 np.asarray(self.hi[k]).tolist()) for k in self.keys]
+
+
+def _factor_for(key: str, factors: Mapping[str, float]) -> float:
+    if key in RATE_GAINS:
+        return factors["rate_factor"]
+    if key.startswith("G_"):
+        return factors["adapt_factor"]
+    if key.startswith("g_"):
+        return factors["leak_factor"]
+    return factors["other_factor"]
+
+
+def make_space(cfg: Config, controller: str = "C1", keys: Sequence[str] | None = None,
+               bounds: Mapping[str, object] | None = None, factors: Mapping[str, float] | None = None) -> GainSpace:
+    """The tuning box for ``controller``'s gains in ``cfg``.
+
+    keys: gain names to tune (default ``DEFAULT_KEYS``); bounds: optional
+    ``{name: [lo, hi]}`` (each a number or a per-joint list) replacing the
+    default box of that key; factors: overrides of ``DEFAULT_FACTORS``.
+    Every problem raises ``ConfigError`` naming the key, before anything is compiled.
+    """
+    keys = tuple(DEFAULT_KEYS if keys is None else keys)
+    factors = {**DEFAULT_FACTORS, **(factors or {})}
+    for name, f in factors.items():
+        if name not in DEFAULT_FACTORS:
+            raise ConfigError(f"[bounds] {name}: unknown factor; allowed: {', '.join(DEFAULT_FACTORS)}")
+        if not (isinstance(f, (int, float)) and f >= 1.0 and math.isfinite(f)):
+            raise ConfigError(f"[bounds] {name} = {f!r}: must be a number >= 1")
+    bounds = dict(bounds or {})
+    g0 = cfg.gains_for(controller)
+    dt = float(cfg.sim["dt"])
+    if not keys:
+        raise ConfigError("[tuning] keys is empty: name at least one gain to tune")
+    if len(set(keys)) != len(keys):
+        raise ConfigError(f"[tuning] keys = {list(keys)}: a key is listed twice")
+    for k in keys:
+        if k not in SCHEMA["gains"]:
+            raise ConfigError(f"[tuning] keys: {k!r} is not a gain; allowed: "
+                              f"{', '.join(x for x in SCHEMA['gains'] if x not in _NOT_TUNABLE)}")
+        if k in _NOT_TUNABLE:
+            raise ConfigError(f"[tuning] keys: {k!r} is {_NOT_TUNABLE[k]}; it cannot be tuned")
+        if np.any(np.asarray(g0[k]) <= 0):
+            raise ConfigError(f"[tuning] keys: {k} = {np.asarray(g0[k]).tolist()} is not > 0; "
+                              "a log-parameterized gain must start positive")
+    for k in bounds:
+        if k not in keys:
+            raise ConfigError(f"[bounds] {k}: not a tuned key; tuned keys: {', '.join(keys)}")
+    lo, hi, init = {}, {}, {}
+    for k in keys:
+        start = np.asarray(g0[k], float)
+        if k in bounds:
+            b = bounds[k]
+            if not (isinstance(b, (list, tuple)) and len(b) == 2):
+                raise ConfigError(f"[bounds] {k} = {b!r}: expected [lo, hi] (each a number or a per-joint list)")
+            try:
+                l = np.broadcast_to(np.asarray(b[0], float), start.shape).copy()
+                h = np.broadcast_to(np.asarray(b[1], float), start.shape).copy()
+            except (ValueError, TypeError):
+                raise ConfigError(f"[bounds] {k} = {b!r}: each bound must be a number or "
+                                  f"{start.size} per-joint numbers") from None
+        else:
+            f = _factor_for(k, factors)
+            l, h = start / f, start * f
+        if k in RATE_GAINS:
+            lim = rate_limit(dt)
+            if np.any(l > lim):
+                raise ConfigError(f"[bounds] {k} lower bound {l.tolist()} exceeds the RK4 limit {lim:.6g} 1/s "
+                                  f"at dt = {dt} ({DT_MARGIN} x {RK4_REAL_LIMIT} / dt)")
+            h = np.minimum(h, lim)
+        if not (np.all(np.isfinite(l)) and np.all(np.isfinite(h)) and np.all(l > 0)):
+            raise ConfigError(f"[bounds] {k} = [{l.tolist()}, {h.tolist()}]: bounds must be finite and > 0")
+        if np.any(l >= h):
+            raise ConfigError(f"[bounds] {k} = [{l.tolist()}, {h.tolist()}]: need lo < hi")
+        if np.any(start < l) or np.any(start > h):
+            raise ConfigError(f"[bounds] {k} = [{l.tolist()}, {h.tolist()}] does not contain the starting "
+                              f"gain {start.tolist()}")
+        lo[k], hi[k], init[k] = l, h, start
+    return GainSpace(keys=keys, lo=lo, hi=hi, init=init)
+
+
+def tree_where(c, a, b):
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(c, x, y), a, b)
