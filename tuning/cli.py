@@ -36,8 +36,10 @@ def add_tune_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--config", metavar="F.toml", type=Path, default=None,
                    help="simulation config (MODEL.md sec. 6) whose scenario is tuned")
     p.add_argument("--tuning", metavar="F.toml", type=Path, default=None,
-                   help="tuning config ([tuning] [objective] [bounds] [optimizer] [validation] [evaluation] [baseline])")
-    p.add_argument("--iterations", type=int, metavar="N", default=None, help="gradient iterations ([tuning] iterations)")
+                   help="tuning config ([tuning] [objective] [bounds] [optimizer] [validation] [evaluation] "
+                        "[baseline]; see tuning/config.py)")
+    p.add_argument("--iterations", type=int, metavar="N", default=None,
+                   help="gradient iterations ([tuning] iterations)")
     p.add_argument("--batch", type=int, metavar="N", default=None, help="training realizations per iteration")
     p.add_argument("--duration", type=float, metavar="S", default=None, help="training horizon [s]")
     p.add_argument("--seed", type=int, metavar="N", default=None, help="seed of every realization stream")

@@ -15,7 +15,8 @@ e1 = q - q_d the TRUE tracking error at t_k (x.plant.q, not the measurement):
         + lambda_sat * mean_j sat_j / ref_sat + lambda_effort * mean_j effort_j / ref_effort
         + lambda_chatter * mean_j chatter_j / ref_chatter
 
-and L = fail_penalty for a realization that failed (core health check) or
+and L = fail_penalty for a realization that failed (the core's health check,
+or a link driven over centre, H(q) <= 0, as ``hydrojax sweep`` counts it) or
 lost the arm (|e1| > lost_threshold after the start-up window: the arm was
 overpowered and left the command for good); such a realization's gradient is
 not used (``excluded``).
@@ -39,7 +40,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-__all__ = ["ObjectiveSpec", "Refs", "Acc", "init_acc", "make_extra_fn", "realization_loss", "is_lost",
+__all__ = ["ObjectiveSpec", "Refs", "Acc", "init_acc", "make_extra_fn", "realization_loss", "is_lost", "is_failed",
            "aggregate_weights", "unit_refs", "cvar_numpy"]
 
 
@@ -96,7 +97,8 @@ def unit_refs(n: int, dtype=jnp.float64) -> Refs:
 
 class Acc(NamedTuple):
     """The cost accumulator carried through the scan: sums of each term, (n,) each,
-    the previous step's usat (chatter term) and max |e1| after the start-up."""
+    the previous step's usat (chatter term), max |e1| after the start-up, and
+    over_centre: () bool, some x_k had an actuator moment arm H(q_k) <= 0."""
 
     track: object
     sat: object
@@ -104,19 +106,24 @@ class Acc(NamedTuple):
     chatter: object
     prev_u: object
     emax: object
+    over_centre: object
 
 
 def init_acc(n: int, dtype) -> Acc:
     z = jnp.zeros((n,), dtype)
-    return Acc(track=z, sat=z, effort=z, chatter=z, prev_u=z, emax=z)
+    return Acc(track=z, sat=z, effort=z, chatter=z, prev_u=z, emax=z, over_centre=jnp.zeros((), bool))
 
 
 def _phi(x):
     return jnp.sqrt(1.0 + x * x) - 1.0
 
 
-def make_extra_fn(spec: ObjectiveSpec):
-    """``extra_fn(params, k, t, x, aux, acc) -> acc`` for ``closed_loop.run``."""
+def make_extra_fn(spec: ObjectiveSpec, arm=None):
+    """``extra_fn(params, k, t, x, aux, acc) -> acc`` for ``closed_loop.run``.
+
+    arm: the arm model (``hydrojax.plant.get_arm``) for the over-centre check
+    (None: no check).
+    """
     k0 = spec.n_startup
 
     def extra_fn(params, k, t, x, aux, acc: Acc) -> Acc:
@@ -133,9 +140,19 @@ def make_extra_fn(spec: ObjectiveSpec):
                    effort=acc.effort + jnp.where(win, un * un, 0.0),
                    chatter=acc.chatter + jnp.where(k > k0, du * du, 0.0),
                    prev_u=usat,
-                   emax=jnp.maximum(acc.emax, jnp.where(win, jnp.abs(e1), 0.0)))
+                   emax=jnp.maximum(acc.emax, jnp.where(win, jnp.abs(e1), 0.0)),
+                   over_centre=acc.over_centre | _over_centre(arm, params, x))
 
     return extra_fn
+
+
+def _over_centre(arm, params, x):
+    # The check of `hydrojax sweep` (montecarlo): past H(q) <= 0 a link is driven over
+    # centre, where the actuator geometry of MODEL.md 1.2 no longer holds.
+    if arm is None:
+        return jnp.zeros((), bool)
+    _, H = arm.geometry(params.plant, x.plant.q)
+    return jnp.any(H <= 0)
 
 
 def raw_terms(spec: ObjectiveSpec, acc: Acc) -> dict:
@@ -152,10 +169,16 @@ def is_lost(spec: ObjectiveSpec, acc: Acc):
     return jnp.any(acc.emax > spec.lost_threshold)
 
 
+def is_failed(acc: Acc, failed):
+    """() bool: the core's health check failed, or a link went over centre (as ``hydrojax sweep`` counts it)."""
+    return failed | acc.over_centre
+
+
 def realization_loss(spec: ObjectiveSpec, refs: Refs, acc: Acc, failed):
     """(loss (), raw terms dict, excluded ()) of one realization.
 
-    A failed (core health) or lost (``is_lost``) realization has the loss
+    A failed (``is_failed``: the core's health check or over centre) or lost
+    (``is_lost``) realization has the loss
     ``fail_penalty`` and ``excluded`` True: its value ranks gains, its gradient
     (through a trajectory that broke or left the workspace) is not used.
     """
@@ -173,7 +196,7 @@ def realization_loss(spec: ObjectiveSpec, refs: Refs, acc: Acc, failed):
         loss = loss + spec.lambda_effort * jnp.mean(raw["effort"]) / refs.effort
     if spec.lambda_chatter:
         loss = loss + spec.lambda_chatter * jnp.mean(raw["chatter"]) / refs.chatter
-    excluded = failed | is_lost(spec, acc)
+    excluded = is_failed(acc, failed) | is_lost(spec, acc)
     loss = jnp.where(excluded, jnp.asarray(spec.fail_penalty, dtype), loss)
     return loss, raw, excluded
 

@@ -308,13 +308,14 @@ def train(setup: TrainSetup, theta0: Mapping, checkpoint_dir: Optional[Path] = N
         applied = bool(info["applied"])
         row = {"iteration": i, "loss": float(info["loss"]), "grad_norm": float(info["grad_norm"]),
                "applied": applied, "n_dropped": int(info["n_dropped"]), "n_failed": int(info["n_failed"]),
-               "n_lost": int(info["n_lost"]), "train_rms_e1_late": np.mean(np.asarray(info["rms_e1_late"]), axis=0).tolist(),
+               "n_lost": int(info["n_lost"]),
+               "train_rms_e1_late": np.mean(np.asarray(info["rms_e1_late"]), axis=0).tolist(),
                "update_seconds": t_u}
         if not applied:
             st["skipped"].append(i)
             if log:
-                log(f"iteration {i}: non-finite gradient ({int(info['n_dropped'])} realizations dropped); "
-                    "update skipped")
+                log(f"iteration {i}: no usable gradient ({int(info['n_dropped'])} of the batch dropped: "
+                    "non-finite, failed or lost); update skipped")
         if i % setup.val_every == 0 or i == setup.iterations:
             val = validate(prob, theta, setup.params_v, setup.keys_v, setup.refs)
             st["n_validations"] += 1

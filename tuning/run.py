@@ -33,7 +33,7 @@ from . import evaluate as ev
 from . import report as rp
 from .config import TuningConfig
 from .objective import ObjectiveSpec
-from .optimize import OptimizerConfig, TrainSetup, auto_refs, fingerprint, train
+from .optimize import OptimizerConfig, TrainSetup, _cached_update, auto_refs, fingerprint, make_optimizer, train
 from .problem import make_problem
 from .realizations import draw, noise_enabled, resolve
 from .space import make_space
@@ -73,7 +73,8 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
     space = make_space(cfg_t, t["controller"], t["keys"], bounds, factors)
     dt = float(cfg_t.sim["dt"])
     n_startup = int(round(t["startup"] / dt))
-    spec = ObjectiveSpec(n_steps=cfg_t.n_steps, n_startup=n_startup, joint_weights=tuple(map(float, ob["joint_weights"])),
+    spec = ObjectiveSpec(n_steps=cfg_t.n_steps, n_startup=n_startup,
+                         joint_weights=tuple(map(float, ob["joint_weights"])),
                          lambda_sat=ob["lambda_sat"], lambda_effort=ob["lambda_effort"],
                          lambda_chatter=ob["lambda_chatter"], sat_scale=ob["sat_scale"],
                          fail_penalty=ob["fail_penalty"], aggregate=ob["aggregate"], alpha=float(ob["alpha"]),
@@ -107,22 +108,31 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
                        backend=backend)
 
 
-def measure_ratio(ctx: TuneContext, history: list) -> dict:
-    """Time of one jitted update over one jitted forward pass on a training batch (same size)."""
+def measure_ratio(ctx: TuneContext, history: list, repeats: int = 2) -> dict:
+    """Time of one jitted update over one jitted forward pass on a training batch (same size).
+
+    Both are timed here, alternately and on the same batch (the minimum of
+    ``repeats`` calls each), so a resumed run or a change of machine load
+    between training and now cannot skew the ratio the baselines' budget uses.
+    """
     prob, setup = ctx.problem, ctx.setup
     params_b, keys = setup.draw_batch(0)
     fwd = prob.forward_fn()
-    jax.block_until_ready(fwd(ctx.theta0, params_b, keys, setup.refs))  # compile
-    times = []
-    for _ in range(2):
+    opt = make_optimizer(setup.optimizer, setup.iterations)
+    upd = _cached_update(prob, setup.optimizer, setup.iterations, opt)
+    state = opt.init(ctx.theta0)
+    jax.block_until_ready(fwd(ctx.theta0, params_b, keys, setup.refs))  # compile (or cache)
+    jax.block_until_ready(upd(ctx.theta0, state, params_b, keys, setup.refs))
+    tf, tg = [], []
+    for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(fwd(ctx.theta0, params_b, keys, setup.refs))
-        times.append(time.perf_counter() - t0)
-    t_fwd = float(np.min(times))
-    upd = [r["update_seconds"] for r in history if r.get("iteration", 0) > 1 and "update_seconds" in r]
-    t_grad = float(np.median(upd)) if upd else float("nan")
-    return {"forward_seconds": t_fwd, "gradient_seconds": t_grad,
-            "ratio": (t_grad / t_fwd) if upd else float("nan"), "batch": int(len(keys))}
+        tf.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        jax.block_until_ready(upd(ctx.theta0, state, params_b, keys, setup.refs))
+        tg.append(time.perf_counter() - t0)
+    t_fwd, t_grad = float(np.min(tf)), float(np.min(tg))
+    return {"forward_seconds": t_fwd, "gradient_seconds": t_grad, "ratio": t_grad / t_fwd, "batch": int(len(keys))}
 
 
 def _stats_and_metrics(ctx, gainsets: dict, n_eval: int, eval_problem, log):
@@ -238,7 +248,8 @@ def _write_report(path, ctx, res, stats, summary, tuned):
     b = summary["budget"]
     sp = prob.space
     bounds = "\n".join(["| gain | lower | Table 2 | upper | tuned |", "|---|---|---|---|---|"] +
-                       [f"| {k} | {rp._fmt(lo)} | {rp._fmt(g0)} | {rp._fmt(hi)} | {rp._fmt(np.asarray(tuned[k]).tolist())} |"
+                       [f"| {k} | {rp._fmt(lo)} | {rp._fmt(g0)} | {rp._fmt(hi)} | "
+                        f"{rp._fmt(np.asarray(tuned[k]).tolist())} |"
                         for k, lo, g0, hi in sp.describe()])
     base = [f"| {name} | {d['n_forward']} | {d['n_validations']} | {d['seconds']:.1f} | {d['best_val']:.4g} |"
             for name, d in b.items() if isinstance(d, dict)]
@@ -247,12 +258,14 @@ def _write_report(path, ctx, res, stats, summary, tuned):
              f"Command: `{summary['command'] or '(python API)'}`\n\n"
              f"Realizations: `{ctx.dist}` ({ctx.backend}); training horizon {summary['train_duration']} s "
              f"(start-up window {tc['tuning']['startup']} s excluded from tracking), held-out horizon "
-             f"{summary['eval_duration']} s; seeds {summary['seeds']}. Noise {'on' if ctx.cfg.sim['noise'] else 'off'}.\n\n"
+             f"{summary['eval_duration']} s; seeds {summary['seeds']}. "
+             f"Noise {'on' if ctx.cfg.sim['noise'] else 'off'}.\n\n"
              f"Machine: {summary['machine']}. Total time {summary['total_seconds']:.0f} s "
              f"(training {summary['train_seconds']:.0f} s)."),
         ("Held-out comparison", (f"{tc['evaluation']['n']} held-out realizations (seed {ctx.seeds['heldout']}), "
                                  f"{summary['eval_duration']} s each, never used for training or validation. "
-                                 "Mean and p95 over the realizations that did not fail the core's health check; "
+                                 "Mean and p95 over the realizations that did not fail (the core's health check, "
+                                 "or link 1 driven over centre, H(q) <= 0, as `hydrojax sweep` counts failures); "
                                  "'tracking only' also leaves out those that lost the arm (|e1| > "
                                  f"{prob.spec.lost_threshold} rad after the start-up window), whose share is "
                                  "'lost'.\n\n" + rp.results_table(stats)) if stats else
@@ -260,15 +273,18 @@ def _write_report(path, ctx, res, stats, summary, tuned):
         ("Training", f"{res.iterations_done} iterations of batch {tc['tuning']['batch']} "
                      f"({'stopped early on validation' if res.stopped_early else 'no early stop'}); best validation "
                      f"objective {res.best_val:.4g} at iteration {res.best_iteration} (Table 2: "
-                     f"{summary['table2_val']:.4g}). Skipped updates (non-finite gradient): "
+                     f"{summary['table2_val']:.4g}). Skipped updates (no usable gradient: every realization "
+                     "non-finite, failed or lost): "
                      f"{res.skipped or 'none'}. Aggregation: {prob.spec.aggregate}"
                      f"{' alpha = %g' % prob.spec.alpha if prob.spec.aggregate == 'cvar' else ''}."),
         ("Cost and equal budget", f"One jitted gradient update of batch {cost['batch']} took "
-                                  f"{cost['gradient_seconds']:.3g} s, one forward pass {cost['forward_seconds']:.3g} s: "
+                                  f"{cost['gradient_seconds']:.3g} s, one forward pass "
+                                  f"{cost['forward_seconds']:.3g} s: "
                                   f"a gradient costs {cost['ratio']:.3g} forward runs. The gradient run used "
                                   f"{b['training_units']:.0f} training realization-trajectories (forward-equivalent) "
                                   f"and {b['validations']} validations of {b['validation_n']}; the baselines got the "
-                                  "same.\n\n| baseline | training trajectories | validations | seconds | best validation |\n"
+                                  "same.\n\n| baseline | training trajectories | validations | seconds | "
+                                  "best validation |\n"
                                   "|---|---|---|---|---|\n" + "\n".join(base)),
         ("Gains and bounds", bounds),
         ("Files", "tuned_gains.toml, tuned_config.toml, history.csv, checkpoint.npz, heldout.npz, summary.json, "
