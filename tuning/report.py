@@ -4,7 +4,6 @@ from __future__ import annotations
 import csv
 import io as _io
 import json
-from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np

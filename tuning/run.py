@@ -232,6 +232,8 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
                "table2_val": res.history[0]["val_objective"], "stopped_early": res.stopped_early,
                "skipped_updates": res.skipped, "iterations_done": res.iterations_done, "cost": cost,
                "budget": budget, "heldout": stats, "tuned_gains": {k: v.tolist() for k, v in tuned.items()},
+               "baseline_gains": {name: {k: np.asarray(v).tolist() for k, v in prob.space.gains(r.best_theta).items()}
+                                  for name, r in base_results.items()},
                "train_seconds": t_train, "total_seconds": time.perf_counter() - t_start,
                "machine": f"{platform.machine()} {platform.processor() or ''} jax {jax.__version__} "
                           f"{jax.devices()[0].platform} x{len(jax.devices())}",
