@@ -42,20 +42,6 @@ def stack_params(params_list):
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *params_list)
 
 
-@jax.jit
-def _keys(seeds):
-    return jax.vmap(jax.random.PRNGKey)(seeds)
-
-
-def _vmapped(fn, n_static):
-    return jax.vmap(fn, in_axes=(0,) * n_static)
-
-
-@jax.jit
-def _noop(x):
-    return x
-
-
 def _chunk_blocks(n_blocks: int, record_every: int, target: int) -> int:
     """Largest divisor of n_blocks whose chunk has at most ``target`` steps (>= 1)."""
     best = 1
