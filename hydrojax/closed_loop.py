@@ -29,7 +29,8 @@ __all__ = ["SimConfig", "ClosedLoopState", "Health", "Metrics", "RunResult", "Ca
 # Health checks: a realization is frozen (and flagged) the first step it breaks one.
 QDOT_MAX = 100.0  # [rad/s] a joint rate no arm of this class reaches under control
 FAIL_REASONS = {0: "ok", 1: "non-finite state", 2: "pressure outside [Pr, Ps]",
-                3: "actuator out of stroke (chamber volume <= 0)", 4: "runaway joint rate"}
+                3: "actuator out of stroke (chamber volume <= 0)", 4: "runaway joint rate",
+                5: "link over centre (actuator moment arm H(q) <= 0)"}
 
 RECORD_FIELDS = ("t", "q", "qdot", "Pa", "Pb", "q_d", "e1", "tau", "usat", "zhat2", "zhat3",
                  "zhate2", "zhate3", "F2hat", "F3hat", "Fdchat", "lumped2", "lumped3")
@@ -213,11 +214,16 @@ def _check(params: Params, cfg: SimConfig, x: ClosedLoopState):
     tol = 1e-6 * p.Ps
     p_ok = jnp.all((pl.Pa >= p.Pr - tol) & (pl.Pa <= p.Ps + tol) & (pl.Pb >= p.Pr - tol)
                    & (pl.Pb <= p.Ps + tol))
-    yL, _ = get_arm(cfg.arm).geometry(p, pl.q)
+    yL, H = get_arm(cfg.arm).geometry(p, pl.q)
     Va, Vb = chamber_volumes(p, yL)
     v_ok = jnp.all((Va > 0) & (Vb > 0))
+    # Past H(q) <= 0 a link is over centre: the actuator geometry of MODEL.md 1.2
+    # (and the controller's division by H) no longer describes the arm.
+    h_ok = jnp.all(H > 0)
     r_ok = jnp.all(jnp.abs(pl.qdot) < QDOT_MAX)
-    return jnp.where(~finite, 1, jnp.where(~p_ok, 2, jnp.where(~v_ok, 3, jnp.where(~r_ok, 4, 0))))
+    # Priority: the root cause first (a link over centre also breaks the pressures).
+    return jnp.where(~finite, 1, jnp.where(~h_ok, 5, jnp.where(~p_ok, 2, jnp.where(
+        ~v_ok, 3, jnp.where(~r_ok, 4, 0)))))
 
 
 def _rk4(params, cfg, x, t, noise):
@@ -294,15 +300,21 @@ def _final_observables(params, cfg, key, x, k):
 
 def init_carry(params: Params, cfg: SimConfig, key, x0: Optional[ClosedLoopState] = None,
                extra_init=None) -> Carry:
-    """The scan carry at k = 0 (initial state, healthy, empty accumulators)."""
+    """The scan carry at k = 0 (initial state checked, empty accumulators).
+
+    An initial state that already breaks a health check (say, a perturbed q0
+    over centre) is flagged at step 0 and stays frozen there.
+    """
     if x0 is None:
         x0 = init_state(params, cfg, key)
+    reason0 = _check(params, cfg, x0)
     rec0 = None
     if cfg.record:
         rec0 = jax.tree_util.tree_map(jnp.zeros_like,
                                       _final_observables(params, cfg, key, x0, jnp.int32(0)))
     return Carry(k=jnp.int32(0), x=x0,
-                 health=Health(alive=jnp.array(True), fail_step=jnp.int32(-1), reason=jnp.int32(0)),
+                 health=Health(alive=reason0 == 0, fail_step=jnp.where(reason0 == 0, -1, 0).astype(jnp.int32),
+                               reason=reason0.astype(jnp.int32)),
                  metrics=_init_metrics(cfg.n_joints, x0.plant.q.dtype), extra=extra_init, rec=rec0)
 
 

@@ -36,13 +36,11 @@ starts its backend; ``allow_fma=True`` (``--allow-fma``) trades that
 guarantee for the wider vectors.
 
 Failures.  A realization that goes non-finite, leaves [Pr, Ps], runs out of
-stroke or runs away (``closed_loop.FAIL_REASONS``) is frozen by the core; one
-whose link 1 is driven over centre (a cylinder's moment arm H(q) <= 0, where
-MODEL.md's actuator geometry no longer holds -- the core does not bound the
-joint angles) is caught by the sweep's own check.  Either is flagged with its
-time and reason, its metrics set to NaN, excluded from the statistics and
-counted in ``failure_rate``; it never stops the sweep or touches another
-realization.
+stroke, drives a link over centre (actuator moment arm H(q) <= 0, where the
+geometry of MODEL.md 1.2 no longer holds) or runs away is flagged and frozen
+by the core's health check (``closed_loop.FAIL_REASONS``), with its time and
+reason; its metrics are set to NaN, excluded from the statistics and counted
+in ``failure_rate``; it never stops the sweep or touches another realization.
 
 Resume.  Each finished block is written atomically to ``DIR/blocks/`` with
 the digest of the sweep's definition (config, distribution, seed,
@@ -329,34 +327,27 @@ def _engine(scfg, mesh, n_calls: int):
 
     arm = get_arm(scfg.arm)
 
-    def _range_check(params, k, t, x, aux, first):
-        """First step k at which an actuator's moment arm H(q) is <= 0 (-1 while never)."""
-        _, H = arm.geometry(params.plant, x.plant.q)
-        bad = jnp.any(H <= 0)
-        return jnp.where((first < 0) & bad, k, first)
-
     def params_of(pl, sc, rest):
         nominal, gains, variant = rest
         return Params(plant=pl, nominal=nominal, scenario=sc, gains=gains, variant=variant)
 
     def init_one(pl, sc, rest, k):
-        return cl.init_carry(params_of(pl, sc, rest), scfg, k, extra_init=jnp.int32(-1))
+        return cl.init_carry(params_of(pl, sc, rest), scfg, k)
 
     def adv_one(pl, sc, rest, k, c):
-        c, _ = cl.advance(params_of(pl, sc, rest), scfg, k, c, 1, extra_fn=_range_check)
+        c, _ = cl.advance(params_of(pl, sc, rest), scfg, k, c, 1)
         return c
 
     def fin_one(pl, sc, rest, k, c):
-        r = cl.finish(params_of(pl, sc, rest), scfg, k, c, extra_fn=_range_check)
-        return r.metrics.summary(scfg), r.health, r.extra
+        r = cl.finish(params_of(pl, sc, rest), scfg, k, c)
+        return r.metrics.summary(scfg), r.health
 
     def adv_rec_one(pl, sc, rest, k, c):  # record=True: every block of the run in one call
-        return cl.advance(params_of(pl, sc, rest), scfg, k, c, scfg.n_steps // scfg.record_every,
-                          extra_fn=_range_check)
+        return cl.advance(params_of(pl, sc, rest), scfg, k, c, scfg.n_steps // scfg.record_every)
 
     def fin_rec_one(pl, sc, rest, k, c, recs):
-        r = cl.finish(params_of(pl, sc, rest), scfg, k, c, recs, extra_fn=_range_check)
-        return r.records, r.metrics.summary(scfg), r.health, r.extra
+        r = cl.finish(params_of(pl, sc, rest), scfg, k, c, recs)
+        return r.records, r.metrics.summary(scfg), r.health
 
     # The controller's model, gains and variant are shared by the block (in_axes None):
     # the batching pattern is part of the arithmetic (XLA simplifies products with
@@ -472,31 +463,15 @@ def _block_inputs(cfg, dist, seed, idx, dtype, pins):
     return draws, fields("plant", PlantParams), fields("scenario", ScenarioParams), keys
 
 
-RANGE_FAIL_CODE = 10  # the sweep's own check (codes 0-4 are the core's FAIL_REASONS)
-RANGE_FAIL_REASON = "joint out of range (actuator moment arm H(q) <= 0)"
-
-
 def fail_reasons() -> dict:
-    """Failure code -> reason: the core's ``closed_loop.FAIL_REASONS`` plus the sweep's range check."""
+    """Failure code -> reason (the core's ``closed_loop.FAIL_REASONS``)."""
     from .closed_loop import FAIL_REASONS
-    return {**FAIL_REASONS, RANGE_FAIL_CODE: RANGE_FAIL_REASON}
+    return dict(FAIL_REASONS)
 
 
-def _combined_health(alive, fail_step, reason, range_step) -> dict:
-    """The core's health and the sweep's joint-range check: the earlier failure wins.
-
-    The core freezes a realization that goes non-finite, leaves [Pr, Ps], runs
-    out of stroke or runs away; it does not bound the joint angles, so a link
-    driven over centre (its cylinder's moment arm through zero, where the
-    actuator geometry of MODEL.md 1.2 no longer holds) is flagged here, from
-    the first state x_k with H(q_k) <= 0.
-    """
-    alive, fail_step = np.asarray(alive, bool), np.asarray(fail_step, np.int64)
-    reason, range_step = np.asarray(reason, np.int64), np.asarray(range_step, np.int64)
-    by_range = (range_step >= 0) & (~alive & (range_step < fail_step) | alive)
-    return {"alive": alive & (range_step < 0),
-            "fail_step": np.where(by_range, range_step, fail_step),
-            "reason": np.where(by_range, RANGE_FAIL_CODE, reason)}
+def _health(alive, fail_step, reason) -> dict:
+    return {"alive": np.asarray(alive, bool), "fail_step": np.asarray(fail_step, np.int64),
+            "reason": np.asarray(reason, np.int64)}
 
 
 def _device_inputs(shard, repl, pl, sc, rest, keys):
@@ -541,10 +516,9 @@ def _run_block(compiled, args, n_calls, on_chunk):
         if on_chunk is not None:
             jax.block_until_ready(carry.k)
             on_chunk()
-    summ, health, range_step = fin(*args, carry)
+    summ, health = fin(*args, carry)
     return ({k: _to_host(v) for k, v in summ.items()},
-            _combined_health(_to_host(health.alive), _to_host(health.fail_step), _to_host(health.reason),
-                             _to_host(range_step)))
+            _health(_to_host(health.alive), _to_host(health.fail_step), _to_host(health.reason)))
 
 
 def _manifest(cfg, dist, seed, controllers, n, block, numerics, pins) -> dict:
@@ -865,9 +839,8 @@ def resimulate(res: "SweepResult", controller: str, indices, record_every: Optio
     base = cfg.params(c)
     args = _device_inputs(shard, repl, pl, sc, (base.nominal, base.gains, base.variant), keys)
     carry, recs = adv(*args, init(*args))
-    records, summ, health, range_step = fin(*args, carry, recs)
-    h = _combined_health(*(np.asarray(jax.device_get(v)) for v in (health.alive, health.fail_step,
-                                                                   health.reason, range_step)))
+    records, summ, health = fin(*args, carry, recs)
+    h = _health(*(np.asarray(jax.device_get(v)) for v in (health.alive, health.fail_step, health.reason)))
     out: dict[str, Any] = {"index": idx}
     for f in cl.RECORD_FIELDS:
         out[f] = np.asarray(jax.device_get(records[f]))[:k]

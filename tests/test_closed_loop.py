@@ -17,6 +17,7 @@ import pytest
 
 import hydrojax as hj
 from hydrojax import closed_loop as cl
+from hydrojax.plant import get_arm
 from hydrojax.scenario import draw_noise
 
 BASE = hj.default_config()
@@ -306,6 +307,29 @@ def test_failing_realization_is_flagged_and_does_not_touch_the_others(batch_run)
         assert _leaves_equal(jax.tree_util.tree_map(lambda x: np.asarray(x)[i], bad.final),
                              jax.tree_util.tree_map(lambda x: np.asarray(x)[i], batch_run.final))
         assert bool(bad.health.alive[i]) and int(bad.health.fail_step[i]) == -1
+
+
+def test_link_over_centre_is_a_failure_from_the_initial_state_on():
+    """H(q) <= 0 (link 1 over centre) is reason 5, checked on x_0 too, before the
+    pressures it also breaks; a realization failing at x_0 stays at x_0."""
+    arm = get_arm("two_link")
+    p = P1.plant
+    q_over = jnp.asarray([2.6, 0.2])
+    assert float(arm.geometry(p, q_over)[1][0]) <= 0.0 < float(arm.geometry(p, P1.scenario.q0)[1][0])
+    x0 = cl.init_state(P1, SHORT, jax.random.PRNGKey(0))
+    assert int(cl._check(P1, SHORT, x0)) == 0
+    over = dataclasses.replace(x0, plant=dataclasses.replace(x0.plant, q=q_over))
+    assert int(cl._check(P1, SHORT, over)) == 5
+    burst = dataclasses.replace(x0, plant=dataclasses.replace(x0.plant, Pa=x0.plant.Pa.at[0].set(2 * p.Ps)))
+    assert int(cl._check(P1, SHORT, burst)) == 2
+    bad = dataclasses.replace(P1, scenario=dataclasses.replace(P1.scenario, q0=q_over))
+    res = hj.run_batch(hj.stack_params([P1, bad]), SHORT, _keys(0, 0))
+    assert res.health.alive.tolist() == [True, False]
+    assert res.health.reason.tolist() == [0, 5] and res.health.fail_step.tolist() == [-1, 0]
+    assert hj.result_metrics(res, SHORT, 1)["fail_time"] == 0.0
+    x_init = jax.jit(lambda p, k: cl.init_state(p, SHORT, k))(bad, jax.random.PRNGKey(0))
+    for got, want in zip(jax.tree_util.tree_leaves(res.final), jax.tree_util.tree_leaves(x_init)):
+        np.testing.assert_allclose(np.asarray(got)[1], np.asarray(want), rtol=1e-13, atol=0)
 
 
 def test_healthy_run_reports_no_failure(batch_run):

@@ -18,6 +18,7 @@ import pytest
 from hydrojax import montecarlo as mc
 
 N, DURATION, PINNED, OVER = 10, 0.02, 3, 7
+OVER_CENTRE = "link over centre (actuator moment arm H(q) <= 0)"  # the core's FAIL_REASONS[5]
 CTRL = ("C1", "C2")
 
 SCRIPT = textwrap.dedent(r'''
@@ -159,23 +160,14 @@ def test_forced_failures_are_flagged_and_excluded(runs):
         assert z["param_beta"][PINNED] == 1e14 and z["param_q0"][OVER, 0] == 2.6
         assert not z[f"{c}_finite"][[PINNED, OVER]].any() and z[f"{c}_finite"].sum() == N - 2
         assert z[f"{c}_fail_reason"][PINNED] in set(mc.fail_reasons().values()) - {"ok"}
-        assert z[f"{c}_fail_reason"][OVER] == mc.RANGE_FAIL_REASON and z[f"{c}_fail_time"][OVER] == 0.0
+        assert z[f"{c}_fail_reason"][OVER] == OVER_CENTRE and z[f"{c}_fail_time"][OVER] == 0.0
         assert set(z[f"{c}_fail_reason"][z[f"{c}_finite"]]) == {"ok"}
         t = z[f"{c}_fail_time"][PINNED]
         assert 0 < t <= DURATION and np.isnan(np.delete(z[f"{c}_fail_time"], [PINNED, OVER])).all()
         assert np.isnan(z[f"{c}_rms_e1_late"][[PINNED, OVER]]).all()
         assert s[c]["failure_rate"] == pytest.approx(2 / N) and s[c]["n_failed"] == 2
-        assert sum(s[c]["failures"].values()) == 2 and s[c]["failures"][mc.RANGE_FAIL_REASON] >= 1
+        assert sum(s[c]["failures"].values()) == 2 and s[c]["failures"][OVER_CENTRE] >= 1
         assert all(v is not None for v in s[c]["rms_e1_late"]["mean"])  # NaN never reaches the statistics
-
-
-def test_combined_health_takes_the_earlier_failure():
-    h = mc._combined_health(alive=np.array([True, False, False, True, False]),
-                            fail_step=np.array([-1, 50, 50, -1, 50]), reason=np.array([0, 2, 1, 0, 4]),
-                            range_step=np.array([-1, 20, 80, 30, -1]))
-    assert h["alive"].tolist() == [True, False, False, False, False]
-    assert h["fail_step"].tolist() == [-1, 20, 50, 30, 50]
-    assert h["reason"].tolist() == [0, mc.RANGE_FAIL_CODE, 1, mc.RANGE_FAIL_CODE, 4]
 
 
 def test_failure_leaves_other_realizations_bitwise_untouched(runs):

@@ -131,16 +131,14 @@ def test_loss_terms_and_lost_or_failed_realizations():
     refs = ob.Refs(track=jnp.asarray([4.0, 2.0]), sat=jnp.asarray(0.5), effort=jnp.asarray(2.0),
                    chatter=jnp.asarray(4.0))
     acc = ob.Acc(track=jnp.asarray([10.0, 40.0]), sat=jnp.asarray([11.0, 33.0]), effort=jnp.asarray([5.0, 15.0]),
-                 chatter=jnp.asarray([9.0, 27.0]), prev_u=jnp.zeros(2), emax=jnp.asarray([0.5, 0.9]),
-                 over_centre=jnp.asarray(False))
+                 chatter=jnp.asarray([9.0, 27.0]), prev_u=jnp.zeros(2), emax=jnp.asarray([0.5, 0.9]))
     loss, raw, excluded = ob.realization_loss(spec, refs, acc, jnp.asarray(False))
     # track 1, 4 -> /ref 0.25, 2 -> weighted (0.25 + 3 * 2) / 4; sat 1, 3 -> 2 * 2 / 0.5;
     # effort 0.5, 1.5 -> 0.5 * 1 / 2; chatter 1, 3 -> 0.25 * 2 / 4
     assert abs(float(loss) - (6.25 / 4 + 8.0 + 0.25 + 0.125)) < 1e-14 and not bool(excluded)
     np.testing.assert_allclose(raw["track"], [1.0, 4.0])
     lost = acc._replace(emax=jnp.asarray([0.5, 1.5]))
-    over = acc._replace(over_centre=jnp.asarray(True))
-    for a, failed in ((lost, False), (acc, True), (over, False)):
+    for a, failed in ((lost, False), (acc, True)):
         loss, _, excluded = ob.realization_loss(spec, refs, a, jnp.asarray(failed))
         assert float(loss) == 7.0 and bool(excluded)
 

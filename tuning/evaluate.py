@@ -23,15 +23,13 @@ def sweep_metrics(problem: Problem, theta, params_all, keys_all, chunk: int) -> 
     chunk padded by repeating realization 0 and trimmed), so a sweep reuses the
     validation batch's compiled function.  Returns numpy arrays:
     rms_e1_late (n, joints), sat_fraction (n, joints), max_abs_e1 (n, joints) after
-    the start-up window, failed (n,) (the core's health check or a link over centre,
-    as ``hydrojax sweep`` counts failures), lost (n,), over_centre (n,), fail_reason (n,)
-    (the core's code).
+    the start-up window, failed (n,) (the core's health check, as ``hydrojax sweep``
+    counts failures), lost (n,), fail_reason (n,) (the core's code).
     """
     n = int(keys_all.shape[0])
     fwd = problem.forward_fn()
     refs = unit_refs(problem.cfg.n_joints, problem.dtype)
-    out = {"rms_e1_late": [], "sat_fraction": [], "max_abs_e1": [], "failed": [], "lost": [], "over_centre": [],
-           "fail_reason": []}
+    out = {"rms_e1_late": [], "sat_fraction": [], "max_abs_e1": [], "failed": [], "lost": [], "fail_reason": []}
     for start in range(0, n, chunk):
         idx = np.arange(start, min(start + chunk, n))
         pad = chunk - idx.size
@@ -48,8 +46,8 @@ def statistics(m: Mapping[str, np.ndarray]) -> dict:
     """Statistics of a sweep's metrics.
 
     rms_e1_late: mean, p50, p95, worst per joint over the realizations that did
-    not fail (the core's health check, or a link over centre: what ``hydrojax
-    sweep`` reports; a realization that lost the arm without going over centre
+    not fail (the core's health check, which flags a link over centre: what
+    ``hydrojax sweep`` reports; a realization that lost the arm without failing
     counts, with its large error);
     rms_e1_late_tracking: the same over the realizations that neither failed
     nor lost the arm; sat_fraction: mean and p95; failure_rate; lost_rate.

@@ -16,7 +16,7 @@ e1 = q - q_d the TRUE tracking error at t_k (x.plant.q, not the measurement):
         + lambda_chatter * mean_j chatter_j / ref_chatter
 
 and L = fail_penalty for a realization that failed (the core's health check,
-or a link driven over centre, H(q) <= 0, as ``hydrojax sweep`` counts it) or
+which also flags a link driven over centre, as ``hydrojax sweep`` counts it) or
 lost the arm (|e1| > lost_threshold after the start-up window: the arm was
 overpowered and left the command for good); such a realization's gradient is
 not used (``excluded``).
@@ -97,8 +97,7 @@ def unit_refs(n: int, dtype=jnp.float64) -> Refs:
 
 class Acc(NamedTuple):
     """The cost accumulator carried through the scan: sums of each term, (n,) each,
-    the previous step's usat (chatter term), max |e1| after the start-up, and
-    over_centre: () bool, some x_k had an actuator moment arm H(q_k) <= 0."""
+    the previous step's usat (chatter term) and max |e1| after the start-up."""
 
     track: object
     sat: object
@@ -106,24 +105,19 @@ class Acc(NamedTuple):
     chatter: object
     prev_u: object
     emax: object
-    over_centre: object
 
 
 def init_acc(n: int, dtype) -> Acc:
     z = jnp.zeros((n,), dtype)
-    return Acc(track=z, sat=z, effort=z, chatter=z, prev_u=z, emax=z, over_centre=jnp.zeros((), bool))
+    return Acc(track=z, sat=z, effort=z, chatter=z, prev_u=z, emax=z)
 
 
 def _phi(x):
     return jnp.sqrt(1.0 + x * x) - 1.0
 
 
-def make_extra_fn(spec: ObjectiveSpec, arm=None):
-    """``extra_fn(params, k, t, x, aux, acc) -> acc`` for ``closed_loop.run``.
-
-    arm: the arm model (``hydrojax.plant.get_arm``) for the over-centre check
-    (None: no check).
-    """
+def make_extra_fn(spec: ObjectiveSpec):
+    """``extra_fn(params, k, t, x, aux, acc) -> acc`` for ``closed_loop.run``."""
     k0 = spec.n_startup
 
     def extra_fn(params, k, t, x, aux, acc: Acc) -> Acc:
@@ -140,19 +134,9 @@ def make_extra_fn(spec: ObjectiveSpec, arm=None):
                    effort=acc.effort + jnp.where(win, un * un, 0.0),
                    chatter=acc.chatter + jnp.where(k > k0, du * du, 0.0),
                    prev_u=usat,
-                   emax=jnp.maximum(acc.emax, jnp.where(win, jnp.abs(e1), 0.0)),
-                   over_centre=acc.over_centre | _over_centre(arm, params, x))
+                   emax=jnp.maximum(acc.emax, jnp.where(win, jnp.abs(e1), 0.0)))
 
     return extra_fn
-
-
-def _over_centre(arm, params, x):
-    # The check of `hydrojax sweep` (montecarlo): past H(q) <= 0 a link is driven over
-    # centre, where the actuator geometry of MODEL.md 1.2 no longer holds.
-    if arm is None:
-        return jnp.zeros((), bool)
-    _, H = arm.geometry(params.plant, x.plant.q)
-    return jnp.any(H <= 0)
 
 
 def raw_terms(spec: ObjectiveSpec, acc: Acc) -> dict:
@@ -170,14 +154,14 @@ def is_lost(spec: ObjectiveSpec, acc: Acc):
 
 
 def is_failed(acc: Acc, failed):
-    """() bool: the core's health check failed, or a link went over centre (as ``hydrojax sweep`` counts it)."""
-    return failed | acc.over_centre
+    """() bool: the core's health check failed (as ``hydrojax sweep`` counts failures)."""
+    return failed
 
 
 def realization_loss(spec: ObjectiveSpec, refs: Refs, acc: Acc, failed):
     """(loss (), raw terms dict, excluded ()) of one realization.
 
-    A failed (``is_failed``: the core's health check or over centre) or lost
+    A failed (``is_failed``: the core's health check) or lost
     (``is_lost``) realization has the loss
     ``fail_penalty`` and ``excluded`` True: its value ranks gains, its gradient
     (through a trajectory that broke or left the workspace) is not used.

@@ -20,7 +20,6 @@ import jax.numpy as jnp
 
 from hydrojax import closed_loop as cl
 from hydrojax.config import Config
-from hydrojax.plant import get_arm
 
 from .objective import ObjectiveSpec, Refs, init_acc, is_failed, make_extra_fn, realization_loss
 from .space import GainSpace
@@ -67,7 +66,7 @@ class Problem:
     def run_one(self, theta, params, key) -> cl.RunResult:
         p = self.space.apply(params, theta)
         acc0 = init_acc(self.cfg.n_joints, self.dtype)
-        extra_fn = make_extra_fn(self.spec, get_arm(self.cfg.sim["arm"]))
+        extra_fn = make_extra_fn(self.spec)
         return cl.run(p, self.sim, key, extra_init=acc0, extra_fn=extra_fn)
 
     def loss_one(self, theta, params, key, refs: Refs):
@@ -77,7 +76,6 @@ class Problem:
         loss, raw, excluded = realization_loss(self.spec, refs, res.extra, ~res.health.alive)
         summ = res.metrics.summary(self.sim)
         aux = {"raw": raw, "failed": failed, "excluded": excluded, "lost": excluded & ~failed,
-               "over_centre": res.extra.over_centre,
                "max_abs_e1": res.extra.emax, "rms_e1_late": summ["rms_e1_late"],
                "sat_fraction": summ["sat_fraction"], "fail_reason": res.health.reason}
         return loss, aux
