@@ -227,13 +227,30 @@ def _check(params: Params, cfg: SimConfig, x: ClosedLoopState):
 
 
 def _rk4(params, cfg, x, t, noise):
+    """Classical RK4 over the whole closed-loop pytree; noise held over the step.
+
+    Stages 2-4 are one ``lax.scan`` over their coefficients rather than three
+    inlined copies of the vector field: XLA:CPU then compiles the field twice,
+    not four times, and the step runs about twice as fast for small batches
+    (fewer, better-fused kernels), with the same arithmetic in the same order
+    (x + dt/6 (((d1 + 2 d2) + 2 d3) + d4)).
+    """
     dt = cfg.dt
     d1, aux = vector_field(params, cfg, x, t, noise)
-    d2, _ = vector_field(params, cfg, _tree_axpy(0.5 * dt, d1, x), t + 0.5 * dt, noise)
-    d3, _ = vector_field(params, cfg, _tree_axpy(0.5 * dt, d2, x), t + 0.5 * dt, noise)
-    d4, _ = vector_field(params, cfg, _tree_axpy(dt, d3, x), t + dt, noise)
-    x_new = jax.tree_util.tree_map(
-        lambda xi, a, b, c, e: xi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + e), x, d1, d2, d3, d4)
+    dtype = t.dtype
+    # stages 2-4: (offset of the stage's input along the previous slope and of its
+    # time, weight in the sum)
+    a = jnp.asarray([0.5 * dt, 0.5 * dt, dt], dtype)
+    w = jnp.asarray([2.0, 2.0, 1.0], dtype)
+
+    def stage(c, aw):
+        acc, d = c
+        ai, wi = aw
+        di, _ = vector_field(params, cfg, _tree_axpy(ai, d, x), t + ai, noise)
+        return (_tree_axpy(wi, di, acc), di), None
+
+    (acc, _), _ = jax.lax.scan(stage, (d1, d1), (a, w))
+    x_new = jax.tree_util.tree_map(lambda xi, s: xi + (dt / 6.0) * s, x, acc)
     return x_new, d1, aux
 
 
@@ -313,7 +330,10 @@ def init_carry(params: Params, cfg: SimConfig, key, x0: Optional[ClosedLoopState
         rec0 = jax.tree_util.tree_map(jnp.zeros_like,
                                       _final_observables(params, cfg, key, x0, jnp.int32(0)))
     return Carry(k=jnp.int32(0), x=x0,
-                 health=Health(alive=reason0 == 0, fail_step=jnp.where(reason0 == 0, -1, 0).astype(jnp.int32),
+                 # Strong dtypes: a weakly typed leaf here would differ from step's output
+                 # and compile the scan a second time for the next chunk.
+                 health=Health(alive=jnp.asarray(reason0 == 0, dtype=bool),
+                               fail_step=jnp.where(reason0 == 0, -1, 0).astype(jnp.int32),
                                reason=reason0.astype(jnp.int32)),
                  metrics=_init_metrics(cfg.n_joints, x0.plant.q.dtype), extra=extra_init, rec=rec0)
 

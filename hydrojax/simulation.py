@@ -74,21 +74,49 @@ def _cached(name, factory, *args):
     return _CACHE[key]
 
 
+def _spread(tree, batch: int):
+    """Pad the batch to a multiple of the local device count and shard it over them
+    (returns the tree and the sharding, None for one device).
+
+    Several host devices (``hydrojax compare`` makes one per core) or GPUs then
+    run their share of the realizations at the same time; with one device the
+    batch is left as it is.  Padding repeats the last realization.
+    """
+    devs = jax.local_devices()
+    if len(devs) < 2 or batch < 2:
+        return tree, None
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    nd = min(len(devs), batch)
+    size = -(-batch // nd) * nd
+    pad = (lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], size - batch, axis=0)])) if size > batch else None
+    if pad is not None:
+        tree = jax.tree_util.tree_map(pad, tree)
+    sharding = NamedSharding(Mesh(np.array(devs[:nd]), ("r",)), PartitionSpec("r"))
+    return jax.device_put(tree, sharding), sharding
+
+
 def run_batch(params_b, cfg: cl.SimConfig, keys, progress: bool | str = False,
               chunk_steps: int = TARGET_CHUNK_STEPS) -> cl.RunResult:
     """Run a batch of realizations (leading axis of ``params_b`` and ``keys``).
 
     Returns the batched ``RunResult`` as numpy arrays.  Records of a chunk are
     moved to host memory as it finishes.  ``progress`` shows a tqdm bar
-    (a string sets its label).
+    (a string sets its label).  With several local devices the batch is
+    split over them (``_spread``).
     """
+    batch = int(jax.tree_util.tree_leaves(keys)[0].shape[0])
+    (params_b, keys), sharding = _spread((params_b, keys), batch)
     n_blocks = cfg.n_steps // cfg.record_every
     per_call = _chunk_blocks(n_blocks, cfg.record_every, chunk_steps) if n_blocks else 0
     init = _cached("init", _init_fn, cfg)
     carry = init(params_b, keys)
+    if sharding is not None:
+        # init leaves what is equal across the batch (the initial weights) replicated;
+        # advance returns it sharded: one layout for both, or advance compiles twice.
+        carry = jax.device_put(carry, sharding)
     chunks = []
     bar = None
-    batch = int(jax.tree_util.tree_leaves(keys)[0].shape[0])
     if progress:
         from tqdm.auto import tqdm
         bar = tqdm(total=cfg.n_steps, unit="step", desc=progress if isinstance(progress, str) else "simulate",
@@ -116,6 +144,7 @@ def run_batch(params_b, cfg: cl.SimConfig, keys, progress: bool | str = False,
             jax.tree_util.tree_map(lambda x: np.zeros((x.shape[0], 0) + x.shape[1:], x.dtype), carry.rec)
     fin = _cached("finish", _finish_fn, cfg)
     out = jax.device_get(fin(params_b, keys, carry, records))
+    out = jax.tree_util.tree_map(lambda x: x[:batch], out)  # drop _spread's padding
     if bar is not None:
         bar.update(cfg.n_steps - bar.n)
         bar.close()

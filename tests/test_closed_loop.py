@@ -332,6 +332,16 @@ def test_link_over_centre_is_a_failure_from_the_initial_state_on():
         np.testing.assert_allclose(np.asarray(got)[1], np.asarray(want), rtol=1e-13, atol=0)
 
 
+def test_initial_carry_has_the_types_of_a_stepped_one():
+    """Same shapes, dtypes and weak types before and after a step: otherwise every
+    chunked run (and the sweep's ahead-of-time compiled advance) compiles the scan twice."""
+    key = jax.random.PRNGKey(0)
+    c0 = jax.eval_shape(lambda: cl.init_carry(P1, SHORT, key))
+    c1 = jax.eval_shape(lambda c: cl.step(P1, SHORT, key, c), c0)
+    sig = lambda c: [(a.shape, a.dtype, a.weak_type) for a in jax.tree_util.tree_leaves(c)]
+    assert sig(c0) == sig(c1)
+
+
 def test_healthy_run_reports_no_failure(batch_run):
     np.testing.assert_array_equal(np.asarray(batch_run.health.alive), True)
     np.testing.assert_array_equal(np.asarray(batch_run.health.reason), 0)

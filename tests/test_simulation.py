@@ -163,3 +163,40 @@ def test_stack_params_adds_a_leading_axis():
     assert pb.gains.k1.shape == (3, 2) and pb.gains.G_W2.shape == (3,)
     np.testing.assert_array_equal(np.asarray(pb.gains.k3[:, 0]), [300.0, 350.0, 300.0])
     np.testing.assert_array_equal(np.asarray(pb.variant.use_nn), [1.0, 1.0, 0.0])
+
+
+SPREAD_SCRIPT = r'''
+import sys
+import jax
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp
+import numpy as np
+import hydrojax as hj
+assert len(jax.devices()) == 2
+cfg = hj.default_config().with_sim(duration=0.02, record_every=10)
+pb = hj.stack_params([cfg.params(c) for c in ("C1", "C2", "C3")])
+keys = jnp.stack([jax.random.PRNGKey(s) for s in (4, 5, 6)])
+res = hj.run_batch(pb, cfg.sim_config(), keys, chunk_steps=50)  # four chunks: the carry stays sharded
+np.savez(sys.argv[1], **res.records, **{"m_" + k: v for k, v in res.metrics._asdict().items()},
+         alive=res.health.alive)
+'''
+
+
+def test_batch_spread_over_two_host_devices_equals_one_device(tmp_path, chunk_runs):
+    """With two host devices run_batch pads the 3 realizations to 4 and shards them
+    2 + 2; the padding is dropped and each agrees with the one-device batch to rounding."""
+    import os
+    import subprocess
+    import sys
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    out = tmp_path / "two.npz"
+    subprocess.run([sys.executable, "-c", SPREAD_SCRIPT, str(out)], check=True, env=env, timeout=600)
+    two = dict(np.load(out))
+    _, one = chunk_runs
+    assert two["alive"].tolist() == [True, True, True]
+    for name in hj.RECORD_FIELDS:
+        a, b = two[name], one.records[name]
+        assert a.shape == b.shape, name
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * max(np.abs(b).max(), 1e-300), err_msg=name)
+    for k, v in one.metrics._asdict().items():
+        np.testing.assert_allclose(two["m_" + k], v, rtol=1e-9, err_msg=k)
