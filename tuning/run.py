@@ -267,7 +267,8 @@ def _write_report(path, ctx, res, stats, summary, tuned):
         ("Held-out comparison", (f"{tc['evaluation']['n']} held-out realizations (seed {ctx.seeds['heldout']}), "
                                  f"{summary['eval_duration']} s each, never used for training or validation. "
                                  "Mean and p95 over the realizations that did not fail (the core's health check, "
-                                 "or link 1 driven over centre, H(q) <= 0, as `hydrojax sweep` counts failures); "
+                                 "which includes link 1 driven over centre, H(q) <= 0, as `hydrojax sweep` counts "
+                                 "failures); "
                                  "'tracking only' also leaves out those that lost the arm (|e1| > "
                                  f"{prob.spec.lost_threshold} rad after the start-up window), whose share is "
                                  "'lost'.\n\n" + rp.results_table(stats)) if stats else
