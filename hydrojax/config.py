@@ -71,7 +71,8 @@ def _coerce(section: str, key: str, value, kind, n: int) -> np.ndarray:
         what = ("a single number" if kind == "scalar" else
                 f"{n} per-joint values (or one number for all joints)" if kind == "joint" else
                 f"a list of exactly {kind} numbers")
-        raise ConfigError(f"{where} has {arr.size} value(s); expected {what}")
+        got = f"{arr.size} value(s)" if arr.ndim <= 1 else f"shape {arr.shape}"
+        raise ConfigError(f"{where} has {got}; expected {what}")
     if not np.all(np.isfinite(arr)):
         raise ConfigError(f"{where} = {value!r}: values must be finite")
     return arr

@@ -47,6 +47,11 @@ def test_wrong_number_of_values_is_named(section, key, value):
     assert "expected" in msg
 
 
+def test_nested_list_is_refused_with_its_shape():
+    msg = _raises({"gains": {"k1": [[80.0, 500.0], [80.0, 500.0]]}}, "k1", "shape (2, 2)", "2 per-joint values")
+    assert "4 value" not in msg
+
+
 @pytest.mark.parametrize("key", ["k1", "k2", "k3", "ke", "wo1", "wo2", "wc1", "wc2", "G_W2", "G_dc", "e0", "M_V3"])
 @pytest.mark.parametrize("bad", [0.0, -1.0])
 def test_non_positive_gain_is_refused(key, bad):
