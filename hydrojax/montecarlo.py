@@ -285,7 +285,6 @@ def _csv_text(cols: Sequence[tuple[str, np.ndarray]]) -> str:
 
 # ----------------------------------------------------------------------------- engine
 def _mesh(devices):
-    import jax
     from jax.sharding import Mesh
     return Mesh(np.asarray(devices), ("r",))
 
@@ -318,14 +317,10 @@ def _engine(scfg, mesh, n_calls: int):
     if key in _FN_CACHE:
         return _FN_CACHE[key]
     import jax
-    import jax.numpy as jnp
     from jax.sharding import PartitionSpec as P
 
     from . import closed_loop as cl
     from .params import Params
-    from .plant import get_arm
-
-    arm = get_arm(scfg.arm)
 
     def params_of(pl, sc, rest):
         nominal, gains, variant = rest

@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
-from typing import Mapping, Optional, Sequence
+from typing import Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -78,9 +78,10 @@ def _spread(tree, batch: int):
     """Pad the batch to a multiple of the local device count and shard it over them
     (returns the tree and the sharding, None for one device).
 
-    Several host devices (``hydrojax compare`` makes one per core) or GPUs then
-    run their share of the realizations at the same time; with one device the
-    batch is left as it is.  Padding repeats the last realization.
+    Several GPUs, or host devices (``XLA_FLAGS=--xla_force_host_platform_device_count=N``
+    set before JAX starts), then run their share of the realizations at the same
+    time; with one device the batch is left as it is.  Padding repeats the last
+    realization.
     """
     devs = jax.local_devices()
     if len(devs) < 2 or batch < 2:
