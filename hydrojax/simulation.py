@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -20,7 +20,7 @@ from . import closed_loop as cl
 from . import io
 from .config import Config, default_config
 
-__all__ = ["Result", "stack_params", "run_batch", "simulate", "compare", "result_metrics",
+__all__ = ["Result", "stack_params", "run_batch", "batch_sharding", "shard_batched", "simulate", "compare", "result_metrics",
            "write_result", "TARGET_CHUNK_STEPS"]
 
 TARGET_CHUNK_STEPS = 10_000  # steps per jitted call: progress granularity vs call overhead
@@ -74,6 +74,50 @@ def _cached(name, factory, *args):
     return _CACHE[key]
 
 
+def _mesh(devs):
+    from jax.sharding import Mesh
+    key = tuple(d.id for d in devs)
+    if ("mesh",) + key not in _CACHE:
+        _CACHE[("mesh",) + key] = Mesh(np.array(devs), ("r",))
+    return _CACHE[("mesh",) + key]
+
+
+def batch_sharding(batch: int):
+    """The sharding that splits a leading batch axis of ``batch`` over the local devices,
+    or None (one device, or a batch the device count does not divide)."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    devs = jax.local_devices()
+    if len(devs) < 2 or batch < 2 or batch % len(devs):
+        return None
+    return NamedSharding(_mesh(devs), PartitionSpec("r"))
+
+
+def shard_batched(fn: Callable, batch_argnums: tuple) -> Callable:
+    """Wrap a jitted ``fn`` so its batched arguments are split over the local devices.
+
+    The arguments at ``batch_argnums`` (pytrees with one leading batch axis)
+    are sharded along it when the device count divides the batch, every other
+    array argument is replicated, so each device runs its share of the
+    realizations (GPUs, or host devices: both CPU cores).  The same layout on
+    every call: the function compiles once.  With one device (or an indivisible
+    batch) ``fn`` runs as it is.  Nothing about the arithmetic of a realization
+    changes; reductions over the batch may add in another order.
+    """
+    def call(*args):
+        batch = int(jax.tree_util.tree_leaves(args[batch_argnums[0]])[0].shape[0])
+        sh = batch_sharding(batch)
+        if sh is None:
+            return fn(*args)
+        from jax.sharding import NamedSharding, PartitionSpec
+        rep = NamedSharding(sh.mesh, PartitionSpec())
+        args = [jax.device_put(a, sh if i in batch_argnums else rep) for i, a in enumerate(args)]
+        return fn(*args)
+
+    call.__wrapped__ = fn
+    return call
+
+
 def _spread(tree, batch: int):
     """Pad the batch to a multiple of the local device count and shard it over them
     (returns the tree and the sharding, None for one device).
@@ -83,17 +127,15 @@ def _spread(tree, batch: int):
     time; with one device the batch is left as it is.  Padding repeats the last
     realization.
     """
-    devs = jax.local_devices()
-    if len(devs) < 2 or batch < 2:
+    nd = min(len(jax.local_devices()), batch)
+    if nd < 2:
         return tree, None
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-    nd = min(len(devs), batch)
     size = -(-batch // nd) * nd
     pad = (lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], size - batch, axis=0)])) if size > batch else None
     if pad is not None:
         tree = jax.tree_util.tree_map(pad, tree)
-    sharding = NamedSharding(Mesh(np.array(devs[:nd]), ("r",)), PartitionSpec("r"))
+    from jax.sharding import NamedSharding, PartitionSpec
+    sharding = NamedSharding(_mesh(jax.local_devices()[:nd]), PartitionSpec("r"))
     return jax.device_put(tree, sharding), sharding
 
 

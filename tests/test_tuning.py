@@ -351,3 +351,59 @@ def test_a_few_iterations_lower_the_training_loss(tiny):
     for k in t.space.keys:
         assert np.all(np.asarray(g[k]) >= t.space.lo[k]) and np.all(np.asarray(g[k]) <= t.space.hi[k])
     assert math.isfinite(res.best_val)
+
+
+SHARD_SCRIPT = r'''
+import sys, math
+import numpy as np, jax
+jax.config.update("jax_enable_x64", True)
+assert len(jax.devices()) == 2
+import hydrojax as hj
+from tuning import objective as ob, optimize as opt
+from tuning.problem import make_problem
+from tuning.realizations import draw
+from tuning.space import make_space
+from hydrojax.simulation import batch_sharding
+cfg = hj.default_config().with_values({"scenario": {"q0": [1.05, 0.5]}}).with_sim(duration=0.02)
+space = make_space(cfg, "C1")
+spec = ob.ObjectiveSpec(n_steps=cfg.n_steps, n_startup=50, lambda_sat=1.0)
+prob = make_problem(cfg, "C1", space, spec, block=20)
+DIST = (("plant", "beta", "scale", 0.7, 1.3), ("plant", "JL", "uniform", 5.0, 25.0))
+params_b, keys = draw(DIST, cfg, 0, range(4))
+assert batch_sharding(4) is not None and batch_sharding(3) is None
+theta0 = space.init_theta()
+refs = ob.unit_refs(2)
+oc = opt.OptimizerConfig(learning_rate=0.05, warmup=0)
+o = opt.make_optimizer(oc, 3)
+update = opt.make_update(prob, o)
+theta, state = theta0, o.init(theta0)
+for _ in range(2):  # twice: the second call reuses the first's compiled layout
+    theta, state, info = update(theta, state, params_b, keys, refs)
+losses, aux = prob.forward_fn()(theta, params_b, keys, refs)
+assert len(losses.sharding.device_set) == int(sys.argv[2])
+np.savez(sys.argv[1], losses=np.asarray(losses), gnorm=np.asarray(info["grad_norm"]),
+         **{"theta_" + k: np.asarray(v) for k, v in theta.items()})
+'''
+
+
+def test_tuning_batches_split_over_two_host_devices_equal_one_device(tmp_path):
+    """`hydrojax tune` runs with one host device per core: the update and the
+    forward pass shard the batch 2 + 2 and give the one-device numbers."""
+    import os
+    import subprocess
+    import sys
+    out = {}
+    for nd in (1, 2):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={nd}", JAX_PLATFORMS="cpu")
+        path = tmp_path / f"d{nd}.npz"
+        script = SHARD_SCRIPT if nd == 2 else SHARD_SCRIPT.replace("assert len(jax.devices()) == 2", "").replace(
+            "assert batch_sharding(4) is not None and batch_sharding(3) is None", "assert batch_sharding(4) is None")
+        subprocess.run([sys.executable, "-c", script, str(path), str(nd)], check=True, env=env, timeout=600)
+        out[nd] = dict(np.load(path))
+    assert set(out[1]) == set(out[2])
+    assert np.all(np.isfinite(out[1]["losses"])) and float(out[1]["gnorm"]) > 0
+    # the batch reductions (gradient sum, global norm) may add in another order;
+    # Adam's g / sqrt(v) carries that rounding into theta at ~1e-11
+    for k in out[1]:
+        np.testing.assert_allclose(out[2][k], out[1][k], rtol=1e-12 if k in ("losses", "gnorm") else 1e-9,
+                                   atol=1e-14, err_msg=k)

@@ -47,6 +47,9 @@ def add_tune_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="the quick preset (minutes; short horizon, small batch)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz")
     p.add_argument("--out", metavar="DIR", type=Path, required=True, help="output folder")
+    p.add_argument("--devices", type=int, metavar="N", default=None,
+                   help="CPU host devices the batches are split over (default: one per core; GPUs are used as "
+                        "they are)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=handler)
     return p
@@ -57,6 +60,11 @@ def _log(msg: str) -> None:
 
 
 def handler(args) -> int:
+    from hydrojax.montecarlo import configure_host
+
+    # Before JAX starts its backend: one host device per core, so training,
+    # validation and held-out batches run on both cores (as `hydrojax sweep` does).
+    configure_host(devices=args.devices)
     import jax
 
     jax.config.update("jax_enable_x64", True)

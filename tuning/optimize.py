@@ -35,6 +35,7 @@ import numpy as np
 import optax
 
 from hydrojax import io
+from hydrojax.simulation import shard_batched
 
 from .objective import Refs, aggregate_weights, unit_refs
 from .problem import Problem
@@ -119,7 +120,7 @@ def make_update(problem: Problem, optimizer: optax.GradientTransformation):
                 "sat_fraction": aux["sat_fraction"], "losses": losses, "grad": grad}
         return theta_out, opt_out, info
 
-    return jax.jit(update)
+    return shard_batched(jax.jit(update), (2, 3))
 
 
 # ---------------------------------------------------------------------------

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 
 from hydrojax import closed_loop as cl
 from hydrojax.config import Config
+from hydrojax.simulation import shard_batched
 
 from .objective import ObjectiveSpec, Refs, init_acc, is_failed, make_extra_fn, realization_loss
 from .space import GainSpace
@@ -85,7 +86,7 @@ class Problem:
         """jit(theta, params_b, keys, refs) -> (losses (B,), aux batch)."""
         if "_fwd" not in self.__dict__:
             f = jax.vmap(self.loss_one, in_axes=(None, 0, 0, None))
-            object.__setattr__(self, "_fwd", jax.jit(f))
+            object.__setattr__(self, "_fwd", shard_batched(jax.jit(f), (1, 2)))
         return self.__dict__["_fwd"]
 
     def population_forward_fn(self):
@@ -94,7 +95,7 @@ class Problem:
         if "_pop" not in self.__dict__:
             per_r = jax.vmap(self.loss_one, in_axes=(None, 0, 0, None))
             f = jax.vmap(lambda th, p, k, r: per_r(th, p, k, r)[0], in_axes=(0, None, None, None))
-            object.__setattr__(self, "_pop", jax.jit(f))
+            object.__setattr__(self, "_pop", shard_batched(jax.jit(f), (1, 2)))
         return self.__dict__["_pop"]
 
     def value_and_grad_one(self):
@@ -133,7 +134,7 @@ class Problem:
     def grad_fn(self):
         """jit of ``per_realization_grad``."""
         if "_grad" not in self.__dict__:
-            object.__setattr__(self, "_grad", jax.jit(self.per_realization_grad()))
+            object.__setattr__(self, "_grad", shard_batched(jax.jit(self.per_realization_grad()), (1, 2)))
         return self.__dict__["_grad"]
 
 
