@@ -7,13 +7,13 @@ this table written out)::
     controller = "C1"           # C1, C2 or C3
     distribution = "robustness" # realizations: a packaged name or a TOML path
     keys = [...]                # tuned gains (default: tuning.space.DEFAULT_KEYS)
-    duration = 20.0             # [s] training horizon (overrides [sim] duration)
-    startup = 2.0               # [s] excluded from the tracking/effort/chatter terms
-    batch = 8                   # training realizations per iteration
-    iterations = 60
+    duration = 4.0              # [s] training horizon (overrides [sim] duration); 20 = the paper's
+    startup = 1.0               # [s] excluded from the tracking/effort/chatter terms
+    batch = 4                   # training realizations per iteration (a multiple of the devices)
+    iterations = 24
     seed = 0                    # training, validation, held-out and baseline seeds derive from it
     block = 0                   # checkpoint block [steps]; 0 = about sqrt(N)
-    checkpoint_every = 5        # [iterations]
+    checkpoint_every = 4        # [iterations]
     grad_mode = "reverse"       # "reverse" (value_and_grad + checkpointing) or "forward" (jvp)
 
     [objective]                 # tuning.objective
@@ -28,7 +28,7 @@ this table written out)::
     lambda_chatter = 0.0
     fail_penalty = 10.0         # the loss of a realization that fails or loses the arm
     lost_threshold = 1.0        # [rad] |e1| above it after the start-up = lost (0 = off)
-    transform = "none"          # or "log": log1p of each normalized tracking term (robust to outliers)
+    transform = "log"           # or "none"; "log": log1p of each normalized tracking term (robust to outliers)
 
     [bounds]                    # tuning.space: factors and per-key [lo, hi]
     rate_factor = 10.0
@@ -47,18 +47,18 @@ this table written out)::
     b2 = 0.999
 
     [validation]
-    n = 16                      # validation realizations
-    every = 5                   # [iterations]
-    patience = 4                # validations without improvement before stopping (0 = never)
+    n = 8                       # validation realizations
+    every = 4                   # [iterations]
+    patience = 3                # validations without improvement before stopping (0 = never)
     min_delta = 0.0             # relative improvement that counts
 
     [evaluation]
     n = 256                     # held-out realizations
-    duration = 0.0              # [s] held-out horizon; 0 = the training duration
+    duration = 20.0             # [s] held-out horizon; 0 = the training duration
     chunk = 64                  # realizations per compiled call of the held-out sweep
 
     [baseline]
-    methods = ["random", "cem"] # equal-budget baselines ("random", "cem"; [] = none)
+    methods = ["random"]        # equal-budget baselines ("random", "cem"; [] = none)
     cem_population = 8
     cem_elite = 2
     cem_init_std = 0.5          # [log units]
@@ -82,19 +82,19 @@ from .space import DEFAULT_FACTORS, DEFAULT_KEYS
 __all__ = ["DEFAULTS", "TuningConfig", "load_tuning", "preset_path", "PRESETS"]
 
 DEFAULTS: dict[str, dict[str, Any]] = {
-    "tuning": {"controller": "C1", "distribution": "robustness", "keys": list(DEFAULT_KEYS), "duration": 20.0,
-               "startup": 2.0, "batch": 8, "iterations": 60, "seed": 0, "block": 0, "checkpoint_every": 5,
+    "tuning": {"controller": "C1", "distribution": "robustness", "keys": list(DEFAULT_KEYS), "duration": 4.0,
+               "startup": 1.0, "batch": 4, "iterations": 24, "seed": 0, "block": 0, "checkpoint_every": 4,
                "grad_mode": "reverse"},
     "objective": {"aggregate": "mean", "alpha": 0.25, "joint_weights": [1.0, 1.0], "ref_scale": "auto",
                   "lambda_sat": 1.0, "sat_ref": "auto", "sat_scale": 1.0, "lambda_effort": 0.0,
                   "lambda_chatter": 0.0, "fail_penalty": 10.0, "lost_threshold": 1.0,
-                  "transform": "none"},
+                  "transform": "log"},
     "bounds": dict(DEFAULT_FACTORS),
     "optimizer": {"learning_rate": 0.05, "warmup": 5, "schedule": "cosine", "final_fraction": 0.1,
                   "clip_norm": 1.0, "b1": 0.9, "b2": 0.999},
-    "validation": {"n": 16, "every": 5, "patience": 4, "min_delta": 0.0},
-    "evaluation": {"n": 256, "duration": 0.0, "chunk": 64},
-    "baseline": {"methods": ["random", "cem"], "cem_population": 8, "cem_elite": 2, "cem_init_std": 0.5},
+    "validation": {"n": 8, "every": 4, "patience": 3, "min_delta": 0.0},
+    "evaluation": {"n": 256, "duration": 20.0, "chunk": 64},
+    "baseline": {"methods": ["random"], "cem_population": 8, "cem_elite": 2, "cem_init_std": 0.5},
 }
 PRESETS = ("default", "quick")
 
