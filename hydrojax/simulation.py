@@ -20,8 +20,8 @@ from . import closed_loop as cl
 from . import io
 from .config import Config, default_config
 
-__all__ = ["Result", "stack_params", "run_batch", "batch_sharding", "shard_batched", "simulate", "compare", "result_metrics",
-           "write_result", "TARGET_CHUNK_STEPS"]
+__all__ = ["Result", "stack_params", "run_batch", "batch_sharding", "shard_batched", "simulate", "compare",
+           "result_metrics", "write_result", "TARGET_CHUNK_STEPS"]
 
 TARGET_CHUNK_STEPS = 10_000  # steps per jitted call: progress granularity vs call overhead
 
@@ -74,23 +74,21 @@ def _cached(name, factory, *args):
     return _CACHE[key]
 
 
-def _mesh(devs):
-    from jax.sharding import Mesh
-    key = tuple(d.id for d in devs)
-    if ("mesh",) + key not in _CACHE:
-        _CACHE[("mesh",) + key] = Mesh(np.array(devs), ("r",))
-    return _CACHE[("mesh",) + key]
+def _sharding(devs):
+    """Split a leading batch axis over ``devs`` (the mesh built once per device set)."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = _cached("mesh", lambda *ds: Mesh(np.array(ds), ("r",)), *devs)
+    return NamedSharding(mesh, PartitionSpec("r"))
 
 
 def batch_sharding(batch: int):
     """The sharding that splits a leading batch axis of ``batch`` over the local devices,
     or None (one device, or a batch the device count does not divide)."""
-    from jax.sharding import NamedSharding, PartitionSpec
-
     devs = jax.local_devices()
     if len(devs) < 2 or batch < 2 or batch % len(devs):
         return None
-    return NamedSharding(_mesh(devs), PartitionSpec("r"))
+    return _sharding(devs)
 
 
 def shard_batched(fn: Callable, batch_argnums: tuple) -> Callable:
@@ -134,8 +132,7 @@ def _spread(tree, batch: int):
     pad = (lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], size - batch, axis=0)])) if size > batch else None
     if pad is not None:
         tree = jax.tree_util.tree_map(pad, tree)
-    from jax.sharding import NamedSharding, PartitionSpec
-    sharding = NamedSharding(_mesh(jax.local_devices()[:nd]), PartitionSpec("r"))
+    sharding = _sharding(jax.local_devices()[:nd])
     return jax.device_put(tree, sharding), sharding
 
 
