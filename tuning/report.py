@@ -156,16 +156,21 @@ def _fmt(v):
 
 
 def results_table(stats: Mapping[str, dict], base: str = "Table 2") -> str:
-    """Markdown: per gain set, mean and p95 of rms_e1_late per joint (all realizations that
-    did not fail), mean / Table 2, the mean over realizations that kept tracking, the lost
-    and failure rates and the mean saturated fraction."""
-    lines = ["| gains | mean rms_e1_late [rad] | p95 [rad] | mean / Table 2 | mean, tracking only [rad] | "
-             "lost | failed | mean sat_fraction |", "|---|---|---|---|---|---|---|---|"]
+    """Markdown: per gain set, mean, p50 and p95 of rms_e1_late per joint (all realizations
+    that did not fail), mean and p50 / Table 2's, the mean over realizations that kept
+    tracking, the lost and failure rates and the mean saturated fraction.  The median
+    sits beside the mean because a few realizations can set the mean of a sweep."""
+    lines = ["| gains | mean rms_e1_late [rad] | p50 [rad] | p95 [rad] | mean / Table 2 | p50 / Table 2 | "
+             "mean, tracking only [rad] | lost | failed | mean sat_fraction |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     b = np.asarray(stats[base]["rms_e1_late"]["mean"])
+    b50 = np.asarray(stats[base]["rms_e1_late"]["p50"])
     for name, s in stats.items():
-        m = np.asarray(s["rms_e1_late"]["mean"])
-        lines.append(f"| {name} | {_fmt(m.tolist())} | {_fmt(s['rms_e1_late']['p95'])} | "
-                     f"{_fmt((m / b).tolist())} | {_fmt(s['rms_e1_late_tracking']['mean'])} | "
+        r = s["rms_e1_late"]
+        m, m50 = np.asarray(r["mean"]), np.asarray(r["p50"])
+        lines.append(f"| {name} | {_fmt(m.tolist())} | {_fmt(r['p50'])} | {_fmt(r['p95'])} | "
+                     f"{_fmt((m / b).tolist())} | {_fmt((m50 / b50).tolist())} | "
+                     f"{_fmt(s['rms_e1_late_tracking']['mean'])} | "
                      f"{s['lost_rate']:.3g} | {s['failure_rate']:.3g} | {_fmt(s['sat_fraction']['mean'])} |")
     return "\n".join(lines)
 
