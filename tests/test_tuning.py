@@ -108,6 +108,18 @@ def test_tuning_config_errors_name_the_key():
     assert quick["tuning"]["duration"] < 5 and quick["evaluation"]["n"] >= 256
 
 
+def test_default_preset_file_is_the_defaults_table():
+    """tuning/configs/default.toml is DEFAULTS written out (what the README and
+    `hydrojax tune` with no options run): every key, every value, nothing more."""
+    import tomllib
+
+    from tuning.config import DEFAULTS, preset_path
+    written = tomllib.loads(preset_path("default").read_text())
+    assert written == {s: dict(v) for s, v in DEFAULTS.items()}
+    # the default run trains on short horizons and judges on the paper's 20 s
+    assert written["tuning"]["duration"] < written["evaluation"]["duration"] == 20.0
+
+
 def test_cvar_weights_are_the_empirical_cvar():
     rng = np.random.default_rng(0)
     losses = rng.lognormal(size=13)
