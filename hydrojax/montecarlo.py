@@ -106,14 +106,47 @@ def _backend_started() -> bool:
         return "jax" in sys.modules
 
 
+_YNN_FLAG = "xla_cpu_experimental_ynn_fusion_type"
+
+
+def _xla_knows(flag: str) -> bool:
+    """Whether the installed jaxlib defines an XLA flag (XLA aborts on an unknown one).
+
+    jaxlib has no API for this before the backend starts, so the flag's name
+    is looked up in its shared library (memory-mapped; the name sits near the
+    start, a miss scans the file once).
+    """
+    import glob
+    import importlib.util
+    import mmap
+
+    spec = importlib.util.find_spec("jaxlib")
+    if spec is None or not spec.origin:
+        return False
+    libs = sorted(glob.glob(os.path.join(os.path.dirname(spec.origin), "*.so")), key=os.path.getsize, reverse=True)
+    for path in libs[:1]:
+        try:
+            with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
+                return m.find(flag.encode()) >= 0
+        except (OSError, ValueError):
+            return False
+    return False
+
+
 def configure_host(devices: Optional[int] = None, allow_fma: bool = False) -> dict:
     """Set ``XLA_FLAGS`` for sweeps before JAX starts its backend.
 
     Adds ``--xla_force_host_platform_device_count`` (``devices``, default
-    ``os.cpu_count()``) and, unless ``allow_fma``, ``--xla_cpu_max_isa=AVX``
-    (see the module docstring), each only when ``XLA_FLAGS`` does not already
-    set it.  Returns ``{"xla_flags": ..., "applied": bool}``; ``applied`` is
-    False (and nothing changes) once the backend has started.
+    ``os.cpu_count()``), unless ``allow_fma`` ``--xla_cpu_max_isa=AVX`` (see
+    the module docstring), and ``--xla_cpu_experimental_ynn_fusion_type=``
+    (an empty list: no YNNPACK fusions) where the installed XLA has that flag,
+    each only when ``XLA_FLAGS`` does not already set it.  XLA:CPU hands the
+    networks' small batched reductions (x^T V under vmap, (B, 7, 13) -> (B, 13))
+    to YNNPACK, which first materializes the broadcast operand and is ~3x
+    slower on them than XLA's own loop; without it the C1 sweep runs 1.44x as
+    fast (block 256, one core, float64; benchmarks/bench_sweep.py).  Returns
+    ``{"xla_flags": ..., "applied": bool}``; ``applied`` is False (and nothing
+    changes) once the backend has started.
     """
     flags = os.environ.get("XLA_FLAGS", "")
     if _backend_started():
@@ -123,6 +156,8 @@ def configure_host(devices: Optional[int] = None, allow_fma: bool = False) -> di
         add.append(f"--xla_force_host_platform_device_count={int(devices or os.cpu_count() or 1)}")
     if not allow_fma and "xla_cpu_max_isa" not in flags:
         add.append(f"--xla_cpu_max_isa={_NO_FMA_ISA}")
+    if "xla_cpu_experimental_ynn_fusion_type" not in flags and _xla_knows(_YNN_FLAG):
+        add.append(f"--{_YNN_FLAG}=")
     if add:
         os.environ["XLA_FLAGS"] = " ".join([flags] + add).strip()
     return {"xla_flags": os.environ.get("XLA_FLAGS", ""), "applied": True}
@@ -135,8 +170,12 @@ def _numerics() -> str:
     if platform != "cpu":
         return platform
     import re
-    isa = re.findall(r"--xla_cpu_max_isa=(\S+)", os.environ.get("XLA_FLAGS", ""))
-    return "cpu-no-fma" if isa and isa[-1].upper() in ("SSE4_2", "AVX") else "cpu-fma"
+    flags = os.environ.get("XLA_FLAGS", "")
+    isa = re.findall(r"--xla_cpu_max_isa=(\S+)", flags)
+    ynn = re.findall(r"--xla_cpu_experimental_ynn_fusion_type=(\S*)", flags)
+    base = "cpu-no-fma" if isa and isa[-1].upper() in ("SSE4_2", "AVX") else "cpu-fma"
+    # YNNPACK's reductions may add in another order than XLA's loops.
+    return base + ("-no-ynn" if ynn and not ynn[-1] else "")
 
 
 # ----------------------------------------------------------------------------- results
