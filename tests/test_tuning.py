@@ -104,8 +104,15 @@ def test_tuning_config_errors_name_the_key():
         load_tuning(overrides={"tuning": {"duration": 1.0, "startup": 1.0}})
     with pytest.raises(hj.ConfigError, match=r"aggregate"):
         load_tuning(overrides={"objective": {"aggregate": "max"}})
+    with pytest.raises(hj.ConfigError, match=r"\[validation\] duration = 0.5 s must be 0 .* longer than "
+                                             r"\[tuning\] startup = 1.0 s"):
+        load_tuning(overrides={"validation": {"duration": 0.5}})
+    with pytest.raises(hj.ConfigError, match=r"\[validation\] duration = -1.*>= 0"):
+        load_tuning(overrides={"validation": {"duration": -1.0}})
     quick = load_tuning(preset="quick")
     assert quick["tuning"]["duration"] < 5 and quick["evaluation"]["n"] >= 256
+    assert quick.val_duration() == quick["tuning"]["duration"]  # 0 = the training horizon
+    assert load_tuning().val_duration() == 20.0
 
 
 def test_default_preset_file_is_the_defaults_table():
@@ -419,3 +426,31 @@ def test_tuning_batches_split_over_two_host_devices_equal_one_device(tmp_path):
     for k in out[1]:
         np.testing.assert_allclose(out[2][k], out[1][k], rtol=1e-12 if k in ("losses", "gnorm") else 1e-9,
                                    atol=1e-14, err_msg=k)
+
+
+def test_validation_judges_gains_on_its_own_horizon_with_its_own_scales():
+    """[validation] duration: the best gains (and early stopping, and the baselines'
+    choice) are judged on the validation horizon, normalized there by Table 2."""
+    from tuning import baselines as bl
+    from tuning.run import build
+    cfg = hj.default_config().with_values(Q0_ON_COMMAND)
+    over = {"tuning": {"duration": 0.03, "startup": 0.01, "batch": 2, "iterations": 2, "keys": ["k1", "wo1"]},
+            "validation": {"n": 2, "every": 1, "duration": 0.06, "patience": 0},
+            "evaluation": {"n": 0}, "baseline": {"methods": []}}
+    ctx = build(cfg, load_tuning(overrides=over))
+    st = ctx.setup
+    assert ctx.problem.cfg.n_steps == 300 and st.val_problem.cfg.n_steps == 600
+    assert st.val_problem.spec.n_startup == ctx.problem.spec.n_startup == 100
+    v = st.validate(ctx.theta0)
+    assert v == opt.validate(st.val_problem, ctx.theta0, st.params_v, st.keys_v, st.val_refs)
+    # each normalizer is Table 2's own term on its horizon: the longer window's tracking differs
+    assert not np.allclose(np.asarray(st.val_refs.track), np.asarray(st.refs.track), rtol=1e-3)
+    assert v["objective"] != opt.validate(ctx.problem, ctx.theta0, st.params_v, st.keys_v, st.refs)["objective"]
+    # the baselines choose with the same validation (candidate 0 = Table 2)
+    r = bl.random_search(ctx.problem, ctx.theta0, 1, 1, st.draw_batch(0), st.refs,
+                         lambda th: st.validate(th)["objective"], 0)
+    assert r.best_val == v["objective"]
+    # duration 0 = the training horizon: no second problem; another horizon, another fingerprint
+    same = build(cfg, load_tuning(overrides={**over, "validation": {**over["validation"], "duration": 0.0}}))
+    assert same.setup.val_problem is None and same.setup.val_refs is None
+    assert same.setup.fingerprint != st.fingerprint

@@ -55,14 +55,11 @@ def batch_objective(problem: Problem, theta, params_b, keys, refs) -> float:
     return float(jnp.sum(jnp.where(ok, w * losses, 0.0)))
 
 
-def _validate_obj(problem, theta, params_v, keys_v, refs):
-    from .optimize import validate
-    return validate(problem, theta, params_v, keys_v, refs)["objective"]
-
-
-def random_search(problem: Problem, theta0, n_candidates: int, n_validate: int, train_batch, params_v, keys_v,
-                  refs, seed: int, log: Callable | None = None) -> BaselineResult:
-    """Random search (see the module docstring); ``train_batch = (params_b, keys)``."""
+def random_search(problem: Problem, theta0, n_candidates: int, n_validate: int, train_batch, refs,
+                  validate: Callable, seed: int, log: Callable | None = None) -> BaselineResult:
+    """Random search (see the module docstring); ``train_batch = (params_b, keys)`` is scored with
+    ``refs``; ``validate(theta) -> float`` is the gradient run's validation objective
+    (``TrainSetup.validate``: the same realizations and horizon)."""
     t0 = time.perf_counter()
     space = problem.space
     lo, hi = space.flat_log_bounds(problem.dtype)
@@ -81,7 +78,7 @@ def random_search(problem: Problem, theta0, n_candidates: int, n_validate: int, 
     n_val = max(1, min(int(n_validate), n_candidates))
     best_val, best_c = np.inf, 0
     for c in order[:n_val]:
-        v = _validate_obj(problem, space.unravel(flat[c]), params_v, keys_v, refs)
+        v = validate(space.unravel(flat[c]))
         hist[c]["val_objective"] = v
         if v < best_val:
             best_val, best_c = v, int(c)
@@ -94,9 +91,10 @@ def random_search(problem: Problem, theta0, n_candidates: int, n_validate: int, 
 
 
 def cem(problem: Problem, theta0, n_generations: int, population: int, elite: int, init_std: float,
-        n_validate: int, draw_batch: Callable, params_v, keys_v, refs, seed: int,
+        n_validate: int, draw_batch: Callable, refs, validate: Callable, seed: int,
         log: Callable | None = None) -> BaselineResult:
-    """Cross-entropy method (see the module docstring); ``draw_batch(g)`` gives generation g's batch."""
+    """Cross-entropy method (see the module docstring); ``draw_batch(g)`` gives generation g's batch,
+    scored with ``refs``; ``validate(theta) -> float`` as in ``random_search``."""
     t0 = time.perf_counter()
     space = problem.space
     lo, hi = space.flat_log_bounds(problem.dtype)
@@ -112,7 +110,7 @@ def cem(problem: Problem, theta0, n_generations: int, population: int, elite: in
         nonlocal best_val, best_theta, n_vals
         if g in val_at:
             th = space.unravel(jnp.clip(mean, lo, hi))
-            v = _validate_obj(problem, th, params_v, keys_v, refs)
+            v = validate(th)
             n_vals += 1
             if v < best_val:
                 best_val, best_theta = v, th

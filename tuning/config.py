@@ -49,6 +49,7 @@ this table written out)::
     [validation]
     n = 8                       # validation realizations
     every = 4                   # [iterations]
+    duration = 20.0             # [s] validation horizon (selects the best gains); 0 = the training duration
     patience = 3                # validations without improvement before stopping (0 = never)
     min_delta = 0.0             # relative improvement that counts
 
@@ -92,7 +93,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "bounds": dict(DEFAULT_FACTORS),
     "optimizer": {"learning_rate": 0.05, "warmup": 5, "schedule": "cosine", "final_fraction": 0.1,
                   "clip_norm": 1.0, "b1": 0.9, "b2": 0.999},
-    "validation": {"n": 8, "every": 4, "patience": 3, "min_delta": 0.0},
+    "validation": {"n": 8, "every": 4, "duration": 20.0, "patience": 3, "min_delta": 0.0},
     "evaluation": {"n": 256, "duration": 20.0, "chunk": 64},
     "baseline": {"methods": ["random"], "cem_population": 8, "cem_elite": 2, "cem_init_std": 0.5},
 }
@@ -108,7 +109,7 @@ _POS = {("tuning", "duration"), ("optimizer", "learning_rate"), ("optimizer", "c
 _NONNEG = {("tuning", "startup"), ("objective", "lambda_sat"), ("objective", "lambda_effort"),
            ("objective", "lambda_chatter"), ("objective", "fail_penalty"), ("objective", "lost_threshold"),
            ("optimizer", "final_fraction"),
-           ("validation", "min_delta"), ("evaluation", "duration")}
+           ("validation", "min_delta"), ("validation", "duration"), ("evaluation", "duration")}
 _CHOICES = {("tuning", "controller"): ("C1", "C2", "C3"), ("tuning", "grad_mode"): ("reverse", "forward"),
             ("objective", "aggregate"): ("mean", "cvar"), ("objective", "transform"): ("none", "log"),
             ("optimizer", "schedule"): ("cosine", "constant")}
@@ -155,6 +156,10 @@ class TuningConfig:
         d = float(self.table["evaluation"]["duration"])
         return d if d > 0 else float(self.table["tuning"]["duration"])
 
+    def val_duration(self) -> float:
+        d = float(self.table["validation"]["duration"])
+        return d if d > 0 else float(self.table["tuning"]["duration"])
+
 
 def _merge(base, over):
     out = copy.deepcopy({s: dict(v) for s, v in base.items()})
@@ -193,6 +198,10 @@ def _validate(t):
     tu = t["tuning"]
     if tu["startup"] >= tu["duration"]:
         raise ConfigError(f"[tuning] startup = {tu['startup']} s must be shorter than duration = {tu['duration']} s")
+    vd = t["validation"]["duration"]
+    if 0 < vd <= tu["startup"]:
+        raise ConfigError(f"[validation] duration = {vd} s must be 0 (the training duration) or longer than "
+                          f"[tuning] startup = {tu['startup']} s")
     if not isinstance(tu["keys"], list) or not all(isinstance(k, str) for k in tu["keys"]):
         raise ConfigError(f"[tuning] keys = {tu['keys']!r}: expected a list of gain names")
     if not isinstance(tu["distribution"], str):

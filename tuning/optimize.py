@@ -189,7 +189,9 @@ class TrainSetup:
     without improvement before stopping, 0 = never stop early); min_delta:
     relative improvement that counts; checkpoint_every (iterations; 0 = only
     at the end); fingerprint: identifies the setup so a checkpoint of another
-    setup is refused.
+    setup is refused; val_problem, val_refs: the problem (horizon) and
+    normalizers validation runs on (None: ``problem`` and ``refs``), so the
+    best gains can be chosen on a longer horizon than the gradient sees.
     """
 
     problem: Problem
@@ -204,6 +206,14 @@ class TrainSetup:
     min_delta: float = 0.0
     checkpoint_every: int = 10
     fingerprint: str = ""
+    val_problem: Optional[Problem] = None
+    val_refs: Optional[Refs] = None
+
+    def validate(self, theta) -> dict:
+        """Objective and metrics of ``theta`` on the validation realizations and horizon."""
+        prob = self.problem if self.val_problem is None else self.val_problem
+        refs = self.refs if self.val_refs is None else self.val_refs
+        return validate(prob, theta, self.params_v, self.keys_v, refs)
 
 
 @dataclasses.dataclass
@@ -283,7 +293,7 @@ def train(setup: TrainSetup, theta0: Mapping, checkpoint_dir: Optional[Path] = N
             log(f"resuming from {ckpt} at iteration {st['iteration']}")
     if st is None:
         t0 = time.perf_counter()
-        val = validate(prob, theta0, setup.params_v, setup.keys_v, setup.refs)
+        val = setup.validate(theta0)
         row = {"iteration": 0, "loss": float("nan"), "grad_norm": float("nan"), "applied": True, "n_dropped": 0,
                "n_failed": 0, "n_lost": 0, "val_objective": val["objective"], "val_rms_e1_late": val["rms_e1_late"],
                "val_sat_fraction": val["sat_fraction"], "val_failure_rate": val["failure_rate"],
@@ -318,7 +328,7 @@ def train(setup: TrainSetup, theta0: Mapping, checkpoint_dir: Optional[Path] = N
                 log(f"iteration {i}: no usable gradient ({int(info['n_dropped'])} of the batch dropped: "
                     "non-finite, failed or lost); update skipped")
         if i % setup.val_every == 0 or i == setup.iterations:
-            val = validate(prob, theta, setup.params_v, setup.keys_v, setup.refs)
+            val = setup.validate(theta)
             st["n_validations"] += 1
             row.update(val_objective=val["objective"], val_rms_e1_late=val["rms_e1_late"],
                        val_sat_fraction=val["sat_fraction"], val_failure_rate=val["failure_rate"],

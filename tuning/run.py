@@ -38,7 +38,7 @@ from .problem import make_problem
 from .realizations import draw, noise_enabled, resolve
 from .space import make_space
 
-__all__ = ["TuneContext", "build", "tune", "measure_ratio"]
+__all__ = ["TuneContext", "build", "tune", "measure_ratio", "horizon_problem"]
 
 
 @dataclasses.dataclass(eq=False)
@@ -53,6 +53,16 @@ class TuneContext:
     seeds: dict
     dist: object
     backend: str
+
+
+def horizon_problem(prob, duration: float):
+    """``prob`` on another horizon (forward use: validation, held-out evaluation); itself if the same."""
+    if abs(duration - float(prob.cfg.sim["duration"])) < 1e-12:
+        return prob
+    cfg_e = prob.cfg.with_sim(duration=duration)
+    spec_e = dataclasses.replace(prob.spec, n_steps=cfg_e.n_steps,
+                                 n_startup=min(prob.spec.n_startup, cfg_e.n_steps - 2))
+    return make_problem(cfg_e, prob.controller, prob.space, spec_e, block=None, grad_mode=prob.grad_mode)
 
 
 def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> TuneContext:
@@ -87,10 +97,17 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
     theta0 = space.init_theta(cfg_t.dtype)
     if log:
         log(f"realizations: {backend} ({dist}); training horizon {cfg_t.sim['duration']} s = {cfg_t.n_steps} steps, "
-            f"checkpoint block {problem.block}; measuring Table 2 reference scales on {V} validation realizations")
+            f"checkpoint block {problem.block}; validation {V} realizations x {tcfg.val_duration()} s; "
+            "measuring Table 2 reference scales on them")
     ref_scale = None if ob["ref_scale"] == "auto" else np.broadcast_to(np.asarray(ob["ref_scale"], float), (n,))
     sat_ref = None if ob["sat_ref"] == "auto" else float(ob["sat_ref"])
     refs = auto_refs(problem, theta0, params_v, keys_v, ref_scale, sat_ref)
+    # Validation picks the best gains (and stops early) on its own horizon, with
+    # its own normalizers (each term 1 for Table 2 there): the gradient sees
+    # short horizons, the gains are judged on the long one.
+    val_problem = horizon_problem(problem, tcfg.val_duration())
+    val_refs = refs if val_problem is problem else auto_refs(val_problem, theta0, params_v, keys_v, ref_scale,
+                                                             sat_ref)
     B = t["batch"]
     controller = t["controller"]
 
@@ -103,7 +120,8 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
                        params_v=params_v, keys_v=keys_v, refs=refs, iterations=t["iterations"],
                        val_every=tcfg["validation"]["every"], patience=tcfg["validation"]["patience"],
                        min_delta=tcfg["validation"]["min_delta"], checkpoint_every=t["checkpoint_every"],
-                       fingerprint=fp)
+                       fingerprint=fp, val_problem=None if val_problem is problem else val_problem,
+                       val_refs=None if val_problem is problem else val_refs)
     return TuneContext(cfg=cfg_t, tcfg=tcfg, problem=problem, setup=setup, theta0=theta0, seeds=seeds, dist=dist,
                        backend=backend)
 
@@ -179,27 +197,25 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
     units = res.iterations_done * B * ratio
     methods = tcfg["baseline"]["methods"]
     base_results = {}
+
+    def val_objective(theta):
+        return setup.validate(theta)["objective"]
+
     if "random" in methods:
         n_cand = max(1, int(round(units / B)))
         base_results["random search"] = bl.random_search(prob, ctx.theta0, n_cand, res.n_validations,
-                                                         setup.draw_batch(0), setup.params_v, setup.keys_v,
-                                                         setup.refs, ctx.seeds["baseline"], log)
+                                                         setup.draw_batch(0), setup.refs, val_objective,
+                                                         ctx.seeds["baseline"], log)
     if "cem" in methods:
         P, E = tcfg["baseline"]["cem_population"], tcfg["baseline"]["cem_elite"]
         gens = max(1, int(round(units / (P * B))))
         base_results["CEM"] = bl.cem(prob, ctx.theta0, gens, P, E, tcfg["baseline"]["cem_init_std"],
-                                     res.n_validations, setup.draw_batch, setup.params_v, setup.keys_v, setup.refs,
+                                     res.n_validations, setup.draw_batch, setup.refs, val_objective,
                                      ctx.seeds["baseline"] + 1, log)
 
     # -- held-out evaluation -----------------------------------------------
     d_eval = tcfg.eval_duration()
-    if abs(d_eval - float(ctx.cfg.sim["duration"])) < 1e-12:
-        eval_problem = prob
-    else:
-        cfg_e = ctx.cfg.with_sim(duration=d_eval)
-        spec_e = dataclasses.replace(prob.spec, n_steps=cfg_e.n_steps,
-                                     n_startup=min(prob.spec.n_startup, cfg_e.n_steps - 2))
-        eval_problem = make_problem(cfg_e, prob.controller, prob.space, spec_e, block=None, grad_mode=prob.grad_mode)
+    eval_problem = horizon_problem(prob, d_eval)
     gainsets = {"Table 2": ctx.theta0, "tuned (gradient)": res.best_theta}
     for name, r in base_results.items():
         gainsets[name] = r.best_theta
@@ -228,6 +244,7 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
                         "best_val": r.best_val} for name, r in base_results.items()}}
     summary = {"controller": prob.controller, "command": command, "seeds": ctx.seeds, "distribution": str(ctx.dist),
                "backend": ctx.backend, "train_duration": float(ctx.cfg.sim["duration"]), "eval_duration": d_eval,
+               "val_duration": tcfg.val_duration(),
                "best_iteration": res.best_iteration, "best_val": res.best_val,
                "table2_val": res.history[0]["val_objective"], "stopped_early": res.stopped_early,
                "skipped_updates": res.skipped, "iterations_done": res.iterations_done, "cost": cost,
@@ -273,7 +290,9 @@ def _write_report(path, ctx, res, stats, summary, tuned):
                                  f"{prob.spec.lost_threshold} rad after the start-up window), whose share is "
                                  "'lost'.\n\n" + rp.results_table(stats)) if stats else
          "skipped ([evaluation] n = 0)"),
-        ("Training", f"{res.iterations_done} iterations of batch {tc['tuning']['batch']} "
+        ("Training", f"{res.iterations_done} iterations of batch {tc['tuning']['batch']} on "
+                     f"{summary['train_duration']} s horizons, validated on {tc['validation']['n']} realizations "
+                     f"x {summary['val_duration']} s every {tc['validation']['every']} iterations "
                      f"({'stopped early on validation' if res.stopped_early else 'no early stop'}); best validation "
                      f"objective {res.best_val:.4g} at iteration {res.best_iteration} (Table 2: "
                      f"{summary['table2_val']:.4g}). Skipped updates (no usable gradient: every realization "
