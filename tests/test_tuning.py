@@ -127,6 +127,31 @@ def test_default_preset_file_is_the_defaults_table():
     assert written["tuning"]["duration"] < written["evaluation"]["duration"] == 20.0
 
 
+def test_heldout_statistics_and_the_within_capacity_column():
+    from tuning import evaluate as ev
+    from tuning import report as rp
+    rng = np.random.default_rng(3)
+    n = 40
+    rms = rng.lognormal(-8, 2, size=(n, 2))
+    failed = np.zeros(n, bool)
+    failed[[1, 7]] = True
+    lost = np.zeros(n, bool)
+    lost[[2, 7]] = True
+    ratio = rng.uniform(0.3, 1.2, size=(n, 2))
+    m = {"rms_e1_late": rms, "sat_fraction": rng.uniform(0, 0.1, (n, 2)), "failed": failed, "lost": lost}
+    st = ev.statistics(m, ratio)
+    within = ~failed & np.all(ratio <= 1.0, axis=1)
+    np.testing.assert_allclose(st["rms_e1_late_within_capacity"]["mean"], rms[within].mean(0), rtol=1e-14)
+    np.testing.assert_allclose(st["rms_e1_late"]["p95"], np.percentile(rms[~failed], 95, axis=0), rtol=1e-14)
+    np.testing.assert_allclose(st["rms_e1_late_tracking"]["mean"], rms[~failed & ~lost].mean(0), rtol=1e-14)
+    assert st["beyond_capacity_rate"] == np.mean(np.any(ratio > 1.0, axis=1))
+    assert st["failure_rate"] == 2 / n and st["lost_rate"] == 1 / n  # 7 failed: not also lost
+    half = dict(m, rms_e1_late=0.5 * rms)
+    table = rp.results_table({"Table 2": st, "tuned": ev.statistics(half, ratio)})
+    assert "within capacity / Table 2" in table and table.splitlines()[-1].count("0.5, 0.5") == 3
+    assert "within capacity" not in rp.results_table({"Table 2": ev.statistics(m)})
+
+
 def test_cvar_weights_are_the_empirical_cvar():
     rng = np.random.default_rng(0)
     losses = rng.lognormal(size=13)

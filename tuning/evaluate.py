@@ -8,12 +8,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hydrojax import capacity
 from hydrojax import closed_loop as cl
 
 from .objective import unit_refs
 from .problem import Problem
 
-__all__ = ["sweep_metrics", "statistics", "trajectories"]
+__all__ = ["sweep_metrics", "capacity_ratios", "statistics", "trajectories"]
 
 
 def sweep_metrics(problem: Problem, theta, params_all, keys_all, chunk: int) -> dict:
@@ -42,7 +43,16 @@ def sweep_metrics(problem: Problem, theta, params_all, keys_all, chunk: int) -> 
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
-def statistics(m: Mapping[str, np.ndarray]) -> dict:
+def capacity_ratios(problem: Problem, params_all) -> np.ndarray:
+    """(n, joints) the largest required / available actuator torque along each
+    realization's reference in the late window (``hydrojax.capacity``): above 1
+    the reference is beyond the arm there, whatever the gains."""
+    T = float(problem.cfg.sim["duration"])
+    f = jax.jit(jax.vmap(lambda p: capacity.max_capacity_ratio(p, problem.cfg.sim["arm"], 0.5 * T, T)))
+    return np.asarray(f(params_all))
+
+
+def statistics(m: Mapping[str, np.ndarray], capacity_ratio=None) -> dict:
     """Statistics of a sweep's metrics.
 
     rms_e1_late: mean, p50, p95, worst per joint over the realizations that did
@@ -50,7 +60,10 @@ def statistics(m: Mapping[str, np.ndarray]) -> dict:
     ``hydrojax sweep`` reports; a realization that lost the arm without failing
     counts, with its large error);
     rms_e1_late_tracking: the same over the realizations that neither failed
-    nor lost the arm; sat_fraction: mean and p95; failure_rate; lost_rate.
+    nor lost the arm; sat_fraction: mean and p95; failure_rate; lost_rate;
+    with ``capacity_ratio`` (n, joints) also rms_e1_late_within_capacity (the
+    realizations that did not fail and whose every joint stays within its
+    force capacity, ratio <= 1) and beyond_capacity_rate (ratio > 1 on a joint).
     """
     failed = np.asarray(m["failed"], bool)
     lost = np.asarray(m["lost"], bool) & ~failed
@@ -65,7 +78,12 @@ def statistics(m: Mapping[str, np.ndarray]) -> dict:
                 "p95": np.percentile(r, 95, axis=0).tolist(), "worst": r.max(0).tolist()}
 
     s = s_all[~failed]
-    return {"rms_e1_late": pct(r_all[~failed]), "rms_e1_late_tracking": pct(r_all[~failed & ~lost]),
+    extra = {}
+    if capacity_ratio is not None:
+        beyond = np.any(np.asarray(capacity_ratio) > 1.0, axis=1)
+        extra = {"rms_e1_late_within_capacity": pct(r_all[~failed & ~beyond]),
+                 "beyond_capacity_rate": float(beyond.mean())}
+    return {**extra, "rms_e1_late": pct(r_all[~failed]), "rms_e1_late_tracking": pct(r_all[~failed & ~lost]),
             "sat_fraction": {"mean": (s.mean(0) if s.size else np.full(s_all.shape[1], np.nan)).tolist(),
                              "p95": (np.percentile(s, 95, axis=0) if s.size
                                      else np.full(s_all.shape[1], np.nan)).tolist()},

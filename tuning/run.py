@@ -156,16 +156,17 @@ def measure_ratio(ctx: TuneContext, history: list, repeats: int = 2) -> dict:
 def _stats_and_metrics(ctx, gainsets: dict, n_eval: int, eval_problem, log):
     params_h, keys_h = draw(ctx.dist, eval_problem.cfg, ctx.seeds["heldout"], range(n_eval), ctx.problem.controller)
     chunk = min(ctx.tcfg["evaluation"]["chunk"], n_eval)
+    ratio = ev.capacity_ratios(eval_problem, params_h)
     metrics, stats = {}, {}
     for name, th in gainsets.items():
         t0 = time.perf_counter()
         m = ev.sweep_metrics(eval_problem, th, params_h, keys_h, chunk)
         metrics[name] = m
-        stats[name] = ev.statistics(m)
+        stats[name] = ev.statistics(m, ratio)
         if log:
             log(f"held-out {name}: mean rms_e1_late {stats[name]['rms_e1_late']['mean']} "
                 f"({time.perf_counter() - t0:.1f} s)")
-    return params_h, keys_h, metrics, stats
+    return params_h, keys_h, metrics, stats, ratio
 
 
 def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progress: bool = True,
@@ -223,9 +224,9 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
     rp.plot_curves(out / "loss.png", res.history, res.best_iteration)
     stats, metrics = {}, {}
     if n_eval:
-        params_h, keys_h, metrics, stats = _stats_and_metrics(ctx, gainsets, n_eval, eval_problem, log)
-        io.save_npz(out / "heldout.npz", **{f"{name.split(' ')[0].lower()}_{k}": v for name, m in metrics.items()
-                                            for k, v in m.items()})
+        params_h, keys_h, metrics, stats, ratio = _stats_and_metrics(ctx, gainsets, n_eval, eval_problem, log)
+        io.save_npz(out / "heldout.npz", capacity_ratio=ratio,
+                    **{f"{name.split(' ')[0].lower()}_{k}": v for name, m in metrics.items() for k, v in m.items()})
         rp.plot_cdf(out / "cdf_rms_e1_late.png", metrics,
                     f"held-out sweep: {n_eval} realizations of {ctx.dist}, {d_eval} s, seed {ctx.seeds['heldout']}")
         p_one, k_one, which = jax.tree_util.tree_map(lambda x: x[0], params_h), keys_h[0], "held-out"
@@ -288,7 +289,11 @@ def _write_report(path, ctx, res, stats, summary, tuned):
                                  "failures); "
                                  "'tracking only' also leaves out those that lost the arm (|e1| > "
                                  f"{prob.spec.lost_threshold} rad after the start-up window), whose share is "
-                                 "'lost'.\n\n" + rp.results_table(stats)) if stats else
+                                 "'lost'; 'within capacity' leaves out the realizations whose reference asks a "
+                                 "joint for more torque than its pressure limits allow in the late window "
+                                 "(hydrojax.capacity: beyond the arm for any gains; "
+                                 f"{100 * next(iter(stats.values())).get('beyond_capacity_rate', 0.0):.1f} % of "
+                                 "them).\n\n" + rp.results_table(stats)) if stats else
          "skipped ([evaluation] n = 0)"),
         ("Training", f"{res.iterations_done} iterations of batch {tc['tuning']['batch']} on "
                      f"{summary['train_duration']} s horizons, validated on {tc['validation']['n']} realizations "

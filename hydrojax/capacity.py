@@ -1,0 +1,72 @@
+"""Force capacity along the reference: can a realization be tracked at all?
+
+Whatever the controller, an actuator cannot push harder than its chamber
+pressures allow.  With Pa, Pb in [Pr, Ps] (MODEL.md 1.3) the actuator torque
+``Tc = H(q) (Aa Pa - Ab Pb)`` (1.1) lies in ``H [Aa Pr - Ab Ps, Aa Ps - Ab Pr]``.
+Perfect tracking asks for the true plant's inverse dynamics along q_d::
+
+    Tc_req = J(q_d) qdd_d + Vc(q_d, qd_d) qd_d + G(q_d) + Ff(qd_d) + Fe(q_d, qd_d) + fd(t)
+
+``capacity_ratio`` is Tc_req over the capacity in the direction asked; its
+maximum over a window above 1 means that part of the window is beyond the
+actuator for any gains.  It is a static bound: the valve's flow limit (how
+fast the pressures can move) only narrows what is reachable, so a maximum
+<= 1 is necessary for tracking, not sufficient.
+
+Robustness sweeps use it to tell the controller's errors from the arm's: on
+the ``robustness`` distribution the ~5 % of realizations whose reference
+exceeds link 1's capacity in the late window carry ~95 % of the mean late
+tracking error of every gain set tried (README, gain tuning).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .params import Params, PlantParams, ScenarioParams
+from .plant import get_arm
+from .scenario import command
+
+__all__ = ["required_torque", "torque_limits", "capacity_ratio", "max_capacity_ratio"]
+
+
+def required_torque(arm, p: PlantParams, sc: ScenarioParams, t):
+    """Tc_req (n,) [N m]: the actuator torques that keep q = q_d exactly at time ``t`` [s]."""
+    c = command(sc, t)
+    Ff = p.Bv * c.qd + p.Fc * jnp.tanh(c.qd / 0.01)  # the plant's friction law (plant_derivative)
+    fd = sc.fd_amp * jnp.sin(sc.fd_freq * t + sc.fd_phase)
+    return (arm.inertia(p, c.q) @ c.qdd + arm.coriolis(p, c.q, c.qd) @ c.qd + arm.gravity(p, c.q) + Ff
+            + arm.unmodelled_torque(sc.Fe_coef, c.q, c.qd) + fd)
+
+
+def torque_limits(arm, p: PlantParams, q):
+    """(lo, hi) (n,) [N m]: the actuator torque range at ``q`` with both pressures in [Pr, Ps]."""
+    _, H = arm.geometry(p, q)
+    a, b = H * (p.Aa * p.Pr - p.Ab * p.Ps), H * (p.Aa * p.Ps - p.Ab * p.Pr)
+    return jnp.minimum(a, b), jnp.maximum(a, b)
+
+
+def capacity_ratio(arm, p: PlantParams, sc: ScenarioParams, t):
+    """(n,) Tc_req / (the limit in its direction) at time ``t``: > 1 is beyond the actuator."""
+    tau = required_torque(arm, p, sc, t)
+    lo, hi = torque_limits(arm, p, command(sc, t).q)
+    # lo < 0 < hi for any working actuator (Aa Ps > Ab Pr and Aa Pr < Ab Ps): one
+    # of the two quotients is negative, the other is the share of the limit used.
+    return jnp.maximum(tau / hi, tau / lo)
+
+
+def max_capacity_ratio(params: Params, arm_name: str, t_from: float, t_to: float, dt: float = 1e-3):
+    """(n,) the largest ``capacity_ratio`` on the grid t_from, t_from + dt, ... <= t_to [s].
+
+    One realization (vmap it over a batch); ``t_from = duration / 2`` matches
+    the window of ``rms_e1_late``.
+    """
+    if not (0.0 <= t_from <= t_to) or dt <= 0:
+        raise ValueError(f"capacity window t_from = {t_from}, t_to = {t_to}, dt = {dt}: need 0 <= t_from <= t_to "
+                         "and dt > 0")
+    arm = get_arm(arm_name)
+    dtype = jnp.asarray(params.plant.Ps).dtype
+    n_pts = int((t_to - t_from) / dt + 1e-9) + 1
+    ts = t_from + dt * jnp.arange(n_pts, dtype=dtype)
+    r = jax.vmap(lambda t: capacity_ratio(arm, params.plant, params.scenario, t))(ts)
+    return jnp.max(r, axis=0)

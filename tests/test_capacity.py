@@ -1,0 +1,88 @@
+"""Force capacity along the reference (hydrojax.capacity): the required torque is
+the true plant's inverse dynamics, the limits are the actuator torque at the
+pressure bounds, and the windowed maximum is the maximum of the pointwise ratio."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hydrojax as hj
+from hydrojax import capacity as cap
+from hydrojax import plant as pl
+from hydrojax.scenario import command
+
+CASES = [("two_link", pl.TwoLinkArm()), ("one_link", pl.OneLinkArm())]
+
+
+def _params(name):
+    return hj.default_config(name).params("C1")
+
+
+@pytest.mark.parametrize("name, arm", CASES, ids=[c[0] for c in CASES])
+@pytest.mark.parametrize("t", [0.3, 2.7, 13.1])
+def test_required_torque_makes_the_plant_follow_the_reference(name, arm, t):
+    """On q = q_d, qdot = qd_d with chamber pressures giving Tc = Tc_req, the
+    plant's own vector field accelerates exactly as the reference does."""
+    p = _params(name)
+    c = command(p.scenario, jnp.asarray(t))
+    tau = cap.required_torque(arm, p.plant, p.scenario, t)
+    _, H = arm.geometry(p.plant, c.q)
+    Pb = 0.4 * p.plant.Ps * jnp.ones_like(c.q)
+    Pa = (tau / H + p.plant.Ab * Pb) / p.plant.Aa
+    x = pl.PlantState(q=c.q, qdot=c.qd, Pa=Pa, Pb=Pb)
+    dx, _ = pl.plant_derivative(arm, p.plant, p.scenario, x, jnp.zeros_like(c.q), t)
+    np.testing.assert_allclose(dx.qdot, c.qdd, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(c.qdd))))
+    np.testing.assert_allclose(dx.q, c.qd, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("name, arm", CASES, ids=[c[0] for c in CASES])
+def test_at_rest_the_required_torque_is_the_balanced_start(name, arm):
+    """No motion, no disturbance: Tc_req is gravity, which the balanced initial
+    pressures of MODEL.md 1.7 supply, plus the unmodelled torque at rest (its
+    c4 q2 term on link 2)."""
+    p = _params(name)
+    sc = dataclasses.replace(p.scenario, cmd_amp=0.0 * p.scenario.cmd_amp, fd_amp=0.0 * p.scenario.fd_amp)
+    q = command(sc, jnp.asarray(1.0)).q
+    tau = cap.required_torque(arm, p.plant, sc, 1.0)
+    Pa, Pb = pl.balanced_pressures(arm, p.plant, q)
+    _, H = arm.geometry(p.plant, q)
+    fe = arm.unmodelled_torque(sc.Fe_coef, q, jnp.zeros_like(q))
+    np.testing.assert_allclose(tau, H * (p.plant.Aa * Pa - p.plant.Ab * Pb) + fe, rtol=1e-12)
+    lo, hi = cap.torque_limits(arm, p.plant, q)
+    np.testing.assert_allclose(cap.capacity_ratio(arm, p.plant, sc, 1.0),
+                               np.where(tau > 0, tau / hi, tau / lo), rtol=1e-14)
+
+
+def test_limits_are_the_torque_at_the_pressure_bounds_and_the_ratio_reaches_one_there():
+    arm, p = pl.TwoLinkArm(), _params("two_link")
+    q = jnp.asarray([0.9, 0.4])
+    _, H = arm.geometry(p.plant, q)
+    lo, hi = cap.torque_limits(arm, p.plant, q)
+    P = p.plant
+    np.testing.assert_allclose(hi, H * (P.Aa * P.Ps - P.Ab * P.Pr), rtol=1e-14)
+    np.testing.assert_allclose(lo, H * (P.Aa * P.Pr - P.Ab * P.Ps), rtol=1e-14)
+    assert np.all(np.asarray(lo) < 0) and np.all(np.asarray(hi) > 0)
+    # a disturbance that asks exactly the upper limit at t: ratio 1 on that joint
+    t = 2.0
+    sc0 = dataclasses.replace(p.scenario, fd_amp=0.0 * p.scenario.fd_amp)
+    tau0 = cap.required_torque(arm, P, sc0, t)
+    lo_t, hi_t = cap.torque_limits(arm, P, command(sc0, jnp.asarray(t)).q)
+    s = jnp.sin(p.scenario.fd_freq * t + p.scenario.fd_phase)
+    sc1 = dataclasses.replace(sc0, fd_amp=(hi_t - tau0) / s)
+    np.testing.assert_allclose(cap.capacity_ratio(arm, P, sc1, t), [1.0, 1.0], rtol=1e-12)
+
+
+def test_window_maximum_is_the_pointwise_maximum_and_vmaps():
+    p = _params("two_link")
+    arm = pl.TwoLinkArm()
+    got = cap.max_capacity_ratio(p, "two_link", 10.0, 10.5, 0.01)
+    ts = 10.0 + 0.01 * np.arange(51)
+    want = np.max([np.asarray(cap.capacity_ratio(arm, p.plant, p.scenario, t)) for t in ts], axis=0)
+    np.testing.assert_allclose(got, want, rtol=1e-14)
+    batch = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), p)
+    b = jax.vmap(lambda q: cap.max_capacity_ratio(q, "two_link", 10.0, 10.5, 0.01))(batch)
+    np.testing.assert_allclose(b, np.stack([got, got]), rtol=1e-14)
+    with pytest.raises(ValueError, match="t_from = 5.0, t_to = 1.0"):
+        cap.max_capacity_ratio(p, "two_link", 5.0, 1.0)
