@@ -98,7 +98,8 @@ class Metrics(NamedTuple):
     inputs applied at steps 0 .. N-1 (tau, usat).
 
     sum_e2, sum_e2_late: (n,) sums of e1^2 [rad^2] (all, t_k >= T/2);
-    max_e_after_2s: (n,) [rad]; sat_count: (n,) steps with usat != tau;
+    max_e_after_2s: (n,) max |e1| over t_k >= 2 s [rad] (a run of 2 s or less: its
+    final state, x_N, the only one counted); sat_count: (n,) steps with usat != tau;
     max_tau: (n,) [V]; p_min, p_max: () chamber pressure range [Pa].
     """
 

@@ -350,6 +350,16 @@ def test_healthy_run_reports_no_failure(batch_run):
     assert m["finite"] is True and m["fail_reason"] == "ok" and m["fail_time"] is None
 
 
+def test_max_error_after_2s_of_a_short_run_is_its_final_state(batch_run):
+    """A run of 2 s or less has no t_k >= 2 s but x_N, the one state the metric counts."""
+    from hydrojax.scenario import command
+    assert SHORT.duration < 2.0 and SHORT.k_after_2s == SHORT.n_steps
+    m = hj.result_metrics(batch_run, SHORT, 1)
+    qd = command(P1.scenario, jnp.asarray(SHORT.n_steps * SHORT.dt)).q
+    e_final = np.abs(np.asarray(batch_run.final.plant.q[1]) - np.asarray(qd))
+    np.testing.assert_allclose(m["max_abs_e1_after_2s"], e_final, rtol=1e-12)
+
+
 # --------------------------------------------------------------------------
 # gradients
 # --------------------------------------------------------------------------
