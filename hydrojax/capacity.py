@@ -23,7 +23,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .params import Params, PlantParams, ScenarioParams
+from .params import PlantParams, ScenarioParams
 from .plant import get_arm
 from .scenario import command
 
@@ -55,18 +55,24 @@ def capacity_ratio(arm, p: PlantParams, sc: ScenarioParams, t):
     return jnp.maximum(tau / hi, tau / lo)
 
 
-def max_capacity_ratio(params: Params, arm_name: str, t_from: float, t_to: float, dt: float = 1e-3):
+def max_capacity_ratio(plant: PlantParams, scenario: ScenarioParams, arm_name: str, t_from: float, t_to: float,
+                       dt: float = 1e-3):
     """(n,) the largest ``capacity_ratio`` on the grid t_from, t_from + dt, ... <= t_to [s].
 
-    One realization (vmap it over a batch); ``t_from = duration / 2`` matches
-    the window of ``rms_e1_late``.
+    One realization (vmap it over a batch); a scan over the grid keeps the
+    running maximum, so memory does not grow with the window.  ``t_from =
+    duration / 2`` matches the window of ``rms_e1_late``.
     """
     if not (0.0 <= t_from <= t_to) or dt <= 0:
         raise ValueError(f"capacity window t_from = {t_from}, t_to = {t_to}, dt = {dt}: need 0 <= t_from <= t_to "
                          "and dt > 0")
     arm = get_arm(arm_name)
-    dtype = jnp.asarray(params.plant.Ps).dtype
+    dtype = jnp.asarray(plant.Ps).dtype
     n_pts = int((t_to - t_from) / dt + 1e-9) + 1
     ts = t_from + dt * jnp.arange(n_pts, dtype=dtype)
-    r = jax.vmap(lambda t: capacity_ratio(arm, params.plant, params.scenario, t))(ts)
-    return jnp.max(r, axis=0)
+
+    def body(m, t):
+        return jnp.maximum(m, capacity_ratio(arm, plant, scenario, t)), None
+
+    m0 = jnp.full((arm.n,), -jnp.inf, dtype)
+    return jax.lax.scan(body, m0, ts)[0]

@@ -79,6 +79,7 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 import numpy as np
 
 __all__ = ["DEFAULT_BLOCK", "METRICS", "STATS", "SweepResult", "SweepError", "configure_host", "sweep",
+           "capacity_ratios",
            "resimulate", "summarize", "load_sweep", "write_plots", "plot_cdf", "plot_sensitivity", "plot_worst",
            "add_sweep_parser", "main"]
 
@@ -187,7 +188,10 @@ class SweepResult:
     metric -> (n, joints) or (n,) (NaN where the realization failed);
     finite: controller -> (n,) bool; fail_reason: controller -> (n,) str;
     fail_time: controller -> (n,) [s] (NaN when healthy); summary: as
-    summary.json; traces: dict of decimated trajectories or None; out: DIR.
+    summary.json; traces: dict of decimated trajectories or None; out: DIR;
+    capacity_ratio: (n, joints) the largest required / available actuator
+    torque along the realization's reference in the late window
+    (``hydrojax.capacity``; > 1: beyond the arm there for any controller).
     """
 
     controllers: tuple
@@ -205,6 +209,7 @@ class SweepResult:
     out: Optional[Path]
     timing: Optional[dict] = None
     pins: Optional[dict] = None
+    capacity_ratio: Optional[np.ndarray] = None
 
     def failure_rate(self, controller: str) -> float:
         return float(self.summary[controller]["failure_rate"])
@@ -221,13 +226,17 @@ def _none_if_nan(a):
     return [None if not np.isfinite(v) else float(v) for v in a]
 
 
-def summarize(metrics: Mapping[str, np.ndarray], finite: np.ndarray, fail_reason=None) -> dict:
+def summarize(metrics: Mapping[str, np.ndarray], finite: np.ndarray, fail_reason=None,
+              capacity_ratio=None) -> dict:
     """Statistics of one controller's per-realization metrics over its healthy realizations.
 
     For each metric: mean, std (numpy's, ddof = 0), p5, p50, p95, p99
     (numpy's linear percentiles), worst (max; min for p_min) and worst_index
     (realization), per joint for per-joint metrics; then failure_rate, n,
-    n_failed and the failures by reason.
+    n_failed and the failures by reason; with ``capacity_ratio`` (n, joints)
+    also ``beyond_capacity_rate`` (a joint's ratio > 1) and
+    ``within_capacity``: n and rms_e1_late mean, p50, p95 over the healthy
+    realizations within capacity on every joint.
     """
     finite = np.asarray(finite, bool)
     n = int(finite.size)
@@ -257,7 +266,36 @@ def summarize(metrics: Mapping[str, np.ndarray], finite: np.ndarray, fail_reason
     if fail_reason is not None:
         reasons, counts = np.unique(np.asarray(fail_reason)[~finite], return_counts=True)
         out["failures"] = {str(r): int(c) for r, c in zip(reasons, counts)}
+    if capacity_ratio is not None:
+        beyond = np.any(np.asarray(capacity_ratio) > 1.0, axis=1)
+        sel = finite & ~beyond
+        x = np.asarray(metrics["rms_e1_late"], float)[sel]
+        shape = np.shape(metrics["rms_e1_late"])[1:]
+        stat = (lambda f: _none_if_nan(f(x))) if sel.any() else (lambda f: _none_if_nan(np.full(shape, np.nan)))
+        out["beyond_capacity_rate"] = float(beyond.mean()) if n else 0.0
+        out["within_capacity"] = {"n": int(sel.sum()), "rms_e1_late": {
+            "mean": stat(lambda a: np.mean(a, axis=0)), "p50": stat(lambda a: _percentile(a, 50)),
+            "p95": stat(lambda a: _percentile(a, 95))}}
     return out
+
+
+def capacity_ratios(cfg, dist, seed: int, n: int, pins=None, chunk: int = 256) -> np.ndarray:
+    """(n, joints) ``hydrojax.capacity.max_capacity_ratio`` of realizations 0..n-1 over the
+    late window [T/2, T] (host float64, in chunks; a property of the plant and the
+    reference, whatever the controller)."""
+    import jax
+    import jax.numpy as jnp
+
+    from .capacity import max_capacity_ratio
+    from .params import PlantParams, ScenarioParams
+    T = float(cfg.sim["duration"])
+    f = jax.jit(jax.vmap(lambda pl, sc: max_capacity_ratio(pl, sc, cfg.sim["arm"], 0.5 * T, T)))
+    out = []
+    for start in range(0, n, chunk):
+        _, pl, sc, _ = _block_inputs(cfg, dist, seed, np.arange(start, min(start + chunk, n)), "float64", pins or {})
+        out.append(np.asarray(f(PlantParams(**{k: jnp.asarray(v) for k, v in pl.items()}),
+                                ScenarioParams(**{k: jnp.asarray(v) for k, v in sc.items()}))))
+    return np.concatenate(out).astype(np.float64)
 
 
 def _spearman(x, y):
@@ -787,7 +825,7 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
         return None  # type: ignore[return-value]
     blocks = [done[j] if j in done else new_records[j] for j in range(n_blocks)]
     allrec = {k: np.concatenate([b[k] for b in blocks]) for k in blocks[0] if not k.startswith("_")}
-    res = dataclasses.replace(_assemble(cfg, dist, seed, controllers, n, allrec, out_dir), timing=timing,
+    res = dataclasses.replace(_assemble(cfg, dist, seed, controllers, n, allrec, out_dir, pins), timing=timing,
                               pins=pins)
     if traces:
         every = int(trace_every) if trace_every is not None else _auto_every(cfg.n_steps)
@@ -798,20 +836,21 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
     return res
 
 
-def _assemble(cfg, dist, seed, controllers, n, rec, out_dir) -> SweepResult:
+def _assemble(cfg, dist, seed, controllers, n, rec, out_dir, pins=None) -> SweepResult:
     params = {k: rec[f"param_{k}"] for k in dist.names}
+    ratio = rec["capacity_ratio"] if "capacity_ratio" in rec else capacity_ratios(cfg, dist, seed, n, pins)
     metrics, finite, reason, ftime, summary = {}, {}, {}, {}, {}
     for c in controllers:
         metrics[c] = {m: rec[f"{c}_{m}"] for m in METRICS}
         finite[c] = rec[f"{c}_finite"]
         reason[c] = rec[f"{c}_fail_reason"]
         ftime[c] = rec[f"{c}_fail_time"]
-        s = summarize(metrics[c], finite[c], reason[c])
+        s = summarize(metrics[c], finite[c], reason[c], ratio)
         s["sensitivity"] = _sensitivity(params, metrics[c], finite[c])
         summary[c] = s
     return SweepResult(controllers=tuple(controllers), n=n, seed=seed, params=params, metrics=metrics,
                        finite=finite, fail_reason=reason, fail_time=ftime, summary=summary, traces=None,
-                       config=cfg, distribution=dist, out=out_dir)
+                       config=cfg, distribution=dist, out=out_dir, capacity_ratio=ratio)
 
 
 def _chosen(res: SweepResult, c: str) -> list[tuple[str, int]]:
@@ -916,6 +955,8 @@ def _realization_arrays(res: SweepResult) -> dict:
     out: dict[str, np.ndarray] = {"index": np.arange(res.n, dtype=np.int64)}
     for k, v in res.params.items():
         out[f"param_{k}"] = v
+    if res.capacity_ratio is not None:
+        out["capacity_ratio"] = res.capacity_ratio
     for c in res.controllers:
         for m in METRICS:
             out[f"{c}_{m}"] = res.metrics[c][m]
@@ -960,6 +1001,18 @@ def _summary_md(res: SweepResult, manifest: dict, block: int) -> str:
         s = res.summary[c]
         why = ", ".join(f"{k}: {v}" for k, v in s.get("failures", {}).items()) or "-"
         lines.append(f"| {c} | {s['failure_rate']:.4g} | {s['n_failed']} / {s['n']} | {why} |")
+    if res.capacity_ratio is not None:
+        first = res.summary[res.controllers[0]]
+        lines += ["", "## Force capacity", "",
+                  f"{100 * first['beyond_capacity_rate']:.1f} % of the realizations ask a joint, somewhere in the "
+                  "late window, for more torque than its pressure limits allow (`capacity_ratio` > 1 in "
+                  "realizations.npz: required / available torque along the reference, hydrojax.capacity); "
+                  "no controller tracks them there. rms_e1_late over the healthy realizations within capacity:",
+                  "", "| controller | n | mean | p50 | p95 | mean of all healthy |", "|---|---|---|---|---|---|"]
+        for c in res.controllers:
+            w = res.summary[c]["within_capacity"]
+            lines.append(f"| {c} | {w['n']} | {_fmt(w['rms_e1_late']['mean'])} | {_fmt(w['rms_e1_late']['p50'])} | "
+                         f"{_fmt(w['rms_e1_late']['p95'])} | {_fmt(res.summary[c]['rms_e1_late']['mean'])} |")
     for c in res.controllers:
         s = res.summary[c]
         lines += ["", f"## {c}", "", "| metric | unit | " + " | ".join(STATS) + " | worst realization |",
@@ -1014,12 +1067,12 @@ def load_sweep(out) -> SweepResult:
     info = json.loads((out / "sweep.json").read_text())
     cfg = load_config(out / "config.toml")
     dist = dd.load_distribution(out / "distribution.toml", cfg)
-    res = _assemble(cfg, dist, int(info["seed"]), tuple(info["controllers"]), int(info["n"]), rec, out)
+    pins = {int(i): {k: np.asarray(v, float) for k, v in row.items()} for i, row in info.get("pins", {}).items()}
+    res = _assemble(cfg, dist, int(info["seed"]), tuple(info["controllers"]), int(info["n"]), rec, out, pins)
     tr = None
     if (out / "traces.npz").exists():
         with np.load(out / "traces.npz", allow_pickle=False) as z:
             tr = {k: z[k] for k in z.files}
-    pins = {int(i): {k: np.asarray(v, float) for k, v in row.items()} for i, row in info.get("pins", {}).items()}
     return dataclasses.replace(res, traces=tr, pins=pins)
 
 

@@ -77,12 +77,12 @@ def test_limits_are_the_torque_at_the_pressure_bounds_and_the_ratio_reaches_one_
 def test_window_maximum_is_the_pointwise_maximum_and_vmaps():
     p = _params("two_link")
     arm = pl.TwoLinkArm()
-    got = cap.max_capacity_ratio(p, "two_link", 10.0, 10.5, 0.01)
+    got = cap.max_capacity_ratio(p.plant, p.scenario, "two_link", 10.0, 10.5, 0.01)
     ts = 10.0 + 0.01 * np.arange(51)
     want = np.max([np.asarray(cap.capacity_ratio(arm, p.plant, p.scenario, t)) for t in ts], axis=0)
     np.testing.assert_allclose(got, want, rtol=1e-14)
     batch = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), p)
-    b = jax.vmap(lambda q: cap.max_capacity_ratio(q, "two_link", 10.0, 10.5, 0.01))(batch)
+    b = jax.vmap(lambda q: cap.max_capacity_ratio(q.plant, q.scenario, "two_link", 10.0, 10.5, 0.01))(batch)
     np.testing.assert_allclose(b, np.stack([got, got]), rtol=1e-14)
     with pytest.raises(ValueError, match="t_from = 5.0, t_to = 1.0"):
-        cap.max_capacity_ratio(p, "two_link", 5.0, 1.0)
+        cap.max_capacity_ratio(p.plant, p.scenario, "two_link", 5.0, 1.0)

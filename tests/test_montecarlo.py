@@ -341,3 +341,37 @@ def test_xla_flag_lookup_in_the_installed_jaxlib():
 def test_numerics_digest_names_fma_and_ynnpack(monkeypatch, flags, expect):
     monkeypatch.setenv("XLA_FLAGS", flags)
     assert mc._numerics() == expect
+
+
+def test_capacity_column_is_the_realizations_own_and_summarized(runs):
+    """capacity_ratio (n, joints) is hydrojax.capacity on each realization's drawn plant
+    and scenario; it ignores what capacity cannot depend on (the pinned bulk modulus
+    and initial state); within_capacity equals numpy on the healthy realizations at or
+    below 1 on every joint."""
+    import dataclasses as dc
+
+    import hydrojax as hj
+    from hydrojax import capacity as cap
+    from hydrojax.params import PlantParams, ScenarioParams
+    root, _ = runs
+    z, zn = _npz(root / "b4" / "realizations.npz"), _npz(root / "b4_nopin" / "realizations.npz")
+    r = z["capacity_ratio"]
+    assert r.shape == (N, 2) and np.all(np.isfinite(r)) and np.ptp(r[:, 0]) > 0
+    np.testing.assert_array_equal(r, zn["capacity_ratio"])  # beta and q0 pinned: same capacity
+    cfg = hj.default_config().with_sim(duration=DURATION)
+    plant_f = {f.name for f in dc.fields(PlantParams)}
+    scen_f = {f.name for f in dc.fields(ScenarioParams)}
+    for i in (0, 5):
+        drawn = {k[6:]: z[k][i].tolist() for k in z if k.startswith("param_")}
+        p = cfg.with_values({"plant": {k: v for k, v in drawn.items() if k in plant_f},
+                             "scenario": {k: v for k, v in drawn.items() if k in scen_f}}).params("C1")
+        want = cap.max_capacity_ratio(p.plant, p.scenario, "two_link", 0.5 * DURATION, DURATION)
+        np.testing.assert_allclose(r[i], want, rtol=1e-12)
+    s = json.loads((root / "b4" / "summary.json").read_text())
+    for c in CTRL:
+        ok = z[f"{c}_finite"] & np.all(r <= 1.0, axis=1)
+        w = s[c]["within_capacity"]
+        assert w["n"] == int(ok.sum()) and s[c]["beyond_capacity_rate"] == float(np.mean(np.any(r > 1, axis=1)))
+        np.testing.assert_array_equal(w["rms_e1_late"]["mean"], np.mean(z[f"{c}_rms_e1_late"][ok], 0))
+        np.testing.assert_array_equal(w["rms_e1_late"]["p95"], np.percentile(z[f"{c}_rms_e1_late"][ok], 95, 0))
+    assert "## Force capacity" in (root / "b4" / "summary.md").read_text()

@@ -48,7 +48,8 @@ def capacity_ratios(problem: Problem, params_all) -> np.ndarray:
     realization's reference in the late window (``hydrojax.capacity``): above 1
     the reference is beyond the arm there, whatever the gains."""
     T = float(problem.cfg.sim["duration"])
-    f = jax.jit(jax.vmap(lambda p: capacity.max_capacity_ratio(p, problem.cfg.sim["arm"], 0.5 * T, T)))
+    f = jax.jit(jax.vmap(lambda p: capacity.max_capacity_ratio(p.plant, p.scenario, problem.cfg.sim["arm"],
+                                                              0.5 * T, T)))
     return np.asarray(f(params_all))
 
 
