@@ -152,6 +152,24 @@ def test_heldout_statistics_and_the_within_capacity_column():
     assert "within capacity" not in rp.results_table({"Table 2": ev.statistics(m)})
 
 
+def test_validation_score_is_the_heldout_metric_against_table_2():
+    spec = ob.ObjectiveSpec(n_steps=100, n_startup=10, joint_weights=(1.0, 3.0), fail_penalty=10.0, lambda_sat=2.0)
+    ref = {"objective": 1.3, "rms_e1_late": [2e-3, 4e-4], "sat_fraction": [0.1, 0.02], "failure_rate": 0.25,
+           "lost_rate": 0.0}
+    assert opt.validation_score(ref, "objective", None, spec) == 1.3
+    assert opt.validation_score(ref, "rms_e1_late", ref, spec) == pytest.approx(1.0 + 2.5)
+    better = dict(ref, rms_e1_late=[1e-3, 1e-4], sat_fraction=[0.05, 0.02], failure_rate=0.0)
+    assert opt.validation_score(better, "rms_e1_late", ref, spec) == pytest.approx(0.25 * 0.5 + 0.75 * 0.25)
+    # more saturation than Table 2 costs lambda_sat x the relative excess, per joint weight
+    sat = dict(better, sat_fraction=[0.15, 0.02])
+    assert opt.validation_score(sat, "rms_e1_late", ref, spec) == pytest.approx(0.3125 + 2.0 * 0.25 * 0.5)
+    lost = dict(better, lost_rate=0.125)
+    assert opt.validation_score(lost, "rms_e1_late", ref, spec) == pytest.approx(0.3125 + 1.25)
+    assert opt.validation_score(dict(better, rms_e1_late=[float("nan")] * 2), "rms_e1_late", ref, spec) == np.inf
+    with pytest.raises(hj.ConfigError, match=r"\[validation\] metric = 'p95'; allowed: objective, rms_e1_late"):
+        load_tuning(overrides={"validation": {"metric": "p95"}})
+
+
 def test_cvar_weights_are_the_empirical_cvar():
     rng = np.random.default_rng(0)
     losses = rng.lognormal(size=13)
@@ -467,14 +485,19 @@ def test_validation_judges_gains_on_its_own_horizon_with_its_own_scales():
     assert ctx.problem.cfg.n_steps == 300 and st.val_problem.cfg.n_steps == 600
     assert st.val_problem.spec.n_startup == ctx.problem.spec.n_startup == 100
     v = st.validate(ctx.theta0)
-    assert v == opt.validate(st.val_problem, ctx.theta0, st.params_v, st.keys_v, st.val_refs)
+    assert v == dict(opt.validate(st.val_problem, ctx.theta0, st.params_v, st.keys_v, st.val_refs),
+                     score=v["objective"])  # [validation] metric = "objective"
     # each normalizer is Table 2's own term on its horizon: the longer window's tracking differs
     assert not np.allclose(np.asarray(st.val_refs.track), np.asarray(st.refs.track), rtol=1e-3)
     assert v["objective"] != opt.validate(ctx.problem, ctx.theta0, st.params_v, st.keys_v, st.refs)["objective"]
     # the baselines choose with the same validation (candidate 0 = Table 2)
     r = bl.random_search(ctx.problem, ctx.theta0, 1, 1, st.draw_batch(0), st.refs,
-                         lambda th: st.validate(th)["objective"], 0)
+                         lambda th: st.validate(th)["score"], 0)
     assert r.best_val == v["objective"]
+    # scored on the held-out metric instead: Table 2 = 1 + its failure and loss shares' penalties
+    rms = build(cfg, load_tuning(overrides={**over, "validation": {**over["validation"], "metric": "rms_e1_late"}}))
+    v2 = rms.setup.validate(rms.theta0)
+    assert v2["score"] == pytest.approx(1.0 + 10.0 * (v2["failure_rate"] + v2["lost_rate"]), rel=1e-12)
     # duration 0 = the training horizon: no second problem; another horizon, another fingerprint
     same = build(cfg, load_tuning(overrides={**over, "validation": {**over["validation"], "duration": 0.0}}))
     assert same.setup.val_problem is None and same.setup.val_refs is None

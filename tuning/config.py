@@ -50,6 +50,8 @@ this table written out)::
     n = 8                       # validation realizations
     every = 4                   # [iterations]
     duration = 20.0             # [s] validation horizon (selects the best gains); 0 = the training duration
+    metric = "objective"        # what selects them: "objective" (the training loss) or "rms_e1_late"
+                                # (mean late RMS / Table 2's + failure and saturation penalties)
     patience = 3                # validations without improvement before stopping (0 = never)
     min_delta = 0.0             # relative improvement that counts
 
@@ -93,7 +95,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "bounds": dict(DEFAULT_FACTORS),
     "optimizer": {"learning_rate": 0.05, "warmup": 5, "schedule": "cosine", "final_fraction": 0.1,
                   "clip_norm": 1.0, "b1": 0.9, "b2": 0.999},
-    "validation": {"n": 8, "every": 4, "duration": 20.0, "patience": 3, "min_delta": 0.0},
+    "validation": {"n": 8, "every": 4, "duration": 20.0, "metric": "objective", "patience": 3, "min_delta": 0.0},
     "evaluation": {"n": 256, "duration": 20.0, "chunk": 64},
     "baseline": {"methods": ["random"], "cem_population": 8, "cem_elite": 2, "cem_init_std": 0.5},
 }
@@ -112,7 +114,8 @@ _NONNEG = {("tuning", "startup"), ("objective", "lambda_sat"), ("objective", "la
            ("validation", "min_delta"), ("validation", "duration"), ("evaluation", "duration")}
 _CHOICES = {("tuning", "controller"): ("C1", "C2", "C3"), ("tuning", "grad_mode"): ("reverse", "forward"),
             ("objective", "aggregate"): ("mean", "cvar"), ("objective", "transform"): ("none", "log"),
-            ("optimizer", "schedule"): ("cosine", "constant")}
+            ("optimizer", "schedule"): ("cosine", "constant"),
+            ("validation", "metric"): ("objective", "rms_e1_late")}
 
 
 def preset_path(name: str) -> Path:

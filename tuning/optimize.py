@@ -42,7 +42,7 @@ from .problem import Problem
 from .space import tree_where
 
 __all__ = ["OptimizerConfig", "make_optimizer", "make_update", "TrainSetup", "TrainResult", "train",
-           "validate", "auto_refs", "CHECKPOINT_NAME"]
+           "validate", "validation_score", "VAL_METRICS", "auto_refs", "CHECKPOINT_NAME"]
 
 CHECKPOINT_NAME = "checkpoint.npz"
 
@@ -208,17 +208,51 @@ class TrainSetup:
     fingerprint: str = ""
     val_problem: Optional[Problem] = None
     val_refs: Optional[Refs] = None
+    val_metric: str = "objective"
+    val_ref: Optional[dict] = None
 
     def validate(self, theta) -> dict:
-        """Objective and metrics of ``theta`` on the validation realizations and horizon."""
+        """Objective, metrics and ``score`` (what selects the best gains) of ``theta`` on the
+        validation realizations and horizon."""
         prob = self.problem if self.val_problem is None else self.val_problem
         refs = self.refs if self.val_refs is None else self.val_refs
-        return validate(prob, theta, self.params_v, self.keys_v, refs)
+        v = validate(prob, theta, self.params_v, self.keys_v, refs)
+        v["score"] = validation_score(v, self.val_metric, self.val_ref, self.problem.spec)
+        return v
+
+
+VAL_METRICS = ("objective", "rms_e1_late")
+
+
+def validation_score(val: dict, metric: str, ref: Optional[dict], spec) -> float:
+    """The number early stopping and best-gain selection minimize.
+
+    'objective': the training objective on the validation realizations.
+    'rms_e1_late': what the held-out comparison reports -- the joint-weighted
+    mean over joints of the mean late RMS (realizations that neither fail nor
+    lose the arm) over ``ref``'s (Table 2's validation summary), plus
+    ``fail_penalty`` x the failed and lost shares, plus ``lambda_sat`` x how far
+    a joint's mean saturated share exceeds ``ref``'s (relative): 1 + the
+    penalties for Table 2.
+    """
+    if metric == "objective":
+        return float(val["objective"])
+    if metric != "rms_e1_late":
+        raise ValueError(f"[validation] metric = {metric!r}; allowed: {', '.join(VAL_METRICS)}")
+    w = np.asarray(spec.joint_weights, float)
+    w = w / w.sum()
+    rms, rms0 = np.asarray(val["rms_e1_late"], float), np.asarray(ref["rms_e1_late"], float)
+    sat, sat0 = np.asarray(val["sat_fraction"], float), np.asarray(ref["sat_fraction"], float)
+    track = float(np.sum(w * rms / np.where(rms0 > 0, rms0, 1.0)))
+    over = np.maximum(0.0, sat / np.where(sat0 > 0, sat0, 1.0) - 1.0) if np.all(np.isfinite(sat)) else np.inf
+    score = track + spec.fail_penalty * (val["failure_rate"] + val["lost_rate"]) + spec.lambda_sat * float(
+        np.sum(w * over))
+    return score if np.isfinite(score) else float("inf")
 
 
 @dataclasses.dataclass
 class TrainResult:
-    """best_theta: best-validation theta; best_val: its validation objective;
+    """best_theta: best-validation theta; best_val: its validation score (``validation_score``);
     best_iteration; theta: last theta; history: list of row dicts (one per
     iteration, plus iteration 0 = the start); skipped: iterations whose update
     was skipped; stopped_early; iterations_done; opt_state."""
@@ -295,11 +329,12 @@ def train(setup: TrainSetup, theta0: Mapping, checkpoint_dir: Optional[Path] = N
         t0 = time.perf_counter()
         val = setup.validate(theta0)
         row = {"iteration": 0, "loss": float("nan"), "grad_norm": float("nan"), "applied": True, "n_dropped": 0,
-               "n_failed": 0, "n_lost": 0, "val_objective": val["objective"], "val_rms_e1_late": val["rms_e1_late"],
+               "n_failed": 0, "n_lost": 0, "val_objective": val["objective"], "val_score": val["score"],
+               "val_rms_e1_late": val["rms_e1_late"],
                "val_sat_fraction": val["sat_fraction"], "val_failure_rate": val["failure_rate"],
                "val_lost_rate": val["lost_rate"], "seconds": time.perf_counter() - t0}
         st = {"theta": theta0, "opt_state": opt.init(theta0), "best_theta": theta0, "iteration": 0,
-              "best_val": val["objective"], "best_iteration": 0, "bad": 0, "stopped_early": False,
+              "best_val": val["score"], "best_iteration": 0, "bad": 0, "stopped_early": False,
               "history": [row], "skipped": [], "fingerprint": setup.fingerprint, "n_validations": 1}
 
     bar = None
@@ -330,11 +365,11 @@ def train(setup: TrainSetup, theta0: Mapping, checkpoint_dir: Optional[Path] = N
         if i % setup.val_every == 0 or i == setup.iterations:
             val = setup.validate(theta)
             st["n_validations"] += 1
-            row.update(val_objective=val["objective"], val_rms_e1_late=val["rms_e1_late"],
+            row.update(val_objective=val["objective"], val_score=val["score"], val_rms_e1_late=val["rms_e1_late"],
                        val_sat_fraction=val["sat_fraction"], val_failure_rate=val["failure_rate"],
                        val_lost_rate=val["lost_rate"])
-            if np.isfinite(val["objective"]) and val["objective"] < st["best_val"] * (1.0 - setup.min_delta):
-                st["best_val"], st["best_iteration"], st["best_theta"], st["bad"] = val["objective"], i, theta, 0
+            if np.isfinite(val["score"]) and val["score"] < st["best_val"] * (1.0 - setup.min_delta):
+                st["best_val"], st["best_iteration"], st["best_theta"], st["bad"] = val["score"], i, theta, 0
             else:
                 st["bad"] += 1
                 if setup.patience and st["bad"] >= setup.patience:
@@ -348,7 +383,7 @@ def train(setup: TrainSetup, theta0: Mapping, checkpoint_dir: Optional[Path] = N
             _save_checkpoint(ckpt, st)
         if bar is not None:
             post = {"loss": f"{row['loss']:.4g}", "|g|": f"{row['grad_norm']:.3g}",
-                    "val": f"{st['history'][-1].get('val_objective', float('nan')):.4g}" if "val_objective" in row
+                    "val": f"{st['history'][-1].get('val_score', float('nan')):.4g}" if "val_score" in row
                     else "-", "best": f"{st['best_val']:.4g}", "s/it": f"{row['seconds']:.2f}"}
             bar.set_postfix(post, refresh=False)
             bar.update(1)

@@ -45,6 +45,7 @@ def write_tuned_config(path, cfg: Config, controller: str, tuned: Mapping[str, n
 
 
 _COLUMNS = ("iteration", "loss", "grad_norm", "applied", "n_dropped", "n_failed", "n_lost", "val_objective",
+            "val_score",
             "val_failure_rate", "val_lost_rate", "update_seconds", "seconds")
 
 
@@ -89,9 +90,9 @@ def plot_curves(path, history: list, best_iteration: int):
     it = [r["iteration"] for r in history if r["iteration"] > 0]
     loss = [r["loss"] for r in history if r["iteration"] > 0]
     ax[0].semilogy(it, loss, ".-", lw=0.8, label="training batch")
-    vi = [r["iteration"] for r in history if "val_objective" in r]
-    vv = [r["val_objective"] for r in history if "val_objective" in r]
-    ax[0].semilogy(vi, vv, "o-", label="validation")
+    vi = [r["iteration"] for r in history if "val_score" in r]
+    vv = [r["val_score"] for r in history if "val_score" in r]
+    ax[0].semilogy(vi, vv, "o-", label="validation score")
     ax[0].axvline(best_iteration, color="k", ls=":", lw=1, label=f"best (it {best_iteration})")
     ax[0].set_xlabel("iteration")
     ax[0].set_ylabel("objective (Table 2 = 1 per term)")

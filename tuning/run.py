@@ -33,7 +33,8 @@ from . import evaluate as ev
 from . import report as rp
 from .config import TuningConfig
 from .objective import ObjectiveSpec
-from .optimize import OptimizerConfig, TrainSetup, _cached_update, auto_refs, fingerprint, make_optimizer, train
+from .optimize import (OptimizerConfig, TrainSetup, _cached_update, auto_refs, fingerprint, make_optimizer, train,
+                       validate)
 from .problem import make_problem
 from .realizations import draw, noise_enabled, resolve
 from .space import make_space
@@ -108,6 +109,9 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
     val_problem = horizon_problem(problem, tcfg.val_duration())
     val_refs = refs if val_problem is problem else auto_refs(val_problem, theta0, params_v, keys_v, ref_scale,
                                                              sat_ref)
+    metric = tcfg["validation"]["metric"]
+    # 'rms_e1_late' scores against Table 2's own validation metrics
+    val_ref = None if metric == "objective" else validate(val_problem, theta0, params_v, keys_v, val_refs)
     B = t["batch"]
     controller = t["controller"]
 
@@ -121,7 +125,7 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
                        val_every=tcfg["validation"]["every"], patience=tcfg["validation"]["patience"],
                        min_delta=tcfg["validation"]["min_delta"], checkpoint_every=t["checkpoint_every"],
                        fingerprint=fp, val_problem=None if val_problem is problem else val_problem,
-                       val_refs=None if val_problem is problem else val_refs)
+                       val_refs=None if val_problem is problem else val_refs, val_metric=metric, val_ref=val_ref)
     return TuneContext(cfg=cfg_t, tcfg=tcfg, problem=problem, setup=setup, theta0=theta0, seeds=seeds, dist=dist,
                        backend=backend)
 
@@ -183,7 +187,7 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
     t_train = time.perf_counter() - t_start
     tuned = {k: np.asarray(v) for k, v in prob.space.gains(res.best_theta).items()}
     header = [f"hydrojax tune: best-validation gains of {prob.controller} (iteration {res.best_iteration}, "
-              f"validation objective {res.best_val:.6g}; Table 2 = {res.history[0]['val_objective']:.6g})",
+              f"validation score {res.best_val:.6g}; Table 2 = {res.history[0]['val_score']:.6g})",
               f"command: {command or '(python API)'}",
               f"training: seed {tcfg['tuning']['seed']}, distribution {ctx.dist} ({ctx.backend}), "
               f"{ctx.cfg.sim['duration']} s horizon, batch {tcfg['tuning']['batch']}",
@@ -200,7 +204,7 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
     base_results = {}
 
     def val_objective(theta):
-        return setup.validate(theta)["objective"]
+        return setup.validate(theta)["score"]
 
     if "random" in methods:
         n_cand = max(1, int(round(units / B)))
@@ -247,7 +251,7 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
                "backend": ctx.backend, "train_duration": float(ctx.cfg.sim["duration"]), "eval_duration": d_eval,
                "val_duration": tcfg.val_duration(),
                "best_iteration": res.best_iteration, "best_val": res.best_val,
-               "table2_val": res.history[0]["val_objective"], "stopped_early": res.stopped_early,
+               "table2_val": res.history[0]["val_score"], "stopped_early": res.stopped_early,
                "skipped_updates": res.skipped, "iterations_done": res.iterations_done, "cost": cost,
                "budget": budget, "heldout": stats, "tuned_gains": {k: v.tolist() for k, v in tuned.items()},
                "baseline_gains": {name: {k: np.asarray(v).tolist() for k, v in prob.space.gains(r.best_theta).items()}
@@ -299,7 +303,8 @@ def _write_report(path, ctx, res, stats, summary, tuned):
                      f"{summary['train_duration']} s horizons, validated on {tc['validation']['n']} realizations "
                      f"x {summary['val_duration']} s every {tc['validation']['every']} iterations "
                      f"({'stopped early on validation' if res.stopped_early else 'no early stop'}); best validation "
-                     f"objective {res.best_val:.4g} at iteration {res.best_iteration} (Table 2: "
+                     f"score ({tc['validation']['metric']}) {res.best_val:.4g} at iteration {res.best_iteration} "
+                     "(Table 2: "
                      f"{summary['table2_val']:.4g}). Skipped updates (no usable gradient: every realization "
                      "non-finite, failed or lost): "
                      f"{res.skipped or 'none'}. Aggregation: {prob.spec.aggregate}"
