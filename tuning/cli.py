@@ -2,7 +2,7 @@
 
     hydrojax tune --quick --out runs/quick                  # a few minutes: short horizon, small batch
     hydrojax tune --out runs/default                        # the default run (tuning/configs/default.toml)
-    hydrojax tune --config hydrojax/data/cheap_encoder.toml --out runs/cheap
+    hydrojax tune --config hydrojax/data/cheap_encoder.toml --tuning tuning/configs/cheap_encoder.toml --out runs/cheap
     hydrojax tune --tuning my_tuning.toml --iterations 100 --batch 16 --out runs/mine
     hydrojax tune ... --out runs/mine --resume              # continue from runs/mine/checkpoint.npz
 
