@@ -27,7 +27,7 @@ from .params import PlantParams, ScenarioParams
 from .plant import get_arm
 from .scenario import command
 
-__all__ = ["required_torque", "torque_limits", "capacity_ratio", "max_capacity_ratio"]
+__all__ = ["required_torque", "torque_limits", "capacity_ratio", "max_capacity_ratio", "late_window_ratios"]
 
 
 def required_torque(arm, p: PlantParams, sc: ScenarioParams, t):
@@ -76,3 +76,16 @@ def max_capacity_ratio(plant: PlantParams, scenario: ScenarioParams, arm_name: s
 
     m0 = jnp.full((arm.n,), -jnp.inf, dtype)
     return jax.lax.scan(body, m0, ts)[0]
+
+
+_batched_max = jax.jit(jax.vmap(max_capacity_ratio, in_axes=(0, 0, None, None, None, None)),
+                       static_argnums=(2, 3, 4, 5))
+
+
+def late_window_ratios(plant: PlantParams, scenario: ScenarioParams, arm_name: str, duration: float,
+                       dt: float = 1e-3):
+    """(B, n) ``max_capacity_ratio`` over the late window [duration / 2, duration] (that of
+    ``rms_e1_late``) for a batch of realizations (a leading axis on every leaf); jitted
+    once per batch shape, window and arm."""
+    T = float(duration)
+    return _batched_max(plant, scenario, arm_name, 0.5 * T, T, float(dt))

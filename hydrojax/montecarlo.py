@@ -144,8 +144,9 @@ def configure_host(devices: Optional[int] = None, allow_fma: bool = False) -> di
     each only when ``XLA_FLAGS`` does not already set it.  XLA:CPU hands the
     networks' small batched reductions (x^T V under vmap, (B, 7, 13) -> (B, 13))
     to YNNPACK, which first materializes the broadcast operand and is ~3x
-    slower on them than XLA's own loop; without it the C1 sweep runs 1.44x as
-    fast (block 256, one core, float64; benchmarks/bench_sweep.py).  Returns
+    slower on them than XLA's own loop; without it the C1 sweep runs 1.31x as
+    fast on one pinned core (block 256, float64) and 1.09-1.33x on two host
+    devices (block 256-1024).  Returns
     ``{"xla_flags": ..., "applied": bool}``; ``applied`` is False (and nothing
     changes) once the backend has started.
     """
@@ -270,12 +271,11 @@ def summarize(metrics: Mapping[str, np.ndarray], finite: np.ndarray, fail_reason
         beyond = np.any(np.asarray(capacity_ratio) > 1.0, axis=1)
         sel = finite & ~beyond
         x = np.asarray(metrics["rms_e1_late"], float)[sel]
-        shape = np.shape(metrics["rms_e1_late"])[1:]
-        stat = (lambda f: _none_if_nan(f(x))) if sel.any() else (lambda f: _none_if_nan(np.full(shape, np.nan)))
+        nan = np.full(x.shape[1:], np.nan)
+        st = {"mean": np.mean(x, axis=0) if sel.any() else nan,
+              "p50": _percentile(x, 50) if sel.any() else nan, "p95": _percentile(x, 95) if sel.any() else nan}
         out["beyond_capacity_rate"] = float(beyond.mean()) if n else 0.0
-        out["within_capacity"] = {"n": int(sel.sum()), "rms_e1_late": {
-            "mean": stat(lambda a: np.mean(a, axis=0)), "p50": stat(lambda a: _percentile(a, 50)),
-            "p95": stat(lambda a: _percentile(a, 95))}}
+        out["within_capacity"] = {"n": int(sel.sum()), "rms_e1_late": {k: _none_if_nan(v) for k, v in st.items()}}
     return out
 
 
@@ -283,18 +283,16 @@ def capacity_ratios(cfg, dist, seed: int, n: int, pins=None, chunk: int = 256) -
     """(n, joints) ``hydrojax.capacity.max_capacity_ratio`` of realizations 0..n-1 over the
     late window [T/2, T] (host float64, in chunks; a property of the plant and the
     reference, whatever the controller)."""
-    import jax
     import jax.numpy as jnp
 
-    from .capacity import max_capacity_ratio
+    from .capacity import late_window_ratios
     from .params import PlantParams, ScenarioParams
-    T = float(cfg.sim["duration"])
-    f = jax.jit(jax.vmap(lambda pl, sc: max_capacity_ratio(pl, sc, cfg.sim["arm"], 0.5 * T, T)))
     out = []
     for start in range(0, n, chunk):
         _, pl, sc, _ = _block_inputs(cfg, dist, seed, np.arange(start, min(start + chunk, n)), "float64", pins or {})
-        out.append(np.asarray(f(PlantParams(**{k: jnp.asarray(v) for k, v in pl.items()}),
-                                ScenarioParams(**{k: jnp.asarray(v) for k, v in sc.items()}))))
+        out.append(np.asarray(late_window_ratios(PlantParams(**{k: jnp.asarray(v) for k, v in pl.items()}),
+                                                 ScenarioParams(**{k: jnp.asarray(v) for k, v in sc.items()}),
+                                                 cfg.sim["arm"], cfg.sim["duration"])))
     return np.concatenate(out).astype(np.float64)
 
 

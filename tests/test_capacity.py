@@ -86,3 +86,14 @@ def test_window_maximum_is_the_pointwise_maximum_and_vmaps():
     np.testing.assert_allclose(b, np.stack([got, got]), rtol=1e-14)
     with pytest.raises(ValueError, match="t_from = 5.0, t_to = 1.0"):
         cap.max_capacity_ratio(p.plant, p.scenario, "two_link", 5.0, 1.0)
+
+
+def test_late_window_batch_is_the_per_realization_maximum():
+    p = _params("two_link")
+    sc2 = dataclasses.replace(p.scenario, fd_amp=1.3 * p.scenario.fd_amp)
+    plant = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), p.plant)
+    scen = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), p.scenario, sc2)
+    got = cap.late_window_ratios(plant, scen, "two_link", 1.0, 0.01)
+    for i, sc in enumerate((p.scenario, sc2)):
+        np.testing.assert_array_equal(got[i], cap.max_capacity_ratio(p.plant, sc, "two_link", 0.5, 1.0, 0.01))
+    assert np.all(np.asarray(got[1]) > np.asarray(got[0]))  # a larger disturbance asks more of both joints

@@ -47,10 +47,8 @@ def capacity_ratios(problem: Problem, params_all) -> np.ndarray:
     """(n, joints) the largest required / available actuator torque along each
     realization's reference in the late window (``hydrojax.capacity``): above 1
     the reference is beyond the arm there, whatever the gains."""
-    T = float(problem.cfg.sim["duration"])
-    f = jax.jit(jax.vmap(lambda p: capacity.max_capacity_ratio(p.plant, p.scenario, problem.cfg.sim["arm"],
-                                                              0.5 * T, T)))
-    return np.asarray(f(params_all))
+    return np.asarray(capacity.late_window_ratios(params_all.plant, params_all.scenario, problem.cfg.sim["arm"],
+                                                  problem.cfg.sim["duration"]))
 
 
 def statistics(m: Mapping[str, np.ndarray], capacity_ratio=None) -> dict:
