@@ -498,6 +498,8 @@ def test_validation_judges_gains_on_its_own_horizon_with_its_own_scales():
     rms = build(cfg, load_tuning(overrides={**over, "validation": {**over["validation"], "metric": "rms_e1_late"}}))
     v2 = rms.setup.validate(rms.theta0)
     assert v2["score"] == pytest.approx(1.0 + 10.0 * (v2["failure_rate"] + v2["lost_rate"]), rel=1e-12)
+    assert rms.setup.validate_start(rms.theta0) == v2  # the reference is iteration 0: not run again
+    assert st.validate_start(ctx.theta0) == v  # without one, it is validated
     # duration 0 = the training horizon: no second problem; another horizon, another fingerprint
     same = build(cfg, load_tuning(overrides={**over, "validation": {**over["validation"], "duration": 0.0}}))
     assert same.setup.val_problem is None and same.setup.val_refs is None

@@ -191,7 +191,10 @@ class TrainSetup:
     at the end); fingerprint: identifies the setup so a checkpoint of another
     setup is refused; val_problem, val_refs: the problem (horizon) and
     normalizers validation runs on (None: ``problem`` and ``refs``), so the
-    best gains can be chosen on a longer horizon than the gradient sees.
+    best gains can be chosen on a longer horizon than the gradient sees;
+    val_metric: what chooses them (``validation_score``); val_ref: the
+    starting gains' own validation (``validate``), which 'rms_e1_late' scores
+    against and ``train`` uses as its iteration 0.
     """
 
     problem: Problem
@@ -219,6 +222,13 @@ class TrainSetup:
         v = validate(prob, theta, self.params_v, self.keys_v, refs)
         v["score"] = validation_score(v, self.val_metric, self.val_ref, self.problem.spec)
         return v
+
+    def validate_start(self, theta0) -> dict:
+        """``validate(theta0)``; ``val_ref`` is already that validation when it is set."""
+        if self.val_ref is None:
+            return self.validate(theta0)
+        return dict(self.val_ref, score=validation_score(self.val_ref, self.val_metric, self.val_ref,
+                                                         self.problem.spec))
 
 
 VAL_METRICS = ("objective", "rms_e1_late")
@@ -327,7 +337,7 @@ def train(setup: TrainSetup, theta0: Mapping, checkpoint_dir: Optional[Path] = N
             log(f"resuming from {ckpt} at iteration {st['iteration']}")
     if st is None:
         t0 = time.perf_counter()
-        val = setup.validate(theta0)
+        val = setup.validate_start(theta0)
         row = {"iteration": 0, "loss": float("nan"), "grad_norm": float("nan"), "applied": True, "n_dropped": 0,
                "n_failed": 0, "n_lost": 0, "val_objective": val["objective"], "val_score": val["score"],
                "val_rms_e1_late": val["rms_e1_late"],
