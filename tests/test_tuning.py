@@ -407,7 +407,7 @@ def test_a_few_iterations_lower_the_training_loss(tiny):
     assert res.skipped == []
     assert after < 0.9 * before, (before, after)
     # the best-validation gains (validation = the same batch here) are no worse than the start
-    assert res.best_val <= res.history[0]["val_objective"]
+    assert res.best_val <= res.history[0]["val_score"]
     # and they are inside the box
     g = t.space.gains(res.best_theta)
     for k in t.space.keys:

@@ -35,7 +35,7 @@ __all__ = ["BaselineResult", "random_search", "cem", "batch_objective"]
 
 @dataclasses.dataclass
 class BaselineResult:
-    """method; best_theta; best_val (validation objective); history: rows of dicts;
+    """method; best_theta; best_val (validation score); history: rows of dicts;
     n_forward: training realization-trajectories used; n_validations; seconds."""
 
     method: str
@@ -58,8 +58,8 @@ def batch_objective(problem: Problem, theta, params_b, keys, refs) -> float:
 def random_search(problem: Problem, theta0, n_candidates: int, n_validate: int, train_batch, refs,
                   validate: Callable, seed: int, log: Callable | None = None) -> BaselineResult:
     """Random search (see the module docstring); ``train_batch = (params_b, keys)`` is scored with
-    ``refs``; ``validate(theta) -> float`` is the gradient run's validation objective
-    (``TrainSetup.validate``: the same realizations and horizon)."""
+    ``refs``; ``validate(theta) -> float`` is the gradient run's validation score
+    (``TrainSetup.validate``: the same realizations, horizon and metric)."""
     t0 = time.perf_counter()
     space = problem.space
     lo, hi = space.flat_log_bounds(problem.dtype)
@@ -79,7 +79,7 @@ def random_search(problem: Problem, theta0, n_candidates: int, n_validate: int, 
     best_val, best_c = np.inf, 0
     for c in order[:n_val]:
         v = validate(space.unravel(flat[c]))
-        hist[c]["val_objective"] = v
+        hist[c]["val_score"] = v
         if v < best_val:
             best_val, best_c = v, int(c)
     if log:
@@ -118,7 +118,7 @@ def cem(problem: Problem, theta0, n_generations: int, population: int, elite: in
         return float("nan")
 
     v0 = maybe_validate(0, mean)
-    hist.append({"generation": 0, "val_objective": v0})
+    hist.append({"generation": 0, "val_score": v0})
     for g in range(1, n_generations + 1):
         key, sub = jax.random.split(key)
         z = jax.random.normal(sub, (population, space.size), dtype=mean.dtype)
@@ -133,7 +133,7 @@ def cem(problem: Problem, theta0, n_generations: int, population: int, elite: in
         # A floor keeps the search alive once the elites agree (1 % in log-gain units).
         std = jnp.maximum(jnp.std(el, axis=0), 0.01)
         v = maybe_validate(g, mean)
-        hist.append({"generation": g, "best_train_objective": float(scores[order[0]]), "val_objective": v})
+        hist.append({"generation": g, "best_train_objective": float(scores[order[0]]), "val_score": v})
     if log:
         log(f"CEM: {n_generations} generations x {population} candidates, {n_vals} validations; "
             f"best validation {best_val:.4g}")

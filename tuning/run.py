@@ -203,19 +203,19 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
     methods = tcfg["baseline"]["methods"]
     base_results = {}
 
-    def val_objective(theta):
+    def val_score(theta):
         return setup.validate(theta)["score"]
 
     if "random" in methods:
         n_cand = max(1, int(round(units / B)))
         base_results["random search"] = bl.random_search(prob, ctx.theta0, n_cand, res.n_validations,
-                                                         setup.draw_batch(0), setup.refs, val_objective,
+                                                         setup.draw_batch(0), setup.refs, val_score,
                                                          ctx.seeds["baseline"], log)
     if "cem" in methods:
         P, E = tcfg["baseline"]["cem_population"], tcfg["baseline"]["cem_elite"]
         gens = max(1, int(round(units / (P * B))))
         base_results["CEM"] = bl.cem(prob, ctx.theta0, gens, P, E, tcfg["baseline"]["cem_init_std"],
-                                     res.n_validations, setup.draw_batch, setup.refs, val_objective,
+                                     res.n_validations, setup.draw_batch, setup.refs, val_score,
                                      ctx.seeds["baseline"] + 1, log)
 
     # -- held-out evaluation -----------------------------------------------
