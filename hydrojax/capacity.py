@@ -27,7 +27,8 @@ from .params import PlantParams, ScenarioParams
 from .plant import get_arm
 from .scenario import command
 
-__all__ = ["required_torque", "torque_limits", "capacity_ratio", "max_capacity_ratio", "late_window_ratios"]
+__all__ = ["required_torque", "torque_limits", "capacity_ratio", "max_capacity_ratio", "window_ratios",
+           "late_window_ratios"]
 
 
 def required_torque(arm, p: PlantParams, sc: ScenarioParams, t):
@@ -82,10 +83,16 @@ _batched_max = jax.jit(jax.vmap(max_capacity_ratio, in_axes=(0, 0, None, None, N
                        static_argnums=(2, 3, 4, 5))
 
 
+def window_ratios(plant: PlantParams, scenario: ScenarioParams, arm_name: str, t_from: float, t_to: float,
+                  dt: float = 1e-3):
+    """(B, n) ``max_capacity_ratio`` over [t_from, t_to] [s] for a batch of realizations (a
+    leading axis on every leaf); jitted once per batch shape, window and arm."""
+    return _batched_max(plant, scenario, arm_name, float(t_from), float(t_to), float(dt))
+
+
 def late_window_ratios(plant: PlantParams, scenario: ScenarioParams, arm_name: str, duration: float,
                        dt: float = 1e-3):
-    """(B, n) ``max_capacity_ratio`` over the late window [duration / 2, duration] (that of
-    ``rms_e1_late``) for a batch of realizations (a leading axis on every leaf); jitted
-    once per batch shape, window and arm."""
+    """(B, n) ``window_ratios`` over the late window [duration / 2, duration] (that of
+    ``rms_e1_late``)."""
     T = float(duration)
-    return _batched_max(plant, scenario, arm_name, 0.5 * T, T, float(dt))
+    return window_ratios(plant, scenario, arm_name, 0.5 * T, T, dt)

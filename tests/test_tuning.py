@@ -205,6 +205,63 @@ def test_loss_terms_and_lost_or_failed_realizations():
         assert float(loss) == 7.0 and bool(excluded)
 
 
+def test_logratio_transform_is_scale_free_and_log1p_is_flat_far_below_table_2():
+    refs = ob.Refs(track=jnp.asarray([4.0, 2.0]), sat=jnp.asarray(1.0), effort=jnp.asarray(1.0),
+                   chatter=jnp.asarray(1.0))
+    z = jnp.zeros(2)
+
+    def loss(transform, track):
+        spec = ob.ObjectiveSpec(n_steps=11, n_startup=1, joint_weights=(1.0, 3.0), lambda_sat=0.0,
+                                transform=transform)
+        acc = ob.Acc(track=10.0 * jnp.asarray(track), sat=z, effort=z, chatter=z, prev_u=z, emax=z)
+        return float(ob.realization_loss(spec, refs, acc, jnp.asarray(False))[0])
+
+    x = np.array([0.01, 0.0004]) / np.array([4.0, 2.0])  # track / ref per joint
+    want = (np.log(x[0] + ob.LOGRATIO_FLOOR) + 3 * np.log(x[1] + ob.LOGRATIO_FLOOR)) / 4
+    assert loss("logratio", [0.01, 0.0004]) == pytest.approx(want, rel=1e-14)
+    # halving every error lowers logratio by the same log 4 wherever it starts...
+    for t in ([0.01, 0.0004], [1e-5, 1e-6]):
+        assert loss("logratio", t) - loss("logratio", np.array(t) / 4) == pytest.approx(np.log(4.0), rel=1e-5)
+    # ...while log1p hardly moves once far below Table 2 (why the option exists)
+    assert loss("log", [1e-5, 1e-7]) - loss("log", [2.5e-6, 2.5e-8]) < 1e-5
+    assert "logratio" in ob.TRANSFORMS and load_tuning(overrides={"objective": {"transform": "logratio"}})
+    with pytest.raises(hj.ConfigError, match=r"\[objective\] transform"):
+        load_tuning(overrides={"objective": {"transform": "sqrt"}})
+
+
+def test_realization_clip_caps_an_exploding_gradient_at_a_multiple_of_the_median():
+    g = {"a": jnp.asarray([[3.0, 4.0], [0.6, 0.8], [1e5, 0.0], [np.nan, 1.0], [1.2, 1.6]]),
+         "b": jnp.asarray([0.0, 0.0, 0.0, 0.0, 0.0])}
+    ok = jnp.asarray([True, True, True, False, True])
+    out, n = opt.cap_realization_grads(g, ok, 2.0)
+    norms = np.hypot(*np.asarray(out["a"]).T)
+    # usable norms 5, 1, 1e5, 2: median 3.5, cap 7: only the exploding one is scaled, in its direction
+    assert int(n) == 1 and norms[2] == pytest.approx(7.0, rel=1e-12)
+    np.testing.assert_array_equal(np.asarray(out["a"])[[0, 1, 4]], np.asarray(g["a"])[[0, 1, 4]])
+    assert np.isnan(np.asarray(out["a"])[3, 0])  # a dropped row is left for the mask to drop
+    assert np.asarray(out["a"])[2, 1] == 0.0
+    with pytest.raises(ValueError, match="realization_clip"):
+        opt.make_optimizer(opt.OptimizerConfig(realization_clip=-1.0), 4)
+    with pytest.raises(hj.ConfigError, match=r"\[optimizer\] realization_clip"):
+        load_tuning(overrides={"optimizer": {"realization_clip": -2.0}})
+
+
+def test_within_capacity_screens_realizations_by_seed_and_index_only():
+    from hydrojax import capacity
+    from tuning.realizations import within_capacity
+    cfg = hj.default_config()
+    params, _ = draw("robustness", cfg, 3, range(64))
+    r = np.asarray(capacity.window_ratios(params.plant, params.scenario, "two_link", 1.0, 6.0)).max(axis=1)
+    thr = float(np.median(r))  # about half the candidates pass
+    idx = within_capacity("robustness", cfg, 3, 12, thr, 1.0, 6.0, chunk=16)
+    passing = np.flatnonzero(r <= thr)
+    np.testing.assert_array_equal(idx, passing[:12])  # the first 12 that pass, in order
+    # a shorter list is a prefix of a longer one, whatever the screening chunk
+    np.testing.assert_array_equal(within_capacity("robustness", cfg, 3, 5, thr, 1.0, 6.0, chunk=7), idx[:5])
+    with pytest.raises(hj.ConfigError, match=r"\[tuning\] max_capacity_ratio = 1e-06"):
+        within_capacity("robustness", cfg, 3, 2, 1e-6, 1.0, 6.0, chunk=16)
+
+
 def test_realizations_depend_only_on_seed_and_index():
     cfg = hj.default_config()
     a, ka = draw("robustness", cfg, 5, [0, 1, 2, 3])
@@ -479,7 +536,7 @@ def test_validation_judges_gains_on_its_own_horizon_with_its_own_scales():
     cfg = hj.default_config().with_values(Q0_ON_COMMAND)
     over = {"tuning": {"duration": 0.03, "startup": 0.01, "batch": 2, "iterations": 2, "keys": ["k1", "wo1"]},
             "validation": {"n": 2, "every": 1, "duration": 0.06, "patience": 0},
-            "evaluation": {"n": 0}, "baseline": {"methods": []}}
+            "evaluation": {"n": 0, "duration": 0.06}, "baseline": {"methods": []}}
     ctx = build(cfg, load_tuning(overrides=over))
     st = ctx.setup
     assert ctx.problem.cfg.n_steps == 300 and st.val_problem.cfg.n_steps == 600
@@ -504,3 +561,17 @@ def test_validation_judges_gains_on_its_own_horizon_with_its_own_scales():
     same = build(cfg, load_tuning(overrides={**over, "validation": {**over["validation"], "duration": 0.0}}))
     assert same.setup.val_problem is None and same.setup.val_refs is None
     assert same.setup.fingerprint != st.fingerprint
+    # [tuning] max_capacity_ratio: training and validation only on realizations the arm can
+    # track, screened over [startup, longest horizon]; held-out realizations are not screened
+    from hydrojax import capacity
+    from tuning.realizations import within_capacity
+    screened = load_tuning(overrides={**over, "tuning": {**over["tuning"], "max_capacity_ratio": 0.3}})
+    sc = build(cfg, screened)
+    window = (0.01, 0.06)
+    for params in (sc.setup.params_v, sc.setup.draw_batch(0)[0], sc.setup.draw_batch(3)[0]):
+        assert np.all(np.asarray(capacity.window_ratios(params.plant, params.scenario, "two_link", *window)) <= 0.3)
+    idx = within_capacity(sc.dist, sc.cfg, sc.seeds["train"], 8, 0.3, *window)
+    assert idx[-1] > 7  # some were screened out, so the test can tell
+    want, _ = draw(sc.dist, sc.cfg, sc.seeds["train"], idx[6:8])
+    np.testing.assert_array_equal(sc.setup.draw_batch(3)[0].plant.JL, want.plant.JL)
+    assert sc.setup.fingerprint != st.fingerprint

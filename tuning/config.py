@@ -15,6 +15,9 @@ this table written out)::
     block = 0                   # checkpoint block [steps]; 0 = about sqrt(N)
     checkpoint_every = 4        # [iterations]
     grad_mode = "reverse"       # "reverse" (value_and_grad + checkpointing) or "forward" (jvp)
+    max_capacity_ratio = 0.0    # > 0: train and validate only on realizations whose reference asks no
+                                # joint for more than this share of its force capacity after the start-up
+                                # (hydrojax.capacity; held-out realizations stay all); 0 = all
 
     [objective]                 # tuning.objective
     aggregate = "mean"          # or "cvar"
@@ -28,7 +31,8 @@ this table written out)::
     lambda_chatter = 0.0
     fail_penalty = 10.0         # the loss of a realization that fails or loses the arm
     lost_threshold = 1.0        # [rad] |e1| above it after the start-up = lost (0 = off)
-    transform = "log"           # or "none"; "log": log1p of each normalized tracking term (robust to outliers)
+    transform = "log"           # "log": log1p of each normalized tracking term (robust to outliers);
+                                # "logratio": its log (scale-free); "none"
 
     [bounds]                    # tuning.space: factors and per-key [lo, hi]
     rate_factor = 10.0
@@ -45,6 +49,7 @@ this table written out)::
     clip_norm = 1.0
     b1 = 0.9
     b2 = 0.999
+    realization_clip = 0.0      # > 0: cap each realization's gradient norm at this x the batch median
 
     [validation]
     n = 8                       # validation realizations
@@ -80,6 +85,7 @@ from typing import Any, Mapping
 
 from hydrojax.config import Config, ConfigError
 
+from .objective import TRANSFORMS
 from .space import DEFAULT_FACTORS, DEFAULT_KEYS
 
 __all__ = ["DEFAULTS", "TuningConfig", "load_tuning", "preset_path", "PRESETS"]
@@ -87,14 +93,15 @@ __all__ = ["DEFAULTS", "TuningConfig", "load_tuning", "preset_path", "PRESETS"]
 DEFAULTS: dict[str, dict[str, Any]] = {
     "tuning": {"controller": "C1", "distribution": "robustness", "keys": list(DEFAULT_KEYS), "duration": 4.0,
                "startup": 1.0, "batch": 4, "iterations": 24, "seed": 0, "block": 0, "checkpoint_every": 4,
-               "grad_mode": "reverse"},
+               "grad_mode": "reverse", "max_capacity_ratio": 0.0},
     "objective": {"aggregate": "mean", "alpha": 0.25, "joint_weights": [1.0, 1.0], "ref_scale": "auto",
                   "lambda_sat": 1.0, "sat_ref": "auto", "sat_scale": 1.0, "lambda_effort": 0.0,
                   "lambda_chatter": 0.0, "fail_penalty": 10.0, "lost_threshold": 1.0,
                   "transform": "log"},
     "bounds": dict(DEFAULT_FACTORS),
     "optimizer": {"learning_rate": 0.05, "warmup": 5, "schedule": "cosine", "final_fraction": 0.1,
-                  "clip_norm": 1.0, "b1": 0.9, "b2": 0.999},
+                  "clip_norm": 1.0, "b1": 0.9, "b2": 0.999,
+                  "realization_clip": 0.0},
     "validation": {"n": 8, "every": 4, "duration": 20.0, "metric": "objective", "patience": 3, "min_delta": 0.0},
     "evaluation": {"n": 256, "duration": 20.0, "chunk": 64},
     "baseline": {"methods": ["random"], "cem_population": 8, "cem_elite": 2, "cem_init_std": 0.5},
@@ -108,12 +115,13 @@ _INT = {("tuning", "batch"): 1, ("tuning", "iterations"): 0, ("tuning", "seed"):
         ("baseline", "cem_population"): 2, ("baseline", "cem_elite"): 1}
 _POS = {("tuning", "duration"), ("optimizer", "learning_rate"), ("optimizer", "clip_norm"),
         ("objective", "sat_scale")}
-_NONNEG = {("tuning", "startup"), ("objective", "lambda_sat"), ("objective", "lambda_effort"),
+_NONNEG = {("tuning", "startup"), ("tuning", "max_capacity_ratio"), ("objective", "lambda_sat"),
+           ("objective", "lambda_effort"),
            ("objective", "lambda_chatter"), ("objective", "fail_penalty"), ("objective", "lost_threshold"),
-           ("optimizer", "final_fraction"),
+           ("optimizer", "final_fraction"), ("optimizer", "realization_clip"),
            ("validation", "min_delta"), ("validation", "duration"), ("evaluation", "duration")}
 _CHOICES = {("tuning", "controller"): ("C1", "C2", "C3"), ("tuning", "grad_mode"): ("reverse", "forward"),
-            ("objective", "aggregate"): ("mean", "cvar"), ("objective", "transform"): ("none", "log"),
+            ("objective", "aggregate"): ("mean", "cvar"), ("objective", "transform"): TRANSFORMS,
             ("optimizer", "schedule"): ("cosine", "constant"),
             ("validation", "metric"): ("objective", "rms_e1_late")}
 

@@ -11,7 +11,7 @@ e1 = q - q_d the TRUE tracking error at t_k (x.plant.q, not the measurement):
     effort_j  = sum_{k0<=k<N} (usat_j,k / u_half_j)^2 / (N - k0)     [-]
     chatter_j = sum_{k0<k<N} ((usat_j,k - usat_j,k-1) / u_half_j)^2 / (N - k0 - 1)
 
-    L = sum_j w_j f(track_j / ref_track_j) / sum_j w_j     (f = identity, or log1p: ``transform``)
+    L = sum_j w_j f(track_j / ref_track_j) / sum_j w_j     (``transform`` f: identity, log1p or log)
         + lambda_sat * mean_j sat_j / ref_sat + lambda_effort * mean_j effort_j / ref_effort
         + lambda_chatter * mean_j chatter_j / ref_chatter
 
@@ -23,7 +23,13 @@ not used (``excluded``).
 
 phi is quadratic for a small excess and linear for a large one, so "how far"
 and "how long" tau leaves [u_lo, u_hi] both count, and the start-up spikes
-(tau reaches 1e5 V with the Table 2 gains) cannot swamp the gradient.  The
+(tau reaches 1e5 V with the Table 2 gains) cannot swamp the gradient.
+
+``transform``: "none" (f = identity: the realizations with the largest errors
+dominate), "log" (f = log1p: robust to outliers, but flat once a joint is far
+below Table 2, so it stops pushing there), "logratio" (f(x) = log(x + 1e-12):
+scale-free, every halving of a joint's error counts the same however small it
+already is; for pushing a noise floor down by an order of magnitude).  The
 refs make each term 1 for the Table 2 gains when they are ``auto``
 (``reference_scales``), so each joint counts and the weights read as
 "how much worse than Table 2".
@@ -40,8 +46,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-__all__ = ["ObjectiveSpec", "Refs", "Acc", "init_acc", "make_extra_fn", "realization_loss", "is_lost", "is_failed",
+__all__ = ["TRANSFORMS", "LOGRATIO_FLOOR", "ObjectiveSpec", "Refs", "Acc", "init_acc", "make_extra_fn",
+           "realization_loss", "is_lost", "is_failed",
            "aggregate_weights", "unit_refs", "cvar_numpy"]
+
+TRANSFORMS = ("none", "log", "logratio")
+LOGRATIO_FLOOR = 1e-12  # of track / ref: 1e-6 of Table 2's RMS, far below any noise floor
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,8 +86,8 @@ class ObjectiveSpec:
             raise ValueError(f"aggregate = {self.aggregate!r}; allowed: mean, cvar")
         if not 0 < self.alpha <= 1:
             raise ValueError(f"alpha = {self.alpha}: must be in (0, 1]")
-        if self.transform not in ("none", "log"):
-            raise ValueError(f"transform = {self.transform!r}; allowed: none, log")
+        if self.transform not in TRANSFORMS:
+            raise ValueError(f"transform = {self.transform!r}; allowed: {', '.join(TRANSFORMS)}")
 
 
 class Refs(NamedTuple):
@@ -172,6 +182,8 @@ def realization_loss(spec: ObjectiveSpec, refs: Refs, acc: Acc, failed):
     t = raw["track"] / refs.track
     if spec.transform == "log":
         t = jnp.log1p(t)
+    elif spec.transform == "logratio":
+        t = jnp.log(t + LOGRATIO_FLOOR)
     track = jnp.sum(w * t) / jnp.sum(w)
     loss = track
     if spec.lambda_sat:

@@ -8,14 +8,17 @@ The update (``make_update``) is ONE jitted function::
 It computes every realization's loss and gradient, drops the realizations
 whose loss or gradient is not finite (a diverging plant) and those that
 failed or lost the arm (``objective.realization_loss``: their loss counts,
-their gradient does not; all counted in ``info['n_dropped']``), aggregates the rest (mean or CVaR weights), and
+their gradient does not; all counted in ``info['n_dropped']``), optionally caps
+each remaining realization's gradient norm at ``realization_clip`` times the
+batch median (``info['n_capped']``), aggregates the rest (mean or CVaR weights), and
 applies optax (global-norm clipping, Adam, warm-up + cosine schedule) and the
 box projection.  If the aggregated gradient is still not finite, or every
 realization was dropped, the update is skipped -- theta and the optimizer
 state are returned unchanged and ``info['applied']`` is False -- never applied.
 
 ``train`` runs the loop.  The training batch of iteration i is realizations
-i*B .. (i+1)*B-1 of the training seed, so it depends only on (seed, i); a
+i*B .. (i+1)*B-1 of the training seed (of its realizations within force
+capacity, with ``[tuning] max_capacity_ratio``), so it depends only on (seed, i); a
 checkpoint holds theta, the whole optimizer state, the best-validation
 gains, the early-stopping counters and the history, so ``resume=True``
 continues from it and ends with bitwise the result of an uninterrupted run.
@@ -34,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from hydrojax import io
+from hydrojax import io, numerics
 from hydrojax.simulation import shard_batched
 
 from .objective import Refs, aggregate_weights, unit_refs
@@ -52,7 +55,13 @@ class OptimizerConfig:
     """learning_rate: peak step in log-gain units (0.05 = 5 % per step at most, after
     Adam's normalization); warmup: iterations of linear warm-up from 10 % of it;
     schedule: 'cosine' (decay to final_fraction x peak over the run) or
-    'constant'; clip_norm: global-norm clip of the gradient; b1, b2: Adam."""
+    'constant'; clip_norm: global-norm clip of the gradient; b1, b2: Adam;
+    realization_clip: > 0 caps each realization's gradient norm at this multiple
+    of the batch's median norm before they are aggregated (0 = off).  Why: a
+    pathwise gradient through 40,000 steps of a noisy, saturating loop can
+    explode on one realization (measured on the cheap encoder: 1e4-1e5 against
+    O(1) on the other seven of a batch); the mean is then that one realization's
+    direction, which global-norm clipping rescales but does not correct."""
 
     learning_rate: float = 0.05
     warmup: int = 5
@@ -61,6 +70,7 @@ class OptimizerConfig:
     clip_norm: float = 1.0
     b1: float = 0.9
     b2: float = 0.999
+    realization_clip: float = 0.0
 
 
 def make_optimizer(oc: OptimizerConfig, total_steps: int) -> optax.GradientTransformation:
@@ -75,6 +85,8 @@ def make_optimizer(oc: OptimizerConfig, total_steps: int) -> optax.GradientTrans
                                      [max(warm, 1)])
     else:
         raise ValueError(f"[optimizer] schedule = {oc.schedule!r}; allowed: cosine, constant")
+    if oc.realization_clip < 0 or not np.isfinite(oc.realization_clip):
+        raise ValueError(f"[optimizer] realization_clip = {oc.realization_clip}: must be >= 0 (0 = off)")
     return optax.chain(optax.clip_by_global_norm(oc.clip_norm), optax.scale_by_adam(b1=oc.b1, b2=oc.b2),
                        optax.scale_by_learning_rate(sched))
 
@@ -86,12 +98,26 @@ def _tree_all_finite(tree, axis_keep=None):
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(l.reshape(l.shape[0], -1)), axis=1) for l in leaves]), axis=0)
 
 
-def make_update(problem: Problem, optimizer: optax.GradientTransformation):
+def cap_realization_grads(grads, ok, factor: float):
+    """(grads, n_capped): each usable realization's gradient (leading axis B) scaled so its
+    norm is at most ``factor`` x the median norm of the usable ones; others untouched."""
+    leaves = jax.tree_util.tree_leaves(grads)
+    sq = sum(jnp.sum(jnp.where(ok.reshape((-1,) + (1,) * (g.ndim - 1)), g, 0.0).reshape(g.shape[0], -1) ** 2,
+                     axis=1) for g in leaves)
+    norms = numerics.safe_sqrt(sq)
+    cap = factor * jnp.nanmedian(jnp.where(ok, norms, jnp.nan))
+    scale = jnp.where(ok & (norms > cap), cap / jnp.where(norms > 0, norms, 1.0), 1.0)
+    scaled = jax.tree_util.tree_map(lambda g: g * scale.reshape((-1,) + (1,) * (g.ndim - 1)).astype(g.dtype), grads)
+    return scaled, jnp.sum(ok & (norms > cap))
+
+
+def make_update(problem: Problem, optimizer: optax.GradientTransformation, realization_clip: float = 0.0):
     """The jitted update (see the module docstring).
 
     info: loss (batch objective over the finite losses), grad_norm (before
-    clipping), applied, n_dropped, n_failed, rms_e1_late (B, n), sat_fraction
-    (B, n), losses (B,), grad (aggregated, a theta-shaped dict).
+    clipping), applied, n_dropped, n_capped (``realization_clip``), n_failed,
+    rms_e1_late (B, n), sat_fraction (B, n), losses (B,), grad (aggregated, a
+    theta-shaped dict).
     """
     vg = problem.per_realization_grad()
     spec, space = problem.spec, problem.space
@@ -102,6 +128,9 @@ def make_update(problem: Problem, optimizer: optax.GradientTransformation):
         ok = finite_loss & _tree_all_finite(grads, axis_keep=0) & ~aux["excluded"]
         w_loss = aggregate_weights(spec, losses, finite_loss)
         w_grad = aggregate_weights(spec, losses, ok)
+        n_capped = jnp.zeros((), jnp.int32)
+        if realization_clip:
+            grads, n_capped = cap_realization_grads(grads, ok, realization_clip)
         loss = jnp.sum(jnp.where(finite_loss, w_loss * losses, 0.0))
         grad = jax.tree_util.tree_map(
             lambda g: jnp.tensordot(w_grad, jnp.where(ok.reshape((-1,) + (1,) * (g.ndim - 1)), g, 0.0), axes=1),
@@ -116,6 +145,7 @@ def make_update(problem: Problem, optimizer: optax.GradientTransformation):
         theta_out = tree_where(applied, new_theta, theta)
         opt_out = tree_where(applied, new_opt, opt_state)
         info = {"loss": loss, "grad_norm": gnorm, "applied": applied, "n_dropped": jnp.sum(~ok),
+                "n_capped": n_capped,
                 "n_failed": jnp.sum(aux["failed"]), "n_lost": jnp.sum(aux["lost"]), "rms_e1_late": aux["rms_e1_late"],
                 "sat_fraction": aux["sat_fraction"], "losses": losses, "grad": grad}
         return theta_out, opt_out, info
@@ -339,7 +369,7 @@ def train(setup: TrainSetup, theta0: Mapping, checkpoint_dir: Optional[Path] = N
         t0 = time.perf_counter()
         val = setup.validate_start(theta0)
         row = {"iteration": 0, "loss": float("nan"), "grad_norm": float("nan"), "applied": True, "n_dropped": 0,
-               "n_failed": 0, "n_lost": 0, "val_objective": val["objective"], "val_score": val["score"],
+               "n_capped": 0, "n_failed": 0, "n_lost": 0, "val_objective": val["objective"], "val_score": val["score"],
                "val_rms_e1_late": val["rms_e1_late"],
                "val_sat_fraction": val["sat_fraction"], "val_failure_rate": val["failure_rate"],
                "val_lost_rate": val["lost_rate"], "seconds": time.perf_counter() - t0}
@@ -363,7 +393,8 @@ def train(setup: TrainSetup, theta0: Mapping, checkpoint_dir: Optional[Path] = N
         i += 1
         applied = bool(info["applied"])
         row = {"iteration": i, "loss": float(info["loss"]), "grad_norm": float(info["grad_norm"]),
-               "applied": applied, "n_dropped": int(info["n_dropped"]), "n_failed": int(info["n_failed"]),
+               "applied": applied, "n_dropped": int(info["n_dropped"]),
+               "n_capped": int(info["n_capped"]), "n_failed": int(info["n_failed"]),
                "n_lost": int(info["n_lost"]),
                "train_rms_e1_late": np.mean(np.asarray(info["rms_e1_late"]), axis=0).tolist(),
                "update_seconds": t_u}
@@ -412,6 +443,6 @@ def _cached_update(prob, oc, total, opt):
     key = (id(prob), oc, total)
     hit = _UPDATE_CACHE.get(key)
     if hit is None or hit[0] is not prob:
-        hit = (prob, make_update(prob, opt))
+        hit = (prob, make_update(prob, opt, oc.realization_clip))
         _UPDATE_CACHE[key] = hit
     return hit[1]

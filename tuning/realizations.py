@@ -35,7 +35,7 @@ import numpy as np
 
 from hydrojax.config import Config, ConfigError
 
-__all__ = ["draw", "resolve", "noise_enabled", "FALLBACK_DISTRIBUTIONS", "LOCAL_ROBUSTNESS", "backend"]
+__all__ = ["draw", "within_capacity", "resolve", "noise_enabled", "FALLBACK_DISTRIBUTIONS", "LOCAL_ROBUSTNESS", "backend"]
 
 # (section, key, law, a, b): "scale" multiplies by U(a, b); "uniform" replaces by U(a, b);
 # "offset" adds U(a, b).
@@ -152,6 +152,32 @@ def draw(dist, base_cfg: Config, seed: int, indices: Sequence[int], controller: 
     params_b = _perturb_batch(base, roots, d)
     noise_keys = jax.vmap(lambda k: jax.random.fold_in(k, _NOISE_STREAM))(roots)
     return params_b, noise_keys
+
+
+def within_capacity(dist, base_cfg: Config, seed: int, count: int, max_ratio: float, t_from: float, t_to: float,
+                    controller: str = "C1", chunk: int = 256) -> np.ndarray:
+    """The first ``count`` realization numbers (ascending) of ``(dist, seed)`` whose reference
+    asks no joint for more than ``max_ratio`` of its force capacity over [t_from, t_to] [s]
+    (``hydrojax.capacity``: above 1 no gains can track it there).
+
+    Candidates 0, 1, 2, ... are screened in chunks; each is judged on its own draw,
+    so the list is a pure function of (dist, base_cfg, seed, max_ratio, window) and
+    a longer list extends a shorter one.  Raises if fewer than 1 in 20 pass.
+    """
+    from hydrojax import capacity
+    arm = base_cfg.sim["arm"]
+    out: list[int] = []
+    start = 0
+    while len(out) < count:
+        if start >= 20 * count + chunk:
+            raise ConfigError(f"[tuning] max_capacity_ratio = {max_ratio}: only {len(out)} of the first {start} "
+                              f"realizations stay within it over [{t_from}, {t_to}] s; {count} are needed")
+        idx = np.arange(start, start + chunk)
+        params_b, _ = draw(dist, base_cfg, seed, idx, controller)
+        r = np.asarray(capacity.window_ratios(params_b.plant, params_b.scenario, arm, t_from, t_to))
+        out.extend(int(i) for i in idx[np.all(r <= max_ratio, axis=1)])
+        start += chunk
+    return np.asarray(out[:count], dtype=np.int64)
 
 
 _PERTURB_CACHE: dict = {}

@@ -44,7 +44,7 @@ def write_tuned_config(path, cfg: Config, controller: str, tuned: Mapping[str, n
     return io.atomic_write_text(path, "".join(f"# {h}\n" for h in header) + "\n" + new.to_toml())
 
 
-_COLUMNS = ("iteration", "loss", "grad_norm", "applied", "n_dropped", "n_failed", "n_lost", "val_objective",
+_COLUMNS = ("iteration", "loss", "grad_norm", "applied", "n_dropped", "n_capped", "n_failed", "n_lost", "val_objective",
             "val_score",
             "val_failure_rate", "val_lost_rate", "update_seconds", "seconds")
 

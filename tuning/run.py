@@ -36,7 +36,7 @@ from .objective import ObjectiveSpec
 from .optimize import (OptimizerConfig, TrainSetup, _cached_update, auto_refs, fingerprint, make_optimizer, train,
                        validate)
 from .problem import make_problem
-from .realizations import draw, noise_enabled, resolve
+from .realizations import draw, noise_enabled, resolve, within_capacity
 from .space import make_space
 
 __all__ = ["TuneContext", "build", "tune", "measure_ratio", "horizon_problem"]
@@ -64,6 +64,13 @@ def horizon_problem(prob, duration: float):
     spec_e = dataclasses.replace(prob.spec, n_steps=cfg_e.n_steps,
                                  n_startup=min(prob.spec.n_startup, cfg_e.n_steps - 2))
     return make_problem(cfg_e, prob.controller, prob.space, spec_e, block=None, grad_mode=prob.grad_mode)
+
+
+def capacity_window(tcfg: TuningConfig, cfg_t: Config) -> tuple[float, float]:
+    """[s] the window ``[tuning] max_capacity_ratio`` screens: from the start-up to the longest
+    horizon any of the run's realizations is simulated on."""
+    return (float(tcfg["tuning"]["startup"]),
+            max(float(cfg_t.sim["duration"]), tcfg.val_duration(), tcfg.eval_duration()))
 
 
 def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> TuneContext:
@@ -94,7 +101,20 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
                            grad_mode=t["grad_mode"])
     seeds = tcfg.seeds()
     V = tcfg["validation"]["n"]
-    params_v, keys_v = draw(dist, cfg_t, seeds["validation"], range(V), t["controller"])
+    controller = t["controller"]
+    B = t["batch"]
+    max_ratio = t["max_capacity_ratio"]
+    # Training and validation on realizations the arm can track at all (optional): one
+    # beyond its force capacity costs every gain set the same saturated error, and a few
+    # of them dominate both the loss and the validation mean (README, gain tuning).
+    window = capacity_window(tcfg, cfg_t)
+
+    def indices(seed, count):
+        if not max_ratio:
+            return np.arange(count)
+        return within_capacity(dist, cfg_t, seed, count, max_ratio, *window, controller)
+
+    params_v, keys_v = draw(dist, cfg_t, seeds["validation"], indices(seeds["validation"], V), controller)
     theta0 = space.init_theta(cfg_t.dtype)
     if log:
         log(f"realizations: {backend} ({dist}); training horizon {cfg_t.sim['duration']} s = {cfg_t.n_steps} steps, "
@@ -112,11 +132,12 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
     metric = tcfg["validation"]["metric"]
     # 'rms_e1_late' scores against Table 2's own validation metrics
     val_ref = None if metric == "objective" else validate(val_problem, theta0, params_v, keys_v, val_refs)
-    B = t["batch"]
-    controller = t["controller"]
+    train_idx = [np.zeros(0, np.int64)]  # the screened list so far (it only grows)
 
     def draw_batch(i):
-        return draw(dist, cfg_t, seeds["train"], range(i * B, (i + 1) * B), controller)
+        if train_idx[0].size < (i + 1) * B:
+            train_idx[0] = indices(seeds["train"], (i + 1) * B + 15 * B)
+        return draw(dist, cfg_t, seeds["train"], train_idx[0][i * B:(i + 1) * B], controller)
 
     fp = fingerprint(cfg_t.to_toml(), sorted((s, sorted(v.items())) for s, v in tcfg.to_dict().items()
                                              if s not in ("evaluation", "baseline")), backend)
@@ -249,6 +270,7 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
                         "best_val": r.best_val} for name, r in base_results.items()}}
     summary = {"controller": prob.controller, "command": command, "seeds": ctx.seeds, "distribution": str(ctx.dist),
                "backend": ctx.backend, "train_duration": float(ctx.cfg.sim["duration"]), "eval_duration": d_eval,
+               "capacity_window_end": capacity_window(tcfg, ctx.cfg)[1],
                "val_duration": tcfg.val_duration(),
                "best_iteration": res.best_iteration, "best_val": res.best_val,
                "table2_val": res.history[0]["val_score"], "stopped_early": res.stopped_early,
@@ -283,6 +305,10 @@ def _write_report(path, ctx, res, stats, summary, tuned):
              f"Realizations: `{ctx.dist}` ({ctx.backend}); training horizon {summary['train_duration']} s "
              f"(start-up window {tc['tuning']['startup']} s excluded from tracking), held-out horizon "
              f"{summary['eval_duration']} s; seeds {summary['seeds']}. "
+             + (f"Training and validation only on realizations whose reference stays within "
+                f"{tc['tuning']['max_capacity_ratio']} of every joint's force capacity over "
+                f"[{tc['tuning']['startup']}, {summary['capacity_window_end']}] s (hydrojax.capacity); the "
+                "held-out realizations are all of them. " if tc['tuning']['max_capacity_ratio'] else "") +
              f"Noise {'on' if ctx.cfg.sim['noise'] else 'off'}.\n\n"
              f"Machine: {summary['machine']}. Total time {summary['total_seconds']:.0f} s "
              f"(training {summary['train_seconds']:.0f} s)."),
