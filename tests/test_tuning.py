@@ -296,6 +296,11 @@ def test_cheap_encoder_is_a_named_config():
     for sec in ("plant", "nominal", "gains"):
         for k, v in getattr(d, sec).items():
             np.testing.assert_array_equal(getattr(cfg, sec)[k], v)
+    # its tuning run reads, with the options its README numbers came from
+    from pathlib import Path
+    t = load_tuning(Path(__file__).resolve().parents[1] / "tuning" / "configs" / "cheap_encoder.toml")
+    assert (t["tuning"]["max_capacity_ratio"], t["objective"]["transform"], t["optimizer"]["realization_clip"],
+            t["validation"]["metric"]) == (0.9, "logratio", 2.0, "rms_e1_late")
 
 
 # ---------------------------------------------------------------------------
