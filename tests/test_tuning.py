@@ -241,7 +241,7 @@ def test_realization_clip_caps_an_exploding_gradient_at_a_multiple_of_the_median
     assert np.isnan(np.asarray(out["a"])[3, 0])  # a dropped row is left for the mask to drop
     assert np.asarray(out["a"])[2, 1] == 0.0
     with pytest.raises(ValueError, match="realization_clip"):
-        opt.make_optimizer(opt.OptimizerConfig(realization_clip=-1.0), 4)
+        opt.OptimizerConfig(realization_clip=-1.0)
     with pytest.raises(hj.ConfigError, match=r"\[optimizer\] realization_clip"):
         load_tuning(overrides={"optimizer": {"realization_clip": -2.0}})
 

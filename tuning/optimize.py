@@ -72,6 +72,10 @@ class OptimizerConfig:
     b2: float = 0.999
     realization_clip: float = 0.0
 
+    def __post_init__(self):
+        if not (self.realization_clip >= 0 and np.isfinite(self.realization_clip)):
+            raise ValueError(f"[optimizer] realization_clip = {self.realization_clip}: must be >= 0 (0 = off)")
+
 
 def make_optimizer(oc: OptimizerConfig, total_steps: int) -> optax.GradientTransformation:
     lr = oc.learning_rate
@@ -85,8 +89,6 @@ def make_optimizer(oc: OptimizerConfig, total_steps: int) -> optax.GradientTrans
                                      [max(warm, 1)])
     else:
         raise ValueError(f"[optimizer] schedule = {oc.schedule!r}; allowed: cosine, constant")
-    if oc.realization_clip < 0 or not np.isfinite(oc.realization_clip):
-        raise ValueError(f"[optimizer] realization_clip = {oc.realization_clip}: must be >= 0 (0 = off)")
     return optax.chain(optax.clip_by_global_norm(oc.clip_norm), optax.scale_by_adam(b1=oc.b1, b2=oc.b2),
                        optax.scale_by_learning_rate(sched))
 

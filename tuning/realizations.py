@@ -35,7 +35,8 @@ import numpy as np
 
 from hydrojax.config import Config, ConfigError
 
-__all__ = ["draw", "within_capacity", "resolve", "noise_enabled", "FALLBACK_DISTRIBUTIONS", "LOCAL_ROBUSTNESS", "backend"]
+__all__ = ["draw", "within_capacity", "resolve", "noise_enabled", "FALLBACK_DISTRIBUTIONS", "LOCAL_ROBUSTNESS",
+           "backend"]
 
 # (section, key, law, a, b): "scale" multiplies by U(a, b); "uniform" replaces by U(a, b);
 # "offset" adds U(a, b).

@@ -135,8 +135,8 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
     train_idx = [np.zeros(0, np.int64)]  # the screened list so far (it only grows)
 
     def draw_batch(i):
-        if train_idx[0].size < (i + 1) * B:
-            train_idx[0] = indices(seeds["train"], (i + 1) * B + 15 * B)
+        if train_idx[0].size < (i + 1) * B:  # once for the run; again only if a baseline asks for more
+            train_idx[0] = indices(seeds["train"], max(i + 1, t["iterations"]) * B)
         return draw(dist, cfg_t, seeds["train"], train_idx[0][i * B:(i + 1) * B], controller)
 
     fp = fingerprint(cfg_t.to_toml(), sorted((s, sorted(v.items())) for s, v in tcfg.to_dict().items()
