@@ -152,6 +152,31 @@ def test_heldout_statistics_and_the_within_capacity_column():
     assert "within capacity" not in rp.results_table({"Table 2": ev.statistics(m)})
 
 
+def test_alive_under_every_gain_set_is_one_set_of_realizations():
+    from tuning import evaluate as ev
+    from tuning import report as rp
+    rng = np.random.default_rng(5)
+    n = 30
+    rms = rng.lognormal(-8, 1, size=(n, 2))
+    fa, fb = np.zeros(n, bool), np.zeros(n, bool)
+    fa[[0, 4]] = True
+    fb[[4, 9, 11]] = True
+    # b keeps realization 0 alive with a huge error: its plain mean pays for it, the common one not
+    rb = 0.25 * rms
+    rb[0] = 1.0
+    metrics = {"Table 2": {"rms_e1_late": rms, "sat_fraction": np.zeros((n, 2)), "failed": fa, "lost": np.zeros(n, bool)},
+               "tuned": {"rms_e1_late": rb, "sat_fraction": np.zeros((n, 2)), "failed": fb, "lost": np.zeros(n, bool)}}
+    common = ev.alive_in_all(metrics)
+    assert common.sum() == n - 4 and not common[[0, 4, 9, 11]].any()
+    st = {k: ev.statistics(m, None, common) for k, m in metrics.items()}
+    np.testing.assert_allclose(st["Table 2"]["rms_e1_late_common"]["mean"], rms[common].mean(0), rtol=1e-14)
+    np.testing.assert_allclose(st["tuned"]["rms_e1_late_common"]["mean"], 0.25 * rms[common].mean(0), rtol=1e-14)
+    assert st["tuned"]["rms_e1_late"]["mean"][0] > st["Table 2"]["rms_e1_late"]["mean"][0]  # the plain mean says worse
+    assert st["tuned"]["n_common"] == n - 4
+    last = rp.results_table(st).splitlines()[-1]
+    assert "alive under every gain set / Table 2" in rp.results_table(st) and "| 0.25, 0.25 |" in last
+
+
 def test_validation_score_is_the_heldout_metric_against_table_2():
     spec = ob.ObjectiveSpec(n_steps=100, n_startup=10, joint_weights=(1.0, 3.0), fail_penalty=10.0, lambda_sat=2.0)
     ref = {"objective": 1.3, "rms_e1_late": [2e-3, 4e-4], "sat_fraction": [0.1, 0.02], "failure_rate": 0.25,

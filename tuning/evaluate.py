@@ -14,7 +14,7 @@ from hydrojax import closed_loop as cl
 from .objective import unit_refs
 from .problem import Problem
 
-__all__ = ["sweep_metrics", "capacity_ratios", "statistics", "trajectories"]
+__all__ = ["sweep_metrics", "capacity_ratios", "statistics", "alive_in_all", "trajectories"]
 
 
 def sweep_metrics(problem: Problem, theta, params_all, keys_all, chunk: int) -> dict:
@@ -51,7 +51,7 @@ def capacity_ratios(problem: Problem, params_all) -> np.ndarray:
                                                   problem.cfg.sim["duration"]))
 
 
-def statistics(m: Mapping[str, np.ndarray], capacity_ratio=None) -> dict:
+def statistics(m: Mapping[str, np.ndarray], capacity_ratio=None, common=None) -> dict:
     """Statistics of a sweep's metrics.
 
     rms_e1_late: mean, p50, p95, worst per joint over the realizations that did
@@ -62,7 +62,11 @@ def statistics(m: Mapping[str, np.ndarray], capacity_ratio=None) -> dict:
     nor lost the arm; sat_fraction: mean and p95; failure_rate; lost_rate;
     with ``capacity_ratio`` (n, joints) also rms_e1_late_within_capacity (the
     realizations that did not fail and whose every joint stays within its
-    force capacity, ratio <= 1) and beyond_capacity_rate (ratio > 1 on a joint).
+    force capacity, ratio <= 1) and beyond_capacity_rate (ratio > 1 on a joint);
+    with ``common`` (n,) bool (``alive_in_all``: the realizations no compared gain
+    set failed) also rms_e1_late_common over those, the same realizations for
+    every gain set: gains that keep a hard realization alive add its error to
+    their plain mean, while gains that fail it leave it out of theirs.
     """
     failed = np.asarray(m["failed"], bool)
     lost = np.asarray(m["lost"], bool) & ~failed
@@ -82,11 +86,20 @@ def statistics(m: Mapping[str, np.ndarray], capacity_ratio=None) -> dict:
         beyond = np.any(np.asarray(capacity_ratio) > 1.0, axis=1)
         extra = {"rms_e1_late_within_capacity": pct(r_all[~failed & ~beyond]),
                  "beyond_capacity_rate": float(beyond.mean())}
+    if common is not None:
+        common = np.asarray(common, bool)
+        extra["rms_e1_late_common"] = pct(r_all[common & ~failed])
+        extra["n_common"] = int(common.sum())
     return {**extra, "rms_e1_late": pct(r_all[~failed]), "rms_e1_late_tracking": pct(r_all[~failed & ~lost]),
             "sat_fraction": {"mean": (s.mean(0) if s.size else np.full(s_all.shape[1], np.nan)).tolist(),
                              "p95": (np.percentile(s, 95, axis=0) if s.size
                                      else np.full(s_all.shape[1], np.nan)).tolist()},
             "failure_rate": float(failed.mean()), "lost_rate": float(lost.mean()), "n": int(failed.size)}
+
+
+def alive_in_all(metrics: Mapping[str, Mapping[str, np.ndarray]]) -> np.ndarray:
+    """(n,) bool: the realizations that no gain set of ``metrics`` (name -> sweep_metrics) failed."""
+    return ~np.any([np.asarray(m["failed"], bool) for m in metrics.values()], axis=0)
 
 
 def trajectories(problem: Problem, thetas: list, params_one, key, record_every: int) -> list[dict]:

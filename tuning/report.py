@@ -160,25 +160,28 @@ def results_table(stats: Mapping[str, dict], base: str = "Table 2") -> str:
     """Markdown: per gain set, mean, p50 and p95 of rms_e1_late per joint (all realizations
     that did not fail), mean and p50 / Table 2's, the mean over realizations that kept
     tracking, the lost and failure rates and the mean saturated fraction.  The median
-    sits beside the mean because a few realizations can set the mean of a sweep."""
-    cap = all("rms_e1_late_within_capacity" in s for s in stats.values())
+    sits beside the mean because a few realizations can set the mean of a sweep.
+    With the statistics' ``rms_e1_late_within_capacity`` and ``rms_e1_late_common``
+    (the realizations no gain set failed), their means and ratios to Table 2's too."""
+    extra = [(key, label) for key, label in (("rms_e1_late_within_capacity", "within capacity"),
+                                             ("rms_e1_late_common", "alive under every gain set"))
+             if all(key in s for s in stats.values())]
     lines = ["| gains | mean rms_e1_late [rad] | p50 [rad] | p95 [rad] | mean / Table 2 | p50 / Table 2 | "
-             "mean, tracking only [rad] | " + ("mean, within capacity [rad] | within capacity / Table 2 | "
-                                               if cap else "") + "lost | failed | mean sat_fraction |",
-             "|---|---|---|---|---|---|---|" + ("---|---|" if cap else "") + "---|---|---|"]
+             "mean, tracking only [rad] | " + "".join(f"mean, {label} [rad] | {label} / Table 2 | "
+                                                      for _, label in extra) + "lost | failed | mean sat_fraction |",
+             "|---|---|---|---|---|---|---|" + "---|---|" * len(extra) + "---|---|---|"]
     b = np.asarray(stats[base]["rms_e1_late"]["mean"])
     b50 = np.asarray(stats[base]["rms_e1_late"]["p50"])
     for name, s in stats.items():
         r = s["rms_e1_late"]
         m, m50 = np.asarray(r["mean"]), np.asarray(r["p50"])
-        within = ""
-        if cap:
-            w = np.asarray(s["rms_e1_late_within_capacity"]["mean"])
-            wb = np.asarray(stats[base]["rms_e1_late_within_capacity"]["mean"])
-            within = f"{_fmt(w.tolist())} | {_fmt((w / wb).tolist())} | "
+        cols = ""
+        for key, _ in extra:
+            w, wb = np.asarray(s[key]["mean"]), np.asarray(stats[base][key]["mean"])
+            cols += f"{_fmt(w.tolist())} | {_fmt((w / wb).tolist())} | "
         lines.append(f"| {name} | {_fmt(m.tolist())} | {_fmt(r['p50'])} | {_fmt(r['p95'])} | "
                      f"{_fmt((m / b).tolist())} | {_fmt((m50 / b50).tolist())} | "
-                     f"{_fmt(s['rms_e1_late_tracking']['mean'])} | {within}"
+                     f"{_fmt(s['rms_e1_late_tracking']['mean'])} | {cols}"
                      f"{s['lost_rate']:.3g} | {s['failure_rate']:.3g} | {_fmt(s['sat_fraction']['mean'])} |")
     return "\n".join(lines)
 

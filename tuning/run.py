@@ -187,10 +187,11 @@ def _stats_and_metrics(ctx, gainsets: dict, n_eval: int, eval_problem, log):
         t0 = time.perf_counter()
         m = ev.sweep_metrics(eval_problem, th, params_h, keys_h, chunk)
         metrics[name] = m
-        stats[name] = ev.statistics(m, ratio)
         if log:
-            log(f"held-out {name}: mean rms_e1_late {stats[name]['rms_e1_late']['mean']} "
+            log(f"held-out {name}: mean rms_e1_late {ev.statistics(m)['rms_e1_late']['mean']} "
                 f"({time.perf_counter() - t0:.1f} s)")
+    common = ev.alive_in_all(metrics)
+    stats = {name: ev.statistics(m, ratio, common) for name, m in metrics.items()}
     return params_h, keys_h, metrics, stats, ratio
 
 
@@ -323,7 +324,11 @@ def _write_report(path, ctx, res, stats, summary, tuned):
                                  "joint for more torque than its pressure limits allow in the late window "
                                  "(hydrojax.capacity: beyond the arm for any gains; "
                                  f"{100 * next(iter(stats.values())).get('beyond_capacity_rate', 0.0):.1f} % of "
-                                 "them).\n\n" + rp.results_table(stats)) if stats else
+                                 "them); 'alive under every gain set' takes the "
+                                 f"{next(iter(stats.values())).get('n_common', 0)} realizations that no gain set "
+                                 "below failed, the same for each: the fair reading of the means when one gain "
+                                 "set keeps alive hard realizations another fails.\n\n"
+                                 + rp.results_table(stats)) if stats else
          "skipped ([evaluation] n = 0)"),
         ("Training", f"{res.iterations_done} iterations of batch {tc['tuning']['batch']} on "
                      f"{summary['train_duration']} s horizons, validated on {tc['validation']['n']} realizations "
