@@ -182,7 +182,7 @@ def _stats_and_metrics(ctx, gainsets: dict, n_eval: int, eval_problem, log):
     params_h, keys_h = draw(ctx.dist, eval_problem.cfg, ctx.seeds["heldout"], range(n_eval), ctx.problem.controller)
     chunk = min(ctx.tcfg["evaluation"]["chunk"], n_eval)
     ratio = ev.capacity_ratios(eval_problem, params_h)
-    metrics, stats = {}, {}
+    metrics = {}
     for name, th in gainsets.items():
         t0 = time.perf_counter()
         m = ev.sweep_metrics(eval_problem, th, params_h, keys_h, chunk)
