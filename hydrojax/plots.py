@@ -38,7 +38,7 @@ from matplotlib.figure import Figure
 
 from . import io
 
-__all__ = ["paper_figures", "save_figure", "zoom_start", "figure_tracking_error", "figure_state_estimates",
+__all__ = ["paper_figures", "save_figure", "new_figure", "zoom_start", "figure_tracking_error", "figure_state_estimates",
            "figure_disturbance_estimates", "figure_network_estimates", "figure_control_inputs",
            "FIGURES", "CAPTIONS", "COLORS"]
 
@@ -292,11 +292,25 @@ CAPTIONS = {
 }
 
 
-def save_figure(fig: Figure, path, dpi: int = DPI) -> Path:
-    """Write ``fig`` as PNG (or the format of ``path``'s suffix) atomically."""
+def new_figure(nrows: int = 1, ncols: int = 1, figsize=(6.4, 4.8), **subplots_kw) -> tuple[Figure, np.ndarray]:
+    """A Figure on its own Agg canvas (no pyplot) and its (nrows, ncols) array of axes."""
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(nrows, ncols, squeeze=False, **subplots_kw)
+
+
+def save_figure(fig: Figure, path, dpi: int = DPI, **savefig_kw) -> Path:
+    """Write ``fig`` as PNG (or the format of ``path``'s suffix) atomically.
+
+    A PNG carries no software version, so the same figure gives the same bytes
+    wherever it is drawn with the same matplotlib.
+    """
     path = Path(path)
+    fmt = path.suffix.lstrip(".") or "png"
+    if fmt == "png":
+        savefig_kw.setdefault("metadata", {"Software": None})
     buf = _io.BytesIO()
-    fig.savefig(buf, format=path.suffix.lstrip(".") or "png", dpi=dpi)
+    fig.savefig(buf, format=fmt, dpi=dpi, **savefig_kw)
     return io.atomic_write_bytes(path, buf.getvalue())
 
 

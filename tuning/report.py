@@ -11,6 +11,7 @@ import tomli_w
 
 from hydrojax import io
 from hydrojax.config import Config
+from hydrojax.plots import new_figure, save_figure
 
 __all__ = ["gains_table", "write_tuned_gains", "write_history", "plot_curves", "plot_tracking", "plot_cdf",
            "write_report"]
@@ -71,22 +72,9 @@ def write_history(path, history: list, n_joints: int):
     return io.atomic_write_text(path, buf.getvalue())
 
 
-def _plt():
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
-
-
-def _save(fig, path):
-    buf = _io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    io.atomic_write_bytes(path, buf.getvalue())
-
-
 def plot_curves(path, history: list, best_iteration: int):
-    plt = _plt()
-    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
+    fig, ax = new_figure(1, 2, figsize=(11, 3.8))
+    ax = ax[0]
     it = [r["iteration"] for r in history if r["iteration"] > 0]
     loss = [r["loss"] for r in history if r["iteration"] > 0]
     ax[0].semilogy(it, loss, ".-", lw=0.8, label="training batch")
@@ -104,14 +92,12 @@ def plot_curves(path, history: list, best_iteration: int):
     ax[1].set_ylabel("validation mean rms_e1_late [rad]")
     ax[1].legend()
     fig.suptitle("gain tuning: loss and validation")
-    _save(fig, path)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110, bbox_inches="tight")
 
 
 def plot_tracking(path, recs: Sequence[dict], labels: Sequence[str], title: str):
-    plt = _plt()
     n = recs[0]["e1"].shape[1]
-    fig, ax = plt.subplots(2, n, figsize=(5.5 * n, 6), squeeze=False, sharex=True)
+    fig, ax = new_figure(2, n, figsize=(5.5 * n, 6), sharex=True)
     for rec, lab in zip(recs, labels):
         t = rec["t"]
         for j in range(n):
@@ -124,15 +110,13 @@ def plot_tracking(path, recs: Sequence[dict], labels: Sequence[str], title: str)
         ax[1, j].set_xlabel("t [s]")
         ax[0, j].legend()
     fig.suptitle(title)
-    _save(fig, path)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110, bbox_inches="tight")
 
 
 def plot_cdf(path, metrics: Mapping[str, dict], title: str):
-    plt = _plt()
     first = next(iter(metrics.values()))
     n = first["rms_e1_late"].shape[1]
-    fig, ax = plt.subplots(1, n, figsize=(5.5 * n, 3.8), squeeze=False)
+    fig, ax = new_figure(1, n, figsize=(5.5 * n, 3.8))
     for lab, m in metrics.items():
         good = ~np.asarray(m["failed"], bool)  # lost realizations stay: they are the right tail
         for j in range(n):
@@ -144,8 +128,7 @@ def plot_cdf(path, metrics: Mapping[str, dict], title: str):
         ax[0, j].grid(True, which="both", alpha=0.3)
         ax[0, j].legend(fontsize=8)
     fig.suptitle(title)
-    _save(fig, path)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110, bbox_inches="tight")
 
 
 def _fmt(v):
