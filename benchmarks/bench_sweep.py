@@ -42,8 +42,8 @@ def _cpu_name() -> str:
 
 def worker(args) -> None:
     """Runs inside a subprocess whose XLA_FLAGS fix the device count."""
-    from hydrojax import montecarlo as mc
-    mc.configure_host(devices=args.ndev, allow_fma=args.allow_fma)
+    from hydrojax import host, montecarlo as mc
+    host.configure_host(devices=args.ndev, allow_fma=args.allow_fma)
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np
@@ -63,7 +63,7 @@ def worker(args) -> None:
                   f"(compile {t['compile_s']:.1f} s)", file=sys.stderr, flush=True)
             if block == int(args.blocks.split(",")[0]):
                 metrics[dtype] = {m: np.asarray(r.metrics["C1"][m]).tolist() for m in mc.METRICS}
-    out = {"rows": rows, "metrics": metrics, "numerics": mc._numerics(),
+    out = {"rows": rows, "metrics": metrics, "numerics": host.numerics(),
            "jax": jax.__version__, "devices": [str(d) for d in jax.devices()]}
     Path(args.json).write_text(json.dumps(out))
 
@@ -162,7 +162,7 @@ def main(argv=None) -> int:
         print(f"4096 x 20 s sweep of C1 (8e8 realization-steps) at the best float64 rate: {t / 60:.1f} min")
     dev = f32_deviation(metrics)
     if dev:
-        print(f"\nfloat32 vs float64 metrics on the same realizations (first block size; relative, max / median):")
+        print("\nfloat32 vs float64 metrics on the same realizations (first block size; relative, max / median):")
         for m, (mx, md) in dev.items():
             print(f"  {m}: {mx:.2e} / {md:.2e}")
     print(f"\n(total benchmark time {time.perf_counter() - t_all:.0f} s)")

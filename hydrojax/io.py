@@ -51,8 +51,9 @@ def jsonable(x):
     return x
 
 
-def save_json(path, obj) -> Path:
-    return atomic_write_text(path, json.dumps(jsonable(obj), indent=2, allow_nan=True) + "\n")
+def save_json(path, obj, allow_nan: bool = True) -> Path:
+    """``obj`` as indented JSON, atomically; ``allow_nan=False``: strict JSON (NaN raises)."""
+    return atomic_write_text(path, json.dumps(jsonable(obj), indent=2, allow_nan=allow_nan) + "\n")
 
 
 def npz_bytes(arrays) -> bytes:

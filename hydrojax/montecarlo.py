@@ -14,6 +14,10 @@ and reports per-realization metrics, their statistics and failure rates::
 
 or from the shell: ``hydrojax sweep --controller C1,C2 --n 1024 --duration 5 --out results/sweep``.
 
+This module is the engine and the command; ``hydrojax.host`` sets XLA:CPU up
+for it, ``hydrojax.sweep_summary`` holds the result type, statistics and
+files, ``hydrojax.sweep_plots`` the plots (all re-exported here).
+
 Engine.  One realization is ``closed_loop.run`` without records: its metrics
 are accumulated in the scan carry, so memory grows with ``n``, never with
 ``n x steps``.  Realizations run in blocks (``block``, default 256) vmapped
@@ -64,13 +68,10 @@ be reachable by process 0; resume decisions are broadcast from it)::
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import hashlib
-import io as _io
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -78,205 +79,23 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
-__all__ = ["DEFAULT_BLOCK", "METRICS", "STATS", "SweepResult", "SweepError", "configure_host", "sweep",
-           "capacity_ratios",
-           "resimulate", "summarize", "load_sweep", "write_plots", "plot_cdf", "plot_sensitivity", "plot_worst",
-           "add_sweep_parser", "main"]
+from . import io
+from .host import configure_host, numerics as _numerics
+from .sweep_summary import JOINT_METRICS, METRICS, STATS, SweepResult, fmt, sensitivity, summarize, write_files
+
+__all__ = ["DEFAULT_BLOCK", "METRICS", "JOINT_METRICS", "STATS", "SweepResult", "SweepError", "configure_host",
+           "sweep", "capacity_ratios", "resimulate", "summarize", "load_sweep", "fail_reasons", "write_plots",
+           "plot_cdf", "plot_sensitivity", "plot_worst", "add_sweep_parser", "main"]
+_PLOTS = ("write_plots", "plot_cdf", "plot_sensitivity", "plot_worst")
 
 DEFAULT_BLOCK = 256  # realizations per block (all devices together)
 CHUNK_STEPS = 2000  # target steps per jitted call: progress granularity vs call overhead
 TRACE_EVERY = 100  # steps per record of the re-simulated trajectories
-METRICS = ("rms_e1", "rms_e1_late", "max_abs_e1_after_2s", "sat_fraction", "max_abs_tau", "p_min", "p_max")
-JOINT_METRICS = METRICS[:5]
-STATS = ("mean", "std", "p5", "p50", "p95", "p99", "worst")
-_LOWER_IS_WORSE = ("p_min",)  # every other metric is worse when larger
 _FORMAT = 1
-_NO_FMA_ISA = "AVX"
 
 
 class SweepError(RuntimeError):
     """A sweep cannot run as asked (e.g. DIR holds blocks of a different sweep)."""
-
-
-# ----------------------------------------------------------------------------- host setup
-def _backend_started() -> bool:
-    try:
-        from jax._src import xla_bridge
-        return bool(xla_bridge.backends_are_initialized())
-    except Exception:  # private API moved: assume the worst only if jax is imported
-        return "jax" in sys.modules
-
-
-_YNN_FLAG = "xla_cpu_experimental_ynn_fusion_type"
-
-
-def _xla_knows(flag: str) -> bool:
-    """Whether the installed jaxlib defines an XLA flag (XLA aborts on an unknown one).
-
-    jaxlib has no API for this before the backend starts, so the flag's name
-    is looked up in its shared library (memory-mapped; the name sits near the
-    start, a miss scans the file once).
-    """
-    import glob
-    import importlib.util
-    import mmap
-
-    spec = importlib.util.find_spec("jaxlib")
-    if spec is None or not spec.origin:
-        return False
-    libs = sorted(glob.glob(os.path.join(os.path.dirname(spec.origin), "*.so")), key=os.path.getsize, reverse=True)
-    for path in libs[:1]:
-        try:
-            with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
-                return m.find(flag.encode()) >= 0
-        except (OSError, ValueError):
-            return False
-    return False
-
-
-def configure_host(devices: Optional[int] = None, allow_fma: bool = False) -> dict:
-    """Set ``XLA_FLAGS`` for sweeps before JAX starts its backend.
-
-    Adds ``--xla_force_host_platform_device_count`` (``devices``, default
-    ``os.cpu_count()``), unless ``allow_fma`` ``--xla_cpu_max_isa=AVX`` (see
-    the module docstring), and ``--xla_cpu_experimental_ynn_fusion_type=``
-    (an empty list: no YNNPACK fusions) where the installed XLA has that flag,
-    each only when ``XLA_FLAGS`` does not already set it.  XLA:CPU hands the
-    networks' small batched reductions (x^T V under vmap, (B, 7, 13) -> (B, 13))
-    to YNNPACK, which first materializes the broadcast operand and is ~3x
-    slower on them than XLA's own loop; without it the C1 sweep runs 1.31x as
-    fast on one pinned core (block 256, float64) and 1.09-1.33x on two host
-    devices (block 256-1024).  Returns
-    ``{"xla_flags": ..., "applied": bool}``; ``applied`` is False (and nothing
-    changes) once the backend has started.
-    """
-    flags = os.environ.get("XLA_FLAGS", "")
-    if _backend_started():
-        return {"xla_flags": flags, "applied": False}
-    add = []
-    if "xla_force_host_platform_device_count" not in flags:
-        add.append(f"--xla_force_host_platform_device_count={int(devices or os.cpu_count() or 1)}")
-    if not allow_fma and "xla_cpu_max_isa" not in flags:
-        add.append(f"--xla_cpu_max_isa={_NO_FMA_ISA}")
-    if "xla_cpu_experimental_ynn_fusion_type" not in flags and _xla_knows(_YNN_FLAG):
-        add.append(f"--{_YNN_FLAG}=")
-    if add:
-        os.environ["XLA_FLAGS"] = " ".join([flags] + add).strip()
-    return {"xla_flags": os.environ.get("XLA_FLAGS", ""), "applied": True}
-
-
-def _numerics() -> str:
-    """What decides the last bits of a realization's arithmetic (part of the resume digest)."""
-    import jax
-    platform = jax.default_backend()
-    if platform != "cpu":
-        return platform
-    import re
-    flags = os.environ.get("XLA_FLAGS", "")
-    isa = re.findall(r"--xla_cpu_max_isa=(\S+)", flags)
-    ynn = re.findall(r"--xla_cpu_experimental_ynn_fusion_type=(\S*)", flags)
-    base = "cpu-no-fma" if isa and isa[-1].upper() in ("SSE4_2", "AVX") else "cpu-fma"
-    # YNNPACK's reductions may add in another order than XLA's loops.
-    return base + ("-no-ynn" if ynn and not ynn[-1] else "")
-
-
-# ----------------------------------------------------------------------------- results
-@dataclasses.dataclass(frozen=True)
-class SweepResult:
-    """A finished sweep.
-
-    params: key -> (n,) or (n, m) float64 drawn values; metrics: controller ->
-    metric -> (n, joints) or (n,) (NaN where the realization failed);
-    finite: controller -> (n,) bool; fail_reason: controller -> (n,) str;
-    fail_time: controller -> (n,) [s] (NaN when healthy); summary: as
-    summary.json; traces: dict of decimated trajectories or None; out: DIR;
-    capacity_ratio: (n, joints) the largest required / available actuator
-    torque along the realization's reference in the late window
-    (``hydrojax.capacity``; > 1: beyond the arm there for any controller).
-    """
-
-    controllers: tuple
-    n: int
-    seed: int
-    params: dict
-    metrics: dict
-    finite: dict
-    fail_reason: dict
-    fail_time: dict
-    summary: dict
-    traces: Optional[dict]
-    config: Any
-    distribution: Any
-    out: Optional[Path]
-    timing: Optional[dict] = None
-    pins: Optional[dict] = None
-    capacity_ratio: Optional[np.ndarray] = None
-
-    def failure_rate(self, controller: str) -> float:
-        return float(self.summary[controller]["failure_rate"])
-
-
-def _percentile(x, q):
-    return np.percentile(x, q, axis=0)
-
-
-def _none_if_nan(a):
-    a = np.asarray(a, dtype=float)
-    if a.ndim == 0:
-        return None if not np.isfinite(a) else float(a)
-    return [None if not np.isfinite(v) else float(v) for v in a]
-
-
-def summarize(metrics: Mapping[str, np.ndarray], finite: np.ndarray, fail_reason=None,
-              capacity_ratio=None) -> dict:
-    """Statistics of one controller's per-realization metrics over its healthy realizations.
-
-    For each metric: mean, std (numpy's, ddof = 0), p5, p50, p95, p99
-    (numpy's linear percentiles), worst (max; min for p_min) and worst_index
-    (realization), per joint for per-joint metrics; then failure_rate, n,
-    n_failed and the failures by reason; with ``capacity_ratio`` (n, joints)
-    also ``beyond_capacity_rate`` (a joint's ratio > 1) and
-    ``within_capacity``: n and rms_e1_late mean, p50, p95 over the healthy
-    realizations within capacity on every joint.
-    """
-    finite = np.asarray(finite, bool)
-    n = int(finite.size)
-    ok = np.flatnonzero(finite)
-    out: dict[str, Any] = {}
-    for name in METRICS:
-        x = np.asarray(metrics[name], float)[ok]
-        st: dict[str, Any] = {}
-        if ok.size:
-            st["mean"] = np.mean(x, axis=0)
-            st["std"] = np.std(x, axis=0)
-            for q in (5, 50, 95, 99):
-                st[f"p{q}"] = _percentile(x, q)
-            w = np.argmin(x, axis=0) if name in _LOWER_IS_WORSE else np.argmax(x, axis=0)
-            st["worst"] = np.take_along_axis(x, np.asarray(w)[None, ...], axis=0)[0] if x.ndim > 1 else x[w]
-            st["worst_index"] = ok[w]
-        else:
-            shape = np.shape(metrics[name])[1:]
-            for s in STATS:
-                st[s] = np.full(shape, np.nan)
-            st["worst_index"] = np.full(shape, -1)
-        out[name] = {k: (_none_if_nan(v) if k != "worst_index" else np.asarray(v).tolist()) for k, v in st.items()}
-    n_failed = n - int(ok.size)
-    out["failure_rate"] = n_failed / n if n else 0.0
-    out["n"] = n
-    out["n_failed"] = n_failed
-    if fail_reason is not None:
-        reasons, counts = np.unique(np.asarray(fail_reason)[~finite], return_counts=True)
-        out["failures"] = {str(r): int(c) for r, c in zip(reasons, counts)}
-    if capacity_ratio is not None:
-        beyond = np.any(np.asarray(capacity_ratio) > 1.0, axis=1)
-        sel = finite & ~beyond
-        x = np.asarray(metrics["rms_e1_late"], float)[sel]
-        nan = np.full(x.shape[1:], np.nan)
-        st = {"mean": np.mean(x, axis=0) if sel.any() else nan,
-              "p50": _percentile(x, 50) if sel.any() else nan, "p95": _percentile(x, 95) if sel.any() else nan}
-        out["beyond_capacity_rate"] = float(beyond.mean()) if n else 0.0
-        out["within_capacity"] = {"n": int(sel.sum()), "rms_e1_late": {k: _none_if_nan(v) for k, v in st.items()}}
-    return out
 
 
 def capacity_ratios(cfg, dist, seed: int, n: int, pins=None, chunk: int = 256) -> np.ndarray:
@@ -294,68 +113,6 @@ def capacity_ratios(cfg, dist, seed: int, n: int, pins=None, chunk: int = 256) -
                                                  ScenarioParams(**{k: jnp.asarray(v) for k, v in sc.items()}),
                                                  cfg.sim["arm"], cfg.sim["duration"])))
     return np.concatenate(out).astype(np.float64)
-
-
-def _spearman(x, y):
-    """Spearman rank correlation of two 1-d samples (None when either is constant)."""
-    if x.size < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
-        return None
-    rx = np.argsort(np.argsort(x, kind="stable"), kind="stable").astype(float)
-    ry = np.argsort(np.argsort(y, kind="stable"), kind="stable").astype(float)
-    return float(np.corrcoef(rx, ry)[0, 1])
-
-
-def _columns(name: str, a: np.ndarray):
-    """(column name, 1-d values) of one array; a trailing axis becomes _1, _2, ... (joint numbers)."""
-    a = np.asarray(a)
-    if a.ndim == 1:
-        return [(name, a)]
-    return [(f"{name}_{j + 1}", a[:, j]) for j in range(a.shape[1])]
-
-
-def _sensitivity(params, metrics, finite) -> dict:
-    """metric -> param column -> Spearman rho per metric joint (over healthy realizations)."""
-    ok = np.asarray(finite, bool)
-    out = {}
-    for m in METRICS:
-        y = np.asarray(metrics[m])[ok]
-        ycols = _columns(m, y)
-        tab = {}
-        for key, v in params.items():
-            for pname, px in _columns(key, np.asarray(v)[ok]):
-                rho = [_spearman(px, yc) for _, yc in ycols]
-                tab[pname] = rho if len(rho) > 1 else rho[0]
-        out[m] = tab
-    return out
-
-
-# ----------------------------------------------------------------------------- deterministic files
-def _save_npz(path, arrays):
-    from . import io
-    return io.atomic_write_bytes(path, io.npz_bytes(arrays))
-
-
-def _save_json(path, obj):
-    from . import io
-    return io.atomic_write_text(path, json.dumps(io.jsonable(obj), indent=2, allow_nan=False) + "\n")
-
-
-def _csv_text(cols: Sequence[tuple[str, np.ndarray]]) -> str:
-    buf = _io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow([c for c, _ in cols])
-    n = len(cols[0][1]) if cols else 0
-
-    def fmt(v):
-        if isinstance(v, (bool, np.bool_)):
-            return "true" if v else "false"
-        if isinstance(v, (float, np.floating)):
-            return "nan" if not np.isfinite(v) else repr(float(v))
-        return str(v)
-
-    for i in range(n):
-        w.writerow([fmt(c[1][i]) for c in cols])
-    return buf.getvalue()
 
 
 # ----------------------------------------------------------------------------- engine
@@ -629,7 +386,7 @@ def _prepare_blocks_dir(bdir: Path, manifest: dict, overwrite: bool, is_main: bo
         if overwrite and bdir.exists():
             for p in bdir.glob("block_*.npz"):
                 p.unlink()
-        _save_json(mpath, manifest)
+        io.save_json(mpath, manifest, allow_nan=False)
 
 
 def _load_block(path: Path, digest: str, start: int, count: int) -> Optional[dict]:
@@ -805,7 +562,7 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
         rec["_digest"] = np.asarray(digest)
         rec["_start"] = np.asarray(start, np.int64)
         if bdir is not None and is_main:
-            _save_npz(bdir / f"block_{j:06d}.npz", rec)
+            io.save_npz(bdir / f"block_{j:06d}.npz", **rec)
         new_records[j] = rec
         if after_block is not None:
             after_block(j)
@@ -829,7 +586,10 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
         every = int(trace_every) if trace_every is not None else _auto_every(cfg.n_steps)
         res = dataclasses.replace(res, traces=_traces(res, every))
     if out_dir is not None:
-        _write_outputs(res, manifest, B, plots)
+        write_files(res, manifest, B)
+        if plots:
+            from .sweep_plots import write_plots
+            write_plots(res, out_dir)
         log(f"done in {time.perf_counter() - t_start:.1f} s; results in {out_dir}")
     return res
 
@@ -844,7 +604,7 @@ def _assemble(cfg, dist, seed, controllers, n, rec, out_dir, pins=None) -> Sweep
         reason[c] = rec[f"{c}_fail_reason"]
         ftime[c] = rec[f"{c}_fail_time"]
         s = summarize(metrics[c], finite[c], reason[c], ratio)
-        s["sensitivity"] = _sensitivity(params, metrics[c], finite[c])
+        s["sensitivity"] = sensitivity(params, metrics[c], finite[c])
         summary[c] = s
     return SweepResult(controllers=tuple(controllers), n=n, seed=seed, params=params, metrics=metrics,
                        finite=finite, fail_reason=reason, fail_time=ftime, summary=summary, traces=None,
@@ -948,266 +708,27 @@ def _traces(res: "SweepResult", every: int) -> dict:
     return out
 
 
-# ----------------------------------------------------------------------------- outputs
-def _realization_arrays(res: SweepResult) -> dict:
-    out: dict[str, np.ndarray] = {"index": np.arange(res.n, dtype=np.int64)}
-    for k, v in res.params.items():
-        out[f"param_{k}"] = v
-    if res.capacity_ratio is not None:
-        out["capacity_ratio"] = res.capacity_ratio
-    for c in res.controllers:
-        for m in METRICS:
-            out[f"{c}_{m}"] = res.metrics[c][m]
-        out[f"{c}_finite"] = res.finite[c]
-        out[f"{c}_fail_reason"] = res.fail_reason[c]
-        out[f"{c}_fail_time"] = res.fail_time[c]
-    return out
-
-
-def _csv_columns(arrays: dict):
-    cols = []
-    for k, v in arrays.items():
-        cols += _columns(k, v)
-    return cols
-
-
-def _fmt(v, digits=4):
-    if v is None:
-        return "-"
-    if isinstance(v, list):
-        return ", ".join(_fmt(x, digits) for x in v)
-    return f"{v:.{digits}g}"
-
-
-_UNITS = {"rms_e1": "rad", "rms_e1_late": "rad", "max_abs_e1_after_2s": "rad", "sat_fraction": "-",
-          "max_abs_tau": "V", "p_min": "Pa", "p_max": "Pa"}
-
-
-def _summary_md(res: SweepResult, manifest: dict, block: int) -> str:
-    dist = res.distribution
-    lines = [f"# Monte Carlo sweep: {', '.join(res.controllers)}", "",
-             f"{res.n} realizations of distribution `{dist.name}`, seed {res.seed}, "
-             f"{res.config.sim['duration']} s at dt = {res.config.sim['dt']} s, {res.config.sim['dtype']}, "
-             f"noise {'on' if dist.noise_enabled(res.config) else 'off'}. Statistics are over the healthy "
-             "realizations; std is numpy's (ddof = 0), percentiles numpy's linear ones; per-joint values "
-             "are listed joint 1, joint 2.", "",
-             "Regenerate (bitwise, any block size or device count):", "",
-             "    hydrojax sweep --config config.toml --distribution distribution.toml "
-             f"--controller {','.join(res.controllers)} --n {res.n} --seed {res.seed} --out NEW_DIR", ""]
-    lines += ["## Failure rate", "", "| controller | failure rate | failed | reasons |", "|---|---|---|---|"]
-    for c in res.controllers:
-        s = res.summary[c]
-        why = ", ".join(f"{k}: {v}" for k, v in s.get("failures", {}).items()) or "-"
-        lines.append(f"| {c} | {s['failure_rate']:.4g} | {s['n_failed']} / {s['n']} | {why} |")
-    if res.capacity_ratio is not None:
-        first = res.summary[res.controllers[0]]
-        lines += ["", "## Force capacity", "",
-                  f"{100 * first['beyond_capacity_rate']:.1f} % of the realizations ask a joint, somewhere in the "
-                  "late window, for more torque than its pressure limits allow (`capacity_ratio` > 1 in "
-                  "realizations.npz: required / available torque along the reference, hydrojax.capacity); "
-                  "no controller tracks them there. rms_e1_late over the healthy realizations within capacity:",
-                  "", "| controller | n | mean | p50 | p95 | mean of all healthy |", "|---|---|---|---|---|---|"]
-        for c in res.controllers:
-            w = res.summary[c]["within_capacity"]
-            lines.append(f"| {c} | {w['n']} | {_fmt(w['rms_e1_late']['mean'])} | {_fmt(w['rms_e1_late']['p50'])} | "
-                         f"{_fmt(w['rms_e1_late']['p95'])} | {_fmt(res.summary[c]['rms_e1_late']['mean'])} |")
-    for c in res.controllers:
-        s = res.summary[c]
-        lines += ["", f"## {c}", "", "| metric | unit | " + " | ".join(STATS) + " | worst realization |",
-                  "|---|---|" + "---|" * len(STATS) + "---|"]
-        for m in METRICS:
-            st = s[m]
-            lines.append(f"| {m} | {_UNITS[m]} | " + " | ".join(_fmt(st[k]) for k in STATS)
-                         + f" | {_fmt(st['worst_index'])} |")
-        sens = s["sensitivity"]["rms_e1_late"]
-        ranked = sorted(((k, v) for k, v in sens.items()),
-                        key=lambda kv: -max((abs(x) for x in np.atleast_1d(kv[1]) if x is not None), default=0))
-        if ranked:
-            lines += ["", f"Sensitivity of rms_e1_late (Spearman rank correlation, joint 1, joint 2), "
-                      "largest first:", "", "| parameter | rho |", "|---|---|"]
-            for k, v in ranked:
-                lines.append(f"| {k} | {_fmt(v, 3)} |")
-    lines += ["", f"Definition digest: config {manifest['config_sha256'][:12]}, distribution "
-              f"{manifest['distribution_sha256'][:12]}, numerics {manifest['numerics']}, block {block}.", ""]
-    return "\n".join(lines)
-
-
-def _write_outputs(res: SweepResult, manifest: dict, block: int, plots: bool) -> None:
-    from . import io
-    out = res.out
-    arrays = _realization_arrays(res)
-    _save_npz(out / "realizations.npz", arrays)
-    io.atomic_write_text(out / "realizations.csv", _csv_text(_csv_columns(arrays)))
-    _save_json(out / "summary.json", {c: res.summary[c] for c in res.controllers})
-    io.atomic_write_text(out / "summary.md", _summary_md(res, manifest, block))
-    io.atomic_write_text(out / "config.toml", res.config.to_toml())
-    io.atomic_write_text(out / "distribution.toml", res.distribution.to_toml())
-    _save_json(out / "sweep.json", {"controllers": list(res.controllers), "n": res.n, "seed": res.seed,
-                                    "distribution": res.distribution.name, "manifest": manifest,
-                                    "pins": {str(i): {k: np.asarray(v).tolist() for k, v in row.items()}
-                                             for i, row in sorted((res.pins or {}).items())},
-                                    "command": f"hydrojax sweep --config config.toml --distribution "
-                                               f"distribution.toml --controller {','.join(res.controllers)} "
-                                               f"--n {res.n} --seed {res.seed} --out NEW_DIR"})
-    if res.traces:
-        _save_npz(out / "traces.npz", res.traces)
-    if plots:
-        write_plots(res, out)
-
-
 def load_sweep(out) -> SweepResult:
     """Read a finished sweep back from DIR (realizations.npz, summary.json, traces.npz, config, distribution)."""
     from . import distributions as dd
     from .config import load_config
     out = Path(out)
-    with np.load(out / "realizations.npz", allow_pickle=False) as z:
-        rec = {k: z[k] for k in z.files}
+    rec = io.load_npz(out / "realizations.npz")
     info = json.loads((out / "sweep.json").read_text())
     cfg = load_config(out / "config.toml")
     dist = dd.load_distribution(out / "distribution.toml", cfg)
     pins = {int(i): {k: np.asarray(v, float) for k, v in row.items()} for i, row in info.get("pins", {}).items()}
     res = _assemble(cfg, dist, int(info["seed"]), tuple(info["controllers"]), int(info["n"]), rec, out, pins)
-    tr = None
-    if (out / "traces.npz").exists():
-        with np.load(out / "traces.npz", allow_pickle=False) as z:
-            tr = {k: z[k] for k in z.files}
+    tr = io.load_npz(out / "traces.npz") if (out / "traces.npz").exists() else None
     return dataclasses.replace(res, traces=tr, pins=pins)
 
 
-# ----------------------------------------------------------------------------- plots
-def _plt():
-    import matplotlib
-    if matplotlib.get_backend().lower() not in ("agg", "module://matplotlib_inline.backend_inline"):
-        try:
-            matplotlib.use("Agg")
-        except Exception:
-            pass
-    import matplotlib.pyplot as plt
-    return plt
-
-
-def _save_fig(fig, path):
-    from . import io
-    buf = _io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})
-    io.atomic_write_bytes(path, buf.getvalue())
-
-
-def plot_cdf(res: SweepResult, metric: str = "rms_e1_late"):
-    """Empirical CDF of a metric per controller (healthy realizations), one panel per joint."""
-    plt = _plt()
-    y0 = np.asarray(res.metrics[res.controllers[0]][metric])
-    nj = y0.shape[1] if y0.ndim > 1 else 1
-    fig, axes = plt.subplots(1, nj, figsize=(4.2 * nj, 3.4), squeeze=False)
-    for j in range(nj):
-        ax = axes[0, j]
-        for c in res.controllers:
-            y = np.asarray(res.metrics[c][metric])[np.asarray(res.finite[c], bool)]
-            y = y[:, j] if y.ndim > 1 else y
-            if y.size:
-                ys = np.sort(y)
-                ax.step(np.r_[ys[0], ys], np.r_[0.0, np.arange(1, ys.size + 1) / ys.size], where="post",
-                        label=f"{c} (fail {res.summary[c]['failure_rate']:.1%})")
-        allv = np.concatenate([np.ravel(np.asarray(res.metrics[c][metric])[np.asarray(res.finite[c], bool)])
-                               for c in res.controllers])
-        if allv.size and np.all(allv > 0) and allv.max() > 10 * allv.min():  # log only over a decade or more
-            ax.set_xscale("log")
-        ax.set_xlabel(f"{metric}" + (f", joint {j + 1}" if nj > 1 else "") + f" [{_UNITS.get(metric, '')}]")
-        ax.set_ylabel("fraction of realizations")
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.suptitle(f"CDF of {metric} over {res.n} realizations ({res.distribution.name})", fontsize=10)
-    fig.tight_layout()
-    return fig
-
-
-def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
-    """The metric against every perturbed value (one panel each), per controller (colour) and joint (marker)."""
-    plt = _plt()
-    cols = []
-    for k, v in res.params.items():
-        cols += _columns(k, np.asarray(v))
-    if not cols:
-        fig, ax = plt.subplots(figsize=(4, 2))
-        ax.text(0.5, 0.5, "no perturbed parameters", ha="center")
-        return fig
-    ncol = min(4, len(cols))
-    nrow = -(-len(cols) // ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(3.3 * ncol, 2.6 * nrow), squeeze=False)
-    markers = ("o", "x", "^", "s")
-    for a, (pname, px) in enumerate(cols):
-        ax = axes[a // ncol, a % ncol]
-        for ci, c in enumerate(res.controllers):
-            ok = np.asarray(res.finite[c], bool)
-            y = np.asarray(res.metrics[c][metric])
-            ys = [y[:, j] for j in range(y.shape[1])] if y.ndim > 1 else [y]
-            for j, yj in enumerate(ys):
-                ax.scatter(px[ok], yj[ok], s=6, alpha=0.5, marker=markers[j % 4], color=f"C{ci}",
-                           label=f"{c}" + (f" j{j + 1}" if len(ys) > 1 else ""))
-            if np.any(~ok):
-                ax.scatter(px[~ok], np.full(np.sum(~ok), np.nanmax(y) if np.any(np.isfinite(y)) else 0.0),
-                           s=14, marker="v", color="k", label="failed" if ci == 0 else None)
-        rho = res.summary[res.controllers[0]]["sensitivity"][metric].get(pname)
-        ax.set_title(f"{pname}  rho({res.controllers[0]}) = {_fmt(rho, 2)}", fontsize=8)
-        ax.tick_params(labelsize=7)
-        allv = np.concatenate([np.ravel(np.asarray(res.metrics[c][metric])[np.asarray(res.finite[c], bool)])
-                               for c in res.controllers])
-        if allv.size and np.all(allv > 0) and allv.max() > 10 * allv.min():
-            ax.set_yscale("log")
-    for a in range(len(cols), nrow * ncol):
-        axes[a // ncol, a % ncol].axis("off")
-    h, lab = axes[0, 0].get_legend_handles_labels()
-    fig.legend(h, lab, loc="upper right", fontsize=7, markerscale=2)
-    fig.suptitle(f"{metric} [{_UNITS.get(metric, '')}] against each perturbed value", fontsize=10)
-    fig.tight_layout(rect=(0, 0, 0.92, 0.97))
-    return fig
-
-
-def plot_worst(res: SweepResult):
-    """Trajectory of each controller's worst realization (tracking error, valve input, pressures)."""
-    plt = _plt()
-    tr = res.traces or {}
-    cs = [c for c in res.controllers if f"{c}_index" in tr]
-    fig, axes = plt.subplots(3, max(1, len(cs)), figsize=(4.6 * max(1, len(cs)), 7.5), squeeze=False)
-    for k, c in enumerate(cs):
-        roles = list(tr[f"{c}_role"])
-        r = roles.index("worst") if "worst" in roles else 0
-        t = tr[f"{c}_t"][r]
-        e1, u, Pa, Pb = (tr[f"{c}_{f}"][r] for f in ("e1", "usat", "Pa", "Pb"))
-        i = int(tr[f"{c}_index"][r])
-        for j in range(e1.shape[-1]):
-            axes[0, k].plot(t, e1[:, j], label=f"joint {j + 1}")
-            axes[1, k].plot(t, u[:, j], label=f"joint {j + 1}")
-            axes[2, k].plot(t, Pa[:, j] / 1e6, label=f"Pa{j + 1}")
-            axes[2, k].plot(t, Pb[:, j] / 1e6, "--", label=f"Pb{j + 1}")
-        ft = tr[f"{c}_fail_time"][r]
-        failed = "" if not np.isfinite(ft) else f", failed at t = {ft:.4g} s"
-        axes[0, k].set_title(f"{c}: {roles[r]} realization {i}{failed}", fontsize=9)
-        axes[0, k].set_ylabel("e1 = q - q_d [rad]")
-        axes[1, k].set_ylabel("usat (applied valve input) [V]")
-        axes[2, k].set_ylabel("pressure [MPa]")
-        axes[2, k].set_xlabel("t [s]")
-        for a in axes[:, k]:
-            a.grid(True, alpha=0.3)
-            a.legend(fontsize=7)
-    fig.tight_layout()
-    return fig
-
-
-def write_plots(res: SweepResult, out) -> list[Path]:
-    """cdf_rms_e1_late.png, sensitivity_<metric>.png for every metric, worst_trajectory.png."""
-    plt = _plt()
-    out = Path(out)
-    paths = []
-    figs = [("cdf_rms_e1_late.png", plot_cdf(res, "rms_e1_late"))]
-    figs += [(f"sensitivity_{m}.png", plot_sensitivity(res, m)) for m in METRICS]
-    if res.traces:
-        figs.append(("worst_trajectory.png", plot_worst(res)))
-    for name, fig in figs:
-        _save_fig(fig, out / name)
-        plt.close(fig)
-        paths.append(out / name)
-    return paths
+def __getattr__(name):
+    # The plots import matplotlib: only when one is asked for.
+    if name in _PLOTS:
+        from . import sweep_plots
+        return getattr(sweep_plots, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -1277,7 +798,7 @@ def sweep_command(args) -> int:
     if res is not None and not args.quiet:
         for c in res.controllers:
             s = res.summary[c]
-            print(f"{c}: rms_e1_late p50 {_fmt(s['rms_e1_late']['p50'])} p95 {_fmt(s['rms_e1_late']['p95'])} "
+            print(f"{c}: rms_e1_late p50 {fmt(s['rms_e1_late']['p50'])} p95 {fmt(s['rms_e1_late']['p95'])} "
                   f"rad, failure rate {s['failure_rate']:.4g}")
         print(f"wrote {args.out}/summary.md")
     return 0

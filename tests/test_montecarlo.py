@@ -299,50 +299,6 @@ def test_input_errors_are_raised_before_compiling(monkeypatch):
             mc.sweep(**args)
 
 
-def test_summarize_handles_all_failed_and_reasons():
-    metrics = {m: np.full((3, 2) if m in mc.JOINT_METRICS else (3,), np.nan) for m in mc.METRICS}
-    s = mc.summarize(metrics, np.zeros(3, bool), np.array(["runaway joint rate"] * 3))
-    assert s["failure_rate"] == 1.0 and s["failures"] == {"runaway joint rate": 3}
-    assert s["rms_e1_late"]["mean"] == [None, None] and s["p_min"]["worst"] is None
-    json.dumps(s, allow_nan=False)
-
-
-def test_configure_host_does_not_touch_a_started_backend(monkeypatch):
-    import jax
-    jax.devices()
-    monkeypatch.setenv("XLA_FLAGS", "")
-    assert mc.configure_host()["applied"] is False
-    assert os.environ["XLA_FLAGS"] == ""
-
-
-@pytest.mark.parametrize("knows", [True, False])
-def test_configure_host_turns_off_ynnpack_fusions_only_where_xla_has_the_flag(monkeypatch, knows):
-    monkeypatch.setattr(mc, "_backend_started", lambda: False)
-    monkeypatch.setattr(mc, "_xla_knows", lambda flag: knows)
-    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=3")
-    flags = mc.configure_host()["xla_flags"].split()
-    assert flags[0] == "--xla_force_host_platform_device_count=3" and "--xla_cpu_max_isa=AVX" in flags
-    assert ("--xla_cpu_experimental_ynn_fusion_type=" in flags) is knows
-    # a user's own setting wins
-    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_experimental_ynn_fusion_type=+dot")
-    assert mc.configure_host()["xla_flags"].count("ynn_fusion_type") == 1
-
-
-def test_xla_flag_lookup_in_the_installed_jaxlib():
-    assert mc._xla_knows("xla_force_host_platform_device_count")
-    assert not mc._xla_knows("xla_cpu_no_such_flag_" + "0" * 8)
-
-
-@pytest.mark.parametrize("flags, expect", [
-    ("--xla_cpu_max_isa=AVX --xla_cpu_experimental_ynn_fusion_type=", "cpu-no-fma-no-ynn"),
-    ("--xla_cpu_max_isa=AVX", "cpu-no-fma"),
-    ("--xla_cpu_experimental_ynn_fusion_type=+dot", "cpu-fma"),
-    ("", "cpu-fma")])
-def test_numerics_digest_names_fma_and_ynnpack(monkeypatch, flags, expect):
-    monkeypatch.setenv("XLA_FLAGS", flags)
-    assert mc._numerics() == expect
-
-
 def test_capacity_column_is_the_realizations_own_and_summarized(runs):
     """capacity_ratio (n, joints) is hydrojax.capacity on each realization's drawn plant
     and scenario; it ignores what capacity cannot depend on (the pinned bulk modulus

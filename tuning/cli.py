@@ -60,7 +60,7 @@ def _log(msg: str) -> None:
 
 
 def handler(args) -> int:
-    from hydrojax.montecarlo import configure_host
+    from hydrojax.host import configure_host
 
     # Before JAX starts its backend: one host device per core, so training,
     # validation and held-out batches run on both cores (as `hydrojax sweep` does).

@@ -1,0 +1,129 @@
+"""The plots of a sweep: CDF per controller, sensitivity scatter, worst trajectory.
+
+Each ``plot_*`` returns a ``matplotlib.figure.Figure`` on its own Agg canvas
+(no pyplot: no backend switch, no open-figure list; a notebook still shows
+it inline); ``write_plots`` writes them all into a sweep's DIR.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .plots import new_figure, save_figure
+from .sweep_summary import METRICS, UNITS, SweepResult, columns, fmt
+
+__all__ = ["plot_cdf", "plot_sensitivity", "plot_worst", "write_plots"]
+
+DPI = 110
+
+
+def plot_cdf(res: SweepResult, metric: str = "rms_e1_late"):
+    """Empirical CDF of a metric per controller (healthy realizations), one panel per joint."""
+    y0 = np.asarray(res.metrics[res.controllers[0]][metric])
+    nj = y0.shape[1] if y0.ndim > 1 else 1
+    fig, axes = new_figure(1, nj, figsize=(4.2 * nj, 3.4))
+    for j in range(nj):
+        ax = axes[0, j]
+        for c in res.controllers:
+            y = np.asarray(res.metrics[c][metric])[np.asarray(res.finite[c], bool)]
+            y = y[:, j] if y.ndim > 1 else y
+            if y.size:
+                ys = np.sort(y)
+                ax.step(np.r_[ys[0], ys], np.r_[0.0, np.arange(1, ys.size + 1) / ys.size], where="post",
+                        label=f"{c} (fail {res.summary[c]['failure_rate']:.1%})")
+        allv = np.concatenate([np.ravel(np.asarray(res.metrics[c][metric])[np.asarray(res.finite[c], bool)])
+                               for c in res.controllers])
+        if allv.size and np.all(allv > 0) and allv.max() > 10 * allv.min():  # log only over a decade or more
+            ax.set_xscale("log")
+        ax.set_xlabel(f"{metric}" + (f", joint {j + 1}" if nj > 1 else "") + f" [{UNITS.get(metric, '')}]")
+        ax.set_ylabel("fraction of realizations")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"CDF of {metric} over {res.n} realizations ({res.distribution.name})", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
+    """The metric against every perturbed value (one panel each), per controller (colour) and joint (marker)."""
+    cols = []
+    for k, v in res.params.items():
+        cols += columns(k, np.asarray(v))
+    if not cols:
+        fig, axes = new_figure(1, 1, figsize=(4, 2))
+        axes[0, 0].text(0.5, 0.5, "no perturbed parameters", ha="center")
+        return fig
+    ncol = min(4, len(cols))
+    nrow = -(-len(cols) // ncol)
+    fig, axes = new_figure(nrow, ncol, figsize=(3.3 * ncol, 2.6 * nrow))
+    markers = ("o", "x", "^", "s")
+    for a, (pname, px) in enumerate(cols):
+        ax = axes[a // ncol, a % ncol]
+        for ci, c in enumerate(res.controllers):
+            ok = np.asarray(res.finite[c], bool)
+            y = np.asarray(res.metrics[c][metric])
+            ys = [y[:, j] for j in range(y.shape[1])] if y.ndim > 1 else [y]
+            for j, yj in enumerate(ys):
+                ax.scatter(px[ok], yj[ok], s=6, alpha=0.5, marker=markers[j % 4], color=f"C{ci}",
+                           label=f"{c}" + (f" j{j + 1}" if len(ys) > 1 else ""))
+            if np.any(~ok):
+                ax.scatter(px[~ok], np.full(np.sum(~ok), np.nanmax(y) if np.any(np.isfinite(y)) else 0.0),
+                           s=14, marker="v", color="k", label="failed" if ci == 0 else None)
+        rho = res.summary[res.controllers[0]]["sensitivity"][metric].get(pname)
+        ax.set_title(f"{pname}  rho({res.controllers[0]}) = {fmt(rho, 2)}", fontsize=8)
+        ax.tick_params(labelsize=7)
+        allv = np.concatenate([np.ravel(np.asarray(res.metrics[c][metric])[np.asarray(res.finite[c], bool)])
+                               for c in res.controllers])
+        if allv.size and np.all(allv > 0) and allv.max() > 10 * allv.min():
+            ax.set_yscale("log")
+    for a in range(len(cols), nrow * ncol):
+        axes[a // ncol, a % ncol].axis("off")
+    h, lab = axes[0, 0].get_legend_handles_labels()
+    fig.legend(h, lab, loc="upper right", fontsize=7, markerscale=2)
+    fig.suptitle(f"{metric} [{UNITS.get(metric, '')}] against each perturbed value", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 0.92, 0.97))
+    return fig
+
+
+def plot_worst(res: SweepResult):
+    """Trajectory of each controller's worst realization (tracking error, valve input, pressures)."""
+    tr = res.traces or {}
+    cs = [c for c in res.controllers if f"{c}_index" in tr]
+    fig, axes = new_figure(3, max(1, len(cs)), figsize=(4.6 * max(1, len(cs)), 7.5))
+    for k, c in enumerate(cs):
+        roles = list(tr[f"{c}_role"])
+        r = roles.index("worst") if "worst" in roles else 0
+        t = tr[f"{c}_t"][r]
+        e1, u, Pa, Pb = (tr[f"{c}_{f}"][r] for f in ("e1", "usat", "Pa", "Pb"))
+        i = int(tr[f"{c}_index"][r])
+        for j in range(e1.shape[-1]):
+            axes[0, k].plot(t, e1[:, j], label=f"joint {j + 1}")
+            axes[1, k].plot(t, u[:, j], label=f"joint {j + 1}")
+            axes[2, k].plot(t, Pa[:, j] / 1e6, label=f"Pa{j + 1}")
+            axes[2, k].plot(t, Pb[:, j] / 1e6, "--", label=f"Pb{j + 1}")
+        ft = tr[f"{c}_fail_time"][r]
+        failed = "" if not np.isfinite(ft) else f", failed at t = {ft:.4g} s"
+        axes[0, k].set_title(f"{c}: {roles[r]} realization {i}{failed}", fontsize=9)
+        axes[0, k].set_ylabel("e1 = q - q_d [rad]")
+        axes[1, k].set_ylabel("usat (applied valve input) [V]")
+        axes[2, k].set_ylabel("pressure [MPa]")
+        axes[2, k].set_xlabel("t [s]")
+        for a in axes[:, k]:
+            a.grid(True, alpha=0.3)
+            a.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def write_plots(res: SweepResult, out) -> list[Path]:
+    """cdf_rms_e1_late.png, sensitivity_<metric>.png for every metric, worst_trajectory.png."""
+    out = Path(out)
+    paths = []
+    figs = [("cdf_rms_e1_late.png", plot_cdf(res, "rms_e1_late"))]
+    figs += [(f"sensitivity_{m}.png", plot_sensitivity(res, m)) for m in METRICS]
+    if res.traces:
+        figs.append(("worst_trajectory.png", plot_worst(res)))
+    for name, fig in figs:
+        paths.append(save_figure(fig, out / name, dpi=DPI))
+    return paths

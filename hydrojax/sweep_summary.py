@@ -1,0 +1,284 @@
+"""What a finished sweep holds and the files it leaves: statistics, sensitivity, tables.
+
+``SweepResult`` carries one sweep's per-realization draws and metrics;
+``summarize`` reduces one controller's metrics to the statistics of
+summary.json (numpy's mean, std and linear percentiles over the healthy
+realizations, worst values and failure rates); ``sensitivity`` ranks the
+perturbed values by Spearman correlation with each metric; ``write_files``
+writes realizations.npz/.csv, summary.json/.md and the sweep's definition.
+Everything here is host numpy: the engine is ``hydrojax.montecarlo``.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io as _io
+from pathlib import Path
+from typing import Any, Mapping, Optional, Sequence
+
+import numpy as np
+
+from . import io
+
+__all__ = ["METRICS", "JOINT_METRICS", "STATS", "UNITS", "SweepResult", "summarize", "sensitivity",
+           "realization_arrays", "summary_md", "write_files"]
+
+METRICS = ("rms_e1", "rms_e1_late", "max_abs_e1_after_2s", "sat_fraction", "max_abs_tau", "p_min", "p_max")
+JOINT_METRICS = METRICS[:5]
+STATS = ("mean", "std", "p5", "p50", "p95", "p99", "worst")
+_LOWER_IS_WORSE = ("p_min",)  # every other metric is worse when larger
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepResult:
+    """A finished sweep.
+
+    params: key -> (n,) or (n, m) float64 drawn values; metrics: controller ->
+    metric -> (n, joints) or (n,) (NaN where the realization failed);
+    finite: controller -> (n,) bool; fail_reason: controller -> (n,) str;
+    fail_time: controller -> (n,) [s] (NaN when healthy); summary: as
+    summary.json; traces: dict of decimated trajectories or None; out: DIR;
+    capacity_ratio: (n, joints) the largest required / available actuator
+    torque along the realization's reference in the late window
+    (``hydrojax.capacity``; > 1: beyond the arm there for any controller).
+    """
+
+    controllers: tuple
+    n: int
+    seed: int
+    params: dict
+    metrics: dict
+    finite: dict
+    fail_reason: dict
+    fail_time: dict
+    summary: dict
+    traces: Optional[dict]
+    config: Any
+    distribution: Any
+    out: Optional[Path]
+    timing: Optional[dict] = None
+    pins: Optional[dict] = None
+    capacity_ratio: Optional[np.ndarray] = None
+
+    def failure_rate(self, controller: str) -> float:
+        return float(self.summary[controller]["failure_rate"])
+
+
+def _percentile(x, q):
+    return np.percentile(x, q, axis=0)
+
+
+def _none_if_nan(a):
+    a = np.asarray(a, dtype=float)
+    if a.ndim == 0:
+        return None if not np.isfinite(a) else float(a)
+    return [None if not np.isfinite(v) else float(v) for v in a]
+
+
+def summarize(metrics: Mapping[str, np.ndarray], finite: np.ndarray, fail_reason=None,
+              capacity_ratio=None) -> dict:
+    """Statistics of one controller's per-realization metrics over its healthy realizations.
+
+    For each metric: mean, std (numpy's, ddof = 0), p5, p50, p95, p99
+    (numpy's linear percentiles), worst (max; min for p_min) and worst_index
+    (realization), per joint for per-joint metrics; then failure_rate, n,
+    n_failed and the failures by reason; with ``capacity_ratio`` (n, joints)
+    also ``beyond_capacity_rate`` (a joint's ratio > 1) and
+    ``within_capacity``: n and rms_e1_late mean, p50, p95 over the healthy
+    realizations within capacity on every joint.
+    """
+    finite = np.asarray(finite, bool)
+    n = int(finite.size)
+    ok = np.flatnonzero(finite)
+    out: dict[str, Any] = {}
+    for name in METRICS:
+        x = np.asarray(metrics[name], float)[ok]
+        st: dict[str, Any] = {}
+        if ok.size:
+            st["mean"] = np.mean(x, axis=0)
+            st["std"] = np.std(x, axis=0)
+            for q in (5, 50, 95, 99):
+                st[f"p{q}"] = _percentile(x, q)
+            w = np.argmin(x, axis=0) if name in _LOWER_IS_WORSE else np.argmax(x, axis=0)
+            st["worst"] = np.take_along_axis(x, np.asarray(w)[None, ...], axis=0)[0] if x.ndim > 1 else x[w]
+            st["worst_index"] = ok[w]
+        else:
+            shape = np.shape(metrics[name])[1:]
+            for s in STATS:
+                st[s] = np.full(shape, np.nan)
+            st["worst_index"] = np.full(shape, -1)
+        out[name] = {k: (_none_if_nan(v) if k != "worst_index" else np.asarray(v).tolist()) for k, v in st.items()}
+    n_failed = n - int(ok.size)
+    out["failure_rate"] = n_failed / n if n else 0.0
+    out["n"] = n
+    out["n_failed"] = n_failed
+    if fail_reason is not None:
+        reasons, counts = np.unique(np.asarray(fail_reason)[~finite], return_counts=True)
+        out["failures"] = {str(r): int(c) for r, c in zip(reasons, counts)}
+    if capacity_ratio is not None:
+        beyond = np.any(np.asarray(capacity_ratio) > 1.0, axis=1)
+        sel = finite & ~beyond
+        x = np.asarray(metrics["rms_e1_late"], float)[sel]
+        nan = np.full(x.shape[1:], np.nan)
+        st = {"mean": np.mean(x, axis=0) if sel.any() else nan,
+              "p50": _percentile(x, 50) if sel.any() else nan, "p95": _percentile(x, 95) if sel.any() else nan}
+        out["beyond_capacity_rate"] = float(beyond.mean()) if n else 0.0
+        out["within_capacity"] = {"n": int(sel.sum()), "rms_e1_late": {k: _none_if_nan(v) for k, v in st.items()}}
+    return out
+
+
+def _spearman(x, y):
+    """Spearman rank correlation of two 1-d samples (None when either is constant)."""
+    if x.size < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return None
+    rx = np.argsort(np.argsort(x, kind="stable"), kind="stable").astype(float)
+    ry = np.argsort(np.argsort(y, kind="stable"), kind="stable").astype(float)
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+def columns(name: str, a: np.ndarray):
+    """(column name, 1-d values) of one array; a trailing axis becomes _1, _2, ... (joint numbers)."""
+    a = np.asarray(a)
+    if a.ndim == 1:
+        return [(name, a)]
+    return [(f"{name}_{j + 1}", a[:, j]) for j in range(a.shape[1])]
+
+
+def sensitivity(params, metrics, finite) -> dict:
+    """metric -> param column -> Spearman rho per metric joint (over healthy realizations)."""
+    ok = np.asarray(finite, bool)
+    out = {}
+    for m in METRICS:
+        y = np.asarray(metrics[m])[ok]
+        ycols = columns(m, y)
+        tab = {}
+        for key, v in params.items():
+            for pname, px in columns(key, np.asarray(v)[ok]):
+                rho = [_spearman(px, yc) for _, yc in ycols]
+                tab[pname] = rho if len(rho) > 1 else rho[0]
+        out[m] = tab
+    return out
+
+
+# ----------------------------------------------------------------------------- files
+def csv_text(cols: Sequence[tuple[str, np.ndarray]]) -> str:
+    buf = _io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow([c for c, _ in cols])
+    n = len(cols[0][1]) if cols else 0
+
+    def fmt(v):
+        if isinstance(v, (bool, np.bool_)):
+            return "true" if v else "false"
+        if isinstance(v, (float, np.floating)):
+            return "nan" if not np.isfinite(v) else repr(float(v))
+        return str(v)
+
+    for i in range(n):
+        w.writerow([fmt(c[1][i]) for c in cols])
+    return buf.getvalue()
+
+
+# ----------------------------------------------------------------------------- outputs
+def realization_arrays(res: SweepResult) -> dict:
+    out: dict[str, np.ndarray] = {"index": np.arange(res.n, dtype=np.int64)}
+    for k, v in res.params.items():
+        out[f"param_{k}"] = v
+    if res.capacity_ratio is not None:
+        out["capacity_ratio"] = res.capacity_ratio
+    for c in res.controllers:
+        for m in METRICS:
+            out[f"{c}_{m}"] = res.metrics[c][m]
+        out[f"{c}_finite"] = res.finite[c]
+        out[f"{c}_fail_reason"] = res.fail_reason[c]
+        out[f"{c}_fail_time"] = res.fail_time[c]
+    return out
+
+
+def csv_columns(arrays: dict):
+    cols = []
+    for k, v in arrays.items():
+        cols += columns(k, v)
+    return cols
+
+
+def fmt(v, digits=4):
+    if v is None:
+        return "-"
+    if isinstance(v, list):
+        return ", ".join(fmt(x, digits) for x in v)
+    return f"{v:.{digits}g}"
+
+
+UNITS = {"rms_e1": "rad", "rms_e1_late": "rad", "max_abs_e1_after_2s": "rad", "sat_fraction": "-",
+          "max_abs_tau": "V", "p_min": "Pa", "p_max": "Pa"}
+
+
+def summary_md(res: SweepResult, manifest: dict, block: int) -> str:
+    dist = res.distribution
+    lines = [f"# Monte Carlo sweep: {', '.join(res.controllers)}", "",
+             f"{res.n} realizations of distribution `{dist.name}`, seed {res.seed}, "
+             f"{res.config.sim['duration']} s at dt = {res.config.sim['dt']} s, {res.config.sim['dtype']}, "
+             f"noise {'on' if dist.noise_enabled(res.config) else 'off'}. Statistics are over the healthy "
+             "realizations; std is numpy's (ddof = 0), percentiles numpy's linear ones; per-joint values "
+             "are listed joint 1, joint 2.", "",
+             "Regenerate (bitwise, any block size or device count):", "",
+             "    hydrojax sweep --config config.toml --distribution distribution.toml "
+             f"--controller {','.join(res.controllers)} --n {res.n} --seed {res.seed} --out NEW_DIR", ""]
+    lines += ["## Failure rate", "", "| controller | failure rate | failed | reasons |", "|---|---|---|---|"]
+    for c in res.controllers:
+        s = res.summary[c]
+        why = ", ".join(f"{k}: {v}" for k, v in s.get("failures", {}).items()) or "-"
+        lines.append(f"| {c} | {s['failure_rate']:.4g} | {s['n_failed']} / {s['n']} | {why} |")
+    if res.capacity_ratio is not None:
+        first = res.summary[res.controllers[0]]
+        lines += ["", "## Force capacity", "",
+                  f"{100 * first['beyond_capacity_rate']:.1f} % of the realizations ask a joint, somewhere in the "
+                  "late window, for more torque than its pressure limits allow (`capacity_ratio` > 1 in "
+                  "realizations.npz: required / available torque along the reference, hydrojax.capacity); "
+                  "no controller tracks them there. rms_e1_late over the healthy realizations within capacity:",
+                  "", "| controller | n | mean | p50 | p95 | mean of all healthy |", "|---|---|---|---|---|---|"]
+        for c in res.controllers:
+            w = res.summary[c]["within_capacity"]
+            lines.append(f"| {c} | {w['n']} | {fmt(w['rms_e1_late']['mean'])} | {fmt(w['rms_e1_late']['p50'])} | "
+                         f"{fmt(w['rms_e1_late']['p95'])} | {fmt(res.summary[c]['rms_e1_late']['mean'])} |")
+    for c in res.controllers:
+        s = res.summary[c]
+        lines += ["", f"## {c}", "", "| metric | unit | " + " | ".join(STATS) + " | worst realization |",
+                  "|---|---|" + "---|" * len(STATS) + "---|"]
+        for m in METRICS:
+            st = s[m]
+            lines.append(f"| {m} | {UNITS[m]} | " + " | ".join(fmt(st[k]) for k in STATS)
+                         + f" | {fmt(st['worst_index'])} |")
+        sens = s["sensitivity"]["rms_e1_late"]
+        ranked = sorted(((k, v) for k, v in sens.items()),
+                        key=lambda kv: -max((abs(x) for x in np.atleast_1d(kv[1]) if x is not None), default=0))
+        if ranked:
+            lines += ["", "Sensitivity of rms_e1_late (Spearman rank correlation, joint 1, joint 2), "
+                      "largest first:", "", "| parameter | rho |", "|---|---|"]
+            for k, v in ranked:
+                lines.append(f"| {k} | {fmt(v, 3)} |")
+    lines += ["", f"Definition digest: config {manifest['config_sha256'][:12]}, distribution "
+              f"{manifest['distribution_sha256'][:12]}, numerics {manifest['numerics']}, block {block}.", ""]
+    return "\n".join(lines)
+
+
+def write_files(res: SweepResult, manifest: dict, block: int) -> None:
+    """realizations.npz/.csv, summary.json/.md, config.toml, distribution.toml, sweep.json
+    and traces.npz of a finished sweep into ``res.out``, each written atomically."""
+    out = res.out
+    arrays = realization_arrays(res)
+    io.save_npz(out / "realizations.npz", **arrays)
+    io.atomic_write_text(out / "realizations.csv", csv_text(csv_columns(arrays)))
+    io.save_json(out / "summary.json", {c: res.summary[c] for c in res.controllers}, allow_nan=False)
+    io.atomic_write_text(out / "summary.md", summary_md(res, manifest, block))
+    io.atomic_write_text(out / "config.toml", res.config.to_toml())
+    io.atomic_write_text(out / "distribution.toml", res.distribution.to_toml())
+    command = (f"hydrojax sweep --config config.toml --distribution distribution.toml --controller "
+               f"{','.join(res.controllers)} --n {res.n} --seed {res.seed} --out NEW_DIR")
+    pins = {str(i): {k: np.asarray(v).tolist() for k, v in row.items()} for i, row in sorted((res.pins or {}).items())}
+    io.save_json(out / "sweep.json", {"controllers": list(res.controllers), "n": res.n, "seed": res.seed,
+                                      "distribution": res.distribution.name, "manifest": manifest,
+                                      "pins": pins, "command": command}, allow_nan=False)
+    if res.traces:
+        io.save_npz(out / "traces.npz", **res.traces)

@@ -1,0 +1,54 @@
+"""XLA:CPU host setup: flags only before the backend starts, a user's own flags win."""
+import os
+
+import pytest
+
+from hydrojax import host
+
+
+def test_configure_host_does_not_touch_a_started_backend(monkeypatch):
+    import jax
+    jax.devices()
+    monkeypatch.setenv("XLA_FLAGS", "")
+    assert host.configure_host()["applied"] is False
+    assert os.environ["XLA_FLAGS"] == ""
+
+
+@pytest.mark.parametrize("knows", [True, False])
+def test_configure_host_turns_off_ynnpack_fusions_only_where_xla_has_the_flag(monkeypatch, knows):
+    monkeypatch.setattr(host, "_backend_started", lambda: False)
+    monkeypatch.setattr(host, "xla_knows", lambda flag: knows)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=3")
+    flags = host.configure_host()["xla_flags"].split()
+    assert flags[0] == "--xla_force_host_platform_device_count=3" and "--xla_cpu_max_isa=AVX" in flags
+    assert ("--xla_cpu_experimental_ynn_fusion_type=" in flags) is knows
+    # a user's own setting wins
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_experimental_ynn_fusion_type=+dot")
+    assert host.configure_host()["xla_flags"].count("ynn_fusion_type") == 1
+
+
+def test_configure_host_devices_and_fma(monkeypatch):
+    monkeypatch.setattr(host, "_backend_started", lambda: False)
+    monkeypatch.setattr(host, "xla_knows", lambda flag: False)
+    monkeypatch.setenv("XLA_FLAGS", "")
+    flags = host.configure_host(devices=5, allow_fma=True)["xla_flags"].split()
+    assert flags == ["--xla_force_host_platform_device_count=5"]
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=SSE4_2")
+    flags = host.configure_host(devices=1)["xla_flags"].split()
+    assert flags.count("--xla_cpu_max_isa=SSE4_2") == 1 and not any("=AVX" in f for f in flags)
+
+
+def test_xla_flag_lookup_in_the_installed_jaxlib():
+    assert host.xla_knows("xla_force_host_platform_device_count")
+    assert not host.xla_knows("xla_cpu_no_such_flag_" + "0" * 8)
+
+
+@pytest.mark.parametrize("flags, expect", [
+    ("--xla_cpu_max_isa=AVX --xla_cpu_experimental_ynn_fusion_type=", "cpu-no-fma-no-ynn"),
+    ("--xla_cpu_max_isa=AVX", "cpu-no-fma"),
+    ("--xla_cpu_max_isa=SSE4_2", "cpu-no-fma"),
+    ("--xla_cpu_experimental_ynn_fusion_type=+dot", "cpu-fma"),
+    ("", "cpu-fma")])
+def test_numerics_digest_names_fma_and_ynnpack(monkeypatch, flags, expect):
+    monkeypatch.setenv("XLA_FLAGS", flags)
+    assert host.numerics() == expect

@@ -1,0 +1,58 @@
+"""Sweep plots: what they draw is the sweep's data; the files are reproducible bytes."""
+import numpy as np
+
+from hydrojax import sweep_plots as sp
+from hydrojax import sweep_summary as ss
+
+
+class _Dist:
+    name = "test"
+
+
+def _result(n=12):
+    rng = np.random.default_rng(0)
+    params = {"beta": rng.uniform(1e9, 2e9, n), "Bv": rng.uniform(0.5, 2, (n, 2))}
+    metrics, finite, summary = {}, {}, {}
+    for i, c in enumerate(("C1", "C2")):
+        m = {k: rng.lognormal(-6 + i, 1, (n, 2)) if k in ss.JOINT_METRICS else rng.uniform(1e5, 2e7, n)
+             for k in ss.METRICS}
+        f = np.ones(n, bool)
+        f[3 + i] = False
+        for k in m:
+            m[k][~f] = np.nan
+        metrics[c], finite[c] = m, f
+        summary[c] = ss.summarize(m, f)
+        summary[c]["sensitivity"] = ss.sensitivity(params, m, f)
+    return ss.SweepResult(controllers=("C1", "C2"), n=n, seed=0, params=params, metrics=metrics, finite=finite,
+                          fail_reason={}, fail_time={}, summary=summary, traces=None, config=None,
+                          distribution=_Dist(), out=None)
+
+
+def test_cdf_draws_the_sorted_healthy_values_of_each_controller():
+    res = _result()
+    fig = sp.plot_cdf(res)
+    axes = fig.get_axes()
+    assert len(axes) == 2
+    for j, ax in enumerate(axes):
+        lines = ax.get_lines()
+        assert len(lines) == 2
+        for c, line in zip(res.controllers, lines):
+            want = np.sort(res.metrics[c]["rms_e1_late"][res.finite[c], j])
+            x, y = line.get_data()
+            np.testing.assert_array_equal(x[1:], want)
+            np.testing.assert_allclose(y[-1], 1.0)
+
+
+def test_sensitivity_has_a_panel_per_perturbed_column():
+    fig = sp.plot_sensitivity(_result())
+    titles = [ax.get_title() for ax in fig.get_axes() if ax.axison]
+    assert [t.split()[0] for t in titles] == ["beta", "Bv_1", "Bv_2"]
+
+
+def test_write_plots_files_and_same_bytes_twice(tmp_path):
+    res = _result()
+    a = sp.write_plots(res, tmp_path / "a")
+    b = sp.write_plots(res, tmp_path / "b")
+    assert [p.name for p in a] == ["cdf_rms_e1_late.png"] + [f"sensitivity_{m}.png" for m in ss.METRICS]
+    for pa, pb in zip(a, b):
+        assert pa.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and pa.read_bytes() == pb.read_bytes()
