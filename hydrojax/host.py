@@ -79,7 +79,7 @@ def configure_host(devices: Optional[int] = None, allow_fma: bool = False) -> di
         add.append(f"--xla_force_host_platform_device_count={int(devices or os.cpu_count() or 1)}")
     if not allow_fma and "xla_cpu_max_isa" not in flags:
         add.append(f"--xla_cpu_max_isa={NO_FMA_ISA}")
-    if "xla_cpu_experimental_ynn_fusion_type" not in flags and xla_knows(_YNN_FLAG):
+    if _YNN_FLAG not in flags and xla_knows(_YNN_FLAG):
         add.append(f"--{_YNN_FLAG}=")
     if add:
         os.environ["XLA_FLAGS"] = " ".join([flags] + add).strip()
