@@ -18,11 +18,19 @@ __all__ = ["plot_cdf", "plot_sensitivity", "plot_worst", "write_plots"]
 DPI = 110
 
 
+def _log_scale(res: SweepResult, metric: str) -> bool:
+    """A log axis only when the healthy values, all controllers and joints, are positive and span a decade."""
+    allv = np.concatenate([np.ravel(np.asarray(res.metrics[c][metric])[np.asarray(res.finite[c], bool)])
+                           for c in res.controllers])
+    return bool(allv.size and np.all(allv > 0) and allv.max() > 10 * allv.min())
+
+
 def plot_cdf(res: SweepResult, metric: str = "rms_e1_late"):
     """Empirical CDF of a metric per controller (healthy realizations), one panel per joint."""
     y0 = np.asarray(res.metrics[res.controllers[0]][metric])
     nj = y0.shape[1] if y0.ndim > 1 else 1
     fig, axes = new_figure(1, nj, figsize=(4.2 * nj, 3.4))
+    log = _log_scale(res, metric)
     for j in range(nj):
         ax = axes[0, j]
         for c in res.controllers:
@@ -32,9 +40,7 @@ def plot_cdf(res: SweepResult, metric: str = "rms_e1_late"):
                 ys = np.sort(y)
                 ax.step(np.r_[ys[0], ys], np.r_[0.0, np.arange(1, ys.size + 1) / ys.size], where="post",
                         label=f"{c} (fail {res.summary[c]['failure_rate']:.1%})")
-        allv = np.concatenate([np.ravel(np.asarray(res.metrics[c][metric])[np.asarray(res.finite[c], bool)])
-                               for c in res.controllers])
-        if allv.size and np.all(allv > 0) and allv.max() > 10 * allv.min():  # log only over a decade or more
+        if log:
             ax.set_xscale("log")
         ax.set_xlabel(f"{metric}" + (f", joint {j + 1}" if nj > 1 else "") + f" [{UNITS.get(metric, '')}]")
         ax.set_ylabel("fraction of realizations")
@@ -58,6 +64,7 @@ def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
     nrow = -(-len(cols) // ncol)
     fig, axes = new_figure(nrow, ncol, figsize=(3.3 * ncol, 2.6 * nrow))
     markers = ("o", "x", "^", "s")
+    log = _log_scale(res, metric)
     for a, (pname, px) in enumerate(cols):
         ax = axes[a // ncol, a % ncol]
         for ci, c in enumerate(res.controllers):
@@ -73,9 +80,7 @@ def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
         rho = res.summary[res.controllers[0]]["sensitivity"][metric].get(pname)
         ax.set_title(f"{pname}  rho({res.controllers[0]}) = {fmt(rho, 2)}", fontsize=8)
         ax.tick_params(labelsize=7)
-        allv = np.concatenate([np.ravel(np.asarray(res.metrics[c][metric])[np.asarray(res.finite[c], bool)])
-                               for c in res.controllers])
-        if allv.size and np.all(allv > 0) and allv.max() > 10 * allv.min():
+        if log:
             ax.set_yscale("log")
     for a in range(len(cols), nrow * ncol):
         axes[a // ncol, a % ncol].axis("off")

@@ -41,6 +41,17 @@ def test_cdf_draws_the_sorted_healthy_values_of_each_controller():
             x, y = line.get_data()
             np.testing.assert_array_equal(x[1:], want)
             np.testing.assert_allclose(y[-1], 1.0)
+        assert ax.get_xscale() == "log"  # the values span more than a decade
+
+
+def test_log_axes_only_over_a_decade():
+    res = _result()
+    for c in res.controllers:
+        m = res.metrics[c]["rms_e1_late"]
+        m[res.finite[c]] = 1e-3 * (1 + 0.5 * np.abs(np.sin(np.arange(m[res.finite[c]].size))).reshape(-1, 2))
+    assert all(ax.get_xscale() == "linear" for ax in sp.plot_cdf(res).get_axes())
+    assert all(ax.get_yscale() == "linear" for ax in sp.plot_sensitivity(res).get_axes() if ax.axison)
+    assert all(ax.get_yscale() == "log" for ax in sp.plot_sensitivity(_result()).get_axes() if ax.axison)
 
 
 def test_sensitivity_has_a_panel_per_perturbed_column():
