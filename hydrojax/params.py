@@ -70,7 +70,8 @@ class ScenarioParams:
     fd_phase: (n,) [rad]; Qd_amp: (2,) flow disturbance into chamber A, B
     [m^3/s]; Qd_freq [rad/s]; Qd_phase [rad]; Fe_coef: (6,) unmodelled torque
     coefficients; Qe1_coef, Qe2_coef: (3,) unmodelled flow coefficients;
-    sigma_q: encoder noise std [rad]; sigma_P: pressure noise std [Pa];
+    sigma_q: (n,) encoder noise std per joint [rad] (one number in a
+    config sets every joint); sigma_P: pressure noise std [Pa];
     q0, qdot0: (n,) initial state [rad, rad/s]; cmd_amp, cmd_freq,
     cmd_offset: (n,) command [rad, rad/s, rad]; cmd_rate: command fade-in
     rate [1/s].
@@ -203,7 +204,7 @@ _SCENARIO = {
     "Fe_coef": (6, (0.5, 2.0, 1.5, 0.5, 2.0, 1.5), "any"),
     "Qe1_coef": (3, (1e-6, 6e-20, 3.5e-9), "any"),
     "Qe2_coef": (3, (8e-6, 1e-20, 3.5e-9), "any"),
-    "sigma_q": ("scalar", 2e-5, "nonneg"),
+    "sigma_q": ("joint", (2e-5, 2e-5), "nonneg"),
     "sigma_P": ("scalar", 2e4, "nonneg"),
     "q0": ("joint", (math.pi / 3, 0.2), "any"),
     "qdot0": ("joint", (0.0, 0.0), "any"),

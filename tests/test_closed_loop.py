@@ -192,6 +192,19 @@ def test_noise_statistics(key):
     assert abs(np.corrcoef(chans["q0"], zo)[0, 1]) < 4.5 * se
 
 
+def test_encoder_noise_per_joint():
+    """sigma_q is per joint: each joint's encoder noise is its own sigma times the same unit
+    draw (a scalar in a config sets both), and a joint with sigma_q = 0 reads q exactly."""
+    key, k = jax.random.PRNGKey(5), jnp.int32(11)
+    both = hj.default_config().with_values({"scenario": {"sigma_q": 1e-4}}).params("C1").scenario
+    assert np.asarray(both.sigma_q).tolist() == [1e-4, 1e-4]
+    one = hj.default_config().with_values({"scenario": {"sigma_q": [0.0, 3e-4]}}).params("C1").scenario
+    zb = np.asarray(draw_noise(both, key, k, 2, jnp.float64).q)
+    zo = np.asarray(draw_noise(one, key, k, 2, jnp.float64).q)
+    assert zo[0] == 0.0 and np.all(zb != 0.0)
+    assert zo[1] == pytest.approx(3.0 * zb[1], rel=1e-15)
+
+
 def test_step_zero_noise_initialises_the_controller(single_runs):
     """zhat3(0) = zeta3 of the step-0 measured pressures (sec. 2.2 and 1.8)."""
     sc, nom = P1.scenario, P1.nominal

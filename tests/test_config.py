@@ -69,6 +69,8 @@ def test_negative_leakage_and_physical_constants_are_refused():
     _raises({"plant": {"beta": 0.0}}, "beta", "> 0")
     _raises({"nominal": {"Va0": [4e-5, -1e-5]}}, "[nominal]", "Va0")
     _raises({"scenario": {"sigma_q": -1e-5}}, "sigma_q", ">= 0")
+    _raises({"scenario": {"sigma_q": [1e-4, -1e-5]}}, "sigma_q", ">= 0")
+    _raises({"scenario": {"sigma_q": [1e-4, 1e-4, 1e-4]}}, "sigma_q", "per-joint")
 
 
 @pytest.mark.parametrize("key", ["dt", "duration"])

@@ -316,7 +316,7 @@ def test_cheap_encoder_is_a_named_config():
     from importlib import resources
     path = resources.files("hydrojax").joinpath("data", "cheap_encoder.toml")
     cfg = hj.load_config(str(path))
-    assert float(cfg.scenario["sigma_q"]) == 1e-4
+    assert np.all(cfg.scenario["sigma_q"] == 1e-4)
     d = hj.default_config()
     for sec in ("plant", "nominal", "gains"):
         for k, v in getattr(d, sec).items():
