@@ -11,9 +11,10 @@ key through ``Config.with_sim``).  A written ``config.toml`` holds every
 resolved value, the controller and the seed, so ``--config DIR/config.toml``
 repeats that run exactly.
 
-Exit status: 0 on success; 2 for a bad command line or configuration (one line
-on stderr that names the key and what is allowed, before anything is compiled);
-1 for any other failure (for example ``--out`` not writable); 130 on Ctrl-C.
+Exit status: 0 on success; 2 for a bad command line or configuration, an
+``--out`` that is a file or not writable included (one line on stderr that names
+the key or option and what is allowed, before anything is compiled); 1 for any
+other failure (for example a disk that fills up); 130 on Ctrl-C.
 
 float64: the CLI always enables ``jax_enable_x64`` before it builds any array.
 ``--dtype float32`` then runs the whole closed loop with float32 parameters and
@@ -208,8 +209,10 @@ _FOOTNOTE = ("e1 = q - q_d (true angle, not measured). 'second half': t >= durat
 
 def _simulate(args) -> int:
     import hydrojax as hj
+    from hydrojax import io
 
     cfg = config_from_args(args)
+    io.check_out_dir(args.out)
     res = hj.simulate(cfg, progress=not args.quiet)
     out = hj.write_result(res, args.out)
     print(f"{res.controller}: {_run_summary(cfg)}")
@@ -224,7 +227,7 @@ def _compare(args) -> int:
     from hydrojax import io, plots
 
     cfg = config_from_args(args, defaults={"record_every": COMPARE_RECORD_EVERY})
-    out = Path(args.out)
+    out = io.check_out_dir(args.out)
     runs = hj.compare(cfg, progress=not args.quiet)
     for name, res in runs.items():
         hj.write_result(res, out / name)

@@ -15,6 +15,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, Mapping
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import tomli_w
@@ -60,6 +61,9 @@ def _shape_of(kind, n):
 def _coerce(section: str, key: str, value, kind, n: int) -> np.ndarray:
     """A TOML value as an array of the key's shape (a scalar broadcasts to every joint)."""
     where = f"[{section}] {key}"
+    # TOML's true/false would pass as 1.0/0.0: a gain or a constant is never a switch.
+    if isinstance(value, bool) or (isinstance(value, (list, tuple)) and any(isinstance(v, bool) for v in value)):
+        raise ConfigError(f"{where} = {value!r}: expected a number or a list of numbers, not true/false")
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
@@ -124,7 +128,9 @@ class Config:
 
     @property
     def dtype(self):
-        return jnp.float64 if self.sim["dtype"] == "float64" else jnp.float32
+        dt = jnp.float64 if self.sim["dtype"] == "float64" else jnp.float32
+        _check_x64(dt)
+        return dt
 
     def gains_for(self, controller: str) -> dict[str, np.ndarray]:
         if controller not in CONTROLLERS:
@@ -133,7 +139,7 @@ class Config:
 
     def params(self, controller: str = "C1", dtype=None) -> Params:
         """The Params pytree of one controller (arrays of ``dtype``, default sim.dtype)."""
-        dt = self.dtype if dtype is None else dtype
+        dt = self.dtype if dtype is None else _check_x64(dtype)
         gains = self.gains_for(controller)  # raises ConfigError for an unknown controller
 
         def arr(d):
@@ -243,6 +249,15 @@ def _apply(base: Config, table: Mapping[str, Mapping[str, Any]]) -> Config:
                   gains=sections["gains"], controllers=controllers, sim=sim)
 
 
+def _check_x64(dtype):
+    """float64 asked for while JAX's x64 mode is off would silently run float32."""
+    if jnp.dtype(dtype) == jnp.float64 and not jax.config.jax_enable_x64:
+        raise ConfigError("[sim] dtype = 'float64' needs JAX's x64 mode, which is off: call "
+                          "jax.config.update('jax_enable_x64', True) before using hydrojax (the command "
+                          "line does this), or set [sim] dtype = 'float32'")
+    return dtype
+
+
 def _validate(cfg: Config) -> None:
     s = cfg.sim
     for key, choices in _SIM_CHOICES.items():
@@ -259,6 +274,8 @@ def _validate(cfg: Config) -> None:
     for key in ("record_every", "hidden2", "hidden3"):
         if s[key] < 1:
             raise ConfigError(f"[sim] {key} = {s[key]}: must be >= 1")
+    if not 0 <= s["seed"] < 2 ** 31:  # every command draws its keys from a 31-bit seed
+        raise ConfigError(f"[sim] seed = {s['seed']}: expected a whole number in [0, 2^31)")
     n = cfg.n_joints
     for sec in SCHEMA:
         d = getattr(cfg, sec)

@@ -15,7 +15,7 @@ import os
 import sys
 from typing import Optional
 
-__all__ = ["configure_host", "numerics", "xla_knows", "NO_FMA_ISA"]
+__all__ = ["configure_host", "device_count", "numerics", "xla_knows", "NO_FMA_ISA"]
 
 NO_FMA_ISA = "AVX"  # the widest x86 instruction set without FMA
 
@@ -55,6 +55,20 @@ def xla_knows(flag: str) -> bool:
     return False
 
 
+def device_count(text: str) -> int:
+    """argparse type of ``--devices``: a whole number >= 1 (left out: one per core)."""
+    import argparse
+
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number >= 1 (leave --devices out for one "
+                                         "host device per core)")
+    return n
+
+
 def configure_host(devices: Optional[int] = None, allow_fma: bool = False) -> dict:
     """Set ``XLA_FLAGS`` for sweeps before JAX starts its backend.
 
@@ -71,6 +85,8 @@ def configure_host(devices: Optional[int] = None, allow_fma: bool = False) -> di
     ``{"xla_flags": ..., "applied": bool}``; ``applied`` is False (and nothing
     changes) once the backend has started.
     """
+    if devices is not None and (isinstance(devices, bool) or int(devices) != devices or devices < 1):
+        raise ValueError(f"devices = {devices!r}: expected a whole number >= 1 (None: one per core)")
     flags = os.environ.get("XLA_FLAGS", "")
     if _backend_started():
         return {"xla_flags": flags, "applied": False}

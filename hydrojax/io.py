@@ -10,7 +10,28 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "jsonable", "save_json", "npz_bytes", "save_npz", "load_npz"]
+__all__ = ["check_out_dir", "atomic_write_bytes", "atomic_write_text", "jsonable", "save_json", "npz_bytes", "save_npz", "load_npz"]
+
+
+def check_out_dir(path, option: str = "--out") -> Path:
+    """Refuse an output folder that cannot be one, before any work is done.
+
+    ``path`` may not exist yet (it is created when the first result is written);
+    what exists of it must be folders, and the nearest existing one writable.
+    Raises ``ConfigError`` naming ``option``.
+    """
+    from .config import ConfigError  # here: config imports the simulator, io must stay light
+
+    path = Path(path)
+    for p in (path, *path.parents):
+        if p.exists():
+            if not p.is_dir():
+                what = "is a file" if p == path else f"is inside {p}, which is a file"
+                raise ConfigError(f"{option} {path} {what}; expected a folder (created if missing)")
+            if not os.access(p, os.W_OK | os.X_OK):
+                raise ConfigError(f"{option} {path}: {p} is not writable")
+            break
+    return path
 
 
 def atomic_write_bytes(path, data: bytes) -> Path:

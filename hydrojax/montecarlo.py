@@ -80,7 +80,7 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 import numpy as np
 
 from . import io
-from .host import configure_host, numerics as _numerics
+from .host import configure_host, device_count, numerics as _numerics
 from .sweep_summary import JOINT_METRICS, METRICS, STATS, SweepResult, fmt, sensitivity, summarize, write_files
 
 __all__ = ["DEFAULT_BLOCK", "METRICS", "JOINT_METRICS", "STATS", "SweepResult", "SweepError", "configure_host",
@@ -483,7 +483,7 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
     digest = _digest(manifest)
     is_main = jax.process_index() == 0
 
-    out_dir = Path(out) if out is not None else None
+    out_dir = io.check_out_dir(out) if out is not None else None
     bdir = out_dir / "blocks" if out_dir is not None else None
     done: dict[int, dict] = {}
     if bdir is not None:
@@ -756,7 +756,7 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--no-traces", action="store_true", help="skip the re-simulated trajectories")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--overwrite", action="store_true", help="discard blocks of a different sweep in --out")
-    p.add_argument("--devices", type=int, default=None,
+    p.add_argument("--devices", type=device_count, default=None,
                    help="host (CPU) devices when XLA_FLAGS does not set them (default: os.cpu_count())")
     p.add_argument("--allow-fma", action="store_true",
                    help="let XLA:CPU contract multiply-adds (FMA): results then depend on the block size in the last bits")

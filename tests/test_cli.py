@@ -230,6 +230,10 @@ BAD_TOML = [
     ("zero record_every", "[sim]\nrecord_every = 0\n", "record_every"),
     ("unknown controller", "[sim]\ncontroller = 'C4'\n", "controller"),
     ("not TOML", "[sim\nduration = 1\n", "not valid TOML"),
+    ("boolean gain", "[gains]\nk1 = true\n", "k1"),
+    ("boolean in a per-joint list", "[plant]\nBv = [30.0, false]\n", "Bv"),
+    ("negative seed", "[sim]\nseed = -1\n", "seed"),
+    ("seed beyond 31 bits", "[sim]\nseed = 2147483648\n", "seed"),
 ]
 
 BAD_FLAGS = [
@@ -269,8 +273,28 @@ def test_bad_option_exits_2_naming_the_key(tmp_path, capsys, what, flags, needle
     _expect_exit_2(capsys, ["compare", "--out", str(out), "-q", *flags], needle, out)
 
 
+def test_out_that_cannot_be_a_folder_exits_2_before_running(tmp_path, capsys):
+    """A file where the output folder should be is refused naming --out, before any simulation
+    (a 20 s run must not be lost at the end for it)."""
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    for out in (afile, afile / "sub"):
+        for argv in (["simulate", "--duration", "0.0005", "-q", "--out", str(out)],
+                     ["compare", "--duration", "0.0005", "-q", "--out", str(out)],
+                     ["sweep", "--n", "2", "--duration", "0.0005", "--quiet", "--out", str(out)],
+                     ["tune", "--quick", "--iterations", "1", "-q", "--out", str(out)]):
+            with pytest.raises(SystemExit) as info:
+                cli.main(argv)
+            assert info.value.code == 2
+            err = capsys.readouterr().err.strip()
+            assert "--out" in err and "file" in err and "Traceback" not in err
+    assert afile.read_text() == "x"
+
+
 @pytest.mark.parametrize("argv", [["simulate", "--controller", "C4", "--out", "x"], ["simulate"],
-                                  ["simulate", "--out", "x", "--duration", "abc"], ["nosuchcommand"], []])
+                                  ["simulate", "--out", "x", "--duration", "abc"], ["nosuchcommand"], [],
+                                  ["sweep", "--out", "x", "--devices", "0"], ["sweep", "--out", "x", "--devices", "-1"],
+                                  ["tune", "--out", "x", "--devices", "0"]])
 def test_bad_command_line_exits_2(argv, capsys):
     with pytest.raises(SystemExit) as info:
         cli.main(argv)

@@ -5,6 +5,8 @@ All of these are pure-numpy checks (no closed-loop compile), so they are fast.
 """
 import math
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -329,3 +331,21 @@ def test_with_sim_returns_a_new_config():
     c2 = cfg.with_sim(duration=0.5, seed=3)
     assert cfg.sim["duration"] == 20.0 and cfg.sim["seed"] == 0
     assert c2.sim["duration"] == 0.5 and c2.sim["seed"] == 3 and c2.n_steps == 5000
+
+
+def test_float64_without_x64_is_refused_not_silently_float32():
+    """With JAX's x64 mode off, jnp.asarray(v, float64) gives float32: a float64 config must
+    say so (naming [sim] dtype) rather than run float32 while its config.toml says float64."""
+    cfg = hj.default_config()
+    jax.config.update("jax_enable_x64", False)
+    try:
+        with pytest.raises(hj.ConfigError, match=r"\[sim\] dtype.*x64"):
+            cfg.params("C1")
+        with pytest.raises(hj.ConfigError, match="x64"):
+            cfg.params("C1", dtype=jnp.float64)
+        p32 = cfg.with_sim(dtype="float32").params("C1")
+        assert p32.gains.k1.dtype == jnp.float32
+    finally:
+        jax.config.update("jax_enable_x64", True)
+    assert cfg.params("C1").gains.k1.dtype == jnp.float64
+

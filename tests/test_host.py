@@ -52,3 +52,15 @@ def test_xla_flag_lookup_in_the_installed_jaxlib():
 def test_numerics_digest_names_fma_and_ynnpack(monkeypatch, flags, expect):
     monkeypatch.setenv("XLA_FLAGS", flags)
     assert host.numerics() == expect
+
+
+@pytest.mark.parametrize("bad", [0, -1, 1.5, True])
+def test_device_count_must_be_a_whole_number_from_one(bad):
+    with pytest.raises(ValueError, match="devices"):
+        host.configure_host(devices=bad)
+    if not isinstance(bad, bool) and float(bad).is_integer():
+        import argparse
+        with pytest.raises(argparse.ArgumentTypeError, match="whole number >= 1"):
+            host.device_count(str(bad))
+    assert host.device_count("2") == 2
+
