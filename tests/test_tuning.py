@@ -95,6 +95,43 @@ def test_space_errors_name_the_key():
         make_space(cfg, "C1", keys=["k1"], bounds={"wo1": [1.0, 1e3]})
 
 
+def test_a_setup_the_arm_cannot_take_writes_no_output_folder(tmp_path):
+    """A tuning config refused while the run is built leaves no empty --out behind."""
+    from tuning.run import tune
+
+    out = tmp_path / "never"
+    tcfg = load_tuning(overrides={"objective": {"joint_weights": [1.0, 1.0, 1.0]}}, preset="quick")
+    with pytest.raises(hj.ConfigError, match=r"joint_weights has 3 values; the arm has 2"):
+        tune(hj.default_config(), tcfg, out, progress=False)
+    assert not out.exists()
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    with pytest.raises(hj.ConfigError, match=r"--out .*afile is a file"):
+        tune(hj.default_config(), load_tuning(preset="quick"), afile, progress=False)
+
+
+def test_resume_of_another_setup_is_refused_naming_what_changed(tmp_path):
+    """--resume against a checkpoint of a different setup stops before anything is drawn or
+    compiled, naming the changed settings; the same setup passes; an evaluation-only change
+    (not part of what a checkpoint continues) passes too."""
+    from hydrojax import io
+    from tuning.run import check_resumable, setup_fingerprint
+
+    cfg = hj.default_config()
+    tcfg = load_tuning(preset="quick")
+    fp, described = setup_fingerprint(cfg, tcfg)
+    path = tmp_path / opt.CHECKPOINT_NAME
+    io.save_npz(path, meta=np.asarray(json.dumps({"fingerprint": fp, "setup": described})))
+    check_resumable(path, cfg, tcfg)
+    check_resumable(path, cfg, load_tuning(overrides={"evaluation": {"n": 3}}, preset="quick"))
+    check_resumable(tmp_path / "missing.npz", cfg, tcfg)  # nothing to resume: a fresh start
+    lr = load_tuning(overrides={"optimizer": {"learning_rate": 0.5}}, preset="quick")
+    with pytest.raises(hj.ConfigError, match=r"different tuning setup \(\[optimizer\] learning_rate: stored"):
+        check_resumable(path, cfg, lr)
+    with pytest.raises(hj.ConfigError, match=r"config \[scenario\] sigma_q"):
+        check_resumable(path, cfg.with_values({"scenario": {"sigma_q": 1e-4}}), tcfg)
+
+
 def test_tuning_config_errors_name_the_key():
     with pytest.raises(hj.ConfigError, match=r"\[tuning\] batch"):
         load_tuning(overrides={"tuning": {"batch": 0}})

@@ -23,6 +23,8 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
+from hydrojax.host import device_count
+
 __all__ = ["add_tune_parser", "handler", "main"]
 
 
@@ -47,7 +49,7 @@ def add_tune_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="the quick preset (minutes; short horizon, small batch)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz")
     p.add_argument("--out", metavar="DIR", type=Path, required=True, help="output folder")
-    p.add_argument("--devices", type=int, metavar="N", default=None,
+    p.add_argument("--devices", type=device_count, metavar="N", default=None,
                    help="CPU host devices the batches are split over (default: one per core; GPUs are used as "
                         "they are)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

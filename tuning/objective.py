@@ -219,7 +219,7 @@ def aggregate_weights(spec: ObjectiveSpec, losses, ok):
     w_sorted = jnp.clip(m - rank, 0.0, 1.0)  # 1, 1, ..., frac, 0, ...
     w = jnp.zeros_like(losses).at[order].set(w_sorted)
     w = w * okf
-    return w / jnp.maximum(jnp.sum(w), 1e-300)
+    return w / jnp.maximum(jnp.sum(w), jnp.finfo(w.dtype).tiny)  # no usable realization: weights 0, not 0/0
 
 
 def cvar_numpy(values, alpha):

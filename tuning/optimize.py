@@ -221,7 +221,8 @@ class TrainSetup:
     without improvement before stopping, 0 = never stop early); min_delta:
     relative improvement that counts; checkpoint_every (iterations; 0 = only
     at the end); fingerprint: identifies the setup so a checkpoint of another
-    setup is refused; val_problem, val_refs: the problem (horizon) and
+    setup is refused; setup_description: that setup setting by setting (kept in
+    the checkpoint, to name what changed); val_problem, val_refs: the problem (horizon) and
     normalizers validation runs on (None: ``problem`` and ``refs``), so the
     best gains can be chosen on a longer horizon than the gradient sees;
     val_metric: what chooses them (``validation_score``); val_ref: the
@@ -241,6 +242,7 @@ class TrainSetup:
     min_delta: float = 0.0
     checkpoint_every: int = 10
     fingerprint: str = ""
+    setup_description: Optional[dict] = None
     val_problem: Optional[Problem] = None
     val_refs: Optional[Refs] = None
     val_metric: str = "objective"
@@ -323,8 +325,8 @@ def _save_checkpoint(path: Path, st: dict):
     for name in ("theta", "opt_state", "best_theta"):
         for j, leaf in enumerate(jax.tree_util.tree_leaves(st[name])):
             arrays[f"{name}/{j}"] = np.asarray(leaf)
-    meta = {k: st[k] for k in ("iteration", "best_val", "best_iteration", "bad", "stopped_early", "history",
-                               "skipped", "fingerprint", "n_validations")}
+    meta = {k: st.get(k) for k in ("iteration", "best_val", "best_iteration", "bad", "stopped_early", "history",
+                                   "skipped", "fingerprint", "n_validations", "setup")}
     arrays["meta"] = np.asarray(json.dumps(meta, allow_nan=True))
     io.save_npz(path, **arrays)
 
@@ -343,6 +345,15 @@ def _load_checkpoint(path: Path, templates: dict) -> dict:
             loaded.append(jnp.asarray(a, dtype=jnp.asarray(leaf).dtype))
         st[name] = jax.tree_util.tree_unflatten(treedef, loaded)
     return st
+
+
+def checkpoint_setup(path: Path) -> Optional[dict]:
+    """The fingerprint and setup description stored in the checkpoint at ``path`` (None: no file)."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    meta = json.loads(str(io.load_npz(path)["meta"]))
+    return {"fingerprint": meta.get("fingerprint"), "setup": meta.get("setup")}
 
 
 def _jsonable(v):
@@ -377,7 +388,8 @@ def train(setup: TrainSetup, theta0: Mapping, checkpoint_dir: Optional[Path] = N
                "val_lost_rate": val["lost_rate"], "seconds": time.perf_counter() - t0}
         st = {"theta": theta0, "opt_state": opt.init(theta0), "best_theta": theta0, "iteration": 0,
               "best_val": val["score"], "best_iteration": 0, "bad": 0, "stopped_early": False,
-              "history": [row], "skipped": [], "fingerprint": setup.fingerprint, "n_validations": 1}
+              "history": [row], "skipped": [], "fingerprint": setup.fingerprint, "n_validations": 1,
+              "setup": setup.setup_description}
 
     bar = None
     if progress:

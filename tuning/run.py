@@ -33,8 +33,8 @@ from . import evaluate as ev
 from . import report as rp
 from .config import TuningConfig
 from .objective import ObjectiveSpec
-from .optimize import (OptimizerConfig, TrainSetup, _cached_update, auto_refs, fingerprint, make_optimizer, train,
-                       validate)
+from .optimize import (CHECKPOINT_NAME, OptimizerConfig, TrainSetup, _cached_update, auto_refs, checkpoint_setup,
+                       fingerprint, make_optimizer, train, validate)
 from .problem import make_problem
 from .realizations import draw, noise_enabled, resolve, within_capacity
 from .space import make_space
@@ -73,13 +73,49 @@ def capacity_window(tcfg: TuningConfig, cfg_t: Config) -> tuple[float, float]:
             max(float(cfg_t.sim["duration"]), tcfg.val_duration(), tcfg.eval_duration()))
 
 
+def _training_config(cfg: Config, tcfg: TuningConfig) -> tuple[Config, str]:
+    """The config the gradient runs on (the tuning horizon, the distribution's noise) and the backend."""
+    dist = tcfg["tuning"]["distribution"]
+    backend, _ = resolve(dist, cfg)
+    cfg_t = tcfg.sim_config(cfg)
+    return cfg_t.with_sim(noise=noise_enabled(dist, cfg_t)), backend
+
+
+def setup_fingerprint(cfg: Config, tcfg: TuningConfig) -> tuple[str, dict]:
+    """What a checkpoint must match to be resumed: the training config and every tuning
+    setting but the held-out evaluation and the baselines.  Returns the hash and the
+    setting-by-setting description (kept in the checkpoint to name what changed)."""
+    cfg_t, backend = _training_config(cfg, tcfg)
+    sections = sorted((s, sorted(v.items())) for s, v in tcfg.to_dict().items() if s not in ("evaluation", "baseline"))
+    described = {f"[{s}] {k}": repr(v) for s, items in sections for k, v in items}
+    for s, table in cfg_t.to_dict().items():
+        for k, v in (table.items() if isinstance(table, dict) else ()):
+            described[f"config [{s}] {k}"] = repr(v)
+    described["distribution backend"] = backend
+    return fingerprint(cfg_t.to_toml(), sections, backend), described
+
+
+def check_resumable(path: Path, cfg: Config, tcfg: TuningConfig) -> None:
+    """Refuse (ConfigError) a checkpoint at ``path`` written by another setup, naming what differs."""
+    stored = checkpoint_setup(path)
+    if stored is None:
+        return
+    fp, now = setup_fingerprint(cfg, tcfg)
+    if stored["fingerprint"] == fp:
+        return
+    before = stored.get("setup") or {}
+    diff = [k for k in sorted(set(before) | set(now)) if before.get(k) != now.get(k)]
+    shown = "; ".join(f"{k}: stored {before.get(k, '(none)')}, now {now.get(k, '(none)')}" for k in diff[:4])
+    more = f" (and {len(diff) - 4} more)" if len(diff) > 4 else ""
+    raise ConfigError(f"--resume: {path} was written by a different tuning setup"
+                      + (f" ({shown}{more})" if shown else "") + "; use a fresh --out or drop --resume")
+
+
 def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> TuneContext:
     """Validate everything, draw the validation set and measure the reference scales."""
     t = tcfg["tuning"]
     dist = t["distribution"]
-    backend, _ = resolve(dist, cfg)
-    cfg_t = tcfg.sim_config(cfg)
-    cfg_t = cfg_t.with_sim(noise=noise_enabled(dist, cfg_t))
+    cfg_t, backend = _training_config(cfg, tcfg)
     n = cfg_t.n_joints
     ob = tcfg["objective"]
     if len(ob["joint_weights"]) != n:
@@ -139,13 +175,13 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
             train_idx[0] = indices(seeds["train"], max(i + 1, t["iterations"]) * B)
         return draw(dist, cfg_t, seeds["train"], train_idx[0][i * B:(i + 1) * B], controller)
 
-    fp = fingerprint(cfg_t.to_toml(), sorted((s, sorted(v.items())) for s, v in tcfg.to_dict().items()
-                                             if s not in ("evaluation", "baseline")), backend)
+    fp, described = setup_fingerprint(cfg, tcfg)
     setup = TrainSetup(problem=problem, optimizer=OptimizerConfig(**tcfg["optimizer"]), draw_batch=draw_batch,
                        params_v=params_v, keys_v=keys_v, refs=refs, iterations=t["iterations"],
                        val_every=tcfg["validation"]["every"], patience=tcfg["validation"]["patience"],
                        min_delta=tcfg["validation"]["min_delta"], checkpoint_every=t["checkpoint_every"],
-                       fingerprint=fp, val_problem=None if val_problem is problem else val_problem,
+                       fingerprint=fp, setup_description=described,
+                       val_problem=None if val_problem is problem else val_problem,
                        val_refs=None if val_problem is problem else val_refs, val_metric=metric, val_ref=val_ref)
     return TuneContext(cfg=cfg_t, tcfg=tcfg, problem=problem, setup=setup, theta0=theta0, seeds=seeds, dist=dist,
                        backend=backend)
@@ -198,10 +234,12 @@ def _stats_and_metrics(ctx, gainsets: dict, n_eval: int, eval_problem, log):
 def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progress: bool = True,
          log: Optional[Callable] = None, command: Optional[str] = None, config_path: Optional[str] = None) -> dict:
     """The full run (see the module docstring).  Returns summary.json's content."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = io.check_out_dir(out_dir)
+    if resume:  # a checkpoint of another setup is refused before anything is drawn or compiled
+        check_resumable(out / CHECKPOINT_NAME, cfg, tcfg)
     t_start = time.perf_counter()
     ctx = build(cfg, tcfg, log)
+    out.mkdir(parents=True, exist_ok=True)  # only once the setup is valid: no empty folder for a bad one
     prob, setup = ctx.problem, ctx.setup
     n = ctx.cfg.n_joints
     res = train(setup, ctx.theta0, checkpoint_dir=out, resume=resume, progress=progress, log=log)
