@@ -294,8 +294,11 @@ def step(params: Params, cfg: SimConfig, key, carry: Carry, extra_fn: Optional[C
     alive = carry.health.alive & (reason == 0)
     health = Health(alive=alive, fail_step=jnp.where(dies, k + 1, carry.health.fail_step),
                     reason=jnp.where(dies, reason, carry.health.reason))
-    # A broken realization is frozen at its last healthy state: it never
-    # feeds NaN or overflow into later steps, the batch or the gradient.
+    # A broken realization is frozen at its last healthy state: it never feeds
+    # NaN or overflow into later steps or into another realization.  Its own
+    # pathwise gradient can still be NaN (the unselected branch's 0 cotangent
+    # meets inf in the step that overflowed): reduce gradients over a batch only
+    # after dropping the non-finite ones, as tuning.optimize does.
     x_next = jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), x_new, x)
 
     metrics = _accumulate(cfg, carry.metrics, k, x, aux)

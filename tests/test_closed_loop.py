@@ -192,6 +192,24 @@ def test_noise_statistics(key):
     assert abs(np.corrcoef(chans["q0"], zo)[0, 1]) < 4.5 * se
 
 
+def test_printed_saturation_law_is_inert_from_rest_and_diverges_from_e0():
+    """MODEL.md 2.7's printed law ("paper"): esat(0) = 0 sits in its dead zone (esat' = 0 for
+    |esat| < e0), so the run is bitwise the "off" run, not NaN after 15 ms as 2.7 says;
+    started on |esat| = e0 its stiff outer branch does blow up, within 20 ms."""
+    from hydrojax._pytree import replace
+    from hydrojax.controllers import ControllerOptions
+
+    key = jax.random.PRNGKey(0)
+    cfgs = {m: SHORT_CFG.sim_config(record=False, controller=ControllerOptions(esat_mode=m)) for m in ("paper", "off")}
+    paper, off = (jax.jit(lambda p, k, c=c: cl.run(p, c, k))(P1, key) for c in cfgs.values())
+    assert bool(paper.health.alive) and _leaves_equal(paper.final, off.final)
+    x0 = cl.init_state(P1, cfgs["paper"], key)
+    x0 = replace(x0, ctrl=replace(x0.ctrl, esat=jnp.asarray(P1.gains.e0)))
+    r = jax.jit(lambda p, k, x: cl.run(p, cfgs["paper"], k, x0=x))(P1, key, x0)
+    assert not bool(r.health.alive) and int(r.health.reason) == 1  # non-finite state
+    assert 0 < int(r.health.fail_step) < 200
+
+
 def test_encoder_noise_per_joint():
     """sigma_q is per joint: each joint's encoder noise is its own sigma times the same unit
     draw (a scalar in a config sets both), and a joint with sigma_q = 0 reads q exactly."""
