@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import difflib
 import math
 import tomllib
 from pathlib import Path
@@ -48,6 +49,12 @@ CONTROLLERS = tuple(VARIANTS)
 
 class ConfigError(ValueError):
     """A configuration value is unknown, malformed or out of its allowed range."""
+
+
+def did_you_mean(name: str, allowed) -> str:
+    """' (did you mean 'x'?)' for a near miss among ``allowed``, else ''."""
+    close = difflib.get_close_matches(str(name), [str(a) for a in allowed], n=1, cutoff=0.75)
+    return f" (did you mean {close[0]!r}?)" if close else ""
 
 
 def rate_gains():
@@ -206,13 +213,14 @@ _TOP_SECTIONS = ("hydrojax", "sim", "plant", "nominal", "scenario", "gains") + C
 def _apply(base: Config, table: Mapping[str, Mapping[str, Any]]) -> Config:
     for sec in table:
         if sec not in _TOP_SECTIONS:
-            raise ConfigError(f"unknown section [{sec}]; allowed: {', '.join('[%s]' % s for s in _TOP_SECTIONS)}")
+            raise ConfigError(f"unknown section [{sec}]{did_you_mean(sec, _TOP_SECTIONS)}; "
+                              f"allowed: {', '.join('[%s]' % s for s in _TOP_SECTIONS)}")
         if not isinstance(table[sec], Mapping):
             raise ConfigError(f"[{sec}] must be a table of key = value")
     sim = dict(base.sim)
     for key, value in table.get("sim", {}).items():
         if key not in SIM_DEFAULTS:
-            raise ConfigError(f"unknown key [sim] {key}; allowed: {', '.join(SIM_DEFAULTS)}")
+            raise ConfigError(f"unknown key [sim] {key}{did_you_mean(key, SIM_DEFAULTS)}; allowed: {', '.join(SIM_DEFAULTS)}")
         typ = _SIM_TYPES[key]
         if typ is bool and not isinstance(value, bool):
             raise ConfigError(f"[sim] {key} = {value!r}: expected true or false")
@@ -234,14 +242,16 @@ def _apply(base: Config, table: Mapping[str, Mapping[str, Any]]) -> Config:
     for sec in SCHEMA:
         for key, value in table.get(sec, {}).items():
             if key not in SCHEMA[sec]:
-                raise ConfigError(f"unknown key [{sec}] {key}; allowed: {', '.join(SCHEMA[sec])}")
+                raise ConfigError(f"unknown key [{sec}] {key}{did_you_mean(key, SCHEMA[sec])}; "
+                                  f"allowed: {', '.join(SCHEMA[sec])}")
             kind, _, check = SCHEMA[sec][key]
             sections[sec][key] = _coerce(sec, key, value, kind, n)
     controllers = {c: dict(v) for c, v in base.controllers.items()}
     for c in CONTROLLERS:
         for key, value in table.get(c, {}).items():
             if key not in SCHEMA["gains"]:
-                raise ConfigError(f"unknown key [{c}] {key}; a controller table overrides [gains] keys: "
+                raise ConfigError(f"unknown key [{c}] {key}{did_you_mean(key, SCHEMA['gains'])}; a controller table "
+                                  "overrides [gains] keys: "
                                   f"{', '.join(SCHEMA['gains'])}")
             kind, _, _ = SCHEMA["gains"][key]
             controllers[c][key] = _coerce(c, key, value, kind, n)

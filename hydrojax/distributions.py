@@ -97,7 +97,7 @@ import jax.numpy as jnp
 import numpy as np
 import tomli_w
 
-from .config import Config, ConfigError
+from .config import Config, ConfigError, did_you_mean
 from .params import SCHEMA
 
 __all__ = ["LAWS", "ElementLaw", "Entry", "NoiseSpec", "Distribution", "load_distribution",
@@ -340,7 +340,7 @@ def parse_distribution(table: Mapping[str, Any], n_joints: int = 2, name: str = 
         for key, spec in body.items():
             where = f"[{sec}.{key}]"
             if key not in SCHEMA[sec]:
-                raise ConfigError(f"unknown key {where}; [{sec}] keys: {', '.join(SCHEMA[sec])}")
+                raise ConfigError(f"unknown key {where}{did_you_mean(key, SCHEMA[sec])}; [{sec}] keys: {', '.join(SCHEMA[sec])}")
             if not isinstance(spec, Mapping):
                 raise ConfigError(f"{where} must be a table with law = ... (got {spec!r})")
             entries.append(_parse_entry(sec, key, spec, n_joints))

@@ -349,3 +349,12 @@ def test_float64_without_x64_is_refused_not_silently_float32():
         jax.config.update("jax_enable_x64", True)
     assert cfg.params("C1").gains.k1.dtype == jnp.float64
 
+
+def test_a_misspelt_key_gets_a_suggestion():
+    _raises({"sim": {"duraton": 1.0}}, "duraton", "did you mean 'duration'?")
+    _raises({"gains": {"wc_1": [3000, 3000]}}, "did you mean 'wc1'?")
+    _raises({"senario": {"sigma_q": 1e-4}}, "did you mean 'scenario'?")
+    with pytest.raises(hj.ConfigError) as info:
+        hj.default_config().with_values({"gains": {"zzz": 1.0}})
+    assert "did you mean" not in str(info.value)  # nothing close: no guess
+

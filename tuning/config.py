@@ -83,7 +83,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
-from hydrojax.config import Config, ConfigError
+from hydrojax.config import Config, ConfigError, did_you_mean
 
 from .objective import TRANSFORMS
 from .space import DEFAULT_FACTORS, DEFAULT_KEYS
@@ -182,7 +182,7 @@ def _merge(base, over):
             raise ConfigError(f"[{sec}] must be a table of key = value")
         for k, v in kv.items():
             if sec != "bounds" and k not in DEFAULTS[sec]:
-                raise ConfigError(f"unknown key [{sec}] {k}; allowed: {', '.join(DEFAULTS[sec])}")
+                raise ConfigError(f"unknown key [{sec}] {k}{did_you_mean(k, DEFAULTS[sec])}; allowed: {', '.join(DEFAULTS[sec])}")
             out[sec][k] = v
     _validate(out)
     return out
