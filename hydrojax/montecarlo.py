@@ -455,9 +455,7 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
 
     t_start = time.perf_counter()
     cfg = _resolve_config(config, duration, dtype, seed)
-    seed = int(cfg.sim["seed"])
-    if not 0 <= seed < 2 ** 31:
-        raise ConfigError(f"--seed {seed}: expected a whole number in [0, 2^31)")
+    seed = int(cfg.sim["seed"])  # in [0, 2^31): the config checks it
     controllers = _check_controllers(controllers)
     dist = dd.load_distribution(distribution, cfg)
     if isinstance(n, bool) or int(n) != n or n < 1:
