@@ -115,11 +115,12 @@ def test_resume_of_another_setup_is_refused_naming_what_changed(tmp_path):
     compiled, naming the changed settings; the same setup passes; an evaluation-only change
     (not part of what a checkpoint continues) passes too."""
     from hydrojax import io
-    from tuning.run import check_resumable, setup_fingerprint
+    from tuning.run import _training_config, check_resumable, setup_fingerprint
 
     cfg = hj.default_config()
     tcfg = load_tuning(preset="quick")
-    fp, described = setup_fingerprint(cfg, tcfg)
+    cfg_t, backend = _training_config(cfg, tcfg)
+    fp, described = setup_fingerprint(cfg_t, tcfg, backend)
     path = tmp_path / opt.CHECKPOINT_NAME
     io.save_npz(path, meta=np.asarray(json.dumps({"fingerprint": fp, "setup": described})))
     check_resumable(path, cfg, tcfg)

@@ -81,11 +81,11 @@ def _training_config(cfg: Config, tcfg: TuningConfig) -> tuple[Config, str]:
     return cfg_t.with_sim(noise=noise_enabled(dist, cfg_t)), backend
 
 
-def setup_fingerprint(cfg: Config, tcfg: TuningConfig) -> tuple[str, dict]:
-    """What a checkpoint must match to be resumed: the training config and every tuning
-    setting but the held-out evaluation and the baselines.  Returns the hash and the
-    setting-by-setting description (kept in the checkpoint to name what changed)."""
-    cfg_t, backend = _training_config(cfg, tcfg)
+def setup_fingerprint(cfg_t: Config, tcfg: TuningConfig, backend: str) -> tuple[str, dict]:
+    """What a checkpoint must match to be resumed: the training config ``cfg_t``
+    (``_training_config``) and every tuning setting but the held-out evaluation and the
+    baselines.  Returns the hash and the setting-by-setting description (kept in the
+    checkpoint to name what changed)."""
     sections = sorted((s, sorted(v.items())) for s, v in tcfg.to_dict().items() if s not in ("evaluation", "baseline"))
     described = {f"[{s}] {k}": repr(v) for s, items in sections for k, v in items}
     for s, table in cfg_t.to_dict().items():
@@ -100,7 +100,8 @@ def check_resumable(path: Path, cfg: Config, tcfg: TuningConfig) -> None:
     stored = checkpoint_setup(path)
     if stored is None:
         return
-    fp, now = setup_fingerprint(cfg, tcfg)
+    cfg_t, backend = _training_config(cfg, tcfg)
+    fp, now = setup_fingerprint(cfg_t, tcfg, backend)
     if stored["fingerprint"] == fp:
         return
     before = stored.get("setup") or {}
@@ -175,7 +176,7 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
             train_idx[0] = indices(seeds["train"], max(i + 1, t["iterations"]) * B)
         return draw(dist, cfg_t, seeds["train"], train_idx[0][i * B:(i + 1) * B], controller)
 
-    fp, described = setup_fingerprint(cfg, tcfg)
+    fp, described = setup_fingerprint(cfg_t, tcfg, backend)
     setup = TrainSetup(problem=problem, optimizer=OptimizerConfig(**tcfg["optimizer"]), draw_batch=draw_batch,
                        params_v=params_v, keys_v=keys_v, refs=refs, iterations=t["iterations"],
                        val_every=tcfg["validation"]["every"], patience=tcfg["validation"]["patience"],
