@@ -441,7 +441,8 @@ def load_distribution(source: "str | Path | Mapping | Distribution" = "robustnes
 
 # ----------------------------------------------------------------------------- checks
 def _support(law: ElementLaw, x: float) -> tuple[float, float]:
-    """Smallest and largest value the law can draw (normal: +-8 std unless truncated)."""
+    """Smallest and largest value the law can draw (normal and lognormal's exponent: +-8 std
+    unless truncated).  A lognormal is > 0 everywhere, so it passes a "> 0" check."""
     if law.law == "uniform":
         return law.a, law.b
     if law.law == "scale":
@@ -451,7 +452,7 @@ def _support(law: ElementLaw, x: float) -> tuple[float, float]:
     if law.law == "normal":
         return (max(law.lo, law.a - _TRUNC_SIGMA * law.b), min(law.hi, law.a + _TRUNC_SIGMA * law.b))
     if law.law == "lognormal":
-        return 0.0 if law.b > 0 else math.exp(law.a), math.exp(law.a + _TRUNC_SIGMA * law.b)
+        return math.exp(law.a - _TRUNC_SIGMA * law.b), math.exp(law.a + _TRUNC_SIGMA * law.b)
     return x, x
 
 

@@ -85,6 +85,21 @@ def test_per_joint_count_follows_the_arm():
         d2.check(cfg1)  # ... then checked against a 1-DOF config
 
 
+def test_lognormal_is_allowed_where_a_key_must_be_positive():
+    # exp(N(mu, sigma^2)) > 0 everywhere: accepted for beta (> 0) and kq (> 0), and drawn so
+    d = _dist({"plant": {"beta": {"law": "lognormal", "mu": math.log(1.26e9), "sigma": 0.1},
+                         "kq": {"law": "lognormal", "mu": math.log(3e-8), "sigma": 0.05}}})
+    x = dd.draw(d, CFG, 5, np.arange(2000))
+    assert x["beta"].min() > 0 and abs(np.log(x["beta"]).std() - 0.1) < 0.01
+    assert x["kq"].min() > 0 and abs(np.log(x["kq"]).mean() - math.log(3e-8)) < 0.01
+    # ... but its range (8 std of the exponent) still counts where two keys must not cross
+    with pytest.raises(ConfigError, match=r"\[plant.Ps\] / \[plant.Pr\]"):
+        _dist({"plant": {"Ps": {"law": "lognormal", "mu": math.log(5e6), "sigma": 0.5},  # down to 9.2e4 Pa
+                         "Pr": {"law": "uniform", "lo": 0.0, "hi": 2e5}}})
+    _dist({"plant": {"Ps": {"law": "lognormal", "mu": math.log(5e6), "sigma": 0.2},  # down to 1.0e6 Pa
+                     "Pr": {"law": "uniform", "lo": 0.0, "hi": 2e5}}})
+
+
 # ----------------------------------------------------------------------------- the packaged default
 def test_robustness_distribution_is_the_documented_one():
     d = dd.load_distribution("robustness", CFG)
@@ -92,6 +107,7 @@ def test_robustness_distribution_is_the_documented_one():
               "kq": ("scale", 0.9, 1.1), "Bv": ("scale", 0.5, 2.0), "Fc": ("scale", 0.5, 2.0),
               "fd_amp": ("scale", 0.5, 1.5), "fd_freq": ("uniform", 0.5, 2.0),
               "fd_phase": ("uniform", 0.0, 2 * math.pi), "Qd_amp": ("scale", 0.5, 1.5),
+              "Qd_freq": ("uniform", 0.5, 2.0), "Qd_phase": ("uniform", 0.0, 2 * math.pi),
               "q0": ("offset", -0.05, 0.05)}
     for key, (law, lo, hi) in expect.items():
         for el in d.entry(key).laws:
