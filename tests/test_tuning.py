@@ -8,6 +8,7 @@ blocks of 25 steps), the forward pass, and the un-checkpointed gradient.
 """
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 import math
@@ -643,3 +644,66 @@ def test_validation_judges_gains_on_its_own_horizon_with_its_own_scales():
     want, _ = draw(sc.dist, sc.cfg, sc.seeds["train"], idx[6:8])
     np.testing.assert_array_equal(sc.setup.draw_batch(3)[0].plant.JL, want.plant.JL)
     assert sc.setup.fingerprint != st.fingerprint
+
+
+def _without_timings(obj):
+    """A summary.json without its wall-clock entries."""
+    if isinstance(obj, dict):
+        return {k: _without_timings(v) for k, v in obj.items() if "seconds" not in k}
+    if isinstance(obj, list):
+        return [_without_timings(v) for v in obj]
+    return obj
+
+
+def test_tune_resumed_after_a_crash_writes_the_files_of_an_uninterrupted_run(tmp_path, monkeypatch):
+    """`hydrojax tune --resume` (the whole run, not only the training loop): a run that
+    dies in its baseline, resumed, ends with the files of an uninterrupted run.  The
+    baseline's budget is one gradient's cost in forward runs, timed after training: the
+    measurement is kept in cost.json and the resumed run uses it rather than timing again
+    (two timings differ, and so would the baseline's candidates); an uninterrupted run
+    given that ratio as `[baseline] cost_ratio` writes the same files."""
+    from tuning import run as tr
+
+    cfg = hj.default_config().with_values(Q0_ON_COMMAND)
+    small = {"tuning": {"duration": T, "startup": 0.01, "batch": 2, "iterations": 2, "checkpoint_every": 1},
+             "validation": {"n": 2, "every": 1, "duration": 0.0, "patience": 0},
+             "evaluation": {"n": 4, "duration": 0.0, "chunk": 4}}
+
+    def tcfg(ratio):
+        return load_tuning(overrides=dict(small, baseline={"methods": ["random"], "cost_ratio": ratio}),
+                           preset="quick")
+
+    real = tr.bl.random_search
+
+    def crash(*a, **k):
+        raise _Crash
+
+    monkeypatch.setattr(tr.bl, "random_search", crash)
+    with pytest.raises(_Crash):
+        tr.tune(cfg, tcfg("measured"), tmp_path / "b", progress=False)
+    kept = json.loads((tmp_path / "b" / tr.COST_NAME).read_text())
+    assert kept["ratio"] > 0 and kept["source"] == "measured"
+    monkeypatch.setattr(tr.bl, "random_search", real)
+    resumed = tr.tune(cfg, tcfg("measured"), tmp_path / "b", resume=True, progress=False)
+    assert resumed["cost"] == {k: v for k, v in kept.items() if k != "fingerprint"}  # not timed again
+    full = tr.tune(cfg, tcfg(kept["ratio"]), tmp_path / "a", progress=False)
+    assert full["cost"]["source"] == "[baseline] cost_ratio" and full["cost"]["ratio"] == kept["ratio"]
+    assert not (tmp_path / "a" / tr.COST_NAME).exists()  # nothing measured
+    assert full["budget"]["random search"]["n_forward"] == 2 * round(2 * kept["ratio"])  # iterations x ratio x batch
+
+    def comparable(summary):
+        s = _without_timings({k: v for k, v in summary.items() if k != "cost"})
+        s["tuning"]["baseline"].pop("cost_ratio")
+        return s
+    assert comparable(resumed) == comparable(full)
+    a, b = np.load(tmp_path / "a" / "heldout.npz"), np.load(tmp_path / "b" / "heldout.npz")
+    assert set(a.files) == set(b.files) and any(k.startswith("random_") for k in a.files)
+    for k in a.files:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # bitwise
+    for name in ("tuned_gains.toml", "tuned_config.toml"):
+        assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text()
+    rows = [[{k: v for k, v in r.items() if "seconds" not in k} for r in
+             csv.DictReader(open(tmp_path / d / "history.csv"))] for d in "ab"]
+    assert rows[0] == rows[1] and len(rows[0]) == 3  # Table 2 and two iterations
+    with pytest.raises(hj.ConfigError, match=r"\[baseline\] cost_ratio = -1: expected \"measured\" or a number > 0"):
+        load_tuning(overrides={"baseline": {"cost_ratio": -1}})

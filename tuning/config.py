@@ -70,6 +70,8 @@ this table written out)::
     cem_population = 8
     cem_elite = 2
     cem_init_std = 0.5          # [log units]
+    cost_ratio = "measured"     # one gradient in forward runs: "measured" (timed after training,
+                                # kept in DIR/cost.json for --resume) or a number > 0 (reproducible)
 
 Every error names the section and key and what is allowed.
 """
@@ -104,7 +106,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
                   "realization_clip": 0.0},
     "validation": {"n": 8, "every": 4, "duration": 20.0, "metric": "objective", "patience": 3, "min_delta": 0.0},
     "evaluation": {"n": 256, "duration": 20.0, "chunk": 64},
-    "baseline": {"methods": ["random"], "cem_population": 8, "cem_elite": 2, "cem_init_std": 0.5},
+    "baseline": {"methods": ["random"], "cem_population": 8, "cem_elite": 2, "cem_init_std": 0.5,
+                 "cost_ratio": "measured"},
 }
 PRESETS = ("default", "quick")
 
@@ -239,6 +242,11 @@ def _validate(t):
     if t["baseline"]["cem_elite"] >= t["baseline"]["cem_population"]:
         raise ConfigError(f"[baseline] cem_elite = {t['baseline']['cem_elite']} must be smaller than "
                           f"cem_population = {t['baseline']['cem_population']}")
+    c = t["baseline"]["cost_ratio"]
+    if c != "measured" and (isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c)
+                            or not c > 0):
+        raise ConfigError(f"[baseline] cost_ratio = {c!r}: expected \"measured\" or a number > 0 (one "
+                          "gradient update's cost in forward runs)")
     s = t["baseline"]["cem_init_std"]
     if not isinstance(s, (int, float)) or not s > 0:
         raise ConfigError(f"[baseline] cem_init_std = {s!r}: must be > 0")

@@ -14,6 +14,7 @@ held-out evaluation, files.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import platform
 import shlex
@@ -188,7 +189,7 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
                        backend=backend)
 
 
-def measure_ratio(ctx: TuneContext, history: list, repeats: int = 2) -> dict:
+def measure_ratio(ctx: TuneContext, repeats: int = 2) -> dict:
     """Time of one jitted update over one jitted forward pass on a training batch (same size).
 
     Both are timed here, alternately and on the same batch (the minimum of
@@ -213,6 +214,36 @@ def measure_ratio(ctx: TuneContext, history: list, repeats: int = 2) -> dict:
         tg.append(time.perf_counter() - t0)
     t_fwd, t_grad = float(np.min(tf)), float(np.min(tg))
     return {"forward_seconds": t_fwd, "gradient_seconds": t_grad, "ratio": t_grad / t_fwd, "batch": int(len(keys))}
+
+
+COST_NAME = "cost.json"
+
+
+def baseline_cost(ctx: TuneContext, out: Path, resume: bool) -> dict:
+    """The gradient's cost in forward runs that sizes the baselines' budget.
+
+    ``[baseline] cost_ratio`` a number: that number (a run that reproduces
+    another's baselines exactly).  ``"measured"``: timed now (``measure_ratio``)
+    and kept in ``DIR/cost.json`` with the setup's fingerprint, so that a run
+    interrupted after this point and resumed sizes its baselines by the same
+    measurement and ends with the files of the uninterrupted run.
+    """
+    fixed = ctx.tcfg["baseline"]["cost_ratio"]
+    B = int(ctx.tcfg["tuning"]["batch"])
+    if fixed != "measured":
+        return {"forward_seconds": float("nan"), "gradient_seconds": float("nan"), "ratio": float(fixed),
+                "batch": B, "source": "[baseline] cost_ratio"}
+    path = out / COST_NAME
+    if resume and path.exists():
+        try:
+            stored = json.loads(path.read_text())
+        except (OSError, ValueError):
+            stored = {}
+        if stored.get("fingerprint") == ctx.setup.fingerprint and "ratio" in stored:
+            return {k: v for k, v in stored.items() if k != "fingerprint"}
+    cost = dict(measure_ratio(ctx), source="measured")
+    io.save_json(path, dict(cost, fingerprint=ctx.setup.fingerprint))
+    return cost
 
 
 def _stats_and_metrics(ctx, gainsets: dict, n_eval: int, eval_problem, log):
@@ -257,7 +288,7 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
     rp.write_tuned_config(out / "tuned_config.toml", cfg, prob.controller, tuned, header)
 
     # -- equal-budget baselines -------------------------------------------
-    cost = measure_ratio(ctx, res.history)
+    cost = baseline_cost(ctx, out, resume)
     B = tcfg["tuning"]["batch"]
     ratio = cost["ratio"] if math.isfinite(cost["ratio"]) else 1.0
     units = res.iterations_done * B * ratio
@@ -379,17 +410,23 @@ def _write_report(path, ctx, res, stats, summary, tuned):
                      "non-finite, failed or lost): "
                      f"{res.skipped or 'none'}. Aggregation: {prob.spec.aggregate}"
                      f"{' alpha = %g' % prob.spec.alpha if prob.spec.aggregate == 'cvar' else ''}."),
-        ("Cost and equal budget", f"One jitted gradient update of batch {cost['batch']} took "
-                                  f"{cost['gradient_seconds']:.3g} s, one forward pass "
-                                  f"{cost['forward_seconds']:.3g} s: "
-                                  f"a gradient costs {cost['ratio']:.3g} forward runs. The gradient run used "
+        ("Cost and equal budget", (f"One jitted gradient update of batch {cost['batch']} took "
+                                   f"{cost['gradient_seconds']:.3g} s, one forward pass "
+                                   f"{cost['forward_seconds']:.3g} s: "
+                                   f"a gradient costs {cost['ratio']:.3g} forward runs (kept in {COST_NAME}; "
+                                   f"`[baseline] cost_ratio = {cost['ratio']:.6g}` in the tuning file gives these "
+                                   "baselines again without timing). "
+                                   if cost.get("source", "measured") == "measured" else
+                                   f"A gradient counted as {cost['ratio']:.6g} forward runs (`[baseline] "
+                                   "cost_ratio`, not measured). ") + "The gradient run used "
                                   f"{b['training_units']:.0f} training realization-trajectories (forward-equivalent) "
                                   f"and {b['validations']} validations of {b['validation_n']}; the baselines got the "
                                   "same.\n\n| baseline | training trajectories | validations | seconds | "
                                   "best validation |\n"
                                   "|---|---|---|---|---|\n" + "\n".join(base)),
         ("Gains and bounds", bounds),
-        ("Files", "tuned_gains.toml, tuned_config.toml, history.csv, checkpoint.npz, heldout.npz, summary.json, "
+        ("Files", "tuned_gains.toml, tuned_config.toml, history.csv, checkpoint.npz, cost.json, heldout.npz, "
+                  "summary.json, "
                   "loss.png, tracking.png, cdf_rms_e1_late.png"),
     ]
     rp.write_report(path, sections)
