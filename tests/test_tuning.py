@@ -426,8 +426,7 @@ def test_gradient_matches_central_finite_differences(tiny):
         assert min(errs) <= 1e-4 * abs(ad) + 1e-7 * gnorm, (names[int(np.argmax(np.abs(d)))], ad, errs)
 
 
-@pytest.mark.slow  # a second gradient compile (~1-2 min here)
-def test_gradient_with_and_without_checkpointing_agree(tiny):
+def test_gradient_with_and_without_checkpointing_agree(tiny):  # a second gradient compile (~30 s)
     t = tiny
     _, _, info = t.update(t.theta0, t.state0, t.params_b, t.keys, t.refs)
     nock = dataclasses.replace(t.prob, checkpoint=False)
@@ -539,6 +538,24 @@ def test_a_few_iterations_lower_the_training_loss(tiny):
     for k in t.space.keys:
         assert np.all(np.asarray(g[k]) >= t.space.lo[k]) and np.all(np.asarray(g[k]) <= t.space.hi[k])
     assert math.isfinite(res.best_val)
+
+
+def test_quick_preset_iterations_lower_the_training_loss():
+    """Three iterations of the --quick preset's own problem (2 s horizon from the paper's
+    initial state, its objective and optimizer) lower the training loss of their batch."""
+    from tuning.run import build
+
+    tcfg = load_tuning(overrides={"tuning": {"iterations": 3}, "validation": {"every": 3, "n": 2}}, preset="quick")
+    ctx = build(hj.default_config(), tcfg)
+    s = ctx.setup
+    assert ctx.cfg.sim["duration"] == 2.0 and ctx.problem.spec.n_startup == 10_000
+    batch = s.draw_batch(0)
+    res = opt.train(dataclasses.replace(s, draw_batch=lambda i: batch), ctx.theta0)
+    fwd = ctx.problem.forward_fn()
+    before = float(jnp.mean(fwd(ctx.theta0, *batch, s.refs)[0]))
+    after = float(jnp.mean(fwd(res.theta, *batch, s.refs)[0]))
+    assert res.skipped == [] and abs(before - res.history[1]["loss"]) < 1e-12 * before
+    assert after < 0.9 * before, (before, after)  # 0.98 -> 0.70 here
 
 
 SHARD_SCRIPT = r'''
