@@ -1,10 +1,12 @@
 """Gain tuning (issue 4): gradients, bounds, robustness to diverging realizations,
 exact resume, and that a few iterations lower the loss.
 
-Every closed-loop test shares ONE short problem (0.05 s = 500 steps, batch 2,
-float64, noise on, robustness realizations) so the file compiles three
-closed-loop programs in all: the jitted update (its gradient checkpointed in
-blocks of 25 steps), the forward pass, and the un-checkpointed gradient.
+The closed-loop tests share ONE short problem (0.05 s = 500 steps, batch 2,
+float64, noise on, robustness realizations), compiled three times: the jitted
+update (its gradient checkpointed in blocks of 25 steps), the forward pass,
+and the un-checkpointed gradient.  Two tests run the real pipeline instead:
+the --quick preset's own 2 s problem, and a whole (tiny) `tune` run resumed
+after a crash.
 """
 from __future__ import annotations
 
