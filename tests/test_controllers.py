@@ -126,11 +126,32 @@ def _flatten(d: ct.ControllerState):
 CASES = [(0, 1.0), (1, 1.0), (2, 1e4), (3, 1e4)]
 
 
+def _distinct_gains(cfg):
+    """Every gain a number of its own: Table 2 gives all five leakages 0.1, G_V2 = G_V3 and
+    both joints the same k3, ke, wo, wc and e0, so a law that reads one gain's name (or
+    joint) for another's agrees with the spec there."""
+    gains = {}
+    for i, (k, v) in enumerate(sorted(cfg.gains.items())):
+        a = np.asarray(v, float) * (0.8 + 0.4 * ((i * 0.6180339887) % 1.0))
+        gains[k] = (a * np.linspace(1.0, 1.15, a.size)).tolist() if a.ndim else float(a)
+    return cfg.with_values({"gains": gains})
+
+
+CFGS = {"table2": CFG, "distinct": _distinct_gains(CFG)}
+
+
+def test_distinct_gains_are_distinct():
+    g = CFGS["distinct"].gains
+    values = [float(x) for v in g.values() for x in np.ravel(v)]
+    assert len(set(values)) == len(values)
+
+
+@pytest.mark.parametrize("gains", list(CFGS))
 @pytest.mark.parametrize("controller", ["C1", "C2", "C3"])
 @pytest.mark.parametrize("seed,push", CASES)
-def test_control_law_and_rates_match_spec(controller, seed, push):
+def test_control_law_and_rates_match_spec(controller, seed, push, gains):
     rng = np.random.default_rng(seed)
-    params = CFG.params(controller)
+    params = CFGS[gains].params(controller)
     cs, m = _random_state(rng, push=push), _measurement(rng)
     cmd = command(params.scenario, jnp.asarray(1.3 + seed))
     d, tau, aux = ct.controller_derivative(ARM, params, OPTS, cs, m, cmd)

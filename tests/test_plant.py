@@ -175,31 +175,39 @@ def _numpy_two_link_derivative(c, x, u, t):
     e1, e2 = np.asarray(s["Qe1_coef"]), np.asarray(s["Qe2_coef"])
     Qe1 = e1[0] * q * qd + e1[1] * Pab ** 2 - e1[2] * _rt(Pab, 100.0)
     Qe2 = e2[0] * q * qd + e2[1] * Pab ** 2 + e2[2] * _rt(Pab, 100.0)
-    Qd = np.asarray(s["Qd_amp"]) * math.sin(float(s["Qd_freq"]) * t)
+    Qd = np.asarray(s["Qd_amp"]) * math.sin(float(s["Qd_freq"]) * t + float(s["Qd_phase"]))
     dPa = beta / Va * (Qa - Aa * H * qd - Ctl * Pab + Qe1 + Qd[0])
     dPb = beta / Vb * (-Qb + Ab * H * qd + Ctl * Pab + Qe2 + Qd[1])
     f = np.asarray(s["Fe_coef"])
     Fe = np.array([f[0] * q[0] * qd[0] + f[1] * qd[0] * c2 + f[2] * qd[1] * c2,
                    f[3] * q[1] * qd[1] + f[4] * q[1] + f[5] * qd[1]])
-    fd = np.asarray(s["fd_amp"]) * np.sin(np.asarray(s["fd_freq"]) * t)
+    fd = np.asarray(s["fd_amp"]) * np.sin(np.asarray(s["fd_freq"]) * t + np.asarray(s["fd_phase"]))
     Ff = Bv * qd + Fc * np.tanh(qd / 0.01)
     Tc = H * (Aa * Pa - Ab * Pb)
     qdd = np.linalg.solve(J, Tc - Vc @ qd - G - Ff - Fe - fd)
     return qd, qdd, dPa, dPb
 
 
+# The paper's values share numbers (L10 = L11 = L12, both joints' Ctl and fd_freq, Pr = 0,
+# zero phases), which would hide a swapped length, joint or term: a variant where they differ.
+CFG2_DISTINCT = CFG2.with_values({
+    "plant": {"Pr": 3e5, "L11": 0.23, "L12": 0.18, "Ctl": [2.8e-12, 3.7e-12]},
+    "scenario": {"fd_freq": [1.0, 1.3], "fd_phase": [0.4, 1.1], "Qd_phase": 0.7}})
+
+
+@pytest.mark.parametrize("cfg", [CFG2, CFG2_DISTINCT], ids=["paper", "distinct"])
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
-def test_plant_derivative_matches_spec_transcription(seed):
+def test_plant_derivative_matches_spec_transcription(seed, cfg):
     rng = np.random.default_rng(seed)
     q = rng.uniform([0.7, -0.2], [1.4, 0.9])
     qd = rng.normal(scale=0.5, size=2)
     Pa, Pb = rng.uniform(0.3e6, 4.7e6, size=2), rng.uniform(0.3e6, 4.7e6, size=2)
     u = rng.uniform(-10, 10, size=2)
     t = rng.uniform(0, 20)
-    p = CFG2.params("C1")
+    p = cfg.params("C1")
     x = pl.PlantState(q=jnp.asarray(q), qdot=jnp.asarray(qd), Pa=jnp.asarray(Pa), Pb=jnp.asarray(Pb))
     dx, info = pl.plant_derivative(pl.TwoLinkArm(), p.plant, p.scenario, x, jnp.asarray(u), jnp.asarray(t))
-    e_qd, e_qdd, e_dPa, e_dPb = _numpy_two_link_derivative(CFG2, (q, qd, Pa, Pb), u, t)
+    e_qd, e_qdd, e_dPa, e_dPb = _numpy_two_link_derivative(cfg, (q, qd, Pa, Pb), u, t)
     np.testing.assert_array_equal(np.asarray(dx.q), e_qd)
     np.testing.assert_allclose(np.asarray(dx.qdot), e_qdd, rtol=1e-11, atol=1e-11)
     np.testing.assert_allclose(np.asarray(dx.Pa), e_dPa, rtol=1e-11, atol=1e-3)

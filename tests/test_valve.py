@@ -128,3 +128,18 @@ def test_valve_gain_floor():
     ru = valve.valve_gain(P, jnp.asarray(0.0), jnp.asarray(pa), jnp.asarray(pb), jnp.asarray(va), jnp.asarray(vb))
     assert float(ru[0]) == pytest.approx(_hand_ru(0.0, pa, pb, va, vb, 0), rel=1e-13)
     assert float(ru[0]) > 0.5 * _hand_ru(0.0, half, half, va, vb, 0)
+
+
+def test_valve_gain_floor_with_a_return_pressure():
+    """The floor's reference, Ru(w; Pa = Pb = Ps/2), takes each chamber's orifice at its own
+    pressure drop: with Pr > 0 the supply drop Ps - Ps/2 and the return drop Ps/2 - Pr differ,
+    so a floor built with the chambers' orifices swapped is 11 % off (Pr = 0 hides it)."""
+    pr = 1e6
+    p = hj.default_config().with_values({"plant": {"Pr": pr}}).params("C1").plant
+    va, vb = np.array([9e-5, 1.7e-4]), np.array([7.5e-5, 2.1e-4])
+    half = PS / 2
+    for wv, pa, pb in ((1.0, PS, pr), (0.0, pr, PS)):  # the open orifices see no drop: floored
+        ru = valve.valve_gain(p, jnp.asarray(wv), jnp.full(2, pa), jnp.full(2, pb), jnp.asarray(va), jnp.asarray(vb))
+        ra0 = wv * rt(PS - half) + (1 - wv) * rt(half - pr)
+        rb0 = wv * rt(half - pr) + (1 - wv) * rt(PS - half)
+        np.testing.assert_allclose(np.asarray(ru), 1e-3 * BETA * KQ * (AA / va * ra0 + AB / vb * rb0), rtol=1e-12)
