@@ -171,8 +171,8 @@ def test_noise_statistics(key):
     ks = jnp.arange(N, dtype=jnp.int32)
     draw = jax.jit(jax.vmap(lambda k, key: draw_noise(sc, key, k, 2, jnp.float64), in_axes=(0, None)))
     z = draw(ks, key)
-    chans = {"q0": np.asarray(z.q)[:, 0] / 2e-5, "q1": np.asarray(z.q)[:, 1] / 2e-5,
-             "Pa0": np.asarray(z.Pa)[:, 0] / 2e4, "Pb1": np.asarray(z.Pb)[:, 1] / 2e4}
+    chans = {f"{f}{j}": np.asarray(getattr(z, f))[:, j] / (2e-5 if f == "q" else 2e4)
+             for f in ("q", "Pa", "Pb") for j in range(2)}  # every pair, both chambers of a joint included
     se = 1 / math.sqrt(N)
     for name, x in chans.items():
         assert abs(x.mean()) < 4.5 * se, name
@@ -256,6 +256,43 @@ def test_float32_within_tolerance_of_float64(gold64):
         assert np.abs(a["Pa"] - b["Pa"]).max() < 20.0  # Pa: 40 float32 ulps at 5 MPa
         # the difference is real float32 rounding, not a bitwise copy
         assert np.abs(a["q"] - b["q"]).max() > 0
+
+
+def test_controller_starts_from_the_noisy_encoder_reading():
+    """MODEL.md 1.8 / 2.2: zhat1(0) = q_m(0) = q(0) + n_q(0), the step-0 draw (the golden
+    runs are noise-free, so they cannot tell a controller that reads the true q)."""
+    key = jax.random.PRNGKey(0)
+    x0 = cl.init_state(P1, SHORT, key)
+    n0 = draw_noise(P1.scenario, key, jnp.int32(0), 2, jnp.float64)
+    assert np.all(np.asarray(n0.q) != 0)
+    np.testing.assert_array_equal(np.asarray(x0.ctrl.obs.zhat1), np.asarray(P1.scenario.q0 + n0.q))
+
+
+def test_the_input_applied_at_t0_uses_the_step_zero_draw():
+    """Step k's input is the law at x_k under step k's noise (sec. 1.8), which record 0 shows:
+    a step reading the draw of k + 1 throughout is 6e-4 off here."""
+    key = jax.random.PRNGKey(0)
+    rec = _jrun(P1, key).records
+    x0 = cl.init_state(P1, SHORT, key)
+    n0 = draw_noise(P1.scenario, key, jnp.int32(0), 2, jnp.float64)
+    _, aux = cl.vector_field(P1, SHORT, x0, jnp.asarray(0.0), n0)
+    np.testing.assert_allclose(np.asarray(rec["tau"][0]), np.asarray(aux["tau"]), rtol=1e-12)
+
+
+def test_post_step_clips_both_chambers_to_the_pressure_limits():
+    """MODEL.md 1.3: after each step Pa and Pb are clipped to [Pr, Ps] (relief and tank);
+    a chamber inside the limits is untouched; `pressure_limits = False` clips nothing."""
+    from hydrojax._pytree import replace
+    x0 = cl.init_state(P1, SHORT, jax.random.PRNGKey(0))
+    Pa, Pb = jnp.array([5.3e6, -2e5]), jnp.array([-1e4, 5e6 + 1.0])
+    x = replace(x0, plant=replace(x0.plant, Pa=Pa, Pb=Pb))
+    y = cl._post_step(P1, SHORT, x)
+    np.testing.assert_array_equal(np.asarray(y.plant.Pa), [5e6, 0.0])
+    np.testing.assert_array_equal(np.asarray(y.plant.Pb), [0.0, 5e6])
+    inside = replace(x0, plant=replace(x0.plant, Pa=jnp.array([1e6, 4.9e6]), Pb=jnp.array([3e6, 1.0])))
+    np.testing.assert_array_equal(np.asarray(cl._post_step(P1, SHORT, inside).plant.Pb), [3e6, 1.0])
+    off = cl._post_step(P1, dataclasses.replace(SHORT, pressure_limits=False), x)
+    np.testing.assert_array_equal(np.asarray(off.plant.Pb), np.asarray(Pb))
 
 
 def test_pressure_limits_hold(gold64, batch_run):
