@@ -9,6 +9,7 @@ reuses a few module-level static configurations:
 """
 import dataclasses
 import math
+from types import SimpleNamespace as NS
 
 import jax
 import jax.numpy as jnp
@@ -541,3 +542,69 @@ def test_one_link_arm_closes_the_loop():
     # the networks' compensation pays off already on this short run: C1 beats C3 late
     assert runs["C1"][1]["rms_e1_late"][0] < 0.5 * runs["C3"][1]["rms_e1_late"][0]
     np.testing.assert_array_equal(runs["C3"][0]["F3hat"], 0.0)
+
+
+# --- metric windows and failure bookkeeping (a mutation audit found these unpinned)
+@pytest.mark.parametrize("N", [1, 2, 3, 9, 10, 11, 200, 201])
+def test_k_late_is_the_first_step_at_or_after_half_the_duration(N):
+    cfg = cl.SimConfig(n_steps=N, dt=1e-4)
+    # t_k >= T/2  <=>  k >= N/2  <=>  2k >= N (integers, no rounding)
+    assert cfg.k_late == next(k for k in range(N + 1) if 2 * k >= N)
+
+
+@pytest.mark.parametrize("dt, N, want", [(1e-2, 300, 200), (1e-4, 30000, 20000), (3e-4, 10000, 6667),
+                                         (1e-3, 1500, 1500)])
+def test_k_after_2s_is_the_first_step_at_or_after_2s(dt, N, want):
+    assert cl.SimConfig(n_steps=N, dt=dt).k_after_2s == want
+
+
+def test_max_error_after_2s_counts_the_state_at_2s_and_not_before():
+    cfg = cl.SimConfig(n_steps=300, dt=1e-2, arm="two_link")
+    m = cl._init_metrics(2, jnp.float64)
+    pl = lambda e: NS(q=jnp.asarray(e), Pa=jnp.ones(2), Pb=jnp.ones(2))  # noqa: E731
+    qd = jnp.zeros(2)
+    m = cl._accumulate_state(cfg, m, jnp.int32(199), pl([5.0, 5.0]), qd)  # t = 1.99 s: not counted
+    assert np.all(np.asarray(m.max_e_after_2s) == 0.0)
+    m = cl._accumulate_state(cfg, m, jnp.int32(200), pl([0.25, -0.5]), qd)  # t = 2.00 s: counted
+    np.testing.assert_array_equal(m.max_e_after_2s, [0.25, 0.5])
+
+
+def test_rms_late_of_an_odd_step_count_is_over_t_at_or_after_half_the_duration():
+    """Recomputed from every record by time (t_k >= T/2), not through cfg.k_late."""
+    cfg = dataclasses.replace(SHORT, n_steps=11, record_every=1)
+    with jax.disable_jit():
+        res = cl.run(P1, cfg, jax.random.PRNGKey(0))
+    t, e1 = np.asarray(res.records["t"]), np.asarray(res.records["e1"])
+    late = t >= 0.5 * cfg.duration - 1e-9 * cfg.dt
+    assert late.sum() == 6  # k = 6..11 (t_5 = 5.0e-4 < T/2 = 5.5e-4)
+    np.testing.assert_allclose(res.metrics.summary(cfg)["rms_e1_late"], np.sqrt((e1[late] ** 2).mean(0)), rtol=1e-12)
+
+
+def test_failure_reason_priority_and_codes():
+    x0 = cl.init_state(P1, SHORT, jax.random.PRNGKey(0))
+    p = P1.plant
+    # over centre AND a pressure outside [Pr, Ps]: the root cause (5) wins
+    both = dataclasses.replace(x0, plant=dataclasses.replace(x0.plant, q=jnp.asarray([2.6, 0.2]),
+                                                            Pa=x0.plant.Pa.at[0].set(2 * p.Ps)))
+    assert int(cl._check(P1, SHORT, both)) == 5
+    fast = dataclasses.replace(x0, plant=dataclasses.replace(x0.plant, qdot=jnp.asarray([2 * cl.QDOT_MAX, 0.0])))
+    assert int(cl._check(P1, SHORT, fast)) == 4 and cl.FAIL_REASONS[4] == "runaway joint rate"
+
+
+def test_fail_step_is_the_index_of_the_first_broken_state_and_that_state_is_rejected():
+    bad = dataclasses.replace(P1, gains=dataclasses.replace(P1.gains, wo1=jnp.array([5e4, 350.0])))
+    sim = dataclasses.replace(SHORT, record=False)
+    key = jax.random.PRNGKey(1)
+    stepf = jax.jit(lambda p, c: cl.step(p, sim, key, c))
+    c = cl.init_carry(bad, sim, key)
+    prev = c
+    for _ in range(sim.n_steps):
+        prev, c = c, stepf(bad, c)
+        if not bool(c.health.alive):
+            break
+    assert not bool(c.health.alive) and bool(prev.health.alive)
+    # x_k with k = c.k broke the check: fail_step is that index ...
+    assert int(c.health.fail_step) == int(c.k) and int(c.health.reason) != 0
+    # ... and the carried state is still the last healthy one, bitwise
+    for a, b in zip(jax.tree_util.tree_leaves(c.x), jax.tree_util.tree_leaves(prev.x)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -218,3 +218,12 @@ def test_draws_need_x64():
     with jax.enable_x64(False):
         with pytest.raises(ConfigError, match="x64"):
             dd.draw(dd.load_distribution("robustness", CFG), CFG, 0, np.arange(2))
+
+
+def test_perturbed_keys_draw_independent_variates():
+    d = dd.load_distribution({"plant": {"JL": {"law": "uniform", "lo": 5.0, "hi": 25.0},
+                                        "beta": {"law": "scale", "lo": 0.5, "hi": 1.5}}}, CFG)
+    x = dd.draw(d, CFG, 0, np.arange(2000))
+    u1 = (x["JL"] - 5.0) / 20.0
+    u2 = (x["beta"] / CFG.plant["beta"] - 0.5) / 1.0
+    assert not np.allclose(u1, u2) and abs(np.corrcoef(u1, u2)[0, 1]) < 0.1

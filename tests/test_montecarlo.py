@@ -11,6 +11,7 @@ import subprocess
 import sys
 import textwrap
 from pathlib import Path
+from types import SimpleNamespace as NS
 
 import numpy as np
 import pytest
@@ -331,3 +332,13 @@ def test_capacity_column_is_the_realizations_own_and_summarized(runs):
         np.testing.assert_array_equal(w["rms_e1_late"]["mean"], np.mean(z[f"{c}_rms_e1_late"][ok], 0))
         np.testing.assert_array_equal(w["rms_e1_late"]["p95"], np.percentile(z[f"{c}_rms_e1_late"][ok], 95, 0))
     assert "## Force capacity" in (root / "b4" / "summary.md").read_text()
+
+
+def test_chosen_trajectories_map_back_to_realization_indices():
+    score = np.array([9.0, 1.0, 2.0, 8.0, 3.0, 0.5, 4.0])
+    finite = np.array([False, True, True, False, True, True, True])
+    rms = np.where(finite[:, None], np.stack([score, np.zeros(7)], 1), np.nan)
+    res = NS(finite={"C1": finite}, metrics={"C1": {"rms_e1_late": rms}})
+    got = dict(mc._chosen(res, "C1"))
+    # healthy scores: 1 (1), 2 (2), 3 (4), 0.5 (5), 4 (6): worst 6, (lower) median 2, first failure 0
+    assert got == {"worst": 6, "median": 2, "first_failure": 0}

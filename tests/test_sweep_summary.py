@@ -68,3 +68,16 @@ def test_csv_columns_number_joints_and_write_nan_and_bools():
     txt = ss.csv_text(ss.csv_columns({"a": np.array([1.5, np.nan]), "b": np.array([[1.0, 2.0], [3.0, 4.0]]),
                                       "ok": np.array([True, False])}))
     assert txt.splitlines() == ["a,b_1,b_2,ok", "1.5,1.0,2.0,true", "nan,3.0,4.0,false"]
+
+
+def test_within_capacity_percentiles_are_numpys():
+    rng = np.random.default_rng(7)
+    n = 50
+    m = {k: rng.lognormal(-6, 1, (n, 2)) if k in ss.JOINT_METRICS else rng.uniform(1e5, 2e7, n) for k in ss.METRICS}
+    finite = rng.uniform(size=n) > 0.2
+    ratio = rng.uniform(0.5, 1.3, (n, 2))
+    s = ss.summarize(m, finite, None, ratio)
+    sel = finite & np.all(ratio <= 1.0, 1)
+    x = m["rms_e1_late"][sel]
+    for q in (50, 95):
+        np.testing.assert_array_equal(s["within_capacity"]["rms_e1_late"][f"p{q}"], np.percentile(x, q, 0))

@@ -14,6 +14,7 @@ import csv
 import dataclasses
 import json
 import math
+from types import SimpleNamespace as NS
 
 import jax
 import jax.numpy as jnp
@@ -22,13 +23,14 @@ import pytest
 
 import hydrojax as hj
 from hydrojax.config import DT_MARGIN, RATE_GAINS, RK4_REAL_LIMIT
+from tuning import evaluate as ev
 from tuning import objective as ob
 from tuning import optimize as opt
 from tuning import report as rp
 from tuning.config import load_tuning
 from tuning.problem import make_problem
 from tuning.realizations import draw
-from tuning.space import DEFAULT_KEYS, make_space
+from tuning.space import DEFAULT_KEYS, GainSpace, make_space
 
 T = 0.05  # [s] 500 steps
 # The paper's start (q2 0.3 rad off the command) saturates the valve for ~0.5 s,
@@ -466,22 +468,19 @@ def test_a_diverging_realization_never_poisons_the_gains(tiny):
     assert int(info["n_failed"]) == 1
     flat = np.asarray(t.space.ravel(theta))
     assert np.all(np.isfinite(flat))
-    if bool(info["applied"]):
-        assert np.isfinite(float(info["grad_norm"]))
-        # realization 0 alone decides the step when realization 1's gradient was dropped
-        if int(info["n_dropped"]):
-            assert int(info["n_dropped"]) == 1
-    else:
-        np.testing.assert_array_equal(flat, np.asarray(t.space.ravel(t.theta0)))
+    # realization 0 alone decides the step: realization 1 (failed) is dropped, not skipped over
+    assert bool(info["applied"]) and int(info["n_dropped"]) == 1
+    assert np.isfinite(float(info["grad_norm"])) and float(info["grad_norm"]) > 0
+    assert not np.array_equal(flat, np.asarray(t.space.ravel(t.theta0)))
     # every realization diverging: nothing usable, the update is skipped, theta unchanged
     worst = _poison(bad, 0)
     theta2, state2, info2 = t.update(t.theta0, t.state0, worst, t.keys, t.refs)
     assert int(info2["n_failed"]) == 2
     assert np.all(np.isfinite(np.asarray(t.space.ravel(theta2))))
-    if not bool(info2["applied"]):
-        np.testing.assert_array_equal(np.asarray(t.space.ravel(theta2)), np.asarray(t.space.ravel(t.theta0)))
-        for a, b in zip(jax.tree_util.tree_leaves(state2), jax.tree_util.tree_leaves(t.state0)):
-            np.testing.assert_array_equal(a, b)
+    assert not bool(info2["applied"]) and int(info2["n_dropped"]) == 2
+    np.testing.assert_array_equal(np.asarray(t.space.ravel(theta2)), np.asarray(t.space.ravel(t.theta0)))
+    for a, b in zip(jax.tree_util.tree_leaves(state2), jax.tree_util.tree_leaves(t.state0)):
+        np.testing.assert_array_equal(a, b)
 
 
 class _Crash(Exception):
@@ -726,3 +725,146 @@ def test_tune_resumed_after_a_crash_writes_the_files_of_an_uninterrupted_run(tmp
     assert rows[0] == rows[1] and len(rows[0]) == 3  # Table 2 and two iterations
     with pytest.raises(hj.ConfigError, match=r"\[baseline\] cost_ratio = -1: expected \"measured\" or a number > 0"):
         load_tuning(overrides={"baseline": {"cost_ratio": -1}})
+
+
+# ---------------------------------------------------------------------------
+# the objective's windows, the update's exclusions, best-validation selection and early
+# stopping, held-out statistics: scripted pieces, no closed loop (a mutation audit
+# found each of these unpinned)
+# ---------------------------------------------------------------------------
+def test_extra_fn_accumulates_the_documented_windows():
+    N, k0 = 12, 4
+    spec = ob.ObjectiveSpec(n_steps=N, n_startup=k0, sat_scale=2.0)
+    fn = ob.make_extra_fn(spec)
+    rng = np.random.default_rng(0)
+    e1 = rng.normal(size=(N, 2)) * 0.1
+    tau = rng.normal(size=(N, 2)) * 15.0
+    usat = np.clip(tau, -10.0, 10.0)
+    e1[k0 - 1] = [0.9, -0.9]  # the largest error sits just before the window: emax must not see it
+    params = NS(gains=NS(u_hi=jnp.asarray([10.0, 10.0]), u_lo=jnp.asarray([-10.0, -10.0])))
+    acc = ob.init_acc(2, jnp.float64)
+    for k in range(N):
+        x = NS(plant=NS(q=jnp.asarray(e1[k])))
+        aux = {"cmd": NS(q=jnp.zeros(2)), "tau": jnp.asarray(tau[k]), "usat": jnp.asarray(usat[k])}
+        acc = fn(params, jnp.int32(k), None, x, aux, acc)
+    raw = ob.raw_terms(spec, acc)
+    over = np.maximum(tau - 10.0, 0) + np.maximum(-10.0 - tau, 0)
+    phi = np.sqrt(1 + (over / 2.0) ** 2) - 1
+    un = usat / 10.0
+    np.testing.assert_allclose(raw["track"], (e1[k0:] ** 2).sum(0) / (N - k0), rtol=1e-14)
+    np.testing.assert_allclose(raw["sat"], phi.sum(0) / N, rtol=1e-14)
+    np.testing.assert_allclose(raw["effort"], (un[k0:] ** 2).sum(0) / (N - k0), rtol=1e-14)
+    np.testing.assert_allclose(raw["chatter"], (np.diff(un, axis=0)[k0:] ** 2).sum(0) / (N - k0 - 1), rtol=1e-14)
+    np.testing.assert_allclose(acc.emax, np.abs(e1[k0:]).max(0), rtol=0)
+
+
+def _fake_update():
+    space = GainSpace(keys=("k1",), lo={"k1": np.array([0.1, 0.1])}, hi={"k1": np.array([10.0, 10.0])},
+                      init={"k1": np.array([1.0, 1.0])})
+    spec = ob.ObjectiveSpec(n_steps=10, n_startup=0)
+
+    def vg(theta, pb, keys, refs):  # scripted per-realization losses, gradients and exclusions
+        B = pb["loss"].shape[0]
+        aux = {"excluded": pb["excl"], "failed": pb["excl"], "lost": jnp.zeros(B, bool),
+               "rms_e1_late": jnp.zeros((B, 2)), "sat_fraction": jnp.zeros((B, 2))}
+        return (pb["loss"] + 0.0 * jnp.sum(theta["k1"]), aux), {"k1": pb["g"]}
+
+    prob = NS(per_realization_grad=lambda: vg, spec=spec, space=space)
+    o = opt.make_optimizer(opt.OptimizerConfig(warmup=0, schedule="constant"), 10)
+    return opt.make_update(prob, o), o, space
+
+
+def _batch(loss, g, excl):
+    return {"loss": jnp.asarray(loss, jnp.float64), "g": jnp.asarray(g, jnp.float64), "excl": jnp.asarray(excl)}
+
+
+def _same(a, b):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_excluded_realizations_give_no_gradient_and_a_skipped_update_changes_nothing():
+    update, o, space = _fake_update()
+    theta0 = space.init_theta()
+    keys = jnp.zeros((2, 2), jnp.uint32)
+    s0 = o.init(theta0)
+    # an excluded (failed / lost) realization with a finite, large gradient: not used
+    th1, s1, info = update(theta0, s0, _batch([1.0, 10.0], [[1.0, 2.0], [100.0, -100.0]], [False, True]), keys, None)
+    assert bool(info["applied"]) and int(info["n_dropped"]) == 1
+    np.testing.assert_array_equal(info["grad"]["k1"], [1.0, 2.0])
+    assert float(info["loss"]) == 5.5  # ... but its (finite) loss counts in the reported batch loss
+    # every realization excluded (finite gradients): skipped, theta and the optimizer state unchanged,
+    # from a state whose Adam moments are not zero (an applied zero gradient would still move theta)
+    th2, s2, info = update(th1, s1, _batch([10.0, 10.0], [[1.0, 2.0], [3.0, 4.0]], [True, True]), keys, None)
+    assert not bool(info["applied"]) and int(info["n_dropped"]) == 2
+    _same(th2, th1)
+    _same(s2, s1)
+    # a realization with a non-finite gradient is dropped; the other one alone decides the step
+    th3, s3, info = update(th1, s1, _batch([1.0, 1.0], [[np.inf, 0.0], [3.0, 4.0]], [False, False]), keys, None)
+    assert bool(info["applied"]) and int(info["n_dropped"]) == 1
+    np.testing.assert_array_equal(info["grad"]["k1"], [3.0, 4.0])
+
+
+SCORES = [1.0, 0.5, 0.7, 0.4, 0.6, 0.6, 0.3, 0.2, 0.1]  # validation score after iteration i
+
+
+def _scripted(monkeypatch, patience=2, iterations=8, crash_at=None):
+    def update(theta, opt_state, params_b, keys, refs):
+        info = {"loss": 0.0, "grad_norm": 1.0, "applied": True, "n_dropped": 0, "n_capped": 0, "n_failed": 0,
+                "n_lost": 0, "rms_e1_late": np.zeros((2, 2))}
+        return {"k1": theta["k1"] + 1.0}, opt_state, info
+
+    monkeypatch.setattr(opt, "_cached_update", lambda prob, oc, total, o: update)
+
+    class Setup(opt.TrainSetup):
+        def validate(self, theta):
+            s = SCORES[int(round(float(np.asarray(theta["k1"])[0])))]
+            return {"objective": s, "score": s, "rms_e1_late": [s, s], "sat_fraction": [0.0, 0.0],
+                    "failure_rate": 0.0, "lost_rate": 0.0}
+
+    def draw_batch(i):
+        if crash_at is not None and i == crash_at:
+            raise KeyboardInterrupt
+        return None, None
+
+    return Setup(problem=None, optimizer=opt.OptimizerConfig(warmup=0), draw_batch=draw_batch, params_v=None,
+                 keys_v=None, refs=None, iterations=iterations, val_every=1, patience=patience, checkpoint_every=1,
+                 fingerprint="scripted")
+
+
+THETA0 = {"k1": jnp.zeros(2)}
+
+
+def test_best_validation_and_early_stopping_follow_the_scores(monkeypatch):
+    r = opt.train(_scripted(monkeypatch), THETA0)
+    # best 0.4 at iteration 3; 0.6, 0.6 are two validations without improvement: stop after 5
+    assert (r.best_iteration, r.best_val, r.iterations_done, r.stopped_early) == (3, 0.4, 5, True)
+    np.testing.assert_array_equal(r.best_theta["k1"], [3.0, 3.0])
+    np.testing.assert_array_equal(r.theta["k1"], [5.0, 5.0])
+    r = opt.train(_scripted(monkeypatch, patience=0), THETA0)  # never stops: the best is the last, 0.1 at 8
+    assert (r.best_iteration, r.best_val, r.iterations_done, r.stopped_early) == (8, 0.1, 8, False)
+
+
+def test_resume_keeps_the_early_stopping_counter(monkeypatch, tmp_path):
+    full = opt.train(_scripted(monkeypatch), THETA0, checkpoint_dir=tmp_path / "a")
+    with pytest.raises(KeyboardInterrupt):  # dies while drawing iteration 5's batch (bad = 1 stored)
+        opt.train(_scripted(monkeypatch, crash_at=4), THETA0, checkpoint_dir=tmp_path / "b")
+    res = opt.train(_scripted(monkeypatch), THETA0, checkpoint_dir=tmp_path / "b", resume=True)
+    assert (res.best_iteration, res.iterations_done, res.stopped_early) == \
+        (full.best_iteration, full.iterations_done, full.stopped_early) == (3, 5, True)
+
+
+def test_heldout_statistics_exclude_failures_from_saturation_and_report_the_worst():
+    rng = np.random.default_rng(11)
+    n = 30
+    failed = np.zeros(n, bool)
+    failed[[2, 5]] = True
+    rms = rng.lognormal(-8, 1, (n, 2))
+    sat = rng.uniform(0, 0.1, (n, 2))
+    sat[failed] = 1.0  # a failed realization saturates: it must not count
+    rms[failed] = 1e3
+    st = ev.statistics({"rms_e1_late": rms, "sat_fraction": sat, "failed": failed, "lost": np.zeros(n, bool)})
+    np.testing.assert_allclose(st["sat_fraction"]["mean"], sat[~failed].mean(0), rtol=1e-14)
+    np.testing.assert_allclose(st["sat_fraction"]["p95"], np.percentile(sat[~failed], 95, 0), rtol=1e-14)
+    np.testing.assert_array_equal(st["rms_e1_late"]["worst"], rms[~failed].max(0))
+    np.testing.assert_array_equal(st["rms_e1_late"]["p50"], np.percentile(rms[~failed], 50, 0))
