@@ -414,7 +414,7 @@ def _write_report(path, ctx, res, stats, summary, tuned):
                                    f"{cost['gradient_seconds']:.3g} s, one forward pass "
                                    f"{cost['forward_seconds']:.3g} s: "
                                    f"a gradient costs {cost['ratio']:.3g} forward runs (kept in {COST_NAME}; "
-                                   f"`[baseline] cost_ratio = {cost['ratio']:.6g}` in the tuning file gives these "
+                                   f"`[baseline] cost_ratio = {cost['ratio']!r}` in the tuning file gives these "
                                    "baselines again without timing). "
                                    if cost.get("source", "measured") == "measured" else
                                    f"A gradient counted as {cost['ratio']:.6g} forward runs (`[baseline] "
