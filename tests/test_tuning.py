@@ -493,9 +493,18 @@ def _setup(t, draw_batch, patience=0, fingerprint="tiny"):
                           fingerprint=fingerprint)
 
 
+def _without_timings(obj):
+    """A summary, history or history.csv without its wall-clock entries (keys with "seconds")."""
+    if isinstance(obj, dict):
+        return {k: _without_timings(v) for k, v in obj.items() if "seconds" not in k}
+    if isinstance(obj, list):
+        return [_without_timings(v) for v in obj]
+    return obj
+
+
 def _strip(history):
     """The history without its timings, as text (NaN == NaN there)."""
-    return json.dumps([{k: v for k, v in r.items() if "seconds" not in k} for r in history], sort_keys=True)
+    return json.dumps(_without_timings(history), sort_keys=True)
 
 
 def test_resume_equals_an_uninterrupted_run(tiny, tmp_path):
@@ -664,15 +673,6 @@ def test_validation_judges_gains_on_its_own_horizon_with_its_own_scales():
     assert sc.setup.fingerprint != st.fingerprint
 
 
-def _without_timings(obj):
-    """A summary.json without its wall-clock entries."""
-    if isinstance(obj, dict):
-        return {k: _without_timings(v) for k, v in obj.items() if "seconds" not in k}
-    if isinstance(obj, list):
-        return [_without_timings(v) for v in obj]
-    return obj
-
-
 def test_tune_resumed_after_a_crash_writes_the_files_of_an_uninterrupted_run(tmp_path, monkeypatch):
     """`hydrojax tune --resume` (the whole run, not only the training loop): a run that
     dies in its baseline, resumed, ends with the files of an uninterrupted run.  The
@@ -720,8 +720,7 @@ def test_tune_resumed_after_a_crash_writes_the_files_of_an_uninterrupted_run(tmp
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # bitwise
     for name in ("tuned_gains.toml", "tuned_config.toml"):
         assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text()
-    rows = [[{k: v for k, v in r.items() if "seconds" not in k} for r in
-             csv.DictReader(open(tmp_path / d / "history.csv"))] for d in "ab"]
+    rows = [_without_timings(list(csv.DictReader(open(tmp_path / d / "history.csv")))) for d in "ab"]
     assert rows[0] == rows[1] and len(rows[0]) == 3  # Table 2 and two iterations
     with pytest.raises(hj.ConfigError, match=r"\[baseline\] cost_ratio = -1: expected \"measured\" or a number > 0"):
         load_tuning(overrides={"baseline": {"cost_ratio": -1}})
