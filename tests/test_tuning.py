@@ -479,8 +479,7 @@ def test_a_diverging_realization_never_poisons_the_gains(tiny):
     assert np.all(np.isfinite(np.asarray(t.space.ravel(theta2))))
     assert not bool(info2["applied"]) and int(info2["n_dropped"]) == 2
     np.testing.assert_array_equal(np.asarray(t.space.ravel(theta2)), np.asarray(t.space.ravel(t.theta0)))
-    for a, b in zip(jax.tree_util.tree_leaves(state2), jax.tree_util.tree_leaves(t.state0)):
-        np.testing.assert_array_equal(a, b)
+    _same(state2, t.state0)
 
 
 class _Crash(Exception):
@@ -500,6 +499,13 @@ def _without_timings(obj):
     if isinstance(obj, list):
         return [_without_timings(v) for v in obj]
     return obj
+
+
+def _same(a, b):
+    """Two pytrees of the same structure with bitwise equal leaves."""
+    assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def _strip(history):
@@ -527,9 +533,7 @@ def test_resume_equals_an_uninterrupted_run(tiny, tmp_path):
     resumed = opt.train(_setup(t, batches), t.theta0, checkpoint_dir=tmp_path / "b", resume=True)
     assert resumed.iterations_done == full.iterations_done == ITERS
     for name in ("best_theta", "theta", "opt_state"):
-        for a, b in zip(jax.tree_util.tree_leaves(getattr(full, name)),
-                        jax.tree_util.tree_leaves(getattr(resumed, name))):
-            np.testing.assert_array_equal(a, b)  # bitwise
+        _same(getattr(full, name), getattr(resumed, name))  # bitwise
     assert resumed.best_val == full.best_val and resumed.best_iteration == full.best_iteration
     assert _strip(resumed.history) == _strip(full.history)
 
@@ -775,11 +779,6 @@ def _fake_update():
 
 def _batch(loss, g, excl):
     return {"loss": jnp.asarray(loss, jnp.float64), "g": jnp.asarray(g, jnp.float64), "excl": jnp.asarray(excl)}
-
-
-def _same(a, b):
-    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_excluded_realizations_give_no_gradient_and_a_skipped_update_changes_nothing():
