@@ -1,0 +1,81 @@
+"""Held-out statistics and the result table (tuning.evaluate, tuning.report), on
+scripted metrics against numpy; the tuned-gains file.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+import hydrojax as hj
+from tuning import evaluate as ev
+from tuning import report as rp
+
+
+def test_heldout_statistics_and_the_within_capacity_column():
+    rng = np.random.default_rng(3)
+    n = 40
+    rms = rng.lognormal(-8, 2, size=(n, 2))
+    failed = np.zeros(n, bool)
+    failed[[1, 7]] = True
+    lost = np.zeros(n, bool)
+    lost[[2, 7]] = True
+    ratio = rng.uniform(0.3, 1.2, size=(n, 2))
+    m = {"rms_e1_late": rms, "sat_fraction": rng.uniform(0, 0.1, (n, 2)), "failed": failed, "lost": lost}
+    st = ev.statistics(m, ratio)
+    within = ~failed & np.all(ratio <= 1.0, axis=1)
+    np.testing.assert_allclose(st["rms_e1_late_within_capacity"]["mean"], rms[within].mean(0), rtol=1e-14)
+    np.testing.assert_allclose(st["rms_e1_late"]["p95"], np.percentile(rms[~failed], 95, axis=0), rtol=1e-14)
+    np.testing.assert_allclose(st["rms_e1_late_tracking"]["mean"], rms[~failed & ~lost].mean(0), rtol=1e-14)
+    assert st["beyond_capacity_rate"] == np.mean(np.any(ratio > 1.0, axis=1))
+    assert st["failure_rate"] == 2 / n and st["lost_rate"] == 1 / n  # 7 failed: not also lost
+    half = dict(m, rms_e1_late=0.5 * rms)
+    table = rp.results_table({"Table 2": st, "tuned": ev.statistics(half, ratio)})
+    assert "within capacity / Table 2" in table and table.splitlines()[-1].count("0.5, 0.5") == 3
+    assert "within capacity" not in rp.results_table({"Table 2": ev.statistics(m)})
+
+def test_heldout_statistics_exclude_failures_from_saturation_and_report_the_worst():
+    rng = np.random.default_rng(11)
+    n = 30
+    failed = np.zeros(n, bool)
+    failed[[2, 5]] = True
+    rms = rng.lognormal(-8, 1, (n, 2))
+    sat = rng.uniform(0, 0.1, (n, 2))
+    sat[failed] = 1.0  # a failed realization saturates: it must not count
+    rms[failed] = 1e3
+    st = ev.statistics({"rms_e1_late": rms, "sat_fraction": sat, "failed": failed, "lost": np.zeros(n, bool)})
+    np.testing.assert_allclose(st["sat_fraction"]["mean"], sat[~failed].mean(0), rtol=1e-14)
+    np.testing.assert_allclose(st["sat_fraction"]["p95"], np.percentile(sat[~failed], 95, 0), rtol=1e-14)
+    np.testing.assert_array_equal(st["rms_e1_late"]["worst"], rms[~failed].max(0))
+    np.testing.assert_array_equal(st["rms_e1_late"]["p50"], np.percentile(rms[~failed], 50, 0))
+
+def test_alive_under_every_gain_set_is_one_set_of_realizations():
+    rng = np.random.default_rng(5)
+    n = 30
+    rms = rng.lognormal(-8, 1, size=(n, 2))
+    fa, fb = np.zeros(n, bool), np.zeros(n, bool)
+    fa[[0, 4]] = True
+    fb[[4, 9, 11]] = True
+    # b keeps realization 0 alive with a huge error: its plain mean pays for it, the common one not
+    rb = 0.25 * rms
+    rb[0] = 1.0
+    metrics = {"Table 2": {"rms_e1_late": rms, "sat_fraction": np.zeros((n, 2)), "failed": fa, "lost": np.zeros(n, bool)},
+               "tuned": {"rms_e1_late": rb, "sat_fraction": np.zeros((n, 2)), "failed": fb, "lost": np.zeros(n, bool)}}
+    common = ev.alive_in_all(metrics)
+    assert common.sum() == n - 4 and not common[[0, 4, 9, 11]].any()
+    st = {k: ev.statistics(m, None, common) for k, m in metrics.items()}
+    np.testing.assert_allclose(st["Table 2"]["rms_e1_late_common"]["mean"], rms[common].mean(0), rtol=1e-14)
+    np.testing.assert_allclose(st["tuned"]["rms_e1_late_common"]["mean"], 0.25 * rms[common].mean(0), rtol=1e-14)
+    assert st["tuned"]["rms_e1_late"]["mean"][0] > st["Table 2"]["rms_e1_late"]["mean"][0]  # the plain mean says worse
+    assert st["tuned"]["n_common"] == n - 4
+    last = rp.results_table(st).splitlines()[-1]
+    assert "alive under every gain set / Table 2" in rp.results_table(st) and "| 0.25, 0.25 |" in last
+
+def test_tuned_gains_toml_is_a_config_that_reproduces_the_gains(tmp_path):
+    cfg = hj.default_config()
+    tuned = {"k1": np.array([123.456789012345, 654.321]), "k3": np.array([333.3, 444.4]), "G_W2": np.array(77.7)}
+    for c in ("C1", "C2"):
+        p = rp.write_tuned_gains(tmp_path / f"{c}.toml", cfg, c, tuned, ["test"])
+        back = hj.load_config(p)
+        g = back.gains_for(c)
+        for k, v in tuned.items():
+            np.testing.assert_array_equal(g[k], v)  # bitwise: TOML floats round-trip
+        assert set(back.to_dict()) >= {"gains"}

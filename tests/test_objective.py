@@ -1,0 +1,96 @@
+"""The tuning objective (tuning.objective): its terms and windows against their
+formulas, the transforms, CVaR, lost and failed realizations.
+"""
+from __future__ import annotations
+
+from types import SimpleNamespace as NS
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hydrojax as hj
+from tuning import objective as ob
+from tuning.config import load_tuning
+
+
+def test_loss_terms_and_lost_or_failed_realizations():
+    spec = ob.ObjectiveSpec(n_steps=11, n_startup=1, joint_weights=(1.0, 3.0), lambda_sat=2.0,
+                            lambda_effort=0.5, lambda_chatter=0.25, fail_penalty=7.0, lost_threshold=1.0)
+    refs = ob.Refs(track=jnp.asarray([4.0, 2.0]), sat=jnp.asarray(0.5), effort=jnp.asarray(2.0),
+                   chatter=jnp.asarray(4.0))
+    acc = ob.Acc(track=jnp.asarray([10.0, 40.0]), sat=jnp.asarray([11.0, 33.0]), effort=jnp.asarray([5.0, 15.0]),
+                 chatter=jnp.asarray([9.0, 27.0]), prev_u=jnp.zeros(2), emax=jnp.asarray([0.5, 0.9]))
+    loss, raw, excluded = ob.realization_loss(spec, refs, acc, jnp.asarray(False))
+    # track 1, 4 -> /ref 0.25, 2 -> weighted (0.25 + 3 * 2) / 4; sat 1, 3 -> 2 * 2 / 0.5;
+    # effort 0.5, 1.5 -> 0.5 * 1 / 2; chatter 1, 3 -> 0.25 * 2 / 4
+    assert abs(float(loss) - (6.25 / 4 + 8.0 + 0.25 + 0.125)) < 1e-14 and not bool(excluded)
+    np.testing.assert_allclose(raw["track"], [1.0, 4.0])
+    lost = acc._replace(emax=jnp.asarray([0.5, 1.5]))
+    for a, failed in ((lost, False), (acc, True)):
+        loss, _, excluded = ob.realization_loss(spec, refs, a, jnp.asarray(failed))
+        assert float(loss) == 7.0 and bool(excluded)
+
+def test_extra_fn_accumulates_the_documented_windows():
+    N, k0 = 12, 4
+    spec = ob.ObjectiveSpec(n_steps=N, n_startup=k0, sat_scale=2.0)
+    fn = ob.make_extra_fn(spec)
+    rng = np.random.default_rng(0)
+    e1 = rng.normal(size=(N, 2)) * 0.1
+    tau = rng.normal(size=(N, 2)) * 15.0
+    usat = np.clip(tau, -10.0, 10.0)
+    e1[k0 - 1] = [0.9, -0.9]  # the largest error sits just before the window: emax must not see it
+    params = NS(gains=NS(u_hi=jnp.asarray([10.0, 10.0]), u_lo=jnp.asarray([-10.0, -10.0])))
+    acc = ob.init_acc(2, jnp.float64)
+    for k in range(N):
+        x = NS(plant=NS(q=jnp.asarray(e1[k])))
+        aux = {"cmd": NS(q=jnp.zeros(2)), "tau": jnp.asarray(tau[k]), "usat": jnp.asarray(usat[k])}
+        acc = fn(params, jnp.int32(k), None, x, aux, acc)
+    raw = ob.raw_terms(spec, acc)
+    over = np.maximum(tau - 10.0, 0) + np.maximum(-10.0 - tau, 0)
+    phi = np.sqrt(1 + (over / 2.0) ** 2) - 1
+    un = usat / 10.0
+    np.testing.assert_allclose(raw["track"], (e1[k0:] ** 2).sum(0) / (N - k0), rtol=1e-14)
+    np.testing.assert_allclose(raw["sat"], phi.sum(0) / N, rtol=1e-14)
+    np.testing.assert_allclose(raw["effort"], (un[k0:] ** 2).sum(0) / (N - k0), rtol=1e-14)
+    np.testing.assert_allclose(raw["chatter"], (np.diff(un, axis=0)[k0:] ** 2).sum(0) / (N - k0 - 1), rtol=1e-14)
+    np.testing.assert_allclose(acc.emax, np.abs(e1[k0:]).max(0), rtol=0)
+
+def test_logratio_transform_is_scale_free_and_log1p_is_flat_far_below_table_2():
+    refs = ob.Refs(track=jnp.asarray([4.0, 2.0]), sat=jnp.asarray(1.0), effort=jnp.asarray(1.0),
+                   chatter=jnp.asarray(1.0))
+    z = jnp.zeros(2)
+
+    def loss(transform, track):
+        spec = ob.ObjectiveSpec(n_steps=11, n_startup=1, joint_weights=(1.0, 3.0), lambda_sat=0.0,
+                                transform=transform)
+        acc = ob.Acc(track=10.0 * jnp.asarray(track), sat=z, effort=z, chatter=z, prev_u=z, emax=z)
+        return float(ob.realization_loss(spec, refs, acc, jnp.asarray(False))[0])
+
+    x = np.array([0.01, 0.0004]) / np.array([4.0, 2.0])  # track / ref per joint
+    want = (np.log(x[0] + ob.LOGRATIO_FLOOR) + 3 * np.log(x[1] + ob.LOGRATIO_FLOOR)) / 4
+    assert loss("logratio", [0.01, 0.0004]) == pytest.approx(want, rel=1e-14)
+    # halving every error lowers logratio by the same log 4 wherever it starts...
+    for t in ([0.01, 0.0004], [1e-5, 1e-6]):
+        assert loss("logratio", t) - loss("logratio", np.array(t) / 4) == pytest.approx(np.log(4.0), rel=1e-5)
+    # ...while log1p hardly moves once far below Table 2 (why the option exists)
+    assert loss("log", [1e-5, 1e-7]) - loss("log", [2.5e-6, 2.5e-8]) < 1e-5
+    assert "logratio" in ob.TRANSFORMS and load_tuning(overrides={"objective": {"transform": "logratio"}})
+    with pytest.raises(hj.ConfigError, match=r"\[objective\] transform"):
+        load_tuning(overrides={"objective": {"transform": "sqrt"}})
+
+def test_cvar_weights_are_the_empirical_cvar():
+    rng = np.random.default_rng(0)
+    losses = rng.lognormal(size=13)
+    ok = np.ones(13, bool)
+    for alpha in (0.1, 0.25, 0.5, 1.0):
+        spec = ob.ObjectiveSpec(n_steps=10, n_startup=0, aggregate="cvar", alpha=alpha)
+        w = np.asarray(ob.aggregate_weights(spec, jnp.asarray(losses), jnp.asarray(ok)))
+        assert np.all(w >= 0) and abs(w.sum() - 1) < 1e-14
+        assert abs(float(w @ losses) - ob.cvar_numpy(losses, alpha)) < 1e-12
+    np.testing.assert_allclose(w, 1 / 13)  # alpha = 1 is the mean
+    # an unusable realization gets no weight, even if it is the worst
+    ok[np.argmax(losses)] = False
+    spec = ob.ObjectiveSpec(n_steps=10, n_startup=0, aggregate="cvar", alpha=0.25)
+    w = np.asarray(ob.aggregate_weights(spec, jnp.asarray(losses), jnp.asarray(ok)))
+    assert w[~ok] == 0 and abs(float(w @ losses) - ob.cvar_numpy(losses[ok], 0.25)) < 1e-12

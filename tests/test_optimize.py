@@ -1,0 +1,373 @@
+"""The optimizer (tuning.optimize) on one shared short closed-loop problem (0.05 s =
+500 steps, batch 2, float64, noise on, robustness realizations), compiled three
+times: the jitted update (its gradient checkpointed in blocks of 25 steps), the
+forward pass and the un-checkpointed gradient: gradients against central finite
+differences, the bounds, diverging realizations, exact resume, lower loss; plus
+the --quick preset's own problem, two host devices, and scripted updates and
+validation scores.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from types import SimpleNamespace as NS
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hydrojax as hj
+from tuning import objective as ob
+from tuning import optimize as opt
+from tuning.config import load_tuning
+from tuning.problem import make_problem
+from tuning.realizations import draw
+from tuning.space import GainSpace, make_space
+from tuning_common import Q0_ON_COMMAND, T, Crash, same, without_timings
+
+# A few robustness perturbations (the tuning fallback's format, so these tests do not
+# depend on the Monte Carlo module).
+DIST = (("plant", "beta", "scale", 0.7, 1.3), ("plant", "JL", "uniform", 5.0, 25.0),
+        ("plant", "Bv", "scale", 0.5, 2.0), ("scenario", "fd_phase", "uniform", 0.0, 2 * math.pi))
+BLOCK = 25
+ITERS = 4  # every train() here uses the same schedule length, so they share one compiled update
+OC = opt.OptimizerConfig(learning_rate=0.05, warmup=0, schedule="cosine")
+
+
+def test_validation_score_is_the_heldout_metric_against_table_2():
+    spec = ob.ObjectiveSpec(n_steps=100, n_startup=10, joint_weights=(1.0, 3.0), fail_penalty=10.0, lambda_sat=2.0)
+    ref = {"objective": 1.3, "rms_e1_late": [2e-3, 4e-4], "sat_fraction": [0.1, 0.02], "failure_rate": 0.25,
+           "lost_rate": 0.0}
+    assert opt.validation_score(ref, "objective", None, spec) == 1.3
+    assert opt.validation_score(ref, "rms_e1_late", ref, spec) == pytest.approx(1.0 + 2.5)
+    better = dict(ref, rms_e1_late=[1e-3, 1e-4], sat_fraction=[0.05, 0.02], failure_rate=0.0)
+    assert opt.validation_score(better, "rms_e1_late", ref, spec) == pytest.approx(0.25 * 0.5 + 0.75 * 0.25)
+    # more saturation than Table 2 costs lambda_sat x the relative excess, per joint weight
+    sat = dict(better, sat_fraction=[0.15, 0.02])
+    assert opt.validation_score(sat, "rms_e1_late", ref, spec) == pytest.approx(0.3125 + 2.0 * 0.25 * 0.5)
+    lost = dict(better, lost_rate=0.125)
+    assert opt.validation_score(lost, "rms_e1_late", ref, spec) == pytest.approx(0.3125 + 1.25)
+    assert opt.validation_score(dict(better, rms_e1_late=[float("nan")] * 2), "rms_e1_late", ref, spec) == np.inf
+    with pytest.raises(hj.ConfigError, match=r"\[validation\] metric = 'p95'; allowed: objective, rms_e1_late"):
+        load_tuning(overrides={"validation": {"metric": "p95"}})
+
+def test_realization_clip_caps_an_exploding_gradient_at_a_multiple_of_the_median():
+    g = {"a": jnp.asarray([[3.0, 4.0], [0.6, 0.8], [1e5, 0.0], [np.nan, 1.0], [1.2, 1.6]]),
+         "b": jnp.asarray([0.0, 0.0, 0.0, 0.0, 0.0])}
+    ok = jnp.asarray([True, True, True, False, True])
+    out, n = opt.cap_realization_grads(g, ok, 2.0)
+    norms = np.hypot(*np.asarray(out["a"]).T)
+    # usable norms 5, 1, 1e5, 2: median 3.5, cap 7: only the exploding one is scaled, in its direction
+    assert int(n) == 1 and norms[2] == pytest.approx(7.0, rel=1e-12)
+    np.testing.assert_array_equal(np.asarray(out["a"])[[0, 1, 4]], np.asarray(g["a"])[[0, 1, 4]])
+    assert np.isnan(np.asarray(out["a"])[3, 0])  # a dropped row is left for the mask to drop
+    assert np.asarray(out["a"])[2, 1] == 0.0
+    with pytest.raises(ValueError, match="realization_clip"):
+        opt.OptimizerConfig(realization_clip=-1.0)
+    with pytest.raises(hj.ConfigError, match=r"\[optimizer\] realization_clip"):
+        load_tuning(overrides={"optimizer": {"realization_clip": -2.0}})
+
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = hj.default_config().with_values(Q0_ON_COMMAND).with_sim(duration=T)
+    space = make_space(cfg, "C1")
+    spec = ob.ObjectiveSpec(n_steps=cfg.n_steps, n_startup=200, lambda_sat=1.0, lambda_effort=0.1,
+                            lambda_chatter=0.1)
+    prob = make_problem(cfg, "C1", space, spec, block=BLOCK)
+    params_b, keys = draw(DIST, cfg, 0, range(2))
+    theta0 = space.init_theta()
+    refs = opt.auto_refs(prob, theta0, params_b, keys)  # every term ~1 for Table 2
+    update = opt._cached_update(prob, OC, ITERS, opt.make_optimizer(OC, ITERS))
+    state0 = opt.make_optimizer(OC, ITERS).init(theta0)
+    return dataclasses.make_dataclass("Tiny", ["cfg", "space", "prob", "params_b", "keys", "theta0", "refs",
+                                               "update", "state0"])(
+        cfg, space, prob, params_b, keys, theta0, refs, update, state0)
+
+def _mean_loss(t, theta, params_b=None, keys=None):
+    losses, _ = t.prob.forward_fn()(theta, t.params_b if params_b is None else params_b,
+                                    t.keys if keys is None else keys, t.refs)
+    return float(jnp.mean(losses))
+
+def test_gradient_matches_central_finite_differences(tiny):
+    t = tiny
+    _, _, info = t.update(t.theta0, t.state0, t.params_b, t.keys, t.refs)
+    g = info["grad"]
+    assert bool(info["applied"]) and np.isfinite(float(info["grad_norm"])) and float(info["grad_norm"]) > 0
+    assert abs(float(info["loss"]) - _mean_loss(t, t.theta0)) < 1e-12
+    space = t.space
+    flat_g = np.asarray(space.ravel(g))
+    gnorm = np.linalg.norm(flat_g)
+    rng = np.random.default_rng(1)
+    directions = [rng.normal(size=space.size)]
+    names = space.names()
+    # Coordinates across every kind of gain.  (The F3-network rates G_W3, G_V3, g_V3
+    # are left to the random direction: they move v through zero, where tau = v/Ru
+    # has a kink, so their one-coordinate differences are kink-limited at ~1e-3.)
+    for name in ("k1[0]", "k2[1]", "k3[1]", "wo1[0]", "wo2[1]", "wc1[1]", "wc2[0]", "G_W2", "G_dc[1]", "g_dc"):
+        e = np.zeros(space.size)
+        e[names.index(name)] = 1.0
+        directions.append(e)
+    for d in directions:
+        d = d / np.linalg.norm(d)
+        dd = space.unravel(jnp.asarray(d))
+        ad = float(flat_g @ d)
+        errs = []
+        # Two steps (in log-gain units): a kink or the closed loop's amplified rounding
+        # can spoil one difference quotient, rarely both.
+        for h in (1e-5, 1e-6):
+            plus = {k: t.theta0[k] + h * dd[k] for k in space.keys}
+            minus = {k: t.theta0[k] - h * dd[k] for k in space.keys}
+            errs.append(abs((_mean_loss(t, plus) - _mean_loss(t, minus)) / (2 * h) - ad))
+        assert min(errs) <= 1e-4 * abs(ad) + 1e-7 * gnorm, (names[int(np.argmax(np.abs(d)))], ad, errs)
+
+def test_gradient_with_and_without_checkpointing_agree(tiny):  # a second gradient compile (~30 s)
+    t = tiny
+    _, _, info = t.update(t.theta0, t.state0, t.params_b, t.keys, t.refs)
+    nock = dataclasses.replace(t.prob, checkpoint=False)
+    assert nock.sim.checkpoint is False and t.prob.sim.checkpoint is True
+    (losses, _), grads = nock.grad_fn()(t.theta0, t.params_b, t.keys, t.refs)
+    g_nock = np.asarray(t.space.ravel(jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), grads)))
+    g_ck = np.asarray(t.space.ravel(info["grad"]))
+    assert np.max(np.abs(g_nock - g_ck)) <= 1e-12 * np.max(np.abs(g_ck))
+    assert abs(float(jnp.mean(losses)) - float(info["loss"])) <= 1e-14 * abs(float(info["loss"]))
+
+def test_update_on_the_bound_stays_in_the_box(tiny):
+    t = tiny
+    lo, hi = t.space.log_bounds()
+    for edge in (hi, lo):
+        theta, _, info = t.update(edge, t.state0, t.params_b, t.keys, t.refs)
+        assert bool(info["applied"])
+        for k in t.space.keys:
+            th = np.asarray(theta[k])
+            assert np.all(th <= np.asarray(hi[k])) and np.all(th >= np.asarray(lo[k])), k
+        moved = any(np.any(np.asarray(theta[k]) != np.asarray(edge[k])) for k in t.space.keys)
+        assert moved  # the coordinates whose gradient points inside did move
+
+def _poison(params_b, i, beta=1e16):
+    b = np.asarray(params_b.plant.beta).copy()
+    b[i] = beta
+    return dataclasses.replace(params_b, plant=dataclasses.replace(params_b.plant, beta=jnp.asarray(b)))
+
+def test_a_diverging_realization_never_poisons_the_gains(tiny):
+    t = tiny
+    bad = _poison(t.params_b, 1)
+    theta, state, info = t.update(t.theta0, t.state0, bad, t.keys, t.refs)
+    assert int(info["n_failed"]) == 1
+    flat = np.asarray(t.space.ravel(theta))
+    assert np.all(np.isfinite(flat))
+    # realization 0 alone decides the step: realization 1 (failed) is dropped, not skipped over
+    assert bool(info["applied"]) and int(info["n_dropped"]) == 1
+    assert np.isfinite(float(info["grad_norm"])) and float(info["grad_norm"]) > 0
+    assert not np.array_equal(flat, np.asarray(t.space.ravel(t.theta0)))
+    # every realization diverging: nothing usable, the update is skipped, theta unchanged
+    worst = _poison(bad, 0)
+    theta2, state2, info2 = t.update(t.theta0, t.state0, worst, t.keys, t.refs)
+    assert int(info2["n_failed"]) == 2
+    assert np.all(np.isfinite(np.asarray(t.space.ravel(theta2))))
+    assert not bool(info2["applied"]) and int(info2["n_dropped"]) == 2
+    np.testing.assert_array_equal(np.asarray(t.space.ravel(theta2)), np.asarray(t.space.ravel(t.theta0)))
+    same(state2, t.state0)
+
+def _setup(t, draw_batch, patience=0, fingerprint="tiny"):
+    return opt.TrainSetup(problem=t.prob, optimizer=OC, draw_batch=draw_batch, params_v=t.params_b, keys_v=t.keys,
+                          refs=t.refs, iterations=ITERS, val_every=2, patience=patience, checkpoint_every=2,
+                          fingerprint=fingerprint)
+
+def _strip(history):
+    """The history without its timings, as text (NaN == NaN there)."""
+    return json.dumps(without_timings(history), sort_keys=True)
+
+def test_resume_equals_an_uninterrupted_run(tiny, tmp_path):
+    t = tiny
+
+    def batches(i):
+        return draw(DIST, t.cfg, 0, range(2 * i, 2 * i + 2))
+
+    full = opt.train(_setup(t, batches), t.theta0, checkpoint_dir=tmp_path / "a")
+
+    def crashing(i):
+        if i == 3:
+            raise Crash  # after the checkpoint of iteration 2, before iteration 4
+        return batches(i)
+
+    with pytest.raises(Crash):
+        opt.train(_setup(t, crashing), t.theta0, checkpoint_dir=tmp_path / "b")
+    with pytest.raises(ValueError, match="different tuning setup"):
+        opt.train(_setup(t, batches, fingerprint="other"), t.theta0, checkpoint_dir=tmp_path / "b", resume=True)
+    resumed = opt.train(_setup(t, batches), t.theta0, checkpoint_dir=tmp_path / "b", resume=True)
+    assert resumed.iterations_done == full.iterations_done == ITERS
+    for name in ("best_theta", "theta", "opt_state"):
+        same(getattr(full, name), getattr(resumed, name))  # bitwise
+    assert resumed.best_val == full.best_val and resumed.best_iteration == full.best_iteration
+    assert _strip(resumed.history) == _strip(full.history)
+
+def test_a_few_iterations_lower_the_training_loss(tiny):
+    t = tiny
+    res = opt.train(_setup(t, lambda i: (t.params_b, t.keys)), t.theta0)
+    before = _mean_loss(t, t.theta0)
+    after = _mean_loss(t, res.theta)
+    assert res.skipped == []
+    assert after < 0.9 * before, (before, after)
+    # the best-validation gains (validation = the same batch here) are no worse than the start
+    assert res.best_val <= res.history[0]["val_score"]
+    # and they are inside the box
+    g = t.space.gains(res.best_theta)
+    for k in t.space.keys:
+        assert np.all(np.asarray(g[k]) >= t.space.lo[k]) and np.all(np.asarray(g[k]) <= t.space.hi[k])
+    assert math.isfinite(res.best_val)
+
+def test_quick_preset_iterations_lower_the_training_loss():
+    """Three iterations of the --quick preset's own problem (2 s horizon from the paper's
+    initial state, its objective and optimizer) lower the training loss of their batch."""
+    from tuning.run import build
+
+    tcfg = load_tuning(overrides={"tuning": {"iterations": 3}, "validation": {"every": 3, "n": 2}}, preset="quick")
+    ctx = build(hj.default_config(), tcfg)
+    s = ctx.setup
+    assert ctx.cfg.sim["duration"] == 2.0 and ctx.problem.spec.n_startup == 10_000
+    batch = s.draw_batch(0)
+    res = opt.train(dataclasses.replace(s, draw_batch=lambda i: batch), ctx.theta0)
+    fwd = ctx.problem.forward_fn()
+    before = float(jnp.mean(fwd(ctx.theta0, *batch, s.refs)[0]))
+    after = float(jnp.mean(fwd(res.theta, *batch, s.refs)[0]))
+    assert res.skipped == [] and abs(before - res.history[1]["loss"]) < 1e-12 * before
+    assert after < 0.9 * before, (before, after)  # 0.98 -> 0.70 here
+
+SHARD_SCRIPT = r'''
+import sys, math
+import numpy as np, jax
+jax.config.update("jax_enable_x64", True)
+assert len(jax.devices()) == 2
+import hydrojax as hj
+from tuning import objective as ob, optimize as opt
+from tuning.problem import make_problem
+from tuning.realizations import draw
+from tuning.space import make_space
+from hydrojax.simulation import batch_sharding
+cfg = hj.default_config().with_values({"scenario": {"q0": [1.05, 0.5]}}).with_sim(duration=0.02)
+space = make_space(cfg, "C1")
+spec = ob.ObjectiveSpec(n_steps=cfg.n_steps, n_startup=50, lambda_sat=1.0)
+prob = make_problem(cfg, "C1", space, spec, block=20)
+DIST = (("plant", "beta", "scale", 0.7, 1.3), ("plant", "JL", "uniform", 5.0, 25.0))
+params_b, keys = draw(DIST, cfg, 0, range(4))
+assert batch_sharding(4) is not None and batch_sharding(3) is None
+theta0 = space.init_theta()
+refs = ob.unit_refs(2)
+oc = opt.OptimizerConfig(learning_rate=0.05, warmup=0)
+o = opt.make_optimizer(oc, 3)
+update = opt.make_update(prob, o)
+theta, state = theta0, o.init(theta0)
+for _ in range(2):  # twice: the second call reuses the first's compiled layout
+    theta, state, info = update(theta, state, params_b, keys, refs)
+losses, aux = prob.forward_fn()(theta, params_b, keys, refs)
+assert len(losses.sharding.device_set) == int(sys.argv[2])
+np.savez(sys.argv[1], losses=np.asarray(losses), gnorm=np.asarray(info["grad_norm"]),
+         **{"theta_" + k: np.asarray(v) for k, v in theta.items()})
+'''
+
+def test_tuning_batches_split_over_two_host_devices_equal_one_device(tmp_path):
+    """`hydrojax tune` runs with one host device per core: the update and the
+    forward pass shard the batch 2 + 2 and give the one-device numbers."""
+    import os
+    import subprocess
+    import sys
+    out = {}
+    for nd in (1, 2):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={nd}", JAX_PLATFORMS="cpu")
+        path = tmp_path / f"d{nd}.npz"
+        script = SHARD_SCRIPT if nd == 2 else SHARD_SCRIPT.replace("assert len(jax.devices()) == 2", "").replace(
+            "assert batch_sharding(4) is not None and batch_sharding(3) is None", "assert batch_sharding(4) is None")
+        subprocess.run([sys.executable, "-c", script, str(path), str(nd)], check=True, env=env, timeout=600)
+        out[nd] = dict(np.load(path))
+    assert set(out[1]) == set(out[2])
+    assert np.all(np.isfinite(out[1]["losses"])) and float(out[1]["gnorm"]) > 0
+    # the batch reductions (gradient sum, global norm) may add in another order;
+    # Adam's g / sqrt(v) carries that rounding into theta at ~1e-11
+    for k in out[1]:
+        np.testing.assert_allclose(out[2][k], out[1][k], rtol=1e-12 if k in ("losses", "gnorm") else 1e-9,
+                                   atol=1e-14, err_msg=k)
+
+def _fake_update():
+    space = GainSpace(keys=("k1",), lo={"k1": np.array([0.1, 0.1])}, hi={"k1": np.array([10.0, 10.0])},
+                      init={"k1": np.array([1.0, 1.0])})
+    spec = ob.ObjectiveSpec(n_steps=10, n_startup=0)
+
+    def vg(theta, pb, keys, refs):  # scripted per-realization losses, gradients and exclusions
+        B = pb["loss"].shape[0]
+        aux = {"excluded": pb["excl"], "failed": pb["excl"], "lost": jnp.zeros(B, bool),
+               "rms_e1_late": jnp.zeros((B, 2)), "sat_fraction": jnp.zeros((B, 2))}
+        return (pb["loss"] + 0.0 * jnp.sum(theta["k1"]), aux), {"k1": pb["g"]}
+
+    prob = NS(per_realization_grad=lambda: vg, spec=spec, space=space)
+    o = opt.make_optimizer(opt.OptimizerConfig(warmup=0, schedule="constant"), 10)
+    return opt.make_update(prob, o), o, space
+
+def _batch(loss, g, excl):
+    return {"loss": jnp.asarray(loss, jnp.float64), "g": jnp.asarray(g, jnp.float64), "excl": jnp.asarray(excl)}
+
+def test_excluded_realizations_give_no_gradient_and_a_skipped_update_changes_nothing():
+    update, o, space = _fake_update()
+    theta0 = space.init_theta()
+    keys = jnp.zeros((2, 2), jnp.uint32)
+    s0 = o.init(theta0)
+    # an excluded (failed / lost) realization with a finite, large gradient: not used
+    th1, s1, info = update(theta0, s0, _batch([1.0, 10.0], [[1.0, 2.0], [100.0, -100.0]], [False, True]), keys, None)
+    assert bool(info["applied"]) and int(info["n_dropped"]) == 1
+    np.testing.assert_array_equal(info["grad"]["k1"], [1.0, 2.0])
+    assert float(info["loss"]) == 5.5  # ... but its (finite) loss counts in the reported batch loss
+    # every realization excluded (finite gradients): skipped, theta and the optimizer state unchanged,
+    # from a state whose Adam moments are not zero (an applied zero gradient would still move theta)
+    th2, s2, info = update(th1, s1, _batch([10.0, 10.0], [[1.0, 2.0], [3.0, 4.0]], [True, True]), keys, None)
+    assert not bool(info["applied"]) and int(info["n_dropped"]) == 2
+    same(th2, th1)
+    same(s2, s1)
+    # a realization with a non-finite gradient is dropped; the other one alone decides the step
+    th3, s3, info = update(th1, s1, _batch([1.0, 1.0], [[np.inf, 0.0], [3.0, 4.0]], [False, False]), keys, None)
+    assert bool(info["applied"]) and int(info["n_dropped"]) == 1
+    np.testing.assert_array_equal(info["grad"]["k1"], [3.0, 4.0])
+
+SCORES = [1.0, 0.5, 0.7, 0.4, 0.6, 0.6, 0.3, 0.2, 0.1]  # validation score after iteration i
+
+def _scripted(monkeypatch, patience=2, iterations=8, crash_at=None):
+    def update(theta, opt_state, params_b, keys, refs):
+        info = {"loss": 0.0, "grad_norm": 1.0, "applied": True, "n_dropped": 0, "n_capped": 0, "n_failed": 0,
+                "n_lost": 0, "rms_e1_late": np.zeros((2, 2))}
+        return {"k1": theta["k1"] + 1.0}, opt_state, info
+
+    monkeypatch.setattr(opt, "_cached_update", lambda prob, oc, total, o: update)
+
+    class Setup(opt.TrainSetup):
+        def validate(self, theta):
+            s = SCORES[int(round(float(np.asarray(theta["k1"])[0])))]
+            return {"objective": s, "score": s, "rms_e1_late": [s, s], "sat_fraction": [0.0, 0.0],
+                    "failure_rate": 0.0, "lost_rate": 0.0}
+
+    def draw_batch(i):
+        if crash_at is not None and i == crash_at:
+            raise KeyboardInterrupt
+        return None, None
+
+    return Setup(problem=None, optimizer=opt.OptimizerConfig(warmup=0), draw_batch=draw_batch, params_v=None,
+                 keys_v=None, refs=None, iterations=iterations, val_every=1, patience=patience, checkpoint_every=1,
+                 fingerprint="scripted")
+
+THETA0 = {"k1": jnp.zeros(2)}
+
+def test_best_validation_and_early_stopping_follow_the_scores(monkeypatch):
+    r = opt.train(_scripted(monkeypatch), THETA0)
+    # best 0.4 at iteration 3; 0.6, 0.6 are two validations without improvement: stop after 5
+    assert (r.best_iteration, r.best_val, r.iterations_done, r.stopped_early) == (3, 0.4, 5, True)
+    np.testing.assert_array_equal(r.best_theta["k1"], [3.0, 3.0])
+    np.testing.assert_array_equal(r.theta["k1"], [5.0, 5.0])
+    r = opt.train(_scripted(monkeypatch, patience=0), THETA0)  # never stops: the best is the last, 0.1 at 8
+    assert (r.best_iteration, r.best_val, r.iterations_done, r.stopped_early) == (8, 0.1, 8, False)
+
+def test_resume_keeps_the_early_stopping_counter(monkeypatch, tmp_path):
+    full = opt.train(_scripted(monkeypatch), THETA0, checkpoint_dir=tmp_path / "a")
+    with pytest.raises(KeyboardInterrupt):  # dies while drawing iteration 5's batch (bad = 1 stored)
+        opt.train(_scripted(monkeypatch, crash_at=4), THETA0, checkpoint_dir=tmp_path / "b")
+    res = opt.train(_scripted(monkeypatch), THETA0, checkpoint_dir=tmp_path / "b", resume=True)
+    assert (res.best_iteration, res.iterations_done, res.stopped_early) == \
+        (full.best_iteration, full.iterations_done, full.stopped_early) == (3, 5, True)

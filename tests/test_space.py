@@ -1,0 +1,63 @@
+"""The gain space (tuning.space): log parameterization, box bounds with the RK4 limit,
+projection, and errors naming the key.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hydrojax as hj
+from hydrojax.config import DT_MARGIN, RATE_GAINS, RK4_REAL_LIMIT
+from tuning.space import DEFAULT_KEYS, make_space
+
+
+def test_space_box_defaults_and_rk4_limit():
+    cfg = hj.default_config()
+    space = make_space(cfg, "C1")
+    assert space.keys == DEFAULT_KEYS
+    dt = cfg.sim["dt"]
+    for k in space.keys:
+        g0 = np.asarray(cfg.gains[k])
+        assert np.all(space.lo[k] < g0) and np.all(g0 < space.hi[k]), k
+        if k in RATE_GAINS:
+            # the integrator's limit with the config's margin, and no more
+            assert np.all(space.hi[k] * dt <= DT_MARGIN * RK4_REAL_LIMIT * (1 + 1e-15)), k
+            np.testing.assert_allclose(space.lo[k], g0 / 10)
+    # wc1 = 3000 x 10 would break RK4: its box is cut at 0.5 * 2.785 / 1e-4
+    np.testing.assert_allclose(space.hi["wc1"], DT_MARGIN * RK4_REAL_LIMIT / dt)
+    np.testing.assert_allclose(space.hi["G_W2"], 1e4)  # adaptation rates: x 100
+    # C2 starts from its own k3 (350)
+    np.testing.assert_array_equal(make_space(cfg, "C2").init["k3"], [350.0, 350.0])
+
+def test_huge_steps_never_leave_the_box():
+    space = make_space(hj.default_config(), "C1")
+    theta = space.init_theta()
+    lo, hi = space.log_bounds()
+    for big in (1e6, -1e6, 1e300, -1e300):
+        far = {k: v + big for k, v in theta.items()}
+        g = space.gains(far)
+        p = space.project(far)
+        for k in space.keys:
+            assert np.all(np.asarray(g[k]) >= space.lo[k]) and np.all(np.asarray(g[k]) <= space.hi[k]), k
+            np.testing.assert_array_equal(p[k], hi[k] if big > 0 else lo[k])
+    # on a bound the gradient is the unconstrained one (not 1/2, not 0): projected
+    # gradient descent, so the optimizer can move back inside
+    at_hi = space.project({k: v + 1e6 for k, v in theta.items()})
+    d = jax.grad(lambda t: jnp.sum(jnp.log(space.gains(t)["k1"])))(at_hi)
+    np.testing.assert_allclose(d["k1"], [1.0, 1.0], rtol=1e-15)
+    assert float(jnp.sum(jnp.abs(d["k2"]))) == 0.0
+
+def test_space_errors_name_the_key():
+    cfg = hj.default_config()
+    with pytest.raises(hj.ConfigError, match="u_hi"):
+        make_space(cfg, "C1", keys=["k1", "u_hi"])
+    with pytest.raises(hj.ConfigError, match="nope"):
+        make_space(cfg, "C1", keys=["nope"])
+    with pytest.raises(hj.ConfigError, match=r"\[bounds\] k1 .*does not contain"):
+        make_space(cfg, "C1", keys=["k1"], bounds={"k1": [100.0, 200.0]})
+    with pytest.raises(hj.ConfigError, match=r"k1 lower bound .* RK4"):
+        make_space(cfg, "C1", keys=["k1"], bounds={"k1": [2e4, 3e4]})
+    with pytest.raises(hj.ConfigError, match=r"\[bounds\] wo1: not a tuned key"):
+        make_space(cfg, "C1", keys=["k1"], bounds={"wo1": [1.0, 1e3]})

@@ -1,0 +1,153 @@
+"""The whole `tune` run (tuning.run): refused setups leave nothing behind, resume
+checks, the validation horizon, and a crashed run resumed to the uninterrupted run's files.
+"""
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+import hydrojax as hj
+from tuning import optimize as opt
+from tuning.config import load_tuning
+from tuning.realizations import draw
+from tuning_common import Q0_ON_COMMAND, T, Crash, without_timings
+
+
+def test_a_setup_the_arm_cannot_take_writes_no_output_folder(tmp_path):
+    """A tuning config refused while the run is built leaves no empty --out behind."""
+    from tuning.run import tune
+
+    out = tmp_path / "never"
+    tcfg = load_tuning(overrides={"objective": {"joint_weights": [1.0, 1.0, 1.0]}}, preset="quick")
+    with pytest.raises(hj.ConfigError, match=r"joint_weights has 3 values; the arm has 2"):
+        tune(hj.default_config(), tcfg, out, progress=False)
+    assert not out.exists()
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    with pytest.raises(hj.ConfigError, match=r"--out .*afile is a file"):
+        tune(hj.default_config(), load_tuning(preset="quick"), afile, progress=False)
+
+def test_resume_of_another_setup_is_refused_naming_what_changed(tmp_path):
+    """--resume against a checkpoint of a different setup stops before anything is drawn or
+    compiled, naming the changed settings; the same setup passes; an evaluation-only change
+    (not part of what a checkpoint continues) passes too."""
+    from hydrojax import io
+    from tuning.run import _training_config, check_resumable, setup_fingerprint
+
+    cfg = hj.default_config()
+    tcfg = load_tuning(preset="quick")
+    cfg_t, backend = _training_config(cfg, tcfg)
+    fp, described = setup_fingerprint(cfg_t, tcfg, backend)
+    path = tmp_path / opt.CHECKPOINT_NAME
+    io.save_npz(path, meta=np.asarray(json.dumps({"fingerprint": fp, "setup": described})))
+    check_resumable(path, cfg, tcfg)
+    check_resumable(path, cfg, load_tuning(overrides={"evaluation": {"n": 3}}, preset="quick"))
+    check_resumable(tmp_path / "missing.npz", cfg, tcfg)  # nothing to resume: a fresh start
+    lr = load_tuning(overrides={"optimizer": {"learning_rate": 0.5}}, preset="quick")
+    with pytest.raises(hj.ConfigError, match=r"different tuning setup \(\[optimizer\] learning_rate: stored"):
+        check_resumable(path, cfg, lr)
+    with pytest.raises(hj.ConfigError, match=r"config \[scenario\] sigma_q"):
+        check_resumable(path, cfg.with_values({"scenario": {"sigma_q": 1e-4}}), tcfg)
+
+def test_validation_judges_gains_on_its_own_horizon_with_its_own_scales():
+    """[validation] duration: the best gains (and early stopping, and the baselines'
+    choice) are judged on the validation horizon, normalized there by Table 2."""
+    from tuning import baselines as bl
+    from tuning.run import build
+    cfg = hj.default_config().with_values(Q0_ON_COMMAND)
+    over = {"tuning": {"duration": 0.03, "startup": 0.01, "batch": 2, "iterations": 2, "keys": ["k1", "wo1"]},
+            "validation": {"n": 2, "every": 1, "duration": 0.06, "patience": 0},
+            "evaluation": {"n": 0, "duration": 0.06}, "baseline": {"methods": []}}
+    ctx = build(cfg, load_tuning(overrides=over))
+    st = ctx.setup
+    assert ctx.problem.cfg.n_steps == 300 and st.val_problem.cfg.n_steps == 600
+    assert st.val_problem.spec.n_startup == ctx.problem.spec.n_startup == 100
+    v = st.validate(ctx.theta0)
+    assert v == dict(opt.validate(st.val_problem, ctx.theta0, st.params_v, st.keys_v, st.val_refs),
+                     score=v["objective"])  # [validation] metric = "objective"
+    # each normalizer is Table 2's own term on its horizon: the longer window's tracking differs
+    assert not np.allclose(np.asarray(st.val_refs.track), np.asarray(st.refs.track), rtol=1e-3)
+    assert v["objective"] != opt.validate(ctx.problem, ctx.theta0, st.params_v, st.keys_v, st.refs)["objective"]
+    # the baselines choose with the same validation (candidate 0 = Table 2)
+    r = bl.random_search(ctx.problem, ctx.theta0, 1, 1, st.draw_batch(0), st.refs,
+                         lambda th: st.validate(th)["score"], 0)
+    assert r.best_val == v["objective"]
+    # scored on the held-out metric instead: Table 2 = 1 + its failure and loss shares' penalties
+    rms = build(cfg, load_tuning(overrides={**over, "validation": {**over["validation"], "metric": "rms_e1_late"}}))
+    v2 = rms.setup.validate(rms.theta0)
+    assert v2["score"] == pytest.approx(1.0 + 10.0 * (v2["failure_rate"] + v2["lost_rate"]), rel=1e-12)
+    assert rms.setup.validate_start(rms.theta0) == v2  # the reference is iteration 0: not run again
+    assert st.validate_start(ctx.theta0) == v  # without one, it is validated
+    # duration 0 = the training horizon: no second problem; another horizon, another fingerprint
+    same = build(cfg, load_tuning(overrides={**over, "validation": {**over["validation"], "duration": 0.0}}))
+    assert same.setup.val_problem is None and same.setup.val_refs is None
+    assert same.setup.fingerprint != st.fingerprint
+    # [tuning] max_capacity_ratio: training and validation only on realizations the arm can
+    # track, screened over [startup, longest horizon]; held-out realizations are not screened
+    from hydrojax import capacity
+    from tuning.realizations import within_capacity
+    screened = load_tuning(overrides={**over, "tuning": {**over["tuning"], "max_capacity_ratio": 0.3}})
+    sc = build(cfg, screened)
+    window = (0.01, 0.06)
+    for params in (sc.setup.params_v, sc.setup.draw_batch(0)[0], sc.setup.draw_batch(3)[0]):
+        assert np.all(np.asarray(capacity.window_ratios(params.plant, params.scenario, "two_link", *window)) <= 0.3)
+    idx = within_capacity(sc.dist, sc.cfg, sc.seeds["train"], 8, 0.3, *window)
+    assert idx[-1] > 7  # some were screened out, so the test can tell
+    want, _ = draw(sc.dist, sc.cfg, sc.seeds["train"], idx[6:8])
+    np.testing.assert_array_equal(sc.setup.draw_batch(3)[0].plant.JL, want.plant.JL)
+    assert sc.setup.fingerprint != st.fingerprint
+
+def test_tune_resumed_after_a_crash_writes_the_files_of_an_uninterrupted_run(tmp_path, monkeypatch):
+    """`hydrojax tune --resume` (the whole run, not only the training loop): a run that
+    dies in its baseline, resumed, ends with the files of an uninterrupted run.  The
+    baseline's budget is one gradient's cost in forward runs, timed after training: the
+    measurement is kept in cost.json and the resumed run uses it rather than timing again
+    (two timings differ, and so would the baseline's candidates); an uninterrupted run
+    given that ratio as `[baseline] cost_ratio` writes the same files."""
+    from tuning import run as tr
+
+    cfg = hj.default_config().with_values(Q0_ON_COMMAND)
+    small = {"tuning": {"duration": T, "startup": 0.01, "batch": 2, "iterations": 2, "checkpoint_every": 1},
+             "validation": {"n": 2, "every": 1, "duration": 0.0, "patience": 0},
+             "evaluation": {"n": 4, "duration": 0.0, "chunk": 4}}
+
+    def tcfg(ratio):
+        return load_tuning(overrides=dict(small, baseline={"methods": ["random"], "cost_ratio": ratio}),
+                           preset="quick")
+
+    real = tr.bl.random_search
+
+    def crash(*a, **k):
+        raise Crash
+
+    monkeypatch.setattr(tr.bl, "random_search", crash)
+    with pytest.raises(Crash):
+        tr.tune(cfg, tcfg("measured"), tmp_path / "b", progress=False)
+    kept = json.loads((tmp_path / "b" / tr.COST_NAME).read_text())
+    assert kept["ratio"] > 0 and kept["source"] == "measured"
+    monkeypatch.setattr(tr.bl, "random_search", real)
+    resumed = tr.tune(cfg, tcfg("measured"), tmp_path / "b", resume=True, progress=False)
+    assert resumed["cost"] == {k: v for k, v in kept.items() if k != "fingerprint"}  # not timed again
+    full = tr.tune(cfg, tcfg(kept["ratio"]), tmp_path / "a", progress=False)
+    assert full["cost"]["source"] == "[baseline] cost_ratio" and full["cost"]["ratio"] == kept["ratio"]
+    assert not (tmp_path / "a" / tr.COST_NAME).exists()  # nothing measured
+    assert full["budget"]["random search"]["n_forward"] == 2 * round(2 * kept["ratio"])  # iterations x ratio x batch
+
+    def comparable(summary):
+        s = without_timings({k: v for k, v in summary.items() if k != "cost"})
+        s["tuning"]["baseline"].pop("cost_ratio")
+        return s
+    assert comparable(resumed) == comparable(full)
+    a, b = np.load(tmp_path / "a" / "heldout.npz"), np.load(tmp_path / "b" / "heldout.npz")
+    assert set(a.files) == set(b.files) and any(k.startswith("random_") for k in a.files)
+    for k in a.files:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # bitwise
+    for name in ("tuned_gains.toml", "tuned_config.toml"):
+        assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text()
+    rows = [without_timings(list(csv.DictReader(open(tmp_path / d / "history.csv")))) for d in "ab"]
+    assert rows[0] == rows[1] and len(rows[0]) == 3  # Table 2 and two iterations
+    with pytest.raises(hj.ConfigError, match=r"\[baseline\] cost_ratio = -1: expected \"measured\" or a number > 0"):
+        load_tuning(overrides={"baseline": {"cost_ratio": -1}})
