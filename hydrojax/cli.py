@@ -25,7 +25,7 @@ Plug-in subcommands
 Other modules add subcommands without editing this file.  ``build_parser``
 imports each ``(module, function)`` of ``PLUGINS``:
 
-    hydrojax.montecarlo.add_sweep_parser(subparsers)   ->  hydrojax sweep   (issue 3)
+    hydrojax.sweep_cli.add_sweep_parser(subparsers)    ->  hydrojax sweep   (issue 3)
     tuning.cli.add_tune_parser(subparsers)             ->  hydrojax tune    (issue 4)
 
 The contract for such a function ``add_X_parser(subparsers)``:
@@ -63,7 +63,7 @@ PROG = "hydrojax"
 
 # (module, function, subcommand): see "Plug-in subcommands" above.
 PLUGINS = (
-    ("hydrojax.montecarlo", "add_sweep_parser", "sweep"),
+    ("hydrojax.sweep_cli", "add_sweep_parser", "sweep"),
     ("tuning.cli", "add_tune_parser", "tune"),
 )
 

@@ -14,9 +14,11 @@ and reports per-realization metrics, their statistics and failure rates::
 
 or from the shell: ``hydrojax sweep --controller C1,C2 --n 1024 --duration 5 --out results/sweep``.
 
-This module is the engine and the command; ``hydrojax.host`` sets XLA:CPU up
-for it, ``hydrojax.sweep_summary`` holds the result type, statistics and
-files, ``hydrojax.sweep_plots`` the plots (all re-exported here).
+This module is the engine; ``hydrojax.host`` sets XLA:CPU up for it,
+``hydrojax.sweep_store`` keeps its finished blocks for resume,
+``hydrojax.sweep_summary`` holds the result type, statistics and files,
+``hydrojax.sweep_plots`` the plots and ``hydrojax.sweep_cli`` the command
+(the public names of each re-exported here).
 
 Engine.  One realization is ``closed_loop.run`` without records: its metrics
 are accumulated in the scan carry, so memory grows with ``n``, never with
@@ -67,9 +69,7 @@ be reachable by process 0; resume decisions are broadcast from it)::
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import hashlib
 import json
 import math
 import sys
@@ -79,9 +79,10 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
-from . import io
-from .host import configure_host, device_count, numerics as _numerics
-from .sweep_summary import JOINT_METRICS, METRICS, STATS, SweepResult, fmt, sensitivity, summarize, write_files
+from . import io, sweep_store
+from .host import configure_host, numerics as _numerics
+from .sweep_store import fail_reasons
+from .sweep_summary import JOINT_METRICS, METRICS, STATS, SweepResult, sensitivity, summarize, write_files
 
 __all__ = ["DEFAULT_BLOCK", "METRICS", "JOINT_METRICS", "STATS", "SweepResult", "SweepError", "configure_host",
            "sweep", "capacity_ratios", "resimulate", "summarize", "load_sweep", "fail_reasons", "write_plots",
@@ -91,11 +92,9 @@ _PLOTS = ("write_plots", "plot_cdf", "plot_sensitivity", "plot_worst")
 DEFAULT_BLOCK = 256  # realizations per block (all devices together)
 CHUNK_STEPS = 2000  # target steps per jitted call: progress granularity vs call overhead
 TRACE_EVERY = 100  # steps per record of the re-simulated trajectories
-_FORMAT = 1
 
 
-class SweepError(RuntimeError):
-    """A sweep cannot run as asked (e.g. DIR holds blocks of a different sweep)."""
+SweepError = sweep_store.StoreError  # a sweep cannot run as asked (DIR holds blocks of a different sweep)
 
 
 def capacity_ratios(cfg, dist, seed: int, n: int, pins=None, chunk: int = 256) -> np.ndarray:
@@ -290,12 +289,6 @@ def _block_inputs(cfg, dist, seed, idx, dtype, pins):
     return draws, fields("plant", PlantParams), fields("scenario", ScenarioParams), keys
 
 
-def fail_reasons() -> dict:
-    """Failure code -> reason (the core's ``closed_loop.FAIL_REASONS``)."""
-    from .closed_loop import FAIL_REASONS
-    return dict(FAIL_REASONS)
-
-
 def _health(alive, fail_step, reason) -> dict:
     return {"alive": np.asarray(alive, bool), "fail_step": np.asarray(fail_step, np.int64),
             "reason": np.asarray(reason, np.int64)}
@@ -348,85 +341,6 @@ def _run_block(compiled, args, n_calls, on_chunk):
             _health(_to_host(health.alive), _to_host(health.fail_step), _to_host(health.reason)))
 
 
-def _manifest(cfg, dist, seed, controllers, n, block, numerics, pins) -> dict:
-    from . import __version__
-    pin_txt = json.dumps({str(i): {k: np.asarray(v).tolist() for k, v in sorted(r.items())}
-                          for i, r in sorted(pins.items())}, sort_keys=True)
-    return {"format": _FORMAT, "hydrojax": __version__,
-            # the seed is a field of its own (it also sits in [sim]): name it, not "config differs"
-            "config_sha256": hashlib.sha256(cfg.with_sim(seed=0).to_toml().encode()).hexdigest(),
-            "distribution_sha256": dist.digest(), "seed": int(seed), "controllers": list(controllers),
-            "n": int(n), "block": int(block), "numerics": numerics,
-            "pins_sha256": hashlib.sha256(pin_txt.encode()).hexdigest()}
-
-
-def _digest(manifest: dict) -> str:
-    return hashlib.sha256(json.dumps(manifest, sort_keys=True).encode()).hexdigest()
-
-
-_WHAT = {"config_sha256": "config (--config/--duration/--dtype)", "distribution_sha256": "distribution",
-         "seed": "seed", "controllers": "controllers", "n": "n", "block": "block size",
-         "numerics": "numerics (XLA FMA setting / platform)", "hydrojax": "hydrojax version",
-         "format": "file format", "pins_sha256": "pinned values"}
-
-
-def _prepare_blocks_dir(bdir: Path, manifest: dict, overwrite: bool, is_main: bool) -> None:
-    mpath = bdir / "manifest.json"
-    if mpath.exists() and not overwrite:
-        old = json.loads(mpath.read_text())
-        diff = [k for k in sorted(set(old) | set(manifest)) if old.get(k) != manifest.get(k)]
-        if diff:
-            detail = "; ".join(f"{_WHAT.get(k, k)}: stored {old.get(k)!r}, now {manifest.get(k)!r}"
-                               if k in ("seed", "controllers", "n", "block", "numerics", "hydrojax")
-                               else f"{_WHAT.get(k, k)} differs" for k in diff)
-            raise SweepError(f"{bdir} holds blocks of a different sweep ({detail}). Resume needs the same "
-                             "config, distribution, seed, controllers, n, block and dtype; use another --out "
-                             "or pass --overwrite to discard the stored blocks")
-    if is_main:
-        if overwrite and bdir.exists():
-            for p in bdir.glob("block_*.npz"):
-                p.unlink()
-        io.save_json(mpath, manifest, allow_nan=False)
-
-
-def _load_block(path: Path, digest: str, start: int, count: int) -> Optional[dict]:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-    except Exception:
-        return None  # unreadable (should not happen: blocks are written atomically): recompute
-    if str(d.get("_digest", "")) != digest:
-        raise SweepError(f"{path} was written by a different sweep (its digest does not match "
-                         f"{path.parent / 'manifest.json'}); use another --out or pass --overwrite")
-    if int(d["_start"]) != start or d["index"].shape[0] != count:
-        return None
-    return d
-
-
-def _block_record(controllers, scfg, index, draws, runs) -> dict:
-    """The stored arrays of one block (realizations index only, padding dropped)."""
-    reasons = fail_reasons()
-    m = len(index)
-    rec: dict[str, np.ndarray] = {"index": np.asarray(index, np.int64)}
-    for k, v in draws.items():
-        rec[f"param_{k}"] = np.asarray(v[:m], np.float64)
-    for c in controllers:
-        summ, health = runs[c]
-        alive = np.asarray(health["alive"][:m], bool)
-        for name in METRICS:
-            v = np.asarray(summ[name][:m], np.float64)
-            mask = alive.reshape((m,) + (1,) * (v.ndim - 1))
-            rec[f"{c}_{name}"] = np.where(mask, v, np.nan)
-        step = np.asarray(health["fail_step"][:m], np.int64)
-        code = np.asarray(health["reason"][:m], np.int64)
-        rec[f"{c}_finite"] = alive
-        rec[f"{c}_fail_code"] = code
-        width = max(len(v) for v in reasons.values())  # one string dtype whatever fails
-        rec[f"{c}_fail_reason"] = np.asarray([reasons[int(r)] for r in code], dtype=f"<U{width}")
-        rec[f"{c}_fail_time"] = np.where(step >= 0, step * scfg.dt, np.nan)
-    return rec
-
-
 def sweep(config=None, distribution="robustness", controllers: Sequence[str] | str = ("C1",), n: int = 4096,
           seed: Optional[int] = None, block: int = DEFAULT_BLOCK, out=None, duration: Optional[float] = None,
           dtype: Optional[str] = None, progress: bool = False, traces: bool = True,
@@ -477,8 +391,8 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
     C, n_calls = _chunking(cfg.n_steps)
     scfg = cfg.sim_config(record=False, noise=noise, record_every=C)
     numerics = _numerics()
-    manifest = _manifest(cfg, dist, seed, controllers, n, B, numerics, pins)
-    digest = _digest(manifest)
+    manifest = sweep_store.manifest(cfg, dist, seed, controllers, n, B, numerics, pins)
+    digest = sweep_store.digest(manifest)
     is_main = jax.process_index() == 0
 
     out_dir = io.check_out_dir(out) if out is not None else None
@@ -486,11 +400,11 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
     done: dict[int, dict] = {}
     if bdir is not None:
         if is_main:
-            _prepare_blocks_dir(bdir, manifest, overwrite, is_main)
+            sweep_store.prepare_blocks_dir(bdir, manifest, overwrite, is_main)
             for j in range(n_blocks):
                 p = bdir / f"block_{j:06d}.npz"
                 if p.exists():
-                    d = _load_block(p, digest, j * B, min(B, n - j * B))
+                    d = sweep_store.load_block(p, digest, j * B, min(B, n - j * B))
                     if d is not None:
                         done[j] = d
         if jax.process_count() > 1:  # every process must skip the same blocks
@@ -556,7 +470,7 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
                         bar_format="{l_bar}{bar}| {n:.0f}/{total} realizations [{elapsed}<{remaining}{postfix}]")
             runs[c] = _run_block(compiled, args, n_calls, lambda count=count: on_chunk(count))
             state["steps"] += count * (cfg.n_steps - n_calls * C)  # the remainder run by finish
-        rec = _block_record(controllers, scfg, np.arange(start, start + count), draws, runs)
+        rec = sweep_store.block_record(controllers, scfg, np.arange(start, start + count), draws, runs)
         rec["_digest"] = np.asarray(digest)
         rec["_start"] = np.asarray(start, np.int64)
         if bdir is not None and is_main:
@@ -722,94 +636,16 @@ def load_sweep(out) -> SweepResult:
 
 
 def __getattr__(name):
-    # The plots import matplotlib: only when one is asked for.
+    # The plots import matplotlib, the command argparse: only when one is asked for.
     if name in _PLOTS:
         from . import sweep_plots
         return getattr(sweep_plots, name)
+    if name in ("add_sweep_parser", "sweep_command", "main"):
+        from . import sweep_cli
+        return getattr(sweep_cli, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-# ----------------------------------------------------------------------------- CLI
-def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
-    """Register ``hydrojax sweep`` on an argparse subparsers object (handler in ``func``)."""
-    p = subparsers.add_parser(
-        "sweep", help="Monte Carlo robustness sweep over perturbed plants",
-        description="Run controllers on n realizations of a perturbed plant (common random numbers) and "
-                    "write per-realization metrics, statistics, failure rates and plots to --out. "
-                    "Run the same command again to resume an interrupted sweep.")
-    p.add_argument("--controller", default="C1", help="controllers, comma separated, e.g. C1,C2,C3 (default C1)")
-    p.add_argument("--n", type=int, default=4096, help="number of realizations (default 4096)")
-    p.add_argument("--distribution", default="robustness",
-                   help="packaged distribution name or TOML file (default robustness)")
-    p.add_argument("--config", default=None, help="config TOML (default: MODEL.md's paper scenario)")
-    p.add_argument("--duration", type=float, default=None, help="simulated time [s] (default: the config's)")
-    p.add_argument("--seed", type=int, default=None, help="sweep seed (default: the config's [sim] seed)")
-    p.add_argument("--dtype", choices=("float32", "float64"), default=None, help="floating-point type (default: the config's, float64)")
-    p.add_argument("--block", type=int, default=DEFAULT_BLOCK,
-                   help=f"realizations per block over all devices (default {DEFAULT_BLOCK}; results do not depend on it)")
-    p.add_argument("--out", required=True, help="output directory (resumes the sweep stored there)")
-    p.add_argument("--trace-every", type=int, default=None,
-                   help="steps per record of the re-simulated worst/median/failed trajectories "
-                        f"(default {TRACE_EVERY}, fewer for short runs)")
-    p.add_argument("--no-traces", action="store_true", help="skip the re-simulated trajectories")
-    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    p.add_argument("--overwrite", action="store_true", help="discard blocks of a different sweep in --out")
-    p.add_argument("--devices", type=device_count, default=None,
-                   help="host (CPU) devices when XLA_FLAGS does not set them (default: os.cpu_count())")
-    p.add_argument("--allow-fma", action="store_true",
-                   help="let XLA:CPU contract multiply-adds (FMA): results then depend on the block size in the last bits")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    g = p.add_argument_group("several hosts (jax.distributed)")
-    g.add_argument("--distributed", action="store_true",
-                   help="call jax.distributed.initialize() with auto-detected settings (SLURM, TPU pods)")
-    g.add_argument("--coordinator", default=None, help="HOST:PORT of process 0")
-    g.add_argument("--num-processes", type=int, default=None)
-    g.add_argument("--process-id", type=int, default=None)
-    p.set_defaults(func=sweep_command)
-    return p
-
-
-def sweep_command(args) -> int:
-    """Handler of ``hydrojax sweep``: returns the exit code."""
-    configure_host(devices=args.devices, allow_fma=args.allow_fma)
-    import jax
-    jax.config.update("jax_enable_x64", True)
-    if args.distributed or args.coordinator:
-        try:  # CPU processes need a collectives backend (GPUs and TPUs bring their own)
-            jax.config.update("jax_cpu_collectives_implementation", "gloo")
-        except Exception:
-            pass
-        kw = {}
-        if args.coordinator:
-            kw = dict(coordinator_address=args.coordinator, num_processes=args.num_processes,
-                      process_id=args.process_id)
-        jax.distributed.initialize(**kw)
-    from .config import ConfigError
-    try:
-        res = sweep(config=args.config, distribution=args.distribution, controllers=args.controller,
-                    n=args.n, seed=args.seed, block=args.block, out=args.out, duration=args.duration,
-                    dtype=args.dtype, progress=not args.quiet, traces=not args.no_traces,
-                    trace_every=args.trace_every, plots=not args.no_plots, overwrite=args.overwrite)
-    except (ConfigError, SweepError) as exc:
-        print(f"hydrojax sweep: error: {exc}", file=sys.stderr)
-        return 2
-    if res is not None and not args.quiet:
-        for c in res.controllers:
-            s = res.summary[c]
-            print(f"{c}: rms_e1_late p50 {fmt(s['rms_e1_late']['p50'])} p95 {fmt(s['rms_e1_late']['p95'])} "
-                  f"rad, failure rate {s['failure_rate']:.4g}")
-        print(f"wrote {args.out}/summary.md")
-    return 0
-
-
-def main(argv=None) -> int:
-    """``python -m hydrojax.montecarlo sweep ...`` (the same command as ``hydrojax sweep``)."""
-    parser = argparse.ArgumentParser(prog="python -m hydrojax.montecarlo")
-    sub = parser.add_subparsers(dest="command", required=True)
-    add_sweep_parser(sub)
-    args = parser.parse_args(argv)
-    return args.func(args)
-
-
 if __name__ == "__main__":
+    from .sweep_cli import main
     sys.exit(main())
