@@ -44,7 +44,9 @@ class SimConfig:
     record_every: steps per record (and per scan block); record: keep the
     decimated trajectory; noise: draw measurement noise; pressure_limits: the
     ideal relief/anti-cavitation valves of sec. 1.3; checkpoint: rematerialize
-    each block in reverse mode (memory ~ n_steps / record_every + record_every).
+    each block in reverse mode (memory ~ n_steps / record_every + record_every);
+    controller: the structural ControllerOptions (esat_mode, filter rate,
+    hidden widths).
     """
 
     arm: str = "two_link"
@@ -78,7 +80,8 @@ class SimConfig:
 
 @pytree_dataclass
 class ClosedLoopState:
-    """plant: the true plant state; ctrl: every controller state."""
+    """plant: the true plant state (PlantState); ctrl: every controller state
+    (ControllerState); the shapes and units are in their docstrings."""
 
     plant: PlantState
     ctrl: ControllerState
@@ -86,7 +89,8 @@ class ClosedLoopState:
 
 @pytree_dataclass
 class Health:
-    """alive: () bool; fail_step: () int32, -1 while alive; reason: () int32 (FAIL_REASONS)."""
+    """alive: () bool; fail_step: () int32 [steps; t = fail_step dt], -1 while alive;
+    reason: () int32 (FAIL_REASONS)."""
 
     alive: object
     fail_step: object

@@ -16,7 +16,8 @@ __all__ = ["FilterState", "init_filter", "filter_derivative", "filtered_rate"]
 
 @pytree_dataclass
 class FilterState:
-    """a_c: (n,) filtered virtual control; a_dc: (n,) its filtered derivative (per s)."""
+    """a_c: (n,) filtered virtual control [that of a: rad/s for a1, N or N m for a2];
+    a_dc: (n,) its filtered derivative [a_c's unit per s]."""
 
     a_c: object
     a_dc: object

@@ -51,8 +51,10 @@ class Measurement:
 
 @pytree_dataclass
 class ControllerState:
-    """obs: observers; f1, f2: command filters of a1 and a2; phi1, phi2, phi3: (n,)
-    compensation signals; esat: (n,) saturation auxiliary state; nets: weights."""
+    """obs: the observers (ObserverState); f1, f2: command filters of a1 and a2
+    (FilterState); phi1, phi2, phi3: (n,) compensation signals, in the units of
+    e1, e2hat and e3 [rad, rad/s, N or N m]; esat: (n,) saturation auxiliary
+    state [N or N m, as e3]; nets: the network weights (mlnn.NetworkState)."""
 
     obs: ObserverState
     f1: FilterState

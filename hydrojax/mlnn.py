@@ -23,7 +23,12 @@ JUMP_SCALE = 1e6  # [Pa] s = Pab / 1e6
 
 @pytree_dataclass
 class NetworkState:
-    """W2: (1+h2, n); V2: (1+2n, h2); W3: (1+h3, n); V3: (1+3n, h3); Wdc: (14, n)."""
+    """W2: (1+h2, n); V2: (1+2n, h2); W3: (1+h3, n); V3: (1+3n, h3); Wdc: (14, n).
+
+    Units: V2, V3 act on the mixed-unit inputs x2, x3 of MODEL.md 2.1 (no single
+    unit); W2 carries F2hat's [rad/s^2], W3 and Wdc F3hat's and Fdchat's
+    [N/s or N m/s] (hidden outputs and jump features are [-]).
+    """
 
     W2: object
     V2: object

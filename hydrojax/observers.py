@@ -16,8 +16,9 @@ __all__ = ["ObserverState", "init_observer", "observer_derivative", "observer_ma
 @pytree_dataclass
 class ObserverState:
     """zhat1: (n,) angle [rad]; zhat2: (n,) rate [rad/s]; zhate2: (n,) extended
-    state [rad/s^2]; zhat3: (n,) actuator force zeta3 [N or N m per m];
-    zhate3: (n,) its extended state [per s]."""
+    state [rad/s^2]; zhat3: (n,) actuator force zeta3 = Aa Pa - Ab Pb [N for a
+    cylinder, N m for a vane motor]; zhate3: (n,) its extended state [N/s or
+    N m/s]."""
 
     zhat1: object
     zhat2: object

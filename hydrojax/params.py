@@ -22,14 +22,14 @@ __all__ = ["PlantParams", "ScenarioParams", "Gains", "Variant", "Params", "SCHEM
 class PlantParams:
     """Physical constants of an electro-hydraulic arm (true plant or nominal model).
 
-    g: gravity [m/s^2]; Jm1, Jm2, JL: link and payload masses [kg];
-    JI1, JI2: link inertias [kg m^2]; S1, S2: link lengths [m];
-    Sc1, Sc2: centre-of-mass distances [m]; L10, L11, L12: cylinder mounting
-    lengths [m]; theta0: mounting angle offset [rad]; Ps, Pr: supply and return
-    pressure [Pa]; beta: effective bulk modulus [Pa];
+    g: () gravity [m/s^2]; Jm1, Jm2, JL: () link and payload masses [kg];
+    JI1, JI2: () link inertias [kg m^2]; S1, S2: () link lengths [m];
+    Sc1, Sc2: () centre-of-mass distances [m]; L10, L11, L12: () cylinder
+    mounting lengths [m]; theta0: () mounting angle offset [rad]; Ps, Pr: ()
+    supply and return pressure [Pa]; beta: () effective bulk modulus [Pa];
     Aa, Ab: (n,) chamber areas [m^2, or m^3/rad for a vane motor];
     Ctl: (n,) internal leakage [m^3/s/Pa]; kq: (n,) valve flow gain
-    [m^3/s/V/sqrt(Pa)]; Va0, Vb0: (n,) dead volumes [m^3]; kw: valve spool
+    [m^3/s/V/sqrt(Pa)]; Va0, Vb0: (n,) dead volumes [m^3]; kw: () valve spool
     direction sharpness [1/V]; Bv: (n,) viscous friction [N m s/rad];
     Fc: (n,) Coulomb friction [N m].
     """
@@ -68,12 +68,14 @@ class ScenarioParams:
 
     fd_amp: (n,) joint disturbance amplitude [N m]; fd_freq: (n,) [rad/s];
     fd_phase: (n,) [rad]; Qd_amp: (2,) flow disturbance into chamber A, B
-    [m^3/s]; Qd_freq [rad/s]; Qd_phase [rad]; Fe_coef: (6,) unmodelled torque
-    coefficients; Qe1_coef, Qe2_coef: (3,) unmodelled flow coefficients;
+    [m^3/s]; Qd_freq: () [rad/s]; Qd_phase: () [rad]; Fe_coef: (6,) unmodelled
+    torque coefficients [SI: each makes its term of Fe a torque, N m];
+    Qe1_coef, Qe2_coef: (3,) unmodelled flow coefficients [SI: each makes its
+    term a flow, m^3/s] (the forms are in MODEL.md sec. 6);
     sigma_q: (n,) encoder noise std per joint [rad] (one number in a
-    config sets every joint); sigma_P: pressure noise std [Pa];
+    config sets every joint); sigma_P: () pressure noise std [Pa];
     q0, qdot0: (n,) initial state [rad, rad/s]; cmd_amp, cmd_freq,
-    cmd_offset: (n,) command [rad, rad/s, rad]; cmd_rate: command fade-in
+    cmd_offset: (n,) command [rad, rad/s, rad]; cmd_rate: () command fade-in
     rate [1/s].
     """
 
@@ -102,10 +104,14 @@ class Gains:
 
     k1, k2, k3, ke: (n,) backstepping and auxiliary-system gains [1/s];
     wo1, wo2: (n,) observer bandwidths [rad/s]; wc1, wc2: (n,) command-filter
-    bandwidths [rad/s]; G_W2, G_V2, G_W3, G_V3: adaptation rates;
-    G_dc: (n,) jump-network adaptation rates; g_*: leakages [-];
-    e0: (n,) auxiliary-system threshold; u_lo, u_hi: (n,) valve input range
-    [V]; M_*: Frobenius radii of the projection.
+    bandwidths [rad/s]; G_W2, G_V2, G_W3, G_V3: () adaptation rates;
+    G_dc: (n,) jump-network adaptation rates; g_W2, g_V2, g_W3, g_V3, g_dc: ()
+    leakages (the rates' and leakages' units follow from the adaptation laws of
+    MODEL.md 2.8 and the weights' units; none is a physical constant);
+    e0: (n,) auxiliary-system threshold on esat [N for a cylinder, N m for a
+    vane motor, as zeta3]; u_lo, u_hi: (n,) valve input range [V];
+    M_W2, M_V2, M_W3, M_V3, M_Wdc: () Frobenius radii of the projection (in
+    the units of their weight matrix).
     """
 
     k1: object
@@ -140,8 +146,9 @@ class Gains:
 class Variant:
     """Which parts of C1 are active, as 0/1 data so C1, C2, C3 share one compile.
 
-    use_nn: networks and their adaptation; use_zhate: the extended states in
-    the control laws a2 and v; use_esat: the saturation auxiliary system.
+    use_nn: () networks and their adaptation; use_zhate: () the extended
+    states in the control laws a2 and v; use_esat: () the saturation auxiliary
+    system.  Each 1.0 (on) or 0.0 (off) [-].
     """
 
     use_nn: object
@@ -151,7 +158,11 @@ class Variant:
 
 @pytree_dataclass
 class Params:
-    """Everything a closed-loop run reads that is data, not structure."""
+    """Everything a closed-loop run reads that is data, not structure.
+
+    plant: the true plant (PlantParams); nominal: the controller's model
+    (PlantParams); scenario: ScenarioParams; gains: Gains; variant: Variant.
+    """
 
     plant: PlantParams
     nominal: PlantParams
