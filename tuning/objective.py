@@ -61,8 +61,11 @@ class ObjectiveSpec:
     n_steps: N; n_startup: first step k0 of the tracking window;
     joint_weights: per joint; lambda_*: term weights; sat_scale: [V] excess
     at which the saturation penalty turns from quadratic to linear;
-    fail_penalty: added to a failed realization's loss; aggregate: 'mean' or
-    'cvar'; alpha: CVaR level (fraction of the batch in the tail).
+    fail_penalty: the loss of a realization that failed or lost the arm;
+    aggregate: 'mean' or 'cvar'; alpha: CVaR level (fraction of the batch in
+    the tail); lost_threshold: [rad] |e1| after the start-up beyond which the
+    arm counts as lost (0 = off); transform: 'none' (the default here; the
+    tuning config's default is 'log'), 'log' or 'logratio' (module docstring).
     """
 
     n_steps: int

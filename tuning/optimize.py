@@ -299,7 +299,8 @@ class TrainResult:
     """best_theta: best-validation theta; best_val: its validation score (``validation_score``);
     best_iteration; theta: last theta; history: list of row dicts (one per
     iteration, plus iteration 0 = the start); skipped: iterations whose update
-    was skipped; stopped_early; iterations_done; opt_state."""
+    was skipped; stopped_early; iterations_done; opt_state; n_validations:
+    validations run (iteration 0's included)."""
 
     best_theta: dict
     best_val: float

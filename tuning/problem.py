@@ -41,7 +41,9 @@ def default_block(n_steps: int) -> int:
 class Problem:
     """cfg: base config (its [sim] gives dt, duration, noise, dtype); controller;
     space: the tuned gains; spec: the objective; block: checkpoint block (steps);
-    checkpoint: rematerialize blocks in the gradient (False only for tests)."""
+    checkpoint: rematerialize blocks in the gradient (False only for tests);
+    grad_mode: 'reverse' (value_and_grad) or 'forward' (one jvp per tuned
+    scalar, constant memory)."""
 
     cfg: Config
     controller: str
