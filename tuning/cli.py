@@ -9,9 +9,10 @@
 Layers, each over the previous: ``tuning.config.DEFAULTS``; the ``--quick``
 preset (``tuning/configs/quick.toml``); the ``--tuning`` file; the options
 ``--iterations --batch --duration --seed --controller``.  ``--config`` is the
-simulation config (MODEL.md sec. 6) whose scenario is tuned; its [sim] dt,
-dtype and noise apply, its [sim] duration does not (the tuning horizon is
-``[tuning] duration``).
+simulation config (MODEL.md sec. 6) whose scenario is tuned; its [sim] dt
+and dtype apply, its [sim] noise only where the distribution's ``[noise]
+enabled`` is unset (``robustness`` sets it on), its [sim] duration never (the
+tuning horizon is ``[tuning] duration``).
 
 Registered into ``hydrojax`` by ``add_tune_parser(subparsers)``; also runs as
 ``python -m tuning.cli``.
@@ -36,7 +37,9 @@ def add_tune_parser(subparsers) -> argparse.ArgumentParser:
                     "compare with the Table 2 gains and equal-budget random search / CEM on held-out "
                     "realizations. Writes OUT/tuned_gains.toml, history.csv, report.md and plots.")
     p.add_argument("--config", metavar="F.toml", type=Path, default=None,
-                   help="simulation config (MODEL.md sec. 6) whose scenario is tuned")
+                   help="simulation config (MODEL.md sec. 6) whose scenario is tuned; its [sim] dt and dtype apply, "
+                        "[sim] noise only where the distribution's [noise] enabled is unset (robustness sets "
+                        "it on), [sim] duration never (the horizons are the tuning config's)")
     p.add_argument("--tuning", metavar="F.toml", type=Path, default=None,
                    help="tuning config ([tuning] [objective] [bounds] [optimizer] [validation] [evaluation] "
                         "[baseline]; see tuning/config.py)")
