@@ -144,6 +144,24 @@ def test_valve_range_and_pressures_must_be_ordered():
     _raises({"plant": {"Pr": 6e6}}, "Ps", "Pr")
 
 
+def test_the_nominal_model_pressures_must_be_ordered_too():
+    """The controller's model is checked like the plant: its Ps must exceed its Pr."""
+    _raises({"nominal": {"Pr": 6e6}}, "[nominal] Ps = 5000000.0 must exceed Pr = 6000000.0")
+    _raises({"nominal": {"Ps": 1e5, "Pr": 1e5}}, "[nominal] Ps", "Pr")
+    hj.load_config(overrides={"nominal": {"Ps": 2e5, "Pr": 1e5}})  # ordered: accepted
+
+
+@pytest.mark.parametrize("section,key", [("plant", "Pr"), ("nominal", "Pr"), ("plant", "JL"), ("plant", "Ctl"),
+                                         ("plant", "Bv"), ("plant", "Fc"), ("scenario", "sigma_P"),
+                                         ("scenario", "fd_freq"), ("scenario", "cmd_freq"), ("gains", "g_dc")])
+def test_physically_nonnegative_values_refuse_a_negative_one(section, key):
+    """MODEL.md sec. 6: a return pressure, mass, leakage, friction, noise std or frequency
+    is never negative (0 allowed): the schema says so, and the config refuses -1."""
+    assert SCHEMA[section][key][2] == "nonneg"
+    _raises({section: {key: -1.0}}, f"[{section}] {key}", ">= 0")
+    hj.load_config(overrides={section: {key: 0.0}})
+
+
 def test_params_of_unknown_controller_is_a_config_error():
     with pytest.raises(hj.ConfigError, match="C4"):
         hj.default_config().params("C4")
