@@ -128,6 +128,45 @@ def test_round_trip_and_digest():
     assert _dist(tomllib.loads(pj.to_toml())).entries == pj.entries
 
 
+def test_every_law_field_round_trips_and_the_description_is_not_in_the_digest():
+    """distribution.toml (what a sweep writes, and regenerates from) keeps every field of
+    every law -- a normal's min and max, common, [noise] -- and the digest that decides
+    resume ignores the free-text description only."""
+    table = {"distribution": {"name": "x", "description": "first"},
+             "plant": {"beta": {"law": "normal", "mean": 1.2e9, "std": 2e8, "min": 6e8, "max": 1.8e9},
+                       "Ctl": {"law": "lognormal", "mu": -26.6, "sigma": 0.3},
+                       "Bv": {"law": "scale", "lo": [0.5, 0.8], "hi": [2.0, 1.2], "common": True}},
+             "scenario": {"q0": {"per_joint": [{"law": "offset", "lo": -0.05, "hi": 0.05}, {"law": "nominal"}]}},
+             "noise": {"enabled": False, "seed": 7, "common": True}}
+    d = _dist(table)
+    again = _dist(tomllib.loads(d.to_toml()))
+    assert again.entries == d.entries and again.noise == d.noise and again.digest() == d.digest()
+    beta = again.entry("beta").laws[0]
+    assert (beta.lo, beta.hi) == (6e8, 1.8e9) and again.entry("Bv").common
+    reworded = _dist({**table, "distribution": {"name": "x", "description": "second"}})
+    assert reworded.digest() == d.digest()
+    for change in ({"max": 1.7e9}, {"min": 7e8}):
+        other = {**table, "plant": {**table["plant"], "beta": {**table["plant"]["beta"], **change}}}
+        assert _dist(other).digest() != d.digest(), change
+
+
+def test_noise_seed_is_a_31_bit_number():
+    assert _dist({"noise": {"seed": 2 ** 31 - 1}}).noise.seed == 2 ** 31 - 1
+    for bad in (2 ** 31, 2 ** 40, -1, 1.5, True):
+        with pytest.raises(ConfigError, match=r"\[noise\] seed = .*\[0, 2\^31\)"):
+            _dist({"noise": {"seed": bad}})
+
+
+def test_drawn_supply_pressure_may_not_reach_the_drawn_return_pressure():
+    """Ps drawn down to exactly Pr's largest draw is refused (Ps must exceed Pr); just above passes."""
+    def table(ps_lo):
+        return {"plant": {"Ps": {"law": "uniform", "lo": ps_lo, "hi": 1e6},
+                          "Pr": {"law": "uniform", "lo": 0.0, "hi": 2e5}}}
+    with pytest.raises(ConfigError, match=r"\[plant.Ps\] / \[plant.Pr\].*\(2e\+05 <= 2e\+05 Pa\)"):
+        _dist(table(2e5))
+    _dist(table(2.0001e5))
+
+
 # ----------------------------------------------------------------------------- draws
 def test_laws_draw_what_they_say():
     n = 4000
