@@ -64,3 +64,24 @@ def test_device_count_must_be_a_whole_number_from_one(bad):
             host.device_count(str(bad))
     assert host.device_count("2") == 2
 
+
+
+def test_a_users_device_count_is_kept_and_never_repeated(monkeypatch):
+    """XLA_FLAGS's own device count wins over devices= and the default: exactly one such flag."""
+    monkeypatch.setattr(host, "_backend_started", lambda: False)
+    monkeypatch.setattr(host, "xla_knows", lambda flag: False)
+    for devices in (None, 5):
+        monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=3")
+        flags = host.configure_host(devices=devices)["xla_flags"].split()
+        assert [f for f in flags if "device_count" in f] == ["--xla_force_host_platform_device_count=3"]
+        assert flags == ["--xla_force_host_platform_device_count=3", "--xla_cpu_max_isa=AVX"]
+
+
+@pytest.mark.parametrize("flags, expect", [
+    ("--xla_cpu_max_isa=AVX512 --xla_cpu_max_isa=AVX", "cpu-no-fma"),
+    ("--xla_cpu_max_isa=AVX --xla_cpu_max_isa=AVX2", "cpu-fma"),
+    ("--xla_cpu_experimental_ynn_fusion_type= --xla_cpu_experimental_ynn_fusion_type=+dot", "cpu-fma")])
+def test_numerics_reads_the_last_setting_of_a_repeated_flag(monkeypatch, flags, expect):
+    """XLA applies the last of repeated flags; the resume digest must name what it ran."""
+    monkeypatch.setenv("XLA_FLAGS", flags)
+    assert host.numerics() == expect
