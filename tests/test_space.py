@@ -61,3 +61,17 @@ def test_space_errors_name_the_key():
         make_space(cfg, "C1", keys=["k1"], bounds={"k1": [2e4, 3e4]})
     with pytest.raises(hj.ConfigError, match=r"\[bounds\] wo1: not a tuned key"):
         make_space(cfg, "C1", keys=["k1"], bounds={"wo1": [1.0, 1e3]})
+
+
+def test_bounds_must_contain_the_starting_gain_on_both_sides():
+    """A box whose upper end is below the Table 2 gain (k1 = [80, 500]) is refused like
+    one whose lower end is above it; one that contains it is taken as given."""
+    cfg = hj.default_config()
+    with pytest.raises(hj.ConfigError, match=r"\[bounds\] k1 = \[\[10.0, 10.0\], \[300.0, 300.0\]\] does not "
+                                             r"contain the starting gain \[80.0, 500.0\]"):
+        make_space(cfg, "C1", keys=["k1"], bounds={"k1": [10.0, 300.0]})
+    with pytest.raises(hj.ConfigError, match=r"\[bounds\] G_W2 .*does not contain the starting gain 100.0"):
+        make_space(cfg, "C1", keys=["G_W2"], bounds={"G_W2": [1.0, 99.0]})
+    sp = make_space(cfg, "C1", keys=["k1"], bounds={"k1": [10.0, [600.0, 900.0]]})
+    np.testing.assert_array_equal(sp.lo["k1"], [10.0, 10.0])
+    np.testing.assert_array_equal(sp.hi["k1"], [600.0, 900.0])

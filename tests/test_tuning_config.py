@@ -53,3 +53,17 @@ def test_cheap_encoder_is_a_named_config():
     t = load_tuning(Path(__file__).resolve().parents[1] / "tuning" / "configs" / "cheap_encoder.toml")
     assert (t["tuning"]["max_capacity_ratio"], t["objective"]["transform"], t["optimizer"]["realization_clip"],
             t["validation"]["metric"]) == (0.9, "logratio", 2.0, "rms_e1_late")
+
+
+def test_positive_and_ordered_tuning_values_refuse_their_boundary():
+    """learning_rate, clip_norm, sat_scale and duration must be > 0 (0 refused); cem_elite
+    must be smaller than cem_population (equal refused)."""
+    for sec, key in (("optimizer", "learning_rate"), ("optimizer", "clip_norm"), ("objective", "sat_scale"),
+                     ("tuning", "duration")):
+        with pytest.raises(hj.ConfigError, match=rf"\[{sec}\] {key} = 0: must be > 0"):
+            load_tuning(overrides={sec: {key: 0}})
+    with pytest.raises(hj.ConfigError, match=r"\[baseline\] cem_elite = 4 must be smaller than cem_population = 4"):
+        load_tuning(overrides={"baseline": {"cem_elite": 4, "cem_population": 4}})
+    t = load_tuning(overrides={"baseline": {"cem_elite": 3, "cem_population": 4},
+                               "optimizer": {"learning_rate": 1e-6}})
+    assert t["baseline"]["cem_elite"] == 3 and t["optimizer"]["learning_rate"] == 1e-6
