@@ -79,3 +79,20 @@ def test_tuned_gains_toml_is_a_config_that_reproduces_the_gains(tmp_path):
         for k, v in tuned.items():
             np.testing.assert_array_equal(g[k], v)  # bitwise: TOML floats round-trip
         assert set(back.to_dict()) >= {"gains"}
+
+
+def test_history_csv_names_each_joints_column_and_leaves_missing_validations_empty(tmp_path):
+    """history.csv: a per-joint value j is in column <name>_<j+1> (joint 1, joint 2), floats
+    exactly (repr); an iteration without a validation leaves those cells empty."""
+    import csv
+    history = [{"iteration": 0, "loss": 1.0, "val_score": 1.0, "val_rms_e1_late": [1e-3, 2e-3],
+                "val_sat_fraction": [0.1, 0.2], "train_rms_e1_late": [3e-3, 4e-3]},
+               {"iteration": 1, "loss": 0.123456789012345, "train_rms_e1_late": [5e-3, 6e-3]}]
+    p = rp.write_history(tmp_path / "history.csv", history, 2)
+    rows = list(csv.DictReader(open(p)))
+    assert [r["iteration"] for r in rows] == ["0", "1"]
+    assert rows[0]["val_rms_e1_late_1"] == "0.001" and rows[0]["val_rms_e1_late_2"] == "0.002"
+    assert rows[0]["val_sat_fraction_2"] == "0.2" and rows[1]["train_rms_e1_late_2"] == "0.006"
+    assert rows[1]["val_rms_e1_late_1"] == "" and rows[1]["val_score"] == ""
+    assert float(rows[1]["loss"]) == 0.123456789012345
+    assert "val_rms_e1_late_0" not in rows[0] and "train_rms_e1_late_3" not in rows[0]
