@@ -415,3 +415,22 @@ def test_paper_figures_writes_nine_pngs_and_checks_its_input(tmp_path):
         plots.paper_figures(_fake_results(controllers=("C2", "C3")), tmp_path / "x")
     with pytest.raises(ValueError, match="fig99"):
         plots.paper_figures(_fake_results(), tmp_path / "x", names=["fig99"])
+
+
+def test_a_failure_that_is_not_bad_input_exits_1_and_ctrl_c_130(monkeypatch, capsys, tmp_path):
+    """The documented exit statuses: an OSError (a full disk) is status 1, not 2 (which says
+    "your input is wrong"), with one line on stderr; Ctrl-C is 130."""
+    def full_disk(args):
+        raise OSError(28, "No space left on device")
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    for handler, code, needle in ((full_disk, 1, "hydrojax simulate: error: [Errno 28] No space left on device"),
+                                  (interrupted, 130, "hydrojax simulate: interrupted")):
+        monkeypatch.setattr(cli, "_simulate", handler)
+        with pytest.raises(SystemExit) as info:
+            cli.main(["simulate", "--out", str(tmp_path / "o"), "-q"])
+        assert info.value.code == code
+        err = capsys.readouterr().err
+        assert err.strip() == needle and "Traceback" not in err
