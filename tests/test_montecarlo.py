@@ -342,3 +342,65 @@ def test_chosen_trajectories_map_back_to_realization_indices():
     got = dict(mc._chosen(res, "C1"))
     # healthy scores: 1 (1), 2 (2), 3 (4), 0.5 (5), 4 (6): worst 6, (lower) median 2, first failure 0
     assert got == {"worst": 6, "median": 2, "first_failure": 0}
+
+
+def test_load_sweep_restores_the_pins_and_resimulate_refuses_indices_outside(tmp_path):
+    """A sweep read back from its files knows its pinned values (so a re-simulation of a
+    pinned realization is that realization), and only realizations 0..n-1 can be re-simulated
+    (checked before anything is compiled)."""
+    from test_sweep_summary import synthetic_result
+
+    from hydrojax import sweep_summary as ss
+    res, manifest = synthetic_result(tmp_path)
+    ss.write_files(res, manifest, 4)
+    back = mc.load_sweep(tmp_path)
+    assert back.seed == 11 and back.n == 4 and back.controllers == ("C1", "C2")
+    assert list(back.pins) == [1] and list(back.pins[1]) == ["beta"] and float(back.pins[1]["beta"]) == 1e14
+    np.testing.assert_array_equal(back.metrics["C2"]["p_min"], res.metrics["C2"]["p_min"])
+    np.testing.assert_array_equal(back.capacity_ratio, res.capacity_ratio)
+    for bad in ([4], [0, 4], [-1]):
+        with pytest.raises(ValueError, match=r"indices must lie in 0\.\.3"):
+            mc.resimulate(back, "C1", bad)
+
+
+def test_a_pin_at_index_n_is_outside_the_sweep(monkeypatch):
+    from hydrojax import ConfigError
+
+    monkeypatch.setattr(mc, "_engine", lambda *a, **k: (_ for _ in ()).throw(AssertionError("compiled")))
+    for i in (4, -1):
+        with pytest.raises(ConfigError, match=rf"pin: realization {i} is outside 0\.\.3"):
+            mc.sweep(controllers="C1", n=4, duration=0.01, pin={i: {"beta": 1e9}}, traces=False, plots=False,
+                     distribution={"plant": {"beta": {"law": "scale", "lo": 0.5, "hi": 2}}})
+
+
+def test_sweep_command_passes_every_option_and_exits_2_on_bad_input(monkeypatch, capsys):
+    """`hydrojax sweep` hands each option to montecarlo.sweep unchanged; a ConfigError or a
+    SweepError is one line on stderr and exit status 2."""
+    from hydrojax import ConfigError, sweep_cli
+    seen = []
+
+    def fake(**kw):
+        seen.append(kw)
+        if kw["n"] == 13:
+            raise ConfigError("[plant.beta] bad")
+        if kw["n"] == 14:
+            raise mc.SweepError("DIR holds blocks of a different sweep")
+        return None
+
+    monkeypatch.setattr(sweep_cli, "sweep", fake)
+    argv = ["sweep", "--controller", "C1,C3", "--n", "12", "--distribution", "d.toml", "--config", "c.toml",
+            "--duration", "0.5", "--seed", "11", "--dtype", "float32", "--block", "6", "--out", "o",
+            "--trace-every", "7", "--no-traces", "--no-plots", "--overwrite", "--quiet"]
+    assert mc.main(argv) == 0
+    assert seen[-1] == dict(config="c.toml", distribution="d.toml", controllers="C1,C3", n=12, seed=11, block=6,
+                            out="o", duration=0.5, dtype="float32", progress=False, traces=False, trace_every=7,
+                            plots=False, overwrite=True)
+    assert mc.main(["sweep", "--out", "o"]) == 0
+    assert seen[-1] == dict(config=None, distribution="robustness", controllers="C1", n=4096, seed=None,
+                            block=mc.DEFAULT_BLOCK, out="o", duration=None, dtype=None, progress=True, traces=True,
+                            trace_every=None, plots=True, overwrite=False)
+    capsys.readouterr()
+    for n, needle in ((13, "[plant.beta] bad"), (14, "different sweep")):
+        assert mc.main(["sweep", "--n", str(n), "--out", "o", "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("hydrojax sweep: error: ") and needle in err and err.count("\n") == 1

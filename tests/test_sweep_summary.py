@@ -6,6 +6,35 @@ import numpy as np
 from hydrojax import sweep_summary as ss
 
 
+def synthetic_result(out, n=4, seed=11):
+    """A finished two-controller sweep with distinct failures per controller and a pin (no simulation)."""
+    import hydrojax as hj
+    from hydrojax import distributions as dd
+    cfg = hj.default_config().with_sim(duration=0.02, seed=seed)
+    dist = dd.load_distribution({"distribution": {"name": "tiny"},
+                                 "plant": {"beta": {"law": "scale", "lo": 0.9, "hi": 1.1}},
+                                 "scenario": {"q0": {"law": "offset", "lo": -0.01, "hi": 0.01}}}, cfg)
+    rng = np.random.default_rng(3)
+    params = {"beta": rng.uniform(1e9, 1.4e9, n), "q0": rng.uniform(0.1, 1.0, (n, 2))}
+    params["beta"][1] = 1e14
+    finite = {"C1": np.array([True, False, True, True]), "C2": np.array([True, False, False, True])}
+    reason = {c: np.where(f, "ok", "non-finite state") for c, f in finite.items()}
+    ftime = {"C1": np.array([np.nan, 0.0125, np.nan, np.nan]), "C2": np.array([np.nan, 0.0031, 0.0187, np.nan])}
+    ratio = rng.uniform(0.5, 1.5, (n, 2))
+    metrics, summary = {}, {}
+    for c in finite:
+        m = _metrics(rng, n)
+        metrics[c] = {k: np.where(finite[c].reshape((n,) + (1,) * (v.ndim - 1)), v, np.nan) for k, v in m.items()}
+        summary[c] = ss.summarize(metrics[c], finite[c], reason[c], ratio)
+        summary[c]["sensitivity"] = ss.sensitivity(params, metrics[c], finite[c])
+    res = ss.SweepResult(controllers=("C1", "C2"), n=n, seed=seed, params=params, metrics=metrics, finite=finite,
+                         fail_reason=reason, fail_time=ftime, summary=summary, traces=None, config=cfg,
+                         distribution=dist, out=out, pins={1: {"beta": np.asarray(1e14)}},
+                         capacity_ratio=ratio)
+    manifest = {"config_sha256": "a" * 64, "distribution_sha256": "b" * 64, "numerics": "cpu-no-fma", "seed": seed}
+    return res, manifest
+
+
 def _metrics(rng, n):
     return {m: rng.lognormal(-6, 1, (n, 2)) if m in ss.JOINT_METRICS else rng.uniform(1e5, 2e7, n)
             for m in ss.METRICS}
@@ -81,3 +110,43 @@ def test_within_capacity_percentiles_are_numpys():
     x = m["rms_e1_late"][sel]
     for q in (50, 95):
         np.testing.assert_array_equal(s["within_capacity"]["rms_e1_late"][f"p{q}"], np.percentile(x, q, 0))
+
+
+def test_written_files_hold_each_controllers_columns_the_seed_and_the_pins(tmp_path):
+    """write_files: realizations.npz/.csv carry every controller's own columns (fail_time
+    included), sweep.json the seed and the pinned values, summary.md a regenerate command
+    with the seed; config.toml and distribution.toml load back to what ran; no temp file."""
+    import tomllib
+
+    import hydrojax as hj
+    from hydrojax import distributions as dd
+    res, manifest = synthetic_result(tmp_path)
+    ss.write_files(res, manifest, 4)
+    z = np.load(tmp_path / "realizations.npz")
+    for c in res.controllers:
+        np.testing.assert_array_equal(z[f"{c}_fail_time"], res.fail_time[c])
+        np.testing.assert_array_equal(z[f"{c}_finite"], res.finite[c])
+        np.testing.assert_array_equal(z[f"{c}_rms_e1_late"], res.metrics[c]["rms_e1_late"])
+    np.testing.assert_array_equal(z["param_q0"], res.params["q0"])
+    np.testing.assert_array_equal(z["index"], np.arange(4))
+    rows = (tmp_path / "realizations.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    assert len(rows) == 5 and header[:4] == ["index", "param_beta", "param_q0_1", "param_q0_2"]
+    row2 = dict(zip(header, rows[3].split(",")))  # realization 2: C1 healthy, C2 failed at 0.0187 s
+    assert (row2["C1_fail_time"], row2["C2_fail_time"], row2["C2_finite"]) == ("nan", "0.0187", "false")
+    info = json.loads((tmp_path / "sweep.json").read_text())
+    assert info["seed"] == 11 and info["n"] == 4 and info["controllers"] == ["C1", "C2"]
+    assert info["pins"] == {"1": {"beta": 1e14}} and info["manifest"] == manifest
+    assert "--n 4 --seed 11 --out NEW_DIR" in info["command"]
+    md = (tmp_path / "summary.md").read_text()
+    assert "--controller C1,C2 --n 4 --seed 11 --out NEW_DIR" in md
+    assert "| C2 | 0.5 | 2 / 4 | non-finite state: 2 |" in md
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["C2"]["n_failed"] == 2 and summary["C1"]["failure_rate"] == 0.25
+    back = hj.load_config(tmp_path / "config.toml")
+    assert back.to_toml() == res.config.to_toml() and back.sim["seed"] == 11
+    dist = dd.load_distribution(tmp_path / "distribution.toml", back)
+    assert dist.digest() == res.distribution.digest() and dist.name == "tiny"
+    assert tomllib.loads((tmp_path / "config.toml").read_text())["sim"]["duration"] == 0.02
+    assert not (tmp_path / "traces.npz").exists()
+    assert not [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
