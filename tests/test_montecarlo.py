@@ -52,6 +52,10 @@ SCRIPT = textwrap.dedent(r'''
         ran = []
         mc.sweep(block=4, out=root / "resumed", pin=pin, after_block=ran.append, **common)
         info["resumed_ran"] = ran
+        ran = []  # the finished sweep run again: every block (the short last one too) is reused
+        mc.sweep(block=4, out=root / "resumed", pin=pin, after_block=ran.append, **common)
+        info["rerun_ran"] = ran
+        mc.sweep(block=3, out=root / "b3", pin=pin, **common)        # rounded up to 4: 2 per device
     else:
         mc.sweep(block=4, out=root / "one_b4", pin=pin, **common)    # 4 per device
         dist = root / "custom.toml"
@@ -94,6 +98,11 @@ SCRIPT = textwrap.dedent(r'''
         info["resim_equal"] = all(np.array_equal(r["metrics"][m], res.metrics["C3"][m][[8, 2]])
                                   for m in mc.METRICS)
         info["resim_shape"] = list(r["e1"].shape)
+        # a pinned realization re-simulated from the files is the pinned one (same engine as above)
+        pinned = mc.load_sweep(root / "one_b4")
+        r = mc.resimulate(pinned, "C1", [3, 7], record_every=1)
+        info["resim_pinned"] = {"finite": r["finite"].tolist(), "fail_time": r["fail_time"].tolist(),
+                                "stored": pinned.fail_time["C1"][[3, 7]].tolist()}
         # realization 6 of the CLI sweep, rebuilt through the Config path and run by the core
         import hydrojax as hj
         z = np.load(root / "cli" / "realizations.npz")
@@ -210,6 +219,25 @@ def test_resume_after_interruption_gives_the_same_files(runs):
     assert Path("blocks/block_000002.npz") in files and Path("summary.md") in files
     for f in files:
         assert (a / f).read_bytes() == (b / f).read_bytes(), f
+
+
+def test_a_finished_sweep_run_again_recomputes_nothing(runs):
+    root, info = runs
+    assert info["two"]["rerun_ran"] == []  # the last block (2 realizations of 10) is reused too
+
+
+def test_a_block_size_is_rounded_up_to_whole_blocks_per_device(runs):
+    root, _ = runs
+    assert json.loads((root / "b3" / "blocks" / "manifest.json").read_text())["block"] == 4
+    assert sorted(p.name for p in (root / "b3" / "blocks").glob("block_*")) == [f"block_00000{j}.npz" for j in range(3)]
+    _assert_same_arrays(_npz(root / "b3" / "realizations.npz"), _npz(root / "b4" / "realizations.npz"))
+
+
+def test_resimulating_a_pinned_realization_uses_its_pinned_values(runs):
+    _, info = runs
+    r = info["one"]["resim_pinned"]
+    assert r["finite"] == [False, False]  # beta = 1e14 fails, q0 over centre fails at t = 0
+    assert r["fail_time"] == r["stored"] and r["fail_time"][1] == 0.0
 
 
 def test_resume_refuses_a_different_sweep(runs, tmp_path):
