@@ -432,3 +432,27 @@ def test_sweep_command_passes_every_option_and_exits_2_on_bad_input(monkeypatch,
         assert mc.main(["sweep", "--n", str(n), "--out", "o", "--quiet"]) == 2
         err = capsys.readouterr().err
         assert err.startswith("hydrojax sweep: error: ") and needle in err and err.count("\n") == 1
+
+
+def test_the_written_config_states_the_noise_the_distribution_decided(tmp_path):
+    """The distribution's [noise] enabled decides whether a sweep draws sensor noise; the
+    DIR/config.toml it writes (what regenerates the sweep) says what ran, not what the
+    --config said, and its metrics are those of that setting."""
+    import hydrojax as hj
+    from hydrojax import distributions as dd
+
+    beta = {"beta": {"law": "scale", "lo": 0.9, "hi": 1.1}}
+    cfg = hj.default_config().with_sim(noise=True)
+    res = mc.sweep(config=cfg, distribution={"noise": {"enabled": False}, "plant": beta}, controllers="C1", n=2,
+                   duration=0.002, out=tmp_path / "off", traces=False, plots=False, progress=False)
+    assert res.config.sim["noise"] is False
+    back = hj.load_config(tmp_path / "off" / "config.toml")
+    assert back.sim["noise"] is False
+    dist = dd.load_distribution(tmp_path / "off" / "distribution.toml", back)
+    assert dist.noise_enabled(back) is False
+    # the same realizations with the noise on differ: the setting is not a label only
+    on = mc.sweep(config=cfg, distribution={"noise": {"enabled": True}, "plant": beta}, controllers="C1", n=2,
+                  duration=0.002, out=tmp_path / "on", traces=False, plots=False, progress=False)
+    assert hj.load_config(tmp_path / "on" / "config.toml").sim["noise"] is True
+    # (the valve saturates at the start, so only the command sees it in 20 steps)
+    assert not np.array_equal(on.metrics["C1"]["max_abs_tau"], res.metrics["C1"]["max_abs_tau"])
