@@ -32,6 +32,7 @@ def test_heldout_statistics_and_the_within_capacity_column():
     assert "within capacity / Table 2" in table and table.splitlines()[-1].count("0.5, 0.5") == 3
     assert "within capacity" not in rp.results_table({"Table 2": ev.statistics(m)})
 
+
 def test_heldout_statistics_exclude_failures_from_saturation_and_report_the_worst():
     rng = np.random.default_rng(11)
     n = 30
@@ -46,6 +47,7 @@ def test_heldout_statistics_exclude_failures_from_saturation_and_report_the_wors
     np.testing.assert_allclose(st["sat_fraction"]["p95"], np.percentile(sat[~failed], 95, 0), rtol=1e-14)
     np.testing.assert_array_equal(st["rms_e1_late"]["worst"], rms[~failed].max(0))
     np.testing.assert_array_equal(st["rms_e1_late"]["p50"], np.percentile(rms[~failed], 50, 0))
+
 
 def test_alive_under_every_gain_set_is_one_set_of_realizations():
     rng = np.random.default_rng(5)
@@ -68,6 +70,7 @@ def test_alive_under_every_gain_set_is_one_set_of_realizations():
     assert st["tuned"]["n_common"] == n - 4
     last = rp.results_table(st).splitlines()[-1]
     assert "alive under every gain set / Table 2" in rp.results_table(st) and "| 0.25, 0.25 |" in last
+
 
 def test_tuned_gains_toml_is_a_config_that_reproduces_the_gains(tmp_path):
     cfg = hj.default_config()

@@ -31,6 +31,7 @@ def test_loss_terms_and_lost_or_failed_realizations():
         loss, _, excluded = ob.realization_loss(spec, refs, a, jnp.asarray(failed))
         assert float(loss) == 7.0 and bool(excluded)
 
+
 def test_extra_fn_accumulates_the_documented_windows():
     N, k0 = 12, 4
     spec = ob.ObjectiveSpec(n_steps=N, n_startup=k0, sat_scale=2.0)
@@ -56,6 +57,7 @@ def test_extra_fn_accumulates_the_documented_windows():
     np.testing.assert_allclose(raw["chatter"], (np.diff(un, axis=0)[k0:] ** 2).sum(0) / (N - k0 - 1), rtol=1e-14)
     np.testing.assert_allclose(acc.emax, np.abs(e1[k0:]).max(0), rtol=0)
 
+
 def test_logratio_transform_is_scale_free_and_log1p_is_flat_far_below_table_2():
     refs = ob.Refs(track=jnp.asarray([4.0, 2.0]), sat=jnp.asarray(1.0), effort=jnp.asarray(1.0),
                    chatter=jnp.asarray(1.0))
@@ -78,6 +80,7 @@ def test_logratio_transform_is_scale_free_and_log1p_is_flat_far_below_table_2():
     assert "logratio" in ob.TRANSFORMS and load_tuning(overrides={"objective": {"transform": "logratio"}})
     with pytest.raises(hj.ConfigError, match=r"\[objective\] transform"):
         load_tuning(overrides={"objective": {"transform": "sqrt"}})
+
 
 def test_cvar_weights_are_the_empirical_cvar():
     rng = np.random.default_rng(0)

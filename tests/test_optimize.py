@@ -53,6 +53,7 @@ def test_validation_score_is_the_heldout_metric_against_table_2():
     with pytest.raises(hj.ConfigError, match=r"\[validation\] metric = 'p95'; allowed: objective, rms_e1_late"):
         load_tuning(overrides={"validation": {"metric": "p95"}})
 
+
 def test_realization_clip_caps_an_exploding_gradient_at_a_multiple_of_the_median():
     g = {"a": jnp.asarray([[3.0, 4.0], [0.6, 0.8], [1e5, 0.0], [np.nan, 1.0], [1.2, 1.6]]),
          "b": jnp.asarray([0.0, 0.0, 0.0, 0.0, 0.0])}
@@ -68,6 +69,7 @@ def test_realization_clip_caps_an_exploding_gradient_at_a_multiple_of_the_median
         opt.OptimizerConfig(realization_clip=-1.0)
     with pytest.raises(hj.ConfigError, match=r"\[optimizer\] realization_clip"):
         load_tuning(overrides={"optimizer": {"realization_clip": -2.0}})
+
 
 @pytest.fixture(scope="module")
 def tiny():
@@ -85,10 +87,12 @@ def tiny():
                                                "update", "state0"])(
         cfg, space, prob, params_b, keys, theta0, refs, update, state0)
 
+
 def _mean_loss(t, theta, params_b=None, keys=None):
     losses, _ = t.prob.forward_fn()(theta, t.params_b if params_b is None else params_b,
                                     t.keys if keys is None else keys, t.refs)
     return float(jnp.mean(losses))
+
 
 def test_gradient_matches_central_finite_differences(tiny):
     t = tiny
@@ -122,6 +126,7 @@ def test_gradient_matches_central_finite_differences(tiny):
             errs.append(abs((_mean_loss(t, plus) - _mean_loss(t, minus)) / (2 * h) - ad))
         assert min(errs) <= 1e-4 * abs(ad) + 1e-7 * gnorm, (names[int(np.argmax(np.abs(d)))], ad, errs)
 
+
 def test_gradient_with_and_without_checkpointing_agree(tiny):  # a second gradient compile (~30 s)
     t = tiny
     _, _, info = t.update(t.theta0, t.state0, t.params_b, t.keys, t.refs)
@@ -132,6 +137,7 @@ def test_gradient_with_and_without_checkpointing_agree(tiny):  # a second gradie
     g_ck = np.asarray(t.space.ravel(info["grad"]))
     assert np.max(np.abs(g_nock - g_ck)) <= 1e-12 * np.max(np.abs(g_ck))
     assert abs(float(jnp.mean(losses)) - float(info["loss"])) <= 1e-14 * abs(float(info["loss"]))
+
 
 def test_update_on_the_bound_stays_in_the_box(tiny):
     t = tiny
@@ -145,10 +151,12 @@ def test_update_on_the_bound_stays_in_the_box(tiny):
         moved = any(np.any(np.asarray(theta[k]) != np.asarray(edge[k])) for k in t.space.keys)
         assert moved  # the coordinates whose gradient points inside did move
 
+
 def _poison(params_b, i, beta=1e16):
     b = np.asarray(params_b.plant.beta).copy()
     b[i] = beta
     return dataclasses.replace(params_b, plant=dataclasses.replace(params_b.plant, beta=jnp.asarray(b)))
+
 
 def test_a_diverging_realization_never_poisons_the_gains(tiny):
     t = tiny
@@ -170,14 +178,17 @@ def test_a_diverging_realization_never_poisons_the_gains(tiny):
     np.testing.assert_array_equal(np.asarray(t.space.ravel(theta2)), np.asarray(t.space.ravel(t.theta0)))
     same(state2, t.state0)
 
+
 def _setup(t, draw_batch, patience=0, fingerprint="tiny"):
     return opt.TrainSetup(problem=t.prob, optimizer=OC, draw_batch=draw_batch, params_v=t.params_b, keys_v=t.keys,
                           refs=t.refs, iterations=ITERS, val_every=2, patience=patience, checkpoint_every=2,
                           fingerprint=fingerprint)
 
+
 def _strip(history):
     """The history without its timings, as text (NaN == NaN there)."""
     return json.dumps(without_timings(history), sort_keys=True)
+
 
 def test_resume_equals_an_uninterrupted_run(tiny, tmp_path):
     t = tiny
@@ -203,6 +214,7 @@ def test_resume_equals_an_uninterrupted_run(tiny, tmp_path):
     assert resumed.best_val == full.best_val and resumed.best_iteration == full.best_iteration
     assert _strip(resumed.history) == _strip(full.history)
 
+
 def test_a_few_iterations_lower_the_training_loss(tiny):
     t = tiny
     res = opt.train(_setup(t, lambda i: (t.params_b, t.keys)), t.theta0)
@@ -217,6 +229,7 @@ def test_a_few_iterations_lower_the_training_loss(tiny):
     for k in t.space.keys:
         assert np.all(np.asarray(g[k]) >= t.space.lo[k]) and np.all(np.asarray(g[k]) <= t.space.hi[k])
     assert math.isfinite(res.best_val)
+
 
 def test_quick_preset_iterations_lower_the_training_loss():
     """Three iterations of the --quick preset's own problem (2 s horizon from the paper's
@@ -234,6 +247,7 @@ def test_quick_preset_iterations_lower_the_training_loss():
     after = float(jnp.mean(fwd(res.theta, *batch, s.refs)[0]))
     assert res.skipped == [] and abs(before - res.history[1]["loss"]) < 1e-12 * before
     assert after < 0.9 * before, (before, after)  # 0.98 -> 0.70 here
+
 
 SHARD_SCRIPT = r'''
 import sys, math
@@ -267,6 +281,7 @@ np.savez(sys.argv[1], losses=np.asarray(losses), gnorm=np.asarray(info["grad_nor
          **{"theta_" + k: np.asarray(v) for k, v in theta.items()})
 '''
 
+
 def test_tuning_batches_split_over_two_host_devices_equal_one_device(tmp_path):
     """`hydrojax tune` runs with one host device per core: the update and the
     forward pass shard the batch 2 + 2 and give the one-device numbers."""
@@ -289,6 +304,7 @@ def test_tuning_batches_split_over_two_host_devices_equal_one_device(tmp_path):
         np.testing.assert_allclose(out[2][k], out[1][k], rtol=1e-12 if k in ("losses", "gnorm") else 1e-9,
                                    atol=1e-14, err_msg=k)
 
+
 def _fake_update():
     space = GainSpace(keys=("k1",), lo={"k1": np.array([0.1, 0.1])}, hi={"k1": np.array([10.0, 10.0])},
                       init={"k1": np.array([1.0, 1.0])})
@@ -304,8 +320,10 @@ def _fake_update():
     o = opt.make_optimizer(opt.OptimizerConfig(warmup=0, schedule="constant"), 10)
     return opt.make_update(prob, o), o, space
 
+
 def _batch(loss, g, excl):
     return {"loss": jnp.asarray(loss, jnp.float64), "g": jnp.asarray(g, jnp.float64), "excl": jnp.asarray(excl)}
+
 
 def test_excluded_realizations_give_no_gradient_and_a_skipped_update_changes_nothing():
     update, o, space = _fake_update()
@@ -328,7 +346,9 @@ def test_excluded_realizations_give_no_gradient_and_a_skipped_update_changes_not
     assert bool(info["applied"]) and int(info["n_dropped"]) == 1
     np.testing.assert_array_equal(info["grad"]["k1"], [3.0, 4.0])
 
+
 SCORES = [1.0, 0.5, 0.7, 0.4, 0.6, 0.6, 0.3, 0.2, 0.1]  # validation score after iteration i
+
 
 def _scripted(monkeypatch, patience=2, iterations=8, crash_at=None):
     def update(theta, opt_state, params_b, keys, refs):
@@ -353,7 +373,9 @@ def _scripted(monkeypatch, patience=2, iterations=8, crash_at=None):
                  keys_v=None, refs=None, iterations=iterations, val_every=1, patience=patience, checkpoint_every=1,
                  fingerprint="scripted")
 
+
 THETA0 = {"k1": jnp.zeros(2)}
+
 
 def test_best_validation_and_early_stopping_follow_the_scores(monkeypatch):
     r = opt.train(_scripted(monkeypatch), THETA0)
@@ -363,6 +385,7 @@ def test_best_validation_and_early_stopping_follow_the_scores(monkeypatch):
     np.testing.assert_array_equal(r.theta["k1"], [5.0, 5.0])
     r = opt.train(_scripted(monkeypatch, patience=0), THETA0)  # never stops: the best is the last, 0.1 at 8
     assert (r.best_iteration, r.best_val, r.iterations_done, r.stopped_early) == (8, 0.1, 8, False)
+
 
 def test_resume_keeps_the_early_stopping_counter(monkeypatch, tmp_path):
     full = opt.train(_scripted(monkeypatch), THETA0, checkpoint_dir=tmp_path / "a")

@@ -22,6 +22,7 @@ def test_realizations_depend_only_on_seed_and_index():
     # the controller keeps its nominal model
     np.testing.assert_array_equal(a.nominal.beta, np.full(4, cfg.nominal["beta"]))
 
+
 def test_within_capacity_screens_realizations_by_seed_and_index_only():
     from hydrojax import capacity
     from tuning.realizations import within_capacity

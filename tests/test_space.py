@@ -31,6 +31,7 @@ def test_space_box_defaults_and_rk4_limit():
     # C2 starts from its own k3 (350)
     np.testing.assert_array_equal(make_space(cfg, "C2").init["k3"], [350.0, 350.0])
 
+
 def test_huge_steps_never_leave_the_box():
     space = make_space(hj.default_config(), "C1")
     theta = space.init_theta()
@@ -48,6 +49,7 @@ def test_huge_steps_never_leave_the_box():
     d = jax.grad(lambda t: jnp.sum(jnp.log(space.gains(t)["k1"])))(at_hi)
     np.testing.assert_allclose(d["k1"], [1.0, 1.0], rtol=1e-15)
     assert float(jnp.sum(jnp.abs(d["k2"]))) == 0.0
+
 
 def test_space_errors_name_the_key():
     cfg = hj.default_config()

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 
-import hydrojax as hj
 from tuning import cli as tcli
 from tuning import run as tr
 

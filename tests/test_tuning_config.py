@@ -28,6 +28,7 @@ def test_tuning_config_errors_name_the_key():
     assert quick.val_duration() == quick["tuning"]["duration"]  # 0 = the training horizon
     assert load_tuning().val_duration() == 20.0
 
+
 def test_default_preset_file_is_the_defaults_table():
     """tuning/configs/default.toml is DEFAULTS written out (what the README and
     `hydrojax tune` with no options run): every key, every value, nothing more."""
@@ -38,6 +39,7 @@ def test_default_preset_file_is_the_defaults_table():
     assert written == {s: dict(v) for s, v in DEFAULTS.items()}
     # the default run trains on short horizons and judges on the paper's 20 s
     assert written["tuning"]["duration"] < written["evaluation"]["duration"] == 20.0
+
 
 def test_cheap_encoder_is_a_named_config():
     from importlib import resources

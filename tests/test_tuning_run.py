@@ -30,6 +30,7 @@ def test_a_setup_the_arm_cannot_take_writes_no_output_folder(tmp_path):
     with pytest.raises(hj.ConfigError, match=r"--out .*afile is a file"):
         tune(hj.default_config(), load_tuning(preset="quick"), afile, progress=False)
 
+
 def test_resume_of_another_setup_is_refused_naming_what_changed(tmp_path):
     """--resume against a checkpoint of a different setup stops before anything is drawn or
     compiled, naming the changed settings; the same setup passes; an evaluation-only change
@@ -51,6 +52,14 @@ def test_resume_of_another_setup_is_refused_naming_what_changed(tmp_path):
         check_resumable(path, cfg, lr)
     with pytest.raises(hj.ConfigError, match=r"config \[scenario\] sigma_q"):
         check_resumable(path, cfg.with_values({"scenario": {"sigma_q": 1e-4}}), tcfg)
+    # validation decides the best gains and the early stop: part of what a checkpoint continues
+    with pytest.raises(hj.ConfigError, match=r"\[validation\] every: stored 2, now 3"):
+        check_resumable(path, cfg, load_tuning(overrides={"validation": {"every": 3}}, preset="quick"))
+    with pytest.raises(hj.ConfigError, match=r"\[tuning\] seed"):
+        check_resumable(path, cfg, load_tuning(overrides={"tuning": {"seed": 12345}}, preset="quick"))
+    # the baselines run after training, from their own budget: changing them resumes
+    check_resumable(path, cfg, load_tuning(overrides={"baseline": {"methods": ["random"]}}, preset="quick"))
+
 
 def test_validation_judges_gains_on_its_own_horizon_with_its_own_scales():
     """[validation] duration: the best gains (and early stopping, and the baselines'
@@ -99,6 +108,7 @@ def test_validation_judges_gains_on_its_own_horizon_with_its_own_scales():
     want, _ = draw(sc.dist, sc.cfg, sc.seeds["train"], idx[6:8])
     np.testing.assert_array_equal(sc.setup.draw_batch(3)[0].plant.JL, want.plant.JL)
     assert sc.setup.fingerprint != st.fingerprint
+
 
 def test_tune_resumed_after_a_crash_writes_the_files_of_an_uninterrupted_run(tmp_path, monkeypatch):
     """`hydrojax tune --resume` (the whole run, not only the training loop): a run that
