@@ -288,14 +288,19 @@ def test_tuning_batches_split_over_two_host_devices_equal_one_device(tmp_path):
     import os
     import subprocess
     import sys
-    out = {}
-    for nd in (1, 2):
+    procs = {}
+    for nd in (1, 2):  # started together: each spends most of its time compiling, on one core
         env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={nd}", JAX_PLATFORMS="cpu")
-        path = tmp_path / f"d{nd}.npz"
         script = SHARD_SCRIPT if nd == 2 else SHARD_SCRIPT.replace("assert len(jax.devices()) == 2", "").replace(
             "assert batch_sharding(4) is not None and batch_sharding(3) is None", "assert batch_sharding(4) is None")
-        subprocess.run([sys.executable, "-c", script, str(path), str(nd)], check=True, env=env, timeout=600)
-        out[nd] = dict(np.load(path))
+        procs[nd] = subprocess.Popen([sys.executable, "-c", script, str(tmp_path / f"d{nd}.npz"), str(nd)], env=env)
+    try:
+        for nd, proc in procs.items():
+            assert proc.wait(timeout=600) == 0, f"the {nd}-device run failed"
+    finally:
+        for proc in procs.values():
+            proc.kill()  # a no-op for a process that has exited
+    out = {nd: dict(np.load(tmp_path / f"d{nd}.npz")) for nd in (1, 2)}
     assert set(out[1]) == set(out[2])
     assert np.all(np.isfinite(out[1]["losses"])) and float(out[1]["gnorm"]) > 0
     # the batch reductions (gradient sum, global norm) may add in another order;
