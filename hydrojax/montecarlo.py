@@ -81,7 +81,7 @@ import numpy as np
 
 from . import io, sweep_store
 from .host import configure_host, numerics as _numerics
-from .sweep_store import fail_reasons
+from .sweep_store import SweepError, fail_reasons
 from .sweep_summary import JOINT_METRICS, METRICS, STATS, SweepResult, sensitivity, summarize, write_files
 
 __all__ = ["DEFAULT_BLOCK", "METRICS", "JOINT_METRICS", "STATS", "SweepResult", "SweepError", "configure_host",
@@ -92,9 +92,6 @@ _PLOTS = ("write_plots", "plot_cdf", "plot_sensitivity", "plot_worst")
 DEFAULT_BLOCK = 256  # realizations per block (all devices together)
 CHUNK_STEPS = 2000  # target steps per jitted call: progress granularity vs call overhead
 TRACE_EVERY = 100  # steps per record of the re-simulated trajectories
-
-
-SweepError = sweep_store.StoreError  # a sweep cannot run as asked (DIR holds blocks of a different sweep)
 
 
 def capacity_ratios(cfg, dist, seed: int, n: int, pins=None, chunk: int = 256) -> np.ndarray:

@@ -18,14 +18,14 @@ import numpy as np
 from . import io
 from .sweep_summary import METRICS
 
-__all__ = ["FORMAT", "StoreError", "manifest", "digest", "prepare_blocks_dir", "load_block", "block_record",
+__all__ = ["FORMAT", "SweepError", "manifest", "digest", "prepare_blocks_dir", "load_block", "block_record",
            "fail_reasons"]
 
 FORMAT = 1  # of the stored blocks: a change refuses to resume older ones
 
 
-class StoreError(RuntimeError):
-    """DIR holds blocks of a different sweep (``montecarlo.SweepError`` is this class)."""
+class SweepError(RuntimeError):
+    """A sweep cannot run as asked (e.g. DIR holds blocks of a different sweep)."""
 
 
 def fail_reasons() -> dict:
@@ -69,7 +69,7 @@ def prepare_blocks_dir(bdir: Path, manifest: dict, overwrite: bool, is_main: boo
             detail = "; ".join(f"{_WHAT.get(k, k)}: stored {old.get(k)!r}, now {manifest.get(k)!r}"
                                if k in ("seed", "controllers", "n", "block", "numerics", "hydrojax")
                                else f"{_WHAT.get(k, k)} differs" for k in diff)
-            raise StoreError(f"{bdir} holds blocks of a different sweep ({detail}). Resume needs the same "
+            raise SweepError(f"{bdir} holds blocks of a different sweep ({detail}). Resume needs the same "
                              "config, distribution, seed, controllers, n, block and dtype; use another --out "
                              "or pass --overwrite to discard the stored blocks")
     if is_main:
@@ -88,7 +88,7 @@ def load_block(path: Path, digest: str, start: int, count: int) -> Optional[dict
     except Exception:
         return None  # unreadable (should not happen: blocks are written atomically): recompute
     if str(d.get("_digest", "")) != digest:
-        raise StoreError(f"{path} was written by a different sweep (its digest does not match "
+        raise SweepError(f"{path} was written by a different sweep (its digest does not match "
                          f"{path.parent / 'manifest.json'}); use another --out or pass --overwrite")
     if int(d["_start"]) != start or d["index"].shape[0] != count:
         return None

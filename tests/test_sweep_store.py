@@ -9,7 +9,7 @@ import hydrojax as hj
 from hydrojax import distributions as dd
 from hydrojax import io
 from hydrojax import sweep_store as st
-from hydrojax.montecarlo import SweepError
+from hydrojax.sweep_store import SweepError
 
 
 def _manifest(**kw):
