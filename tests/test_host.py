@@ -48,7 +48,11 @@ def test_xla_flag_lookup_in_the_installed_jaxlib():
     ("--xla_cpu_max_isa=AVX", "cpu-no-fma"),
     ("--xla_cpu_max_isa=SSE4_2", "cpu-no-fma"),
     ("--xla_cpu_experimental_ynn_fusion_type=+dot", "cpu-fma"),
-    ("", "cpu-fma")])
+    ("", "cpu-fma"),
+    # XLA applies the last of repeated flags; the resume digest must name what it ran
+    ("--xla_cpu_max_isa=AVX512 --xla_cpu_max_isa=AVX", "cpu-no-fma"),
+    ("--xla_cpu_max_isa=AVX --xla_cpu_max_isa=AVX2", "cpu-fma"),
+    ("--xla_cpu_experimental_ynn_fusion_type= --xla_cpu_experimental_ynn_fusion_type=+dot", "cpu-fma")])
 def test_numerics_digest_names_fma_and_ynnpack(monkeypatch, flags, expect):
     monkeypatch.setenv("XLA_FLAGS", flags)
     assert host.numerics() == expect
@@ -65,7 +69,6 @@ def test_device_count_must_be_a_whole_number_from_one(bad):
     assert host.device_count("2") == 2
 
 
-
 def test_a_users_device_count_is_kept_and_never_repeated(monkeypatch):
     """XLA_FLAGS's own device count wins over devices= and the default: exactly one such flag."""
     monkeypatch.setattr(host, "_backend_started", lambda: False)
@@ -75,13 +78,3 @@ def test_a_users_device_count_is_kept_and_never_repeated(monkeypatch):
         flags = host.configure_host(devices=devices)["xla_flags"].split()
         assert [f for f in flags if "device_count" in f] == ["--xla_force_host_platform_device_count=3"]
         assert flags == ["--xla_force_host_platform_device_count=3", "--xla_cpu_max_isa=AVX"]
-
-
-@pytest.mark.parametrize("flags, expect", [
-    ("--xla_cpu_max_isa=AVX512 --xla_cpu_max_isa=AVX", "cpu-no-fma"),
-    ("--xla_cpu_max_isa=AVX --xla_cpu_max_isa=AVX2", "cpu-fma"),
-    ("--xla_cpu_experimental_ynn_fusion_type= --xla_cpu_experimental_ynn_fusion_type=+dot", "cpu-fma")])
-def test_numerics_reads_the_last_setting_of_a_repeated_flag(monkeypatch, flags, expect):
-    """XLA applies the last of repeated flags; the resume digest must name what it ran."""
-    monkeypatch.setenv("XLA_FLAGS", flags)
-    assert host.numerics() == expect
