@@ -82,7 +82,7 @@ def test_validation_judges_gains_on_its_own_horizon_with_its_own_scales():
     assert v["objective"] != opt.validate(ctx.problem, ctx.theta0, st.params_v, st.keys_v, st.refs)["objective"]
     # the baselines choose with the same validation (candidate 0 = Table 2)
     r = bl.random_search(ctx.problem, ctx.theta0, 1, 1, st.draw_batch(0), st.refs,
-                         lambda th: st.validate(th)["score"], 0)
+                         lambda ths: [v["score"] for v in st.validate_many(ths, 2)], 0)
     assert r.best_val == v["objective"]
     # scored on the held-out metric instead: Table 2 = 1 + its failure and loss shares' penalties
     rms = build(cfg, load_tuning(overrides={**over, "validation": {**over["validation"], "metric": "rms_e1_late"}}))

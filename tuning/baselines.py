@@ -16,6 +16,14 @@ the same training units and the same number of validations:
   training batch (the gradient run's batch of the same index), refits mean
   and std to the E best; the generation means are validated at evenly spaced
   generations and the best on validation wins.
+
+Candidates share compiled calls: a generation's (or the whole random
+search's) candidate x realization pairs run ``chunk`` at a time
+(``Problem.forward_many``), and so do the validations, which choose the
+result but never steer the search (CEM's are run after its last
+generation).  A realization's numbers do not depend on the call it is in:
+the same scores as one call per candidate, with whole blocks of
+realizations on every device instead of B / devices.
 """
 from __future__ import annotations
 
@@ -30,7 +38,7 @@ import numpy as np
 from .objective import aggregate_weights
 from .problem import Problem
 
-__all__ = ["BaselineResult", "random_search", "cem", "batch_objective"]
+__all__ = ["BaselineResult", "random_search", "cem", "batch_objective", "objective_of"]
 
 
 @dataclasses.dataclass
@@ -47,19 +55,27 @@ class BaselineResult:
     seconds: float
 
 
-def batch_objective(problem: Problem, theta, params_b, keys, refs) -> float:
-    """The aggregated objective (mean or CVaR, as the training) of ``theta`` on one batch."""
-    losses, _ = problem.forward_fn()(theta, params_b, keys, refs)
+def objective_of(spec, losses) -> float:
+    """The aggregated objective (mean or CVaR, as the training) of one batch's losses (B,)."""
+    losses = jnp.asarray(losses)
     ok = jnp.isfinite(losses)
-    w = aggregate_weights(problem.spec, losses, ok)
+    w = aggregate_weights(spec, losses, ok)
     return float(jnp.sum(jnp.where(ok, w * losses, 0.0)))
 
 
+def batch_objective(problem: Problem, theta, params_b, keys, refs) -> float:
+    """``objective_of`` ``theta``'s losses on one batch."""
+    losses, _ = problem.forward_fn()(theta, params_b, keys, refs)
+    return objective_of(problem.spec, losses)
+
+
 def random_search(problem: Problem, theta0, n_candidates: int, n_validate: int, train_batch, refs,
-                  validate: Callable, seed: int, log: Callable | None = None) -> BaselineResult:
+                  validate_many: Callable, seed: int, log: Callable | None = None,
+                  chunk: int = 256) -> BaselineResult:
     """Random search (see the module docstring); ``train_batch = (params_b, keys)`` is scored with
-    ``refs``; ``validate(theta) -> float`` is the gradient run's validation score
-    (``TrainSetup.validate``: the same realizations, horizon and metric)."""
+    ``refs``; ``validate_many(thetas) -> scores`` is the gradient run's validation score of each
+    gain set (``TrainSetup.validate_many``: the same realizations, horizon and metric);
+    ``chunk``: (candidate, realization) pairs per compiled call."""
     t0 = time.perf_counter()
     space = problem.space
     lo, hi = space.flat_log_bounds(problem.dtype)
@@ -68,33 +84,31 @@ def random_search(problem: Problem, theta0, n_candidates: int, n_validate: int, 
     flat = lo + (hi - lo) * u
     flat = flat.at[0].set(space.ravel(theta0))
     params_b, keys = train_batch
-    scores, hist = [], []
-    for c in range(n_candidates):
-        th = space.unravel(flat[c])
-        s = batch_objective(problem, th, params_b, keys, refs)
-        scores.append(s)
-        hist.append({"candidate": c, "train_objective": s})
+    thetas = [space.unravel(flat[c]) for c in range(n_candidates)]
+    losses, _ = problem.forward_many(thetas, params_b, keys, refs, chunk)
+    scores = [objective_of(problem.spec, losses[c]) for c in range(n_candidates)]
+    hist = [{"candidate": c, "train_objective": s} for c, s in enumerate(scores)]
     order = np.argsort(np.where(np.isfinite(scores), scores, np.inf), kind="stable")
     n_val = max(1, min(int(n_validate), n_candidates))
+    vals = validate_many([thetas[c] for c in order[:n_val]])
     best_val, best_c = np.inf, 0
-    for c in order[:n_val]:
-        v = validate(space.unravel(flat[c]))
+    for c, v in zip(order[:n_val], vals):
         hist[c]["val_score"] = v
         if v < best_val:
             best_val, best_c = v, int(c)
     if log:
         log(f"random search: {n_candidates} candidates x {len(keys)} realizations, {n_val} validated; "
             f"best candidate {best_c} (validation {best_val:.4g})")
-    return BaselineResult("random", space.unravel(flat[best_c]), float(best_val), hist,
+    return BaselineResult("random", thetas[best_c], float(best_val), hist,
                           n_forward=n_candidates * int(len(keys)), n_validations=n_val,
                           seconds=time.perf_counter() - t0)
 
 
 def cem(problem: Problem, theta0, n_generations: int, population: int, elite: int, init_std: float,
-        n_validate: int, draw_batch: Callable, refs, validate: Callable, seed: int,
-        log: Callable | None = None) -> BaselineResult:
+        n_validate: int, draw_batch: Callable, refs, validate_many: Callable, seed: int,
+        log: Callable | None = None, chunk: int = 256) -> BaselineResult:
     """Cross-entropy method (see the module docstring); ``draw_batch(g)`` gives generation g's batch,
-    scored with ``refs``; ``validate(theta) -> float`` as in ``random_search``."""
+    scored with ``refs``; ``validate_many`` and ``chunk`` as in ``random_search``."""
     t0 = time.perf_counter()
     space = problem.space
     lo, hi = space.flat_log_bounds(problem.dtype)
@@ -104,38 +118,36 @@ def cem(problem: Problem, theta0, n_generations: int, population: int, elite: in
     n_generations = max(1, int(n_generations))
     n_val = max(1, min(int(n_validate), n_generations + 1))
     val_at = set(np.unique(np.round(np.linspace(0, n_generations, n_val)).astype(int)).tolist())
-    hist, best_val, best_theta, n_fwd, n_vals = [], np.inf, theta0, 0, 0
-
-    def maybe_validate(g, mean):
-        nonlocal best_val, best_theta, n_vals
-        if g in val_at:
-            th = space.unravel(jnp.clip(mean, lo, hi))
-            v = validate(th)
-            n_vals += 1
-            if v < best_val:
-                best_val, best_theta = v, th
-            return v
-        return float("nan")
-
-    v0 = maybe_validate(0, mean)
-    hist.append({"generation": 0, "val_score": v0})
+    hist, means, n_fwd = [{"generation": 0}], {0: mean}, 0
     for g in range(1, n_generations + 1):
         key, sub = jax.random.split(key)
         z = jax.random.normal(sub, (population, space.size), dtype=mean.dtype)
         cand = jnp.clip(mean + std * z, lo, hi)
         params_b, keys = draw_batch(g - 1)
-        scores = np.array([batch_objective(problem, space.unravel(cand[p]), params_b, keys, refs)
-                           for p in range(population)])
+        losses, _ = problem.forward_many([space.unravel(cand[p]) for p in range(population)], params_b, keys,
+                                         refs, chunk)
+        scores = np.array([objective_of(problem.spec, losses[p]) for p in range(population)])
         n_fwd += population * int(len(keys))
         order = np.argsort(np.where(np.isfinite(scores), scores, np.inf), kind="stable")[:elite]
         el = cand[jnp.asarray(order)]
         mean = jnp.mean(el, axis=0)
         # A floor keeps the search alive once the elites agree (1 % in log-gain units).
         std = jnp.maximum(jnp.std(el, axis=0), 0.01)
-        v = maybe_validate(g, mean)
-        hist.append({"generation": g, "best_train_objective": float(scores[order[0]]), "val_score": v})
+        means[g] = mean
+        hist.append({"generation": g, "best_train_objective": float(scores[order[0]])})
+    # The validations only choose among the generation means: run together, after the search.
+    at = sorted(val_at)
+    thetas = [space.unravel(jnp.clip(means[g], lo, hi)) for g in at]
+    vals = validate_many(thetas)
+    best_val, best_theta = np.inf, theta0
+    for g in range(n_generations + 1):
+        hist[g]["val_score"] = float("nan")
+    for g, th, v in zip(at, thetas, vals):
+        hist[g]["val_score"] = v
+        if v < best_val:
+            best_val, best_theta = v, th
     if log:
-        log(f"CEM: {n_generations} generations x {population} candidates, {n_vals} validations; "
+        log(f"CEM: {n_generations} generations x {population} candidates, {len(at)} validations; "
             f"best validation {best_val:.4g}")
-    return BaselineResult("cem", best_theta, float(best_val), hist, n_forward=n_fwd, n_validations=n_vals,
+    return BaselineResult("cem", best_theta, float(best_val), hist, n_forward=n_fwd, n_validations=len(at),
                           seconds=time.perf_counter() - t0)

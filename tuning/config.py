@@ -63,7 +63,7 @@ this table written out)::
     [evaluation]
     n = 256                     # held-out realizations
     duration = 20.0             # [s] held-out horizon; 0 = the training duration
-    chunk = 64                  # realizations per compiled call of the held-out sweep
+    chunk = 256                 # realizations per compiled call of the held-out sweep (results do not depend on it)
 
     [baseline]
     methods = ["random"]        # equal-budget baselines ("random", "cem"; [] = none)
@@ -72,6 +72,8 @@ this table written out)::
     cem_init_std = 0.5          # [log units]
     cost_ratio = "measured"     # one gradient in forward runs: "measured" (timed after training,
                                 # kept in DIR/cost.json for --resume) or a number > 0 (reproducible)
+    chunk = 256                 # (candidate, realization) pairs per compiled call when scoring and
+                                # validating candidates (results do not depend on it)
 
 Every error names the section and key and what is allowed.
 """
@@ -105,16 +107,16 @@ DEFAULTS: dict[str, dict[str, Any]] = {
                   "clip_norm": 1.0, "b1": 0.9, "b2": 0.999,
                   "realization_clip": 0.0},
     "validation": {"n": 8, "every": 4, "duration": 20.0, "metric": "objective", "patience": 3, "min_delta": 0.0},
-    "evaluation": {"n": 256, "duration": 20.0, "chunk": 64},
+    "evaluation": {"n": 256, "duration": 20.0, "chunk": 256},
     "baseline": {"methods": ["random"], "cem_population": 8, "cem_elite": 2, "cem_init_std": 0.5,
-                 "cost_ratio": "measured"},
+                 "cost_ratio": "measured", "chunk": 256},
 }
 PRESETS = ("default", "quick")
 
 _INT = {("tuning", "batch"): 1, ("tuning", "iterations"): 0, ("tuning", "seed"): 0, ("tuning", "block"): 0,
         ("tuning", "checkpoint_every"): 0, ("optimizer", "warmup"): 0, ("validation", "n"): 1,
         ("validation", "every"): 1, ("validation", "patience"): 0, ("evaluation", "n"): 0,
-        ("evaluation", "chunk"): 1,
+        ("evaluation", "chunk"): 1, ("baseline", "chunk"): 1,
         ("baseline", "cem_population"): 2, ("baseline", "cem_elite"): 1}
 _POS = {("tuning", "duration"), ("optimizer", "learning_rate"), ("optimizer", "clip_norm"),
         ("objective", "sat_scale")}

@@ -20,27 +20,16 @@ __all__ = ["sweep_metrics", "capacity_ratios", "statistics", "alive_in_all", "tr
 def sweep_metrics(problem: Problem, theta, params_all, keys_all, chunk: int) -> dict:
     """Metrics of ``theta`` on every realization of ``params_all`` (leading axis n).
 
-    Runs ``problem.forward_fn`` in chunks of ``chunk`` realizations (the last
-    chunk padded by repeating realization 0 and trimmed), so a sweep reuses the
-    validation batch's compiled function.  Returns numpy arrays:
+    Runs ``problem.forward_many`` in calls of ``chunk`` realizations (the last
+    padded and trimmed: one compiled shape).  Returns numpy arrays:
     rms_e1_late (n, joints), sat_fraction (n, joints), max_abs_e1 (n, joints) after
     the start-up window, failed (n,) (the core's health check, as ``hydrojax sweep``
     counts failures), lost (n,), fail_reason (n,) (the core's code).
     """
-    n = int(keys_all.shape[0])
-    fwd = problem.forward_fn()
     refs = unit_refs(problem.cfg.n_joints, problem.dtype)
-    out = {"rms_e1_late": [], "sat_fraction": [], "max_abs_e1": [], "failed": [], "lost": [], "fail_reason": []}
-    for start in range(0, n, chunk):
-        idx = np.arange(start, min(start + chunk, n))
-        pad = chunk - idx.size
-        take = np.concatenate([idx, np.zeros(pad, int)]) if pad else idx
-        pb = jax.tree_util.tree_map(lambda x: x[take], params_all)
-        _, aux = fwd(theta, pb, keys_all[take], refs)
-        aux = jax.device_get(aux)
-        for k in out:
-            out[k].append(np.asarray(aux[k])[: idx.size])
-    return {k: np.concatenate(v) for k, v in out.items()}
+    _, aux = problem.forward_many([theta], params_all, keys_all, refs, chunk)
+    return {k: np.asarray(aux[k])[0] for k in ("rms_e1_late", "sat_fraction", "max_abs_e1", "failed", "lost",
+                                                "fail_reason")}
 
 
 def capacity_ratios(problem: Problem, params_all) -> np.ndarray:

@@ -45,7 +45,7 @@ from .problem import Problem
 from .space import tree_where
 
 __all__ = ["OptimizerConfig", "make_optimizer", "make_update", "TrainSetup", "TrainResult", "train",
-           "validate", "validation_score", "VAL_METRICS", "auto_refs", "CHECKPOINT_NAME"]
+           "validate", "validate_many", "validation_score", "VAL_METRICS", "auto_refs", "CHECKPOINT_NAME"]
 
 CHECKPOINT_NAME = "checkpoint.npz"
 
@@ -179,6 +179,13 @@ def validate(problem: Problem, theta, params_v, keys_v, refs) -> dict:
     return _summaries(losses, aux, problem.spec)
 
 
+def validate_many(problem: Problem, thetas: list, params_v, keys_v, refs, chunk: int) -> list[dict]:
+    """``validate`` of every gain set of ``thetas``, sharing compiled calls (``Problem.forward_many``)."""
+    losses, aux = problem.forward_many(thetas, params_v, keys_v, refs, chunk)
+    return [_summaries(losses[g], {k: v[g] for k, v in aux.items() if k != "raw"}, problem.spec)
+            for g in range(len(thetas))]
+
+
 def auto_refs(problem: Problem, theta0, params_v, keys_v, track_scale=None, sat_ref=None) -> Refs:
     """Normalizers that make each term 1 for ``theta0`` (Table 2) on average over the validation
     realizations that neither fail nor lose the arm.
@@ -256,6 +263,16 @@ class TrainSetup:
         v = validate(prob, theta, self.params_v, self.keys_v, refs)
         v["score"] = validation_score(v, self.val_metric, self.val_ref, self.problem.spec)
         return v
+
+    def validate_many(self, thetas: list, chunk: int) -> list[dict]:
+        """``validate`` of every gain set of ``thetas`` (the same numbers), in shared calls of
+        ``chunk`` (gain set, realization) pairs."""
+        prob = self.problem if self.val_problem is None else self.val_problem
+        refs = self.refs if self.val_refs is None else self.val_refs
+        vs = validate_many(prob, thetas, self.params_v, self.keys_v, refs, chunk)
+        for v in vs:
+            v["score"] = validation_score(v, self.val_metric, self.val_ref, self.problem.spec)
+        return vs
 
     def validate_start(self, theta0) -> dict:
         """``validate(theta0)``; ``val_ref`` is already that validation when it is set."""

@@ -17,6 +17,7 @@ from typing import Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from hydrojax import closed_loop as cl
 from hydrojax.config import Config
@@ -91,14 +92,45 @@ class Problem:
             object.__setattr__(self, "_fwd", shard_batched(jax.jit(f), (1, 2)))
         return self.__dict__["_fwd"]
 
-    def population_forward_fn(self):
-        """jit(thetas (P, ...), params_b, keys, refs) -> losses (P, B): every candidate
-        on the same realizations (common random numbers)."""
-        if "_pop" not in self.__dict__:
-            per_r = jax.vmap(self.loss_one, in_axes=(None, 0, 0, None))
-            f = jax.vmap(lambda th, p, k, r: per_r(th, p, k, r)[0], in_axes=(0, None, None, None))
-            object.__setattr__(self, "_pop", shard_batched(jax.jit(f), (1, 2)))
-        return self.__dict__["_pop"]
+    def pairs_forward_fn(self):
+        """jit(thetas_b, params_b, keys, refs) -> (losses (B,), aux batch): realization i
+        under gains ``thetas_b[i]`` (every leaf with a leading B axis), so that several
+        gain sets share one compiled call (``forward_many``)."""
+        if "_pairs" not in self.__dict__:
+            f = jax.vmap(self.loss_one, in_axes=(0, 0, 0, None))
+            object.__setattr__(self, "_pairs", shard_batched(jax.jit(f), (0, 1, 2)))
+        return self.__dict__["_pairs"]
+
+    def forward_many(self, thetas: list, params_b, keys, refs, chunk: int):
+        """Every gain set of ``thetas`` (G of them) on the same B realizations
+        ``params_b, keys`` (common random numbers): losses (G, B) and aux with leading
+        axes (G, B), numpy.
+
+        The G x B (gain set, realization) pairs run in jitted calls of ``chunk`` pairs
+        (at most G x B, rounded up to a multiple of the local devices with at least two
+        pairs on each), the last call padded with pair 0 and trimmed: one compiled
+        shape.  A realization's arithmetic does not depend on the call it is in, so the
+        result is bitwise that of one ``forward_fn`` call per gain set where XLA:CPU's
+        FMA contraction is off (``hydrojax.host``) and that call, too, gives every device
+        at least two realizations (one alone on a device compiles to other code, which
+        can round differently in the last bit).
+        """
+        G, B = len(thetas), int(keys.shape[0])
+        total = G * B
+        nd = len(jax.local_devices())
+        size = max(-(-min(int(chunk), total) // nd), 2) * nd
+        stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *thetas)
+        fwd = self.pairs_forward_fn()
+        parts = []
+        for start in range(0, total, size):
+            pair = np.arange(start, min(start + size, total))
+            pair = np.concatenate([pair, np.zeros(size - pair.size, int)])
+            g, b = pair // B, pair % B
+            th = jax.tree_util.tree_map(lambda x: x[g], stacked)
+            pb = jax.tree_util.tree_map(lambda x: x[b], params_b)
+            parts.append(jax.device_get(fwd(th, pb, keys[b], refs)))
+        flat = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:total], *parts)
+        return jax.tree_util.tree_map(lambda x: x.reshape((G, B) + x.shape[1:]), flat)
 
     def value_and_grad_one(self):
         """(theta, params, key, refs) -> ((loss, aux), grad) of one realization.

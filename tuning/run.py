@@ -295,20 +295,22 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
     methods = tcfg["baseline"]["methods"]
     base_results = {}
 
-    def val_score(theta):
-        return setup.validate(theta)["score"]
+    chunk = tcfg["baseline"]["chunk"]
+
+    def val_scores(thetas):
+        return [v["score"] for v in setup.validate_many(thetas, chunk)]
 
     if "random" in methods:
         n_cand = max(1, int(round(units / B)))
         base_results["random search"] = bl.random_search(prob, ctx.theta0, n_cand, res.n_validations,
-                                                         setup.draw_batch(0), setup.refs, val_score,
-                                                         ctx.seeds["baseline"], log)
+                                                         setup.draw_batch(0), setup.refs, val_scores,
+                                                         ctx.seeds["baseline"], log, chunk)
     if "cem" in methods:
         P, E = tcfg["baseline"]["cem_population"], tcfg["baseline"]["cem_elite"]
         gens = max(1, int(round(units / (P * B))))
         base_results["CEM"] = bl.cem(prob, ctx.theta0, gens, P, E, tcfg["baseline"]["cem_init_std"],
-                                     res.n_validations, setup.draw_batch, setup.refs, val_score,
-                                     ctx.seeds["baseline"] + 1, log)
+                                     res.n_validations, setup.draw_batch, setup.refs, val_scores,
+                                     ctx.seeds["baseline"] + 1, log, chunk)
 
     # -- held-out evaluation -----------------------------------------------
     d_eval = tcfg.eval_duration()

@@ -1,0 +1,144 @@
+"""The equal-budget baselines (tuning.baselines) and the shared candidate calls they
+run on (Problem.forward_many): a candidate's score does not depend on which call,
+or which other candidates, it shared.
+"""
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+import hydrojax as hj
+from tuning import baselines as bl
+from tuning.config import load_tuning
+from tuning_common import Q0_ON_COMMAND
+
+CHUNK = 4  # (candidate, realization) pairs per call: one compiled shape for every test here
+OVER = {"tuning": {"duration": 0.03, "startup": 0.01, "batch": 2, "iterations": 2, "keys": ["k1", "wo1"]},
+        "validation": {"n": 3, "every": 1, "duration": 0.0, "patience": 0},
+        "evaluation": {"n": 0, "duration": 0.0}, "baseline": {"methods": []}}
+
+
+@pytest.fixture(scope="module")
+def ctx():
+    from tuning.run import build
+    return build(hj.default_config().with_values(Q0_ON_COMMAND), load_tuning(overrides=OVER))
+
+
+def _thetas(ctx, n, seed=4):
+    space = ctx.problem.space
+    lo, hi = space.flat_log_bounds(ctx.problem.dtype)
+    u = jax.random.uniform(jax.random.PRNGKey(seed), (n, space.size), dtype=lo.dtype)
+    return [ctx.theta0] + [space.unravel(lo + (hi - lo) * u[i]) for i in range(1, n)]
+
+
+SHARED_SCRIPT = r'''
+import sys
+from hydrojax.host import configure_host
+configure_host(devices=2)  # as `hydrojax tune`: both cores, FMA contraction off
+import jax
+import numpy as np
+jax.config.update("jax_enable_x64", True)
+assert len(jax.devices()) == 2
+import hydrojax as hj
+from tuning.config import load_tuning
+from tuning.run import build
+over = {"tuning": {"duration": 0.02, "startup": 0.01, "batch": 4, "iterations": 1, "keys": ["k1", "wo1"]},
+        "validation": {"n": 2, "every": 1, "duration": 0.0, "patience": 0},
+        "evaluation": {"n": 0, "duration": 0.0}, "baseline": {"methods": []}}
+ctx = build(hj.default_config().with_values({"scenario": {"q0": [1.05, 0.5]}}), load_tuning(overrides=over))
+prob, st = ctx.problem, ctx.setup
+params_b, keys = st.draw_batch(0)
+space = prob.space
+lo, hi = space.flat_log_bounds(prob.dtype)
+u = jax.random.uniform(jax.random.PRNGKey(4), (3, space.size), dtype=lo.dtype)
+thetas = [ctx.theta0] + [space.unravel(lo + (hi - lo) * u[i]) for i in (1, 2)]
+alone = [jax.device_get(prob.forward_fn()(th, params_b, keys, st.refs)) for th in thetas]
+assert len({float(a[0][0]) for a in alone}) == 3  # the gain sets differ: a mixed-up pairing shows
+# 12 pairs in calls of 8: two gain sets in a call, the last call padded; every call gives each
+# device at least two realizations, as forward_fn's 2 + 2 (one alone on a device compiles to
+# other code, which rounds differently in the last bit)
+for chunk in (8,):
+    losses, aux = prob.forward_many(thetas, params_b, keys, st.refs, chunk)
+    assert losses.shape == (3, 4) and aux["rms_e1_late"].shape == (3, 4, 2)
+    for g, (l1, a1) in enumerate(alone):
+        assert np.array_equal(losses[g], l1), (chunk, g, losses[g], l1)
+        for k in ("rms_e1_late", "sat_fraction", "failed", "lost", "max_abs_e1"):
+            assert np.array_equal(aux[k][g], a1[k]), (chunk, g, k)
+print("ok")
+'''
+
+
+def test_shared_calls_give_each_gain_set_its_own_call_bitwise():
+    """forward_many = one forward_fn call per gain set, bitwise, whatever the chunk, under
+    `hydrojax tune`'s numerics (two host devices, FMA contraction off: a subprocess)."""
+    import os
+    import subprocess
+    import sys
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    r = subprocess.run([sys.executable, "-c", SHARED_SCRIPT], env=dict(env, JAX_PLATFORMS="cpu"),
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stdout[-2000:] + r.stderr[-4000:]
+
+
+def test_shared_calls_match_one_call_per_gain_set_with_fma(ctx):
+    """The same in this process, where XLA may contract multiply-adds differently for the two
+    call shapes: equal to rounding; and validate_many is validate of each gain set."""
+    prob, st = ctx.problem, ctx.setup
+    params_b, keys = st.draw_batch(0)
+    thetas = _thetas(ctx, 3)
+    losses, aux = prob.forward_many(thetas, params_b, keys, st.refs, CHUNK)
+    assert losses.shape == (3, 2) and aux["rms_e1_late"].shape == (3, 2, 2)
+    for g, th in enumerate(thetas):
+        l1, a1 = prob.forward_fn()(th, params_b, keys, st.refs)
+        np.testing.assert_allclose(losses[g], l1, rtol=1e-12)
+        np.testing.assert_allclose(aux["rms_e1_late"][g], a1["rms_e1_late"], rtol=1e-12)
+    for v, th in zip(st.validate_many(thetas[:2], CHUNK), thetas[:2]):
+        one = st.validate(th)
+        assert v.keys() == one.keys()
+        for k in v:
+            np.testing.assert_allclose(v[k], one[k], rtol=1e-12, err_msg=k)
+
+
+def test_random_search_scores_and_validates_as_one_candidate_at_a_time(ctx):
+    """Each candidate's training score is batch_objective of it alone; the best n_validate by
+    it are validated (TrainSetup.validate's scores) and the best of those wins."""
+    st, space = ctx.setup, ctx.problem.space
+    seen = []
+
+    def val(thetas):
+        seen.append(len(thetas))
+        return [st.validate(th)["score"] for th in thetas]
+
+    r = bl.random_search(ctx.problem, ctx.theta0, 5, 2, st.draw_batch(0), st.refs, val, seed=3, chunk=CHUNK)
+    assert len(r.history) == 5 and r.n_forward == 10 and r.n_validations == 2 and seen == [2]
+    lo, hi = space.flat_log_bounds(ctx.problem.dtype)
+    u = jax.random.uniform(jax.random.PRNGKey(3), (5, space.size), dtype=lo.dtype)
+    cands = [ctx.theta0] + [space.unravel(lo + (hi - lo) * u[c]) for c in range(1, 5)]
+    want = [bl.batch_objective(ctx.problem, th, *st.draw_batch(0), st.refs) for th in cands]
+    assert [h["train_objective"] for h in r.history] == pytest.approx(want, rel=1e-12)
+    top = np.argsort(want, kind="stable")[:2]
+    assert ["val_score" in h for h in r.history] == [c in top for c in range(5)]
+    best = min(top, key=lambda c: r.history[c]["val_score"])
+    assert r.best_val == r.history[best]["val_score"] == st.validate(cands[best])["score"]
+    np.testing.assert_array_equal(space.ravel(r.best_theta), space.ravel(cands[best]))
+
+
+def test_cem_validates_its_generation_means_after_the_search(ctx):
+    """CEM's validations, run together after its last generation, are those of the
+    generation means it validates (the first is Table 2's) and choose the result."""
+    st, space = ctx.setup, ctx.problem.space
+    got = []
+
+    def val(thetas):
+        got.append(thetas)
+        return [st.validate(th)["score"] for th in thetas]
+
+    a = bl.cem(ctx.problem, ctx.theta0, 2, 2, 1, 0.5, 2, st.draw_batch, st.refs, val, seed=1, chunk=CHUNK)
+    assert len(got) == 1 and len(got[0]) == 2 and a.n_forward == 2 * 2 * 2 and a.n_validations == 2
+    assert [np.isfinite(h["val_score"]) for h in a.history] == [True, False, True]  # generations 0 and 2
+    np.testing.assert_array_equal(space.ravel(got[0][0]), space.ravel(ctx.theta0))
+    assert a.history[0]["val_score"] == st.validate(ctx.theta0)["score"]
+    assert a.best_val == min(a.history[0]["val_score"], a.history[2]["val_score"])
+    won = got[0][int(a.history[2]["val_score"] < a.history[0]["val_score"])]
+    np.testing.assert_array_equal(space.ravel(a.best_theta), space.ravel(won))
