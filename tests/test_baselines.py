@@ -51,16 +51,16 @@ prob, st = ctx.problem, ctx.setup
 params_b, keys = st.draw_batch(0)
 space = prob.space
 lo, hi = space.flat_log_bounds(prob.dtype)
-u = jax.random.uniform(jax.random.PRNGKey(4), (3, space.size), dtype=lo.dtype)
-thetas = [ctx.theta0] + [space.unravel(lo + (hi - lo) * u[i]) for i in (1, 2)]
+u = jax.random.uniform(jax.random.PRNGKey(4), (5, space.size), dtype=lo.dtype)
+thetas = [ctx.theta0] + [space.unravel(lo + (hi - lo) * u[i]) for i in range(1, 5)]
 alone = [jax.device_get(prob.forward_fn()(th, params_b, keys, st.refs)) for th in thetas]
-assert len({float(a[0][0]) for a in alone}) == 3  # the gain sets differ: a mixed-up pairing shows
-# 12 pairs in calls of 8: two gain sets in a call, the last call padded; every call gives each
-# device at least two realizations, as forward_fn's 2 + 2 (one alone on a device compiles to
-# other code, which rounds differently in the last bit)
+assert len({float(a[0][0]) for a in alone}) == 5  # the gain sets differ: a mixed-up pairing shows
+# 20 pairs in 3 calls of 8 (4 a device): gain sets split across calls, the last call padded;
+# every call gives each device at least two realizations, as forward_fn's 2 + 2 (one alone
+# on a device compiles to other code, which rounds differently in the last bit)
 for chunk in (8,):
     losses, aux = prob.forward_many(thetas, params_b, keys, st.refs, chunk)
-    assert losses.shape == (3, 4) and aux["rms_e1_late"].shape == (3, 4, 2)
+    assert losses.shape == (5, 4) and aux["rms_e1_late"].shape == (5, 4, 2)
     for g, (l1, a1) in enumerate(alone):
         assert np.array_equal(losses[g], l1), (chunk, g, losses[g], l1)
         for k in ("rms_e1_late", "sat_fraction", "failed", "lost", "max_abs_e1"):

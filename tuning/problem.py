@@ -106,10 +106,10 @@ class Problem:
         ``params_b, keys`` (common random numbers): losses (G, B) and aux with leading
         axes (G, B), numpy.
 
-        The G x B (gain set, realization) pairs run in jitted calls of ``chunk`` pairs
-        (at most G x B, rounded up to a multiple of the local devices with at least two
-        pairs on each), the last call padded with pair 0 and trimmed: one compiled
-        shape.  A realization's arithmetic does not depend on the call it is in, so the
+        The G x B (gain set, realization) pairs run in ceil(G B / ``chunk``) jitted
+        calls of one size (the pairs shared out evenly, rounded up to a multiple of
+        the local devices with at least two pairs on each; the last call padded with
+        pair 0 and trimmed): one compiled shape.  A realization's arithmetic does not depend on the call it is in, so the
         result is bitwise that of one ``forward_fn`` call per gain set where XLA:CPU's
         FMA contraction is off (``hydrojax.host``) and that call, too, gives every device
         at least two realizations (one alone on a device compiles to other code, which
@@ -118,7 +118,8 @@ class Problem:
         G, B = len(thetas), int(keys.shape[0])
         total = G * B
         nd = len(jax.local_devices())
-        size = max(-(-min(int(chunk), total) // nd), 2) * nd
+        calls = -(-total // max(int(chunk), 1))
+        size = max(-(-total // (calls * nd)), 2) * nd
         stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *thetas)
         fwd = self.pairs_forward_fn()
         parts = []

@@ -193,17 +193,21 @@ def measure_ratio(ctx: TuneContext, repeats: int = 2) -> dict:
     """Time of one jitted update over one jitted forward pass on a training batch (same size).
 
     Both are timed here, alternately and on the same batch (the minimum of
-    ``repeats`` calls each), so a resumed run or a change of machine load
+    ``repeats`` >= 2 calls each), so a resumed run or a change of machine load
     between training and now cannot skew the ratio the baselines' budget uses.
+    No call is made before: a first call that compiles (the forward pass on the
+    training horizon; the update too after a resume that trains no further) is
+    the one the minimum leaves out, and an update that training compiled costs
+    no second warm-up gradient.
     """
+    if repeats < 2:
+        raise ValueError(f"repeats = {repeats}: at least 2 (the first call may compile)")
     prob, setup = ctx.problem, ctx.setup
     params_b, keys = setup.draw_batch(0)
     fwd = prob.forward_fn()
     opt = make_optimizer(setup.optimizer, setup.iterations)
     upd = _cached_update(prob, setup.optimizer, setup.iterations, opt)
     state = opt.init(ctx.theta0)
-    jax.block_until_ready(fwd(ctx.theta0, params_b, keys, setup.refs))  # compile (or cache)
-    jax.block_until_ready(upd(ctx.theta0, state, params_b, keys, setup.refs))
     tf, tg = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
