@@ -1,6 +1,7 @@
 """The equal-budget baselines (tuning.baselines) and the shared candidate calls they
-run on (Problem.forward_many): a candidate's score does not depend on which call,
-or which other candidates, it shared.
+run on (Problem.forward_many): a candidate's score is that of a call of its own,
+whichever call and other candidates it shared (bitwise under `hydrojax tune`'s
+numerics at the shapes tested, to rounding in general).
 """
 from __future__ import annotations
 

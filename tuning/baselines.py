@@ -21,9 +21,9 @@ Candidates share compiled calls: a generation's (or the whole random
 search's) candidate x realization pairs run ``chunk`` at a time
 (``Problem.forward_many``), and so do the validations, which choose the
 result but never steer the search (CEM's are run after its last
-generation).  A realization's numbers do not depend on the call it is in:
-the same scores as one call per candidate, with whole blocks of
-realizations on every device instead of B / devices.
+generation).  Every device gets whole blocks of realizations instead of B /
+devices, and the scores are those of one call per candidate to rounding
+(``Problem.forward_many``).
 """
 from __future__ import annotations
 

@@ -63,7 +63,7 @@ this table written out)::
     [evaluation]
     n = 256                     # held-out realizations
     duration = 20.0             # [s] held-out horizon; 0 = the training duration
-    chunk = 256                 # realizations per compiled call of the held-out sweep (results do not depend on it)
+    chunk = 256                 # realizations per compiled call of the held-out sweep (results the same to rounding)
 
     [baseline]
     methods = ["random"]        # equal-budget baselines ("random", "cem"; [] = none)
@@ -73,7 +73,7 @@ this table written out)::
     cost_ratio = "measured"     # one gradient in forward runs: "measured" (timed after training,
                                 # kept in DIR/cost.json for --resume) or a number > 0 (reproducible)
     chunk = 256                 # (candidate, realization) pairs per compiled call when scoring and
-                                # validating candidates (results do not depend on it)
+                                # validating candidates (results the same to rounding)
 
 Every error names the section and key and what is allowed.
 """

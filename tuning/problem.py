@@ -109,11 +109,14 @@ class Problem:
         The G x B (gain set, realization) pairs run in ceil(G B / ``chunk``) jitted
         calls of one size (the pairs shared out evenly, rounded up to a multiple of
         the local devices with at least two pairs on each; the last call padded with
-        pair 0 and trimmed): one compiled shape.  A realization's arithmetic does not depend on the call it is in, so the
-        result is bitwise that of one ``forward_fn`` call per gain set where XLA:CPU's
-        FMA contraction is off (``hydrojax.host``) and that call, too, gives every device
-        at least two realizations (one alone on a device compiles to other code, which
-        can round differently in the last bit).
+        pair 0 and trimmed): one compiled shape.  A realization's arithmetic does not
+        depend on the call it is in, but XLA:CPU compiles each call shape on its own
+        (vector loops, remainders, a scalar path for one realization a device), so the
+        losses equal those of one ``forward_fn`` call per gain set to rounding: bitwise
+        in ``tests/test_baselines.py`` (calls of 4 realizations a device against 2, FMA
+        contraction off as ``hydrojax.host`` sets it), within 2.1e-16 relative for 24
+        gain sets on the default run's training batch (96 pairs in one call against 4
+        per call, 0.5 s).
         """
         G, B = len(thetas), int(keys.shape[0])
         total = G * B
