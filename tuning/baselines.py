@@ -139,11 +139,11 @@ def cem(problem: Problem, theta0, n_generations: int, population: int, elite: in
     at = sorted(val_at)
     thetas = [space.unravel(jnp.clip(means[g], lo, hi)) for g in at]
     vals = validate_many(thetas)
+    by_generation = dict(zip(at, vals))
+    for h in hist:
+        h["val_score"] = by_generation.get(h["generation"], float("nan"))
     best_val, best_theta = np.inf, theta0
-    for g in range(n_generations + 1):
-        hist[g]["val_score"] = float("nan")
-    for g, th, v in zip(at, thetas, vals):
-        hist[g]["val_score"] = v
+    for th, v in zip(thetas, vals):
         if v < best_val:
             best_val, best_theta = v, th
     if log:

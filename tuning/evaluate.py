@@ -20,8 +20,8 @@ __all__ = ["sweep_metrics", "capacity_ratios", "statistics", "alive_in_all", "tr
 def sweep_metrics(problem: Problem, theta, params_all, keys_all, chunk: int) -> dict:
     """Metrics of ``theta`` on every realization of ``params_all`` (leading axis n).
 
-    Runs ``problem.forward_many`` in calls of ``chunk`` realizations (the last
-    padded and trimmed: one compiled shape).  Returns numpy arrays:
+    Runs ``problem.forward_many`` in ceil(n / ``chunk``) calls of one size (the
+    last padded and trimmed).  Returns numpy arrays:
     rms_e1_late (n, joints), sat_fraction (n, joints), max_abs_e1 (n, joints) after
     the start-up window, failed (n,) (the core's health check, as ``hydrojax sweep``
     counts failures), lost (n,), fail_reason (n,) (the core's code).

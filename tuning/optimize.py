@@ -265,8 +265,8 @@ class TrainSetup:
         return v
 
     def validate_many(self, thetas: list, chunk: int) -> list[dict]:
-        """``validate`` of every gain set of ``thetas`` (the same numbers), in shared calls of
-        ``chunk`` (gain set, realization) pairs."""
+        """``validate`` of every gain set of ``thetas`` (its numbers to rounding:
+        ``Problem.forward_many``), in shared calls of ``chunk`` (gain set, realization) pairs."""
         prob = self.problem if self.val_problem is None else self.val_problem
         refs = self.refs if self.val_refs is None else self.val_refs
         vs = validate_many(prob, thetas, self.params_v, self.keys_v, refs, chunk)
