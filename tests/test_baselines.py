@@ -59,20 +59,20 @@ assert len({float(a[0][0]) for a in alone}) == 5  # the gain sets differ: a mixe
 # 20 pairs in 3 calls of 8 (4 a device): gain sets split across calls, the last call padded;
 # every call gives each device at least two realizations, as forward_fn's 2 + 2 (one alone
 # on a device compiles to other code, which rounds differently in the last bit)
-for chunk in (8,):
-    losses, aux = prob.forward_many(thetas, params_b, keys, st.refs, chunk)
-    assert losses.shape == (5, 4) and aux["rms_e1_late"].shape == (5, 4, 2)
-    for g, (l1, a1) in enumerate(alone):
-        assert np.array_equal(losses[g], l1), (chunk, g, losses[g], l1)
-        for k in ("rms_e1_late", "sat_fraction", "failed", "lost", "max_abs_e1"):
-            assert np.array_equal(aux[k][g], a1[k]), (chunk, g, k)
+losses, aux = prob.forward_many(thetas, params_b, keys, st.refs, 8)
+assert losses.shape == (5, 4) and aux["rms_e1_late"].shape == (5, 4, 2)
+for g, (l1, a1) in enumerate(alone):
+    assert np.array_equal(losses[g], l1), (g, losses[g], l1)
+    for k in ("rms_e1_late", "sat_fraction", "failed", "lost", "max_abs_e1"):
+        assert np.array_equal(aux[k][g], a1[k]), (g, k)
 print("ok")
 '''
 
 
 def test_shared_calls_give_each_gain_set_its_own_call_bitwise():
-    """forward_many = one forward_fn call per gain set, bitwise, whatever the chunk, under
-    `hydrojax tune`'s numerics (two host devices, FMA contraction off: a subprocess)."""
+    """forward_many = one forward_fn call per gain set, bitwise, in calls that split gain sets
+    and pad the last, under `hydrojax tune`'s numerics (two host devices, FMA contraction
+    off: a subprocess)."""
     import os
     import subprocess
     import sys
@@ -113,9 +113,7 @@ def test_random_search_scores_and_validates_as_one_candidate_at_a_time(ctx):
 
     r = bl.random_search(ctx.problem, ctx.theta0, 5, 2, st.draw_batch(0), st.refs, val, seed=3, chunk=CHUNK)
     assert len(r.history) == 5 and r.n_forward == 10 and r.n_validations == 2 and seen == [2]
-    lo, hi = space.flat_log_bounds(ctx.problem.dtype)
-    u = jax.random.uniform(jax.random.PRNGKey(3), (5, space.size), dtype=lo.dtype)
-    cands = [ctx.theta0] + [space.unravel(lo + (hi - lo) * u[c]) for c in range(1, 5)]
+    cands = _thetas(ctx, 5, seed=3)  # the search's own draw: Table 2, then log-uniform in the box
     want = [bl.batch_objective(ctx.problem, th, *st.draw_batch(0), st.refs) for th in cands]
     assert [h["train_objective"] for h in r.history] == pytest.approx(want, rel=1e-12)
     top = np.argsort(want, kind="stable")[:2]
