@@ -9,7 +9,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from hydrojax import capacity
-from hydrojax import closed_loop as cl
 
 from .objective import unit_refs
 from .problem import Problem
@@ -93,13 +92,6 @@ def alive_in_all(metrics: Mapping[str, Mapping[str, np.ndarray]]) -> np.ndarray:
 
 def trajectories(problem: Problem, thetas: list, params_one, key, record_every: int) -> list[dict]:
     """Decimated records (numpy, RECORD_FIELDS) of one realization under each theta."""
-    sim = problem.cfg.sim_config(record=True, record_every=record_every)
-    space = problem.space
-
-    @jax.jit
-    def run(theta):
-        return cl.run(space.apply(params_one, theta), sim, key).records
-
     th = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *thetas)
-    recs = jax.device_get(jax.vmap(run)(th))
+    recs = jax.device_get(problem.records_fn(record_every)(th, params_one, key))
     return [{k: np.asarray(v[i]) for k, v in recs.items()} for i in range(len(thetas))]

@@ -11,8 +11,11 @@ memory ~ N/B + B steps' worth instead of N (B ~ sqrt(N) minimizes it).
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
+import hashlib
 import math
+import pickle
 from typing import Optional
 
 import jax
@@ -136,6 +139,19 @@ class Problem:
         flat = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:total], *parts)
         return jax.tree_util.tree_map(lambda x: x.reshape((G, B) + x.shape[1:]), flat)
 
+    def records_fn(self, record_every: int):
+        """jit(thetas (G leading), params_one, key) -> decimated records of one realization
+        under each of G gain sets (``closed_loop.run`` with ``record=True``)."""
+        cache = self.__dict__.setdefault("_records", {})
+        if record_every not in cache:
+            sim = self.cfg.sim_config(record=True, record_every=record_every)
+
+            def run(theta, params, key):
+                return cl.run(self.space.apply(params, theta), sim, key).records
+
+            cache[record_every] = jax.jit(jax.vmap(run, in_axes=(0, None, None)))
+        return cache[record_every]
+
     def value_and_grad_one(self):
         """(theta, params, key, refs) -> ((loss, aux), grad) of one realization.
 
@@ -176,9 +192,40 @@ class Problem:
         return self.__dict__["_grad"]
 
 
+# The last few Problems made, by content: a Problem is immutable and its jitted functions
+# depend on nothing but its fields, so an equal one may share them (see make_problem).
+_MADE: "collections.OrderedDict[bytes, Problem]" = collections.OrderedDict()
+_MADE_MAX = 8
+
+
+def _content_key(prob: Problem) -> Optional[bytes]:
+    try:  # pickle writes every field by value (the config's and the space's arrays included)
+        data = pickle.dumps(tuple(getattr(prob, f.name) for f in dataclasses.fields(prob)), protocol=4)
+    except Exception:  # something unpicklable: no sharing, never a wrong one
+        return None
+    return hashlib.sha256(data).digest()
+
+
 def make_problem(cfg: Config, controller: str, space: GainSpace, spec: ObjectiveSpec,
                  block: Optional[int] = None, checkpoint: bool = True, grad_mode: str = "reverse") -> Problem:
-    """A Problem; ``block`` None picks ``default_block(N)``."""
-    return Problem(cfg=cfg, controller=controller, space=space, spec=spec,
+    """A Problem; ``block`` None picks ``default_block(N)``.
+
+    Within a process, a Problem equal field by field (config, space bounds, objective,
+    ...) to one of the last eight made is returned as that one, with the functions it
+    has already compiled: building a run again (a notebook cell re-run, ``tune`` after
+    ``build``, a crashed run resumed in the same process) traces and compiles nothing
+    twice.  Its numbers are the same either way (the same computation, compiled once).
+    """
+    prob = Problem(cfg=cfg, controller=controller, space=space, spec=spec,
                    block=default_block(cfg.n_steps) if block is None else int(block), checkpoint=checkpoint,
                    grad_mode=grad_mode)
+    key = _content_key(prob)
+    if key is None:
+        return prob
+    if key in _MADE:
+        _MADE.move_to_end(key)
+        return _MADE[key]
+    _MADE[key] = prob
+    while len(_MADE) > _MADE_MAX:
+        _MADE.popitem(last=False)
+    return prob
