@@ -18,6 +18,7 @@ per-notebook code):
 """
 from __future__ import annotations
 
+import asyncio
 import base64
 from pathlib import Path
 
@@ -44,14 +45,35 @@ def test_notebook_is_committed_without_outputs(path):
     assert "HYDROJAX_NB_SMALL" in code[0].source, "the first code cell must read HYDROJAX_NB_SMALL"
 
 
+@pytest.fixture(scope="module")
+def executed(tmp_path_factory):
+    """Every notebook executed at its small size, all at once: path -> the executed
+    notebook, or the exception its run raised.  Each runs in its own kernel process and
+    spends most of its time compiling on one core, so on a 2-core machine running them
+    together takes about half the time of one after another."""
+    async def run(path):
+        nb = nbformat.read(path, as_version=4)
+        folder = tmp_path_factory.mktemp(path.stem)
+        client = nbclient.NotebookClient(nb, timeout=TIMEOUT_PER_CELL, kernel_name="python3",
+                                         resources={"metadata": {"path": str(folder)}})
+        await client.async_execute()  # raises CellExecutionError with the failing cell's traceback
+        return nb
+
+    async def run_all():
+        return await asyncio.gather(*(run(p) for p in NOTEBOOKS), return_exceptions=True)
+
+    with pytest.MonkeyPatch.context() as mp:  # the kernels inherit the environment
+        mp.setenv("HYDROJAX_NB_SMALL", "1")
+        mp.setenv("MPLBACKEND", "Agg")
+        results = asyncio.run(run_all())
+    return dict(zip(NOTEBOOKS, results))
+
+
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=_ids(NOTEBOOKS))
-def test_notebook_runs_at_small_size(path, tmp_path, monkeypatch):
-    monkeypatch.setenv("HYDROJAX_NB_SMALL", "1")
-    monkeypatch.setenv("MPLBACKEND", "Agg")
-    nb = nbformat.read(path, as_version=4)
-    client = nbclient.NotebookClient(nb, timeout=TIMEOUT_PER_CELL, kernel_name="python3",
-                                     resources={"metadata": {"path": str(tmp_path)}})
-    client.execute()  # raises CellExecutionError with the failing cell's traceback
+def test_notebook_runs_at_small_size(path, executed):
+    nb = executed[path]
+    if isinstance(nb, BaseException):
+        raise nb
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs]
     errors = [o for o in outputs if o.output_type == "error"]
     assert not errors, errors[0].get("evalue") if errors else ""

@@ -125,7 +125,8 @@ def test_tune_resumed_after_a_crash_writes_the_files_of_an_uninterrupted_run(tmp
              "evaluation": {"n": 4, "duration": 0.0, "chunk": 4}}
 
     def tcfg(ratio):
-        return load_tuning(overrides=dict(small, baseline={"methods": ["random"], "cost_ratio": ratio}),
+        # chunk 4: the baseline's, validations' and held-out calls share one compiled shape
+        return load_tuning(overrides=dict(small, baseline={"methods": ["random"], "cost_ratio": ratio, "chunk": 4}),
                            preset="quick")
 
     real = tr.bl.random_search
