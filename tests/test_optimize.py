@@ -260,53 +260,68 @@ from tuning.problem import make_problem
 from tuning.realizations import draw
 from tuning.space import make_space
 from hydrojax.simulation import batch_sharding
-cfg = hj.default_config().with_values({"scenario": {"q0": [1.05, 0.5]}}).with_sim(duration=0.02)
+# the module's `tiny` setup, built here on two host devices
+T, BLOCK, ITERS = float(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+DIST = eval(sys.argv[5])
+cfg = hj.default_config().with_values({"scenario": {"q0": [1.05, 0.5]}}).with_sim(duration=T)
 space = make_space(cfg, "C1")
-spec = ob.ObjectiveSpec(n_steps=cfg.n_steps, n_startup=50, lambda_sat=1.0)
-prob = make_problem(cfg, "C1", space, spec, block=20)
-DIST = (("plant", "beta", "scale", 0.7, 1.3), ("plant", "JL", "uniform", 5.0, 25.0))
-params_b, keys = draw(DIST, cfg, 0, range(4))
-assert batch_sharding(4) is not None and batch_sharding(3) is None
+spec = ob.ObjectiveSpec(n_steps=cfg.n_steps, n_startup=200, lambda_sat=1.0, lambda_effort=0.1, lambda_chatter=0.1)
+prob = make_problem(cfg, "C1", space, spec, block=BLOCK)
+params_b, keys = draw(DIST, cfg, 0, range(2))
+assert batch_sharding(2) is not None and batch_sharding(3) is None
 theta0 = space.init_theta()
-refs = ob.unit_refs(2)
-oc = opt.OptimizerConfig(learning_rate=0.05, warmup=0)
-o = opt.make_optimizer(oc, 3)
+refs = opt.auto_refs(prob, theta0, params_b, keys)
+oc = opt.OptimizerConfig(learning_rate=0.05, warmup=0, schedule="cosine")
+o = opt.make_optimizer(oc, ITERS)
 update = opt.make_update(prob, o)
 theta, state = theta0, o.init(theta0)
+infos = []
 for _ in range(2):  # twice: the second call reuses the first's compiled layout
     theta, state, info = update(theta, state, params_b, keys, refs)
+    infos.append(info)
 losses, aux = prob.forward_fn()(theta, params_b, keys, refs)
-assert len(losses.sharding.device_set) == int(sys.argv[2])
-np.savez(sys.argv[1], losses=np.asarray(losses), gnorm=np.asarray(info["grad_norm"]),
-         **{"theta_" + k: np.asarray(v) for k, v in theta.items()})
+assert len(losses.sharding.device_set) == 2
+np.savez(sys.argv[1], losses0=np.asarray(infos[0]["losses"]), gnorm=np.asarray(infos[0]["grad_norm"]),
+         losses=np.asarray(losses),
+         **{"theta_" + k: np.asarray(v) for k, v in theta.items()},
+         **{"refs_" + k: np.asarray(v) for k, v in refs._asdict().items()})
 '''
 
 
-def test_tuning_batches_split_over_two_host_devices_equal_one_device(tmp_path):
-    """`hydrojax tune` runs with one host device per core: the update and the
-    forward pass shard the batch 2 + 2 and give the one-device numbers."""
+def test_tuning_batches_split_over_two_host_devices_equal_one_device(tiny, tmp_path):
+    """`hydrojax tune` runs with one host device per core: the reference scales, the
+    update and the forward pass of the `tiny` setup shard its batch 1 + 1 over two host
+    devices (a subprocess) and give the numbers of this one-device process."""
     import os
     import subprocess
     import sys
-    procs = {}
-    for nd in (1, 2):  # started together: each spends most of its time compiling, on one core
-        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={nd}", JAX_PLATFORMS="cpu")
-        script = SHARD_SCRIPT if nd == 2 else SHARD_SCRIPT.replace("assert len(jax.devices()) == 2", "").replace(
-            "assert batch_sharding(4) is not None and batch_sharding(3) is None", "assert batch_sharding(4) is None")
-        procs[nd] = subprocess.Popen([sys.executable, "-c", script, str(tmp_path / f"d{nd}.npz"), str(nd)], env=env)
-    try:
-        for nd, proc in procs.items():
-            assert proc.wait(timeout=600) == 0, f"the {nd}-device run failed"
+    t = tiny
+    assert OC == opt.OptimizerConfig(learning_rate=0.05, warmup=0, schedule="cosine")  # as the script builds it
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    proc = subprocess.Popen([sys.executable, "-c", SHARD_SCRIPT, str(tmp_path / "d2.npz"), repr(T), str(BLOCK),
+                             str(ITERS), repr(DIST)], env=env)
+    try:  # the one-device numbers meanwhile (the update is the module's, compiled once)
+        theta, state = t.theta0, t.state0
+        infos = []
+        for _ in range(2):
+            theta, state, info = t.update(theta, state, t.params_b, t.keys, t.refs)
+            infos.append(info)
+        losses, _ = t.prob.forward_fn()(theta, t.params_b, t.keys, t.refs)
+        one = {"losses0": np.asarray(infos[0]["losses"]), "gnorm": np.asarray(infos[0]["grad_norm"]),
+               "losses": np.asarray(losses),
+               **{"theta_" + k: np.asarray(v) for k, v in theta.items()},
+               **{"refs_" + k: np.asarray(v) for k, v in t.refs._asdict().items()}}
+        assert proc.wait(timeout=600) == 0, "the 2-device run failed"
     finally:
-        for proc in procs.values():
-            proc.kill()  # a no-op for a process that has exited
-    out = {nd: dict(np.load(tmp_path / f"d{nd}.npz")) for nd in (1, 2)}
-    assert set(out[1]) == set(out[2])
-    assert np.all(np.isfinite(out[1]["losses"])) and float(out[1]["gnorm"]) > 0
+        proc.kill()  # a no-op for a process that has exited
+    two = dict(np.load(tmp_path / "d2.npz"))
+    assert set(one) == set(two)
+    assert np.all(np.isfinite(one["losses"])) and float(one["gnorm"]) > 0
     # the batch reductions (gradient sum, global norm) may add in another order;
-    # Adam's g / sqrt(v) carries that rounding into theta at ~1e-11
-    for k in out[1]:
-        np.testing.assert_allclose(out[2][k], out[1][k], rtol=1e-12 if k in ("losses", "gnorm") else 1e-9,
+    # Adam's g / sqrt(v) carries that rounding into theta at ~1e-11, and the losses at
+    # the updated gains with it (1.7e-11 measured); at the starting gains they agree to 1e-12
+    for k in one:
+        np.testing.assert_allclose(two[k], one[k], rtol=1e-12 if k.startswith(("losses0", "gnorm", "refs")) else 1e-9,
                                    atol=1e-14, err_msg=k)
 
 
