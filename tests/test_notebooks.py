@@ -48,9 +48,9 @@ def test_notebook_is_committed_without_outputs(path):
 @pytest.fixture(scope="module")
 def executed(tmp_path_factory):
     """Every notebook executed at its small size, all at once: path -> the executed
-    notebook, or the exception its run raised.  Each runs in its own kernel process and
-    spends most of its time compiling on one core, so on a 2-core machine running them
-    together takes about half the time of one after another."""
+    notebook, or the exception its run raised.  Each runs in its own kernel process,
+    mostly compiling; together they took ~190 s here against ~220 s one after another
+    (XLA's compiles already use both cores of the 2-core machine much of the time)."""
     async def run(path):
         nb = nbformat.read(path, as_version=4)
         folder = tmp_path_factory.mktemp(path.stem)
