@@ -296,7 +296,10 @@ def test_tuning_batches_split_over_two_host_devices_equal_one_device(tiny, tmp_p
     import subprocess
     import sys
     t = tiny
-    assert OC == opt.OptimizerConfig(learning_rate=0.05, warmup=0, schedule="cosine")  # as the script builds it
+    # the script builds the fixture's optimizer and objective again: they must not drift apart
+    assert OC == opt.OptimizerConfig(learning_rate=0.05, warmup=0, schedule="cosine")
+    assert t.prob.spec == ob.ObjectiveSpec(n_steps=t.cfg.n_steps, n_startup=200, lambda_sat=1.0, lambda_effort=0.1,
+                                           lambda_chatter=0.1)
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     proc = subprocess.Popen([sys.executable, "-c", SHARD_SCRIPT, str(tmp_path / "d2.npz"), repr(T), str(BLOCK),
                              str(ITERS), repr(DIST)], env=env)
