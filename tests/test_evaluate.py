@@ -9,6 +9,12 @@ import hydrojax as hj
 from tuning import evaluate as ev
 from tuning import report as rp
 
+# float32 against float64 on the same realizations (README, gain tuning): late RMS error
+# relative (2e-5 measured on this test's 0.3 s), saturation fraction absolute (three
+# steps more or less of saturation in 3000)
+RTOL_FLOAT32 = 1e-4
+SAT_ATOL_FLOAT32 = 1e-3
+
 
 def test_heldout_statistics_and_the_within_capacity_column():
     rng = np.random.default_rng(3)
@@ -99,3 +105,44 @@ def test_history_csv_names_each_joints_column_and_leaves_missing_validations_emp
     assert rows[1]["val_rms_e1_late_1"] == "" and rows[1]["val_score"] == ""
     assert float(rows[1]["loss"]) == 0.123456789012345
     assert "val_rms_e1_late_0" not in rows[0] and "train_rms_e1_late_3" not in rows[0]
+
+
+def test_heldout_sweep_in_float32_keeps_every_flag_and_the_metrics_within_tolerance():
+    """`[evaluation] dtype = "float32"` (the default run's held-out sweep, 1.6x faster):
+    the same realizations rounded to float32 (hydrojax sweep --dtype float32 rounds its
+    draws the same way); no realization's failed or lost flag changes, a forced failure
+    is flagged in both, and the late RMS error and saturation fraction agree within the
+    stated tolerance."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from tuning import objective as ob
+    from tuning.problem import make_problem
+    from tuning.realizations import draw
+    from tuning.run import dtype_problem
+    from tuning.space import make_space
+
+    cfg = hj.default_config().with_sim(duration=0.3)
+    prob = make_problem(cfg, "C1", make_space(cfg, "C1"), ob.ObjectiveSpec(n_steps=cfg.n_steps, n_startup=500),
+                        block=50)
+    assert dtype_problem(prob, "float64") is prob
+    p32 = dtype_problem(prob, "float32")
+    assert p32.dtype == jnp.float32 and p32.spec == prob.spec and p32.block == prob.block
+    params, keys = draw("robustness", cfg, 7, range(6))
+    beta = np.asarray(params.plant.beta).copy()
+    beta[2] = 1e14  # an absurd bulk modulus: realization 2 must fail in both precisions
+    params = dataclasses.replace(params, plant=dataclasses.replace(params.plant, beta=jnp.asarray(beta)))
+    cast = ev.cast_params(params, jnp.float32)
+    assert cast.plant.beta.dtype == jnp.float32 and cast.plant.beta[0] == np.float32(beta[0])
+    theta = prob.space.init_theta()
+    m64 = ev.sweep_metrics(prob, theta, params, keys, chunk=6)
+    m32 = ev.sweep_metrics(p32, theta, cast, keys, chunk=6)
+    np.testing.assert_array_equal(m32["failed"], m64["failed"])
+    np.testing.assert_array_equal(m32["lost"], m64["lost"])
+    np.testing.assert_array_equal(m32["fail_reason"], m64["fail_reason"])
+    assert m64["failed"].tolist() == [False, False, True, False, False, False]
+    ok = ~m64["failed"]
+    assert m32["rms_e1_late"].dtype == np.float32
+    np.testing.assert_allclose(m32["rms_e1_late"][ok], m64["rms_e1_late"][ok], rtol=RTOL_FLOAT32)
+    np.testing.assert_allclose(m32["sat_fraction"][ok], m64["sat_fraction"][ok], rtol=0, atol=SAT_ATOL_FLOAT32)

@@ -64,6 +64,9 @@ this table written out)::
     n = 256                     # held-out realizations
     duration = 20.0             # [s] held-out horizon; 0 = the training duration
     chunk = 256                 # realizations per compiled call of the held-out sweep (results the same to rounding)
+    dtype = "float32"           # the held-out sweep's precision: "float32", "float64" or "training" (the
+                                # training's [sim] dtype); the same realizations (drawn in float64, rounded),
+                                # the trajectories plot and the capacity screen in the training's dtype
 
     [baseline]
     methods = ["random"]        # equal-budget baselines ("random", "cem"; [] = none)
@@ -107,7 +110,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
                   "clip_norm": 1.0, "b1": 0.9, "b2": 0.999,
                   "realization_clip": 0.0},
     "validation": {"n": 8, "every": 4, "duration": 20.0, "metric": "objective", "patience": 3, "min_delta": 0.0},
-    "evaluation": {"n": 256, "duration": 20.0, "chunk": 256},
+    "evaluation": {"n": 256, "duration": 20.0, "chunk": 256, "dtype": "float32"},
     "baseline": {"methods": ["random"], "cem_population": 8, "cem_elite": 2, "cem_init_std": 0.5,
                  "cost_ratio": "measured", "chunk": 256},
 }
@@ -128,7 +131,8 @@ _NONNEG = {("tuning", "startup"), ("tuning", "max_capacity_ratio"), ("objective"
 _CHOICES = {("tuning", "controller"): ("C1", "C2", "C3"), ("tuning", "grad_mode"): ("reverse", "forward"),
             ("objective", "aggregate"): ("mean", "cvar"), ("objective", "transform"): TRANSFORMS,
             ("optimizer", "schedule"): ("cosine", "constant"),
-            ("validation", "metric"): ("objective", "rms_e1_late")}
+            ("validation", "metric"): ("objective", "rms_e1_late"),
+            ("evaluation", "dtype"): ("float32", "float64", "training")}
 
 
 def preset_path(name: str) -> Path:
@@ -171,6 +175,11 @@ class TuningConfig:
     def eval_duration(self) -> float:
         d = float(self.table["evaluation"]["duration"])
         return d if d > 0 else float(self.table["tuning"]["duration"])
+
+    def eval_dtype(self, cfg: Config) -> str:
+        """The held-out sweep's dtype ("float32" or "float64"); "training" = ``cfg``'s [sim] dtype."""
+        d = self.table["evaluation"]["dtype"]
+        return str(cfg.sim["dtype"]) if d == "training" else d
 
     def val_duration(self) -> float:
         d = float(self.table["validation"]["duration"])

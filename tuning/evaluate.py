@@ -13,7 +13,16 @@ from hydrojax import capacity
 from .objective import unit_refs
 from .problem import Problem
 
-__all__ = ["sweep_metrics", "capacity_ratios", "statistics", "alive_in_all", "trajectories"]
+__all__ = ["cast_params", "sweep_metrics", "capacity_ratios", "statistics", "alive_in_all", "trajectories"]
+
+
+def cast_params(params, dtype):
+    """``params`` with every floating leaf in ``dtype`` (the same realizations in another
+    precision, as ``hydrojax sweep --dtype`` rounds its float64 draws); integer leaves as they are."""
+    def cast(x):
+        x = jnp.asarray(x)
+        return x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
+    return jax.tree_util.tree_map(cast, params)
 
 
 def sweep_metrics(problem: Problem, theta, params_all, keys_all, chunk: int) -> dict:

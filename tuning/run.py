@@ -67,6 +67,14 @@ def horizon_problem(prob, duration: float):
     return make_problem(cfg_e, prob.controller, prob.space, spec_e, block=None, grad_mode=prob.grad_mode)
 
 
+def dtype_problem(prob, dtype: str):
+    """``prob`` in another precision ("float32"/"float64"; forward use: the held-out sweep); itself if the same."""
+    if dtype == prob.cfg.sim["dtype"]:
+        return prob
+    return make_problem(prob.cfg.with_sim(dtype=dtype), prob.controller, prob.space, prob.spec, block=prob.block,
+                        grad_mode=prob.grad_mode)
+
+
 def capacity_window(tcfg: TuningConfig, cfg_t: Config) -> tuple[float, float]:
     """[s] the window ``[tuning] max_capacity_ratio`` screens: from the start-up to the longest
     horizon any of the run's realizations is simulated on."""
@@ -251,13 +259,17 @@ def baseline_cost(ctx: TuneContext, out: Path, resume: bool) -> dict:
 
 
 def _stats_and_metrics(ctx, gainsets: dict, n_eval: int, eval_problem, log):
+    """The held-out sweep: realizations drawn in ``eval_problem``'s (the training's) dtype,
+    the capacity screen on those, the sweep in ``[evaluation] dtype`` (the same draws, rounded)."""
     params_h, keys_h = draw(ctx.dist, eval_problem.cfg, ctx.seeds["heldout"], range(n_eval), ctx.problem.controller)
     chunk = min(ctx.tcfg["evaluation"]["chunk"], n_eval)
     ratio = ev.capacity_ratios(eval_problem, params_h)
+    sweep_problem = dtype_problem(eval_problem, ctx.tcfg.eval_dtype(eval_problem.cfg))
+    params_s = ev.cast_params(params_h, sweep_problem.dtype)
     metrics = {}
     for name, th in gainsets.items():
         t0 = time.perf_counter()
-        m = ev.sweep_metrics(eval_problem, th, params_h, keys_h, chunk)
+        m = ev.sweep_metrics(sweep_problem, th, params_s, keys_h, chunk)
         metrics[name] = m
         if log:
             log(f"held-out {name}: mean rms_e1_late {ev.statistics(m)['rms_e1_late']['mean']} "
@@ -347,6 +359,7 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
                         "best_val": r.best_val} for name, r in base_results.items()}}
     summary = {"controller": prob.controller, "command": command, "seeds": ctx.seeds, "distribution": str(ctx.dist),
                "backend": ctx.backend, "train_duration": float(ctx.cfg.sim["duration"]), "eval_duration": d_eval,
+               "eval_dtype": tcfg.eval_dtype(eval_problem.cfg),
                "capacity_window_end": capacity_window(tcfg, ctx.cfg)[1],
                "val_duration": tcfg.val_duration(),
                "best_iteration": res.best_iteration, "best_val": res.best_val,
@@ -390,7 +403,9 @@ def _write_report(path, ctx, res, stats, summary, tuned):
              f"Machine: {summary['machine']}. Total time {summary['total_seconds']:.0f} s "
              f"(training {summary['train_seconds']:.0f} s)."),
         ("Held-out comparison", (f"{tc['evaluation']['n']} held-out realizations (seed {ctx.seeds['heldout']}), "
-                                 f"{summary['eval_duration']} s each, never used for training or validation. "
+                                 f"{summary['eval_duration']} s each, never used for training or validation, "
+                                 f"simulated in {summary['eval_dtype']} ([evaluation] dtype; drawn in "
+                                 f"{ctx.cfg.sim['dtype']}). "
                                  "Mean and p95 over the realizations that did not fail (the core's health check, "
                                  "which includes link 1 driven over centre, H(q) <= 0, as `hydrojax sweep` counts "
                                  "failures); "
