@@ -10,8 +10,8 @@ from tuning import evaluate as ev
 from tuning import report as rp
 
 # float32 against float64 on the same realizations (README, gain tuning): late RMS error
-# relative (2e-5 measured on this test's 0.3 s), saturation fraction absolute (three
-# steps more or less of saturation in 3000)
+# relative (2e-5 measured on 0.3 s), saturation fraction absolute (a step and a half
+# more or less of saturation in this test's 1500)
 RTOL_FLOAT32 = 1e-4
 SAT_ATOL_FLOAT32 = 1e-3
 
@@ -123,7 +123,7 @@ def test_heldout_sweep_in_float32_keeps_every_flag_and_the_metrics_within_tolera
     from tuning.run import dtype_problem
     from tuning.space import make_space
 
-    cfg = hj.default_config().with_sim(duration=0.3)
+    cfg = hj.default_config().with_sim(duration=0.15)
     prob = make_problem(cfg, "C1", make_space(cfg, "C1"), ob.ObjectiveSpec(n_steps=cfg.n_steps, n_startup=500),
                         block=50)
     assert dtype_problem(prob, "float64") is prob

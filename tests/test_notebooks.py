@@ -20,7 +20,11 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import os
+import tempfile
+import threading
 from pathlib import Path
+from types import SimpleNamespace as NS
 
 import nbclient
 import nbformat
@@ -45,28 +49,61 @@ def test_notebook_is_committed_without_outputs(path):
     assert "HYDROJAX_NB_SMALL" in code[0].source, "the first code cell must read HYDROJAX_NB_SMALL"
 
 
-@pytest.fixture(scope="module")
-def executed(tmp_path_factory):
-    """Every notebook executed at its small size, all at once: path -> the executed
-    notebook, or the exception its run raised.  Each runs in its own kernel process,
-    mostly compiling; together they took ~190 s here against ~220 s one after another
-    (XLA's compiles already use both cores of the 2-core machine much of the time)."""
+# The notebooks' run, started by conftest.py as soon as the selection holds a notebook run
+# test: their kernels (separate processes, mostly tracing and compiling) then run beside
+# the rest of the suite, on the core time a single test process leaves idle, instead of
+# after it (~140 s of a ~1150 s CI run when they ran on their own).
+_BESIDE: dict = {}
+
+
+def _execute_all(folder: Path) -> dict:
+    """Every notebook executed at its small size, all at once (one kernel each), in
+    ``folder``/<name>: path -> the executed notebook, or the exception its run raised."""
+    env = dict(os.environ, HYDROJAX_NB_SMALL="1", MPLBACKEND="Agg")
+
     async def run(path):
         nb = nbformat.read(path, as_version=4)
-        folder = tmp_path_factory.mktemp(path.stem)
+        where = folder / path.stem
+        where.mkdir(parents=True, exist_ok=True)
         client = nbclient.NotebookClient(nb, timeout=TIMEOUT_PER_CELL, kernel_name="python3",
-                                         resources={"metadata": {"path": str(folder)}})
-        await client.async_execute()  # raises CellExecutionError with the failing cell's traceback
+                                         resources={"metadata": {"path": str(where)}})
+        await client.async_execute(env=env)  # raises CellExecutionError with the failing cell's traceback
         return nb
 
     async def run_all():
         return await asyncio.gather(*(run(p) for p in NOTEBOOKS), return_exceptions=True)
 
-    with pytest.MonkeyPatch.context() as mp:  # the kernels inherit the environment
-        mp.setenv("HYDROJAX_NB_SMALL", "1")
-        mp.setenv("MPLBACKEND", "Agg")
-        results = asyncio.run(run_all())
-    return dict(zip(NOTEBOOKS, results))
+    return dict(zip(NOTEBOOKS, asyncio.run(run_all())))
+
+
+def start_beside_tests(items) -> None:
+    """conftest.py's hook, once the selection is known: if it runs a notebook, start them all
+    now in a thread (their kernels are processes of their own; the thread only waits)."""
+    if _BESIDE or not any(getattr(i, "originalname", "") == "test_notebook_runs_at_small_size" for i in items):
+        return
+    tmp = tempfile.TemporaryDirectory(prefix="hydrojax-notebooks-")
+    box: dict = {}
+
+    def work():
+        try:
+            box["results"] = _execute_all(Path(tmp.name))
+        except BaseException as exc:  # noqa: BLE001 -- reported by the tests that wait for it
+            box["error"] = exc
+
+    thread = threading.Thread(target=work, name="notebooks", daemon=True)
+    _BESIDE.update(thread=thread, box=box, tmp=tmp)
+    thread.start()
+
+
+@pytest.fixture(scope="module")
+def executed():
+    """path -> the executed notebook (or its exception): the run started beside the tests,
+    waited for here, or (this module imported some other way) run now."""
+    start_beside_tests([NS(originalname="test_notebook_runs_at_small_size")])
+    _BESIDE["thread"].join()
+    box = _BESIDE["box"]
+    yield box.get("results") or {p: box.get("error") for p in NOTEBOOKS}
+    _BESIDE["tmp"].cleanup()
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=_ids(NOTEBOOKS))

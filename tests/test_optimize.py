@@ -232,11 +232,11 @@ def test_a_few_iterations_lower_the_training_loss(tiny):
 
 
 def test_quick_preset_iterations_lower_the_training_loss():
-    """Three iterations of the --quick preset's own problem (2 s horizon from the paper's
+    """Two iterations of the --quick preset's own problem (2 s horizon from the paper's
     initial state, its objective and optimizer) lower the training loss of their batch."""
     from tuning.run import build
 
-    tcfg = load_tuning(overrides={"tuning": {"iterations": 3}, "validation": {"every": 3, "n": 2}}, preset="quick")
+    tcfg = load_tuning(overrides={"tuning": {"iterations": 2}, "validation": {"every": 2, "n": 2}}, preset="quick")
     ctx = build(hj.default_config(), tcfg)
     s = ctx.setup
     assert ctx.cfg.sim["duration"] == 2.0 and ctx.problem.spec.n_startup == 10_000
@@ -246,7 +246,7 @@ def test_quick_preset_iterations_lower_the_training_loss():
     before = float(jnp.mean(fwd(ctx.theta0, *batch, s.refs)[0]))
     after = float(jnp.mean(fwd(res.theta, *batch, s.refs)[0]))
     assert res.skipped == [] and abs(before - res.history[1]["loss"]) < 1e-12 * before
-    assert after < 0.9 * before, (before, after)  # 0.98 -> 0.70 here
+    assert after < 0.9 * before, (before, after)  # 0.98 -> 0.78 here (0.70 after three)
 
 
 SHARD_SCRIPT = r'''
