@@ -65,8 +65,9 @@ this table written out)::
     duration = 20.0             # [s] held-out horizon; 0 = the training duration
     chunk = 256                 # realizations per compiled call of the held-out sweep (results the same to rounding)
     dtype = "float32"           # the held-out sweep's precision: "float32", "float64" or "training" (the
-                                # training's [sim] dtype); the same realizations (drawn in float64, rounded),
-                                # the trajectories plot and the capacity screen in the training's dtype
+                                # training's [sim] dtype); the same realizations (drawn in the training's
+                                # dtype, then cast); the trajectories plot and the capacity screen in the
+                                # training's dtype
 
     [baseline]
     methods = ["random"]        # equal-budget baselines ("random", "cem"; [] = none)
