@@ -1,0 +1,59 @@
+"""tuning.compare: two held-out sweeps of the same realizations, on scripted metrics against numpy."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tuning import compare as cp
+
+
+def _sweep(rng, n=40):
+    ratio = rng.uniform(0.3, 1.2, (n, 2))
+    z = {"capacity_ratio": ratio}
+    for g in ("table", "tuned"):
+        z[f"{g}_rms_e1_late"] = rng.lognormal(-8, 1, (n, 2))
+        z[f"{g}_failed"] = np.zeros(n, bool)
+        z[f"{g}_lost"] = np.zeros(n, bool)
+        z[f"{g}_fail_reason"] = np.zeros(n, np.int64)
+    return z
+
+
+def test_flags_and_deviations_within_and_beyond_capacity(tmp_path, capsys):
+    rng = np.random.default_rng(2)
+    a = _sweep(rng)
+    b = {k: np.array(v, copy=True) for k, v in a.items()}
+    n = a["capacity_ratio"].shape[0]
+    b["tuned_rms_e1_late"] = a["tuned_rms_e1_late"] * (1 + rng.uniform(-0.01, 0.01, (n, 2)))
+    b["tuned_failed"][5] = True  # one realization fails in the other run only
+    b["tuned_fail_reason"][5] = 1
+    b["table_lost"][[1, 2]] = True
+    out = cp.compare_heldout(a, b)
+    assert out["tuned"]["failed_changed"] == 1 and out["tuned"]["fail_reason_changed"] == 1
+    assert out["table"]["lost_changed"] == 2 and out["table"]["failed_changed"] == 0
+    beyond = np.any(a["capacity_ratio"] > 1.0, axis=1)
+    ok = np.ones(n, bool)
+    ok[5] = False
+    for name, sel in (("within", ok & ~beyond), ("beyond", ok & beyond)):
+        dev = np.abs(b["tuned_rms_e1_late"][sel] / a["tuned_rms_e1_late"][sel] - 1)
+        r = out["tuned"][name]
+        assert r["n"] == sel.sum() > 0
+        np.testing.assert_allclose(r["median"], np.median(dev, 0), rtol=1e-12)
+        np.testing.assert_allclose(r["p95"], np.percentile(dev, 95, 0), rtol=1e-12)
+        np.testing.assert_array_equal(r["worst"], dev.max(0))
+        np.testing.assert_allclose(r["mean_change"], b["tuned_rms_e1_late"][sel].mean(0)
+                                   / a["tuned_rms_e1_late"][sel].mean(0) - 1, rtol=1e-12)
+    assert out["table"]["within"]["worst"] == [0.0, 0.0]  # unchanged metrics
+    # the command line: a table from the files, exit status 2 and the reason for others
+    np.savez(tmp_path / "a.npz", **a)
+    np.savez(tmp_path / "b.npz", **b)
+    assert cp.main([str(tmp_path / "a.npz"), str(tmp_path / "b.npz")]) == 0
+    table = capsys.readouterr().out
+    assert "| tuned | within |" in table and "| 1, 0, 1 |" in table
+    other = dict(b, capacity_ratio=a["capacity_ratio"] * 1.01)
+    with pytest.raises(ValueError, match="not the same realizations"):
+        cp.compare_heldout(a, other)
+    np.savez(tmp_path / "c.npz", **other)
+    assert cp.main([str(tmp_path / "a.npz"), str(tmp_path / "c.npz")]) == 2
+    assert "not the same realizations" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="different gain sets"):
+        cp.compare_heldout(a, {k: v for k, v in b.items() if not k.startswith("tuned_")})
