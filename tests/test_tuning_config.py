@@ -23,6 +23,12 @@ def test_tuning_config_errors_name_the_key():
         load_tuning(overrides={"validation": {"duration": 0.5}})
     with pytest.raises(hj.ConfigError, match=r"\[validation\] duration = -1.*>= 0"):
         load_tuning(overrides={"validation": {"duration": -1.0}})
+    with pytest.raises(hj.ConfigError, match=r"\[evaluation\] dtype = 'float16'; allowed: float32, float64, training"):
+        load_tuning(overrides={"evaluation": {"dtype": "float16"}})
+    cfg32 = hj.default_config().with_sim(dtype="float32")
+    assert load_tuning().eval_dtype(hj.default_config()) == "float32"  # the default run's held-out sweep
+    assert load_tuning(overrides={"evaluation": {"dtype": "training"}}).eval_dtype(cfg32) == "float32"
+    assert load_tuning(overrides={"evaluation": {"dtype": "training"}}).eval_dtype(hj.default_config()) == "float64"
     quick = load_tuning(preset="quick")
     assert quick["tuning"]["duration"] < 5 and quick["evaluation"]["n"] >= 256
     assert quick.val_duration() == quick["tuning"]["duration"]  # 0 = the training horizon
