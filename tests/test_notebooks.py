@@ -24,7 +24,6 @@ import os
 import tempfile
 import threading
 from pathlib import Path
-from types import SimpleNamespace as NS
 
 import nbclient
 import nbformat
@@ -77,9 +76,15 @@ def _execute_all(folder: Path) -> dict:
 
 
 def start_beside_tests(items) -> None:
-    """conftest.py's hook, once the selection is known: if it runs a notebook, start them all
-    now in a thread (their kernels are processes of their own; the thread only waits)."""
-    if _BESIDE or not any(getattr(i, "originalname", "") == "test_notebook_runs_at_small_size" for i in items):
+    """conftest.py's hook, once the selection is known: if it runs a notebook, start them all now."""
+    if any(getattr(i, "originalname", "") == "test_notebook_runs_at_small_size" for i in items):
+        _start()
+
+
+def _start() -> None:
+    """Execute the notebooks in a thread (their kernels are processes of their own; the
+    thread only waits), once."""
+    if _BESIDE:
         return
     tmp = tempfile.TemporaryDirectory(prefix="hydrojax-notebooks-")
     box: dict = {}
@@ -99,7 +104,7 @@ def start_beside_tests(items) -> None:
 def executed():
     """path -> the executed notebook (or its exception): the run started beside the tests,
     waited for here, or (this module imported some other way) run now."""
-    start_beside_tests([NS(originalname="test_notebook_runs_at_small_size")])
+    _start()
     _BESIDE["thread"].join()
     box = _BESIDE["box"]
     yield box.get("results") or {p: box.get("error") for p in NOTEBOOKS}
