@@ -14,16 +14,34 @@ from hydrojax import closed_loop as cl
 
 GOLDEN_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "spec" / "golden"
 GOLDEN = GOLDEN_DIR / "paper_noise_off.npz"
+# The golden file's first 0.1 s (records 0..100), its 20 s metrics and meta, kept in the
+# repository so that a checkout without shared/ beside it still runs the pointwise
+# comparison (it is the only pin on the closed loop's post-step operations and wiring).
+SLICE = Path(__file__).resolve().parent / "data" / "golden_first_100ms.npz"
 CONTROLLERS = ("C1", "C2", "C3")
 GOLD_CFG = hj.default_config().with_sim(duration=0.1, noise=False, record_every=10)  # as test_closed_loop
 
 
+def _load(path):
+    with np.load(path, allow_pickle=False) as d:
+        return {k: d[k] for k in d.files}
+
+
 @pytest.fixture(scope="module")
 def ref():
+    """The whole golden file where shared/ is beside the checkout, else the shipped slice."""
+    return _load(GOLDEN) if GOLDEN.is_file() else _load(SLICE)
+
+
+def test_shipped_slice_is_the_golden_file():
     if not GOLDEN.is_file():
-        pytest.skip(f"golden data not found at {GOLDEN} (it lives beside the checkout in shared/spec/golden)")
-    with np.load(GOLDEN, allow_pickle=False) as d:
-        return {k: d[k] for k in d.files}
+        pytest.skip(f"golden data not found at {GOLDEN}; the tests use the shipped slice {SLICE.name}")
+    full, part = _load(GOLDEN), _load(SLICE)
+    assert sorted(full) == sorted(part)
+    for k, v in part.items():
+        sliced = k.endswith(("_t", "_q", "_Pa", "_Pb", "_tau", "_zhat2"))
+        np.testing.assert_array_equal(v, full[k][:101] if sliced else full[k], err_msg=k)
+    assert part["C1_q"].shape == (101, 2)
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +53,9 @@ def test_golden_conventions(ref):
     meta = json.loads(str(ref["meta"]))
     assert meta["dt"] == 1e-4 and meta["record_every"] == 10 and meta["noise"] is False
     for c in CONTROLLERS:
-        np.testing.assert_allclose(ref[f"{c}_t"], np.arange(5001) * 1e-3, rtol=1e-12, atol=1e-15)
+        n = ref[f"{c}_t"].shape[0]
+        assert n in (101, 5001)  # the shipped slice or the whole golden file
+        np.testing.assert_allclose(ref[f"{c}_t"], np.arange(n) * 1e-3, rtol=1e-12, atol=1e-15)
 
 
 @pytest.mark.parametrize("c", CONTROLLERS)
