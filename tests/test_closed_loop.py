@@ -26,6 +26,12 @@ SHORT_CFG = BASE.with_sim(duration=0.02, record_every=10)
 SHORT = SHORT_CFG.sim_config()
 GOLD_CFG = BASE.with_sim(duration=0.1, noise=False, record_every=10)
 P1 = SHORT_CFG.params("C1")
+# Two other realizations of C1 (perturbed plant, other gains), so that vmap == loop is
+# checked with every realization's parameters its own, not only its key.
+P_B = dataclasses.replace(P1, plant=dataclasses.replace(P1.plant, beta=1.2 * P1.plant.beta),
+                          gains=dataclasses.replace(P1.gains, k1=1.5 * P1.gains.k1))
+P_C = dataclasses.replace(P1, plant=dataclasses.replace(P1.plant, JL=2.0 * P1.plant.JL),
+                          gains=dataclasses.replace(P1.gains, wo1=0.8 * P1.gains.wo1))
 
 
 @jax.jit
@@ -56,15 +62,17 @@ def _leaves_equal(a, b):
 
 @pytest.fixture(scope="module")
 def single_runs():
-    """jit(run) for seeds 0, 1, 2 and seed 0 a second time."""
+    """jit(run) of P1 for seeds 0, 1, 2 and seed 0 a second time; then P_B on seed 1 and
+    P_C on seed 2 (the batch's realizations 1 and 2)."""
     runs = [jax.device_get(_jrun(P1, jax.random.PRNGKey(s))) for s in (0, 1, 2, 0)]
+    runs += [jax.device_get(_jrun(P_B, jax.random.PRNGKey(1))), jax.device_get(_jrun(P_C, jax.random.PRNGKey(2)))]
     return runs
 
 
 @pytest.fixture(scope="module")
 def batch_run():
-    """run_batch (vmap) of C1 over seeds 0, 1, 2."""
-    pb = hj.stack_params([P1, P1, P1])
+    """run_batch (vmap) of C1 with parameters P1, P_B, P_C on seeds 0, 1, 2."""
+    pb = hj.stack_params([P1, P_B, P_C])
     return hj.run_batch(pb, SHORT, _keys(0, 1, 2))
 
 
@@ -124,9 +132,9 @@ def _check_metrics_against_records(res, cfg):
     assert np.all(np.asarray(s["sat_fraction"]) == (usat != tau).mean(0))
 
 
-def test_vmap_over_seeds_equals_a_python_loop(single_runs, batch_run):
-    for i in range(3):
-        one = single_runs[i]
+def test_vmap_over_realizations_equals_a_python_loop(single_runs, batch_run):
+    """Each realization of the vmapped batch (its own parameters and key) is its own jit(run)."""
+    for i, one in enumerate([single_runs[0], single_runs[4], single_runs[5]]):
         for name in hj.RECORD_FIELDS:
             a, b = np.asarray(batch_run.records[name][i]), np.asarray(one.records[name])
             scale = max(np.abs(b).max(), 1e-300)
@@ -136,10 +144,18 @@ def test_vmap_over_seeds_equals_a_python_loop(single_runs, batch_run):
             a, b = np.asarray(a)[i], np.asarray(b)
             np.testing.assert_allclose(a, b, rtol=0, atol=1e-14 * max(np.abs(b).max(), 1e-300))
         assert bool(batch_run.health.alive[i]) and bool(one.health.alive)
+    # the comparison has teeth: the three realizations' parameters move the trajectory
+    # far beyond these tolerances (P_B against P1 on the same seed)
+    d = np.abs(np.asarray(single_runs[4].records["zhat2"]) - np.asarray(single_runs[1].records["zhat2"])).max()
+    assert d > 1e-3 * np.abs(np.asarray(single_runs[1].records["zhat2"])).max(), d
 
 
 def test_same_seed_is_bitwise_reproducible(single_runs):
+    """The same executable twice, and a fresh trace and compile of the same run (which
+    would differ if anything drawn while tracing, not from the key, entered the program)."""
     assert _leaves_equal(single_runs[0], single_runs[3])
+    fresh = jax.jit(lambda params, key: cl.run(params, SHORT, key))
+    assert _leaves_equal(single_runs[0], jax.device_get(fresh(P1, jax.random.PRNGKey(0))))
 
 
 def test_different_seeds_draw_different_noise(single_runs):
@@ -280,6 +296,46 @@ def test_the_input_applied_at_t0_uses_the_step_zero_draw():
     np.testing.assert_allclose(np.asarray(rec["tau"][0]), np.asarray(aux["tau"]), rtol=1e-12)
 
 
+def test_step_is_rk4_of_the_vector_field_with_step_k_noise_in_every_stage():
+    """MODEL.md 1.8 / 4: step k integrates the closed loop by classical RK4 with the
+    measurement noise of draw k held over all four stages, then the post-step operations.
+    Checked from x_5 (after five steps) against RK4 written out here."""
+    key = jax.random.PRNGKey(4)
+    sim = dataclasses.replace(SHORT, record=False)
+    carry = jax.jit(lambda c: jax.lax.fori_loop(0, 5, lambda i, c: cl.step(P1, sim, key, c), c))(
+        cl.init_carry(P1, sim, key))
+    assert int(carry.k) == 5 and bool(carry.health.alive)
+    x, k, dt = carry.x, 5, sim.dt
+    t = jnp.asarray(k * dt)
+
+    def by_hand(noises):
+        f = lambda y, tt, n: cl.vector_field(P1, sim, y, tt, n)[0]  # noqa: E731
+        ax = lambda a, d: jax.tree_util.tree_map(lambda xi, di: xi + a * di, x, d)  # noqa: E731
+        d1 = f(x, t, noises[0])
+        d2 = f(ax(0.5 * dt, d1), t + 0.5 * dt, noises[1])
+        d3 = f(ax(0.5 * dt, d2), t + 0.5 * dt, noises[2])
+        d4 = f(ax(dt, d3), t + dt, noises[3])
+        y = jax.tree_util.tree_map(lambda xi, a, b, c, d: xi + (dt / 6.0) * (((a + 2 * b) + 2 * c) + d),
+                                   x, d1, d2, d3, d4)
+        return cl._post_step(P1, sim, y)
+
+    nk = draw_noise(P1.scenario, key, jnp.int32(k), 2, jnp.float64)
+    got = jax.jit(lambda c: cl.step(P1, sim, key, c))(carry).x
+    want = jax.jit(by_hand)([nk] * 4)
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(got), jax.tree_util.tree_leaves(want)):
+        a, b = np.asarray(a), np.asarray(b)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * max(np.abs(b).max(), 1e-300),
+                                   err_msg=jax.tree_util.keystr(path))
+    # teeth: the noise of draw k + 1, or none, in stages 2-4 moves the step far more
+    zero = jax.tree_util.tree_map(jnp.zeros_like, nk)
+    nk1 = draw_noise(P1.scenario, key, jnp.int32(k + 1), 2, jnp.float64)
+    for other in (zero, nk1):
+        alt = jax.jit(by_hand)([nk, other, other, other])
+        dev = max(np.abs(np.asarray(a) - np.asarray(b)).max() / max(np.abs(np.asarray(b)).max(), 1e-300)
+                  for a, b in zip(jax.tree_util.tree_leaves(alt), jax.tree_util.tree_leaves(want)))
+        assert dev > 1e-9, dev
+
+
 def test_post_step_clips_both_chambers_to_the_pressure_limits():
     """MODEL.md 1.3: after each step Pa and Pb are clipped to [Pr, Ps] (relief and tank);
     a chamber inside the limits is untouched; `pressure_limits = False` clips nothing."""
@@ -349,7 +405,7 @@ def _absurd(p):
 
 
 def test_failing_realization_is_flagged_and_does_not_touch_the_others(batch_run):
-    bad = hj.run_batch(hj.stack_params([P1, _absurd(P1), P1]), SHORT, _keys(0, 1, 2))
+    bad = hj.run_batch(hj.stack_params([P1, _absurd(P1), P_C]), SHORT, _keys(0, 1, 2))
     assert not bool(bad.health.alive[1])
     assert int(bad.health.reason[1]) in cl.FAIL_REASONS and int(bad.health.reason[1]) != 0
     fs = int(bad.health.fail_step[1])
@@ -424,7 +480,7 @@ def test_max_error_after_2s_of_a_short_run_is_its_final_state(batch_run):
     from hydrojax.scenario import command
     assert SHORT.duration < 2.0 and SHORT.k_after_2s == SHORT.n_steps
     m = hj.result_metrics(batch_run, SHORT, 1)
-    qd = command(P1.scenario, jnp.asarray(SHORT.n_steps * SHORT.dt)).q
+    qd = command(P_B.scenario, jnp.asarray(SHORT.n_steps * SHORT.dt)).q
     e_final = np.abs(np.asarray(batch_run.final.plant.q[1]) - np.asarray(qd))
     np.testing.assert_allclose(m["max_abs_e1_after_2s"], e_final, rtol=1e-12)
 
@@ -589,6 +645,16 @@ def test_failure_reason_priority_and_codes():
     assert int(cl._check(P1, SHORT, both)) == 5
     fast = dataclasses.replace(x0, plant=dataclasses.replace(x0.plant, qdot=jnp.asarray([2 * cl.QDOT_MAX, 0.0])))
     assert int(cl._check(P1, SHORT, fast)) == 4 and cl.FAIL_REASONS[4] == "runaway joint rate"
+    # the vane motor turned past its stroke (yL = q2, Vb = Vb0 - Ab q2 <= 0; H = 1 > 0),
+    # pressures still inside [Pr, Ps]: out of stroke (3); just inside the stroke: healthy
+    q2_end = float(p.Vb0[1] / p.Ab[1])
+    for q2, want in ((1.01 * q2_end, 3), (0.99 * q2_end, 0)):
+        stroke = dataclasses.replace(x0, plant=dataclasses.replace(x0.plant, q=x0.plant.q.at[1].set(q2)))
+        assert int(cl._check(P1, SHORT, stroke)) == want, q2
+    assert "stroke" in cl.FAIL_REASONS[3]
+    # not finite wins over everything
+    nan = dataclasses.replace(both, plant=dataclasses.replace(both.plant, qdot=jnp.asarray([jnp.nan, 0.0])))
+    assert int(cl._check(P1, SHORT, nan)) == 1
 
 
 def test_fail_step_is_the_index_of_the_first_broken_state_and_that_state_is_rejected():

@@ -283,15 +283,23 @@ def test_saturation_auxiliary_modes(mode):
         expect = -5.0 * e - (abs(zz * dd) + dd * dd / 2) / e ** 2 * e + dd
         assert r[0] == pytest.approx(expect, rel=1e-13)
         assert r[1] == 0.0
-    # the post-step clip acts in clamp mode only, then Proj
+    # the post-step clip acts in clamp mode only, then Proj: every matrix starts at 10x
+    # its radius (MODEL.md 2.8), so a post-step without Proj fails here
     cs = _random_state(np.random.default_rng(9), scale=10.0)
+    radii = {name: float(getattr(g, "M_" + name)) for name in ("W2", "V2", "W3", "V3", "Wdc")}
+    cs = dataclasses.replace(cs, nets=mlnn.NetworkState(**{
+        name: getattr(cs.nets, name) * (10.0 * r / float(jnp.linalg.norm(getattr(cs.nets, name))))
+        for name, r in radii.items()}))
     post = ct.controller_post_step(CFG.params("C1"), ct.ControllerOptions(esat_mode=mode), cs)
+    for name, r in radii.items():
+        assert float(jnp.linalg.norm(getattr(post.nets, name))) == pytest.approx(r, rel=1e-13), name
+        np.testing.assert_array_equal(np.asarray(getattr(post.nets, name)),
+                                      np.asarray(getattr(mlnn.project(cs.nets, g), name)))
     if mode == "clamp":
         np.testing.assert_array_equal(np.asarray(post.esat), np.clip(np.asarray(cs.esat), -0.1, 0.1))
         assert np.abs(np.asarray(cs.esat)).max() > 0.1  # the clip did something
     else:
         np.testing.assert_array_equal(np.asarray(post.esat), np.asarray(cs.esat))
-    assert float(jnp.linalg.norm(post.nets.W3)) <= 1e5 * (1 + 1e-14)
 
 
 def test_unsaturated_input_leaves_esat_at_rest():
