@@ -48,8 +48,9 @@ def _np(x):
     return np.asarray(x, dtype=float)
 
 
-def _reference(params, cs, m, cmd):
-    """MODEL.md 2.1-2.8 and sec. 3 written out (NumPy, arm and valve helpers tested elsewhere)."""
+def _reference(params, cs, m, cmd, exact=False):
+    """MODEL.md 2.1-2.8 and sec. 3 written out (NumPy, arm and valve helpers tested elsewhere);
+    ``exact``: the filters' rates adot_c as a_c' = a_dc + 2 wc (a - a_c) (sec. 2.4's option)."""
     g, nom, var = params.gains, params.nominal, params.variant
     G = {k: _np(getattr(g, k)) for k in g.__dataclass_fields__}
     use_nn, use_ze, use_es = (float(getattr(var, k)) for k in ("use_nn", "use_zhate", "use_esat"))
@@ -77,13 +78,16 @@ def _reference(params, cs, m, cmd):
     phi1, phi2, phi3, esat = _np(cs.phi1), _np(cs.phi2), _np(cs.phi3), _np(cs.esat)
     e1 = qm - qd
     z1 = e1 - phi1
+    wc1, wc2 = G["wc1"], G["wc2"]
     a1 = -G["k1"] * e1 + qdd
+    a1dot = f1d + 2 * wc1 * (a1 - f1c) if exact else f1d
     e2hat = o["zhat2"] - f1c
     z2hat = e2hat - phi2
-    a2 = Binv @ (-G["k2"] * e2hat - F2 - use_ze * o["zhate2"] + f1d - z1)
+    a2 = Binv @ (-G["k2"] * e2hat - F2 - use_ze * o["zhate2"] + a1dot - z1)
+    a2dot = f2d + 2 * wc2 * (a2 - f2c) if exact else f2d
     e3 = zeta3 - f2c
     z3 = e3 - phi3
-    v = -G["k3"] * (e3 - esat) - F3 - use_ze * o["zhate3"] - Fdc + f2d - B.T @ z2hat
+    v = -G["k3"] * (e3 - esat) - F3 - use_ze * o["zhate3"] - Fdc + a2dot - B.T @ z2hat
     yL, _ = ARM.geometry(nom, m.q)
     Va, Vb = chamber_volumes(nom, yL)
     ru_c = _np(valve.valve_gain(nom, jnp.asarray((v >= 0).astype(float)), m.Pa, m.Pb, Va, Vb))
@@ -105,7 +109,6 @@ def _reference(params, cs, m, cmd):
     d["W3"] = use_nn * G["G_W3"] * (np.outer(h3, s3) - G["g_W3"] * W3)
     d["V3"] = use_nn * G["G_V3"] * (np.outer(x3, D3 * (W3[1:] @ s3)) - G["g_V3"] * V3)
     d["Wdc"] = use_nn * G["G_dc"][None, :] * (psi * s3[None, :] - G["g_dc"] * Wdc)
-    wc1, wc2 = G["wc1"], G["wc2"]
     d["f1.a_c"], d["f1.a_dc"] = f1d + 2 * wc1 * (a1 - f1c), wc1 ** 2 * (a1 - f1c)
     d["f2.a_c"], d["f2.a_dc"] = f2d + 2 * wc2 * (a2 - f2c), wc2 ** 2 * (a2 - f2c)
     d["phi1"] = -G["k1"] * phi1 + phi2 + (f1c - a1)
@@ -164,6 +167,28 @@ def test_control_law_and_rates_match_spec(controller, seed, push, gains):
     for k, ref in rd.items():
         scale = max(np.abs(ref).max(), 1e-300)
         np.testing.assert_allclose(np.asarray(got[k]), ref, rtol=1e-10, atol=1e-11 * scale, err_msg=k)
+
+
+@pytest.mark.parametrize("controller", ["C1", "C3"])
+def test_exact_filter_rate_option_matches_spec(controller):
+    """ControllerOptions(exact_filter_rate=True): a2 and v take a_c' = a_dc + 2 wc (a - a_c)
+    instead of a_dc (sec. 2.4); against the reference with and without it."""
+    opts = ct.ControllerOptions(exact_filter_rate=True)
+    for seed, push in CASES[:2]:
+        rng = np.random.default_rng(seed)
+        params = CFG.params(controller)
+        cs, m = _random_state(rng, push=push), _measurement(rng)
+        cmd = command(params.scenario, jnp.asarray(1.3 + seed))
+        d, tau, _ = ct.controller_derivative(ARM, params, opts, cs, m, cmd)
+        rd, rtau, _, _ = _reference(params, cs, m, cmd, exact=True)
+        np.testing.assert_allclose(np.asarray(tau), rtau, rtol=1e-11, atol=1e-12)
+        got = _flatten(d)
+        for k, ref in rd.items():
+            scale = max(np.abs(ref).max(), 1e-300)
+            np.testing.assert_allclose(np.asarray(got[k]), ref, rtol=1e-10, atol=1e-11 * scale, err_msg=k)
+        # the option changes the law here (the filters lag their inputs)
+        _, rtau0, _, _ = _reference(params, cs, m, cmd, exact=False)
+        assert np.abs(rtau - rtau0).max() > 1e-6 * np.abs(rtau0).max()
 
 
 def test_reference_cases_exercise_both_valve_directions_and_saturation():

@@ -83,20 +83,37 @@ def test_chunking_does_not_change_results(chunk_runs):
     assert np.abs(whole.records["tau"][0] - whole.records["tau"][2]).max() > 1.0
 
 
-def test_metrics_window_uses_every_step(chunk_runs):
+def test_metrics_summary_normalizes_the_accumulators(chunk_runs):
+    """metrics.json from the scan's accumulators: rms over the N + 1 states x_0..x_N, the
+    late window over k >= k_late = (N + 1) // 2, saturation over the N applied inputs; and
+    the accumulators cover at least every recorded state and input (records every 10
+    steps; that they cover every step is checked against every-step records in
+    test_closed_loop.py::test_jit_equals_eager)."""
     whole, _ = chunk_runs
-    s = whole.metrics.summary(SHORT)
-    # rms over k = 0..N (N + 1 states), late window from k = (N+1)//2
-    assert SHORT.k_late == 100
-    r = np.asarray(s["rms_e1"])
-    assert r.shape == (3, 2) and np.all(r > 0)
-    sat = np.asarray(s["sat_fraction"])
-    assert np.all((sat >= 0) & (sat <= 1)) and np.all(sat > 0.5)  # the start-up saturates
-    m = hj.result_metrics(whole, SHORT, 1)
-    assert set(m) == {"rms_e1", "rms_e1_late", "max_abs_e1_after_2s", "sat_fraction", "max_abs_tau", "finite",
-                      "p_min", "p_max", "fail_reason", "fail_time"}
-    assert m["rms_e1"] == pytest.approx(r[1].tolist(), rel=1e-15)
-    json.dumps(m)
+    N = SHORT.n_steps
+    assert N == 200 and SHORT.k_late == 100
+    acc = {k: np.asarray(v) for k, v in whole.metrics._asdict().items()}
+    for i in range(3):
+        m = hj.result_metrics(whole, SHORT, i)
+        assert set(m) == {"rms_e1", "rms_e1_late", "max_abs_e1_after_2s", "sat_fraction", "max_abs_tau", "finite",
+                          "p_min", "p_max", "fail_reason", "fail_time"}
+        np.testing.assert_allclose(m["rms_e1"], np.sqrt(acc["sum_e2"][i] / (N + 1)), rtol=1e-15)
+        np.testing.assert_allclose(m["rms_e1_late"], np.sqrt(acc["sum_e2_late"][i] / (N + 1 - 100)), rtol=1e-15)
+        np.testing.assert_array_equal(m["sat_fraction"], acc["sat_count"][i] / N)
+        assert m["max_abs_tau"] == acc["max_tau"][i].tolist() and m["p_min"] == acc["p_min"][i]
+        json.dumps(m)
+        rec = {k: np.asarray(v)[i] for k, v in whole.records.items()}
+        e1 = rec["e1"]  # x_0, x_10, ..., x_200
+        assert np.all(acc["sum_e2"][i] >= (e1 ** 2).sum(0))
+        assert np.all(acc["sum_e2_late"][i] >= (e1[10:] ** 2).sum(0))
+        assert np.all(acc["sum_e2_late"][i] < acc["sum_e2"][i])
+        tau, usat = rec["tau"][:-1], rec["usat"][:-1]  # inputs applied at k = 0, 10, ..., 190
+        assert np.all(acc["max_tau"][i] >= np.abs(tau).max(0))
+        assert np.all(acc["sat_count"][i] >= (usat != tau).sum(0))
+        assert acc["p_min"][i] <= min(rec["Pa"].min(), rec["Pb"].min())
+        assert acc["p_max"][i] >= max(rec["Pa"].max(), rec["Pb"].max())
+        # the start-up saturates the valve on both joints
+        assert min(m["sat_fraction"]) > 0.5
 
 
 def test_compare_gives_every_controller_the_same_noise(compared):
@@ -119,14 +136,19 @@ def test_compare_gives_every_controller_the_same_noise(compared):
     assert runs["C2"].controller == "C2" and runs["C2"].config.sim["duration"] == 0.02
 
 
-def test_compare_results_carry_metrics(compared):
+def test_compare_results_carry_their_own_runs_metrics(compared):
+    """Each controller's metrics are those of its own trajectory: bounded below by its
+    every-10th-step records, and different from the other controllers'."""
     runs, _ = compared
     for c, r in runs.items():
-        m = r.metrics
-        assert m["finite"] is True and m["fail_reason"] == "ok"
-        assert len(m["rms_e1"]) == 2 and all(v > 0 for v in m["rms_e1"])
-        assert 0 <= m["p_min"] <= m["p_max"] <= 5e6
-        assert r.records["q"].shape == (21, 2)
+        m, rec = r.metrics, r.records
+        assert m["finite"] is True and m["fail_reason"] == "ok" and m["fail_time"] is None
+        assert rec["q"].shape == (21, 2)
+        assert np.all(np.asarray(m["max_abs_tau"]) >= np.abs(rec["tau"][:-1]).max(0))
+        assert np.all(np.sqrt(np.asarray(m["rms_e1"]) ** 2 * 201) >= np.sqrt((rec["e1"] ** 2).sum(0)))
+        assert m["p_min"] <= min(rec["Pa"].min(), rec["Pb"].min()) <= max(rec["Pa"].max(), rec["Pb"].max()) <= m["p_max"]
+        assert 0.0 <= m["p_min"] and m["p_max"] <= 5e6
+    assert runs["C1"].metrics["max_abs_tau"] != runs["C3"].metrics["max_abs_tau"]
 
 
 def test_run_repeated_from_written_config_is_bitwise_identical(tmp_path, compared):
