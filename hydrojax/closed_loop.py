@@ -19,7 +19,7 @@ from . import numerics
 from ._pytree import pytree_dataclass
 from .controllers import (ControllerOptions, ControllerState, Measurement, controller_derivative,
                           controller_post_step, init_controller)
-from .params import Params
+from .params import Params, PlantParams
 from .plant import PlantState, chamber_volumes, get_arm, init_plant, plant_derivative
 from .scenario import Noise, command, draw_noise, zero_noise
 
@@ -211,15 +211,12 @@ def _post_step(params: Params, cfg: SimConfig, x: ClosedLoopState) -> ClosedLoop
     return ClosedLoopState(plant=pl, ctrl=controller_post_step(params, cfg.controller, x.ctrl))
 
 
-def _check(params: Params, cfg: SimConfig, x: ClosedLoopState):
-    """Failure reason of a state (0 = healthy)."""
-    p, pl = params.plant, x.plant
-    flat = jnp.concatenate([jnp.ravel(l) for l in jax.tree_util.tree_leaves(x)])
-    finite = jnp.all(jnp.isfinite(flat))
+def plant_failure(arm, p: PlantParams, pl: PlantState):
+    """Failure reason of a plant state, finiteness aside (0 = healthy; FAIL_REASONS)."""
     tol = 1e-6 * p.Ps
     p_ok = jnp.all((pl.Pa >= p.Pr - tol) & (pl.Pa <= p.Ps + tol) & (pl.Pb >= p.Pr - tol)
                    & (pl.Pb <= p.Ps + tol))
-    yL, H = get_arm(cfg.arm).geometry(p, pl.q)
+    yL, H = arm.geometry(p, pl.q)
     Va, Vb = chamber_volumes(p, yL)
     v_ok = jnp.all((Va > 0) & (Vb > 0))
     # Past H(q) <= 0 a link is over centre: the actuator geometry of MODEL.md 1.2
@@ -227,8 +224,14 @@ def _check(params: Params, cfg: SimConfig, x: ClosedLoopState):
     h_ok = jnp.all(H > 0)
     r_ok = jnp.all(jnp.abs(pl.qdot) < QDOT_MAX)
     # Priority: the root cause first (a link over centre also breaks the pressures).
-    return jnp.where(~finite, 1, jnp.where(~h_ok, 5, jnp.where(~p_ok, 2, jnp.where(
-        ~v_ok, 3, jnp.where(~r_ok, 4, 0)))))
+    return jnp.where(~h_ok, 5, jnp.where(~p_ok, 2, jnp.where(~v_ok, 3, jnp.where(~r_ok, 4, 0))))
+
+
+def _check(params: Params, cfg: SimConfig, x: ClosedLoopState):
+    """Failure reason of a state (0 = healthy)."""
+    flat = jnp.concatenate([jnp.ravel(l) for l in jax.tree_util.tree_leaves(x)])
+    finite = jnp.all(jnp.isfinite(flat))
+    return jnp.where(~finite, 1, plant_failure(get_arm(cfg.arm), params.plant, x.plant))
 
 
 def _rk4(params, cfg, x, t, noise):

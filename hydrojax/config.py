@@ -170,6 +170,32 @@ class Config:
         kw.update(overrides)
         return SimConfig(**kw)
 
+    def check_initial_state(self) -> None:
+        """ConfigError if the nominal initial state (MODEL.md 1.7: q0, qdot0, chambers
+        balancing gravity at rest) fails the run's own health check at t = 0, which
+        would flag the run as failed before its first step.
+
+        Called by simulate, compare, sweep and tune before compiling; a Monte Carlo
+        realization whose drawn state fails is flagged instead (nothing raises in a batch).
+        """
+        from .closed_loop import FAIL_REASONS, QDOT_MAX, plant_failure
+        from .plant import PlantState, balanced_pressures
+
+        arm = get_arm(self.sim["arm"])
+        p = PlantParams(**{k: np.asarray(v, np.float64) for k, v in self.plant.items()})
+        q0 = np.asarray(self.scenario["q0"], np.float64)
+        qdot0 = np.asarray(self.scenario["qdot0"], np.float64)
+        Pa, Pb = balanced_pressures(arm, p, q0)
+        code = int(plant_failure(arm, p, PlantState(q=q0, qdot=qdot0, Pa=Pa, Pb=Pb)))
+        if code:
+            f = lambda a: "[" + ", ".join(f"{float(x):.4g}" for x in np.ravel(a)) + "]"  # noqa: E731
+            bound = {2: f" [Pr, Ps] = [{float(p.Pr):.4g}, {float(p.Ps):.4g}] Pa",
+                     4: f" (|qdot0| must be < {QDOT_MAX:g} rad/s)"}.get(code, "")
+            raise ConfigError(
+                f"[scenario] q0 = {f(q0)} rad, qdot0 = {f(qdot0)} rad/s: the initial state (MODEL.md 1.7, "
+                f"chambers balancing gravity: Pa = {f(Pa)} Pa, Pb = {f(Pb)} Pa) fails the run's health "
+                f"check at t = 0: {FAIL_REASONS[code]}{bound}; choose another q0")
+
     # -- edits -----------------------------------------------------------
     def with_values(self, table: Mapping[str, Mapping[str, Any]]) -> "Config":
         """A new Config with TOML-style ``{section: {key: value}}`` applied (validated)."""

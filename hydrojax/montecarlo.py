@@ -218,7 +218,9 @@ def _resolve_config(config, duration, dtype, seed):
         sim["dtype"] = str(dtype)
     if seed is not None:
         sim["seed"] = int(seed)
-    return cfg.with_sim(**sim) if sim else cfg
+    cfg = cfg.with_sim(**sim) if sim else cfg
+    cfg.check_initial_state()
+    return cfg
 
 
 def _check_controllers(controllers) -> tuple:

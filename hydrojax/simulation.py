@@ -212,7 +212,9 @@ def _resolve(config, seed, sim):
         cfg = load_config(cfg)
     if seed is not None:
         sim = dict(sim, seed=int(seed))
-    return cfg.with_sim(**sim) if sim else cfg
+    cfg = cfg.with_sim(**sim) if sim else cfg
+    cfg.check_initial_state()
+    return cfg
 
 
 def compare(config: Config | str | None = None, controllers: Sequence[str] = ("C1", "C2", "C3"),

@@ -376,3 +376,32 @@ def test_a_misspelt_key_gets_a_suggestion():
         hj.default_config().with_values({"gains": {"zzz": 1.0}})
     assert "did you mean" not in str(info.value)  # nothing close: no guess
 
+
+
+@pytest.mark.parametrize("q0,qdot0,reason", [
+    ([2.0, 0.2], [0.0, 0.0], "pressure outside [Pr, Ps]"),  # Pa1(0) = -3.2e5 Pa
+    ([2.6, 0.2], [0.0, 0.0], "link over centre"),  # H1(q0) <= 0
+    ([1.0, 0.2], [150.0, 0.0], "runaway joint rate"),
+    ([0.2, -1.0], [0.0, 0.0], "actuator out of stroke"),  # the vane's chamber b empty
+])
+def test_an_initial_state_that_fails_at_t0_is_refused_naming_q0(q0, qdot0, reason):
+    """The nominal initial state (MODEL.md 1.7) is checked by the run's own health check
+    before anything compiles: the same verdict as closed_loop's check of init_state."""
+    from hydrojax import closed_loop as cl
+    cfg = hj.default_config().with_values({"scenario": {"q0": q0, "qdot0": qdot0}})
+    with pytest.raises(hj.ConfigError, match=r"\[scenario\] q0") as e:
+        cfg.check_initial_state()
+    assert reason in str(e.value)
+    x0 = cl.init_state(cfg.params("C1"), cfg.sim_config(), jax.random.PRNGKey(0))
+    assert cl.FAIL_REASONS[int(cl._check(cfg.params("C1"), cfg.sim_config(), x0))].startswith(reason)
+    with pytest.raises(hj.ConfigError, match=r"\[scenario\] q0"):  # before compiling anything
+        hj.simulate(cfg)
+
+
+@pytest.mark.parametrize("q0", [[math.pi / 3, 0.2], [1.9, 0.2], [0.5, -0.3]])
+def test_a_healthy_initial_state_passes(q0):
+    from hydrojax import closed_loop as cl
+    cfg = hj.default_config().with_values({"scenario": {"q0": q0}})
+    cfg.check_initial_state()
+    x0 = cl.init_state(cfg.params("C1"), cfg.sim_config(), jax.random.PRNGKey(0))
+    assert int(cl._check(cfg.params("C1"), cfg.sim_config(), x0)) == 0

@@ -126,6 +126,7 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
     t = tcfg["tuning"]
     dist = t["distribution"]
     cfg_t, backend = _training_config(cfg, tcfg)
+    cfg_t.check_initial_state()
     n = cfg_t.n_joints
     ob = tcfg["objective"]
     if len(ob["joint_weights"]) != n:
