@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from pathlib import Path
 from typing import Mapping, Optional, Sequence
@@ -318,6 +319,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _exit_now(status: int, message: str) -> None:
+    """Print ``message`` and end the process without the interpreter's shutdown.
+
+    A Ctrl-C can land while XLA's threads still run a dispatched computation (a sweep
+    re-simulating its traced realizations, a tuning step); tearing the interpreter
+    down under them crashed the process (exit 139, a segfault, or a glibc heap abort)
+    instead of exiting 130.  Every result file is written to a temporary name and
+    renamed, so nothing half-written is left under its final name.
+    """
+    sys.stderr.write(message)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run the command line; returns 0 on success, raises ``SystemExit`` otherwise.
 
@@ -334,6 +350,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except (hj.ConfigError, CLIError) as err:
         parser.exit(2, f"{PROG} {args.command}: error: {err}\n")
     except KeyboardInterrupt:
+        if argv is None:  # the process itself (the script, python -m hydrojax)
+            _exit_now(130, f"{PROG} {args.command}: interrupted\n")
         parser.exit(130, f"{PROG} {args.command}: interrupted\n")
     except OSError as err:
         parser.exit(1, f"{PROG} {args.command}: error: {err}\n")

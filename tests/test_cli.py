@@ -417,6 +417,23 @@ def test_paper_figures_writes_nine_pngs_and_checks_its_input(tmp_path):
         plots.paper_figures(_fake_results(), tmp_path / "x", names=["fig99"])
 
 
+def test_ctrl_c_in_the_process_itself_exits_130_at_once(tmp_path):
+    """As the script (argv from sys.argv), Ctrl-C ends the process with 130 and one line,
+    through os._exit: not through an interpreter shutdown under XLA's running threads.
+    An atexit handler shows the shutdown was skipped."""
+    code = ("import atexit, sys\n"
+            "atexit.register(lambda: print('SHUTDOWN', flush=True))\n"
+            "from hydrojax import cli\n"
+            "def interrupted(args):\n"
+            "    raise KeyboardInterrupt\n"
+            "cli._simulate = interrupted\n"
+            f"sys.argv = ['hydrojax', 'simulate', '--out', {str(tmp_path / 'o')!r}, '-q']\n"
+            "cli.main()\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 130, r.stderr
+    assert r.stderr.strip() == "hydrojax simulate: interrupted" and "SHUTDOWN" not in r.stdout
+
+
 def test_a_failure_that_is_not_bad_input_exits_1_and_ctrl_c_130(monkeypatch, capsys, tmp_path):
     """The documented exit statuses: an OSError (a full disk) is status 1, not 2 (which says
     "your input is wrong"), with one line on stderr; Ctrl-C is 130."""
