@@ -213,7 +213,7 @@ def _simulate(args) -> int:
     from hydrojax import io
 
     cfg = config_from_args(args)
-    io.check_out_dir(args.out)
+    io.check_out_dir(args.out, command="simulate")
     res = hj.simulate(cfg, progress=not args.quiet)
     out = hj.write_result(res, args.out)
     print(f"{res.controller}: {_run_summary(cfg)}")
@@ -228,7 +228,7 @@ def _compare(args) -> int:
     from hydrojax import io, plots
 
     cfg = config_from_args(args, defaults={"record_every": COMPARE_RECORD_EVERY})
-    out = io.check_out_dir(args.out)
+    out = io.check_out_dir(args.out, command="compare")
     runs = hj.compare(cfg, progress=not args.quiet)
     for name, res in runs.items():
         hj.write_result(res, out / name)

@@ -10,15 +10,36 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["check_out_dir", "atomic_write_bytes", "atomic_write_text", "jsonable", "save_json", "npz_bytes", "save_npz", "load_npz"]
+__all__ = ["check_out_dir", "out_dir_owner", "atomic_write_bytes", "atomic_write_text", "jsonable", "save_json", "npz_bytes", "save_npz", "load_npz"]
 
 
-def check_out_dir(path, option: str = "--out") -> Path:
+# What each command leaves in its --out, by a file only that command writes there
+# (compare's C1/, C2/, ... folders each look like a simulate folder, and are one).
+OUTPUT_SIGNATURES = {
+    "simulate": ("trajectory.npz",),
+    "compare": ("metrics.md",),
+    "sweep": ("sweep.json", "realizations.npz", "blocks/manifest.json"),
+    "tune": ("checkpoint.npz", "history.csv", "tuned_gains.toml"),
+}
+
+
+def out_dir_owner(path) -> str | None:
+    """The command whose results ``path`` holds (by OUTPUT_SIGNATURES), or None."""
+    path = Path(path)
+    for command, files in OUTPUT_SIGNATURES.items():
+        if any((path / f).exists() for f in files):
+            return command
+    return None
+
+
+def check_out_dir(path, option: str = "--out", command: str | None = None) -> Path:
     """Refuse an output folder that cannot be one, before any work is done.
 
     ``path`` may not exist yet (it is created when the first result is written);
     what exists of it must be folders, and the nearest existing one writable.
-    Raises ``ConfigError`` naming ``option``.
+    With ``command``, a folder holding another command's results is refused too:
+    writing there would mix the two, and leave a config.toml that no longer made
+    the other files.  Raises ``ConfigError`` naming ``option``.
     """
     from .config import ConfigError  # here: config imports the simulator, io must stay light
 
@@ -31,6 +52,10 @@ def check_out_dir(path, option: str = "--out") -> Path:
             if not os.access(p, os.W_OK | os.X_OK):
                 raise ConfigError(f"{option} {path}: {p} is not writable")
             break
+    owner = out_dir_owner(path) if command is not None and path.is_dir() else None
+    if owner is not None and owner != command:
+        raise ConfigError(f"{option} {path} holds the results of `hydrojax {owner}`; `hydrojax {command}` "
+                          "would mix its files with them: choose another folder")
     return path
 
 

@@ -394,7 +394,7 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
     digest = sweep_store.digest(manifest)
     is_main = jax.process_index() == 0
 
-    out_dir = io.check_out_dir(out) if out is not None else None
+    out_dir = io.check_out_dir(out, command="sweep") if out is not None else None
     bdir = out_dir / "blocks" if out_dir is not None else None
     done: dict[int, dict] = {}
     if bdir is not None:

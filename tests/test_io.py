@@ -67,3 +67,29 @@ def test_an_out_folder_that_cannot_be_written_is_refused_naming_the_option(tmp_p
     finally:
         ro.chmod(0o700)
     assert io.check_out_dir(ro / "new") == ro / "new" and not (ro / "new").exists()
+
+
+@pytest.mark.parametrize("owner,marker", [("simulate", "trajectory.npz"), ("compare", "metrics.md"),
+                                          ("sweep", "sweep.json"), ("sweep", "blocks/manifest.json"),
+                                          ("tune", "checkpoint.npz"), ("tune", "history.csv")])
+def test_a_folder_of_another_commands_results_is_refused(tmp_path, owner, marker):
+    """Writing one command's results into another's folder would mix the files (and
+    replace the config.toml that made them): refused, naming the owner; the same
+    command (a rerun, a resume) and a folder with none of them are accepted."""
+    d = tmp_path / "out"
+    (d / marker).parent.mkdir(parents=True, exist_ok=True)
+    (d / marker).write_text("x")
+    (d / "config.toml").write_text("x")  # every command writes one: it says nothing
+    assert io.out_dir_owner(d) == owner
+    for command in ("simulate", "compare", "sweep", "tune"):
+        if command == owner:
+            assert io.check_out_dir(d, command=command) == d
+        else:
+            with pytest.raises(hj.ConfigError, match=rf"--out {d} holds the results of `hydrojax {owner}`"):
+                io.check_out_dir(d, command=command)
+    assert io.check_out_dir(d) == d  # no command named: only the folder checks
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    (plain / "notes.txt").write_text("x")
+    assert io.out_dir_owner(plain) is None and io.check_out_dir(plain, command="sweep") == plain
+    assert io.out_dir_owner(tmp_path / "missing") is None

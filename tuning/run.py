@@ -284,7 +284,7 @@ def _stats_and_metrics(ctx, gainsets: dict, n_eval: int, eval_problem, log):
 def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progress: bool = True,
          log: Optional[Callable] = None, command: Optional[str] = None, config_path: Optional[str] = None) -> dict:
     """The full run (see the module docstring).  Returns summary.json's content."""
-    out = io.check_out_dir(out_dir)
+    out = io.check_out_dir(out_dir, command="tune")
     if resume:  # a checkpoint of another setup is refused before anything is drawn or compiled
         check_resumable(out / CHECKPOINT_NAME, cfg, tcfg)
     t_start = time.perf_counter()
