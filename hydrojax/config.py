@@ -65,12 +65,23 @@ def _shape_of(kind, n):
     return () if kind == "scalar" else (n,) if kind == "joint" else (kind,)
 
 
+def _leaves(value):
+    """The scalars of a (nested) list, or the value itself."""
+    if isinstance(value, (list, tuple)):
+        for v in value:
+            yield from _leaves(v)
+    else:
+        yield value
+
+
 def _coerce(section: str, key: str, value, kind, n: int) -> np.ndarray:
     """A TOML value as an array of the key's shape (a scalar broadcasts to every joint)."""
     where = f"[{section}] {key}"
     # TOML's true/false would pass as 1.0/0.0: a gain or a constant is never a switch.
     if isinstance(value, bool) or (isinstance(value, (list, tuple)) and any(isinstance(v, bool) for v in value)):
         raise ConfigError(f"{where} = {value!r}: expected a number or a list of numbers, not true/false")
+    if any(isinstance(v, (str, bytes)) for v in _leaves(value)):  # np.asarray would parse "90"
+        raise ConfigError(f"{where} = {value!r}: expected a number or a list of numbers, not a string")
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
@@ -234,6 +245,7 @@ def default_config(arm: str = "two_link") -> Config:
 
 
 _TOP_SECTIONS = ("hydrojax", "sim", "plant", "nominal", "scenario", "gains") + CONTROLLERS
+_PROVENANCE_KEYS = ("version",)
 
 
 def _apply(base: Config, table: Mapping[str, Mapping[str, Any]]) -> Config:
@@ -243,6 +255,13 @@ def _apply(base: Config, table: Mapping[str, Mapping[str, Any]]) -> Config:
                               f"allowed: {', '.join('[%s]' % s for s in _TOP_SECTIONS)}")
         if not isinstance(table[sec], Mapping):
             raise ConfigError(f"[{sec}] must be a table of key = value")
+    # [hydrojax]: provenance written with every result (config.toml); read back, not applied
+    for key, value in table.get("hydrojax", {}).items():
+        if key not in _PROVENANCE_KEYS:
+            raise ConfigError(f"unknown key [hydrojax] {key}; allowed: {', '.join(_PROVENANCE_KEYS)} "
+                              "(the provenance hydrojax writes with its results)")
+        if not isinstance(value, str):
+            raise ConfigError(f"[hydrojax] {key} = {value!r}: expected a string")
     sim = dict(base.sim)
     for key, value in table.get("sim", {}).items():
         if key not in SIM_DEFAULTS:
@@ -349,6 +368,8 @@ def load_config(path: str | Path | None = None, overrides: Mapping[str, Mapping[
     cfg = base if base is not None else default_config()
     if path is not None:
         p = Path(path)
+        if p.is_dir():
+            raise ConfigError(f"config file {str(p)!r} is a folder; expected a TOML file")
         if not p.is_file():
             raise ConfigError(f"config file {str(p)!r} does not exist")
         with open(p, "rb") as f:
@@ -356,9 +377,8 @@ def load_config(path: str | Path | None = None, overrides: Mapping[str, Mapping[
                 table = tomllib.load(f)
             except tomllib.TOMLDecodeError as exc:
                 raise ConfigError(f"config file {str(p)!r} is not valid TOML: {exc}") from None
-        table.pop("hydrojax", None)
         # the arm goes first, so per-joint defaults match its n
-        if "sim" in table and "arm" in table["sim"]:
+        if isinstance(table.get("sim"), Mapping) and "arm" in table["sim"]:
             cfg = _apply(cfg, {"sim": {"arm": table["sim"]["arm"]}})
         cfg = _apply(cfg, table)
     if overrides:

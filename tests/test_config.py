@@ -405,3 +405,32 @@ def test_a_healthy_initial_state_passes(q0):
     cfg.check_initial_state()
     x0 = cl.init_state(cfg.params("C1"), cfg.sim_config(), jax.random.PRNGKey(0))
     assert int(cl._check(cfg.params("C1"), cfg.sim_config(), x0)) == 0
+
+
+@pytest.mark.parametrize("text,needle", [
+    ('[gains]\nk1 = "90"\n', r'\[gains\] k1 = .*not a string'),
+    ('[gains]\nk1 = ["1e2", "5e2"]\n', r'\[gains\] k1 = .*not a string'),
+    ('[plant]\nbeta = "1.2e9"\n', r'\[plant\] beta = .*not a string'),
+    ('[C2]\nk3 = "350"\n', r'\[C2\] k3 = .*not a string'),
+    ('sim = 3\n', r'\[sim\] must be a table'),
+    ('hydrojax = 3\n', r'\[hydrojax\] must be a table'),
+    ('[hydrojax]\nfoo = 1\n', r'unknown key \[hydrojax\] foo; allowed: version'),
+    ('[hydrojax]\nversion = 2\n', r'\[hydrojax\] version = 2: expected a string'),
+])
+def test_file_values_of_the_wrong_kind_are_refused_naming_the_key(tmp_path, text, needle):
+    f = tmp_path / "c.toml"
+    f.write_text(text)
+    with pytest.raises(hj.ConfigError, match=needle):
+        hj.load_config(f)
+
+
+def test_written_provenance_is_read_back_and_a_folder_is_not_a_config_file(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text('[hydrojax]\nversion = "0.0.1"\n[gains]\nk1 = 90\n')
+    assert hj.load_config(f).gains["k1"].tolist() == [90.0, 90.0]
+    with pytest.raises(hj.ConfigError, match="is a folder; expected a TOML file"):
+        hj.load_config(tmp_path)
+    with pytest.raises(hj.ConfigError, match=r"unknown key \[hydrojax\] foo"):
+        hj.default_config().with_values({"hydrojax": {"foo": 1}})
+    # numbers from numpy (the Python API) are numbers
+    assert hj.default_config().with_values({"gains": {"k1": np.array([80.0, 90.0])}}).gains["k1"].tolist() == [80.0, 90.0]
