@@ -224,6 +224,12 @@ def compare(config: Config | str | None = None, controllers: Sequence[str] = ("C
     ``sim`` overrides ``[sim]`` keys (duration, dt, noise, record_every, ...).
     The variant is data, so the step is compiled once for all controllers.
     """
+    if isinstance(controllers, str):  # "C1,C3" as on the command line
+        controllers = tuple(c.strip() for c in controllers.split(","))
+    controllers = tuple(controllers)
+    if not controllers:
+        from .config import ConfigError
+        raise ConfigError("controllers = (): expected at least one of C1, C2, C3")
     cfg = _resolve(config, seed, sim)
     scfg = cfg.sim_config()
     params_b = stack_params([cfg.params(c) for c in controllers])
@@ -252,10 +258,11 @@ def simulate(config: Config | str | None = None, controller: Optional[str] = Non
 
 
 def write_result(result: Result, out_dir) -> Path:
-    """trajectory.npz, metrics.json and config.toml (which repeats the run exactly), atomically.
+    """trajectory.npz, metrics.json and config.toml (which repeats the run), atomically.
 
     config.toml names the controller in [sim] controller, so
-    ``hydrojax simulate --config DIR/config.toml`` reruns this very run.
+    ``hydrojax simulate --config DIR/config.toml`` reruns this very run: bit for bit
+    for a run of simulate, to rounding for one of compare's batch (compiled for its size).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -222,3 +222,10 @@ def test_batch_spread_over_two_host_devices_equals_one_device(tmp_path, chunk_ru
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * max(np.abs(b).max(), 1e-300), err_msg=name)
     for k, v in one.metrics._asdict().items():
         np.testing.assert_allclose(two["m_" + k], v, rtol=1e-9, err_msg=k)
+
+
+def test_compare_names_its_controllers_or_refuses():
+    with pytest.raises(hj.ConfigError, match="at least one of C1, C2, C3"):
+        hj.compare(SHORT_CFG, ())
+    with pytest.raises(hj.ConfigError, match="C4"):
+        hj.compare(SHORT_CFG, "C1,C4")
