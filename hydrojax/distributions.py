@@ -68,7 +68,9 @@ Only the plant and the scenario are perturbed: the controller keeps its
 nominal model, so a ``[nominal]`` (or ``[gains]``, ``[sim]``) table is an
 error.  Every error -- unknown section, key, law or field; ``lo >= hi``;
 a negative ``std``/``sigma``; a wrong number of per-joint values; a law that
-can draw a value outside the key's physical range -- raises
+can draw a value outside the key's physical range or beyond the simulation
+dtype's largest number (a lognormal: exp(mu + 8 sigma)); a non-string
+``[distribution]`` name or description -- raises
 ``hydrojax.ConfigError`` naming the table, before anything is compiled.
 
 Reproducibility: realization ``i`` of seed ``s`` uses
@@ -322,8 +324,14 @@ def parse_distribution(table: Mapping[str, Any], n_joints: int = 2, name: str = 
             for f in body:
                 if f not in _META_FIELDS:
                     raise ConfigError(f"[distribution] has unknown field {f!r}; allowed: {', '.join(_META_FIELDS)}")
-            name = str(body.get("name", name))
-            description = str(body.get("description", ""))
+            for f in _META_FIELDS:
+                if f in body and not isinstance(body[f], str):
+                    raise ConfigError(f"[distribution] {f} = {body[f]!r}: expected a string (in quotes, "
+                                      f"e.g. {f} = \"{'mine' if f == 'name' else 'what it models'}\")")
+            if "name" in body and not body["name"].strip():
+                raise ConfigError(f"[distribution] name = {body['name']!r}: expected a non-empty string")
+            name = body.get("name", name)
+            description = body.get("description", "")
             continue
         if sec == "noise":
             noise = _parse_noise(body)
@@ -452,12 +460,46 @@ def _support(law: ElementLaw, x: float) -> tuple[float, float]:
     if law.law == "normal":
         return (max(law.lo, law.a - _TRUNC_SIGMA * law.b), min(law.hi, law.a + _TRUNC_SIGMA * law.b))
     if law.law == "lognormal":
-        return math.exp(law.a - _TRUNC_SIGMA * law.b), math.exp(law.a + _TRUNC_SIGMA * law.b)
+        lo, hi = _lognormal_exponents(law)
+        return _exp(lo), _exp(hi)
     return x, x
+
+
+def _lognormal_exponents(law: ElementLaw) -> tuple[float, float]:
+    """The range of a lognormal's exponent that is checked: mu -+ 8 sigma."""
+    return law.a - _TRUNC_SIGMA * law.b, law.a + _TRUNC_SIGMA * law.b
+
+
+def _exp(x: float) -> float:
+    """exp without OverflowError (inf beyond the largest float64)."""
+    try:
+        return math.exp(x)
+    except OverflowError:
+        return math.inf
+
+
+def _check_representable(w: str, law: ElementLaw, lo: float, hi: float, dtype: str) -> None:
+    """Refuse a law that can draw a value beyond the simulation dtype's largest number (an inf)."""
+    big = float(np.finfo(dtype).max)
+    if law.law == "lognormal":
+        top = _lognormal_exponents(law)[1]
+        if top > math.log(big):
+            raise ConfigError(f"{w} lognormal: mu + 8 sigma = {top:.6g} but exp(mu + 8 sigma) must stay below "
+                              f"the largest {dtype} number ({big:.4g}), i.e. mu + 8 sigma <= {math.log(big):.6g}; "
+                              "lower mu or sigma")
+        return
+    worst = max(abs(lo), abs(hi))
+    if not worst <= big:
+        how = ("narrow mean/std or truncate it with min/max" if law.law == "normal"
+               else "narrow the bounds (lo, hi)")
+        raise ConfigError(f"{w} {law.law} can draw {(hi if abs(hi) >= abs(lo) else lo):.4g}, beyond the largest "
+                          f"{dtype} number ({big:.4g}); {how}")
 
 
 def _check_against(dist: Distribution, cfg: Config) -> None:
     n = cfg.n_joints
+    dtype = str(cfg.sim["dtype"])  # the drawn values are cast to it
+    tiny = float(np.finfo(dtype).tiny)
     for e in dist.entries:
         shape = _shape_of(e.section, e.key, n)
         if shape != e.shape:
@@ -469,6 +511,14 @@ def _check_against(dist: Distribution, cfg: Config) -> None:
         for j, law in enumerate(e.laws):
             lo, hi = _support(law, float(nominal[j]))
             w = e.table if len(e.laws) == 1 else f"{e.table} [element {j}]"
+            _check_representable(w, law, lo, hi, dtype)
+            if check == "pos" and law.law == "lognormal" and lo < tiny:
+                # exp(N(mu, sigma^2)) > 0, but not in floating point: below the smallest normal number
+                # it is a denormal (flushed to zero by XLA:CPU) or 0
+                bottom = _lognormal_exponents(law)[0]
+                raise ConfigError(f"{w} lognormal: mu - 8 sigma = {bottom:.6g}, so it can draw {lo:.4g}, below the "
+                                  f"smallest normal {dtype} number ({tiny:.4g}), but {e.key} must be > 0; "
+                                  f"raise mu or lower sigma (mu - 8 sigma >= {math.log(tiny):.6g})")
             if check == "pos" and lo <= 0:
                 how = ("a normal law reaches it within 8 std: truncate it with min = ..."
                        if law.law == "normal" else "narrow the bounds")

@@ -15,7 +15,8 @@ import os
 import sys
 from typing import Optional
 
-__all__ = ["configure_host", "device_count", "numerics", "xla_knows", "NO_FMA_ISA"]
+__all__ = ["configure_host", "device_count", "numerics", "xla_knows", "NO_FMA_ISA", "distributed_options",
+           "start_distributed", "DistributedError"]
 
 NO_FMA_ISA = "AVX"  # the widest x86 instruction set without FMA
 
@@ -100,6 +101,81 @@ def configure_host(devices: Optional[int] = None, allow_fma: bool = False) -> di
     if add:
         os.environ["XLA_FLAGS"] = " ".join([flags] + add).strip()
     return {"xla_flags": os.environ.get("XLA_FLAGS", ""), "applied": True}
+
+
+class DistributedError(RuntimeError):
+    """``jax.distributed.initialize`` failed (its message, on one line)."""
+
+
+def _check_coordinator(text) -> None:
+    from .config import ConfigError
+    host, sep, port = str(text).rpartition(":")
+    ok = bool(sep and host.strip() and port.isdigit() and 1 <= int(port) <= 65535)
+    if not ok:
+        raise ConfigError(f"--coordinator {text!r}: expected HOST:PORT of process 0, with PORT in [1, 65535] "
+                          "(e.g. --coordinator host0:8476)")
+
+
+def distributed_options(distributed: bool = False, coordinator: Optional[str] = None,
+                        num_processes: Optional[int] = None, process_id: Optional[int] = None) -> Optional[dict]:
+    """The keyword arguments of ``jax.distributed.initialize`` for the several-hosts options.
+
+    None (one process) when none is given.  ``--coordinator HOST:PORT`` needs
+    ``--num-processes P`` (>= 1) and ``--process-id I`` (0 <= I < P);
+    ``--num-processes`` / ``--process-id`` without ``--coordinator`` need
+    ``--distributed`` (auto-detected settings, SLURM or TPU pods, which the
+    given ones override).  Raises ConfigError naming the option, before JAX
+    starts anything.
+    """
+    from .config import ConfigError
+    for flag, v in (("--num-processes", num_processes), ("--process-id", process_id)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int)):
+            raise ConfigError(f"{flag} {v!r}: expected a whole number")
+    if not (distributed or coordinator is not None or num_processes is not None or process_id is not None):
+        return None
+    if coordinator is not None:
+        _check_coordinator(coordinator)
+    if num_processes is not None and num_processes < 1:
+        raise ConfigError(f"--num-processes {num_processes}: expected a whole number >= 1 (the number of "
+                          "processes, one per host)")
+    if process_id is not None and process_id < 0:
+        raise ConfigError(f"--process-id {process_id}: expected 0 <= I < P (--num-processes P)")
+    if num_processes is not None and process_id is not None and process_id >= num_processes:
+        raise ConfigError(f"--process-id {process_id}: expected 0 <= I < {num_processes} (--num-processes "
+                          f"{num_processes}: processes 0 to {num_processes - 1})")
+    if not distributed:
+        if coordinator is None:
+            given = " and ".join(f for f, v in (("--num-processes", num_processes), ("--process-id", process_id))
+                                 if v is not None)
+            raise ConfigError(f"{given} needs --coordinator HOST:PORT (the address of process 0), or "
+                              "--distributed to detect the other settings (SLURM, TPU pods)")
+        missing = [f for f, v in (("--num-processes P", num_processes), ("--process-id I", process_id))
+                   if v is None]
+        if missing:
+            raise ConfigError(f"--coordinator needs {' and '.join(missing)} (P >= 1 processes, this one's "
+                              "index 0 <= I < P), or --distributed to detect them (SLURM, TPU pods)")
+    kw = {"coordinator_address": coordinator, "num_processes": num_processes, "process_id": process_id}
+    return {k: v for k, v in kw.items() if v is not None}
+
+
+def start_distributed(kw: dict) -> None:
+    """``jax.distributed.initialize(**kw)`` (``kw`` from ``distributed_options``) with the gloo
+    collectives CPU processes need; a failure raises DistributedError, its message on one line."""
+    import jax
+    try:  # CPU processes need a collectives backend (GPUs and TPUs bring their own)
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    except Exception:
+        pass
+    try:
+        jax.distributed.initialize(**kw)
+    except Exception as exc:  # JAX raises ValueError / RuntimeError / XlaRuntimeError here
+        what = ", ".join(f"{k}={v!r}" for k, v in kw.items()) or "auto-detected settings"
+        msg = " ".join(str(exc).split()).rstrip(".") or type(exc).__name__
+        if len(msg) > 400:
+            msg = msg[:400] + " ..."
+        hint = ("" if kw.get("coordinator_address") else
+                "; off a SLURM cluster or TPU pod give --coordinator HOST:PORT --num-processes P --process-id I")
+        raise DistributedError(f"jax.distributed.initialize({what}) failed: {msg}{hint}") from None
 
 
 def numerics() -> str:

@@ -383,7 +383,7 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
 
     devs = list(jax.devices() if devices is None else devices)
     ndev = len(devs)
-    B = -(-min(block, n) // ndev) * ndev  # no block larger than the sweep; whole blocks per device
+    B = sweep_store.effective_block(block, n, ndev)  # no block larger than the sweep; whole blocks per device
     n_blocks = -(-n // B)
     noise = dist.noise_enabled(cfg)
     cfg = cfg.with_sim(noise=noise)  # DIR/config.toml then states what ran

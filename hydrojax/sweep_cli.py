@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from .host import configure_host, device_count
 from .montecarlo import DEFAULT_BLOCK, TRACE_EVERY, SweepError, sweep
@@ -43,41 +44,79 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
                    help="host (CPU) devices when XLA_FLAGS does not set them (default: os.cpu_count())")
     p.add_argument("--allow-fma", action="store_true",
                    help="let XLA:CPU contract multiply-adds (FMA): results then depend on the block size in the last bits")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     g = p.add_argument_group("several hosts (jax.distributed)")
     g.add_argument("--distributed", action="store_true",
-                   help="call jax.distributed.initialize() with auto-detected settings (SLURM, TPU pods)")
-    g.add_argument("--coordinator", default=None, help="HOST:PORT of process 0")
-    g.add_argument("--num-processes", type=int, default=None)
-    g.add_argument("--process-id", type=int, default=None)
+                   help="call jax.distributed.initialize() with auto-detected settings (SLURM, TPU pods); "
+                        "--coordinator/--num-processes/--process-id then override what it detects")
+    g.add_argument("--coordinator", default=None,
+                   help="HOST:PORT of process 0 (needs --num-processes and --process-id)")
+    g.add_argument("--num-processes", type=int, default=None, help="number of processes P (>= 1), one per host")
+    g.add_argument("--process-id", type=int, default=None, help="this process's index, 0 <= I < P (0 writes --out)")
     p.set_defaults(func=sweep_command)
     return p
 
 
+def _error(msg) -> int:
+    print(f"hydrojax sweep: error: {' '.join(str(msg).split())}", file=sys.stderr)
+    return 2
+
+
 def sweep_command(args) -> int:
-    """Handler of ``hydrojax sweep``: returns the exit code."""
+    """Handler of ``hydrojax sweep``: returns the exit code.
+
+    The options montecarlo.sweep does not see (--trace-every's range, the several-hosts
+    options) are checked first, before JAX starts anything; on a resume on another device
+    count the stored block size is adopted where the stored sweep was asked for with this
+    --block (``sweep_store.resume_block``).
+    """
+    from .config import ConfigError
+    from .host import DistributedError, distributed_options, start_distributed
+    try:
+        if args.trace_every is not None and args.trace_every < 1:
+            raise ConfigError(f"--trace-every {args.trace_every}: expected a whole number >= 1 (steps per record "
+                              "of the re-simulated trajectories)")
+        dist_kw = distributed_options(args.distributed, args.coordinator, args.num_processes, args.process_id)
+    except ConfigError as exc:
+        return _error(exc)
     configure_host(devices=args.devices, allow_fma=args.allow_fma)
     import jax
     jax.config.update("jax_enable_x64", True)
-    if args.distributed or args.coordinator:
-        try:  # CPU processes need a collectives backend (GPUs and TPUs bring their own)
-            jax.config.update("jax_cpu_collectives_implementation", "gloo")
-        except Exception:
-            pass
-        kw = {}
-        if args.coordinator:
-            kw = dict(coordinator_address=args.coordinator, num_processes=args.num_processes,
-                      process_id=args.process_id)
-        jax.distributed.initialize(**kw)
-    from .config import ConfigError
+    if dist_kw is not None:
+        try:
+            start_distributed(dist_kw)
+        except DistributedError as exc:
+            return _error(exc)
+    is_main = jax.process_index() == 0
+    bdir = Path(args.out) / "blocks"
+    block = args.block
+    if not args.overwrite:
+        from . import sweep_store
+        note = ""
+        if is_main:
+            block, note = sweep_store.resume_block(bdir, args.n, args.block, len(jax.devices()))
+        if jax.process_count() > 1:  # every process runs process 0's block size
+            import numpy as np
+            from jax.experimental import multihost_utils
+            block = int(np.asarray(multihost_utils.broadcast_one_to_all(np.asarray(block, np.int64))))
+        if note and not args.quiet:
+            print(f"hydrojax sweep: {note}", file=sys.stderr)
+    recorded = []
+
+    def after_block(j):  # once a block of this sweep is stored, note the --block it was asked for
+        if is_main and not recorded:
+            recorded.append(j)
+            from . import sweep_store
+            sweep_store.record_request(bdir, args.block)
+
     try:
         res = sweep(config=args.config, distribution=args.distribution, controllers=args.controller,
-                    n=args.n, seed=args.seed, block=args.block, out=args.out, duration=args.duration,
+                    n=args.n, seed=args.seed, block=block, out=args.out, duration=args.duration,
                     dtype=args.dtype, progress=not args.quiet, traces=not args.no_traces,
-                    trace_every=args.trace_every, plots=not args.no_plots, overwrite=args.overwrite)
+                    trace_every=args.trace_every, plots=not args.no_plots, overwrite=args.overwrite,
+                    after_block=after_block)
     except (ConfigError, SweepError) as exc:
-        print(f"hydrojax sweep: error: {exc}", file=sys.stderr)
-        return 2
+        return _error(exc)
     if res is not None and not args.quiet:
         for c in res.controllers:
             s = res.summary[c]

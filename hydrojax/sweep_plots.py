@@ -45,7 +45,12 @@ def plot_cdf(res: SweepResult, metric: str = "rms_e1_late"):
         ax.set_xlabel(f"{metric}" + (f", joint {j + 1}" if nj > 1 else "") + f" [{UNITS.get(metric, '')}]")
         ax.set_ylabel("fraction of realizations")
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+        else:  # every realization failed: nothing to draw, nor to label
+            ax.text(0.5, 0.5, "no healthy realization\n(" + ", ".join(
+                f"{c}: fail {res.summary[c]['failure_rate']:.1%}" for c in res.controllers) + ")",
+                    ha="center", va="center", transform=ax.transAxes, fontsize=8)
     fig.suptitle(f"CDF of {metric} over {res.n} realizations ({res.distribution.name})", fontsize=10)
     fig.tight_layout()
     return fig
@@ -85,7 +90,8 @@ def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
     for a in range(len(cols), nrow * ncol):
         axes[a // ncol, a % ncol].axis("off")
     h, lab = axes[0, 0].get_legend_handles_labels()
-    fig.legend(h, lab, loc="upper right", fontsize=7, markerscale=2)
+    if h:  # (matplotlib warns on a legend with nothing to label)
+        fig.legend(h, lab, loc="upper right", fontsize=7, markerscale=2)
     fig.suptitle(f"{metric} [{UNITS.get(metric, '')}] against each perturbed value", fontsize=10)
     fig.tight_layout(rect=(0, 0, 0.92, 0.97))
     return fig
@@ -116,7 +122,8 @@ def plot_worst(res: SweepResult):
         axes[2, k].set_xlabel("t [s]")
         for a in axes[:, k]:
             a.grid(True, alpha=0.3)
-            a.legend(fontsize=7)
+            if a.get_legend_handles_labels()[0]:
+                a.legend(fontsize=7)
     fig.tight_layout()
     return fig
 

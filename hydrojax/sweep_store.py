@@ -4,7 +4,10 @@ A sweep is defined by its manifest (config, distribution, seed, controllers, n,
 block size, numerics, pinned values, format and version); each finished block is
 one ``block_<j>.npz`` written atomically with the manifest's digest.  Running the
 same sweep again reads the finished blocks back; a directory holding blocks of
-another sweep is refused, naming what differs.
+another sweep is refused, naming what differs.  ``requested.json`` beside the
+manifest records the ``--block`` the sweep was asked for, so that a resume on
+another device count (which rounds ``--block`` up to another multiple) can run
+the stored block size instead (``resume_block``): results do not depend on it.
 """
 from __future__ import annotations
 
@@ -19,9 +22,10 @@ from . import io
 from .sweep_summary import METRICS
 
 __all__ = ["FORMAT", "SweepError", "manifest", "digest", "prepare_blocks_dir", "load_block", "block_record",
-           "fail_reasons"]
+           "fail_reasons", "effective_block", "resume_devices", "record_request", "resume_block"]
 
 FORMAT = 1  # of the stored blocks: a change refuses to resume older ones
+REQUEST = "requested.json"  # beside manifest.json: the --block values the stored sweep was run with
 
 
 class SweepError(RuntimeError):
@@ -58,13 +62,49 @@ _WHAT = {"config_sha256": "config (--config/--duration/--dtype)", "distribution_
          "format": "file format", "pins_sha256": "pinned values"}
 
 
+def effective_block(block: int, n: int, ndev: int) -> int:
+    """Realizations per block as a sweep of n runs them on ndev devices (``montecarlo.sweep``):
+    ``block`` capped at n, rounded up to whole blocks per device."""
+    return -(-min(int(block), int(n)) // int(ndev)) * int(ndev)
+
+
+def resume_devices(stored: int, n: int) -> list[int]:
+    """The device counts on which ``--block stored`` makes blocks of ``stored`` realizations again
+    (the divisors d of ``stored`` with stored - d < n)."""
+    return [d for d in range(1, int(stored) + 1) if int(stored) % d == 0 and effective_block(stored, n, d) == stored]
+
+
+def _counts(ds: list[int]) -> str:
+    ds = [str(d) for d in ds]
+    if len(ds) > 12:
+        ds = ds[:11] + ["...", ds[-1]]
+    return ds[0] if len(ds) == 1 else ", ".join(ds[:-1]) + " or " + ds[-1]
+
+
+def _resume_hint(stored: int, n: int) -> str:
+    """Which --block / device counts resume blocks of ``stored`` realizations of a sweep of n."""
+    ds = resume_devices(stored, n)
+    return (f"they resume with --block {stored} on {_counts(ds)} device{'s' if ds != [1] else ''} (--devices N "
+            "sets the host device count unless XLA_FLAGS does; results do not depend on the block size or "
+            "device count)")
+
+
 def prepare_blocks_dir(bdir: Path, manifest: dict, overwrite: bool, is_main: bool) -> None:
     """Refuse a DIR/blocks of another sweep (naming what differs) unless ``overwrite``, which
-    deletes its blocks; process 0 (``is_main``) then writes the manifest."""
+    deletes its blocks; process 0 (``is_main``) then writes the manifest.  Where only the block
+    size differs (another device count rounds ``--block`` up to another multiple), the message
+    says which ``--block`` and device counts resume the stored blocks."""
     mpath = bdir / "manifest.json"
     if mpath.exists() and not overwrite:
         old = json.loads(mpath.read_text())
         diff = [k for k in sorted(set(old) | set(manifest)) if old.get(k) != manifest.get(k)]
+        stored = old.get("block")
+        if (diff == ["block"] and isinstance(stored, int) and stored >= 1 and isinstance(manifest.get("n"), int)
+                and manifest["n"] >= 1):
+            raise SweepError(f"{bdir} holds blocks of this sweep of {stored} realizations each, but this run asks "
+                             f"for blocks of {manifest['block']} (--block, at most --n, rounded up to whole blocks "
+                             f"per device): {_resume_hint(stored, manifest['n'])}; or use another --out, or pass "
+                             "--overwrite to discard the stored blocks")
         if diff:
             detail = "; ".join(f"{_WHAT.get(k, k)}: stored {old.get(k)!r}, now {manifest.get(k)!r}"
                                if k in ("seed", "controllers", "n", "block", "numerics", "hydrojax")
@@ -76,7 +116,56 @@ def prepare_blocks_dir(bdir: Path, manifest: dict, overwrite: bool, is_main: boo
         if overwrite and bdir.exists():
             for p in bdir.glob("block_*.npz"):
                 p.unlink()
+            (bdir / REQUEST).unlink(missing_ok=True)
         io.save_json(mpath, manifest, allow_nan=False)
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _requested(bdir: Path, stored_manifest: dict) -> list[int]:
+    """The --block values recorded for the sweep of ``stored_manifest`` (none for another one)."""
+    rec = _read_json(bdir / REQUEST)
+    if not isinstance(rec, dict) or rec.get("manifest_sha256") != digest(stored_manifest):
+        return []
+    return [b for b in rec.get("requested_blocks", []) if isinstance(b, int) and not isinstance(b, bool)]
+
+
+def record_request(bdir: Path, block: int) -> None:
+    """Note beside ``bdir/manifest.json`` that its sweep was asked for with ``--block block`` (the
+    command line calls this once a block of the sweep is stored; ``resume_block`` reads it)."""
+    m = _read_json(bdir / "manifest.json")
+    if not isinstance(m, dict):
+        return
+    blocks = _requested(bdir, m)
+    if int(block) not in blocks:
+        io.save_json(bdir / REQUEST, {"manifest_sha256": digest(m), "requested_blocks": blocks + [int(block)]},
+                     allow_nan=False)
+
+
+def resume_block(bdir: Path, n, block, ndev: int) -> tuple:
+    """The ``block`` to run a sweep of n with on ndev devices so that it resumes ``bdir``: the
+    user's, or -- where the stored sweep was asked for with this very ``--block`` (recorded by
+    ``record_request``) on another device count, and ndev devices can run the stored block
+    size -- the stored block size (results are bitwise the same for any block size and device
+    count).  Returns (block, note); the note (empty: nothing adopted) says what was adopted.
+    Anything else is left to ``prepare_blocks_dir``, which refuses it naming what resumes it."""
+    def ok(v) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool) and v >= 1
+
+    m = _read_json(Path(bdir) / "manifest.json")
+    if not isinstance(m, dict) or not (ok(n) and ok(block) and ok(ndev)) or m.get("n") != n or not ok(m.get("block")):
+        return block, ""
+    stored = m["block"]
+    now = effective_block(block, n, ndev)
+    if now == stored or block not in _requested(Path(bdir), m) or effective_block(stored, n, ndev) != stored:
+        return block, ""
+    return stored, (f"resuming the stored blocks of {stored} realizations (--block {block} on {ndev} device(s) "
+                    f"would make blocks of {now}; results do not depend on the block size)")
 
 
 def load_block(path: Path, digest: str, start: int, count: int) -> Optional[dict]:

@@ -57,10 +57,42 @@ def _law(**kw):
     ({"noise": {"sigma": 1}}, r"\[noise\] has unknown field 'sigma'"),
     ({"distribution": {"title": "x"}}, r"\[distribution\] has unknown field 'title'"),
     ({"plant": {"beta": 1.0}}, r"\[plant.beta\] must be a table"),
+    # exp(700 + 8 * 10) is beyond the largest float64: a clear error, not an OverflowError
+    (_law(law="lognormal", mu=700, sigma=10), r"\[plant.beta\] lognormal: mu \+ 8 sigma = 780 .* <= 709\.78"),
+    (_law(law="lognormal", mu=-800, sigma=1),
+     r"\[plant.beta\] lognormal: mu - 8 sigma = -808, .* beta must be > 0; raise mu or lower sigma"),
+    ({"plant": {"Ps": {"law": "lognormal", "mu": 800, "sigma": 0}}}, r"\[plant.Ps\] lognormal: mu \+ 8 sigma"),
+    ({"scenario": {"fd_amp": {"law": "scale", "lo": 0.5, "hi": 1e307}}},
+     r"\[scenario.fd_amp\] \[element 0\] scale can draw .* beyond the largest float64"),
+    ({"distribution": {"name": 5}}, r"\[distribution\] name = 5: expected a string"),
+    ({"distribution": {"name": "  "}}, r"\[distribution\] name = '  ': expected a non-empty string"),
+    ({"distribution": {"description": ["a"]}}, r"\[distribution\] description = \['a'\]: expected a string"),
 ])
 def test_every_error_names_its_key(table, needle):
     with pytest.raises(ConfigError, match=needle):
         _dist(table)
+
+
+def test_a_lognormal_is_checked_in_the_simulation_dtype():
+    """The drawn values are cast to [sim] dtype: exp(mu + 8 sigma) must stay finite in it and, for a
+    key that must be > 0, exp(mu - 8 sigma) must stay a normal number (not 0); the message names
+    mu and sigma (a lognormal has no bounds)."""
+    big = {"scenario": {"fd_amp": {"law": "lognormal", "mu": 80.0, "sigma": 1.0}}}  # up to e^88 = 1.7e38
+    huge = {"scenario": {"fd_amp": {"law": "lognormal", "mu": 81.0, "sigma": 1.0}}}  # up to e^89 = 4.5e38
+    f32 = CFG.with_sim(dtype="float32")
+    dd.load_distribution(big, f32)
+    dd.load_distribution(huge, CFG)
+    with pytest.raises(ConfigError, match=r"\[scenario.fd_amp\] .*lognormal: mu \+ 8 sigma = 89 .* float32 .* "
+                                          r"<= 88\.72.*; lower mu or sigma"):
+        dd.load_distribution(huge, f32)
+    small = {"plant": {"kq": {"law": "lognormal", "mu": -80.0, "sigma": 0.5}}}  # down to e^-84 = 3.3e-37
+    dd.load_distribution(small, f32)
+    tiny = {"plant": {"kq": {"law": "lognormal", "mu": -80.0, "sigma": 1.0}}}  # down to e^-88 = 6e-39
+    dd.load_distribution(tiny, CFG)
+    with pytest.raises(ConfigError, match=r"\[plant.kq\] .*lognormal: mu - 8 sigma = -88, .* smallest normal float32 "
+                                          r".* raise mu or lower sigma") as err:
+        dd.load_distribution(tiny, f32)
+    assert "bounds" not in str(err.value)
 
 
 def test_errors_from_files_and_names(tmp_path):
@@ -73,6 +105,14 @@ def test_errors_from_files_and_names(tmp_path):
     bad.write_text('[plant.beta]\nlaw = "scale"\nlo = 2.0\nhi = 1.0\n')
     with pytest.raises(ConfigError, match=r"\[plant.beta\] scale: lo = 2"):
         dd.load_distribution(bad)
+    bad.write_text('[plant.beta]\nlaw = "lognormal"\nmu = 700\nsigma = 10\n')  # was an OverflowError
+    with pytest.raises(ConfigError, match=r"\[plant.beta\] lognormal: mu \+ 8 sigma = 780"):
+        dd.load_distribution(bad, CFG)
+    bad.write_text('[distribution]\nname = 5\n')
+    with pytest.raises(ConfigError, match=r"\[distribution\] name = 5"):
+        dd.load_distribution(bad)
+    bad.write_text('[distribution]\nname = "mine"\n')
+    assert dd.load_distribution(bad).name == "mine"
 
 
 def test_per_joint_count_follows_the_arm():

@@ -78,3 +78,63 @@ def test_a_users_device_count_is_kept_and_never_repeated(monkeypatch):
         flags = host.configure_host(devices=devices)["xla_flags"].split()
         assert [f for f in flags if "device_count" in f] == ["--xla_force_host_platform_device_count=3"]
         assert flags == ["--xla_force_host_platform_device_count=3", "--xla_cpu_max_isa=AVX"]
+
+
+# ----------------------------------------------------------------------------- several hosts
+@pytest.mark.parametrize("kw, needle", [
+    (dict(coordinator="localhost:18476"), r"--coordinator needs --num-processes P and --process-id I"),
+    (dict(coordinator="localhost:18476", num_processes=2), r"--coordinator needs --process-id I"),
+    (dict(coordinator="localhost:18476", process_id=0), r"--coordinator needs --num-processes P"),
+    (dict(coordinator="localhost:18476", num_processes=1, process_id=5), r"--process-id 5: expected 0 <= I < 1"),
+    (dict(coordinator="localhost:18476", num_processes=2, process_id=-1), r"--process-id -1: expected 0 <= I"),
+    (dict(coordinator="localhost:18476", num_processes=0, process_id=0), r"--num-processes 0: expected .* >= 1"),
+    (dict(coordinator="localhost", num_processes=1, process_id=0), r"--coordinator 'localhost': expected HOST:PORT"),
+    (dict(coordinator="h:0", num_processes=1, process_id=0), r"--coordinator 'h:0': .*PORT in \[1, 65535\]"),
+    (dict(coordinator=":8476", num_processes=1, process_id=0), r"--coordinator ':8476'"),
+    (dict(num_processes=2), r"--num-processes needs --coordinator HOST:PORT .* or --distributed"),
+    (dict(process_id=1), r"--process-id needs --coordinator"),
+    (dict(num_processes=2, process_id=1), r"--num-processes and --process-id needs --coordinator"),
+    (dict(distributed=True, num_processes=2, process_id=2), r"--process-id 2: expected 0 <= I < 2"),
+    (dict(distributed=True, num_processes=-3), r"--num-processes -3"),
+])
+def test_several_hosts_options_are_checked_before_jax_starts(kw, needle):
+    from hydrojax import ConfigError
+    with pytest.raises(ConfigError, match=needle):
+        host.distributed_options(**kw)
+
+
+def test_several_hosts_options_give_initializes_arguments():
+    assert host.distributed_options() is None  # one process: jax.distributed is not started
+    assert host.distributed_options(coordinator="host0:8476", num_processes=2, process_id=1) == dict(
+        coordinator_address="host0:8476", num_processes=2, process_id=1)
+    assert host.distributed_options(coordinator="[::1]:8476", num_processes=1, process_id=0)["coordinator_address"] \
+        == "[::1]:8476"
+    assert host.distributed_options(distributed=True) == {}  # auto-detected (SLURM, TPU pods)
+    # with --distributed the given ones override what is detected
+    assert host.distributed_options(distributed=True, num_processes=4) == dict(num_processes=4)
+
+
+def test_a_failed_distributed_start_is_one_clean_error(monkeypatch):
+    import jax
+    seen = []
+
+    def fail(**kw):
+        seen.append(kw)
+        raise ValueError("coordinator_address should be defined.\n  (second line)")
+
+    monkeypatch.setattr(jax.distributed, "initialize", fail)
+    before = jax.config.jax_cpu_collectives_implementation  # start_distributed sets gloo: restored below
+    monkeypatch.setattr(jax.config, "update", lambda name, value: seen.append((name, value)))
+    with pytest.raises(host.DistributedError) as err:
+        host.start_distributed({})
+    msg = str(err.value)
+    assert "\n" not in msg and "coordinator_address should be defined" in msg and "(second line)" in msg
+    assert "--coordinator HOST:PORT --num-processes P --process-id I" in msg
+    assert seen == [("jax_cpu_collectives_implementation", "gloo"), {}]
+    with pytest.raises(host.DistributedError, match=r"coordinator_address='h:1', num_processes=2"):
+        host.start_distributed(dict(coordinator_address="h:1", num_processes=2, process_id=0))
+    monkeypatch.setattr(jax.distributed, "initialize", lambda **kw: seen.append(kw))
+    host.start_distributed(dict(coordinator_address="h:1", num_processes=1, process_id=0))
+    assert seen[-1] == dict(coordinator_address="h:1", num_processes=1, process_id=0)
+    monkeypatch.undo()
+    assert jax.config.jax_cpu_collectives_implementation == before

@@ -408,6 +408,7 @@ def test_sweep_command_passes_every_option_and_exits_2_on_bad_input(monkeypatch,
     seen = []
 
     def fake(**kw):
+        assert callable(kw.pop("after_block"))  # the CLI's: notes the --block of the stored sweep
         seen.append(kw)
         if kw["n"] == 13:
             raise ConfigError("[plant.beta] bad")
@@ -427,11 +428,126 @@ def test_sweep_command_passes_every_option_and_exits_2_on_bad_input(monkeypatch,
     assert seen[-1] == dict(config=None, distribution="robustness", controllers="C1", n=4096, seed=None,
                             block=mc.DEFAULT_BLOCK, out="o", duration=None, dtype=None, progress=True, traces=True,
                             trace_every=None, plots=True, overwrite=False)
+    assert mc.main(["sweep", "-q", "--out", "o"]) == 0  # -q, as simulate, compare and tune take it
+    assert seen[-1]["progress"] is False
     capsys.readouterr()
     for n, needle in ((13, "[plant.beta] bad"), (14, "different sweep")):
         assert mc.main(["sweep", "--n", str(n), "--out", "o", "--quiet"]) == 2
         err = capsys.readouterr().err
         assert err.startswith("hydrojax sweep: error: ") and needle in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("extra, needle", [
+    (["--trace-every", "0"], "--trace-every 0: expected a whole number >= 1"),
+    (["--coordinator", "localhost:18476"], "--coordinator needs --num-processes P and --process-id I"),
+    (["--coordinator", "localhost:18476", "--num-processes", "1", "--process-id", "5"],
+     "--process-id 5: expected 0 <= I < 1"),
+    (["--num-processes", "2"], "--num-processes needs --coordinator HOST:PORT"),
+    (["--distributed", "--num-processes", "0"], "--num-processes 0: expected a whole number >= 1"),
+])
+def test_sweep_command_refuses_bad_options_before_starting_anything(monkeypatch, capsys, tmp_path, extra, needle):
+    """--trace-every and the several-hosts options: one line naming the flag, exit status 2, before
+    the host is set up, jax.distributed is started or anything compiles."""
+    import jax
+    from hydrojax import sweep_cli
+
+    def boom(*a, **kw):
+        raise AssertionError("started")
+
+    monkeypatch.chdir(tmp_path)
+    for obj, name in ((sweep_cli, "sweep"), (sweep_cli, "configure_host"), (jax.distributed, "initialize")):
+        monkeypatch.setattr(obj, name, boom)
+    assert mc.main(["sweep", "--n", "2", "--out", "o"] + extra) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("hydrojax sweep: error: ") and needle in err and err.count("\n") == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_sweep_command_turns_a_failed_distributed_start_into_one_error_line(monkeypatch, capsys, tmp_path):
+    import jax
+    from hydrojax import sweep_cli
+
+    def fail(**kw):
+        raise ValueError("coordinator_address should be defined.")
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sweep_cli, "sweep", lambda **kw: (_ for _ in ()).throw(AssertionError("ran")))
+    monkeypatch.setattr(jax.distributed, "initialize", fail)
+    monkeypatch.setattr(jax.config, "update", lambda name, value: None)  # (x64, gloo: left as they are)
+    assert mc.main(["sweep", "--n", "2", "--out", "o", "--distributed"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("hydrojax sweep: error: jax.distributed.initialize(auto-detected settings) failed: "
+                          "coordinator_address should be defined") and err.count("\n") == 1
+
+
+def test_plots_of_a_sweep_where_every_realization_failed_warn_nothing():
+    """No healthy realization: nothing to draw in the CDF, and no legend without labels (matplotlib
+    warns "No artists with labels found to put in legend")."""
+    import warnings
+
+    from hydrojax import sweep_plots, sweep_summary
+
+    class _Dist:
+        name = "allfail"
+
+    n = 4
+    params = {"beta": np.linspace(3e11, 4e11, n)}
+    metrics = {k: np.full((n, 2) if k in sweep_summary.JOINT_METRICS else (n,), np.nan) for k in mc.METRICS}
+    finite = np.zeros(n, bool)
+    summary = sweep_summary.summarize(metrics, finite)
+    summary["sensitivity"] = sweep_summary.sensitivity(params, metrics, finite)
+    res = sweep_summary.SweepResult(controllers=("C1",), n=n, seed=0, params=params, metrics={"C1": metrics},
+                                    finite={"C1": finite}, fail_reason={}, fail_time={}, summary={"C1": summary},
+                                    traces=None, config=None, distribution=_Dist(), out=None)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fig = sweep_plots.plot_cdf(res)
+        for ax in fig.get_axes():
+            assert ax.get_legend() is None and not ax.get_lines()
+            assert any("no healthy realization" in t.get_text() for t in ax.texts)
+        for m in mc.METRICS:
+            sweep_plots.plot_sensitivity(res, m)
+
+
+def test_cli_resume_on_another_device_count_gives_the_files_of_an_uninterrupted_run(tmp_path):
+    """--block 5 on 2 host devices runs blocks of 6; the same command on 1 device (--devices 1) resumes
+    them with blocks of 6 (results do not depend on it), ending with the files of the uninterrupted
+    run; another --block is refused naming what resumes the stored blocks."""
+    import shutil
+
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}  # --devices decides
+    env["JAX_PLATFORMS"] = "cpu"
+    common = ["sweep", "--n", "10", "--duration", "0.01", "--no-plots", "--no-traces"]
+    ref, res = tmp_path / "ref", tmp_path / "res"
+    p = subprocess.run([sys.executable, "-m", "hydrojax", *common, "--quiet", "--block", "5", "--devices", "2",
+                        "--out", str(ref)], env=env, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-4000:]
+    assert json.loads((ref / "blocks" / "manifest.json").read_text())["block"] == 6
+    # interrupted after block 0: block 1 and the final files missing (blocks are written atomically)
+    shutil.copytree(ref, res)
+    for f in ("blocks/block_000001.npz", "realizations.npz", "realizations.csv", "summary.json", "summary.md"):
+        (res / f).unlink()
+    script = textwrap.dedent(f"""
+        import json, sys
+        from hydrojax import montecarlo as mc
+        common, out = {common!r}, {str(res)!r}
+        rcs = [mc.main(common + ["--quiet", "--block", "4", "--devices", "1", "--out", out]),
+               mc.main(common + ["--block", "5", "--devices", "1", "--out", out])]
+        print(json.dumps(rcs))
+    """)
+    p = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-4000:]
+    assert json.loads(p.stdout.splitlines()[-1]) == [2, 0], p.stderr[-4000:]
+    err = p.stderr
+    assert ("hydrojax sweep: error: " in err and "blocks of this sweep of 6 realizations each, but this run asks for "
+            "blocks of 4" in err and "--block 6 on 1, 2, 3 or 6 devices" in err), err[-4000:]
+    assert "resuming the stored blocks of 6 realizations" in err and "block 6 over 1 device(s)" in err
+    assert "resuming 1 of 2 blocks" in err  # block 0 was kept, not recomputed
+    files = sorted(q.relative_to(ref) for q in ref.rglob("*") if q.is_file())
+    assert files == sorted(q.relative_to(res) for q in res.rglob("*") if q.is_file())
+    assert Path("blocks/block_000001.npz") in files and Path("blocks/requested.json") in files
+    for f in files:
+        assert (ref / f).read_bytes() == (res / f).read_bytes(), f
 
 
 def test_the_written_config_states_the_noise_the_distribution_decided(tmp_path):

@@ -81,3 +81,52 @@ def test_a_block_record_drops_the_padding_and_blanks_failed_realizations():
     assert list(rec["C1_fail_reason"]) == ["ok", "non-finite state", "ok"]
     np.testing.assert_allclose(rec["C1_fail_time"][1], 250 * 1e-4, rtol=1e-15)
     assert np.isnan(rec["C1_fail_time"][[0, 2]]).all()
+
+
+def test_block_rounding_and_the_device_counts_that_resume_a_block_size():
+    assert st.effective_block(5, 10, 2) == 6 and st.effective_block(5, 10, 1) == 5
+    assert st.effective_block(256, 10, 4) == 12  # at most n, then whole blocks per device
+    assert st.resume_devices(6, 10) == [1, 2, 3, 6]
+    assert st.resume_devices(12, 10) == [3, 4, 6, 12]  # 12 > n: 1 or 2 devices make blocks of 10
+    for stored, n in ((6, 10), (12, 10), (8, 8), (7, 3)):
+        for d in range(1, 20):
+            assert (st.effective_block(stored, n, d) == stored) is (d in st.resume_devices(stored, n)), (stored, n, d)
+
+
+def test_another_block_size_only_is_refused_saying_what_resumes_it(tmp_path):
+    bdir = tmp_path / "blocks"
+    st.prepare_blocks_dir(bdir, _manifest(n=10, block=6), overwrite=False, is_main=True)
+    with pytest.raises(SweepError, match=r"blocks of this sweep of 6 realizations each, but this run asks for blocks "
+                                         r"of 5 .* resume with --block 6 on 1, 2, 3 or 6 devices .*--overwrite"):
+        st.prepare_blocks_dir(bdir, _manifest(n=10, block=5), overwrite=False, is_main=True)
+    # anything else different: a different sweep, named as before
+    with pytest.raises(SweepError, match=r"different sweep \(block size: stored 6, now 5; seed: stored 1, now 2\)"):
+        st.prepare_blocks_dir(bdir, _manifest(n=10, block=5, seed=2), overwrite=False, is_main=True)
+
+
+def test_a_resume_on_another_device_count_adopts_the_stored_block_size_only_for_the_same_request(tmp_path):
+    bdir = tmp_path / "blocks"
+    m = _manifest(n=10, block=6)  # asked for --block 5 on 2 devices
+    st.prepare_blocks_dir(bdir, m, overwrite=False, is_main=True)
+    assert st.resume_block(bdir, 10, 5, 1) == (5, "")  # no record of the request: left to the manifest check
+    st.record_request(bdir, 5)
+    st.record_request(bdir, 5)
+    assert json.loads((bdir / st.REQUEST).read_text()) == {"manifest_sha256": st.digest(m), "requested_blocks": [5]}
+    block, note = st.resume_block(bdir, 10, 5, 1)  # the same --block on 1 device: blocks of 6 again
+    assert block == 6 and "resuming the stored blocks of 6" in note
+    assert st.resume_block(bdir, 10, 5, 3) == (5, "")  # 3 devices round 5 up to 6 themselves
+    assert st.resume_block(bdir, 10, 5, 4) == (5, "")  # 4 devices cannot run blocks of 6: refused later
+    assert st.resume_block(bdir, 10, 4, 1) == (4, "")  # another --block: refused later
+    assert st.resume_block(bdir, 12, 5, 1) == (5, "")  # another n: a different sweep
+    assert st.resume_block(tmp_path / "none", 10, 5, 1) == (5, "")
+    for bad in (0, -5, True, 2.5):
+        assert st.resume_block(bdir, 10, bad, 1) == (bad, "")  # left to the sweep's own input check
+    # a record of another sweep (its manifest replaced) is ignored, and --overwrite deletes it
+    other = _manifest(n=10, block=6, seed=2)
+    st.prepare_blocks_dir(bdir, other, overwrite=True, is_main=True)
+    assert not (bdir / st.REQUEST).exists()
+    io.save_json(bdir / st.REQUEST, {"manifest_sha256": st.digest(m), "requested_blocks": [5]})
+    assert st.resume_block(bdir, 10, 5, 1) == (5, "")
+    st.record_request(bdir, 5)
+    assert json.loads((bdir / st.REQUEST).read_text())["manifest_sha256"] == st.digest(other)
+    assert st.resume_block(bdir, 10, 5, 1)[0] == 6
