@@ -65,11 +65,11 @@ def _shape_of(kind, n):
     return () if kind == "scalar" else (n,) if kind == "joint" else (kind,)
 
 
-def _leaves(value):
+def scalar_leaves(value):
     """The scalars of a (nested) list, or the value itself."""
     if isinstance(value, (list, tuple)):
         for v in value:
-            yield from _leaves(v)
+            yield from scalar_leaves(v)
     else:
         yield value
 
@@ -80,7 +80,7 @@ def _coerce(section: str, key: str, value, kind, n: int) -> np.ndarray:
     # TOML's true/false would pass as 1.0/0.0: a gain or a constant is never a switch.
     if isinstance(value, bool) or (isinstance(value, (list, tuple)) and any(isinstance(v, bool) for v in value)):
         raise ConfigError(f"{where} = {value!r}: expected a number or a list of numbers, not true/false")
-    if any(isinstance(v, (str, bytes)) for v in _leaves(value)):  # np.asarray would parse "90"
+    if any(isinstance(v, (str, bytes)) for v in scalar_leaves(value)):  # np.asarray would parse "90"
         raise ConfigError(f"{where} = {value!r}: expected a number or a list of numbers, not a string")
     try:
         arr = np.asarray(value, dtype=float)

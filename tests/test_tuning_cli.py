@@ -46,3 +46,97 @@ def test_a_bad_tuning_value_exits_2_naming_the_key(fake_tune, capsys, tmp_path, 
     err = capsys.readouterr().err
     assert err.startswith("hydrojax tune: error: ") and needle in err and err.count("\n") == 1
     assert not fake_tune and not (tmp_path / "o").exists()
+
+
+def _exit_2(argv, capsys):
+    with pytest.raises(SystemExit) as info:
+        tcli.main(argv)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("hydrojax tune: error: ") and err.count("\n") == 1 and "Traceback" not in err
+    return err
+
+
+@pytest.mark.parametrize("seed", ["4294967000", "99999999999", "2147483647", "-1"])
+def test_a_seed_whose_streams_leave_31_bits_exits_2(fake_tune, capsys, tmp_path, seed):
+    """--seed 4294967000 crashed with an OverflowError (its validation stream, seed + 100003, in
+    uint32); 2147483647 was accepted though its streams exceed the [0, 2^31) of every other seed."""
+    from tuning.config import SEED_LIMIT, SEED_SPAN
+    err = _exit_2(["--seed", seed, "--out", str(tmp_path / "o")], capsys)
+    assert f"[tuning] seed = {seed}: expected a whole number in [0, {SEED_LIMIT})" in err
+    assert not fake_tune and not (tmp_path / "o").exists()
+    assert tcli.main(["--seed", str(SEED_LIMIT - 1), "--out", str(tmp_path / "p")]) == 0
+    assert fake_tune[-1]["tcfg"]["tuning"]["seed"] == SEED_LIMIT - 1
+    # --help states the same range
+    import argparse
+    tune_parser = tcli.add_tune_parser(argparse.ArgumentParser(prog="hydrojax").add_subparsers())
+    assert f"2^31 - {SEED_SPAN}" in " ".join(tune_parser.format_help().split())
+
+
+def _write(tmp_path, text):
+    p = tmp_path / "t.toml"
+    p.write_text(text)
+    return str(p)
+
+
+def _tiny(duration=0.2, startup=0.1, val_duration=0, eval_duration=0, extra=""):
+    """A tuning file of a run with no iterations (nothing but reference runs and the held-out sweep)."""
+    return (f"[tuning]\nduration = {duration}\nstartup = {startup}\nbatch = 2\niterations = 0\nkeys = [\"k1\"]\n"
+            f"[validation]\nn = 2\nduration = {val_duration}\n"
+            f"[evaluation]\nn = 2\nduration = {eval_duration}\nchunk = 2\ndtype = \"training\"\n"
+            f"[baseline]\nmethods = []\nchunk = 2\n{extra}")
+
+
+@pytest.mark.parametrize("sec", ["evaluation", "validation"])
+def test_a_horizon_that_is_no_whole_number_of_steps_exits_2_before_anything_runs(capsys, tmp_path, monkeypatch, sec):
+    """The real tune (not faked): [evaluation] / [validation] duration 0.20005 at dt 1e-4 was
+    refused only after training (or the reference runs), naming [sim] duration, with a
+    half-written --out; now the one line names the key, and nothing is drawn or written."""
+    from tuning import run as tr
+
+    def no_draw(*a, **k):
+        raise AssertionError("drew realizations before refusing the horizon")
+
+    monkeypatch.setattr(tr, "draw", no_draw)
+    path = _write(tmp_path, _tiny(**{"eval_duration" if sec == "evaluation" else "val_duration": 0.20005}))
+    err = _exit_2(["--tuning", path, "-q", "--out", str(tmp_path / "o")], capsys)
+    assert (f"[{sec}] duration = 0.20005 s is not a whole number of steps of [sim] dt = 0.0001 s (2000.5 steps)"
+            in err) and "[sim] duration" not in err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("objective, needle", [
+    ("joint_weights = [inf, 1.0]", "[objective] joint_weights = [inf, 1.0]: expected a list of finite numbers >= 0"),
+    ("ref_scale = inf", "[objective] ref_scale = inf: expected \"auto\" or a finite number > 0"),
+])
+def test_infinite_objective_numbers_exit_2(fake_tune, capsys, tmp_path, objective, needle):
+    """joint_weights = [inf, 1] ran to the end with every update dropped (the loss NaN)."""
+    path = _write(tmp_path, _tiny(extra=f"[objective]\n{objective}\n"))
+    assert needle in _exit_2(["--tuning", path, "--out", str(tmp_path / "o")], capsys)
+    assert not fake_tune and not (tmp_path / "o").exists()
+
+
+def test_report_files_lists_what_this_run_wrote(tmp_path):
+    for f in tr.RESULT_FILES:
+        (tmp_path / f).write_text("")
+    (tmp_path / tr.CHECKPOINT_NAME).unlink()
+    listed = tr.report_files(tmp_path, measured=False, heldout=False)
+    assert listed == [f for f in tr.RESULT_FILES if f not in (tr.CHECKPOINT_NAME, tr.COST_NAME, "heldout.npz",
+                                                               "cdf_rms_e1_late.png")]
+    assert tr.report_files(tmp_path, measured=True, heldout=True) == [f for f in tr.RESULT_FILES
+                                                                      if f != tr.CHECKPOINT_NAME]
+
+
+@pytest.mark.slow  # ~45 s; report_files itself is tested above
+def test_the_report_lists_only_the_files_the_run_left(capsys, tmp_path):
+    """A real (tiny) run with [baseline] cost_ratio fixed and no iterations: no cost.json and no
+    checkpoint are written, and report.md's Files section must not list them."""
+    path = _write(tmp_path, _tiny(duration=0.02, startup=0.01, extra="cost_ratio = 3.0\n"))
+    out = tmp_path / "o"
+    assert tcli.main(["--tuning", path, "-q", "--out", str(out)]) == 0
+    capsys.readouterr()
+    text = (out / "report.md").read_text()
+    files = text.split("## Files\n\n", 1)[1].strip().split(", ")
+    on_disk = sorted(p.name for p in out.iterdir() if p.name != "report.md")
+    assert sorted(files) == on_disk
+    assert tr.COST_NAME not in files and tr.CHECKPOINT_NAME not in files and "heldout.npz" in files

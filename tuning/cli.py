@@ -47,7 +47,8 @@ def add_tune_parser(subparsers) -> argparse.ArgumentParser:
                    help="gradient iterations ([tuning] iterations)")
     p.add_argument("--batch", type=int, metavar="N", default=None, help="training realizations per iteration")
     p.add_argument("--duration", type=float, metavar="S", default=None, help="training horizon [s]")
-    p.add_argument("--seed", type=int, metavar="N", default=None, help="seed of every realization stream")
+    p.add_argument("--seed", type=int, metavar="N", default=None,
+                   help="[tuning] seed, from which every realization stream's seed derives (0 <= N < 2^31 - 300008)")
     p.add_argument("--controller", choices=("C1", "C2", "C3"), default=None, help="controller to tune")
     p.add_argument("--quick", action="store_true", help="the quick preset (minutes; short horizon, small batch)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz")

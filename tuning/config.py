@@ -12,6 +12,7 @@ this table written out)::
     batch = 4                   # training realizations per iteration (a multiple of the devices)
     iterations = 24
     seed = 0                    # training, validation, held-out and baseline seeds derive from it
+                                # (adding up to 300008: it must be below 2^31 - 300008)
     block = 0                   # checkpoint block [steps]; 0 = about sqrt(N)
     checkpoint_every = 4        # [iterations]
     grad_mode = "reverse"       # "reverse" (value_and_grad + checkpointing) or "forward" (jvp)
@@ -45,7 +46,7 @@ this table written out)::
     learning_rate = 0.05
     warmup = 5
     schedule = "cosine"
-    final_fraction = 0.1
+    final_fraction = 0.1        # in [0, 1]: the cosine schedule's end, a fraction of learning_rate
     clip_norm = 1.0
     b1 = 0.9
     b2 = 0.999
@@ -55,6 +56,7 @@ this table written out)::
     n = 8                       # validation realizations
     every = 4                   # [iterations]
     duration = 20.0             # [s] validation horizon (selects the best gains); 0 = the training duration
+                                # (else longer than [tuning] startup; a whole number of steps of [sim] dt)
     metric = "objective"        # what selects them: "objective" (the training loss) or "rms_e1_late"
                                 # (mean late RMS / Table 2's + failure and saturation penalties)
     patience = 3                # validations without improvement before stopping (0 = never)
@@ -62,7 +64,7 @@ this table written out)::
 
     [evaluation]
     n = 256                     # held-out realizations
-    duration = 20.0             # [s] held-out horizon; 0 = the training duration
+    duration = 20.0             # [s] held-out horizon; 0 = the training duration (else as [validation])
     chunk = 256                 # realizations per compiled call of the held-out sweep (results the same to rounding)
     dtype = "float32"           # the held-out sweep's precision: "float32", "float64" or "training" (the
                                 # training's [sim] dtype); the same realizations (drawn in the training's
@@ -79,7 +81,9 @@ this table written out)::
     chunk = 256                 # (candidate, realization) pairs per compiled call when scoring and
                                 # validating candidates (results the same to rounding)
 
-Every error names the section and key and what is allowed.
+Every error names the section and key and what is allowed: ``load_tuning`` checks
+each value on its own, ``TuningConfig.check_against(cfg)`` what the simulation config
+decides (whole numbers of steps of its [sim] dt, its dtype), before anything is compiled.
 """
 from __future__ import annotations
 
@@ -90,6 +94,8 @@ import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
+
+import numpy as np
 
 from hydrojax.config import Config, ConfigError, did_you_mean
 
@@ -117,11 +123,21 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 }
 PRESETS = ("default", "quick")
 
+# The realization streams every run draws, as offsets from [tuning] seed (``TuningConfig.seeds``);
+# CEM draws from the baseline seed + 1 (tuning.run).  Every derived seed must stay a 31-bit
+# seed, as [sim] seed is (``hydrojax sweep`` and ``simulate`` refuse 2^31 and above), so
+# [tuning] seed is limited to [0, SEED_LIMIT).
+SEED_OFFSETS = {"train": 0, "validation": 100_003, "heldout": 200_003, "baseline": 300_007}
+SEED_SPAN = max(SEED_OFFSETS.values()) + 1  # the largest offset any stream adds (CEM: baseline + 1)
+SEED_LIMIT = 2 ** 31 - SEED_SPAN
+
+# whole numbers: (section, key) -> lowest value (and, for the seed, the limit it stays below)
 _INT = {("tuning", "batch"): 1, ("tuning", "iterations"): 0, ("tuning", "seed"): 0, ("tuning", "block"): 0,
         ("tuning", "checkpoint_every"): 0, ("optimizer", "warmup"): 0, ("validation", "n"): 1,
         ("validation", "every"): 1, ("validation", "patience"): 0, ("evaluation", "n"): 0,
         ("evaluation", "chunk"): 1, ("baseline", "chunk"): 1,
         ("baseline", "cem_population"): 2, ("baseline", "cem_elite"): 1}
+_INT_BELOW = {("tuning", "seed"): SEED_LIMIT}
 _POS = {("tuning", "duration"), ("optimizer", "learning_rate"), ("optimizer", "clip_norm"),
         ("objective", "sat_scale")}
 _NONNEG = {("tuning", "startup"), ("tuning", "max_capacity_ratio"), ("objective", "lambda_sat"),
@@ -163,7 +179,7 @@ class TuningConfig:
     def seeds(self) -> dict[str, int]:
         """Independent realization streams (distinct seeds of the same distribution)."""
         s = int(self.table["tuning"]["seed"])
-        return {"train": s, "validation": s + 100_003, "heldout": s + 200_003, "baseline": s + 300_007}
+        return {name: s + off for name, off in SEED_OFFSETS.items()}
 
     def sim_config(self, cfg: Config, duration: float | None = None) -> Config:
         """The base config with the training (or ``duration``) horizon."""
@@ -172,6 +188,55 @@ class TuningConfig:
             return cfg.with_sim(duration=d)
         except ConfigError as exc:
             raise ConfigError(f"[tuning] duration = {d}: {exc}") from None
+
+    def check_against(self, cfg: Config) -> None:
+        """Refuse (ConfigError naming the key and what is allowed) what only the simulation
+        config decides, before anything is drawn or compiled: a training, validation or
+        held-out horizon that is not a whole number of steps of its [sim] dt, a start-up
+        window that leaves fewer than 2 training steps, a checkpoint block longer than the
+        training horizon, and [objective] numbers its [sim] dtype cannot hold."""
+        dt = float(cfg.sim["dt"])
+        for sec in ("tuning", "validation", "evaluation"):
+            d = float(self.table[sec]["duration"])
+            if sec != "tuning" and d == 0:  # 0 = the training duration
+                continue
+            steps = d / dt
+            if abs(steps - round(steps)) > 1e-9 * max(1.0, steps) or round(steps) < 1:
+                raise ConfigError(f"[{sec}] duration = {d} s is not a whole number of steps of [sim] dt = {dt} s "
+                                  f"({steps:.12g} steps); expected a multiple of dt"
+                                  + ("" if sec == "tuning" else ", or 0 (the training duration)"))
+            try:
+                cfg.with_sim(duration=d)
+            except ConfigError as exc:
+                raise ConfigError(f"[{sec}] duration = {d} s: {exc}") from None
+        t = self.table["tuning"]
+        n_steps = int(round(t["duration"] / dt))
+        n_startup = int(round(t["startup"] / dt))
+        if n_steps - n_startup < 2:
+            raise ConfigError(f"[tuning] startup = {t['startup']} s leaves {n_steps - n_startup} of the {n_steps} "
+                              f"steps of [tuning] duration = {t['duration']} s (dt = {dt} s); at least 2 are needed")
+        if t["block"] > n_steps:
+            raise ConfigError(f"[tuning] block = {t['block']}: expected 0 (about sqrt(N)) or a whole number in "
+                              f"[1, {n_steps}] (the training horizon's N steps)")
+        dtype = np.dtype(cfg.sim["dtype"])
+        fi = np.finfo(dtype)
+        ob = self.table["objective"]
+        with np.errstate(over="ignore", under="ignore"):
+            w = np.asarray(ob["joint_weights"], float).astype(dtype)
+            if not (np.all(np.isfinite(w)) and np.isfinite(np.sum(w)) and np.sum(w) > 0):
+                raise ConfigError(f"[objective] joint_weights = {ob['joint_weights']!r}: in [sim] dtype = {dtype} "
+                                  f"each weight must be at most {fi.max:.3g}, their sum too, and one at least "
+                                  f"{fi.tiny:.3g}")
+            if ob["ref_scale"] != "auto":  # normalizes the tracking term by its square
+                r2 = (np.asarray(ob["ref_scale"], float) ** 2).astype(dtype)
+                if not (np.all(np.isfinite(r2)) and np.all(r2 > 0)):
+                    raise ConfigError(f"[objective] ref_scale = {ob['ref_scale']!r}: in [sim] dtype = {dtype} "
+                                      f"expected values in [{np.sqrt(fi.tiny):.3g}, {np.sqrt(fi.max):.3g}] rad")
+            if ob["sat_ref"] != "auto":
+                s = np.asarray(ob["sat_ref"], float).astype(dtype)
+                if not (np.isfinite(s) and s > 0):
+                    raise ConfigError(f"[objective] sat_ref = {ob['sat_ref']!r}: in [sim] dtype = {dtype} expected "
+                                      f"a number in [{fi.tiny:.3g}, {fi.max:.3g}]")
 
     def eval_duration(self) -> float:
         d = float(self.table["evaluation"]["duration"])
@@ -203,16 +268,32 @@ def _merge(base, over):
     return out
 
 
+def _is_number(v) -> bool:
+    """A TOML int or float (not a bool, not a string)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _is_finite(v) -> bool:
+    return _is_number(v) and math.isfinite(v)
+
+
 def _validate(t):
     for (sec, key), lo in _INT.items():
         v = t[sec][key]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not float(v).is_integer() or v < lo:
-            raise ConfigError(f"[{sec}] {key} = {v!r}: expected a whole number >= {lo}")
+        below = _INT_BELOW.get((sec, key))
+        ok = _is_number(v) and math.isfinite(v) and float(v).is_integer() and v >= lo
+        if not ok or (below is not None and v >= below):
+            if below is None:
+                raise ConfigError(f"[{sec}] {key} = {v!r}: expected a whole number >= {lo}")
+            raise ConfigError(f"[{sec}] {key} = {v!r}: expected a whole number in [{lo}, {below}) (the "
+                              f"validation, held-out and baseline seeds add up to {SEED_SPAN} to it and must "
+                              "stay below 2^31)")
         t[sec][key] = int(v)
-    for sec, key in _POS | _NONNEG:
+    for sec, key in sorted(_POS | _NONNEG):
         v = t[sec][key]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ConfigError(f"[{sec}] {key} = {v!r}: expected a number")
+        bound = "> 0" if (sec, key) in _POS else ">= 0"
+        if not _is_finite(v):
+            raise ConfigError(f"[{sec}] {key} = {v!r}: expected a finite number {bound}")
         if (sec, key) in _POS and v <= 0:
             raise ConfigError(f"[{sec}] {key} = {v!r}: must be > 0")
         if v < 0:
@@ -224,30 +305,42 @@ def _validate(t):
     tu = t["tuning"]
     if tu["startup"] >= tu["duration"]:
         raise ConfigError(f"[tuning] startup = {tu['startup']} s must be shorter than duration = {tu['duration']} s")
-    vd = t["validation"]["duration"]
-    if 0 < vd <= tu["startup"]:
-        raise ConfigError(f"[validation] duration = {vd} s must be 0 (the training duration) or longer than "
-                          f"[tuning] startup = {tu['startup']} s")
+    for sec in ("validation", "evaluation"):
+        d = t[sec]["duration"]
+        if 0 < d <= tu["startup"]:
+            raise ConfigError(f"[{sec}] duration = {d} s must be 0 (the training duration) or longer than "
+                              f"[tuning] startup = {tu['startup']} s")
     if not isinstance(tu["keys"], list) or not all(isinstance(k, str) for k in tu["keys"]):
         raise ConfigError(f"[tuning] keys = {tu['keys']!r}: expected a list of gain names")
     if not isinstance(tu["distribution"], str):
         raise ConfigError(f"[tuning] distribution = {tu['distribution']!r}: expected a name or a file path")
-    a = t["objective"]["alpha"]
-    if isinstance(a, bool) or not isinstance(a, (int, float)) or not 0 < a <= 1:
-        raise ConfigError(f"[objective] alpha = {a!r}: must be in (0, 1]")
-    for key in ("ref_scale", "sat_ref"):
-        v = t["objective"][key]
-        if v != "auto":
-            vals = v if isinstance(v, list) else [v]
-            if not all(isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 for x in vals):
-                raise ConfigError(f"[objective] {key} = {v!r}: expected \"auto\" or positive number(s)")
-    w = t["objective"]["joint_weights"]
-    if not (isinstance(w, list) and w and all(isinstance(x, (int, float)) and x >= 0 for x in w) and sum(w) > 0):
-        raise ConfigError(f"[objective] joint_weights = {w!r}: expected a list of numbers >= 0, not all 0")
-    b1, b2 = t["optimizer"]["b1"], t["optimizer"]["b2"]
-    for k, v in (("b1", b1), ("b2", b2)):
-        if not isinstance(v, (int, float)) or not 0 <= v < 1:
-            raise ConfigError(f"[optimizer] {k} = {v!r}: must be in [0, 1)")
+    ob = t["objective"]
+    a = ob["alpha"]
+    if not _is_number(a) or not 0 < a <= 1:
+        raise ConfigError(f"[objective] alpha = {a!r}: must be a number in (0, 1]")
+    # ref_scale: per-joint RMS [rad] (one number for every joint, or one per joint); sat_ref: one number
+    v = ob["ref_scale"]
+    if v != "auto" and not (_is_finite(v) and v > 0 or isinstance(v, list) and v
+                            and all(_is_finite(x) and x > 0 for x in v)):
+        raise ConfigError(f"[objective] ref_scale = {v!r}: expected \"auto\" or a finite number > 0 [rad] "
+                          "(or a list of them, one per joint)")
+    v = ob["sat_ref"]
+    if v != "auto" and not (_is_finite(v) and v > 0):
+        raise ConfigError(f"[objective] sat_ref = {v!r}: expected \"auto\" or a finite number > 0")
+    # the tracking term is sum_j w_j f_j / sum_j w_j: an infinite weight (or sum) makes it NaN, all 0 makes it 0/0
+    w = ob["joint_weights"]
+    if not (isinstance(w, list) and w and all(_is_finite(x) and x >= 0 for x in w) and any(x > 0 for x in w)
+            and math.isfinite(sum(map(float, w)))):
+        raise ConfigError(f"[objective] joint_weights = {w!r}: expected a list of finite numbers >= 0 (one per "
+                          "joint, with a finite sum), at least one > 0")
+    op = t["optimizer"]
+    for k in ("b1", "b2"):
+        v = op[k]
+        if not _is_number(v) or not 0 <= v < 1:
+            raise ConfigError(f"[optimizer] {k} = {v!r}: must be a number in [0, 1)")
+    if op["final_fraction"] > 1:
+        raise ConfigError(f"[optimizer] final_fraction = {op['final_fraction']!r}: must be in [0, 1] (the "
+                          "cosine schedule decays to this fraction of learning_rate)")
     m = t["baseline"]["methods"]
     if not isinstance(m, list) or any(x not in ("random", "cem") for x in m):
         raise ConfigError(f"[baseline] methods = {m!r}: a list of \"random\", \"cem\"")
@@ -255,13 +348,12 @@ def _validate(t):
         raise ConfigError(f"[baseline] cem_elite = {t['baseline']['cem_elite']} must be smaller than "
                           f"cem_population = {t['baseline']['cem_population']}")
     c = t["baseline"]["cost_ratio"]
-    if c != "measured" and (isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c)
-                            or not c > 0):
-        raise ConfigError(f"[baseline] cost_ratio = {c!r}: expected \"measured\" or a number > 0 (one "
+    if c != "measured" and not (_is_finite(c) and c > 0):
+        raise ConfigError(f"[baseline] cost_ratio = {c!r}: expected \"measured\" or a finite number > 0 (one "
                           "gradient update's cost in forward runs)")
     s = t["baseline"]["cem_init_std"]
-    if not isinstance(s, (int, float)) or not s > 0:
-        raise ConfigError(f"[baseline] cem_init_std = {s!r}: must be > 0")
+    if not (_is_finite(s) and s > 0):
+        raise ConfigError(f"[baseline] cem_init_std = {s!r}: must be a finite number > 0 [log units]")
 
 
 def load_tuning(path: str | Path | None = None, overrides: Mapping | None = None,

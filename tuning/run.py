@@ -84,6 +84,9 @@ def capacity_window(tcfg: TuningConfig, cfg_t: Config) -> tuple[float, float]:
 
 def _training_config(cfg: Config, tcfg: TuningConfig) -> tuple[Config, str]:
     """The config the gradient runs on (the tuning horizon, the distribution's noise) and the backend."""
+    # the horizons against [sim] dt (and the objective's numbers against its dtype) first: an
+    # error names the tuning key before anything is drawn, compiled or written
+    tcfg.check_against(cfg)
     dist = tcfg["tuning"]["distribution"]
     backend, _ = resolve(dist, cfg)
     cfg_t = tcfg.sim_config(cfg)
@@ -379,6 +382,22 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
     return summary
 
 
+# What a run may leave in its folder besides report.md, in the order the report lists them.
+RESULT_FILES = ("tuned_gains.toml", "tuned_config.toml", "history.csv", CHECKPOINT_NAME, COST_NAME, "heldout.npz",
+                "summary.json", "loss.png", "tracking.png", "cdf_rms_e1_late.png")
+
+
+def report_files(out: Path, measured: bool, heldout: bool) -> list[str]:
+    """The files of RESULT_FILES this run wrote into ``out``: COST_NAME only when the gradient's
+    cost was measured (not with a fixed ``[baseline] cost_ratio``), heldout.npz and the CDF plot
+    only after a held-out sweep (``[evaluation] n`` > 0), the checkpoint only once training
+    saved one; a file a run before this one left in the folder is not this run's."""
+    skip = set() if measured else {COST_NAME}
+    if not heldout:
+        skip |= {"heldout.npz", "cdf_rms_e1_late.png"}
+    return [f for f in RESULT_FILES if f not in skip and (Path(out) / f).is_file()]
+
+
 def _write_report(path, ctx, res, stats, summary, tuned):
     prob = ctx.problem
     tc = ctx.tcfg
@@ -448,9 +467,8 @@ def _write_report(path, ctx, res, stats, summary, tuned):
                                   "best validation |\n"
                                   "|---|---|---|---|---|\n" + "\n".join(base)),
         ("Gains and bounds", bounds),
-        ("Files", "tuned_gains.toml, tuned_config.toml, history.csv, checkpoint.npz, cost.json, heldout.npz, "
-                  "summary.json, "
-                  "loss.png, tracking.png, cdf_rms_e1_late.png"),
+        ("Files", ", ".join(report_files(Path(path).parent, measured=cost.get("source", "measured") == "measured",
+                                         heldout=bool(stats)))),
     ]
     rp.write_report(path, sections)
 
