@@ -65,6 +65,11 @@ def _shape_of(kind, n):
     return () if kind == "scalar" else (n,) if kind == "joint" else (kind,)
 
 
+def is_number(v) -> bool:
+    """A TOML int or float (not a bool, not a string)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def scalar_leaves(value):
     """The scalars of a (nested) list, or the value itself."""
     if isinstance(value, (list, tuple)):

@@ -97,7 +97,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from hydrojax.config import Config, ConfigError, did_you_mean
+from hydrojax.config import Config, ConfigError, did_you_mean, is_number
 
 from .objective import TRANSFORMS
 from .space import DEFAULT_FACTORS, DEFAULT_KEYS
@@ -268,20 +268,15 @@ def _merge(base, over):
     return out
 
 
-def _is_number(v) -> bool:
-    """A TOML int or float (not a bool, not a string)."""
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
 def _is_finite(v) -> bool:
-    return _is_number(v) and math.isfinite(v)
+    return is_number(v) and math.isfinite(v)
 
 
 def _validate(t):
     for (sec, key), lo in _INT.items():
         v = t[sec][key]
         below = _INT_BELOW.get((sec, key))
-        ok = _is_number(v) and math.isfinite(v) and float(v).is_integer() and v >= lo
+        ok = is_number(v) and math.isfinite(v) and float(v).is_integer() and v >= lo
         if not ok or (below is not None and v >= below):
             if below is None:
                 raise ConfigError(f"[{sec}] {key} = {v!r}: expected a whole number >= {lo}")
@@ -316,7 +311,7 @@ def _validate(t):
         raise ConfigError(f"[tuning] distribution = {tu['distribution']!r}: expected a name or a file path")
     ob = t["objective"]
     a = ob["alpha"]
-    if not _is_number(a) or not 0 < a <= 1:
+    if not is_number(a) or not 0 < a <= 1:
         raise ConfigError(f"[objective] alpha = {a!r}: must be a number in (0, 1]")
     # ref_scale: per-joint RMS [rad] (one number for every joint, or one per joint); sat_ref: one number
     v = ob["ref_scale"]
@@ -336,7 +331,7 @@ def _validate(t):
     op = t["optimizer"]
     for k in ("b1", "b2"):
         v = op[k]
-        if not _is_number(v) or not 0 <= v < 1:
+        if not is_number(v) or not 0 <= v < 1:
             raise ConfigError(f"[optimizer] {k} = {v!r}: must be a number in [0, 1)")
     if op["final_fraction"] > 1:
         raise ConfigError(f"[optimizer] final_fraction = {op['final_fraction']!r}: must be in [0, 1] (the "

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hydrojax.config import DT_MARGIN, RATE_GAINS, RK4_REAL_LIMIT, Config, ConfigError, scalar_leaves
+from hydrojax.config import DT_MARGIN, RATE_GAINS, RK4_REAL_LIMIT, Config, ConfigError, is_number, scalar_leaves
 from hydrojax.params import SCHEMA, Params
 
 __all__ = ["DEFAULT_KEYS", "GainSpace", "make_space", "rate_limit"]
@@ -160,11 +160,6 @@ def _factor_for(key: str, factors: Mapping[str, float]) -> float:
     return factors["other_factor"]
 
 
-def _is_number(v) -> bool:
-    """A TOML int or float (not a bool, not a string)."""
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
 def make_space(cfg: Config, controller: str = "C1", keys: Sequence[str] | None = None,
                bounds: Mapping[str, object] | None = None, factors: Mapping[str, float] | None = None) -> GainSpace:
     """The tuning box for ``controller``'s gains in ``cfg``.
@@ -179,7 +174,7 @@ def make_space(cfg: Config, controller: str = "C1", keys: Sequence[str] | None =
     for name, f in factors.items():
         if name not in DEFAULT_FACTORS:
             raise ConfigError(f"[bounds] {name}: unknown factor; allowed: {', '.join(DEFAULT_FACTORS)}")
-        if not (_is_number(f) and f >= 1.0 and math.isfinite(f)):
+        if not (is_number(f) and f >= 1.0 and math.isfinite(f)):
             raise ConfigError(f"[bounds] {name} = {f!r}: must be a finite number >= 1")
     bounds = dict(bounds or {})
     g0 = cfg.gains_for(controller)
@@ -208,7 +203,7 @@ def make_space(cfg: Config, controller: str = "C1", keys: Sequence[str] | None =
             if not (isinstance(b, (list, tuple)) and len(b) == 2):
                 raise ConfigError(f"[bounds] {k} = {b!r}: expected [lo, hi] (each a number or a per-joint list)")
             try:
-                if not all(_is_number(x) for x in scalar_leaves(b)):  # np.asarray would read "5" and true as 5.0, 1.0
+                if not all(is_number(x) for x in scalar_leaves(b)):  # np.asarray would read "5" and true as 5.0, 1.0
                     raise TypeError
                 l = np.broadcast_to(np.asarray(b[0], float), start.shape).copy()
                 h = np.broadcast_to(np.asarray(b[1], float), start.shape).copy()
