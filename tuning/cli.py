@@ -104,11 +104,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     add_tune_parser(sub)
     args = parser.parse_args(["tune", *(sys.argv[1:] if argv is None else argv)])
+    from hydrojax.cli import _exit_now
     from hydrojax.config import ConfigError
     try:
         return int(args.func(args) or 0)
     except ConfigError as err:
         parser.exit(2, f"hydrojax tune: error: {err}\n")
+    except KeyboardInterrupt:  # as hydrojax.cli.main: the process itself ends at once
+        if argv is None:
+            _exit_now(130, "hydrojax tune: interrupted\n")
+        parser.exit(130, "hydrojax tune: interrupted\n")
 
 
 if __name__ == "__main__":  # pragma: no cover
