@@ -224,3 +224,12 @@ def test_objective_numbers_must_fit_the_sim_dtype():
     with pytest.raises(hj.ConfigError, match=r"^\[objective\] sat_ref = 1e\+39: in \[sim\] dtype = float32"):
         load_tuning(overrides={"objective": {"sat_ref": 1e39}}).check_against(c32)
     load_tuning(overrides={"objective": {"joint_weights": [1e38, 1e38], "sat_ref": 1e38}}).check_against(c32)
+
+
+def test_a_startup_window_between_steps_is_refused_not_rounded():
+    cfg = hj.default_config()
+    tc = load_tuning(overrides={"tuning": {"duration": 0.2, "startup": 0.10005}})
+    with pytest.raises(hj.ConfigError, match=r"\[tuning\] startup = 0.10005 s is not a whole number of steps"):
+        tc.check_against(cfg)
+    load_tuning(overrides={"tuning": {"duration": 0.2, "startup": 0.1}}).check_against(cfg)
+    load_tuning(overrides={"tuning": {"duration": 0.2, "startup": 0.0}}).check_against(cfg)

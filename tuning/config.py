@@ -212,6 +212,9 @@ class TuningConfig:
         t = self.table["tuning"]
         n_steps = int(round(t["duration"] / dt))
         n_startup = int(round(t["startup"] / dt))
+        if abs(t["startup"] / dt - n_startup) > 1e-9 * max(1.0, n_startup):  # it would be rounded to a step
+            raise ConfigError(f"[tuning] startup = {t['startup']} s is not a whole number of steps of [sim] dt = "
+                              f"{dt} s ({t['startup'] / dt:.12g} steps); expected a multiple of dt (or 0)")
         if n_steps - n_startup < 2:
             raise ConfigError(f"[tuning] startup = {t['startup']} s leaves {n_steps - n_startup} of the {n_steps} "
                               f"steps of [tuning] duration = {t['duration']} s (dt = {dt} s); at least 2 are needed")
