@@ -65,6 +65,14 @@ def _shape_of(kind, n):
     return () if kind == "scalar" else (n,) if kind == "joint" else (kind,)
 
 
+def whole_steps(duration: float, dt: float):
+    """``duration / dt`` as a whole number of steps, or None where it falls between steps
+    (1e-9 relative: 20 s / 1e-4 s is 200000.00000000003 in floating point)."""
+    steps = duration / dt
+    n = round(steps)
+    return n if abs(steps - n) <= 1e-9 * max(1.0, steps) else None
+
+
 def is_number(v) -> bool:
     """A TOML int or float (not a bool, not a string)."""
     return isinstance(v, (int, float)) and not isinstance(v, bool)
@@ -328,7 +336,7 @@ def _validate(cfg: Config) -> None:
     if not (s["duration"] > 0 and math.isfinite(s["duration"])):
         raise ConfigError(f"[sim] duration = {s['duration']!r}: must be > 0")
     steps = s["duration"] / s["dt"]
-    if abs(steps - round(steps)) > 1e-9 * max(1.0, steps) or round(steps) < 1:
+    if not whole_steps(s["duration"], s["dt"]):  # None, or 0 steps
         raise ConfigError(f"[sim] duration = {s['duration']} is not a whole number of steps of "
                           f"dt = {s['dt']} ({steps:.6g} steps); choose a duration that is a multiple of dt")
     for key in ("record_every", "hidden2", "hidden3"):

@@ -97,7 +97,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from hydrojax.config import Config, ConfigError, did_you_mean, is_number
+from hydrojax.config import Config, ConfigError, did_you_mean, is_number, whole_steps
 
 from .objective import TRANSFORMS
 from .space import DEFAULT_FACTORS, DEFAULT_KEYS
@@ -200,10 +200,9 @@ class TuningConfig:
             d = float(self.table[sec]["duration"])
             if sec != "tuning" and d == 0:  # 0 = the training duration
                 continue
-            steps = d / dt
-            if abs(steps - round(steps)) > 1e-9 * max(1.0, steps) or round(steps) < 1:
+            if not whole_steps(d, dt):  # None, or 0 steps
                 raise ConfigError(f"[{sec}] duration = {d} s is not a whole number of steps of [sim] dt = {dt} s "
-                                  f"({steps:.12g} steps); expected a multiple of dt"
+                                  f"({d / dt:.12g} steps); expected a multiple of dt"
                                   + ("" if sec == "tuning" else ", or 0 (the training duration)"))
             try:
                 cfg.with_sim(duration=d)
@@ -211,8 +210,8 @@ class TuningConfig:
                 raise ConfigError(f"[{sec}] duration = {d} s: {exc}") from None
         t = self.table["tuning"]
         n_steps = int(round(t["duration"] / dt))
-        n_startup = int(round(t["startup"] / dt))
-        if abs(t["startup"] / dt - n_startup) > 1e-9 * max(1.0, n_startup):  # it would be rounded to a step
+        n_startup = whole_steps(t["startup"], dt)
+        if n_startup is None:  # it would be rounded to a step
             raise ConfigError(f"[tuning] startup = {t['startup']} s is not a whole number of steps of [sim] dt = "
                               f"{dt} s ({t['startup'] / dt:.12g} steps); expected a multiple of dt (or 0)")
         if n_steps - n_startup < 2:
