@@ -53,11 +53,12 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import re
 import sys
 from pathlib import Path
 from typing import Mapping, Optional, Sequence
 
-__all__ = ["main", "build_parser", "add_sim_options", "config_from_args", "format_metrics_table",
+__all__ = ["main", "build_parser", "ArgumentParser", "add_sim_options", "config_from_args", "format_metrics_table",
            "paper_claim", "CLIError", "PLUGINS", "SIM_OPTIONS"]
 
 PROG = "hydrojax"
@@ -284,8 +285,23 @@ def _add_plugins(sub) -> None:
         add(sub)
 
 
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse's parser, reading ``--dt -1e-4`` as the value -1e-4 (then refused by the config).
+
+    Python 3.11's argparse takes ``-1e-4`` for an option (only ``-1`` and ``-.5`` look like
+    negative numbers to it) and answers "expected one argument", which hides the real
+    problem; a negative number in exponent form now reaches the config's range check,
+    which names the key.  Subparsers inherit the class.
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        # argparse consults this (private) matcher; no public switch exists in 3.11
+        self._negative_number_matcher = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog=PROG, description="Simulate a 2-DOF electro-hydraulic arm under the adaptive NN/ESO "
                                "controller of Yang & Shi (2025) and its two comparison controllers.",
         epilog="Every option left out comes from --config (or MODEL.md's defaults). "

@@ -128,7 +128,8 @@ def sweep_command(args) -> int:
 
 def main(argv=None) -> int:
     """``python -m hydrojax.montecarlo sweep ...`` (the same command as ``hydrojax sweep``)."""
-    parser = argparse.ArgumentParser(prog="python -m hydrojax.montecarlo")
+    from .cli import ArgumentParser
+    parser = ArgumentParser(prog="python -m hydrojax.montecarlo")
     sub = parser.add_subparsers(dest="command", required=True)
     add_sweep_parser(sub)
     args = parser.parse_args(argv)

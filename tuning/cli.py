@@ -100,7 +100,8 @@ def handler(args) -> int:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    parser = argparse.ArgumentParser(prog="hydrojax")
+    from hydrojax.cli import ArgumentParser
+    parser = ArgumentParser(prog="hydrojax")
     sub = parser.add_subparsers(dest="command", required=True)
     add_tune_parser(sub)
     args = parser.parse_args(["tune", *(sys.argv[1:] if argv is None else argv)])
