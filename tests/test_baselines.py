@@ -69,6 +69,7 @@ print("ok")
 '''
 
 
+@pytest.mark.slow  # ~100 s (a subprocess compiles its own problem); to rounding in-process below
 def test_shared_calls_give_each_gain_set_its_own_call_bitwise():
     """forward_many = one forward_fn call per gain set, bitwise, in calls that split gain sets
     and pad the last, under `hydrojax tune`'s numerics (two host devices, FMA contraction

@@ -509,6 +509,7 @@ def test_plots_of_a_sweep_where_every_realization_failed_warn_nothing():
             sweep_plots.plot_sensitivity(res, m)
 
 
+@pytest.mark.slow  # ~40 s, two subprocesses; resume_block / effective_block are tested in test_sweep_store
 def test_cli_resume_on_another_device_count_gives_the_files_of_an_uninterrupted_run(tmp_path):
     """--block 5 on 2 host devices runs blocks of 6; the same command on 1 device (--devices 1) resumes
     them with blocks of 6 (results do not depend on it), ending with the files of the uninterrupted
