@@ -492,7 +492,7 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
     blocks = [done[j] if j in done else new_records[j] for j in range(n_blocks)]
     allrec = {k: np.concatenate([b[k] for b in blocks]) for k in blocks[0] if not k.startswith("_")}
     res = dataclasses.replace(_assemble(cfg, dist, seed, controllers, n, allrec, out_dir, pins), timing=timing,
-                              pins=pins)
+                              pins=pins, numerics=numerics)
     if traces:
         every = int(trace_every) if trace_every is not None else _auto_every(cfg.n_steps)
         res = dataclasses.replace(res, traces=_traces(res, every))
@@ -542,6 +542,17 @@ def _auto_every(n_steps: int) -> int:
     return min(TRACE_EVERY, max(1, n_steps // 200))
 
 
+def _numerics_note(res: "SweepResult") -> str:
+    """Why a re-simulation in this process would not reproduce the sweep's bits ("" if it would)."""
+    here = _numerics()
+    if res.numerics is None or res.numerics == here:
+        return ""
+    return (f"resimulate: this process's numerics are {here!r}, the sweep's {res.numerics!r}: the "
+            "trajectories and metrics agree with the sweep's to rounding, not always bit for bit; call "
+            "hydrojax.montecarlo.configure_host() before JAX starts (before any array is made) "
+            "for the sweep's bits")
+
+
 def resimulate(res: "SweepResult", controller: str, indices, record_every: Optional[int] = None,
                devices=None) -> dict:
     """Trajectories of chosen realizations of a sweep, bit for bit the sweep's realizations.
@@ -550,8 +561,12 @@ def resimulate(res: "SweepResult", controller: str, indices, record_every: Optio
     "metrics": {metric: (k, ...)}, "finite": (k,), "fail_time": (k,)}``
     with a record every ``record_every`` steps (default as the sweep's
     traces: 100, fewer for short runs) and the final state.  The
-    run uses the sweep's engine (same batching pattern, same numerics), so
-    its metrics equal the sweep's.
+    run uses the sweep's engine (same batching pattern), so its metrics equal
+    the sweep's, bit for bit when this process has the sweep's numerics: call
+    ``configure_host()`` before JAX starts, as ``hydrojax sweep`` does (FMA
+    contraction off, no YNNPACK fusions).  Under other numerics (a plain Python
+    process) they agree to rounding (~1e-15 relative; the last bits may
+    differ), and a ``UserWarning`` says so.
     """
     import jax
     from jax.sharding import NamedSharding, PartitionSpec as P
@@ -565,6 +580,10 @@ def resimulate(res: "SweepResult", controller: str, indices, record_every: Optio
         raise ValueError("resimulate: no realization given")
     if idx.min() < 0 or idx.max() >= res.n:
         raise ValueError(f"resimulate: realization indices must lie in 0..{res.n - 1}")
+    note = _numerics_note(res)
+    if note:
+        import warnings
+        warnings.warn(note, UserWarning, stacklevel=2)
     if devices is None:
         devices = jax.devices() if jax.process_count() == 1 else jax.local_devices()
     devs = list(devices)
@@ -631,7 +650,7 @@ def load_sweep(out) -> SweepResult:
     pins = {int(i): {k: np.asarray(v, float) for k, v in row.items()} for i, row in info.get("pins", {}).items()}
     res = _assemble(cfg, dist, int(info["seed"]), tuple(info["controllers"]), int(info["n"]), rec, out, pins)
     tr = io.load_npz(out / "traces.npz") if (out / "traces.npz").exists() else None
-    return dataclasses.replace(res, traces=tr, pins=pins)
+    return dataclasses.replace(res, traces=tr, pins=pins, numerics=info.get("manifest", {}).get("numerics"))
 
 
 def __getattr__(name):

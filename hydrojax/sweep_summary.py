@@ -40,7 +40,9 @@ class SweepResult:
     summary.json; traces: dict of decimated trajectories or None; out: DIR;
     capacity_ratio: (n, joints) the largest required / available actuator
     torque along the realization's reference in the late window
-    (``hydrojax.capacity``; > 1: beyond the arm there for any controller).
+    (``hydrojax.capacity``; > 1: beyond the arm there for any controller);
+    numerics: what decided the run's last bits (``hydrojax.host.numerics()``:
+    "cpu-no-fma-no-ynn" under ``hydrojax sweep``), None if unknown.
     """
 
     controllers: tuple
@@ -59,6 +61,7 @@ class SweepResult:
     timing: Optional[dict] = None
     pins: Optional[dict] = None
     capacity_ratio: Optional[np.ndarray] = None
+    numerics: Optional[str] = None
 
     def failure_rate(self, controller: str) -> float:
         return float(self.summary[controller]["failure_rate"])

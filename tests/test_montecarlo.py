@@ -5,6 +5,7 @@ devices), which must be set before JAX starts, so the sweeps run in two
 subprocesses (1 and 2 host devices, started together) and the tests below
 check what they wrote.  Sizes are tiny (10 realizations x 200 steps).
 """
+import dataclasses
 import json
 import os
 import subprocess
@@ -389,6 +390,15 @@ def test_load_sweep_restores_the_pins_and_resimulate_refuses_indices_outside(tmp
     for bad in ([4], [0, 4], [-1]):
         with pytest.raises(ValueError, match=r"indices must lie in 0\.\.3"):
             mc.resimulate(back, "C1", bad)
+    # the numerics the sweep ran under come back with it; a process under others is told that a
+    # re-simulation agrees to rounding only
+    from hydrojax import host
+    assert back.numerics == manifest["numerics"] == "cpu-no-fma"
+    note = mc._numerics_note(dataclasses.replace(back, numerics="cpu-elsewhere"))
+    assert "'cpu-elsewhere'" in note and repr(host.numerics()) in note
+    assert "configure_host()" in note and "to rounding" in note
+    assert mc._numerics_note(dataclasses.replace(back, numerics=host.numerics())) == ""
+    assert mc._numerics_note(dataclasses.replace(back, numerics=None)) == ""
 
 
 def test_a_pin_at_index_n_is_outside_the_sweep(monkeypatch):
