@@ -22,8 +22,8 @@ states (the records are float32); x64 only keeps host-side bookkeeping exact.
 
 Plug-in subcommands
 -------------------
-Other modules add subcommands without editing this file.  ``build_parser``
-imports each ``(module, function)`` of ``PLUGINS``:
+Other modules add subcommands with one ``(module, function, name)`` entry in
+``PLUGINS`` and no other change here.  ``build_parser`` imports each of them:
 
     hydrojax.sweep_cli.add_sweep_parser(subparsers)    ->  hydrojax sweep   (issue 3)
     tuning.cli.add_tune_parser(subparsers)             ->  hydrojax tune    (issue 4)
