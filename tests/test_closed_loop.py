@@ -507,40 +507,60 @@ def _grad_acc(params, k, t, x, aux, acc):
     return total + jnp.where(k < k_max, jnp.sum(e1 * e1), 0.0), k_max
 
 
-def _cost(k1, wo1, params, k_max):
-    """Mean of |e1|^2 over steps k < k_max [rad^2]."""
-    p = dataclasses.replace(params, gains=dataclasses.replace(params.gains, k1=k1, wo1=wo1))
-    r = cl.run(p, GRAD_SIM, jax.random.PRNGKey(0), extra_init=(jnp.zeros(()), k_max), extra_fn=_grad_acc)
+# What the gradient is taken with respect to: loop gains and plant constants (the true
+# plant's, which a sweep perturbs and the controller does not see).
+GRAD_LEAVES = (("gains", "k1"), ("gains", "wo1"), ("plant", "beta"), ("plant", "Ctl"), ("plant", "kq"))
+
+
+def _with(params, leaves):
+    groups = {}
+    for (group, name), v in zip(GRAD_LEAVES, leaves):
+        groups.setdefault(group, {})[name] = v
+    return dataclasses.replace(params, **{g: dataclasses.replace(getattr(params, g), **kw) for g, kw in groups.items()})
+
+
+def _cost(leaves, params, k_max):
+    """Mean of |e1|^2 over steps k < k_max [rad^2], as a function of the GRAD_LEAVES."""
+    r = cl.run(_with(params, leaves), GRAD_SIM, jax.random.PRNGKey(0), extra_init=(jnp.zeros(()), k_max),
+               extra_fn=_grad_acc)
     return r.extra[0] / k_max.astype(r.extra[0].dtype)
 
 
-_value_and_grad = jax.jit(jax.vmap(jax.value_and_grad(_cost, argnums=(0, 1))))
+_value_and_grad = jax.jit(jax.vmap(jax.value_and_grad(_cost)))
 
 
 def test_gradient_equals_central_finite_differences():
+    """Reverse mode through the closed loop against central differences, for loop gains
+    and for plant constants (bulk modulus, leakage, valve gain), per joint, C1 and C3."""
     pb = hj.stack_params([GRAD_CFG.params("C1"), GRAD_CFG.params("C3")])
     k_max = jnp.array([200, 500], dtype=jnp.int32)  # C1: 0.02 s, C3: 0.05 s
-    k1, wo1 = pb.gains.k1, pb.gains.wo1
-    value, (g_k1, g_wo1) = _value_and_grad(k1, wo1, pb, k_max)
+    leaves = tuple(getattr(getattr(pb, g), n) for g, n in GRAD_LEAVES)
+    value, grads = _value_and_grad(leaves, pb, k_max)
     assert np.all(np.isfinite(np.asarray(value))) and np.all(np.asarray(value) > 0)
-    f = lambda a, b: np.asarray(_value_and_grad(a, b, pb, k_max)[0])  # noqa: E731
-    # Central differences with a relative step of 1e-5.  The loop is only piecewise smooth
-    # (the valve gain switches with sign(v), Ru(w=1) vs Ru(w=0)), so inside one RK4 step the
-    # switch leaves micro-kinks that make FD noisy below that step (measured error 4e-5 at
-    # 1e-6) and curvature/kinks dominate above it (4e-5 at 1e-4); at 1e-5 the worst of the
-    # eight derivatives agrees to 5e-6.  Tolerance 2e-5.
-    rel_h = 1e-5
-    for name, base, grad in (("k1", k1, g_k1), ("wo1", wo1, g_wo1)):
-        for j in range(2):
-            h = rel_h * base[:, j]
-            e = jnp.zeros((2, 2)).at[:, j].set(h)
-            if name == "k1":
-                fd = (f(base + e, wo1) - f(base - e, wo1)) / (2 * np.asarray(h))
-            else:
-                fd = (f(k1, base + e) - f(k1, base - e)) / (2 * np.asarray(h))
-            ad = np.asarray(grad[:, j])
+    f = lambda ls: np.asarray(_value_and_grad(ls, pb, k_max)[0])  # noqa: E731
+
+    def central(i, unit, rel_h):
+        h = rel_h * np.asarray(leaves[i]) * unit
+        plus = tuple(v + h if k == i else v for k, v in enumerate(leaves))
+        minus = tuple(v - h if k == i else v for k, v in enumerate(leaves))
+        return (f(plus) - f(minus)) / (2 * np.sum(h, axis=tuple(range(1, h.ndim))))
+
+    # Central differences, Richardson-extrapolated from relative steps 2e-5 and 1e-5 (the h^2
+    # term cancels).  The loop is only piecewise smooth (the valve gain switches with sign(v)),
+    # so inside one RK4 step the switch leaves micro-kinks that make FD noisy below ~1e-6
+    # (measured error 4e-5 at 1e-6), while the bulk modulus's curvature (the fast pressure
+    # dynamics) leaves plain differences 3.4e-4 off at 1e-5 (C1) and 4e-2 at 1e-4.
+    # Extrapolated, the worst of the 18 derivatives agrees to 9e-6 (beta, C1).  Tolerance 3e-5.
+    for i, (group, name) in enumerate(GRAD_LEAVES):
+        base, grad = leaves[i], np.asarray(grads[i])
+        for j in range(1 if base.ndim == 1 else base.shape[1]):  # (B,) scalars or (B, joints)
+            unit = np.ones(base.shape) if base.ndim == 1 else np.zeros(base.shape)
+            if base.ndim > 1:
+                unit[:, j] = 1.0
+            fd = (4 * central(i, unit, 1e-5) - central(i, unit, 2e-5)) / 3
+            ad = grad if base.ndim == 1 else grad[:, j]
             assert np.all(np.abs(ad) > 0), (name, j)
-            np.testing.assert_allclose(ad, fd, rtol=2e-5, err_msg=f"d cost / d {name}[{j}] (C1, C3)")
+            np.testing.assert_allclose(ad, fd, rtol=3e-5, err_msg=f"d cost / d {group}.{name}[{j}] (C1, C3)")
 
 
 @pytest.mark.slow
