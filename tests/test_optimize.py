@@ -288,6 +288,7 @@ np.savez(sys.argv[1], losses0=np.asarray(infos[0]["losses"]), gnorm=np.asarray(i
 '''
 
 
+@pytest.mark.slow  # ~50 s, a subprocess compiling a gradient; the sweep engine's 1 == 2 devices stays in CI
 def test_tuning_batches_split_over_two_host_devices_equal_one_device(tiny, tmp_path):
     """`hydrojax tune` runs with one host device per core: the reference scales, the
     update and the forward pass of the `tiny` setup shard its batch 1 + 1 over two host
