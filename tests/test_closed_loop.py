@@ -550,7 +550,8 @@ def test_gradient_equals_central_finite_differences():
     # so inside one RK4 step the switch leaves micro-kinks that make FD noisy below ~1e-6
     # (measured error 4e-5 at 1e-6), while the bulk modulus's curvature (the fast pressure
     # dynamics) leaves plain differences 3.4e-4 off at 1e-5 (C1) and 4e-2 at 1e-4.
-    # Extrapolated, the worst of the 18 derivatives agrees to 9e-6 (beta, C1).  Tolerance 3e-5.
+    # Extrapolated, the worst of the 18 derivatives agrees to 9e-6 (beta, C1).  Tolerance 2e-5,
+    # as for the gains before the plant constants joined.
     for i, (group, name) in enumerate(GRAD_LEAVES):
         base, grad = leaves[i], np.asarray(grads[i])
         for j in range(1 if base.ndim == 1 else base.shape[1]):  # (B,) scalars or (B, joints)
@@ -560,7 +561,7 @@ def test_gradient_equals_central_finite_differences():
             fd = (4 * central(i, unit, 1e-5) - central(i, unit, 2e-5)) / 3
             ad = grad if base.ndim == 1 else grad[:, j]
             assert np.all(np.abs(ad) > 0), (name, j)
-            np.testing.assert_allclose(ad, fd, rtol=3e-5, err_msg=f"d cost / d {group}.{name}[{j}] (C1, C3)")
+            np.testing.assert_allclose(ad, fd, rtol=2e-5, err_msg=f"d cost / d {group}.{name}[{j}] (C1, C3)")
 
 
 @pytest.mark.slow
