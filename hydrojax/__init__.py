@@ -16,9 +16,10 @@ __version__ = "0.1.0"
 from .closed_loop import RECORD_FIELDS, ClosedLoopState, RunResult, SimConfig, run  # noqa: E402
 from .config import Config, ConfigError, default_config, load_config  # noqa: E402
 from .params import Gains, Params, PlantParams, ScenarioParams, Variant  # noqa: E402
-from .simulation import Result, compare, result_metrics, run_batch, simulate, stack_params, write_result  # noqa: E402
+from .simulation import (Result, compare, load_result, result_metrics, run_batch, simulate,  # noqa: E402
+                         stack_params, write_result)
 
 __all__ = ["__version__", "Config", "ConfigError", "default_config", "load_config", "simulate", "compare",
-           "Result", "write_result", "run_batch", "stack_params", "result_metrics", "run", "SimConfig",
+           "Result", "write_result", "load_result", "run_batch", "stack_params", "result_metrics", "run", "SimConfig",
            "ClosedLoopState", "RunResult", "RECORD_FIELDS", "Params", "PlantParams", "ScenarioParams",
            "Gains", "Variant"]

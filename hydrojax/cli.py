@@ -245,8 +245,13 @@ def _compare(args) -> int:
     else:
         claim = "The paper's claim does NOT hold here:\n" + "\n".join(f"- {b}" for b in bad)
     io.save_json(out / "metrics.json", metrics)
-    io.atomic_write_text(out / "config.toml", cfg.to_toml())
+    io.atomic_write_text(out / "config.toml", cfg.to_result_toml())
     figures = plots.paper_figures(runs, out)
+    # what an earlier comparison in this folder wrote and this one did not (a controller
+    # or a figure fewer) goes, before metrics.md marks the folder complete
+    runs_files = [f"{name}/{f}" for name in runs for f in io.OUTPUT_FILES["simulate"]]
+    io.clear_outputs(out, "compare", keep=["metrics.json", "metrics.md", "config.toml"]
+                     + [p.name for p in figures] + runs_files)
     md = "\n\n".join([
         "# hydrojax compare: C1, C2, C3 on the paper's scenario (one noise draw)",
         _run_summary(cfg) + f" (hydrojax {hj.__version__})", table, _FOOTNOTE, claim,

@@ -245,6 +245,13 @@ class Config:
     def to_toml(self) -> str:
         return tomli_w.dumps(self.to_dict())
 
+    def to_result_toml(self) -> str:
+        """``to_toml`` headed by a comment naming the versions that made a result (its last
+        bits and its figures' bytes depend on them): what a results folder's config.toml
+        holds.  The comment is not read back; [hydrojax] version is."""
+        from .io import versions_comment
+        return versions_comment() + self.to_toml()
+
 
 def default_config(arm: str = "two_link") -> Config:
     """MODEL.md's defaults (the paper's scenario) for ``arm``."""

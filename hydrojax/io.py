@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import io as _io
 import json
+import math
 import os
 import tempfile
 import zipfile
@@ -10,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["check_out_dir", "out_dir_owner", "atomic_write_bytes", "atomic_write_text", "jsonable", "save_json", "npz_bytes", "save_npz", "load_npz"]
+__all__ = ["check_out_dir", "out_dir_owner", "clear_outputs", "OUTPUT_FILES", "versions", "versions_comment",
+           "atomic_write_bytes", "atomic_write_text", "jsonable", "save_json", "npz_bytes", "save_npz", "load_npz"]
 
 
 # What each command leaves in its --out, by a file only that command writes there
@@ -21,6 +23,80 @@ OUTPUT_SIGNATURES = {
     "sweep": ("sweep.json", "realizations.npz", "blocks/manifest.json"),
     "tune": ("checkpoint.npz", "history.csv", "tuned_gains.toml"),
 }
+
+
+# Every file each command may write in its --out (glob patterns).  A command run again
+# into a folder of its own first removes those of them it will not write again
+# (``clear_outputs``), so a folder never holds one run's files beside another's:
+# a sweep run without traces must not leave the last run's traces.npz, a compare of
+# a one-link arm the link-2 figures.  Nothing else in the folder is touched.
+OUTPUT_FILES = {
+    "simulate": ("trajectory.npz", "metrics.json", "config.toml"),
+    "compare": ("metrics.json", "metrics.md", "config.toml", "fig[0-9][0-9]_*.png"),  # + the runs' folders
+    "sweep": ("realizations.npz", "realizations.csv", "summary.json", "summary.md", "config.toml",
+              "distribution.toml", "sweep.json", "traces.npz", "cdf_rms_e1_late.png", "sensitivity_*.png",
+              "worst_trajectory.png"),  # blocks/ is the resume state, kept (prepare_blocks_dir)
+    # in the order tune's report lists them (tuning.run.RESULT_FILES)
+    "tune": ("tuned_gains.toml", "tuned_config.toml", "start_config.toml", "tuning.toml", "history.csv",
+             "checkpoint.npz", "cost.json", "heldout.npz", "tracking.npz", "summary.json", "loss.png",
+             "tracking.png", "cdf_rms_e1_late.png", "report.md"),
+}
+
+
+def clear_outputs(path, command: str, keep=()) -> list[str]:
+    """Remove the files of ``command``'s OUTPUT_FILES in ``path`` but those in ``keep``.
+
+    ``keep``: paths relative to ``path`` (what this run wrote or will write).  For
+    compare, also the simulate files of its run folders (``C1/``, ...; a folder left
+    empty goes too).  Returns the removed paths, relative to ``path``.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        return []
+    keep = {Path(k).as_posix() for k in keep}
+    patterns = list(OUTPUT_FILES[command])
+    if command == "compare":
+        patterns += [f"{d.name}/{f}" for d in sorted(path.iterdir()) if d.is_dir() and _is_run_folder(d)
+                     for f in OUTPUT_FILES["simulate"]]
+    gone = []
+    for pattern in patterns:
+        for f in sorted(path.glob(pattern)):
+            rel = f.relative_to(path).as_posix()
+            if f.is_file() and rel not in keep:
+                f.unlink()
+                gone.append(rel)
+    for d in sorted({path / Path(g).parent for g in gone if "/" in g}):
+        if not any(d.iterdir()):
+            d.rmdir()
+    return gone
+
+
+def _is_run_folder(d: Path) -> bool:
+    return out_dir_owner(d) == "simulate" or ((d / "metrics.json").is_file() and (d / "config.toml").is_file())
+
+
+def versions() -> dict:
+    """The versions that decide a result's last bits and its figures' bytes (written with results)."""
+    import platform
+    import sys
+    from importlib import metadata
+
+    from . import __version__
+
+    out = {"hydrojax": __version__, "python": sys.version.split()[0], "machine": platform.machine()}
+    for dist in ("jax", "jaxlib", "numpy", "optax", "matplotlib"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[dist] = None
+    return out
+
+
+def versions_comment() -> str:
+    """``versions()`` as a TOML comment line, for the head of a results folder's config."""
+    v = versions()
+    made = ", ".join(f"{k} {v[k]}" for k in ("jax", "jaxlib", "numpy", "optax", "matplotlib") if v.get(k))
+    return f"# made by hydrojax {v['hydrojax']} with {made}, Python {v['python']} ({v['machine']})\n"
 
 
 def out_dir_owner(path) -> str | None:
@@ -56,6 +132,13 @@ def check_out_dir(path, option: str = "--out", command: str | None = None) -> Pa
     if owner is not None and owner != command:
         raise ConfigError(f"{option} {path} holds the results of `hydrojax {owner}`; `hydrojax {command}` "
                           "would mix its files with them: choose another folder")
+    # A run folder inside a compare folder is that comparison's: replacing it would leave
+    # the comparison's metrics and figures describing a run that is no longer there.
+    parent = out_dir_owner(path.parent) if command is not None and path.parent.is_dir() else None
+    if parent == "compare" and command != "compare":
+        raise ConfigError(f"{option} {path} is inside {path.parent}, which holds the results of "
+                          f"`hydrojax compare`; `hydrojax {command}` would replace one of its runs: "
+                          "choose another folder")
     return path
 
 
@@ -72,11 +155,26 @@ def atomic_write_bytes(path, data: bytes) -> Path:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; results are ordinary files
         os.replace(tmp, path)
+        _fsync_dir(path.parent)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
     return path
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make a rename durable (POSIX); a no-op where folders cannot be opened (Windows)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def atomic_write_text(path, text: str) -> Path:
@@ -97,9 +195,21 @@ def jsonable(x):
     return x
 
 
-def save_json(path, obj, allow_nan: bool = True) -> Path:
-    """``obj`` as indented JSON, atomically; ``allow_nan=False``: strict JSON (NaN raises)."""
-    return atomic_write_text(path, json.dumps(jsonable(obj), indent=2, allow_nan=allow_nan) + "\n")
+def _null_nonfinite(x):
+    if isinstance(x, dict):
+        return {k: _null_nonfinite(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_null_nonfinite(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def save_json(path, obj, allow_nan: bool = False) -> Path:
+    """``obj`` as indented, strict JSON, atomically: a NaN or infinite number is written as
+    ``null`` (what every JSON reader accepts), unless ``allow_nan`` keeps Python's ``NaN``."""
+    data = jsonable(obj) if allow_nan else _null_nonfinite(jsonable(obj))
+    return atomic_write_text(path, json.dumps(data, indent=2, allow_nan=allow_nan) + "\n")
 
 
 def npz_bytes(arrays) -> bytes:

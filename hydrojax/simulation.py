@@ -21,7 +21,7 @@ from . import io
 from .config import Config, default_config
 
 __all__ = ["Result", "stack_params", "run_batch", "batch_sharding", "shard_batched", "simulate", "compare",
-           "result_metrics", "write_result", "TARGET_CHUNK_STEPS"]
+           "result_metrics", "write_result", "load_result", "TARGET_CHUNK_STEPS"]
 
 TARGET_CHUNK_STEPS = 10_000  # steps per jitted call: progress granularity vs call overhead
 
@@ -266,11 +266,30 @@ def write_result(result: Result, out_dir) -> Path:
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    # a run without records must not leave an earlier run's trajectory beside its metrics
+    io.clear_outputs(out, "simulate", keep=("metrics.json", "config.toml")
+                     + (("trajectory.npz",) if result.records is not None else ()))
     if result.records is not None:
         io.save_npz(out / "trajectory.npz", **result.records)
     io.save_json(out / "metrics.json", {"controller": result.controller, "seed": result.seed, **result.metrics})
-    io.atomic_write_text(out / "config.toml", _run_config(result).to_toml())
+    io.atomic_write_text(out / "config.toml", _run_config(result).to_result_toml())
     return out
+
+
+def load_result(run_dir) -> Result:
+    """A run back from the folder ``write_result`` wrote (``hydrojax simulate --out DIR``,
+    or one of compare's ``DIR/C1``, ...): records (None without trajectory.npz), metrics
+    (JSON's null where a metric was not finite), config and seed.  With the runs of a
+    comparison, ``plots.paper_figures`` draws its figures again, byte for byte."""
+    import json
+
+    from .config import load_config
+    d = Path(run_dir)
+    metrics = json.loads((d / "metrics.json").read_text())
+    controller, seed = metrics.pop("controller"), metrics.pop("seed")
+    records = io.load_npz(d / "trajectory.npz") if (d / "trajectory.npz").is_file() else None
+    return Result(controller=controller, records=records, metrics=metrics, config=load_config(d / "config.toml"),
+                  seed=seed)
 
 
 def _run_config(result: Result) -> Config:

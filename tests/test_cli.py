@@ -191,13 +191,25 @@ def test_compare_writes_metrics_by_controller_table_and_figures(tmp_path, capsys
         assert data[:8] == b"\x89PNG\r\n\x1a\n", name
         width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
         assert width >= 800 and height >= 500, name
-    # the written config.toml repeats the whole comparison
+    # the runs read back (hj.load_result) draw the same figures, byte for byte
+    redrawn = hj.plots.paper_figures({c: hj.load_result(out / c) for c in m}, tmp_path / "redrawn")
+    assert [p.name for p in redrawn] == [f"{s}.png" for s in hj.plots.FIGURES]
+    for p in redrawn:
+        assert p.read_bytes() == (out / p.name).read_bytes(), p.name
+    # the written config.toml repeats the whole comparison; into a folder holding an earlier
+    # comparison's files that this one does not write (a figure, a controller's run), which go
     again = tmp_path / "again"
+    for f in ("fig11_earlier.png", "C4/metrics.json", "C4/config.toml"):
+        (again / f).parent.mkdir(parents=True, exist_ok=True)
+        (again / f).write_text("an earlier comparison's")
+    (again / "notes.txt").write_text("mine")
     assert cli.main(["compare", "--config", str(out / "config.toml"), "--out", str(again), "-q"]) == 0
     assert _json(again / "metrics.json") == m
     for c in m:
         a, b = io.load_npz(out / c / "trajectory.npz"), io.load_npz(again / c / "trajectory.npz")
         assert all(np.array_equal(a[k], b[k]) for k in a), c
+    assert sorted(p.relative_to(again).as_posix() for p in again.rglob("*") if p.is_file()) == sorted(
+        p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()) + ["notes.txt"]
 
 
 def test_paper_claim_check():

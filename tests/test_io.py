@@ -93,3 +93,82 @@ def test_a_folder_of_another_commands_results_is_refused(tmp_path, owner, marker
     (plain / "notes.txt").write_text("x")
     assert io.out_dir_owner(plain) is None and io.check_out_dir(plain, command="sweep") == plain
     assert io.out_dir_owner(tmp_path / "missing") is None
+
+
+def _touch(folder, *names):
+    for n in names:
+        (folder / n).parent.mkdir(parents=True, exist_ok=True)
+        (folder / n).write_text(n)
+
+
+def _files(folder):
+    return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file())
+
+
+def test_a_rerun_removes_its_own_earlier_files_it_does_not_write_again(tmp_path):
+    """clear_outputs: of the command's own files (OUTPUT_FILES) the ones not kept go; a
+    compare folder's run folders of a controller not run again go whole; nothing that is
+    not the command's (notes, another command's names, blocks/) is touched."""
+    d = tmp_path / "sweep"
+    _touch(d, "realizations.npz", "traces.npz", "worst_trajectory.png", "sensitivity_rms_e1.png",
+           "blocks/block_000000.npz", "notes.txt", "trajectory.npz")
+    gone = io.clear_outputs(d, "sweep", keep=["realizations.npz", "sensitivity_rms_e1.png"])
+    assert sorted(gone) == ["traces.npz", "worst_trajectory.png"]
+    assert _files(d) == ["blocks/block_000000.npz", "notes.txt", "realizations.npz", "sensitivity_rms_e1.png",
+                         "trajectory.npz"]
+    c = tmp_path / "compare"
+    _touch(c, "metrics.md", "metrics.json", "config.toml", "fig02_tracking_errors.png", "fig03_link2.png",
+           "C1/trajectory.npz", "C1/metrics.json", "C1/config.toml", "C2/trajectory.npz", "C2/metrics.json",
+           "C2/config.toml", "C2/mine.txt", "C3/trajectory.npz", "C3/metrics.json", "C3/config.toml",
+           "other/data.csv", "figure.png")
+    keep = ["metrics.md", "metrics.json", "config.toml", "fig02_tracking_errors.png"] + [
+        f"C1/{f}" for f in io.OUTPUT_FILES["simulate"]]
+    io.clear_outputs(c, "compare", keep=keep)
+    assert _files(c) == ["C1/config.toml", "C1/metrics.json", "C1/trajectory.npz", "C2/mine.txt", "config.toml",
+                         "fig02_tracking_errors.png", "figure.png", "metrics.json", "metrics.md", "other/data.csv"]
+    assert not (c / "C3").exists()  # emptied, so removed; C2 keeps the user's file
+    assert io.clear_outputs(tmp_path / "missing", "tune") == []
+
+
+def test_write_result_without_records_leaves_no_earlier_trajectory(tmp_path):
+    res = hj.Result(controller="C1", records={"t": np.arange(3.0)}, metrics={"rms_e1": [1.0, 2.0]},
+                    config=hj.default_config(), seed=0)
+    hj.write_result(res, tmp_path)
+    assert (tmp_path / "trajectory.npz").is_file()
+    hj.write_result(hj.Result("C1", None, res.metrics, res.config, 3), tmp_path)
+    assert _files(tmp_path) == ["config.toml", "metrics.json"]
+    assert hj.load_config(tmp_path / "config.toml").sim["seed"] == 3
+
+
+def test_a_run_folder_inside_a_compare_folder_is_refused(tmp_path):
+    _touch(tmp_path / "cmp", "metrics.md", "C1/trajectory.npz", "C1/metrics.json", "C1/config.toml")
+    with pytest.raises(hj.ConfigError, match=r"--out .*cmp/C1 is inside .*cmp, which holds the results of "
+                                             r"`hydrojax compare`"):
+        io.check_out_dir(tmp_path / "cmp" / "C1", command="simulate")
+    for command in ("sweep", "tune"):
+        with pytest.raises(hj.ConfigError, match="which holds the results of `hydrojax compare`"):
+            io.check_out_dir(tmp_path / "cmp" / "new", command=command)
+    assert io.check_out_dir(tmp_path / "cmp", command="compare") == tmp_path / "cmp"
+
+
+def test_json_results_are_strict_json_with_null_for_non_finite_numbers(tmp_path):
+    import json
+    p = io.save_json(tmp_path / "m.json", {"a": np.array([1.5, np.nan]), "b": float("inf"), "c": [np.float64(-np.inf)],
+                                           "d": {"e": 2}})
+    text = p.read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    assert json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON {c}")) == {
+        "a": [1.5, None], "b": None, "c": [None], "d": {"e": 2}}
+    assert "NaN" in io.save_json(tmp_path / "n.json", {"a": float("nan")}, allow_nan=True).read_text()
+
+
+def test_results_configs_name_the_versions_that_made_them(tmp_path):
+    import jax
+    cfg = hj.default_config()
+    text = cfg.to_result_toml()
+    first = text.splitlines()[0]
+    assert first.startswith(f"# made by hydrojax {hj.__version__} with jax {jax.__version__}, jaxlib ")
+    assert "numpy " + np.__version__ in first
+    assert text.endswith(cfg.to_toml())  # a comment only: the values and digests are to_toml's
+    p = io.atomic_write_text(tmp_path / "config.toml", text)
+    assert hj.load_config(p).to_toml() == cfg.to_toml()
