@@ -493,14 +493,17 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
     allrec = {k: np.concatenate([b[k] for b in blocks]) for k in blocks[0] if not k.startswith("_")}
     res = dataclasses.replace(_assemble(cfg, dist, seed, controllers, n, allrec, out_dir, pins), timing=timing,
                               pins=pins, numerics=numerics)
+    every = None
     if traces:
         every = int(trace_every) if trace_every is not None else _auto_every(cfg.n_steps)
         res = dataclasses.replace(res, traces=_traces(res, every))
     if out_dir is not None:
-        write_files(res, manifest, B)
+        written = write_files(res, manifest, B, every)
         if plots:
             from .sweep_plots import write_plots
-            write_plots(res, out_dir)
+            written += write_plots(res, out_dir)
+        # an earlier sweep's traces or plots this one did not write (--no-traces, --no-plots)
+        io.clear_outputs(out_dir, "sweep", keep=[Path(w).name for w in written])
         log(f"done in {time.perf_counter() - t_start:.1f} s; results in {out_dir}")
     return res
 

@@ -117,7 +117,7 @@ def prepare_blocks_dir(bdir: Path, manifest: dict, overwrite: bool, is_main: boo
             for p in bdir.glob("block_*.npz"):
                 p.unlink()
             (bdir / REQUEST).unlink(missing_ok=True)
-        io.save_json(mpath, manifest, allow_nan=False)
+        io.save_json(mpath, manifest)
 
 
 def _read_json(path: Path):
@@ -143,8 +143,7 @@ def record_request(bdir: Path, block: int) -> None:
         return
     blocks = _requested(bdir, m)
     if int(block) not in blocks:
-        io.save_json(bdir / REQUEST, {"manifest_sha256": digest(m), "requested_blocks": blocks + [int(block)]},
-                     allow_nan=False)
+        io.save_json(bdir / REQUEST, {"manifest_sha256": digest(m), "requested_blocks": blocks + [int(block)]})
 
 
 def resume_block(bdir: Path, n, block, ndev: int) -> tuple:

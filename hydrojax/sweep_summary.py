@@ -217,7 +217,7 @@ UNITS = {"rms_e1": "rad", "rms_e1_late": "rad", "max_abs_e1_after_2s": "rad", "s
           "max_abs_tau": "V", "p_min": "Pa", "p_max": "Pa"}
 
 
-def summary_md(res: SweepResult, manifest: dict, block: int) -> str:
+def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[str] = None) -> str:
     dist = res.distribution
     lines = [f"# Monte Carlo sweep: {', '.join(res.controllers)}", "",
              f"{res.n} realizations of distribution `{dist.name}`, seed {res.seed}, "
@@ -226,8 +226,7 @@ def summary_md(res: SweepResult, manifest: dict, block: int) -> str:
              "realizations; std is numpy's (ddof = 0), percentiles numpy's linear ones; per-joint values "
              "are listed joint 1, joint 2.", "",
              "Regenerate (bitwise, any block size or device count):", "",
-             "    hydrojax sweep --config config.toml --distribution distribution.toml "
-             f"--controller {','.join(res.controllers)} --n {res.n} --seed {res.seed} --out NEW_DIR", ""]
+             "    " + (command or regenerate_command(res)), ""]
     lines += ["## Failure rate", "", "| controller | failure rate | failed | reasons |", "|---|---|---|---|"]
     for c in res.controllers:
         s = res.summary[c]
@@ -266,22 +265,39 @@ def summary_md(res: SweepResult, manifest: dict, block: int) -> str:
     return "\n".join(lines)
 
 
-def write_files(res: SweepResult, manifest: dict, block: int) -> None:
+def regenerate_command(res: SweepResult, trace_every: Optional[int] = None) -> str:
+    """The command that recomputes this sweep's files from its own config.toml and
+    distribution.toml, bit for bit: the numerics (``--allow-fma``) and the traces'
+    decimation (``--trace-every``, ``--no-traces``) too; the block size and device count
+    do not change a bit."""
+    opts = [f"--controller {','.join(res.controllers)}", f"--n {res.n}", f"--seed {res.seed}"]
+    if (res.numerics or "").startswith("cpu-fma"):
+        opts.append("--allow-fma")
+    if not res.traces:
+        opts.append("--no-traces")
+    elif trace_every is not None:
+        opts.append(f"--trace-every {int(trace_every)}")
+    return "hydrojax sweep --config config.toml --distribution distribution.toml " + " ".join(opts) + " --out NEW_DIR"
+
+
+def write_files(res: SweepResult, manifest: dict, block: int, trace_every: Optional[int] = None) -> list[Path]:
     """realizations.npz/.csv, summary.json/.md, config.toml, distribution.toml, sweep.json
-    and traces.npz of a finished sweep into ``res.out``, each written atomically."""
+    and traces.npz of a finished sweep into ``res.out``, each written atomically.
+    Returns the paths written."""
     out = res.out
     arrays = realization_arrays(res)
-    io.save_npz(out / "realizations.npz", **arrays)
-    io.atomic_write_text(out / "realizations.csv", csv_text(csv_columns(arrays)))
-    io.save_json(out / "summary.json", {c: res.summary[c] for c in res.controllers}, allow_nan=False)
-    io.atomic_write_text(out / "summary.md", summary_md(res, manifest, block))
-    io.atomic_write_text(out / "config.toml", res.config.to_toml())
-    io.atomic_write_text(out / "distribution.toml", res.distribution.to_toml())
-    command = (f"hydrojax sweep --config config.toml --distribution distribution.toml --controller "
-               f"{','.join(res.controllers)} --n {res.n} --seed {res.seed} --out NEW_DIR")
+    command = regenerate_command(res, trace_every)
+    written = [io.save_npz(out / "realizations.npz", **arrays),
+               io.atomic_write_text(out / "realizations.csv", csv_text(csv_columns(arrays))),
+               io.save_json(out / "summary.json", {c: res.summary[c] for c in res.controllers}),
+               io.atomic_write_text(out / "summary.md", summary_md(res, manifest, block, command)),
+               io.atomic_write_text(out / "config.toml", res.config.to_result_toml()),
+               io.atomic_write_text(out / "distribution.toml", res.distribution.to_toml())]
     pins = {str(i): {k: np.asarray(v).tolist() for k, v in row.items()} for i, row in sorted((res.pins or {}).items())}
-    io.save_json(out / "sweep.json", {"controllers": list(res.controllers), "n": res.n, "seed": res.seed,
-                                      "distribution": res.distribution.name, "manifest": manifest,
-                                      "pins": pins, "command": command}, allow_nan=False)
+    written.append(io.save_json(out / "sweep.json", {
+        "controllers": list(res.controllers), "n": res.n, "seed": res.seed, "distribution": res.distribution.name,
+        "manifest": manifest, "pins": pins, "trace_every": None if not res.traces else trace_every,
+        "versions": io.versions(), "command": command}))
     if res.traces:
-        io.save_npz(out / "traces.npz", **res.traces)
+        written.append(io.save_npz(out / "traces.npz", **res.traces))
+    return written

@@ -88,11 +88,20 @@ SCRIPT = textwrap.dedent(r'''
         argv = ["sweep", "--controller", "C1,C3", "--n", "10", "--duration", "0.02", "--block", "4",
                 "--distribution", str(dist), "--seed", "11", "--quiet"]
         info["cli_rc"] = mc.main(argv + ["--out", str(root / "cli")])
-        # regenerate from the files the sweep wrote
-        info["regen_rc"] = mc.main(["sweep", "--controller", "C1,C3", "--n", "10", "--block", "4", "--seed", "11",
-                                    "--config", str(root / "cli" / "config.toml"), "--distribution",
-                                    str(root / "cli" / "distribution.toml"), "--no-plots", "--no-traces",
-                                    "--quiet", "--out", str(root / "regen")])
+        # regenerate with the command the sweep recorded, run in its folder as it says
+        import os, shlex, shutil
+        info["command"] = json.loads((root / "cli" / "sweep.json").read_text())["command"]
+        here = os.getcwd()
+        os.chdir(root / "cli")
+        try:
+            argv_regen = shlex.split(info["command"].replace("NEW_DIR", str(root / "regen")))[1:]
+            info["regen_rc"] = mc.main(argv_regen + ["--quiet", "--block", "2"])
+        finally:
+            os.chdir(here)
+        # the same sweep again into a copy of its folder, without traces and plots: the
+        # blocks are reused, and the traces and figures of the first run must not stay
+        shutil.copytree(root / "cli", root / "rerun")
+        info["rerun_rc"] = mc.main(argv + ["--no-traces", "--no-plots", "--out", str(root / "rerun")])
         # re-simulation through the sweep's engine reproduces its realizations bit for bit
         res = mc.load_sweep(root / "cli")
         r = mc.resimulate(res, "C3", [8, 2], record_every=1)
@@ -289,9 +298,30 @@ def test_cli_outputs(runs):
 
 
 def test_regenerated_sweep_is_bitwise_identical(runs):
+    """The command sweep.json and summary.md record, run in the sweep's folder (with
+    another block size), writes the same realizations, traces and figures bit for bit."""
     root, info = runs
+    assert info["one"]["command"] == ("hydrojax sweep --config config.toml --distribution distribution.toml "
+                                      "--controller C1,C3 --n 10 --seed 11 --trace-every 1 --out NEW_DIR")
+    assert info["one"]["command"] in (root / "cli" / "summary.md").read_text()
     assert info["one"]["regen_rc"] == 0
-    _assert_same_arrays(_npz(root / "cli" / "realizations.npz"), _npz(root / "regen" / "realizations.npz"))
+    for f in ("realizations.npz", "traces.npz"):
+        _assert_same_arrays(_npz(root / "cli" / f), _npz(root / "regen" / f))
+    for f in ["realizations.csv", "summary.json", "config.toml", "distribution.toml", "cdf_rms_e1_late.png",
+              "worst_trajectory.png"] + [f"sensitivity_{m}.png" for m in mc.METRICS]:
+        assert (root / "cli" / f).read_bytes() == (root / "regen" / f).read_bytes(), f
+
+
+def test_a_sweep_run_again_without_traces_and_plots_leaves_none_of_the_earlier_ones(runs):
+    root, info = runs
+    assert info["one"]["rerun_rc"] == 0
+    left = sorted(p.name for p in (root / "rerun").iterdir() if p.is_file())
+    assert left == ["config.toml", "distribution.toml", "realizations.csv", "realizations.npz", "summary.json",
+                    "summary.md", "sweep.json"]
+    for f in ("realizations.npz", "summary.json"):
+        assert (root / "rerun" / f).read_bytes() == (root / "cli" / f).read_bytes()
+    assert json.loads((root / "rerun" / "sweep.json").read_text())["command"].endswith("--no-traces --out NEW_DIR")
+    assert mc.load_sweep(root / "rerun").traces in (None, {})
 
 
 def test_resimulate_reproduces_realizations_bitwise(runs):

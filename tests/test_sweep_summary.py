@@ -137,9 +137,10 @@ def test_written_files_hold_each_controllers_columns_the_seed_and_the_pins(tmp_p
     info = json.loads((tmp_path / "sweep.json").read_text())
     assert info["seed"] == 11 and info["n"] == 4 and info["controllers"] == ["C1", "C2"]
     assert info["pins"] == {"1": {"beta": 1e14}} and info["manifest"] == manifest
-    assert "--n 4 --seed 11 --out NEW_DIR" in info["command"]
+    # no traces in this result: the command says so, or a rerun of it would add them
+    assert info["command"].endswith("--controller C1,C2 --n 4 --seed 11 --no-traces --out NEW_DIR")
     md = (tmp_path / "summary.md").read_text()
-    assert "--controller C1,C2 --n 4 --seed 11 --out NEW_DIR" in md
+    assert info["command"] in md
     assert "| C2 | 0.5 | 2 / 4 | non-finite state: 2 |" in md
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["C2"]["n_failed"] == 2 and summary["C1"]["failure_rate"] == 0.25
@@ -150,3 +151,16 @@ def test_written_files_hold_each_controllers_columns_the_seed_and_the_pins(tmp_p
     assert tomllib.loads((tmp_path / "config.toml").read_text())["sim"]["duration"] == 0.02
     assert not (tmp_path / "traces.npz").exists()
     assert not [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_the_regenerate_command_carries_the_numerics_and_the_traces_decimation(tmp_path):
+    """FMA contraction and the traces' decimation change a sweep's files: the recorded
+    command must repeat them (the block size and device count change nothing)."""
+    import dataclasses
+    res, _ = synthetic_result(tmp_path)
+    base = "hydrojax sweep --config config.toml --distribution distribution.toml --controller C1,C2 --n 4 --seed 11"
+    assert ss.regenerate_command(res) == base + " --no-traces --out NEW_DIR"
+    fma = dataclasses.replace(res, numerics="cpu-fma-no-ynn", traces={"C1_e1": np.zeros((1, 2, 2))})
+    assert ss.regenerate_command(fma, 7) == base + " --allow-fma --trace-every 7 --out NEW_DIR"
+    assert ss.regenerate_command(dataclasses.replace(fma, numerics="cpu-no-fma-no-ynn"), 7) == \
+        base + " --trace-every 7 --out NEW_DIR"
