@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 
+import jax
 import numpy as np
 import pytest
 
@@ -142,9 +143,26 @@ def test_tune_resumed_after_a_crash_writes_the_files_of_an_uninterrupted_run(tmp
     monkeypatch.setattr(tr.bl, "random_search", real)
     resumed = tr.tune(cfg, tcfg("measured"), tmp_path / "b", resume=True, progress=False)
     assert resumed["cost"] == {k: v for k, v in kept.items() if k != "fingerprint"}  # not timed again
+    # "a" first holds an earlier tune run's files that this one does not write or replaces
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / tr.COST_NAME).write_text(json.dumps(kept))
+    (tmp_path / "a" / "tracking.npz").write_text("an earlier run's")
+    (tmp_path / "a" / "notes.txt").write_text("mine")
     full = tr.tune(cfg, tcfg(kept["ratio"]), tmp_path / "a", progress=False)
     assert full["cost"]["source"] == "[baseline] cost_ratio" and full["cost"]["ratio"] == kept["ratio"]
-    assert not (tmp_path / "a" / tr.COST_NAME).exists()  # nothing measured
+    assert not (tmp_path / "a" / tr.COST_NAME).exists()  # nothing measured: the earlier run's cost.json is gone
+    assert (tmp_path / "a" / "notes.txt").read_text() == "mine"  # not a tune file: left alone
+    # the folder holds its inputs: they load back to this run's config and tuning table
+    for d, t in (("a", tcfg(kept["ratio"])), ("b", tcfg("measured"))):
+        assert hj.load_config(tmp_path / d / "start_config.toml").to_toml() == cfg.to_toml()
+        assert load_tuning(tmp_path / d / "tuning.toml").to_dict() == t.to_dict()
+        rec = np.load(tmp_path / d / "tracking.npz")  # what tracking.png draws
+        assert rec["table2_e1"].shape == rec["tuned_e1"].shape and rec["table2_e1"].shape[1] == 2
+        assert not np.array_equal(rec["table2_e1"], rec["tuned_e1"]) or full["best_iteration"] == 0
+    assert full["regenerate"] == (f"hydrojax tune --config start_config.toml --tuning tuning.toml --devices "
+                                  f"{len(jax.devices())} --out NEW_DIR")
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == sorted(
+        ["notes.txt", "report.md"] + tr.report_files(tmp_path / "a", measured=False, heldout=True))
     assert full["budget"]["random search"]["n_forward"] == 2 * round(2 * kept["ratio"])  # iterations x ratio x batch
 
     def comparable(summary):

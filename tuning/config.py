@@ -96,6 +96,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
+import tomli_w
 
 from hydrojax.config import Config, ConfigError, did_you_mean, is_number, whole_steps
 
@@ -174,6 +175,10 @@ class TuningConfig:
 
     def to_dict(self) -> dict:
         return copy.deepcopy({s: dict(v) for s, v in self.table.items()})
+
+    def to_toml(self) -> str:
+        """The whole table as TOML: ``load_tuning`` of it gives this config again."""
+        return tomli_w.dumps(self.to_dict())
 
     # -- derived --------------------------------------------------------
     def seeds(self) -> dict[str, int]:

@@ -42,7 +42,7 @@ def write_tuned_gains(path, cfg: Config, controller: str, tuned: Mapping[str, np
 def write_tuned_config(path, cfg: Config, controller: str, tuned: Mapping[str, np.ndarray], header: Sequence[str]):
     """The full base config with the tuned gains (and [sim] controller), reloadable as is."""
     new = cfg.with_values({**gains_table(cfg, controller, tuned), "sim": {"controller": controller}})
-    return io.atomic_write_text(path, "".join(f"# {h}\n" for h in header) + "\n" + new.to_toml())
+    return io.atomic_write_text(path, "".join(f"# {h}\n" for h in header) + new.to_result_toml())
 
 
 _COLUMNS = ("iteration", "loss", "grad_norm", "applied", "n_dropped", "n_capped", "n_failed", "n_lost", "val_objective",

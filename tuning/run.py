@@ -4,9 +4,14 @@ held-out evaluation, files.
 ``tune(cfg, tcfg, out_dir)`` writes into out_dir:
   tuned_gains.toml   [gains] (+ a controller table if needed) with the best-validation gains
   tuned_config.toml  the base config with those gains and [sim] controller
+  start_config.toml  the --config as resolved (the starting gains), and
+  tuning.toml        the tuning table as resolved (--quick and options merged):
+                     ``hydrojax tune --config start_config.toml --tuning tuning.toml``
+                     (REGENERATE) runs this run again
   history.csv        one row per iteration (loss, gradient norm, validation metrics, timings)
   checkpoint.npz     the resumable training state (atomic, every K iterations)
   heldout.npz        per-realization held-out metrics of every gain set
+  tracking.npz       the trajectories tracking.png draws (``table2_*``, ``tuned_*``)
   summary.json       everything in report.md as data
   report.md          the comparison, the measured gradient cost, the commands
   loss.png, tracking.png, cdf_rms_e1_late.png
@@ -293,6 +298,14 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
     t_start = time.perf_counter()
     ctx = build(cfg, tcfg, log)
     out.mkdir(parents=True, exist_ok=True)  # only once the setup is valid: no empty folder for a bad one
+    if not resume:  # a fresh run replaces an earlier run's files (its checkpoint first of all)
+        io.clear_outputs(out, "tune")
+    regenerate = regenerate_command()
+    inputs = [f"inputs of a hydrojax tune run (hydrojax {io.versions()['hydrojax']}); from this folder, "
+              f"`{regenerate}` runs it again", f"command: {command or '(python API)'}"]
+    head = "".join(f"# {h}\n" for h in inputs)
+    io.atomic_write_text(out / "start_config.toml", head + cfg.to_result_toml())
+    io.atomic_write_text(out / "tuning.toml", head + io.versions_comment() + tcfg.to_toml())
     prob, setup = ctx.problem, ctx.setup
     n = ctx.cfg.n_joints
     res = train(setup, ctx.theta0, checkpoint_dir=out, resume=resume, progress=progress, log=log)
@@ -355,6 +368,8 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
     recs = ev.trajectories(eval_problem, [ctx.theta0, res.best_theta], p_one, k_one, rec_every)
     rp.plot_tracking(out / "tracking.png", recs, ["Table 2", "tuned"],
                      f"{which} realization 0, {prob.controller}, {d_eval} s")
+    io.save_npz(out / "tracking.npz", **{f"{who}_{k}": v for who, rec in zip(("table2", "tuned"), recs)
+                                         for k, v in rec.items()})
 
     # -- report -----------------------------------------------------------------
     budget = {"iterations": res.iterations_done, "batch": B, "gradient_over_forward": cost["ratio"],
@@ -376,15 +391,26 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
                "train_seconds": t_train, "total_seconds": time.perf_counter() - t_start,
                "machine": f"{platform.machine()} {platform.processor() or ''} jax {jax.__version__} "
                           f"{jax.devices()[0].platform} x{len(jax.devices())}",
-               "tuning": tcfg.to_dict()}
+               "versions": io.versions(), "regenerate": regenerate, "tuning": tcfg.to_dict()}
     io.save_json(out / "summary.json", summary)
     _write_report(out / "report.md", ctx, res, stats, summary, tuned)
+    # what an earlier run in this folder wrote and this one did not (a resumed run's
+    # held-out files after [evaluation] n = 0, a cost.json its fixed cost_ratio replaced)
+    measured = cost.get("source", "measured") == "measured"
+    io.clear_outputs(out, "tune", keep=["report.md"] + report_files(out, measured, bool(stats)))
     return summary
 
 
+def regenerate_command() -> str:
+    """What runs a run again from its folder's start_config.toml and tuning.toml: with the
+    device count, which moves the batch reductions' last bits (tests/test_optimize.py)."""
+    devices = f" --devices {len(jax.devices())}" if jax.default_backend() == "cpu" else ""
+    return f"hydrojax tune --config start_config.toml --tuning tuning.toml{devices} --out NEW_DIR"
+
+
 # What a run may leave in its folder besides report.md, in the order the report lists them.
-RESULT_FILES = ("tuned_gains.toml", "tuned_config.toml", "history.csv", CHECKPOINT_NAME, COST_NAME, "heldout.npz",
-                "summary.json", "loss.png", "tracking.png", "cdf_rms_e1_late.png")
+RESULT_FILES = tuple(f for f in io.OUTPUT_FILES["tune"] if f != "report.md")
+assert CHECKPOINT_NAME in RESULT_FILES and COST_NAME in RESULT_FILES
 
 
 def report_files(out: Path, measured: bool, heldout: bool) -> list[str]:
@@ -467,6 +493,10 @@ def _write_report(path, ctx, res, stats, summary, tuned):
                                   "best validation |\n"
                                   "|---|---|---|---|---|\n" + "\n".join(base)),
         ("Gains and bounds", bounds),
+        ("Regenerate", f"From this folder: `{summary['regenerate']}`"
+                       + (f" (the same baselines need the measured ratio: `[baseline] cost_ratio = {cost['ratio']!r}` "
+                          "in tuning.toml)" if cost.get("source", "measured") == "measured" and base else "")
+                       + ". Versions: " + ", ".join(f"{k} {v}" for k, v in summary["versions"].items()) + "."),
         ("Files", ", ".join(report_files(Path(path).parent, measured=cost.get("source", "measured") == "measured",
                                          heldout=bool(stats)))),
     ]
