@@ -439,7 +439,8 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
         state["steps"] += count * C
         bar = state["bar"]
         if bar is not None:
-            bar.update(count * per_chunk_frac)
+            # fractions of a block add up to a hair past the total by rounding: tqdm would warn
+            bar.update(min(count * per_chunk_frac, bar.total - bar.n))
             rate = state["steps"] / max(time.perf_counter() - state["t0"], 1e-9)
             bar.set_postfix_str(f"{rate:.3g} realization-steps/s", refresh=False)
 
@@ -463,8 +464,8 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
                     log(f"compiled in {state['compile_s']:.1f} s")
                 state["t0"] = time.perf_counter()
                 if progress and is_main:
-                    from tqdm.auto import tqdm
-                    state["bar"] = tqdm(
+                    from .progress import progress_bar
+                    state["bar"] = progress_bar(
                         total=n, initial=done_real, unit="realization", dynamic_ncols=True, desc="sweep",
                         bar_format="{l_bar}{bar}| {n:.0f}/{total} realizations [{elapsed}<{remaining}{postfix}]")
             runs[c] = _run_block(compiled, args, n_calls, lambda count=count: on_chunk(count))

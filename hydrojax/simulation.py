@@ -158,8 +158,8 @@ def run_batch(params_b, cfg: cl.SimConfig, keys, progress: bool | str = False,
     chunks = []
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=cfg.n_steps, unit="step", desc=progress if isinstance(progress, str) else "simulate",
+        from .progress import progress_bar
+        bar = progress_bar(total=cfg.n_steps, unit="step", desc=progress if isinstance(progress, str) else "simulate",
                    unit_scale=True, dynamic_ncols=True)
     if bar is not None:
         bar.set_postfix_str("compiling")

@@ -119,6 +119,11 @@ def test_notebook_runs_at_small_size(path, executed):
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs]
     errors = [o for o in outputs if o.output_type == "error"]
     assert not errors, errors[0].get("evalue") if errors else ""
+    # a newcomer reads every warning as something wrong (tqdm's "IProgress not found"
+    # without ipywidgets, its "clamping frac" when a bar's fractions overshoot, ...)
+    warned = [line for o in outputs if o.output_type == "stream" and o.name == "stderr"
+              for line in o.text.splitlines() if "Warning" in line]
+    assert not warned, warned[:3]
     images = [o for o in outputs if o.output_type in ("display_data", "execute_result")
               and "image/png" in o.get("data", {})]
     assert images, "the notebook showed no figure"

@@ -411,8 +411,8 @@ def train(setup: TrainSetup, theta0: Mapping, checkpoint_dir: Optional[Path] = N
 
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=setup.iterations, initial=st["iteration"], desc="tune", unit="it", dynamic_ncols=True)
+        from hydrojax.progress import progress_bar
+        bar = progress_bar(total=setup.iterations, initial=st["iteration"], desc="tune", unit="it", dynamic_ncols=True)
     theta, opt_state = st["theta"], st["opt_state"]
     i = st["iteration"]
     while i < setup.iterations and not st["stopped_early"]:
