@@ -225,7 +225,8 @@ def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[s
              f"noise {'on' if dist.noise_enabled(res.config) else 'off'}. Statistics are over the healthy "
              "realizations; std is numpy's (ddof = 0), percentiles numpy's linear ones; per-joint values "
              "are listed joint 1, joint 2.", "",
-             "Regenerate (bitwise, any block size or device count):", "",
+             "Regenerate (bitwise" + ("" if (res.numerics or "").startswith("cpu-fma") else
+                                      ", any block size or device count") + "):", "",
              "    " + (command or regenerate_command(res)), ""]
     lines += ["## Failure rate", "", "| controller | failure rate | failed | reasons |", "|---|---|---|---|"]
     for c in res.controllers:
@@ -265,14 +266,19 @@ def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[s
     return "\n".join(lines)
 
 
-def regenerate_command(res: SweepResult, trace_every: Optional[int] = None) -> str:
+def regenerate_command(res: SweepResult, trace_every: Optional[int] = None, block: Optional[int] = None) -> str:
     """The command that recomputes this sweep's files from its own config.toml and
-    distribution.toml, bit for bit: the numerics (``--allow-fma``) and the traces'
-    decimation (``--trace-every``, ``--no-traces``) too; the block size and device count
-    do not change a bit."""
+    distribution.toml, bit for bit: the traces' decimation (``--trace-every``,
+    ``--no-traces``) too.  The block size and device count change no bit under the
+    sweep's numerics; with FMA contraction allowed (``--allow-fma``) they do, and the
+    command names them (``block``, and the device count of ``res.timing``)."""
     opts = [f"--controller {','.join(res.controllers)}", f"--n {res.n}", f"--seed {res.seed}"]
     if (res.numerics or "").startswith("cpu-fma"):
         opts.append("--allow-fma")
+        if block is not None:
+            opts.append(f"--block {int(block)}")
+        if (res.timing or {}).get("devices"):
+            opts.append(f"--devices {int(res.timing['devices'])}")
     if not res.traces:
         opts.append("--no-traces")
     elif trace_every is not None:
@@ -286,7 +292,7 @@ def write_files(res: SweepResult, manifest: dict, block: int, trace_every: Optio
     Returns the paths written."""
     out = res.out
     arrays = realization_arrays(res)
-    command = regenerate_command(res, trace_every)
+    command = regenerate_command(res, trace_every, block)
     written = [io.save_npz(out / "realizations.npz", **arrays),
                io.atomic_write_text(out / "realizations.csv", csv_text(csv_columns(arrays))),
                io.save_json(out / "summary.json", {c: res.summary[c] for c in res.controllers}),

@@ -155,12 +155,14 @@ def test_written_files_hold_each_controllers_columns_the_seed_and_the_pins(tmp_p
 
 def test_the_regenerate_command_carries_the_numerics_and_the_traces_decimation(tmp_path):
     """FMA contraction and the traces' decimation change a sweep's files: the recorded
-    command must repeat them (the block size and device count change nothing)."""
+    command must repeat them (and, under FMA, the block size and device count)."""
     import dataclasses
     res, _ = synthetic_result(tmp_path)
     base = "hydrojax sweep --config config.toml --distribution distribution.toml --controller C1,C2 --n 4 --seed 11"
     assert ss.regenerate_command(res) == base + " --no-traces --out NEW_DIR"
-    fma = dataclasses.replace(res, numerics="cpu-fma-no-ynn", traces={"C1_e1": np.zeros((1, 2, 2))})
-    assert ss.regenerate_command(fma, 7) == base + " --allow-fma --trace-every 7 --out NEW_DIR"
+    fma = dataclasses.replace(res, numerics="cpu-fma-no-ynn", traces={"C1_e1": np.zeros((1, 2, 2))},
+                              timing={"devices": 2})
+    # under FMA the batch shape moves the last bits: the command names it
+    assert ss.regenerate_command(fma, 7, 8) == base + " --allow-fma --block 8 --devices 2 --trace-every 7 --out NEW_DIR"
     assert ss.regenerate_command(dataclasses.replace(fma, numerics="cpu-no-fma-no-ynn"), 7) == \
         base + " --trace-every 7 --out NEW_DIR"
