@@ -1,6 +1,9 @@
-"""Atomic writes: every kept result goes to a temp file in the same folder, then is renamed."""
+"""Results on disk: every kept result goes to a temp file in the same folder, then is
+renamed; which folder a command may write (``check_out_dir``), what a rerun there removes
+(``clear_outputs``), and the versions written with results (``versions``)."""
 from __future__ import annotations
 
+import functools
 import io as _io
 import json
 import math
@@ -77,6 +80,11 @@ def _is_run_folder(d: Path) -> bool:
 
 def versions() -> dict:
     """The versions that decide a result's last bits and its figures' bytes (written with results)."""
+    return dict(_versions())
+
+
+@functools.lru_cache(maxsize=None)  # a process's versions do not change: look them up once
+def _versions() -> dict:
     import platform
     import sys
     from importlib import metadata

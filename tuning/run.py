@@ -301,7 +301,7 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
     if not resume:  # a fresh run replaces an earlier run's files (its checkpoint first of all)
         io.clear_outputs(out, "tune")
     regenerate = regenerate_command()
-    inputs = [f"inputs of a hydrojax tune run (hydrojax {io.versions()['hydrojax']}); from this folder, "
+    inputs = [f"inputs of a hydrojax tune run; from this folder, "
               f"`{regenerate}` runs it again", f"command: {command or '(python API)'}"]
     head = "".join(f"# {h}\n" for h in inputs)
     io.atomic_write_text(out / "start_config.toml", head + cfg.to_result_toml())
