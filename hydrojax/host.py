@@ -15,7 +15,7 @@ import os
 import sys
 from typing import Optional
 
-__all__ = ["configure_host", "device_count", "numerics", "xla_knows", "NO_FMA_ISA", "distributed_options",
+__all__ = ["configure_host", "device_count", "numerics", "fma_allowed", "xla_knows", "NO_FMA_ISA", "distributed_options",
            "start_distributed", "DistributedError"]
 
 NO_FMA_ISA = "AVX"  # the widest x86 instruction set without FMA
@@ -191,4 +191,10 @@ def numerics() -> str:
     base = "cpu-no-fma" if isa and isa[-1].upper() in ("SSE4_2", "AVX") else "cpu-fma"
     # YNNPACK's reductions may add in another order than XLA's loops.
     return base + ("-no-ynn" if ynn and not ynn[-1] else "")
+
+
+def fma_allowed(numerics_name: Optional[str]) -> bool:
+    """Whether a ``numerics()`` name allows FMA contraction (whose last bits depend on the
+    batch shape: block size and device count); False for None (unknown)."""
+    return (numerics_name or "").startswith("cpu-fma")
 

@@ -10,9 +10,10 @@ def progress_bar(**kwargs):
     ``tqdm.auto`` alone warns "IProgress not found" in a notebook without ipywidgets
     (not a dependency of hydrojax); the text bar works there as in a terminal.
     """
-    try:
-        import ipywidgets  # noqa: F401
+    from importlib.util import find_spec
+
+    if find_spec("ipywidgets") is not None:
         from tqdm.auto import tqdm
-    except ImportError:
+    else:
         from tqdm import tqdm
     return tqdm(**kwargs)

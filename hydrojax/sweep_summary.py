@@ -19,6 +19,7 @@ from typing import Any, Mapping, Optional, Sequence
 import numpy as np
 
 from . import io
+from .host import fma_allowed
 
 __all__ = ["METRICS", "JOINT_METRICS", "STATS", "UNITS", "SweepResult", "summarize", "sensitivity",
            "realization_arrays", "summary_md", "write_files"]
@@ -225,7 +226,7 @@ def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[s
              f"noise {'on' if dist.noise_enabled(res.config) else 'off'}. Statistics are over the healthy "
              "realizations; std is numpy's (ddof = 0), percentiles numpy's linear ones; per-joint values "
              "are listed joint 1, joint 2.", "",
-             "Regenerate (bitwise" + ("" if (res.numerics or "").startswith("cpu-fma") else
+             "Regenerate (bitwise" + ("" if fma_allowed(res.numerics) else
                                       ", any block size or device count") + "):", "",
              "    " + (command or regenerate_command(res)), ""]
     lines += ["## Failure rate", "", "| controller | failure rate | failed | reasons |", "|---|---|---|---|"]
@@ -273,7 +274,7 @@ def regenerate_command(res: SweepResult, trace_every: Optional[int] = None, bloc
     sweep's numerics; with FMA contraction allowed (``--allow-fma``) they do, and the
     command names them (``block``, and the device count of ``res.timing``)."""
     opts = [f"--controller {','.join(res.controllers)}", f"--n {res.n}", f"--seed {res.seed}"]
-    if (res.numerics or "").startswith("cpu-fma"):
+    if fma_allowed(res.numerics):
         opts.append("--allow-fma")
         if block is not None:
             opts.append(f"--block {int(block)}")

@@ -428,6 +428,7 @@ def _write_report(path, ctx, res, stats, summary, tuned):
     prob = ctx.problem
     tc = ctx.tcfg
     cost = summary["cost"]
+    measured = cost.get("source", "measured") == "measured"
     b = summary["budget"]
     sp = prob.space
     bounds = "\n".join(["| gain | lower | Table 2 | upper | tuned |", "|---|---|---|---|---|"] +
@@ -484,7 +485,7 @@ def _write_report(path, ctx, res, stats, summary, tuned):
                                    f"a gradient costs {cost['ratio']:.3g} forward runs (kept in {COST_NAME}; "
                                    f"`[baseline] cost_ratio = {cost['ratio']!r}` in the tuning file gives these "
                                    "baselines again without timing). "
-                                   if cost.get("source", "measured") == "measured" else
+                                   if measured else
                                    f"A gradient counted as {cost['ratio']:.6g} forward runs (`[baseline] "
                                    "cost_ratio`, not measured). ") + "The gradient run used "
                                   f"{b['training_units']:.0f} training realization-trajectories (forward-equivalent) "
@@ -495,9 +496,9 @@ def _write_report(path, ctx, res, stats, summary, tuned):
         ("Gains and bounds", bounds),
         ("Regenerate", f"From this folder: `{summary['regenerate']}`"
                        + (f" (the same baselines need the measured ratio: `[baseline] cost_ratio = {cost['ratio']!r}` "
-                          "in tuning.toml)" if cost.get("source", "measured") == "measured" and base else "")
+                          "in tuning.toml)" if measured and base else "")
                        + ". Versions: " + ", ".join(f"{k} {v}" for k, v in summary["versions"].items()) + "."),
-        ("Files", ", ".join(report_files(Path(path).parent, measured=cost.get("source", "measured") == "measured",
+        ("Files", ", ".join(report_files(Path(path).parent, measured=measured,
                                          heldout=bool(stats)))),
     ]
     rp.write_report(path, sections)
