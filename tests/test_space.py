@@ -77,3 +77,28 @@ def test_bounds_must_contain_the_starting_gain_on_both_sides():
     sp = make_space(cfg, "C1", keys=["k1"], bounds={"k1": [10.0, [600.0, 900.0]]})
     np.testing.assert_array_equal(sp.lo["k1"], [10.0, 10.0])
     np.testing.assert_array_equal(sp.hi["k1"], [600.0, 900.0])
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_the_start_is_the_starting_gains_bit_for_bit(dtype):
+    """theta = log(g / g0): the start evaluates the starting gains themselves, not
+    exp(log(g0)) (0.1 -> 0.10000000000000002; in float32 500 -> 500.00006), so a report's
+    "Table 2" row is Table 2 and an unmoved gain is written back unchanged."""
+    cfg = hj.default_config()
+    space = make_space(cfg, "C1")
+    theta0 = space.init_theta(dtype)
+    g = space.gains(theta0)
+    params = space.apply(cfg.params("C1", dtype=dtype), theta0)
+    for k in space.keys:
+        np.testing.assert_array_equal(np.asarray(theta0[k]), 0.0)
+        np.testing.assert_array_equal(np.asarray(g[k]), np.asarray(space.init[k]).astype(dtype), err_msg=k)
+        np.testing.assert_array_equal(np.asarray(getattr(params.gains, k)),
+                                      np.asarray(getattr(cfg.params("C1", dtype=dtype).gains, k)), err_msg=k)
+    # away from the start: g0 * exp(theta), and the box is log(lo / g0) .. log(hi / g0)
+    lo, hi = space.log_bounds()
+    moved = {k: jnp.full(np.shape(space.init[k]), 0.3) for k in space.keys}
+    gm = space.gains(moved)
+    for k in space.keys:
+        np.testing.assert_allclose(gm[k], np.clip(space.init[k] * np.exp(0.3), space.lo[k], space.hi[k]), rtol=1e-15)
+        np.testing.assert_allclose(lo[k], np.log(space.lo[k] / space.init[k]), rtol=1e-15, atol=1e-15)
+        np.testing.assert_allclose(hi[k], np.log(space.hi[k] / space.init[k]), rtol=1e-15, atol=1e-15)

@@ -43,7 +43,7 @@ from .optimize import (CHECKPOINT_NAME, OptimizerConfig, TrainSetup, _cached_upd
                        fingerprint, make_optimizer, train, validate)
 from .problem import make_problem
 from .realizations import draw, noise_enabled, resolve, within_capacity
-from .space import make_space
+from .space import THETA_MEANING, make_space
 
 __all__ = ["TuneContext", "build", "tune", "measure_ratio", "horizon_problem"]
 
@@ -109,7 +109,9 @@ def setup_fingerprint(cfg_t: Config, tcfg: TuningConfig, backend: str) -> tuple[
         for k, v in (table.items() if isinstance(table, dict) else ()):
             described[f"config [{s}] {k}"] = repr(v)
     described["distribution backend"] = backend
-    return fingerprint(cfg_t.to_toml(), sections, backend), described
+    # What a stored theta means (tuning.space); a checkpoint of another parameterization is not resumed.
+    described["theta"] = THETA_MEANING
+    return fingerprint(cfg_t.to_toml(), sections, backend, THETA_MEANING), described
 
 
 def check_resumable(path: Path, cfg: Config, tcfg: TuningConfig) -> None:

@@ -1,13 +1,18 @@
 """The tuned parameters: a box in log space around a controller's gains.
 
 ``theta`` is a dict ``{gain name: array}`` of natural logarithms of the
-physical gains, the same shapes as ``Params.gains`` fields ((n,) per joint,
-() scalar).  The map theta -> gains is ``exp(clip(theta, log_lo, log_hi))``:
-positive by construction and never outside the box, whatever an optimizer
-does to theta.  ``project`` puts theta itself back into the box after every
-update (projected gradient descent); the clip inside ``gains`` is a
-straight-through one (gradient 1), so the gradient on a bound is the
-unconstrained one and the projection decides.
+physical gains relative to the starting ones, log(g / g0), the same shapes as
+``Params.gains`` fields ((n,) per joint, () scalar).  The map theta -> gains is
+``g0 * exp(clip(theta, log(lo / g0), log(hi / g0)))``: positive by construction
+and never outside the box, whatever an optimizer does to theta.  Relative to
+g0 rather than log(g) itself so that the start, theta = 0, is the starting
+gains bit for bit (exp(0) = 1): exp(log(0.1)) is 0.10000000000000002, and in
+float32 exp(log(500)) is 500.00006, so a "Table 2" row evaluated through
+log(g) would not be Table 2's gains.  Gradients and adam's steps are those of
+log(g) (the two differ by a constant).  ``project`` puts theta itself back
+into the box after every update (projected gradient descent); the clip inside
+``gains`` is a straight-through one (gradient 1), so the gradient on a bound
+is the unconstrained one and the projection decides.
 
 Default box, per key, relative to the starting gain g0:
   rate gains (``hydrojax.config.RATE_GAINS``: k1, k2, k3, ke, wo1, wo2, wc1,
@@ -31,13 +36,15 @@ import numpy as np
 from hydrojax.config import DT_MARGIN, RATE_GAINS, RK4_REAL_LIMIT, Config, ConfigError, is_number, scalar_leaves
 from hydrojax.params import SCHEMA, Params
 
-__all__ = ["DEFAULT_KEYS", "GainSpace", "make_space", "rate_limit"]
+__all__ = ["DEFAULT_KEYS", "GainSpace", "THETA_MEANING", "make_space", "rate_limit"]
 
 DEFAULT_KEYS = ("k1", "k2", "k3", "ke", "wo1", "wo2", "wc1", "wc2",
                 "G_W2", "G_V2", "G_W3", "G_V3", "G_dc", "g_W2", "g_V2", "g_W3", "g_V3", "g_dc")
 # Gains that are limits or structure rather than loop gains: never tuned.
 _NOT_TUNABLE = {"u_lo": "a valve input limit (hardware), not a gain",
                 "u_hi": "a valve input limit (hardware), not a gain"}
+# What theta is, as checkpoints record it (tuning.run's fingerprint).
+THETA_MEANING = "log(gain / starting gain)"
 DEFAULT_FACTORS = {"rate_factor": 10.0, "adapt_factor": 100.0, "leak_factor": 100.0, "other_factor": 10.0}
 
 
@@ -75,30 +82,36 @@ class GainSpace:
 
     # -- theta <-> gains ---------------------------------------------------
     def init_theta(self, dtype=jnp.float64) -> dict:
-        """log of the starting gains, clipped into the box."""
-        return self.project({k: jnp.log(jnp.asarray(self.init[k], dtype)) for k in self.keys})
+        """The starting gains: theta = 0, clipped into the box."""
+        return self.project({k: jnp.zeros(np.shape(self.init[k]), dtype) for k in self.keys})
+
+    def _log_box(self, k, dtype):
+        """log(lo / g0), log(hi / g0) of key k in ``dtype`` (the ratios taken in float64)."""
+        g0 = np.asarray(self.init[k], np.float64)
+        return (jnp.log(jnp.asarray(np.asarray(self.lo[k], np.float64) / g0, dtype)),
+                jnp.log(jnp.asarray(np.asarray(self.hi[k], np.float64) / g0, dtype)))
 
     def log_bounds(self, dtype=jnp.float64):
-        return ({k: jnp.log(jnp.asarray(self.lo[k], dtype)) for k in self.keys},
-                {k: jnp.log(jnp.asarray(self.hi[k], dtype)) for k in self.keys})
+        """The box in theta: ({name: log(lo / g0)}, {name: log(hi / g0)})."""
+        boxes = {k: self._log_box(k, dtype) for k in self.keys}
+        return {k: b[0] for k, b in boxes.items()}, {k: b[1] for k, b in boxes.items()}
 
     def project(self, theta: Mapping) -> dict:
         """theta clipped into the box (use after every optimizer update)."""
         out = {}
         for k in self.keys:
             t = jnp.asarray(theta[k])
-            out[k] = jnp.clip(t, jnp.log(jnp.asarray(self.lo[k], t.dtype)), jnp.log(jnp.asarray(self.hi[k], t.dtype)))
+            out[k] = jnp.clip(t, *self._log_box(k, t.dtype))
         return out
 
     def gains(self, theta: Mapping) -> dict:
-        """Physical gains exp(clip(theta)): name -> array, always inside [lo, hi]."""
+        """Physical gains g0 * exp(clip(theta)): name -> array, always inside [lo, hi]."""
         out = {}
         for k in self.keys:
             t = jnp.asarray(theta[k])
-            lo = jnp.log(jnp.asarray(self.lo[k], t.dtype))
-            hi = jnp.log(jnp.asarray(self.hi[k], t.dtype))
-            g = jnp.exp(_clip_straight_through(t, lo, hi))
-            # exp(log(hi)) can round one ulp above hi: clip the value too.
+            g0 = jnp.asarray(self.init[k], t.dtype)
+            g = g0 * jnp.exp(_clip_straight_through(t, *self._log_box(k, t.dtype)))
+            # g0 * exp(log(hi / g0)) can round one ulp above hi: clip the value too.
             out[k] = _clip_straight_through(g, jnp.asarray(self.lo[k], t.dtype), jnp.asarray(self.hi[k], t.dtype))
         return out
 
