@@ -112,14 +112,16 @@ def main(argv=None) -> int:
     ap.add_argument("--no-checkpoint", action="store_true")
     ap.add_argument("--block", type=int, default=None)
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--out", default=None, help="JSON file for the rows")
+    ap.add_argument("--out", default=None, help="JSON file for the rows (with the arguments and versions)")
     a = ap.parse_args(argv)
     print(format_table([], header=True), flush=True)
     rows = measure(a.horizons, a.batches, a.modes, not a.no_checkpoint, a.block, a.repeats,
                    log=lambda s: print(s, flush=True))
     if a.out:
         from hydrojax import io
-        io.save_json(a.out, rows)
+        # the rows with what made them: the arguments, the versions and the machine
+        io.save_json(a.out, {"command": ["python", "-m", "tuning.measure", *(sys.argv[1:] if argv is None else argv)],
+                             "arguments": vars(a), "versions": io.versions(), "rows": rows})
     return 0
 
 
