@@ -69,7 +69,7 @@ def test_validation_judges_gains_on_its_own_horizon_with_its_own_scales():
     from tuning.run import build
     cfg = hj.default_config().with_values(Q0_ON_COMMAND)
     over = {"tuning": {"duration": 0.03, "startup": 0.01, "batch": 2, "iterations": 2, "keys": ["k1", "wo1"]},
-            "validation": {"n": 2, "every": 1, "duration": 0.06, "patience": 0},
+            "validation": {"n": 2, "every": 1, "duration": 0.06, "patience": 0, "metric": "objective"},
             "evaluation": {"n": 0, "duration": 0.06}, "baseline": {"methods": []}}
     ctx = build(cfg, load_tuning(overrides=over))
     st = ctx.setup

@@ -57,8 +57,9 @@ this table written out)::
     every = 4                   # [iterations]
     duration = 20.0             # [s] validation horizon (selects the best gains); 0 = the training duration
                                 # (else longer than [tuning] startup; a whole number of steps of [sim] dt)
-    metric = "objective"        # what selects them: "objective" (the training loss) or "rms_e1_late"
-                                # (mean late RMS / Table 2's + failure and saturation penalties)
+    metric = "rms_e1_late"      # what selects them: "rms_e1_late" (mean late RMS / Table 2's + failure
+                                # and saturation penalties: what the held-out table reads) or "objective"
+                                # (the training loss, which can trade one joint for the other)
     patience = 3                # validations without improvement before stopping (0 = never)
     min_delta = 0.0             # relative improvement that counts
 
@@ -117,7 +118,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "optimizer": {"learning_rate": 0.05, "warmup": 5, "schedule": "cosine", "final_fraction": 0.1,
                   "clip_norm": 1.0, "b1": 0.9, "b2": 0.999,
                   "realization_clip": 0.0},
-    "validation": {"n": 8, "every": 4, "duration": 20.0, "metric": "objective", "patience": 3, "min_delta": 0.0},
+    "validation": {"n": 8, "every": 4, "duration": 20.0, "metric": "rms_e1_late", "patience": 3, "min_delta": 0.0},
     "evaluation": {"n": 256, "duration": 20.0, "chunk": 256, "dtype": "float32"},
     "baseline": {"methods": ["random"], "cem_population": 8, "cem_elite": 2, "cem_init_std": 0.5,
                  "cost_ratio": "measured", "chunk": 256},

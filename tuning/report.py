@@ -72,19 +72,24 @@ def write_history(path, history: list, n_joints: int):
     return io.atomic_write_text(path, buf.getvalue())
 
 
-def plot_curves(path, history: list, best_iteration: int):
+def plot_curves(path, history: list, best_iteration: int, metric: str = "objective"):
+    """Training loss and validation objective (left; with ``metric`` "rms_e1_late" also the
+    score that selects the best gains, Table 2 = 1), validation late RMS per joint (right)."""
     fig, ax = new_figure(1, 2, figsize=(11, 3.8))
     ax = ax[0]
     it = [r["iteration"] for r in history if r["iteration"] > 0]
     loss = [r["loss"] for r in history if r["iteration"] > 0]
-    ax[0].semilogy(it, loss, ".-", lw=0.8, label="training batch")
+    ax[0].semilogy(it, loss, ".-", lw=0.8, label="training batch objective")
     vi = [r["iteration"] for r in history if "val_score" in r]
-    vv = [r["val_score"] for r in history if "val_score" in r]
-    ax[0].semilogy(vi, vv, "o-", label="validation score")
+    ax[0].semilogy(vi, [r["val_objective"] for r in history if "val_score" in r], "o-",
+                   label="validation objective" + (" (selects)" if metric == "objective" else ""))
+    if metric != "objective":
+        ax[0].semilogy(vi, [r["val_score"] for r in history if "val_score" in r], "s--",
+                       label=f"validation score ({metric}, selects; Table 2 = 1)")
     ax[0].axvline(best_iteration, color="k", ls=":", lw=1, label=f"best (it {best_iteration})")
     ax[0].set_xlabel("iteration")
-    ax[0].set_ylabel("objective (Table 2 = 1 per term)")
-    ax[0].legend()
+    ax[0].set_ylabel("objective, score")
+    ax[0].legend(fontsize=8)
     vr = np.array([r["val_rms_e1_late"] for r in history if "val_rms_e1_late" in r])
     for j in range(vr.shape[1] if vr.size else 0):
         ax[1].semilogy(vi, vr[:, j], "o-", label=f"joint {j + 1}")
@@ -92,6 +97,7 @@ def plot_curves(path, history: list, best_iteration: int):
     ax[1].set_ylabel("validation mean rms_e1_late [rad]")
     ax[1].legend()
     fig.suptitle("gain tuning: loss and validation")
+    fig.tight_layout()  # the right panel's axis label otherwise overlaps the left panel
     save_figure(fig, path, dpi=110, bbox_inches="tight")
 
 

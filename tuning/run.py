@@ -355,7 +355,7 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
     for name, r in base_results.items():
         gainsets[name] = r.best_theta
     n_eval = tcfg["evaluation"]["n"]
-    rp.plot_curves(out / "loss.png", res.history, res.best_iteration)
+    rp.plot_curves(out / "loss.png", res.history, res.best_iteration, tcfg["validation"]["metric"])
     stats, metrics = {}, {}
     if n_eval:
         params_h, keys_h, metrics, stats, ratio = _stats_and_metrics(ctx, gainsets, n_eval, eval_problem, log)
