@@ -323,10 +323,12 @@ def test_tuning_batches_split_over_two_host_devices_equal_one_device(tiny, tmp_p
     assert np.all(np.isfinite(one["losses"])) and float(one["gnorm"]) > 0
     # the batch reductions (gradient sum, global norm) may add in another order;
     # Adam's g / sqrt(v) carries that rounding into theta at ~1e-11, and the losses at
-    # the updated gains with it (1.7e-11 measured); at the starting gains they agree to 1e-12
+    # the updated gains with it (1.7e-11 measured); at the starting gains they agree to 1e-12.
+    # theta = log(g / g0) is ~0 for a gain that barely moved (ke: 2e-12 after two steps), so
+    # its rounding is judged in log-gain units: 1e-10 = the gains agree to 1e-10 relative.
     for k in one:
         np.testing.assert_allclose(two[k], one[k], rtol=1e-12 if k.startswith(("losses0", "gnorm", "refs")) else 1e-9,
-                                   atol=1e-14, err_msg=k)
+                                   atol=1e-10 if k.startswith("theta_") else 1e-14, err_msg=k)
 
 
 def _fake_update():
