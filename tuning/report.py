@@ -80,11 +80,12 @@ def plot_curves(path, history: list, best_iteration: int, metric: str = "objecti
     it = [r["iteration"] for r in history if r["iteration"] > 0]
     loss = [r["loss"] for r in history if r["iteration"] > 0]
     ax[0].semilogy(it, loss, ".-", lw=0.8, label="training batch objective")
-    vi = [r["iteration"] for r in history if "val_score" in r]
-    ax[0].semilogy(vi, [r["val_objective"] for r in history if "val_score" in r], "o-",
+    validated = [r for r in history if "val_score" in r]
+    vi = [r["iteration"] for r in validated]
+    ax[0].semilogy(vi, [r["val_objective"] for r in validated], "o-",
                    label="validation objective" + (" (selects)" if metric == "objective" else ""))
     if metric != "objective":
-        ax[0].semilogy(vi, [r["val_score"] for r in history if "val_score" in r], "s--",
+        ax[0].semilogy(vi, [r["val_score"] for r in validated], "s--",
                        label=f"validation score ({metric}, selects; Table 2 = 1)")
     ax[0].axvline(best_iteration, color="k", ls=":", lw=1, label=f"best (it {best_iteration})")
     ax[0].set_xlabel("iteration")
