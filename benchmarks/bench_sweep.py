@@ -148,7 +148,8 @@ def main(argv=None) -> int:
     print(f"| dtype | devices | block | compile [s] | realization-steps/s | JAX / numba ({'same cores'}) |")
     print("|---|---|---|---|---|---|")
     for r in results:
-        base = nb.get(r["devices"])
+        # host devices beyond the cores share them: compare with numba on the cores they occupy
+        base = nb.get(min(r["devices"], os.cpu_count() or 1))
         ratio = f"{r['rate'] / base:.2f}" if base else "-"
         print(f"| {r['dtype']} | {r['devices']} | {r['block']} | {r['compile_s']:.1f} | {r['rate']:.3g} | {ratio} |")
     for nt, rate in nb.items():
