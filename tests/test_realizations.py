@@ -37,3 +37,29 @@ def test_within_capacity_screens_realizations_by_seed_and_index_only():
     np.testing.assert_array_equal(within_capacity("robustness", cfg, 3, 5, thr, 1.0, 6.0, chunk=7), idx[:5])
     with pytest.raises(hj.ConfigError, match=r"\[tuning\] max_capacity_ratio = 1e-06"):
         within_capacity("robustness", cfg, 3, 2, 1e-6, 1.0, 6.0, chunk=16)
+
+
+def test_capacity_strata_takes_each_stratum_in_order_weighted_by_its_share():
+    """A sample stratified on force capacity: the first realizations of each stratum in
+    order, each stratum weighted by its share of the screened candidates, a pure function
+    of its arguments (the screening chunk changes nothing)."""
+    from hydrojax import capacity
+    from tuning.realizations import capacity_strata
+    cfg = hj.default_config().with_values({"scenario": {"fd_amp": [350.0, 150.0]}})
+    window = (0.03, 0.06)
+    params, _ = draw("robustness", cfg, 7, range(128))
+    r = np.asarray(capacity.window_ratios(params.plant, params.scenario, "two_link", *window)).max(axis=1)
+    beyond, within = np.flatnonzero(r > 1), np.flatnonzero(r <= 1)
+    assert 2 <= beyond.size <= 64  # both strata are there, the beyond one the rarer
+    idx, w, share = capacity_strata("robustness", cfg, 7, 3, 2, *window, chunk=32, min_screened=128)
+    np.testing.assert_array_equal(idx, np.concatenate([within[:3], beyond[:2]]))
+    assert share == beyond.size / 128
+    np.testing.assert_allclose(w, [(1 - share) / 3] * 3 + [share / 2] * 2, rtol=1e-15)
+    assert np.sum(w) == pytest.approx(1.0, rel=1e-15)
+    again = capacity_strata("robustness", cfg, 7, 3, 2, *window, chunk=64, min_screened=128)
+    np.testing.assert_array_equal(again[0], idx)
+    assert again[2] == share
+    # the nominal disturbance stays within capacity that early: no stratum to fill
+    with pytest.raises(hj.ConfigError, match=r"\[validation\] beyond_capacity = 2: of the first 768 realizations "
+                                             r"768 stay within force capacity .* and 0 go beyond it"):
+        capacity_strata("robustness", hj.default_config(), 7, 3, 2, *window, chunk=256, min_screened=128)

@@ -35,8 +35,8 @@ import numpy as np
 
 from hydrojax.config import Config, ConfigError
 
-__all__ = ["draw", "within_capacity", "resolve", "noise_enabled", "FALLBACK_DISTRIBUTIONS", "LOCAL_ROBUSTNESS",
-           "backend"]
+__all__ = ["draw", "within_capacity", "capacity_strata", "resolve", "noise_enabled",
+           "FALLBACK_DISTRIBUTIONS", "LOCAL_ROBUSTNESS", "backend"]
 
 # (section, key, law, a, b): "scale" multiplies by U(a, b); "uniform" replaces by U(a, b);
 # "offset" adds U(a, b).
@@ -155,6 +155,18 @@ def draw(dist, base_cfg: Config, seed: int, indices: Sequence[int], controller: 
     return params_b, noise_keys
 
 
+def _screen(dist, base_cfg: Config, seed: int, start: int, chunk: int, t_from: float, t_to: float,
+            controller: str):
+    """Realization numbers start .. start + chunk - 1 of ``(dist, seed)`` and each one's largest
+    share of any joint's force capacity over [t_from, t_to] [s] (``hydrojax.capacity``),
+    each judged on its own draw."""
+    from hydrojax import capacity
+    idx = np.arange(start, start + chunk)
+    params_b, _ = draw(dist, base_cfg, seed, idx, controller)
+    r = np.asarray(capacity.window_ratios(params_b.plant, params_b.scenario, base_cfg.sim["arm"], t_from, t_to))
+    return idx, r.max(axis=1)
+
+
 def within_capacity(dist, base_cfg: Config, seed: int, count: int, max_ratio: float, t_from: float, t_to: float,
                     controller: str = "C1", chunk: int = 256) -> np.ndarray:
     """The first ``count`` realization numbers (ascending) of ``(dist, seed)`` whose reference
@@ -165,20 +177,54 @@ def within_capacity(dist, base_cfg: Config, seed: int, count: int, max_ratio: fl
     so the list is a pure function of (dist, base_cfg, seed, max_ratio, window) and
     a longer list extends a shorter one.  Raises if fewer than 1 in 20 pass.
     """
-    from hydrojax import capacity
-    arm = base_cfg.sim["arm"]
     out: list[int] = []
     start = 0
     while len(out) < count:
         if start >= 20 * count + chunk:
             raise ConfigError(f"[tuning] max_capacity_ratio = {max_ratio}: only {len(out)} of the first {start} "
                               f"realizations stay within it over [{t_from}, {t_to}] s; {count} are needed")
-        idx = np.arange(start, start + chunk)
-        params_b, _ = draw(dist, base_cfg, seed, idx, controller)
-        r = np.asarray(capacity.window_ratios(params_b.plant, params_b.scenario, arm, t_from, t_to))
-        out.extend(int(i) for i in idx[np.all(r <= max_ratio, axis=1)])
+        idx, r = _screen(dist, base_cfg, seed, start, chunk, t_from, t_to, controller)
+        out.extend(int(i) for i in idx[r <= max_ratio])
         start += chunk
     return np.asarray(out[:count], dtype=np.int64)
+
+
+def capacity_strata(dist, base_cfg: Config, seed: int, n_within: int, n_beyond: int, t_from: float, t_to: float,
+                    controller: str = "C1", chunk: int = 256, min_screened: int = 1024):
+    """A sample of ``(dist, seed)`` stratified on force capacity, to estimate a mean over the
+    whole distribution when a rare stratum carries most of it (a plain sample of a few
+    realizations often holds none of it).
+
+    The strata: realizations whose reference stays within every joint's force capacity over
+    [t_from, t_to] [s] (largest ratio <= 1, ``hydrojax.capacity``) and those it takes beyond.
+    Candidates 0, 1, 2, ... are screened in chunks until both strata have their count and at
+    least ``min_screened`` are screened; a stratum's share of the distribution is its share of
+    the screened candidates.
+
+    Returns (indices, weights, share_beyond): the first ``n_within`` realization numbers
+    within, then the first ``n_beyond`` beyond (each ascending); per-realization weights,
+    the stratum's share over its count (they sum to 1: a weighted mean over the sample
+    estimates the distribution's mean); and the beyond stratum's share.  A pure function
+    of its arguments.  Raises ConfigError if a stratum is too rare to fill from
+    100 x (n_within + n_beyond) candidates.
+    """
+    if n_within < 1 or n_beyond < 1:
+        raise ValueError(f"n_within = {n_within}, n_beyond = {n_beyond}: each stratum needs a realization")
+    within: list[int] = []
+    beyond: list[int] = []
+    start = 0
+    while len(within) < n_within or len(beyond) < n_beyond or start < min_screened:
+        if start >= max(min_screened, 100 * (n_within + n_beyond) + chunk):
+            raise ConfigError(f"[validation] beyond_capacity = {n_beyond}: of the first {start} realizations "
+                              f"{len(within)} stay within force capacity over [{t_from}, {t_to}] s and "
+                              f"{len(beyond)} go beyond it; {n_within} and {n_beyond} are needed")
+        idx, r = _screen(dist, base_cfg, seed, start, chunk, t_from, t_to, controller)
+        within.extend(int(i) for i in idx[r <= 1.0])
+        beyond.extend(int(i) for i in idx[r > 1.0])  # a NaN ratio is in neither stratum
+        start += chunk
+    share = len(beyond) / (len(within) + len(beyond))
+    weights = np.concatenate([np.full(n_within, (1.0 - share) / n_within), np.full(n_beyond, share / n_beyond)])
+    return np.asarray(within[:n_within] + beyond[:n_beyond], dtype=np.int64), weights, share
 
 
 _PERTURB_CACHE: dict = {}
