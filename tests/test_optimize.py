@@ -54,6 +54,32 @@ def test_validation_score_is_the_heldout_metric_against_table_2():
         load_tuning(overrides={"validation": {"metric": "p95"}})
 
 
+def test_a_stratified_validation_weights_its_means_and_rates():
+    """[validation] beyond_capacity: the late RMS and saturated share are weighted means over
+    the realizations that neither fail nor lose the arm, the failed and lost rates weighted
+    shares; equal weights give the plain summaries."""
+    spec = ob.ObjectiveSpec(n_steps=100, n_startup=10, joint_weights=(1.0, 1.0))
+    rms = np.asarray([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0], [7.0, 8.0], [9.0, 10.0]])
+    aux = {"failed": np.asarray([False, True, False, False, False]),
+           "lost": np.asarray([False, False, False, True, False]),
+           "rms_e1_late": rms, "sat_fraction": rms / 100}
+    losses = np.asarray([0.5, 10.0, 0.7, 10.0, 2.0])
+    plain = opt._summaries(losses, aux, spec)
+    even = opt._summaries(losses, aux, spec, np.full(5, 0.2))
+    assert set(even) == set(plain) and even["objective"] == plain["objective"]
+    for k in ("rms_e1_late", "sat_fraction", "failure_rate", "lost_rate"):
+        np.testing.assert_allclose(even[k], plain[k], rtol=1e-15)
+    p = np.asarray([0.4, 0.2, 0.2, 0.1, 0.1])
+    s = opt._summaries(losses, aux, spec, p)
+    good = [0, 2, 4]  # neither failed nor lost
+    np.testing.assert_allclose(s["rms_e1_late"], (p[good, None] * rms[good]).sum(0) / p[good].sum(), rtol=1e-15)
+    np.testing.assert_allclose(s["sat_fraction"], (p[good, None] * rms[good]).sum(0) / p[good].sum() / 100,
+                               rtol=1e-14)
+    assert s["failure_rate"] == pytest.approx(0.2, rel=1e-15) and s["lost_rate"] == pytest.approx(0.1, rel=1e-15)
+    assert s["rms_e1_late"] != plain["rms_e1_late"]
+    with pytest.raises(ValueError, match=r"weights of shape \(4,\) for 5 validation realizations"):
+        opt._summaries(losses, aux, spec, p[:4])
+
 def test_realization_clip_caps_an_exploding_gradient_at_a_multiple_of_the_median():
     g = {"a": jnp.asarray([[3.0, 4.0], [0.6, 0.8], [1e5, 0.0], [np.nan, 1.0], [1.2, 1.6]]),
          "b": jnp.asarray([0.0, 0.0, 0.0, 0.0, 0.0])}

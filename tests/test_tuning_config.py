@@ -25,6 +25,16 @@ def test_tuning_config_errors_name_the_key():
         load_tuning(overrides={"validation": {"duration": -1.0}})
     with pytest.raises(hj.ConfigError, match=r"\[evaluation\] dtype = 'float16'; allowed: float32, float64, training"):
         load_tuning(overrides={"evaluation": {"dtype": "float16"}})
+    # a stratified validation: some of n beyond capacity, scored on the late RMS, not screened out
+    with pytest.raises(hj.ConfigError, match=r"\[validation\] beyond_capacity = 8: must be below \[validation\] n = 8"):
+        load_tuning(overrides={"validation": {"beyond_capacity": 8}})
+    with pytest.raises(hj.ConfigError, match=r"\[validation\] beyond_capacity = 2 needs \[validation\] metric = "
+                                             r"\"rms_e1_late\" .*not 'objective'"):
+        load_tuning(overrides={"validation": {"beyond_capacity": 2, "metric": "objective"}})
+    with pytest.raises(hj.ConfigError, match=r"\[validation\] beyond_capacity = 2 needs \[tuning\] "
+                                             r"max_capacity_ratio = 0"):
+        load_tuning(overrides={"validation": {"beyond_capacity": 2}, "tuning": {"max_capacity_ratio": 0.9}})
+    assert load_tuning(overrides={"validation": {"n": 24, "beyond_capacity": 16}})["validation"]["beyond_capacity"] == 16
     cfg32 = hj.default_config().with_sim(dtype="float32")
     assert load_tuning().eval_dtype(hj.default_config()) == "float32"  # the default run's held-out sweep
     assert load_tuning(overrides={"evaluation": {"dtype": "training"}}).eval_dtype(cfg32) == "float32"

@@ -111,6 +111,42 @@ def test_validation_judges_gains_on_its_own_horizon_with_its_own_scales():
     assert sc.setup.fingerprint != st.fingerprint
 
 
+
+def test_a_stratified_validation_draws_both_strata_and_keeps_the_training_path():
+    """[validation] beyond_capacity = K of n: the validation realizations are the first n - K
+    within force capacity over the validation's late window and the first K beyond it, each
+    stratum weighted by its share; the training normalizers stay those of a plain
+    validation of n - K (the same training path), and the score is 1 + penalties for Table 2."""
+    from hydrojax import capacity
+    from tuning.realizations import capacity_strata
+    from tuning.run import build
+    # a disturbance large enough that some realizations go beyond link 1's capacity early
+    cfg = hj.default_config().with_values({**Q0_ON_COMMAND, "scenario": {"fd_amp": [350.0, 150.0]}})
+    over = {"tuning": {"duration": 0.03, "startup": 0.01, "batch": 2, "iterations": 2, "keys": ["k1", "wo1"]},
+            "validation": {"n": 2, "every": 1, "duration": 0.06, "patience": 0},
+            "evaluation": {"n": 0, "duration": 0.06}, "baseline": {"methods": []}}
+    plain = build(cfg, load_tuning(overrides=over))
+    strat = build(cfg, load_tuning(overrides={**over, "validation": {**over["validation"], "n": 4,
+                                                                     "beyond_capacity": 2}}))
+    st = strat.setup
+    idx, w, share = capacity_strata(strat.dist, strat.cfg, strat.seeds["validation"], 2, 2, 0.03, 0.06)
+    assert 0 < share < 0.5
+    np.testing.assert_array_equal(st.val_weights, w)
+    r = np.asarray(capacity.window_ratios(st.params_v.plant, st.params_v.scenario, "two_link", 0.03, 0.06)).max(1)
+    assert np.all(r[:2] <= 1) and np.all(r[2:] > 1)
+    want, _ = draw(strat.dist, strat.cfg, strat.seeds["validation"], idx)
+    np.testing.assert_array_equal(st.params_v.scenario.fd_amp, want.scenario.fd_amp)
+    np.testing.assert_array_equal(st.params_v.plant.JL, want.plant.JL)
+    for a, b in zip(jax.tree_util.tree_leaves(st.refs), jax.tree_util.tree_leaves(plain.setup.refs)):
+        np.testing.assert_array_equal(a, b)  # the training objective is the plain run's
+    v = st.validate(strat.theta0)
+    assert v == dict(opt.validate(st.val_problem, strat.theta0, st.params_v, st.keys_v, st.val_refs, w),
+                     score=v["score"])
+    assert v["score"] == pytest.approx(1.0 + 10.0 * (v["failure_rate"] + v["lost_rate"]), rel=1e-12)
+    assert v["rms_e1_late"] != opt.validate(st.val_problem, strat.theta0, st.params_v, st.keys_v,
+                                            st.val_refs)["rms_e1_late"]  # the weights matter
+    assert st.fingerprint != plain.setup.fingerprint
+
 def test_tune_resumed_after_a_crash_writes_the_files_of_an_uninterrupted_run(tmp_path, monkeypatch):
     """`hydrojax tune --resume` (the whole run, not only the training loop): a run that
     dies in its baseline, resumed, ends with the files of an uninterrupted run.  The

@@ -62,6 +62,13 @@ this table written out)::
                                 # (the training loss, which can trade one joint for the other)
     patience = 3                # validations without improvement before stopping (0 = never)
     min_delta = 0.0             # relative improvement that counts
+    beyond_capacity = 0         # > 0: of the n, this many are drawn from the realizations whose reference
+                                # goes beyond a joint's force capacity after the start-up and the rest
+                                # from those within, each stratum weighted by its share of the
+                                # distribution (tuning.realizations.capacity_strata): the validation then
+                                # estimates the plain held-out mean, which the rare realizations beyond
+                                # capacity carry; 0 = the first n realizations (needs metric =
+                                # "rms_e1_late" and [tuning] max_capacity_ratio = 0)
 
     [evaluation]
     n = 256                     # held-out realizations
@@ -118,7 +125,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "optimizer": {"learning_rate": 0.05, "warmup": 5, "schedule": "cosine", "final_fraction": 0.1,
                   "clip_norm": 1.0, "b1": 0.9, "b2": 0.999,
                   "realization_clip": 0.0},
-    "validation": {"n": 8, "every": 4, "duration": 20.0, "metric": "rms_e1_late", "patience": 3, "min_delta": 0.0},
+    "validation": {"n": 8, "every": 4, "duration": 20.0, "metric": "rms_e1_late", "patience": 3, "min_delta": 0.0,
+                   "beyond_capacity": 0},
     "evaluation": {"n": 256, "duration": 20.0, "chunk": 256, "dtype": "float32"},
     "baseline": {"methods": ["random"], "cem_population": 8, "cem_elite": 2, "cem_init_std": 0.5,
                  "cost_ratio": "measured", "chunk": 256},
@@ -136,7 +144,7 @@ SEED_LIMIT = 2 ** 31 - SEED_SPAN
 # whole numbers: (section, key) -> lowest value (and, for the seed, the limit it stays below)
 _INT = {("tuning", "batch"): 1, ("tuning", "iterations"): 0, ("tuning", "seed"): 0, ("tuning", "block"): 0,
         ("tuning", "checkpoint_every"): 0, ("optimizer", "warmup"): 0, ("validation", "n"): 1,
-        ("validation", "every"): 1, ("validation", "patience"): 0, ("evaluation", "n"): 0,
+        ("validation", "every"): 1, ("validation", "patience"): 0, ("validation", "beyond_capacity"): 0, ("evaluation", "n"): 0,
         ("evaluation", "chunk"): 1, ("baseline", "chunk"): 1,
         ("baseline", "cem_population"): 2, ("baseline", "cem_elite"): 1}
 _INT_BELOW = {("tuning", "seed"): SEED_LIMIT}
@@ -313,6 +321,17 @@ def _validate(t):
         if 0 < d <= tu["startup"]:
             raise ConfigError(f"[{sec}] duration = {d} s must be 0 (the training duration) or longer than "
                               f"[tuning] startup = {tu['startup']} s")
+    va = t["validation"]
+    if va["beyond_capacity"]:
+        if va["beyond_capacity"] >= va["n"]:
+            raise ConfigError(f"[validation] beyond_capacity = {va['beyond_capacity']}: must be below [validation] "
+                              f"n = {va['n']} (the rest are drawn within force capacity)")
+        if va["metric"] != "rms_e1_late":
+            raise ConfigError(f"[validation] beyond_capacity = {va['beyond_capacity']} needs [validation] metric = "
+                              f"\"rms_e1_late\" (it weights that estimate), not {va['metric']!r}")
+        if tu["max_capacity_ratio"]:
+            raise ConfigError(f"[validation] beyond_capacity = {va['beyond_capacity']} needs [tuning] "
+                              f"max_capacity_ratio = 0 (that screen keeps every realization within capacity)")
     if not isinstance(tu["keys"], list) or not all(isinstance(k, str) for k in tu["keys"]):
         raise ConfigError(f"[tuning] keys = {tu['keys']!r}: expected a list of gain names")
     if not isinstance(tu["distribution"], str):

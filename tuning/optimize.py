@@ -158,7 +158,16 @@ def make_update(problem: Problem, optimizer: optax.GradientTransformation, reali
 # ---------------------------------------------------------------------------
 # Validation and reference scales
 # ---------------------------------------------------------------------------
-def _summaries(losses, aux, spec):
+def _summaries(losses, aux, spec, weights=None):
+    """The validation's numbers from per-realization losses and metrics.
+
+    weights: (R,) per-realization weights summing to 1 (``capacity_strata``: a stratified
+    sample) or None (a plain sample, every realization alike).  The late RMS and saturated
+    share are then weighted means over the realizations that neither fail nor lose the
+    arm, the failed and lost rates weighted shares: estimates of the distribution's own
+    (what a plain held-out sweep measures).  The objective stays the training
+    objective's aggregate over the realizations as given.
+    """
     losses = np.asarray(losses)
     failed = np.asarray(aux["failed"])
     lost = np.asarray(aux["lost"])
@@ -167,22 +176,37 @@ def _summaries(losses, aux, spec):
     good = ok & ~failed & ~lost
     rms = np.asarray(aux["rms_e1_late"])
     sat = np.asarray(aux["sat_fraction"])
-    return {"objective": float(np.sum(np.where(ok, w * losses, 0.0))),
+    out = {"objective": float(np.sum(np.where(ok, w * losses, 0.0)))}
+    if weights is None:
+        out.update({
             "rms_e1_late": (rms[good].mean(axis=0) if good.any() else np.full(rms.shape[1:], np.nan)).tolist(),
             "sat_fraction": (sat[good].mean(axis=0) if good.any() else np.full(sat.shape[1:], np.nan)).tolist(),
-            "failure_rate": float(failed.mean()), "lost_rate": float(lost.mean())}
+            "failure_rate": float(failed.mean()), "lost_rate": float(lost.mean())})
+        return out
+    p = np.asarray(weights, float)
+    if p.shape != losses.shape:
+        raise ValueError(f"weights of shape {p.shape} for {losses.shape[0]} validation realizations")
+    pg = np.where(good, p, 0.0)
+
+    def wmean(x):
+        return (np.sum(pg[:, None] * np.where(good[:, None], x, 0.0), axis=0) / pg.sum() if good.any()
+                else np.full(x.shape[1:], np.nan))
+    out.update({"rms_e1_late": wmean(rms).tolist(), "sat_fraction": wmean(sat).tolist(),
+                "failure_rate": float(np.sum(p * failed)), "lost_rate": float(np.sum(p * lost))})
+    return out
 
 
-def validate(problem: Problem, theta, params_v, keys_v, refs) -> dict:
-    """Objective and metrics of ``theta`` on the validation realizations (forward only)."""
+def validate(problem: Problem, theta, params_v, keys_v, refs, weights=None) -> dict:
+    """Objective and metrics of ``theta`` on the validation realizations (forward only);
+    ``weights`` as in ``_summaries``."""
     losses, aux = problem.forward_fn()(theta, params_v, keys_v, refs)
-    return _summaries(losses, aux, problem.spec)
+    return _summaries(losses, aux, problem.spec, weights)
 
 
-def validate_many(problem: Problem, thetas: list, params_v, keys_v, refs, chunk: int) -> list[dict]:
+def validate_many(problem: Problem, thetas: list, params_v, keys_v, refs, chunk: int, weights=None) -> list[dict]:
     """``validate`` of every gain set of ``thetas``, sharing compiled calls (``Problem.forward_many``)."""
     losses, aux = problem.forward_many(thetas, params_v, keys_v, refs, chunk)
-    return [_summaries(losses[g], {k: v[g] for k, v in aux.items() if k != "raw"}, problem.spec)
+    return [_summaries(losses[g], {k: v[g] for k, v in aux.items() if k != "raw"}, problem.spec, weights)
             for g in range(len(thetas))]
 
 
@@ -234,7 +258,8 @@ class TrainSetup:
     best gains can be chosen on a longer horizon than the gradient sees;
     val_metric: what chooses them (``validation_score``); val_ref: the
     starting gains' own validation (``validate``), which 'rms_e1_late' scores
-    against and ``train`` uses as its iteration 0.
+    against and ``train`` uses as its iteration 0; val_weights: (V,) weights of
+    a stratified validation sample (``_summaries``), None for a plain one.
     """
 
     problem: Problem
@@ -254,13 +279,14 @@ class TrainSetup:
     val_refs: Optional[Refs] = None
     val_metric: str = "objective"
     val_ref: Optional[dict] = None
+    val_weights: Optional[np.ndarray] = None
 
     def validate(self, theta) -> dict:
         """Objective, metrics and ``score`` (what selects the best gains) of ``theta`` on the
         validation realizations and horizon."""
         prob = self.problem if self.val_problem is None else self.val_problem
         refs = self.refs if self.val_refs is None else self.val_refs
-        v = validate(prob, theta, self.params_v, self.keys_v, refs)
+        v = validate(prob, theta, self.params_v, self.keys_v, refs, self.val_weights)
         v["score"] = validation_score(v, self.val_metric, self.val_ref, self.problem.spec)
         return v
 
@@ -269,7 +295,7 @@ class TrainSetup:
         ``Problem.forward_many``), in shared calls of ``chunk`` (gain set, realization) pairs."""
         prob = self.problem if self.val_problem is None else self.val_problem
         refs = self.refs if self.val_refs is None else self.val_refs
-        vs = validate_many(prob, thetas, self.params_v, self.keys_v, refs, chunk)
+        vs = validate_many(prob, thetas, self.params_v, self.keys_v, refs, chunk, self.val_weights)
         for v in vs:
             v["score"] = validation_score(v, self.val_metric, self.val_ref, self.problem.spec)
         return vs

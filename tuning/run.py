@@ -42,7 +42,7 @@ from .objective import ObjectiveSpec
 from .optimize import (CHECKPOINT_NAME, OptimizerConfig, TrainSetup, _cached_update, auto_refs, checkpoint_setup,
                        fingerprint, make_optimizer, train, validate)
 from .problem import make_problem
-from .realizations import draw, noise_enabled, resolve, within_capacity
+from .realizations import capacity_strata, draw, noise_enabled, resolve, within_capacity
 from .space import THETA_MEANING, make_space
 
 __all__ = ["TuneContext", "build", "tune", "measure_ratio", "horizon_problem"]
@@ -171,15 +171,29 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
             return np.arange(count)
         return within_capacity(dist, cfg_t, seed, count, max_ratio, *window, controller)
 
-    params_v, keys_v = draw(dist, cfg_t, seeds["validation"], indices(seeds["validation"], V), controller)
+    K = tcfg["validation"]["beyond_capacity"]
+    # The training normalizers come from the first n - beyond_capacity realizations of the
+    # validation stream, as many as the within stratum: a stratified validation of n + K
+    # with K beyond changes what chooses the gains, not the training path of a plain one of n.
+    params_v, keys_v = draw(dist, cfg_t, seeds["validation"], indices(seeds["validation"], V - K), controller)
     theta0 = space.init_theta(cfg_t.dtype)
     if log:
         log(f"realizations: {backend} ({dist}); training horizon {cfg_t.sim['duration']} s = {cfg_t.n_steps} steps, "
             f"checkpoint block {problem.block}; validation {V} realizations x {tcfg.val_duration()} s; "
-            "measuring Table 2 reference scales on them")
+            "measuring Table 2 reference scales on " + (f"the first {V - K} of them, unstratified" if K else "them"))
     ref_scale = None if ob["ref_scale"] == "auto" else np.broadcast_to(np.asarray(ob["ref_scale"], float), (n,))
     sat_ref = None if ob["sat_ref"] == "auto" else float(ob["sat_ref"])
     refs = auto_refs(problem, theta0, params_v, keys_v, ref_scale, sat_ref)
+    val_weights = None
+    if K:
+        # strata on the late window of the validation horizon, the window of rms_e1_late and
+        # of the held-out table's "within capacity" (hydrojax.capacity.late_window_ratios)
+        late = (tcfg.val_duration() / 2, tcfg.val_duration())
+        idx_v, val_weights, share = capacity_strata(dist, cfg_t, seeds["validation"], V - K, K, *late, controller)
+        params_v, keys_v = draw(dist, cfg_t, seeds["validation"], idx_v, controller)
+        if log:
+            log(f"validation stratified on force capacity over [{late[0]}, {late[1]}] s: {V - K} realizations "
+                f"within, {K} beyond ({100 * share:.1f} % of the distribution), each stratum weighted by its share")
     # Validation picks the best gains (and stops early) on its own horizon, with
     # its own normalizers (each term 1 for Table 2 there): the gradient sees
     # short horizons, the gains are judged on the long one.
@@ -188,7 +202,8 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
                                                              sat_ref)
     metric = tcfg["validation"]["metric"]
     # 'rms_e1_late' scores against Table 2's own validation metrics
-    val_ref = None if metric == "objective" else validate(val_problem, theta0, params_v, keys_v, val_refs)
+    val_ref = None if metric == "objective" else validate(val_problem, theta0, params_v, keys_v, val_refs,
+                                                          val_weights)
     train_idx = [np.zeros(0, np.int64)]  # the screened list so far (it only grows)
 
     def draw_batch(i):
@@ -203,7 +218,8 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
                        min_delta=tcfg["validation"]["min_delta"], checkpoint_every=t["checkpoint_every"],
                        fingerprint=fp, setup_description=described,
                        val_problem=None if val_problem is problem else val_problem,
-                       val_refs=None if val_problem is problem else val_refs, val_metric=metric, val_ref=val_ref)
+                       val_refs=None if val_problem is problem else val_refs, val_metric=metric, val_ref=val_ref,
+                       val_weights=val_weights)
     return TuneContext(cfg=cfg_t, tcfg=tcfg, problem=problem, setup=setup, theta0=theta0, seeds=seeds, dist=dist,
                        backend=backend)
 
@@ -474,6 +490,9 @@ def _write_report(path, ctx, res, stats, summary, tuned):
         ("Training", f"{res.iterations_done} iterations of batch {tc['tuning']['batch']} on "
                      f"{summary['train_duration']} s horizons, validated on {tc['validation']['n']} realizations "
                      f"x {summary['val_duration']} s every {tc['validation']['every']} iterations "
+                     + (f"(stratified: {tc['validation']['beyond_capacity']} of them beyond force capacity, "
+                        "each stratum weighted by its share of the distribution) "
+                        if tc['validation']['beyond_capacity'] else "") +
                      f"({'stopped early on validation' if res.stopped_early else 'no early stop'}); best validation "
                      f"score ({tc['validation']['metric']}) {res.best_val:.4g} at iteration {res.best_iteration} "
                      "(Table 2: "
