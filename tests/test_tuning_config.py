@@ -34,7 +34,8 @@ def test_tuning_config_errors_name_the_key():
     with pytest.raises(hj.ConfigError, match=r"\[validation\] beyond_capacity = 2 needs \[tuning\] "
                                              r"max_capacity_ratio = 0"):
         load_tuning(overrides={"validation": {"beyond_capacity": 2}, "tuning": {"max_capacity_ratio": 0.9}})
-    assert load_tuning(overrides={"validation": {"n": 24, "beyond_capacity": 16}})["validation"]["beyond_capacity"] == 16
+    stratified = load_tuning(overrides={"validation": {"n": 24, "beyond_capacity": 16}})
+    assert stratified["validation"]["beyond_capacity"] == 16
     cfg32 = hj.default_config().with_sim(dtype="float32")
     assert load_tuning().eval_dtype(hj.default_config()) == "float32"  # the default run's held-out sweep
     assert load_tuning(overrides={"evaluation": {"dtype": "training"}}).eval_dtype(cfg32) == "float32"

@@ -63,12 +63,13 @@ this table written out)::
     patience = 3                # validations without improvement before stopping (0 = never)
     min_delta = 0.0             # relative improvement that counts
     beyond_capacity = 0         # > 0: of the n, this many are drawn from the realizations whose reference
-                                # goes beyond a joint's force capacity after the start-up and the rest
-                                # from those within, each stratum weighted by its share of the
-                                # distribution (tuning.realizations.capacity_strata): the validation then
-                                # estimates the plain held-out mean, which the rare realizations beyond
-                                # capacity carry; 0 = the first n realizations (needs metric =
-                                # "rms_e1_late" and [tuning] max_capacity_ratio = 0)
+                                # goes beyond a joint's force capacity in the validation's late window
+                                # (that of rms_e1_late) and the rest from those within, each stratum
+                                # weighted by its share of the distribution
+                                # (tuning.realizations.capacity_strata): the validation then estimates
+                                # the plain held-out mean, which the rare realizations beyond capacity
+                                # carry; 0 = the first n realizations (needs metric = "rms_e1_late" and
+                                # [tuning] max_capacity_ratio = 0)
 
     [evaluation]
     n = 256                     # held-out realizations
@@ -144,8 +145,8 @@ SEED_LIMIT = 2 ** 31 - SEED_SPAN
 # whole numbers: (section, key) -> lowest value (and, for the seed, the limit it stays below)
 _INT = {("tuning", "batch"): 1, ("tuning", "iterations"): 0, ("tuning", "seed"): 0, ("tuning", "block"): 0,
         ("tuning", "checkpoint_every"): 0, ("optimizer", "warmup"): 0, ("validation", "n"): 1,
-        ("validation", "every"): 1, ("validation", "patience"): 0, ("validation", "beyond_capacity"): 0, ("evaluation", "n"): 0,
-        ("evaluation", "chunk"): 1, ("baseline", "chunk"): 1,
+        ("validation", "every"): 1, ("validation", "patience"): 0, ("validation", "beyond_capacity"): 0,
+        ("evaluation", "n"): 0, ("evaluation", "chunk"): 1, ("baseline", "chunk"): 1,
         ("baseline", "cem_population"): 2, ("baseline", "cem_elite"): 1}
 _INT_BELOW = {("tuning", "seed"): SEED_LIMIT}
 _POS = {("tuning", "duration"), ("optimizer", "learning_rate"), ("optimizer", "clip_norm"),

@@ -180,7 +180,8 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
     if log:
         log(f"realizations: {backend} ({dist}); training horizon {cfg_t.sim['duration']} s = {cfg_t.n_steps} steps, "
             f"checkpoint block {problem.block}; validation {V} realizations x {tcfg.val_duration()} s; "
-            "measuring Table 2 reference scales on " + (f"the first {V - K} of them, unstratified" if K else "them"))
+            "measuring Table 2 reference scales on "
+            + (f"the first {V - K} realizations of the validation stream, unstratified" if K else "them"))
     ref_scale = None if ob["ref_scale"] == "auto" else np.broadcast_to(np.asarray(ob["ref_scale"], float), (n,))
     sat_ref = None if ob["sat_ref"] == "auto" else float(ob["sat_ref"])
     refs = auto_refs(problem, theta0, params_v, keys_v, ref_scale, sat_ref)
