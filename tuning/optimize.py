@@ -177,7 +177,7 @@ def _summaries(losses, aux, spec, weights=None):
     rms = np.asarray(aux["rms_e1_late"])
     sat = np.asarray(aux["sat_fraction"])
     out = {"objective": float(np.sum(np.where(ok, w * losses, 0.0)))}
-    if weights is None:
+    if weights is None:  # plain means, not weights of 1/R: bitwise the numbers of earlier runs
         out.update({
             "rms_e1_late": (rms[good].mean(axis=0) if good.any() else np.full(rms.shape[1:], np.nan)).tolist(),
             "sat_fraction": (sat[good].mean(axis=0) if good.any() else np.full(sat.shape[1:], np.nan)).tolist(),
