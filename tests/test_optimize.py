@@ -80,6 +80,7 @@ def test_a_stratified_validation_weights_its_means_and_rates():
     with pytest.raises(ValueError, match=r"weights of shape \(4,\) for 5 validation realizations"):
         opt._summaries(losses, aux, spec, p[:4])
 
+
 def test_realization_clip_caps_an_exploding_gradient_at_a_multiple_of_the_median():
     g = {"a": jnp.asarray([[3.0, 4.0], [0.6, 0.8], [1e5, 0.0], [np.nan, 1.0], [1.2, 1.6]]),
          "b": jnp.asarray([0.0, 0.0, 0.0, 0.0, 0.0])}

@@ -111,7 +111,6 @@ def test_validation_judges_gains_on_its_own_horizon_with_its_own_scales():
     assert sc.setup.fingerprint != st.fingerprint
 
 
-
 def test_a_stratified_validation_draws_both_strata_and_keeps_the_training_path():
     """[validation] beyond_capacity = K of n: the validation realizations are the first n - K
     within force capacity over the validation's late window and the first K beyond it, each
@@ -146,6 +145,7 @@ def test_a_stratified_validation_draws_both_strata_and_keeps_the_training_path()
     assert v["rms_e1_late"] != opt.validate(st.val_problem, strat.theta0, st.params_v, st.keys_v,
                                             st.val_refs)["rms_e1_late"]  # the weights matter
     assert st.fingerprint != plain.setup.fingerprint
+
 
 def test_tune_resumed_after_a_crash_writes_the_files_of_an_uninterrupted_run(tmp_path, monkeypatch):
     """`hydrojax tune --resume` (the whole run, not only the training loop): a run that

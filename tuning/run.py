@@ -172,9 +172,9 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
         return within_capacity(dist, cfg_t, seed, count, max_ratio, *window, controller)
 
     K = tcfg["validation"]["beyond_capacity"]
-    # The training normalizers come from the first n - beyond_capacity realizations of the
-    # validation stream, as many as the within stratum: a stratified validation of n + K
-    # with K beyond changes what chooses the gains, not the training path of a plain one of n.
+    # The training normalizers come from the first V - K realizations of the validation
+    # stream (K = beyond_capacity), as many as the within stratum: a stratified validation
+    # of m + K changes what chooses the gains, not the training path of a plain one of m.
     params_v, keys_v = draw(dist, cfg_t, seeds["validation"], indices(seeds["validation"], V - K), controller)
     theta0 = space.init_theta(cfg_t.dtype)
     if log:
