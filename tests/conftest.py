@@ -1,19 +1,41 @@
 """Test defaults as in diffrax: float64 and strict dtype promotion.
 
 float32 behaviour is tested explicitly (tests that build float32 Params)."""
+import os
+
 import jax
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
+# pyproject's addopts run the suite on two pytest-xdist workers, one test file per worker
+# at a time (``--dist loadfile``: a file's module fixtures, most of them compiled closed
+# loops, are built once). PYTEST_XDIST_WORKER is set in a worker, unset in a plain run
+# (``-n 0`` or ``-p no:xdist``).
+_IN_XDIST_WORKER = "PYTEST_XDIST_WORKER" in os.environ
+
+
+def _module_of(item):
+    return getattr(item, "module", None)
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """Under xdist, the files whose tests start work beside the others (``start_beside_tests``:
+    the notebooks' kernels) go first, so that the worker given them starts that work at
+    once rather than last. Every worker collects and reorders alike (xdist checks that)."""
+    if _IN_XDIST_WORKER:
+        items.sort(key=lambda i: not hasattr(_module_of(i), "start_beside_tests"))  # stable
+
 
 def pytest_collection_finish(session):
-    """Once the selection is known, start what a test module runs beside the others
-    (``start_beside_tests(items)``: the notebooks' kernels, tests/test_notebooks.py)."""
-    if session.config.option.collectonly:
+    """In a plain run, once the selection is known, start what a test module runs beside
+    the others (``start_beside_tests(items)``: the notebooks' kernels, tests/test_notebooks.py).
+    Under xdist every worker collects every test but runs only some, so nothing is started
+    here: the module's own fixture starts it in the worker that runs it (first, above)."""
+    if session.config.option.collectonly or _IN_XDIST_WORKER:
         return
-    modules = {id(m): m for m in (getattr(i, "module", None) for i in session.items) if m is not None}
+    modules = {id(m): m for m in (_module_of(i) for i in session.items) if m is not None}
     for mod in modules.values():
         start = getattr(mod, "start_beside_tests", None)
         if start is not None:
-            start([i for i in session.items if getattr(i, "module", None) is mod])
+            start([i for i in session.items if _module_of(i) is mod])
