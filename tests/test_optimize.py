@@ -154,6 +154,21 @@ def test_gradient_matches_central_finite_differences(tiny):
         assert min(errs) <= 1e-4 * abs(ad) + 1e-7 * gnorm, (names[int(np.argmax(np.abs(d)))], ad, errs)
 
 
+def test_one_pass_gives_the_normalizers_and_the_validation_of_two(tiny):
+    """auto_refs_and_validate (what ``build`` runs on the validation horizon) equals
+    auto_refs then validate with those refs, bitwise, plain and weighted; and the refs
+    matter there (unit refs give another objective), so the losses were normalized again."""
+    t = tiny
+    refs = opt.auto_refs(t.prob, t.theta0, t.params_b, t.keys)
+    for w in (None, np.array([0.25, 0.75])):
+        got_refs, got = opt.auto_refs_and_validate(t.prob, t.theta0, t.params_b, t.keys, weights=w)
+        for a, b in zip(jax.tree_util.tree_leaves(got_refs), jax.tree_util.tree_leaves(refs)):
+            np.testing.assert_array_equal(a, b)
+        assert got == opt.validate(t.prob, t.theta0, t.params_b, t.keys, refs, w)
+    unit = opt.validate(t.prob, t.theta0, t.params_b, t.keys, ob.unit_refs(2))
+    assert abs(unit["objective"] - got["objective"]) > 0.1 * abs(got["objective"])
+
+
 def test_gradient_with_and_without_checkpointing_agree(tiny):  # a second gradient compile (~30 s)
     t = tiny
     _, _, info = t.update(t.theta0, t.state0, t.params_b, t.keys, t.refs)

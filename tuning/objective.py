@@ -47,7 +47,7 @@ import jax
 import jax.numpy as jnp
 
 __all__ = ["TRANSFORMS", "LOGRATIO_FLOOR", "ObjectiveSpec", "Refs", "Acc", "init_acc", "make_extra_fn",
-           "realization_loss", "is_lost", "is_failed",
+           "realization_loss", "loss_from_raw", "is_lost", "is_failed",
            "aggregate_weights", "unit_refs", "cvar_numpy"]
 
 TRANSFORMS = ("none", "log", "logratio")
@@ -180,6 +180,13 @@ def realization_loss(spec: ObjectiveSpec, refs: Refs, acc: Acc, failed):
     (through a trajectory that broke or left the workspace) is not used.
     """
     raw = raw_terms(spec, acc)
+    excluded = is_failed(acc, failed) | is_lost(spec, acc)
+    return loss_from_raw(spec, refs, raw, excluded), raw, excluded
+
+
+def loss_from_raw(spec: ObjectiveSpec, refs: Refs, raw: dict, excluded):
+    """The loss ``realization_loss`` gives a realization with these raw terms and
+    ``excluded`` flag: the same run normalized by other ``refs`` without running it again."""
     dtype = raw["track"].dtype
     w = jnp.asarray(spec.joint_weights, dtype)
     t = raw["track"] / refs.track
@@ -195,9 +202,7 @@ def realization_loss(spec: ObjectiveSpec, refs: Refs, acc: Acc, failed):
         loss = loss + spec.lambda_effort * jnp.mean(raw["effort"]) / refs.effort
     if spec.lambda_chatter:
         loss = loss + spec.lambda_chatter * jnp.mean(raw["chatter"]) / refs.chatter
-    excluded = is_failed(acc, failed) | is_lost(spec, acc)
-    loss = jnp.where(excluded, jnp.asarray(spec.fail_penalty, dtype), loss)
-    return loss, raw, excluded
+    return jnp.where(excluded, jnp.asarray(spec.fail_penalty, dtype), loss)
 
 
 def aggregate_weights(spec: ObjectiveSpec, losses, ok):

@@ -26,6 +26,7 @@ continues from it and ends with bitwise the result of an uninterrupted run.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import time
@@ -40,12 +41,13 @@ import optax
 from hydrojax import io, numerics
 from hydrojax.simulation import shard_batched
 
-from .objective import Refs, aggregate_weights, unit_refs
+from .objective import Refs, aggregate_weights, loss_from_raw, unit_refs
 from .problem import Problem
 from .space import tree_where
 
 __all__ = ["OptimizerConfig", "make_optimizer", "make_update", "TrainSetup", "TrainResult", "train",
-           "validate", "validate_many", "validation_score", "VAL_METRICS", "auto_refs", "CHECKPOINT_NAME"]
+           "validate", "validate_many", "validation_score", "VAL_METRICS", "auto_refs",
+           "auto_refs_and_validate", "CHECKPOINT_NAME"]
 
 CHECKPOINT_NAME = "checkpoint.npz"
 
@@ -218,9 +220,28 @@ def auto_refs(problem: Problem, theta0, params_v, keys_v, track_scale=None, sat_
     sat_ref: a number to use instead of the measured saturation term.
     A term that is 0 for theta0 (e.g. no saturation at all) is normalized by 1.
     """
-    n = problem.cfg.n_joints
-    dtype = problem.dtype
-    _, aux = problem.forward_fn()(theta0, params_v, keys_v, unit_refs(n, dtype))
+    return _refs_from_pass(_unit_pass(problem, theta0, params_v, keys_v), problem.dtype, track_scale, sat_ref)
+
+
+def auto_refs_and_validate(problem: Problem, theta0, params_v, keys_v, track_scale=None, sat_ref=None,
+                           weights=None) -> tuple[Refs, dict]:
+    """(``auto_refs(...)``, ``validate(problem, theta0, params_v, keys_v, those refs, weights)``)
+    from one forward pass: the metrics do not depend on the normalizers, and the losses
+    are the pass's raw terms normalized again (``loss_from_raw``, the arithmetic of the
+    loop's own loss: bitwise the same validation, ``tests/test_optimize.py``)."""
+    aux = _unit_pass(problem, theta0, params_v, keys_v)
+    refs = _refs_from_pass(aux, problem.dtype, track_scale, sat_ref)
+    renormalize = jax.jit(jax.vmap(functools.partial(loss_from_raw, problem.spec), in_axes=(None, 0, 0)))
+    losses = renormalize(refs, aux["raw"], aux["excluded"])
+    return refs, _summaries(losses, {k: v for k, v in aux.items() if k != "raw"}, problem.spec, weights)
+
+
+def _unit_pass(problem: Problem, theta0, params_v, keys_v) -> dict:
+    """The forward pass's aux (raw terms, flags, metrics) with every normalizer 1."""
+    return problem.forward_fn()(theta0, params_v, keys_v, unit_refs(problem.cfg.n_joints, problem.dtype))[1]
+
+
+def _refs_from_pass(aux, dtype, track_scale, sat_ref) -> Refs:
     good = ~np.asarray(aux["excluded"])
     if not good.any():
         raise RuntimeError("every validation realization fails or loses the arm with the starting gains: "

@@ -39,8 +39,8 @@ from . import evaluate as ev
 from . import report as rp
 from .config import TuningConfig
 from .objective import ObjectiveSpec
-from .optimize import (CHECKPOINT_NAME, OptimizerConfig, TrainSetup, _cached_update, auto_refs, checkpoint_setup,
-                       fingerprint, make_optimizer, train, validate)
+from .optimize import (CHECKPOINT_NAME, OptimizerConfig, TrainSetup, _cached_update, auto_refs, auto_refs_and_validate,
+                       checkpoint_setup, fingerprint, make_optimizer, train, validate)
 from .problem import make_problem
 from .realizations import capacity_strata, draw, noise_enabled, resolve, within_capacity
 from .space import THETA_MEANING, make_space
@@ -199,12 +199,17 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
     # its own normalizers (each term 1 for Table 2 there): the gradient sees
     # short horizons, the gains are judged on the long one.
     val_problem = horizon_problem(problem, tcfg.val_duration())
-    val_refs = refs if val_problem is problem else auto_refs(val_problem, theta0, params_v, keys_v, ref_scale,
-                                                             sat_ref)
     metric = tcfg["validation"]["metric"]
     # 'rms_e1_late' scores against Table 2's own validation metrics
-    val_ref = None if metric == "objective" else validate(val_problem, theta0, params_v, keys_v, val_refs,
-                                                          val_weights)
+    if val_problem is problem:
+        val_refs = refs
+        val_ref = None if metric == "objective" else validate(val_problem, theta0, params_v, keys_v, val_refs,
+                                                              val_weights)
+    elif metric == "objective":
+        val_refs, val_ref = auto_refs(val_problem, theta0, params_v, keys_v, ref_scale, sat_ref), None
+    else:  # one pass of Table 2 on the validation horizon gives its normalizers and its validation
+        val_refs, val_ref = auto_refs_and_validate(val_problem, theta0, params_v, keys_v, ref_scale, sat_ref,
+                                                   val_weights)
     train_idx = [np.zeros(0, np.int64)]  # the screened list so far (it only grows)
 
     def draw_batch(i):
