@@ -10,8 +10,7 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 # pyproject's addopts run the suite on two pytest-xdist workers, one test file per worker
 # at a time (``--dist loadfile``: a file's module fixtures, most of them compiled closed
-# loops, are built once). PYTEST_XDIST_WORKER is set in a worker, unset in a plain run
-# (``-n 0`` or ``-p no:xdist``).
+# loops, are built once). PYTEST_XDIST_WORKER is set in a worker, unset in a plain run (``-n 0``).
 _IN_XDIST_WORKER = "PYTEST_XDIST_WORKER" in os.environ
 
 
