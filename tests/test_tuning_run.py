@@ -94,6 +94,13 @@ def test_validation_judges_gains_on_its_own_horizon_with_its_own_scales():
     # duration 0 = the training horizon: no second problem; another horizon, another fingerprint
     same = build(cfg, load_tuning(overrides={**over, "validation": {**over["validation"], "duration": 0.0}}))
     assert same.setup.val_problem is None and same.setup.val_refs is None
+    # ... scored on the held-out metric there, the normalizers' one pass is Table 2's validation
+    one = build(cfg, load_tuning(overrides={**over, "validation": {**over["validation"], "duration": 0.0,
+                                                                   "metric": "rms_e1_late"}}))
+    so = one.setup
+    assert so.val_ref == opt.validate(one.problem, one.theta0, so.params_v, so.keys_v, so.refs)
+    assert so.validate_start(one.theta0)["score"] == pytest.approx(
+        1.0 + 10.0 * (so.val_ref["failure_rate"] + so.val_ref["lost_rate"]), rel=1e-12)
     assert same.setup.fingerprint != st.fingerprint
     # [tuning] max_capacity_ratio: training and validation only on realizations the arm can
     # track, screened over [startup, longest horizon]; held-out realizations are not screened

@@ -184,7 +184,18 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
             + (f"the first {V - K} realizations of the validation stream, unstratified" if K else "them"))
     ref_scale = None if ob["ref_scale"] == "auto" else np.broadcast_to(np.asarray(ob["ref_scale"], float), (n,))
     sat_ref = None if ob["sat_ref"] == "auto" else float(ob["sat_ref"])
-    refs = auto_refs(problem, theta0, params_v, keys_v, ref_scale, sat_ref)
+    # Validation picks the best gains (and stops early) on its own horizon, with
+    # its own normalizers (each term 1 for Table 2 there): the gradient sees
+    # short horizons, the gains are judged on the long one.
+    val_problem = horizon_problem(problem, tcfg.val_duration())
+    metric = tcfg["validation"]["metric"]
+    # 'rms_e1_late' scores against Table 2's own validation metrics; validated on the
+    # training horizon itself and unstratified, the normalizers' pass is that validation
+    one_pass = val_problem is problem and not K and metric != "objective"
+    if one_pass:
+        refs, val_ref = auto_refs_and_validate(problem, theta0, params_v, keys_v, ref_scale, sat_ref)
+    else:
+        refs = auto_refs(problem, theta0, params_v, keys_v, ref_scale, sat_ref)
     val_weights = None
     if K:
         # strata on the late window of the validation horizon, the window of rms_e1_late and
@@ -195,16 +206,11 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
         if log:
             log(f"validation stratified on force capacity over [{late[0]}, {late[1]}] s: {V - K} realizations "
                 f"within, {K} beyond ({100 * share:.1f} % of the distribution), each stratum weighted by its share")
-    # Validation picks the best gains (and stops early) on its own horizon, with
-    # its own normalizers (each term 1 for Table 2 there): the gradient sees
-    # short horizons, the gains are judged on the long one.
-    val_problem = horizon_problem(problem, tcfg.val_duration())
-    metric = tcfg["validation"]["metric"]
-    # 'rms_e1_late' scores against Table 2's own validation metrics
     if val_problem is problem:
         val_refs = refs
-        val_ref = None if metric == "objective" else validate(val_problem, theta0, params_v, keys_v, val_refs,
-                                                              val_weights)
+        if not one_pass:
+            val_ref = None if metric == "objective" else validate(val_problem, theta0, params_v, keys_v, val_refs,
+                                                                  val_weights)
     elif metric == "objective":
         val_refs, val_ref = auto_refs(val_problem, theta0, params_v, keys_v, ref_scale, sat_ref), None
     else:  # one pass of Table 2 on the validation horizon gives its normalizers and its validation
