@@ -396,7 +396,9 @@ def run(params: Params, cfg: SimConfig, key, x0: Optional[ClosedLoopState] = Non
         extra_init=None, extra_fn: Optional[Callable] = None) -> RunResult:
     """Simulate one realization for ``cfg.n_steps`` steps.
 
-    ``key`` draws the measurement noise.  ``extra_fn(params, k, t, x, aux,
+    ``key`` draws the measurement noise.  ``x0`` (optional) is the initial
+    ClosedLoopState instead of MODEL.md 1.7's (chambers balancing gravity at
+    q0, controller states from the step-0 measurements).  ``extra_fn(params, k, t, x, aux,
     acc) -> acc`` (with initial value ``extra_init``) adds a user accumulator
     to the carry, e.g. a tuning cost.  Records (if ``cfg.record``) are taken
     at k = 0, R, 2R, ... and at the final step N, in ``RECORD_FIELDS``.

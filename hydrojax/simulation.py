@@ -28,7 +28,18 @@ TARGET_CHUNK_STEPS = 10_000  # steps per jitted call: progress granularity vs ca
 
 @dataclasses.dataclass(frozen=True)
 class Result:
-    """One realization's run: records (numpy, time first), metrics (json-ready), and provenance."""
+    """One realization's run: records (numpy, time first), metrics (json-ready), and provenance.
+
+    controller: "C1", "C2" or "C3".
+    records: the recorded trajectory, or None when nothing was recorded: ``t`` (T,) [s]
+        and, each (T, n) (time, joint), ``q`` [rad], ``qdot`` [rad/s], ``Pa``, ``Pb``
+        [Pa], ``q_d`` [rad], ``e1`` = q - q_d [rad], ``tau`` (computed) and ``usat``
+        (applied) valve inputs [V], the observer states and network outputs
+        (``closed_loop.RECORD_FIELDS``); T = ceil(N / K) + 1 for N steps recorded every K.
+    metrics: the content of metrics.json (README, ``simulate``): per-joint lists and scalars.
+    config: the resolved Config that made the run (``write_result`` saves it).
+    seed: the noise seed ([sim] seed).
+    """
 
     controller: str
     records: Optional[dict]
@@ -140,6 +151,11 @@ def run_batch(params_b, cfg: cl.SimConfig, keys, progress: bool | str = False,
               chunk_steps: int = TARGET_CHUNK_STEPS) -> cl.RunResult:
     """Run a batch of realizations (leading axis of ``params_b`` and ``keys``).
 
+    params_b: Params with a leading (B,) axis on every leaf (``stack_params``).
+    keys: (B, 2) uint32 PRNG keys (``jax.random.PRNGKey`` stacked), realization b's noise.
+    chunk_steps: at most this many steps per jitted call (a whole number of record
+        blocks): the granularity of the progress bar and of moving records to the host.
+
     Returns the batched ``RunResult`` as numpy arrays.  Records of a chunk are
     moved to host memory as it finishes.  ``progress`` shows a tqdm bar
     (a string sets its label).  With several local devices the batch is
@@ -221,7 +237,12 @@ def compare(config: Config | str | None = None, controllers: Sequence[str] = ("C
             seed: Optional[int] = None, progress: bool = False, **sim) -> dict[str, Result]:
     """Run several controllers on the same scenario and the same noise draw, in one batch.
 
+    config: a Config, the path of a TOML file (``load_config``), or None (MODEL.md's defaults).
+    controllers: names among "C1", "C2", "C3" (or one string "C1,C3").
+    seed: the noise seed, overriding ``[sim] seed``.
+    progress: show a progress bar.
     ``sim`` overrides ``[sim]`` keys (duration, dt, noise, record_every, ...).
+    Returns ``{controller: Result}``.  Raises ConfigError for bad input, before compiling.
     The variant is data, so the step is compiled once for all controllers.
     """
     if isinstance(controllers, str):  # "C1,C3" as on the command line
@@ -248,7 +269,8 @@ def simulate(config: Config | str | None = None, controller: Optional[str] = Non
              seed: Optional[int] = None, progress: bool = False, **sim) -> Result:
     """Simulate one controller (default: the config's [sim] controller) on one realization.
 
-    See ``compare`` for the other arguments.
+    ``config``, ``seed``, ``progress`` and the ``[sim]`` overrides are ``compare``'s.
+    Returns a ``Result``.
     """
     if controller is not None:
         sim = dict(sim, controller=controller)

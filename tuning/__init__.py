@@ -18,8 +18,9 @@ Modules: ``space`` (the log-space box and theta <-> Gains), ``objective``
 forward and gradient functions), ``optimize`` (the jitted update, the loop,
 checkpoints), ``baselines`` (random search, CEM), ``realizations`` (the one
 seam to the Monte Carlo distribution), ``evaluate``, ``report``, ``run``
-(the whole ``hydrojax tune``), ``config`` (the tuning TOML), ``measure``
-(gradient time and memory against horizon and batch).
+(the whole ``hydrojax tune``), ``config`` (the tuning TOML), ``cli`` (the
+``hydrojax tune`` command), ``measure`` (gradient time and memory against
+horizon and batch), ``compare`` (two held-out sweeps side by side).
 """
 from .config import TuningConfig, load_tuning
 from .objective import ObjectiveSpec, Refs

@@ -13,6 +13,8 @@ held-out evaluation, files.
   heldout.npz        per-realization held-out metrics of every gain set
   tracking.npz       the trajectories tracking.png draws (``table2_*``, ``tuned_*``)
   summary.json       everything in report.md as data
+  cost.json          one gradient's measured cost in forward runs, the baselines' budget
+                     (measured once: a resumed run uses it again)
   report.md          the comparison, the measured gradient cost, the commands
   loss.png, tracking.png, cdf_rms_e1_late.png
 """
@@ -320,8 +322,17 @@ def _stats_and_metrics(ctx, gainsets: dict, n_eval: int, eval_problem, log):
 
 
 def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progress: bool = True,
-         log: Optional[Callable] = None, command: Optional[str] = None, config_path: Optional[str] = None) -> dict:
-    """The full run (see the module docstring).  Returns summary.json's content."""
+         log: Optional[Callable] = None, command: Optional[str] = None) -> dict:
+    """The full run, writing the files of the module docstring into ``out_dir``.
+
+    cfg: the simulation Config whose scenario is tuned (``--config``); tcfg: the
+    tuning config (``load_tuning``).  resume: continue from ``out_dir``'s checkpoint
+    (refused, before anything is compiled, if it was made by another setup) and end
+    with the uninterrupted run's result.  progress: the training's progress bar.
+    log: called with one line of text per stage (the command prints them).
+    command: the command line recorded in the files' headers (None from Python).
+    Returns summary.json's content.
+    """
     out = io.check_out_dir(out_dir, command="tune")
     if resume:  # a checkpoint of another setup is refused before anything is drawn or compiled
         check_resumable(out / CHECKPOINT_NAME, cfg, tcfg)
