@@ -58,6 +58,8 @@ import sys
 from pathlib import Path
 from typing import Mapping, Optional, Sequence
 
+from hydrojax import io
+
 __all__ = ["main", "build_parser", "ArgumentParser", "add_sim_options", "config_from_args", "format_metrics_table",
            "paper_claim", "CLIError", "PLUGINS", "SIM_OPTIONS"]
 
@@ -211,7 +213,6 @@ _FOOTNOTE = ("e1 = q - q_d (true angle, not measured). 'second half': t >= durat
 
 def _simulate(args) -> int:
     import hydrojax as hj
-    from hydrojax import io
 
     cfg = config_from_args(args)
     io.check_out_dir(args.out, command="simulate")
@@ -226,7 +227,7 @@ def _simulate(args) -> int:
 
 def _compare(args) -> int:
     import hydrojax as hj
-    from hydrojax import io, plots
+    from hydrojax import plots
 
     cfg = config_from_args(args, defaults={"record_every": COMPARE_RECORD_EVERY})
     out = io.check_out_dir(args.out, command="compare")
@@ -320,7 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "OUT/trajectory.npz, OUT/metrics.json and OUT/config.toml "
                                    "(which repeats the run exactly).")
     add_sim_options(p)
-    p.add_argument("--out", metavar="DIR", type=Path, required=True, help="output folder")
+    p.add_argument("--out", metavar="DIR", type=io.folder_arg, required=True, help="output folder")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_simulate)
 
@@ -331,7 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    f"Records every {COMPARE_RECORD_EVERY} steps unless the config or "
                                    "--record-every says otherwise.")
     add_sim_options(p, ("duration", "dt", "seed", "noise", "record_every", "dtype"))
-    p.add_argument("--out", metavar="DIR", type=Path, default=Path("results/compare"),
+    p.add_argument("--out", metavar="DIR", type=io.folder_arg, default=Path("results/compare"),
                    help="output folder (default: results/compare)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_compare)

@@ -65,12 +65,59 @@ def _shape_of(kind, n):
     return () if kind == "scalar" else (n,) if kind == "joint" else (kind,)
 
 
+# The step counter k is int32 in the scan carry (and on every device): more steps would wrap it.
+MAX_STEPS = 2 ** 31 - 1
+
+
 def whole_steps(duration: float, dt: float):
     """``duration / dt`` as a whole number of steps, or None where it falls between steps
-    (1e-9 relative: 20 s / 1e-4 s is 200000.00000000003 in floating point)."""
+    (1e-9 relative: 20 s / 1e-4 s is 200000.00000000003 in floating point) or is not finite."""
     steps = duration / dt
+    if not math.isfinite(steps):
+        return None
     n = round(steps)
     return n if abs(steps - n) <= 1e-9 * max(1.0, steps) else None
+
+
+def check_step_count(where: str, duration: float, dt: float) -> None:
+    """Refuse a horizon of more than MAX_STEPS steps (ConfigError naming ``where``)."""
+    steps = duration / dt
+    if not steps <= MAX_STEPS:  # also inf and nan
+        raise ConfigError(f"{where} = {duration:g} s is {steps:.6g} steps of dt = {dt:g} s; expected at most "
+                          f"2^31 - 1 = {MAX_STEPS} steps (the step counter is int32): a shorter horizon "
+                          "or a larger dt")
+
+
+def read_toml(path, what: str) -> dict:
+    """The table of the TOML file at ``path``; ConfigError naming ``what`` ("config file", ...)
+    for a folder, a missing file, or a file that is not TOML (with its line and column)."""
+    p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"{what} {str(p)!r} is a folder; expected a TOML file")
+    if not p.is_file():
+        raise ConfigError(f"{what} {str(p)!r} does not exist")
+    try:
+        return tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{what} {str(p)!r} is not valid TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{what} {str(p)!r} is not a text file (TOML is UTF-8)") from None
+
+
+def check_controllers(controllers, option: str = "--controller") -> tuple:
+    """Controller names ("C1,C3" or a sequence) as a tuple: each known, none empty or twice."""
+    if isinstance(controllers, str):
+        controllers = tuple(c.strip() for c in controllers.split(","))
+    controllers = tuple(controllers)
+    if not controllers:
+        raise ConfigError(f"{option} needs at least one of {', '.join(CONTROLLERS)}")
+    for c in controllers:
+        if c not in CONTROLLERS:
+            what = "has an empty name" if c == "" else f"{c!r} is unknown"
+            raise ConfigError(f"{option} {what}; allowed: {', '.join(CONTROLLERS)}, comma separated")
+    if len(set(controllers)) != len(controllers):
+        raise ConfigError(f"{option} lists a controller twice: {','.join(controllers)}")
+    return controllers
 
 
 def is_number(v) -> bool:
@@ -93,6 +140,8 @@ def _coerce(section: str, key: str, value, kind, n: int) -> np.ndarray:
     # TOML's true/false would pass as 1.0/0.0: a gain or a constant is never a switch.
     if isinstance(value, bool) or (isinstance(value, (list, tuple)) and any(isinstance(v, bool) for v in value)):
         raise ConfigError(f"{where} = {value!r}: expected a number or a list of numbers, not true/false")
+    if any(v is None for v in scalar_leaves(value)):  # np.asarray would read None as nan
+        raise ConfigError(f"{where} = {value!r}: expected a number or a list of numbers, not None")
     if any(isinstance(v, (str, bytes)) for v in scalar_leaves(value)):  # np.asarray would parse "90"
         raise ConfigError(f"{where} = {value!r}: expected a number or a list of numbers, not a string")
     try:
@@ -213,7 +262,7 @@ class Config:
         code = int(plant_failure(arm, p, PlantState(q=q0, qdot=qdot0, Pa=Pa, Pb=Pb)))
         if code:
             f = lambda a: "[" + ", ".join(f"{float(x):.4g}" for x in np.ravel(a)) + "]"  # noqa: E731
-            bound = {2: f" [Pr, Ps] = [{float(p.Pr):.4g}, {float(p.Ps):.4g}] Pa",
+            bound = {2: f" = [{float(p.Pr):.4g}, {float(p.Ps):.4g}] Pa",
                      4: f" (|qdot0| must be < {QDOT_MAX:g} rad/s)"}.get(code, "")
             raise ConfigError(
                 f"[scenario] q0 = {f(q0)} rad, qdot0 = {f(qdot0)} rad/s: the initial state (MODEL.md 1.7, "
@@ -287,6 +336,8 @@ def _apply(base: Config, table: Mapping[str, Mapping[str, Any]]) -> Config:
         if key not in SIM_DEFAULTS:
             raise ConfigError(f"unknown key [sim] {key}{did_you_mean(key, SIM_DEFAULTS)}; allowed: {', '.join(SIM_DEFAULTS)}")
         typ = _SIM_TYPES[key]
+        if isinstance(value, np.generic) and np.ndim(value) == 0:  # np.float32(0.5) from Python
+            value = value.item()
         if typ is bool and not isinstance(value, bool):
             raise ConfigError(f"[sim] {key} = {value!r}: expected true or false")
         if typ is str and not isinstance(value, str):
@@ -342,6 +393,7 @@ def _validate(cfg: Config) -> None:
         raise ConfigError(f"[sim] dt = {s['dt']!r}: must be > 0")
     if not (s["duration"] > 0 and math.isfinite(s["duration"])):
         raise ConfigError(f"[sim] duration = {s['duration']!r}: must be > 0")
+    check_step_count("[sim] duration", s["duration"], s["dt"])
     steps = s["duration"] / s["dt"]
     if not whole_steps(s["duration"], s["dt"]):  # None, or 0 steps
         raise ConfigError(f"[sim] duration = {s['duration']} is not a whole number of steps of "
@@ -387,16 +439,7 @@ def load_config(path: str | Path | None = None, overrides: Mapping[str, Mapping[
     """Defaults, then the TOML file at ``path``, then ``overrides`` (same layout)."""
     cfg = base if base is not None else default_config()
     if path is not None:
-        p = Path(path)
-        if p.is_dir():
-            raise ConfigError(f"config file {str(p)!r} is a folder; expected a TOML file")
-        if not p.is_file():
-            raise ConfigError(f"config file {str(p)!r} does not exist")
-        with open(p, "rb") as f:
-            try:
-                table = tomllib.load(f)
-            except tomllib.TOMLDecodeError as exc:
-                raise ConfigError(f"config file {str(p)!r} is not valid TOML: {exc}") from None
+        table = read_toml(path, "config file")
         # the arm goes first, so per-joint defaults match its n
         if isinstance(table.get("sim"), Mapping) and "arm" in table["sim"]:
             cfg = _apply(cfg, {"sim": {"arm": table["sim"]["arm"]}})

@@ -99,7 +99,7 @@ import jax.numpy as jnp
 import numpy as np
 import tomli_w
 
-from .config import Config, ConfigError, did_you_mean
+from .config import Config, ConfigError, did_you_mean, read_toml
 from .params import SCHEMA
 
 __all__ = ["LAWS", "ElementLaw", "Entry", "NoiseSpec", "Distribution", "load_distribution",
@@ -437,11 +437,7 @@ def load_distribution(source: "str | Path | Mapping | Distribution" = "robustnes
             else:
                 raise ConfigError(f"distribution {str(source)!r} is neither a file nor a packaged distribution "
                                   f"(packaged: {', '.join(sorted(known)) or 'none'})")
-        try:
-            table = tomllib.loads(p.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"distribution file {str(p)!r} is not valid TOML: {exc}") from None
-        dist = parse_distribution(table, n, name=p.stem)
+        dist = parse_distribution(read_toml(p, "distribution file"), n, name=p.stem)
     if config is not None:
         dist.check(config)
     return dist

@@ -116,6 +116,14 @@ def out_dir_owner(path) -> str | None:
     return None
 
 
+def folder_arg(text: str) -> Path:
+    """argparse type of ``--out``: a folder name (an empty one would be the current folder)."""
+    if not text.strip():
+        import argparse
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a folder name (created if missing)")
+    return Path(text)
+
+
 def check_out_dir(path, option: str = "--out", command: str | None = None) -> Path:
     """Refuse an output folder that cannot be one, before any work is done.
 
@@ -127,6 +135,8 @@ def check_out_dir(path, option: str = "--out", command: str | None = None) -> Pa
     """
     from .config import ConfigError  # here: config imports the simulator, io must stay light
 
+    if not str(path).strip():  # Path("") is the current folder
+        raise ConfigError(f"{option} {str(path)!r}: expected a folder name (created if missing)")
     path = Path(path)
     for p in (path, *path.parents):
         if p.exists():
@@ -135,6 +145,12 @@ def check_out_dir(path, option: str = "--out", command: str | None = None) -> Pa
                 raise ConfigError(f"{option} {path} {what}; expected a folder (created if missing)")
             if not os.access(p, os.W_OK | os.X_OK):
                 raise ConfigError(f"{option} {path}: {p} is not writable")
+            # os.access trusts the permission bits (always "yes" for root); only making
+            # something there shows that /proc, a read-only mount, ... would refuse it
+            try:
+                os.rmdir(tempfile.mkdtemp(dir=p, prefix=".hydrojax-probe-"))
+            except OSError as exc:
+                raise ConfigError(f"{option} {path}: cannot create anything in {p} ({exc.strerror})") from None
             break
     owner = out_dir_owner(path) if command is not None and path.is_dir() else None
     if owner is not None and owner != command:

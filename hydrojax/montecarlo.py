@@ -90,6 +90,7 @@ __all__ = ["DEFAULT_BLOCK", "METRICS", "JOINT_METRICS", "STATS", "SweepResult", 
 _PLOTS = ("write_plots", "plot_cdf", "plot_sensitivity", "plot_worst")
 
 DEFAULT_BLOCK = 256  # realizations per block (all devices together)
+MAX_REALIZATIONS = 2 ** 32 - 1  # realization indices are uint32 (distributions.realization_keys)
 CHUNK_STEPS = 2000  # target steps per jitted call: progress granularity vs call overhead
 TRACE_EVERY = 100  # steps per record of the re-simulated trajectories
 
@@ -223,22 +224,6 @@ def _resolve_config(config, duration, dtype, seed):
     return cfg
 
 
-def _check_controllers(controllers) -> tuple:
-    from .config import ConfigError
-    from .params import VARIANTS
-    if isinstance(controllers, str):
-        controllers = tuple(c.strip() for c in controllers.split(",") if c.strip())
-    controllers = tuple(controllers)
-    if not controllers:
-        raise ConfigError("--controller needs at least one of " + ", ".join(VARIANTS))
-    for c in controllers:
-        if c not in VARIANTS:
-            raise ConfigError(f"--controller {c!r} is unknown; allowed: {', '.join(VARIANTS)}")
-    if len(set(controllers)) != len(controllers):
-        raise ConfigError(f"--controller lists a controller twice: {','.join(controllers)}")
-    return controllers
-
-
 def _check_pins(pin, dist, n):
     from .config import ConfigError
     out = {}
@@ -364,15 +349,16 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
     import jax
 
     from . import distributions as dd
-    from .config import ConfigError
+    from .config import ConfigError, check_controllers
 
     t_start = time.perf_counter()
     cfg = _resolve_config(config, duration, dtype, seed)
     seed = int(cfg.sim["seed"])  # in [0, 2^31): the config checks it
-    controllers = _check_controllers(controllers)
+    controllers = check_controllers(controllers)
     dist = dd.load_distribution(distribution, cfg)
-    if isinstance(n, bool) or int(n) != n or n < 1:
-        raise ConfigError(f"--n {n!r}: expected a whole number >= 1")
+    if isinstance(n, bool) or int(n) != n or not 1 <= n <= MAX_REALIZATIONS:
+        raise ConfigError(f"--n {n!r}: expected a whole number in [1, 2^32 - 1] (realization i's draw is "
+                          "keyed by (seed, i) with i a uint32)")
     if isinstance(block, bool) or int(block) != block or block < 1:
         raise ConfigError(f"--block {block!r}: expected a whole number >= 1")
     if trace_every is not None and int(trace_every) < 1:
@@ -576,7 +562,8 @@ def resimulate(res: "SweepResult", controller: str, indices, record_every: Optio
     from jax.sharding import NamedSharding, PartitionSpec as P
 
     from . import closed_loop as cl
-    controllers = _check_controllers(controller)
+    from .config import check_controllers
+    controllers = check_controllers(controller)
     c = controllers[0]
     cfg, dist = res.config, res.distribution
     idx = np.asarray(indices, np.int64).reshape(-1)

@@ -226,8 +226,8 @@ def _resolve(config, seed, sim):
     if isinstance(cfg, (str, Path)):
         from .config import load_config
         cfg = load_config(cfg)
-    if seed is not None:
-        sim = dict(sim, seed=int(seed))
+    if seed is not None:  # validated as [sim] seed: a whole number in [0, 2^31)
+        sim = dict(sim, seed=seed)
     cfg = cfg.with_sim(**sim) if sim else cfg
     cfg.check_initial_state()
     return cfg
@@ -245,12 +245,8 @@ def compare(config: Config | str | None = None, controllers: Sequence[str] = ("C
     Returns ``{controller: Result}``.  Raises ConfigError for bad input, before compiling.
     The variant is data, so the step is compiled once for all controllers.
     """
-    if isinstance(controllers, str):  # "C1,C3" as on the command line
-        controllers = tuple(c.strip() for c in controllers.split(","))
-    controllers = tuple(controllers)
-    if not controllers:
-        from .config import ConfigError
-        raise ConfigError("controllers = (): expected at least one of C1, C2, C3")
+    from .config import check_controllers
+    controllers = check_controllers(controllers, "controllers")  # "C1,C3" as on the command line too
     cfg = _resolve(config, seed, sim)
     scfg = cfg.sim_config()
     params_b = stack_params([cfg.params(c) for c in controllers])

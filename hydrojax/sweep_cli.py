@@ -9,6 +9,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from . import io
 from .host import configure_host, device_count
 from .montecarlo import DEFAULT_BLOCK, TRACE_EVERY, SweepError, sweep
 from .sweep_summary import fmt
@@ -33,7 +34,7 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--dtype", choices=("float32", "float64"), default=None, help="floating-point type (default: the config's, float64)")
     p.add_argument("--block", type=int, default=DEFAULT_BLOCK,
                    help=f"realizations per block over all devices (default {DEFAULT_BLOCK}; results do not depend on it)")
-    p.add_argument("--out", required=True, help="output directory (resumes the sweep stored there)")
+    p.add_argument("--out", type=io.folder_arg, required=True, help="output directory (resumes the sweep stored there)")
     p.add_argument("--trace-every", type=int, default=None,
                    help="steps per record of the re-simulated worst/median/failed trajectories "
                         f"(default {TRACE_EVERY}, fewer for short runs)")

@@ -133,6 +133,40 @@ def test_non_numeric_sim_value_is_a_config_error(key, value):
 def test_non_numeric_and_non_finite_gain():
     _raises({"gains": {"k1": "abc"}}, "k1")
     _raises({"gains": {"k1": [math.inf, 1.0]}}, "k1", "finite")
+    _raises({"gains": {"k1": None}}, "k1", "not None")
+    _raises({"gains": {"k1": [None, 1.0]}}, "k1", "not None")
+
+
+@pytest.mark.parametrize("duration,dt", [(5e5, 1e-4), (1e300, 1e-4), (20.0, 1e-320), (1e308, 1e-4)])
+def test_a_horizon_past_the_int32_step_counter_is_refused(duration, dt):
+    """k is int32 in the carry: 2^31 steps or more would wrap it (and the late window
+    with it), and an infinite count is no count: refused, naming the horizon."""
+    _raises({"sim": {"duration": duration, "dt": dt}}, "[sim] duration", "2147483647")
+
+
+def test_the_step_counter_bound_is_inclusive():
+    from hydrojax.config import MAX_STEPS
+    dt = 1e-4
+    hj.default_config().with_sim(duration=MAX_STEPS * dt)  # 2^31 - 1 steps: accepted
+    _raises({"sim": {"duration": (MAX_STEPS + 1) * dt}}, "[sim] duration", "steps")
+
+
+def test_numpy_scalars_are_numbers_in_sim():
+    """Values computed with numpy (a notebook's np.float32, an np.int64 seed) are numbers."""
+    cfg = hj.default_config().with_sim(duration=np.float64(0.5), seed=np.int64(3), record_every=np.int32(10),
+                                       noise=np.bool_(False))
+    assert (cfg.sim["duration"], cfg.sim["seed"], cfg.sim["record_every"], cfg.sim["noise"]) == (0.5, 3, 10, False)
+    assert type(cfg.sim["seed"]) is int and type(cfg.sim["noise"]) is bool
+    _raises({"sim": {"seed": np.float64(1.5)}}, "[sim] seed", "whole number")
+
+
+def test_controller_lists_are_checked_alike():
+    from hydrojax.config import check_controllers
+    assert check_controllers("C1, C3") == ("C1", "C3") and check_controllers(["C2"]) == ("C2",)
+    for bad, needle in (("C1,,C2", "empty name"), ("C1,C1", "twice"), ("", "empty name"), ((), "at least one"),
+                        ("C4", "'C4' is unknown")):
+        with pytest.raises(hj.ConfigError, match=needle):
+            check_controllers(bad)
 
 
 def test_section_must_be_a_table():
@@ -183,6 +217,10 @@ def test_missing_and_malformed_files(tmp_path):
     unknown.write_text("[gains]\nk1 = [90.0, 500.0]\nkk = 1\n")
     with pytest.raises(hj.ConfigError, match="kk"):
         hj.load_config(unknown)
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\xff\xfe\x00[gains]")
+    with pytest.raises(hj.ConfigError, match="not a text file"):
+        hj.load_config(binary)
 
 
 def test_a_refused_edit_leaves_the_config_unchanged():
@@ -391,7 +429,7 @@ def test_an_initial_state_that_fails_at_t0_is_refused_naming_q0(q0, qdot0, reaso
     cfg = hj.default_config().with_values({"scenario": {"q0": q0, "qdot0": qdot0}})
     with pytest.raises(hj.ConfigError, match=r"\[scenario\] q0") as e:
         cfg.check_initial_state()
-    assert reason in str(e.value)
+    assert reason in str(e.value) and str(e.value).count("[Pr, Ps]") <= 1
     x0 = cl.init_state(cfg.params("C1"), cfg.sim_config(), jax.random.PRNGKey(0))
     assert cl.FAIL_REASONS[int(cl._check(cfg.params("C1"), cfg.sim_config(), x0))].startswith(reason)
     with pytest.raises(hj.ConfigError, match=r"\[scenario\] q0"):  # before compiling anything

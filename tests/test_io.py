@@ -3,6 +3,7 @@ a half-written one; no temp file is left behind; results are ordinary files (uma
 an output folder that cannot be written is refused naming the option."""
 import os
 import stat
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -67,6 +68,39 @@ def test_an_out_folder_that_cannot_be_written_is_refused_naming_the_option(tmp_p
     finally:
         ro.chmod(0o700)
     assert io.check_out_dir(ro / "new") == ro / "new" and not (ro / "new").exists()
+
+
+def test_an_out_folder_nothing_can_be_made_in_is_refused_before_any_work(tmp_path, monkeypatch):
+    """Permission bits are not the whole story (root passes os.access for /proc, a
+    read-only mount): the check makes, and removes, a folder where the results would go."""
+    import errno
+    import tempfile
+
+    made = []
+
+    def mkdtemp(dir=None, prefix=None, **kw):
+        made.append((dir, prefix))
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS))
+
+    monkeypatch.setattr(tempfile, "mkdtemp", mkdtemp)
+    with pytest.raises(hj.ConfigError, match=r"--out .*ro_mount/new: cannot create anything in .*ro_mount "
+                                             r"\(Read-only file system\)"):
+        (tmp_path / "ro_mount").mkdir()
+        io.check_out_dir(tmp_path / "ro_mount" / "new")
+    assert made == [(tmp_path / "ro_mount", ".hydrojax-probe-")]
+    monkeypatch.undo()
+    assert io.check_out_dir(tmp_path / "ro_mount" / "new") == tmp_path / "ro_mount" / "new"
+    assert list((tmp_path / "ro_mount").iterdir()) == []  # the probe leaves nothing behind
+
+
+def test_an_empty_out_is_not_the_current_folder():
+    import argparse
+    for empty in ("", "  "):
+        with pytest.raises(hj.ConfigError, match="expected a folder name"):
+            io.check_out_dir(empty)
+        with pytest.raises(argparse.ArgumentTypeError, match="expected a folder name"):
+            io.folder_arg(empty)
+    assert io.folder_arg("runs/a") == Path("runs/a")
 
 
 @pytest.mark.parametrize("owner,marker", [("simulate", "trajectory.npz"), ("compare", "metrics.md"),

@@ -347,7 +347,9 @@ def test_input_errors_are_raised_before_compiling(monkeypatch):
         raise AssertionError("compiled before validating")
 
     monkeypatch.setattr(mc, "_engine", boom)
-    cases = [(dict(controllers="C1,C9"), "C9"), (dict(n=0), "--n"), (dict(block=0), "--block"),
+    cases = [(dict(controllers="C1,C9"), "C9"), (dict(controllers="C1,,C2"), "empty name"), (dict(n=0), "--n"),
+             (dict(n=2 ** 32), r"--n 4294967296: expected a whole number in \[1, 2\^32 - 1\]"),
+             (dict(duration=1e308), r"\[sim\] duration = 1e\+308 s is inf steps"), (dict(block=0), "--block"),
              (dict(distribution={"plant": {"betaa": {"law": "scale", "lo": 0.5, "hi": 2}}}), "betaa"),
              (dict(pin={99: {"beta": 1.0}}), "realization 99"), (dict(pin={0: {"JL": 1.0}}), "'JL'"),
              (dict(distribution="no_such_distribution"), "no_such_distribution")]
@@ -462,11 +464,11 @@ def test_sweep_command_passes_every_option_and_exits_2_on_bad_input(monkeypatch,
             "--trace-every", "7", "--no-traces", "--no-plots", "--overwrite", "--quiet"]
     assert mc.main(argv) == 0
     assert seen[-1] == dict(config="c.toml", distribution="d.toml", controllers="C1,C3", n=12, seed=11, block=6,
-                            out="o", duration=0.5, dtype="float32", progress=False, traces=False, trace_every=7,
+                            out=Path("o"), duration=0.5, dtype="float32", progress=False, traces=False, trace_every=7,
                             plots=False, overwrite=True)
     assert mc.main(["sweep", "--out", "o"]) == 0
     assert seen[-1] == dict(config=None, distribution="robustness", controllers="C1", n=4096, seed=None,
-                            block=mc.DEFAULT_BLOCK, out="o", duration=None, dtype=None, progress=True, traces=True,
+                            block=mc.DEFAULT_BLOCK, out=Path("o"), duration=None, dtype=None, progress=True, traces=True,
                             trace_every=None, plots=True, overwrite=False)
     assert mc.main(["sweep", "-q", "--out", "o"]) == 0  # -q, as simulate, compare and tune take it
     assert seen[-1]["progress"] is False

@@ -229,3 +229,15 @@ def test_compare_names_its_controllers_or_refuses():
         hj.compare(SHORT_CFG, ())
     with pytest.raises(hj.ConfigError, match="C4"):
         hj.compare(SHORT_CFG, "C1,C4")
+    with pytest.raises(hj.ConfigError, match="twice"):  # it would run both and return one
+        hj.compare(SHORT_CFG, ("C1", "C1"))
+    with pytest.raises(hj.ConfigError, match="empty name"):
+        hj.compare(SHORT_CFG, "C1,,C2")
+
+
+@pytest.mark.parametrize("seed,needle", [(1.5, "whole number"), ("7", "expected a number"), (True, "a number"),
+                                         (-1, r"\[0, 2\^31\)")])
+def test_a_seed_argument_is_checked_as_sim_seed_not_coerced(seed, needle):
+    """simulate(seed=1.5) ran seed 1 (int() before the check); the TOML path refused it."""
+    with pytest.raises(hj.ConfigError, match=r"\[sim\] seed .*" + needle):
+        hj.simulate(SHORT_CFG, "C1", seed=seed)

@@ -218,6 +218,10 @@ def test_the_training_window_and_block_fit_the_training_horizon():
                                              r"number in \[1, 40000\]"):
         load_tuning(overrides={"tuning": {"block": 40001}}).check_against(cfg)
     load_tuning(overrides={"tuning": {"block": 40000}}).check_against(cfg)
+    # past the int32 step counter, named as the tuning horizon it is
+    for sec in ("tuning", "validation", "evaluation"):
+        with pytest.raises(hj.ConfigError, match=rf"^\[{sec}\] duration = 1e\+300 s is 1e\+304 steps .*2147483647"):
+            load_tuning(overrides={sec: {"duration": 1e300}}).check_against(cfg)
 
 
 def test_objective_numbers_must_fit_the_sim_dtype():

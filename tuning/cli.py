@@ -24,6 +24,7 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
+from hydrojax import io
 from hydrojax.host import device_count
 
 __all__ = ["add_tune_parser", "handler", "main"]
@@ -52,7 +53,7 @@ def add_tune_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--controller", choices=("C1", "C2", "C3"), default=None, help="controller to tune")
     p.add_argument("--quick", action="store_true", help="the quick preset (minutes; short horizon, small batch)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz")
-    p.add_argument("--out", metavar="DIR", type=Path, required=True, help="output folder")
+    p.add_argument("--out", metavar="DIR", type=io.folder_arg, required=True, help="output folder")
     p.add_argument("--devices", type=device_count, metavar="N", default=None,
                    help="CPU host devices the batches are split over (default: one per core; GPUs are used as "
                         "they are)")

@@ -99,7 +99,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
@@ -107,7 +106,7 @@ from typing import Any, Mapping
 import numpy as np
 import tomli_w
 
-from hydrojax.config import Config, ConfigError, did_you_mean, is_number, whole_steps
+from hydrojax.config import Config, ConfigError, check_step_count, did_you_mean, is_number, read_toml, whole_steps
 
 from .objective import TRANSFORMS
 from .space import DEFAULT_FACTORS, DEFAULT_KEYS
@@ -215,6 +214,7 @@ class TuningConfig:
             d = float(self.table[sec]["duration"])
             if sec != "tuning" and d == 0:  # 0 = the training duration
                 continue
+            check_step_count(f"[{sec}] duration", d, dt)
             if not whole_steps(d, dt):  # None, or 0 steps
                 raise ConfigError(f"[{sec}] duration = {d} s is not a whole number of steps of [sim] dt = {dt} s "
                                   f"({d / dt:.12g} steps); expected a multiple of dt"
@@ -389,16 +389,10 @@ def load_tuning(path: str | Path | None = None, overrides: Mapping | None = None
             raise ConfigError(f"tuning preset {preset!r} is unknown; allowed: {', '.join(PRESETS)}")
         layers.append(preset_path(preset))
     if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"tuning file {str(p)!r} does not exist")
-        layers.append(p)
+        read_toml(path, "tuning file")  # a missing file, a folder: refused before the preset is read
+        layers.append(Path(path))
     for p in layers:
-        try:
-            loaded = tomllib.loads(Path(p).read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"tuning file {str(p)!r} is not valid TOML: {exc}") from None
-        table = _merge(table, loaded)
+        table = _merge(table, read_toml(p, "tuning file"))
     if overrides:
         table = _merge(table, overrides)
     else:
