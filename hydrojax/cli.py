@@ -373,8 +373,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         parser.exit(2, f"{PROG} {args.command}: error: {err}\n")
     except KeyboardInterrupt:
         if argv is None:  # the process itself (the script, python -m hydrojax)
-            _exit_now(130, f"{PROG} {args.command}: interrupted\n")
-        parser.exit(130, f"{PROG} {args.command}: interrupted\n")
+            _exit_now(130, f"\n{PROG} {args.command}: interrupted\n")  # off a progress bar's line
+        parser.exit(130, f"\n{PROG} {args.command}: interrupted\n")
     except OSError as err:
         parser.exit(1, f"{PROG} {args.command}: error: {err}\n")
     status = 0 if status is None else int(status)

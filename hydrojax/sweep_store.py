@@ -93,10 +93,12 @@ def prepare_blocks_dir(bdir: Path, manifest: dict, overwrite: bool, is_main: boo
     """Refuse a DIR/blocks of another sweep (naming what differs) unless ``overwrite``, which
     deletes its blocks; process 0 (``is_main``) then writes the manifest.  Where only the block
     size differs (another device count rounds ``--block`` up to another multiple), the message
-    says which ``--block`` and device counts resume the stored blocks."""
+    says which ``--block`` and device counts resume the stored blocks.  A manifest that cannot
+    be read (damaged outside hydrojax, which writes it atomically) is written again: each
+    block carries the digest of its sweep (``load_block``), which keeps another sweep's out."""
     mpath = bdir / "manifest.json"
-    if mpath.exists() and not overwrite:
-        old = json.loads(mpath.read_text())
+    old = _read_json(mpath) if mpath.exists() and not overwrite else None
+    if isinstance(old, dict):
         diff = [k for k in sorted(set(old) | set(manifest)) if old.get(k) != manifest.get(k)]
         stored = old.get("block")
         if (diff == ["block"] and isinstance(stored, int) and stored >= 1 and isinstance(manifest.get("n"), int)

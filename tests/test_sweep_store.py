@@ -48,6 +48,22 @@ def test_a_directory_of_another_sweep_is_refused_naming_what_differs(tmp_path):
     assert not (bdir / "block_0.npz").exists() and json.loads((bdir / "manifest.json").read_text()) == other
 
 
+@pytest.mark.parametrize("damage", ["", '{"format": 1, "n": ', "[1, 2]", "null", "\xff\xfe"])
+def test_a_damaged_manifest_is_written_again_and_the_blocks_digests_still_guard(tmp_path, damage):
+    """hydrojax writes the manifest atomically, so damage comes from outside: it is no
+    traceback, the manifest is written again, and a stored block of another sweep is
+    still refused by its own digest (load_block), so nothing of another sweep is reused."""
+    bdir = tmp_path / "blocks"
+    m = _manifest()
+    st.prepare_blocks_dir(bdir, m, overwrite=False, is_main=True)
+    (bdir / "manifest.json").write_text(damage)
+    st.prepare_blocks_dir(bdir, m, overwrite=False, is_main=True)
+    assert json.loads((bdir / "manifest.json").read_text()) == m
+    io.save_npz(bdir / "block_0.npz", index=np.arange(4), _start=np.asarray(0), _digest=np.asarray("another"))
+    with pytest.raises(SweepError, match="written by a different sweep"):
+        st.load_block(bdir / "block_0.npz", st.digest(m), 0, 4)
+
+
 def test_only_a_block_of_this_sweep_at_this_place_is_reused(tmp_path):
     p = tmp_path / "block_1.npz"
     io.save_npz(p, index=np.arange(4, 8), _start=np.asarray(4), _digest=np.asarray("abc"), x=np.ones(4))

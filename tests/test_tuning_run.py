@@ -32,6 +32,36 @@ def test_a_setup_the_arm_cannot_take_writes_no_output_folder(tmp_path):
         tune(hj.default_config(), load_tuning(preset="quick"), afile, progress=False)
 
 
+def test_a_damaged_checkpoint_or_cost_file_is_one_error_line_or_measured_again(tmp_path, monkeypatch):
+    """checkpoint.npz and cost.json are written atomically, so damage comes from outside:
+    --resume names the unreadable checkpoint (ConfigError: exit 2, no traceback) before
+    anything is drawn; a cost.json that is not a table is measured again, like an unreadable one."""
+    import types
+
+    from hydrojax import io
+    from tuning import run as tr
+    from tuning.run import check_resumable
+
+    cfg, tcfg = hj.default_config(), load_tuning(preset="quick")
+    path = tmp_path / opt.CHECKPOINT_NAME
+    io.save_npz(tmp_path / "heldout.npz", x=np.ones(3))
+    io.save_npz(tmp_path / "listmeta.npz", meta=np.asarray("[1, 2]"))
+    cases = [(b"", "EOFError"), (b"PK\x03\x04 truncated", "BadZipFile"), (np.random.default_rng(0).bytes(4001), ""),
+             ((tmp_path / "heldout.npz").read_bytes(), "no 'meta' entry"),
+             ((tmp_path / "listmeta.npz").read_bytes(), "'meta' entry is not a table")]
+    for data, needle in cases:
+        path.write_bytes(data)
+        with pytest.raises(hj.ConfigError, match=r"--resume: .*checkpoint.npz is not a readable tune checkpoint "
+                                                 r"\(.*" + needle + r".*\); use a fresh --out or drop --resume"):
+            check_resumable(path, cfg, tcfg)
+    ctx = types.SimpleNamespace(tcfg=tcfg, setup=types.SimpleNamespace(fingerprint="fp"))
+    monkeypatch.setattr(tr, "measure_ratio", lambda c: {"ratio": 7.0})
+    for stored in ("[1, 2]", "null", "{not json", json.dumps({"fingerprint": "fp", "ratio": 5.0})):
+        (tmp_path / tr.COST_NAME).write_text(stored)
+        cost = tr.baseline_cost(ctx, tmp_path, resume=True)
+        assert cost["ratio"] == (5.0 if "fp" in stored else 7.0)
+
+
 def test_resume_of_another_setup_is_refused_naming_what_changed(tmp_path):
     """--resume against a checkpoint of a different setup stops before anything is drawn or
     compiled, naming the changed settings; the same setup passes; an evaluation-only change

@@ -114,8 +114,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         parser.exit(2, f"hydrojax tune: error: {err}\n")
     except KeyboardInterrupt:  # as hydrojax.cli.main: the process itself ends at once
         if argv is None:
-            _exit_now(130, "hydrojax tune: interrupted\n")
-        parser.exit(130, "hydrojax tune: interrupted\n")
+            _exit_now(130, "\nhydrojax tune: interrupted\n")  # off a progress bar's line
+        parser.exit(130, "\nhydrojax tune: interrupted\n")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -396,17 +396,41 @@ def _save_checkpoint(path: Path, st: dict):
     io.save_npz(path, **arrays)
 
 
+def _unreadable(path: Path, why: str):
+    from hydrojax.config import ConfigError
+    return ConfigError(f"--resume: {path} is not a readable tune checkpoint ({why}); use a fresh --out or drop "
+                       "--resume")
+
+
+def _read_checkpoint(path: Path) -> tuple[dict, dict]:
+    """(arrays, meta) of the checkpoint at ``path``; ConfigError for a file that is not one
+    (damaged, truncated, another file renamed): hydrojax writes it atomically, so that is
+    something done to it from outside, and a traceback would not say so."""
+    import zipfile
+    try:
+        data = io.load_npz(path)
+        meta = json.loads(str(data["meta"]))
+    except KeyError:
+        raise _unreadable(path, "no 'meta' entry") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise _unreadable(path, f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from None
+    if not isinstance(meta, dict):
+        raise _unreadable(path, "its 'meta' entry is not a table")
+    return data, meta
+
+
 def _load_checkpoint(path: Path, templates: dict) -> dict:
-    data = io.load_npz(path)
-    meta = json.loads(str(data["meta"]))
+    data, meta = _read_checkpoint(path)
     st = dict(meta)
     for name, tmpl in templates.items():
         leaves, treedef = jax.tree_util.tree_flatten(tmpl)
         loaded = []
         for j, leaf in enumerate(leaves):
+            if f"{name}/{j}" not in data:
+                raise _unreadable(path, f"no '{name}/{j}' entry")
             a = data[f"{name}/{j}"]
             if a.shape != np.shape(leaf):
-                raise ValueError(f"checkpoint {path}: {name} leaf {j} has shape {a.shape}, expected {np.shape(leaf)}")
+                raise _unreadable(path, f"its {name} leaf {j} has shape {a.shape}, expected {np.shape(leaf)}")
             loaded.append(jnp.asarray(a, dtype=jnp.asarray(leaf).dtype))
         st[name] = jax.tree_util.tree_unflatten(treedef, loaded)
     return st
@@ -417,7 +441,7 @@ def checkpoint_setup(path: Path) -> Optional[dict]:
     path = Path(path)
     if not path.is_file():
         return None
-    meta = json.loads(str(io.load_npz(path)["meta"]))
+    meta = _read_checkpoint(path)[1]
     return {"fingerprint": meta.get("fingerprint"), "setup": meta.get("setup")}
 
 

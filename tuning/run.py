@@ -292,6 +292,8 @@ def baseline_cost(ctx: TuneContext, out: Path, resume: bool) -> dict:
             stored = json.loads(path.read_text())
         except (OSError, ValueError):
             stored = {}
+        if not isinstance(stored, dict):  # damaged from outside: measured again, as an unreadable one
+            stored = {}
         if stored.get("fingerprint") == ctx.setup.fingerprint and "ratio" in stored:
             return {k: v for k, v in stored.items() if k != "fingerprint"}
     cost = dict(measure_ratio(ctx), source="measured")
