@@ -243,8 +243,8 @@ def figure_control_inputs(result) -> Figure:
     lo, hi = np.asarray(g["u_lo"], float), np.asarray(g["u_hi"], float)
     n = r["usat"].shape[1]
     fig, axes = _figure(n, 1, f"Fig. 10: control inputs under {c}",
-                        "usat: the valve voltage applied (tau clipped to [u_lo, u_hi], dashed); tau: the "
-                        "controller's command v / Ru. Where they differ the valve is saturated.",
+                        "usat: the valve voltage applied (tau clipped to [u_lo, u_hi], the limits dashed red); "
+                        "tau (grey): the controller's command v / Ru. Where they differ the valve is saturated.",
                         2.6 * n + 1.2)
     # the metrics see every step; the records only every record_every-th
     max_tau = (result.metrics or {}).get("max_abs_tau")
