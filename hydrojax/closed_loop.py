@@ -122,7 +122,8 @@ class Metrics(NamedTuple):
             "rms_e1": jnp.sqrt(self.sum_e2 / (N + 1)),
             "rms_e1_late": jnp.sqrt(self.sum_e2_late / (N + 1 - cfg.k_late)),
             "max_abs_e1_after_2s": self.max_e_after_2s,
-            "sat_fraction": self.sat_count / N,
+            # the count as the run's float: int32 / N is float32 in JAX, even in a float64 run
+            "sat_fraction": self.sat_count.astype(self.sum_e2.dtype) / N,
             "max_abs_tau": self.max_tau,
             "p_min": self.p_min,
             "p_max": self.p_max,

@@ -131,13 +131,29 @@ def summarize(metrics: Mapping[str, np.ndarray], finite: np.ndarray, fail_reason
     return out
 
 
+def _average_ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 1..n with ties given their mean rank (scipy.stats.rankdata's "average")."""
+    order = np.argsort(x, kind="stable")
+    inv = np.empty_like(order)
+    inv[order] = np.arange(x.size)
+    xs = x[order]
+    new = np.r_[True, xs[1:] != xs[:-1]]  # where a run of equal values starts
+    dense = np.cumsum(new)[inv]
+    bounds = np.r_[np.nonzero(new)[0], x.size]
+    return 0.5 * (bounds[dense] + bounds[dense - 1] + 1)
+
+
 def _spearman(x, y):
-    """Spearman rank correlation of two 1-d samples (None when either is constant)."""
+    """Spearman rank correlation of two 1-d samples over the pairs where both are finite:
+    the Pearson correlation of their average ranks (ties share a rank, so the result does
+    not depend on the realizations' order; a saturated share or a pressure at Pr ties
+    often).  None with fewer than 3 such pairs or when either side is constant there."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    both = np.isfinite(x) & np.isfinite(y)
+    x, y = x[both], y[both]
     if x.size < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
         return None
-    rx = np.argsort(np.argsort(x, kind="stable"), kind="stable").astype(float)
-    ry = np.argsort(np.argsort(y, kind="stable"), kind="stable").astype(float)
-    return float(np.corrcoef(rx, ry)[0, 1])
+    return float(np.corrcoef(_average_ranks(x), _average_ranks(y))[0, 1])
 
 
 def columns(name: str, a: np.ndarray):
@@ -149,7 +165,9 @@ def columns(name: str, a: np.ndarray):
 
 
 def sensitivity(params, metrics, finite) -> dict:
-    """metric -> param column -> Spearman rho per metric joint (over healthy realizations)."""
+    """metric -> param column -> Spearman rho over healthy realizations: a list over the
+    metric's joints for a per-joint metric (also of a one-link arm), a number for a
+    whole-arm one (p_min, p_max)."""
     ok = np.asarray(finite, bool)
     out = {}
     for m in METRICS:
@@ -159,7 +177,7 @@ def sensitivity(params, metrics, finite) -> dict:
         for key, v in params.items():
             for pname, px in columns(key, np.asarray(v)[ok]):
                 rho = [_spearman(px, yc) for _, yc in ycols]
-                tab[pname] = rho if len(rho) > 1 else rho[0]
+                tab[pname] = rho if y.ndim > 1 else rho[0]
         out[m] = tab
     return out
 
@@ -175,7 +193,7 @@ def csv_text(cols: Sequence[tuple[str, np.ndarray]]) -> str:
         if isinstance(v, (bool, np.bool_)):
             return "true" if v else "false"
         if isinstance(v, (float, np.floating)):
-            return "nan" if not np.isfinite(v) else repr(float(v))
+            return repr(float(v))  # nan, inf, -inf as Python (and numpy, pandas) read them back
         return str(v)
 
     for i in range(n):
@@ -214,6 +232,10 @@ def fmt(v, digits=4):
     return f"{v:.{digits}g}"
 
 
+def _joints(res: SweepResult) -> str:
+    return ", ".join(f"joint {j + 1}" for j in range(res.config.n_joints))
+
+
 UNITS = {"rms_e1": "rad", "rms_e1_late": "rad", "max_abs_e1_after_2s": "rad", "sat_fraction": "-",
           "max_abs_tau": "V", "p_min": "Pa", "p_max": "Pa"}
 
@@ -225,7 +247,7 @@ def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[s
              f"{res.config.sim['duration']} s at dt = {res.config.sim['dt']} s, {res.config.sim['dtype']}, "
              f"noise {'on' if dist.noise_enabled(res.config) else 'off'}. Statistics are over the healthy "
              "realizations; std is numpy's (ddof = 0), percentiles numpy's linear ones; per-joint values "
-             "are listed joint 1, joint 2.", "",
+             f"are listed {_joints(res)}.", "",
              "Regenerate (bitwise" + ("" if fma_allowed(res.numerics) else
                                       ", any block size or device count") + "):", "",
              "    " + (command or regenerate_command(res)), ""]
@@ -253,12 +275,12 @@ def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[s
         for m in METRICS:
             st = s[m]
             lines.append(f"| {m} | {UNITS[m]} | " + " | ".join(fmt(st[k]) for k in STATS)
-                         + f" | {fmt(st['worst_index'])} |")
+                         + f" | {', '.join(str(int(i)) for i in np.atleast_1d(st['worst_index']))} |")
         sens = s["sensitivity"]["rms_e1_late"]
         ranked = sorted(((k, v) for k, v in sens.items()),
                         key=lambda kv: -max((abs(x) for x in np.atleast_1d(kv[1]) if x is not None), default=0))
         if ranked:
-            lines += ["", "Sensitivity of rms_e1_late (Spearman rank correlation, joint 1, joint 2), "
+            lines += ["", f"Sensitivity of rms_e1_late (Spearman rank correlation, {_joints(res)}), "
                       "largest first:", "", "| parameter | rho |", "|---|---|"]
             for k, v in ranked:
                 lines.append(f"| {k} | {fmt(v, 3)} |")

@@ -130,6 +130,11 @@ def _check_metrics_against_records(res, cfg):
     np.testing.assert_allclose(np.asarray(s["rms_e1"]), np.sqrt((e1 ** 2).mean(0)), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(s["rms_e1_late"]), np.sqrt((e1[cfg.k_late:] ** 2).mean(0)), rtol=1e-12)
     assert np.all(np.asarray(s["sat_fraction"]) == (usat != tau).mean(0))
+    # every metric in the run's precision (int32 / N alone is float32 in JAX, even in a float64 run)
+    assert {k: np.asarray(v).dtype for k, v in s.items()} == {k: rec["q"].dtype for k in s}
+    m7 = m._replace(sat_count=jnp.asarray([3993, 7], jnp.int32))  # 3993 / 25000 is no float32
+    np.testing.assert_allclose(np.asarray(m7.summary(dataclasses.replace(cfg, n_steps=25000))["sat_fraction"]),
+                               np.array([3993, 7]) / 25000, rtol=1e-15)  # float32: 7.4e-8 off
 
 
 def test_vmap_over_realizations_equals_a_python_loop(single_runs, batch_run):

@@ -1,7 +1,9 @@
 """Sweep statistics and tables: numpy's numbers over the healthy realizations, strict JSON."""
+import dataclasses
 import json
 
 import numpy as np
+import pytest
 
 from hydrojax import sweep_summary as ss
 
@@ -93,10 +95,54 @@ def test_sensitivity_is_spearman_over_healthy_realizations():
     assert abs(sens["Bv_2"][0]) < 0.9
 
 
-def test_csv_columns_number_joints_and_write_nan_and_bools():
-    txt = ss.csv_text(ss.csv_columns({"a": np.array([1.5, np.nan]), "b": np.array([[1.0, 2.0], [3.0, 4.0]]),
-                                      "ok": np.array([True, False])}))
-    assert txt.splitlines() == ["a,b_1,b_2,ok", "1.5,1.0,2.0,true", "nan,3.0,4.0,false"]
+def _spearman_by_definition(x, y):
+    """Pearson correlation of mid-ranks, each rank counted pair by pair (no sorting)."""
+    def ranks(v):
+        return np.array([np.sum(v < a) + (np.sum(v == a) + 1) / 2 for a in v])
+    return float(np.corrcoef(ranks(x), ranks(y))[0, 1])
+
+
+def test_spearman_gives_ties_their_mean_rank_whatever_the_order():
+    """Saturated shares and pressures at Pr tie often: ties share their mean rank, so rho
+    is the textbook one and does not depend on the realizations' order (ranking ties in
+    index order made the same 16 pairs give anything from -0.11 to 0.42)."""
+    assert ss._spearman(np.arange(10.0), np.r_[np.ones(9), 2.0]) == pytest.approx(0.5222329678670935, abs=1e-12)
+    rng = np.random.default_rng(5)
+    x = rng.integers(0, 4, 16).astype(float)  # many ties on both sides
+    y = np.where(rng.uniform(size=16) < 0.5, 0.0, rng.uniform(size=16))
+    ref = _spearman_by_definition(x, y)
+    for _ in range(20):
+        p = rng.permutation(16)
+        assert ss._spearman(x[p], y[p]) == pytest.approx(ref, abs=1e-12)
+    # untied: the plain rank correlation; non-finite pairs are left out, not ranked last
+    u, v = rng.uniform(size=12), rng.uniform(size=12)
+    assert ss._spearman(u, v) == pytest.approx(_spearman_by_definition(u, v), abs=1e-12)
+    v_nan = v.copy()
+    v_nan[[0, 5]] = [np.nan, np.inf]
+    keep = np.isfinite(v_nan)
+    assert ss._spearman(u, v_nan) == pytest.approx(_spearman_by_definition(u[keep], v[keep]), abs=1e-12)
+    assert ss._spearman(u[:3], np.r_[v[:2], np.nan]) is None  # fewer than 3 finite pairs
+
+
+def test_a_one_link_sweeps_per_joint_sensitivity_is_a_list_like_its_statistics():
+    n = 8
+    rng = np.random.default_rng(6)
+    m = {k: (v[:, :1] if v.ndim > 1 else v) for k, v in _metrics(rng, n).items()}
+    sens = ss.sensitivity({"beta": rng.uniform(size=n)}, m, np.ones(n, bool))
+    assert isinstance(sens["rms_e1_late"]["beta"], list) and len(sens["rms_e1_late"]["beta"]) == 1
+    assert not isinstance(sens["p_min"]["beta"], list)  # a whole-arm metric: one number
+    st = ss.summarize(m, np.ones(n, bool))
+    assert len(st["rms_e1_late"]["mean"]) == 1
+
+
+def test_csv_columns_number_joints_and_write_nan_inf_and_bools():
+    txt = ss.csv_text(ss.csv_columns({"a": np.array([1.5, np.nan, np.inf, -np.inf]),
+                                      "b": np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0], [7.0, 8.0]]),
+                                      "ok": np.array([True, False, True, True])}))
+    assert txt.splitlines() == ["a,b_1,b_2,ok", "1.5,1.0,2.0,true", "nan,3.0,4.0,false", "inf,5.0,6.0,true",
+                                "-inf,7.0,8.0,true"]
+    assert np.array_equal(np.genfromtxt(txt.splitlines()[1:], delimiter=",", usecols=0),
+                          [1.5, np.nan, np.inf, -np.inf], equal_nan=True)
 
 
 def test_within_capacity_percentiles_are_numpys():
@@ -142,6 +188,14 @@ def test_written_files_hold_each_controllers_columns_the_seed_and_the_pins(tmp_p
     md = (tmp_path / "summary.md").read_text()
     assert info["command"] in md
     assert "| C2 | 0.5 | 2 / 4 | non-finite state: 2 |" in md
+    # the worst realization's index as the whole number it is (.4g made 12345 "1.234e+04")
+    w = res.summary["C1"]["rms_e1_late"]["worst_index"]
+    row = next(line for line in md.split("## C1")[1].splitlines() if line.startswith("| rms_e1_late |"))
+    assert row.endswith(f"| {', '.join(map(str, w))} |")
+    assert "per-joint values are listed joint 1, joint 2." in md
+    md_big = ss.summary_md(dataclasses.replace(res, summary={c: {**res.summary[c], "rms_e1_late": {
+        **res.summary[c]["rms_e1_late"], "worst_index": [12345, 99999]}} for c in res.controllers}), manifest, 4)
+    assert "| 12345, 99999 |" in md_big
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["C2"]["n_failed"] == 2 and summary["C1"]["failure_rate"] == 0.25
     back = hj.load_config(tmp_path / "config.toml")
