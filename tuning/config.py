@@ -387,12 +387,11 @@ def load_tuning(path: str | Path | None = None, overrides: Mapping | None = None
     if preset is not None:
         if preset not in PRESETS:
             raise ConfigError(f"tuning preset {preset!r} is unknown; allowed: {', '.join(PRESETS)}")
-        layers.append(preset_path(preset))
+        layers.append(read_toml(preset_path(preset), "tuning file"))
     if path is not None:
-        read_toml(path, "tuning file")  # a missing file, a folder: refused before the preset is read
-        layers.append(Path(path))
-    for p in layers:
-        table = _merge(table, read_toml(p, "tuning file"))
+        layers.append(read_toml(path, "tuning file"))
+    for loaded in layers:
+        table = _merge(table, loaded)
     if overrides:
         table = _merge(table, overrides)
     else:
