@@ -22,13 +22,14 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .params import PlantParams, ScenarioParams
 from .plant import get_arm
 from .scenario import command
 
 __all__ = ["required_torque", "torque_limits", "capacity_ratio", "max_capacity_ratio", "window_ratios",
-           "late_window_ratios"]
+           "late_window_ratios", "beyond_capacity"]
 
 
 def required_torque(arm, p: PlantParams, sc: ScenarioParams, t):
@@ -96,3 +97,9 @@ def late_window_ratios(plant: PlantParams, scenario: ScenarioParams, arm_name: s
     ``rms_e1_late``)."""
     T = float(duration)
     return window_ratios(plant, scenario, arm_name, 0.5 * T, T, dt)
+
+
+def beyond_capacity(ratios) -> np.ndarray:
+    """(B,) bool of (B, n) ``window_ratios``: not within capacity, i.e. some joint's ratio is
+    above 1 or not a number (a realization is only counted within capacity when known to be)."""
+    return ~np.all(np.asarray(ratios) <= 1.0, axis=1)

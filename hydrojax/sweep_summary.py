@@ -19,6 +19,7 @@ from typing import Any, Mapping, Optional, Sequence
 import numpy as np
 
 from . import io
+from .capacity import beyond_capacity
 from .host import fma_allowed
 
 __all__ = ["METRICS", "JOINT_METRICS", "STATS", "UNITS", "SweepResult", "summarize", "sensitivity",
@@ -87,7 +88,7 @@ def summarize(metrics: Mapping[str, np.ndarray], finite: np.ndarray, fail_reason
     (numpy's linear percentiles), worst (max; min for p_min) and worst_index
     (realization), per joint for per-joint metrics; then failure_rate, n,
     n_failed and the failures by reason; with ``capacity_ratio`` (n, joints)
-    also ``beyond_capacity_rate`` (a joint's ratio > 1) and
+    also ``beyond_capacity_rate`` (a joint's ratio > 1, or NaN: ``capacity.beyond_capacity``) and
     ``within_capacity``: n and rms_e1_late mean, p50, p95 over the healthy
     realizations within capacity on every joint.
     """
@@ -120,7 +121,7 @@ def summarize(metrics: Mapping[str, np.ndarray], finite: np.ndarray, fail_reason
         reasons, counts = np.unique(np.asarray(fail_reason)[~finite], return_counts=True)
         out["failures"] = {str(r): int(c) for r, c in zip(reasons, counts)}
     if capacity_ratio is not None:
-        beyond = np.any(np.asarray(capacity_ratio) > 1.0, axis=1)
+        beyond = beyond_capacity(capacity_ratio)
         sel = finite & ~beyond
         x = np.asarray(metrics["rms_e1_late"], float)[sel]
         nan = np.full(x.shape[1:], np.nan)

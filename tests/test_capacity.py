@@ -97,3 +97,10 @@ def test_late_window_batch_is_the_per_realization_maximum():
     for i, sc in enumerate((p.scenario, sc2)):
         np.testing.assert_array_equal(got[i], cap.max_capacity_ratio(p.plant, sc, "two_link", 0.5, 1.0, 0.01))
     assert np.all(np.asarray(got[1]) > np.asarray(got[0]))  # a larger disturbance asks more of both joints
+
+
+def test_within_capacity_means_every_joint_known_at_or_below_one():
+    """The sweep's and the tuner's 'within capacity' share this one rule: a NaN ratio is
+    not known to be within, so it is not counted there."""
+    r = np.array([[0.5, 1.0], [1.01, 0.2], [np.nan, 0.1], [0.3, 0.9]])
+    np.testing.assert_array_equal(cap.beyond_capacity(r), [False, True, True, False])

@@ -80,7 +80,7 @@ def statistics(m: Mapping[str, np.ndarray], capacity_ratio=None, common=None) ->
     s = s_all[~failed]
     extra = {}
     if capacity_ratio is not None:
-        beyond = np.any(np.asarray(capacity_ratio) > 1.0, axis=1)
+        beyond = capacity.beyond_capacity(capacity_ratio)
         extra = {"rms_e1_late_within_capacity": pct(r_all[~failed & ~beyond]),
                  "beyond_capacity_rate": float(beyond.mean())}
     if common is not None:
