@@ -15,7 +15,7 @@ from typing import Callable, NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-from . import numerics
+from . import numerics, valve
 from ._pytree import pytree_dataclass
 from .controllers import (ControllerOptions, ControllerState, Measurement, controller_derivative,
                           controller_post_step, init_controller)
@@ -46,7 +46,9 @@ class SimConfig:
     ideal relief/anti-cavitation valves of sec. 1.3; checkpoint: rematerialize
     each block in reverse mode (memory ~ n_steps / record_every + record_every);
     controller: the structural ControllerOptions (esat_mode, filter rate,
-    hidden widths).
+    hidden widths); lumped: the constants of the recorded lumped2 / lumped3
+    ("plant": the true plant's, sec. 1's Qa, Qb, Va, Vb; "nominal": [nominal]'s, the
+    model the observers estimate against; the same where [nominal] = [plant]).
     """
 
     arm: str = "two_link"
@@ -58,6 +60,7 @@ class SimConfig:
     pressure_limits: bool = True
     checkpoint: bool = False
     controller: ControllerOptions = ControllerOptions()
+    lumped: str = "plant"
 
     @property
     def n_joints(self) -> int:
@@ -184,14 +187,24 @@ def vector_field(params: Params, cfg: SimConfig, x: ClosedLoopState, t, noise: N
 def observables(params: Params, cfg: SimConfig, x: ClosedLoopState, dx: ClosedLoopState, aux, t):
     """The recorded quantities (RECORD_FIELDS) at one stage-1 evaluation."""
     arm = get_arm(cfg.arm)
-    p, pl, obs = params.plant, x.plant, x.ctrl.obs
+    pl, obs = x.plant, x.ctrl.obs
     qd = aux["cmd"].q
+    # MODEL.md sec. 4's formulas on the true state (q, pressures, their rates, usat); their
+    # constants the true plant's, or with cfg.lumped == "nominal" the controller's model's
+    # (then the valve flows and volumes are that model's at the true state).
+    if cfg.lumped == "nominal":
+        p = params.nominal
+        Va, Vb = chamber_volumes(p, arm.geometry(p, pl.q)[0])
+        Qa, Qb = valve.flows(p, aux["usat"], pl.Pa, pl.Pb)
+    else:
+        p = params.plant
+        Va, Vb, Qa, Qb = aux["Va"], aux["Vb"], aux["Qa"], aux["Qb"]
     J = arm.inertia(p, qd)
     _, Hd = arm.geometry(p, qd)
     zeta3 = p.Aa * pl.Pa - p.Ab * pl.Pb
     dzeta3 = p.Aa * dx.plant.Pa - p.Ab * dx.plant.Pb
     lumped2 = dx.plant.qdot - numerics.solve_small(J, Hd * zeta3)
-    lumped3 = dzeta3 - p.beta * (p.Aa * aux["Qa"] / aux["Va"] + p.Ab * aux["Qb"] / aux["Vb"])
+    lumped3 = dzeta3 - p.beta * (p.Aa * Qa / Va + p.Ab * Qb / Vb)
     return {"t": t, "q": pl.q, "qdot": pl.qdot, "Pa": pl.Pa, "Pb": pl.Pb, "q_d": qd,
             "e1": pl.q - qd, "tau": aux["tau"], "usat": aux["usat"], "zhat2": obs.zhat2,
             "zhat3": obs.zhat3, "zhate2": obs.zhate2, "zhate3": obs.zhate3,

@@ -37,13 +37,13 @@ RATE_GAINS = ("k1", "k2", "k3", "ke", "wo1", "wo2", "wc1", "wc2")
 SIM_DEFAULTS: dict[str, Any] = {
     "controller": "C1", "duration": 20.0, "dt": 1e-4, "seed": 0, "noise": True, "record_every": 1,
     "arm": "two_link", "esat_mode": "clamp", "filter_rate": "state", "hidden2": 10,
-    "hidden3": 13, "pressure_limits": True, "dtype": "float64",
+    "hidden3": 13, "pressure_limits": True, "dtype": "float64", "lumped": "plant",
 }
 _SIM_TYPES = {"controller": str, "duration": float, "dt": float, "seed": int, "noise": bool, "record_every": int,
               "arm": str, "esat_mode": str, "filter_rate": str, "hidden2": int, "hidden3": int,
-              "pressure_limits": bool, "dtype": str}
+              "pressure_limits": bool, "dtype": str, "lumped": str}
 _SIM_CHOICES = {"controller": ("C1", "C2", "C3"), "arm": tuple(ARMS), "esat_mode": ESAT_MODES, "filter_rate": ("state", "exact"),
-                "dtype": ("float64", "float32")}
+                "dtype": ("float64", "float32"), "lumped": ("plant", "nominal")}
 CONTROLLERS = tuple(VARIANTS)
 
 
@@ -236,7 +236,7 @@ class Config:
         s = self.sim
         kw = dict(arm=s["arm"], dt=float(s["dt"]), n_steps=self.n_steps,
                   record_every=int(s["record_every"]), noise=bool(s["noise"]),
-                  pressure_limits=bool(s["pressure_limits"]),
+                  pressure_limits=bool(s["pressure_limits"]), lumped=str(s["lumped"]),
                   controller=ControllerOptions(esat_mode=s["esat_mode"],
                                                exact_filter_rate=s["filter_rate"] == "exact",
                                                hidden2=int(s["hidden2"]), hidden3=int(s["hidden3"])))

@@ -241,3 +241,37 @@ def test_a_seed_argument_is_checked_as_sim_seed_not_coerced(seed, needle):
     """simulate(seed=1.5) ran seed 1 (int() before the check); the TOML path refused it."""
     with pytest.raises(hj.ConfigError, match=r"\[sim\] seed .*" + needle):
         hj.simulate(SHORT_CFG, "C1", seed=seed)
+
+
+def test_lumped_terms_with_the_nominal_constants_are_what_the_observers_estimate():
+    """[sim] lumped = "nominal" evaluates MODEL.md sec. 4's lumped2 / lumped3 with the
+    controller's [nominal] constants (the model the observers estimate against) instead
+    of the true plant's: the same records where [nominal] = [plant], and with a perturbed
+    plant the records the estimates F2hat + zhate2 and F3hat + Fdchat + zhate3 track.
+    The trajectory itself is not the option's: only its rounding (another compiled
+    program) may differ, which the saturated start-up amplifies after ~0.11 s."""
+    cfg = BASE.with_sim(duration=3.0, noise=False, record_every=10)
+    pert = cfg.with_values({"plant": {"beta": 1.0e9, "JL": 22.0, "Aa": [1.1e-3, 1.3e-4], "kq": [3.4e-8, 2.0e-8],
+                                      "Bv": [50.0, 5.0]}})
+    runs = {(name, m): hj.simulate(c.with_values({"sim": {"lumped": m}}), "C1")
+            for name, c in (("paper", cfg), ("perturbed", pert)) for m in ("plant", "nominal")}
+    t = runs["paper", "plant"].records["t"]
+    early, late = t <= 0.1, t >= 1.5  # before the start-up's amplification; after its recovery
+    for name in ("paper", "perturbed"):
+        a, b = runs[name, "plant"].records, runs[name, "nominal"].records
+        for k in ("q", "Pa", "tau", "zhat2"):
+            np.testing.assert_allclose(b[k][early], a[k][early], rtol=1e-12, atol=1e-12 * np.abs(a[k]).max())
+    a, b = runs["paper", "plant"].records, runs["paper", "nominal"].records
+    for k in ("lumped2", "lumped3"):
+        np.testing.assert_allclose(b[k][early], a[k][early], rtol=0, atol=1e-10 * np.abs(a[k][early]).max())
+
+    def miss(r):
+        R = r.records
+        e2 = (R["F2hat"] + R["zhate2"] - R["lumped2"])[late]
+        e3 = (R["F3hat"] + R["Fdchat"] + R["zhate3"] - R["lumped3"])[late]
+        return np.sqrt(np.mean(e2 ** 2, axis=0)), np.sqrt(np.mean(e3 ** 2, axis=0))
+
+    (p2, p3), (n2, n3) = miss(runs["perturbed", "plant"]), miss(runs["perturbed", "nominal"])
+    assert np.all(n2 < 0.2 * p2) and np.all(n3 < 0.2 * p3), (p2, n2, p3, n3)
+    with pytest.raises(hj.ConfigError, match=r"\[sim\] lumped = 'true'; allowed: plant, nominal"):
+        cfg.with_values({"sim": {"lumped": "true"}})
