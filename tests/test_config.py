@@ -472,3 +472,14 @@ def test_written_provenance_is_read_back_and_a_folder_is_not_a_config_file(tmp_p
         hj.default_config().with_values({"hydrojax": {"foo": 1}})
     # numbers from numpy (the Python API) are numbers
     assert hj.default_config().with_values({"gains": {"k1": np.array([80.0, 90.0])}}).gains["k1"].tolist() == [80.0, 90.0]
+
+
+def test_gains_k3_is_c1_and_c3s_while_c2_keeps_its_own():
+    """MODEL.md sec. 3: C2 is C1 with k3 = (350, 350), every other parameter C1's (C3 has
+    no k3 of its own): [gains] k3 moves C1 and C3, not C2; [C2] k3 moves C2 alone."""
+    cfg = hj.default_config().with_values({"gains": {"k3": [400.0, 410.0]}})
+    k3 = {c: np.asarray(cfg.params(c).gains.k3).tolist() for c in ("C1", "C2", "C3")}
+    assert k3 == {"C1": [400.0, 410.0], "C2": [350.0, 350.0], "C3": [400.0, 410.0]}
+    own = hj.default_config().with_values({"C2": {"k3": 420.0}})
+    k3 = {c: np.asarray(own.params(c).gains.k3).tolist() for c in ("C1", "C2", "C3")}
+    assert k3 == {"C1": [300.0, 300.0], "C2": [420.0, 420.0], "C3": [300.0, 300.0]}
