@@ -2,23 +2,8 @@
 
 float32 behaviour is tested explicitly (tests that build float32 Params)."""
 import os
-import tempfile
 
-# One persistent compilation cache for the whole run, shared by the xdist workers and the
-# subprocesses some tests start (they inherit the environment: set here, in the
-# controlling process, before jax is imported and before any worker starts; the
-# notebooks' kernels each get a sub-folder, see test_notebooks.py). Many tests build the
-# same closed loop through different entry points, and XLA:CPU compiles are most of the
-# suite's time; the cache compiles each once per run (test_cli.py + test_closed_loop.py in
-# one process: 338 s -> 301 s). It lives in a fresh temporary folder, removed at the end,
-# so a run never reuses another run's executables. A user's own JAX_COMPILATION_CACHE_DIR
-# is respected; HYDROJAX_TEST_NO_CACHE=1 turns the cache off.
-if ("PYTEST_XDIST_WORKER" not in os.environ and "JAX_COMPILATION_CACHE_DIR" not in os.environ
-        and os.environ.get("HYDROJAX_TEST_NO_CACHE") != "1"):
-    _COMPILE_CACHE = tempfile.TemporaryDirectory(prefix="hydrojax-test-xla-cache-")
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ["HYDROJAX_TEST_XLA_CACHE"] = _COMPILE_CACHE.name
-
-import jax  # noqa: E402 -- after the cache folder is in the environment
+import jax
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")

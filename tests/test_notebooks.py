@@ -66,13 +66,7 @@ def _execute_all(folder: Path) -> dict:
         where.mkdir(parents=True, exist_ok=True)
         client = nbclient.NotebookClient(nb, timeout=TIMEOUT_PER_CELL, kernel_name="python3",
                                          resources={"metadata": {"path": str(where)}})
-        own = dict(env)
-        if own.get("JAX_COMPILATION_CACHE_DIR") and own.get("HYDROJAX_TEST_XLA_CACHE") == own["JAX_COMPILATION_CACHE_DIR"]:
-            # conftest's run-wide compilation cache, a folder per kernel: jax writes its
-            # entries without a lock, and a read racing another process's write is a
-            # warning, which this test counts as a failure
-            own["JAX_COMPILATION_CACHE_DIR"] = str(Path(own["JAX_COMPILATION_CACHE_DIR"]) / f"notebook-{path.stem}")
-        await client.async_execute(env=own)  # raises CellExecutionError with the failing cell's traceback
+        await client.async_execute(env=env)  # raises CellExecutionError with the failing cell's traceback
         return nb
 
     async def run_all():
