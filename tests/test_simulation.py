@@ -249,21 +249,27 @@ def test_lumped_terms_with_the_nominal_constants_are_what_the_observers_estimate
     of the true plant's: the same records where [nominal] = [plant], and with a perturbed
     plant the records the estimates F2hat + zhate2 and F3hat + Fdchat + zhate3 track.
     The trajectory itself is not the option's: only its rounding (another compiled
-    program) may differ, which the saturated start-up amplifies after ~0.11 s."""
-    cfg = BASE.with_sim(duration=3.0, noise=False, record_every=10)
+    program) may differ. Started on the command (no saturated start-up), 1 s."""
+    cfg = BASE.with_values({"scenario": {"q0": [1.05, 0.5]}}).with_sim(duration=1.0, noise=False, record_every=10)
     pert = cfg.with_values({"plant": {"beta": 1.0e9, "JL": 22.0, "Aa": [1.1e-3, 1.3e-4], "kq": [3.4e-8, 2.0e-8],
                                       "Bv": [50.0, 5.0]}})
     runs = {(name, m): hj.simulate(c.with_values({"sim": {"lumped": m}}), "C1")
             for name, c in (("paper", cfg), ("perturbed", pert)) for m in ("plant", "nominal")}
     t = runs["paper", "plant"].records["t"]
-    early, late = t <= 0.1, t >= 1.5  # before the start-up's amplification; after its recovery
+    # the closed loop amplifies a rounding difference ~2.4x per 10 ms here (1e-12 at 26 ms,
+    # 4e-7 of q by 1 s): the runs are compared where it has not grown, the records
+    # exactly at t = 0 where both see the same state
+    early, late = t <= 0.01, t >= 0.5  # late: after the estimates' transient
     for name in ("paper", "perturbed"):
         a, b = runs[name, "plant"].records, runs[name, "nominal"].records
         for k in ("q", "Pa", "tau", "zhat2"):
-            np.testing.assert_allclose(b[k][early], a[k][early], rtol=1e-12, atol=1e-12 * np.abs(a[k]).max())
+            np.testing.assert_allclose(b[k][early], a[k][early], rtol=1e-10, atol=1e-10 * np.abs(a[k]).max())
     a, b = runs["paper", "plant"].records, runs["paper", "nominal"].records
     for k in ("lumped2", "lumped3"):
-        np.testing.assert_allclose(b[k][early], a[k][early], rtol=0, atol=1e-10 * np.abs(a[k][early]).max())
+        np.testing.assert_allclose(b[k][0], a[k][0], rtol=1e-12)
+        np.testing.assert_allclose(b[k][early], a[k][early], rtol=0, atol=1e-9 * np.abs(a[k][early]).max())
+    a, b = runs["perturbed", "plant"].records, runs["perturbed", "nominal"].records
+    assert np.all(np.abs(b["lumped2"][0] - a["lumped2"][0]) > 1e-3 * np.abs(a["lumped2"][0]))  # whose constants matters
 
     def miss(r):
         R = r.records
@@ -272,6 +278,6 @@ def test_lumped_terms_with_the_nominal_constants_are_what_the_observers_estimate
         return np.sqrt(np.mean(e2 ** 2, axis=0)), np.sqrt(np.mean(e3 ** 2, axis=0))
 
     (p2, p3), (n2, n3) = miss(runs["perturbed", "plant"]), miss(runs["perturbed", "nominal"])
-    assert np.all(n2 < 0.2 * p2) and np.all(n3 < 0.2 * p3), (p2, n2, p3, n3)
+    assert np.all(n2 < 0.2 * p2) and np.all(n3 < 0.2 * p3), (p2, n2, p3, n3)  # 0.015-0.04 here
     with pytest.raises(hj.ConfigError, match=r"\[sim\] lumped = 'true'; allowed: plant, nominal"):
         cfg.with_values({"sim": {"lumped": "true"}})
