@@ -36,6 +36,9 @@ RECORD_FIELDS = ("t", "q", "qdot", "Pa", "Pb", "q_d", "e1", "tau", "usat", "zhat
                  "zhate2", "zhate3", "F2hat", "F3hat", "Fdchat", "lumped2", "lumped3")
 
 
+LUMPED_CONSTANTS = ("plant", "nominal")  # whose constants the recorded lumped terms use
+
+
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
     """Static simulation settings (hashable; a change recompiles).
@@ -61,6 +64,11 @@ class SimConfig:
     checkpoint: bool = False
     controller: ControllerOptions = ControllerOptions()
     lumped: str = "plant"
+
+    def __post_init__(self):
+        # built directly (not from a Config), a misspelt choice would otherwise run as "plant"
+        if self.lumped not in LUMPED_CONSTANTS:
+            raise ValueError(f"lumped = {self.lumped!r}; allowed: {', '.join(LUMPED_CONSTANTS)}")
 
     @property
     def n_joints(self) -> int:

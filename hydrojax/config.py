@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import tomli_w
 
-from .closed_loop import SimConfig
+from .closed_loop import LUMPED_CONSTANTS, SimConfig
 from .controllers import ESAT_MODES, ControllerOptions
 from .params import SCHEMA, VARIANTS, Gains, Params, PlantParams, ScenarioParams, Variant
 from .plant import ARMS, get_arm
@@ -43,7 +43,7 @@ _SIM_TYPES = {"controller": str, "duration": float, "dt": float, "seed": int, "n
               "arm": str, "esat_mode": str, "filter_rate": str, "hidden2": int, "hidden3": int,
               "pressure_limits": bool, "dtype": str, "lumped": str}
 _SIM_CHOICES = {"controller": ("C1", "C2", "C3"), "arm": tuple(ARMS), "esat_mode": ESAT_MODES, "filter_rate": ("state", "exact"),
-                "dtype": ("float64", "float32"), "lumped": ("plant", "nominal")}
+                "dtype": ("float64", "float32"), "lumped": LUMPED_CONSTANTS}
 CONTROLLERS = tuple(VARIANTS)
 
 

@@ -39,6 +39,11 @@ class ControllerOptions:
     hidden2: int = 10
     hidden3: int = 13
 
+    def __post_init__(self):
+        # built directly (not from a Config), a misspelt mode would otherwise run as "off"
+        if self.esat_mode not in ESAT_MODES:
+            raise ValueError(f"esat_mode = {self.esat_mode!r}; allowed: {', '.join(ESAT_MODES)}")
+
 
 @pytree_dataclass
 class Measurement:

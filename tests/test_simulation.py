@@ -281,3 +281,14 @@ def test_lumped_terms_with_the_nominal_constants_are_what_the_observers_estimate
     assert np.all(n2 < 0.2 * p2) and np.all(n3 < 0.2 * p3), (p2, n2, p3, n3)  # 0.015-0.04 here
     with pytest.raises(hj.ConfigError, match=r"\[sim\] lumped = 'true'; allowed: plant, nominal"):
         cfg.with_values({"sim": {"lumped": "true"}})
+
+
+def test_static_settings_built_directly_refuse_an_unknown_choice():
+    """SimConfig and ControllerOptions made without a Config (the lower-level API) check
+    their string choices too: a misspelt one would otherwise run as another."""
+    from hydrojax.controllers import ControllerOptions
+    with pytest.raises(ValueError, match=r"lumped = 'nominl'; allowed: plant, nominal"):
+        hj.SimConfig(lumped="nominl")
+    with pytest.raises(ValueError, match=r"esat_mode = 'clip'; allowed: clamp, paper, linear, off"):
+        ControllerOptions(esat_mode="clip")
+    assert hj.SimConfig(lumped="nominal").lumped == "nominal" and ControllerOptions("paper").esat_mode == "paper"
