@@ -142,6 +142,11 @@ class Metrics(NamedTuple):
 
 
 class Carry(NamedTuple):
+    """The scan carry of ``advance``: k: () int32 index of the next step; x: the
+    closed-loop state at t = k dt; health: the health flags (frozen at the first
+    failed check); metrics: the running metric sums; extra: the user accumulator
+    of ``extra_fn`` (its own pytree); rec: the latest record (RECORD_FIELDS) or None."""
+
     k: object
     x: ClosedLoopState
     health: Health

@@ -42,7 +42,7 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--overwrite", action="store_true", help="discard blocks of a different sweep in --out")
     p.add_argument("--devices", type=device_count, default=None,
-                   help="host (CPU) devices when XLA_FLAGS does not set them (default: os.cpu_count())")
+                   help="host (CPU) devices when XLA_FLAGS does not set them (default: one per core, os.cpu_count())")
     p.add_argument("--allow-fma", action="store_true",
                    help="let XLA:CPU contract multiply-adds (FMA): results then depend on the block size in the last bits")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

@@ -35,7 +35,9 @@ _LOWER_IS_WORSE = ("p_min",)  # every other metric is worse when larger
 class SweepResult:
     """A finished sweep.
 
-    params: key -> (n,) or (n, m) float64 drawn values; metrics: controller ->
+    controllers: the controllers run, in order; n: realizations; seed: the
+    sweep's seed (realization i is drawn from (seed, i)); config: the base
+    Config; distribution: the Distribution drawn from; params: key -> (n,) or (n, m) float64 drawn values; metrics: controller ->
     metric -> (n, joints) or (n,) (NaN where the realization failed);
     finite: controller -> (n,) bool; fail_reason: controller -> (n,) str;
     fail_time: controller -> (n,) [s] (NaN when healthy); summary: as
@@ -44,7 +46,10 @@ class SweepResult:
     torque along the realization's reference in the late window
     (``hydrojax.capacity``; > 1: beyond the arm there for any controller);
     numerics: what decided the run's last bits (``hydrojax.host.numerics()``:
-    "cpu-no-fma-no-ynn" under ``hydrojax sweep``), None if unknown.
+    "cpu-no-fma-no-ynn" under ``hydrojax sweep`` where the installed XLA has the
+    YNNPACK flag, else "cpu-no-fma"), None if unknown; timing: compile_s, run_s [s],
+    realization_steps, devices and block of the run (None when loaded); pins:
+    realization index -> {drawn key: value} set in place of its draw, or None. Metric units: ``UNITS``.
     """
 
     controllers: tuple
