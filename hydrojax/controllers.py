@@ -116,10 +116,12 @@ def _esat_rate(mode, g, esat, z3, du):
     if mode in ("clamp", "linear"):
         return -g.ke * esat + du
     if mode == "paper":
-        # Outside |esat| >= e0 the printed law; inside, frozen.  Gradient-safe
-        # division: esat^2 >= e0^2 > 0 on the branch that is kept.
+        # Outside |esat| >= e0 the printed law; inside, frozen.  The division is
+        # only taken where esat^2 > e0^2 / 2 (the kept branch has esat^2 >= e0^2):
+        # a threshold of 0 would let a tiny esat (1e-100; 1e-10 in float32) reach
+        # it, whose derivative -num/den^2 overflows, and 0 x inf = NaN in reverse mode.
         outside = jnp.abs(esat) >= g.e0
-        corr = numerics.safe_div((jnp.abs(z3 * du) + 0.5 * du * du) * esat, esat * esat, 0.0)
+        corr = numerics.safe_div((jnp.abs(z3 * du) + 0.5 * du * du) * esat, esat * esat, 0.5 * g.e0 * g.e0)
         return jnp.where(outside, -g.ke * esat - corr + du, 0.0)
     return jnp.zeros_like(esat)  # "off"
 

@@ -48,12 +48,17 @@ def safe_sqrt(x, floor=1e-12):
 
 
 def clip(x, lo, hi):
-    """Hard saturation; its gradient is 1 inside ``[lo, hi]`` and 0 outside."""
+    """Hard saturation; its gradient is 1 inside ``(lo, hi)``, 0 outside and 1/2 at
+    exactly ``lo`` or ``hi`` (JAX's maximum/minimum split a tie's cotangent)."""
     return jnp.minimum(jnp.maximum(x, lo), hi)
 
 
 def safe_div(num, den, eps):
-    """``num / den`` where ``|den| > eps``, else 0, with a NaN-free gradient."""
+    """``num / den`` where ``|den| > eps``, else 0, with a NaN-free gradient.
+
+    Choose ``eps`` so that ``num / den**2`` stays finite where ``|den| > eps``: with
+    ``eps = 0`` a tiny nonzero ``den`` overflows the derivative even where an outer
+    ``where`` discards the quotient (and 0 x inf is NaN in reverse mode)."""
     ok = jnp.abs(den) > eps
     return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
 

@@ -82,7 +82,8 @@ def counter_normals(key, k, m: int, dtype):
     pairs = (m + 1) // 2
     j = jnp.arange(2 * pairs, dtype=jnp.uint32)
     h = _fmix32(_fmix32(base + j * jnp.uint32(0x632BE5AB)) ^ k1)
-    u = (h.astype(dtype) + 0.5) * (1.0 / 4294967296.0)  # in (0, 1): log never sees 0
+    # in (0, 1]: log never sees 0 (1 only in float32, where h near 2^32 rounds up: then r = 0)
+    u = (h.astype(dtype) + 0.5) * (1.0 / 4294967296.0)
     r = jnp.sqrt(-2.0 * jnp.log(u[:pairs]))
     ang = (2.0 * np.pi) * u[pairs:]
     return jnp.concatenate([r * jnp.cos(ang), r * jnp.sin(ang)])[:m]

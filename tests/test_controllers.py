@@ -308,6 +308,14 @@ def test_saturation_auxiliary_modes(mode):
         expect = -5.0 * e - (abs(zz * dd) + dd * dd / 2) / e ** 2 * e + dd
         assert r[0] == pytest.approx(expect, rel=1e-13)
         assert r[1] == 0.0
+    # a tiny esat inside the dead zone (reachable in float32 at 1e-10) keeps a finite,
+    # zero gradient: a division threshold of 0 gave NaN in reverse mode there
+    for dt, tiny in ((jnp.float64, 1e-100), (jnp.float32, 1e-18), (jnp.float32, 1e-10)):
+        gd = CFG.params("C1", dtype=dt).gains
+        es = jnp.asarray([tiny, -tiny], dt)
+        grad = jax.grad(lambda s: jnp.sum(ct._esat_rate(mode, gd, s, z3.astype(dt), du.astype(dt))))(es)
+        expect = -np.asarray(gd.ke) if mode in ("clamp", "linear") else 0.0
+        np.testing.assert_allclose(np.asarray(grad), expect, rtol=1e-6, err_msg=f"{mode} {dt.__name__} {tiny}")
     # the post-step clip acts in clamp mode only, then Proj: every matrix starts at 10x
     # its radius (MODEL.md 2.8), so a post-step without Proj fails here
     cs = _random_state(np.random.default_rng(9), scale=10.0)
