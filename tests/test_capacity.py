@@ -104,3 +104,32 @@ def test_within_capacity_means_every_joint_known_at_or_below_one():
     not known to be within, so it is not counted there."""
     r = np.array([[0.5, 1.0], [1.01, 0.2], [np.nan, 0.1], [0.3, 0.9]])
     np.testing.assert_array_equal(cap.beyond_capacity(r), [False, True, True, False])
+
+
+def test_a_negative_required_torque_is_judged_against_the_lower_limit():
+    """The actuator's range is asymmetric (Aa Pr - Ab Ps is not -(Aa Ps - Ab Pr)): a torque
+    asked in the negative direction is a share of the lower limit, not of the upper one."""
+    arm, p = pl.TwoLinkArm(), _params("two_link")
+    P, t = p.plant, 2.0
+    sc0 = dataclasses.replace(p.scenario, fd_amp=0.0 * p.scenario.fd_amp)
+    tau0 = cap.required_torque(arm, P, sc0, t)
+    lo_t, hi_t = cap.torque_limits(arm, P, command(sc0, jnp.asarray(t)).q)
+    assert abs(float(lo_t[0])) < 0.6 * float(hi_t[0])  # link 1 pulls with half what it pushes: the limits differ
+    s = jnp.sin(p.scenario.fd_freq * t + p.scenario.fd_phase)
+    for share in (1.0, 0.5):  # a disturbance that asks share x the lower limit at t
+        sc1 = dataclasses.replace(sc0, fd_amp=(share * lo_t - tau0) / s)
+        np.testing.assert_allclose(cap.required_torque(arm, P, sc1, t), share * lo_t, rtol=1e-12)
+        np.testing.assert_allclose(cap.capacity_ratio(arm, P, sc1, t), [share, share], rtol=1e-12)
+
+
+def test_the_late_window_includes_its_first_point_half_the_horizon():
+    """late_window_ratios is over [T/2, T] with both ends on the grid (rms_e1_late's window):
+    on the two-point grid T/2, T with the larger ratio at T/2, that one is the maximum."""
+    p = _params("two_link")
+    arm = pl.TwoLinkArm()
+    r_half = np.asarray(cap.capacity_ratio(arm, p.plant, p.scenario, 2.0))
+    r_end = np.asarray(cap.capacity_ratio(arm, p.plant, p.scenario, 4.0))
+    assert np.all(r_half > r_end)  # so a window without its first point would show
+    batch = jax.tree_util.tree_map(lambda a: a[None], p)
+    got = cap.late_window_ratios(batch.plant, batch.scenario, "two_link", 4.0, dt=2.0)
+    np.testing.assert_allclose(got[0], r_half, rtol=1e-14)

@@ -615,3 +615,13 @@ def test_the_written_config_states_the_noise_the_distribution_decided(tmp_path):
     assert hj.load_config(tmp_path / "on" / "config.toml").sim["noise"] is True
     # (the valve saturates at the start, so only the command sees it in 20 steps)
     assert not np.array_equal(on.metrics["C1"]["max_abs_tau"], res.metrics["C1"]["max_abs_tau"])
+
+
+def test_the_largest_realization_count_is_accepted():
+    """--n's bound 2^32 - 1 is inclusive: n = 2^32 - 1 passes the count check (the pin check
+    after it then names the first realization past the end), before anything is drawn."""
+    from hydrojax import ConfigError
+    with pytest.raises(ConfigError, match=r"pin: realization 4294967295 is outside 0\.\.4294967294"):
+        mc.sweep(controllers="C1", n=mc.MAX_REALIZATIONS, duration=0.01,
+                 distribution={"plant": {"beta": {"law": "scale", "lo": 0.5, "hi": 2}}},
+                 pin={mc.MAX_REALIZATIONS: {"beta": 1.0}}, traces=False, plots=False)

@@ -462,3 +462,22 @@ def test_resume_keeps_the_early_stopping_counter(monkeypatch, tmp_path):
     res = opt.train(_scripted(monkeypatch), THETA0, checkpoint_dir=tmp_path / "b", resume=True)
     assert (res.best_iteration, res.iterations_done, res.stopped_early) == \
         (full.best_iteration, full.iterations_done, full.stopped_early) == (3, 5, True)
+
+
+def test_a_stratified_validations_failed_and_lost_rates_are_weighted_shares():
+    """The failed and lost rates of a stratified validation are each stratum's weight, not
+    the plain share of the sample (0.25 each here)."""
+    spec = ob.ObjectiveSpec(n_steps=100, n_startup=10, joint_weights=(1.0, 1.0))
+    aux = {"failed": np.asarray([False, True, False, False]), "lost": np.asarray([False, False, True, False]),
+           "rms_e1_late": np.ones((4, 2)), "sat_fraction": np.zeros((4, 2))}
+    s = opt._summaries(np.asarray([0.5, 10.0, 10.0, 0.7]), aux, spec, np.asarray([0.1, 0.6, 0.2, 0.1]))
+    assert s["failure_rate"] == pytest.approx(0.6, rel=1e-15) and s["lost_rate"] == pytest.approx(0.2, rel=1e-15)
+
+
+def test_a_score_equal_to_the_best_is_no_improvement(monkeypatch):
+    """A validation that only ties the best (a plateau: skipped updates leave theta, and so
+    the score, unchanged) keeps the earlier best and counts toward the early stop."""
+    monkeypatch.setitem(globals(), "SCORES", [1.0, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5])
+    r = opt.train(_scripted(monkeypatch), THETA0)
+    assert (r.best_iteration, r.best_val, r.iterations_done, r.stopped_early) == (1, 0.5, 3, True)
+    np.testing.assert_array_equal(r.best_theta["k1"], [1.0, 1.0])

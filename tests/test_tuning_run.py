@@ -253,3 +253,65 @@ def test_tune_resumed_after_a_crash_writes_the_files_of_an_uninterrupted_run(tmp
     assert rows[0] == rows[1] and len(rows[0]) == 3  # Table 2 and two iterations
     with pytest.raises(hj.ConfigError, match=r"\[baseline\] cost_ratio = -1: expected \"measured\" or a finite number > 0"):
         load_tuning(overrides={"baseline": {"cost_ratio": -1}})
+
+
+def test_a_checkpoint_leaf_of_another_shape_is_one_error_line(tmp_path):
+    """A checkpoint whose fingerprint matches but whose theta has another shape (damaged or
+    written by hand) is refused naming the leaf, not broadcast into the run or a traceback."""
+    o = opt.make_optimizer(opt.OptimizerConfig(), 4)
+    theta, wrong = {"k1": np.zeros(2)}, {"k1": np.zeros(3)}
+    st = {"theta": wrong, "opt_state": o.init(wrong), "best_theta": wrong, "iteration": 1, "fingerprint": "fp"}
+    path = tmp_path / opt.CHECKPOINT_NAME
+    opt._save_checkpoint(path, st)
+    with pytest.raises(hj.ConfigError, match=r"--resume: .*checkpoint.npz is not a readable tune checkpoint "
+                                             r"\(its theta leaf 0 has shape \(3,\), expected \(2,\)\)"):
+        opt._load_checkpoint(path, {"theta": theta, "opt_state": o.init(theta), "best_theta": theta})
+
+
+def test_a_stratified_validation_on_the_training_horizon_scores_against_its_own_strata():
+    """[validation] beyond_capacity with the validation on the training horizon ([validation]
+    duration = 0): Table 2's reference validation (iteration 0, which rms_e1_late scores
+    against) is the stratified, weighted one, not the normalizers' plain pass of n - K."""
+    from tuning.run import build
+    cfg = hj.default_config().with_values({**Q0_ON_COMMAND, "scenario": {"fd_amp": [350.0, 150.0]}})
+    over = {"tuning": {"duration": 0.06, "startup": 0.01, "batch": 2, "iterations": 2, "keys": ["k1", "wo1"]},
+            "validation": {"n": 4, "beyond_capacity": 2, "every": 1, "duration": 0.0, "patience": 0},
+            "evaluation": {"n": 0, "duration": 0.0}, "baseline": {"methods": []}}
+    ctx = build(cfg, load_tuning(overrides=over))
+    st = ctx.setup
+    assert st.val_problem is None and st.val_weights is not None
+    assert st.val_ref == opt.validate(ctx.problem, ctx.theta0, st.params_v, st.keys_v, st.refs, st.val_weights)
+    v = st.validate(ctx.theta0)
+    assert st.validate_start(ctx.theta0)["score"] == v["score"] == pytest.approx(
+        1.0 + 10.0 * (v["failure_rate"] + v["lost_rate"]), rel=1e-12)
+
+
+def test_report_files_name_only_what_this_run_wrote(tmp_path):
+    """report.md's Files and the final cleanup's keep list: no cost.json after a fixed
+    [baseline] cost_ratio, no held-out files after [evaluation] n = 0 (an earlier run's left
+    in the folder are not this run's), nothing that is not there."""
+    from tuning import run as tr
+    for f in tr.RESULT_FILES:
+        (tmp_path / f).write_text("an earlier run's")
+    assert tr.report_files(tmp_path, measured=True, heldout=True) == list(tr.RESULT_FILES)
+    assert tr.report_files(tmp_path, measured=False, heldout=True) == [f for f in tr.RESULT_FILES
+                                                                       if f != tr.COST_NAME]
+    assert tr.report_files(tmp_path, measured=True, heldout=False) == [
+        f for f in tr.RESULT_FILES if f not in ("heldout.npz", "cdf_rms_e1_late.png")]
+    (tmp_path / opt.CHECKPOINT_NAME).unlink()
+    assert opt.CHECKPOINT_NAME not in tr.report_files(tmp_path, measured=True, heldout=True)
+
+
+def test_the_heldout_sweep_runs_in_the_evaluation_dtype():
+    """[evaluation] dtype = "float32": the held-out metrics are a float32 sweep of the
+    realizations drawn, and capacity-screened, in the training's float64."""
+    from tuning.run import _stats_and_metrics, build
+    cfg = hj.default_config().with_values(Q0_ON_COMMAND)
+    over = {"tuning": {"duration": 0.03, "startup": 0.01, "batch": 2, "iterations": 1, "keys": ["k1", "wo1"]},
+            "validation": {"n": 2, "every": 1, "duration": 0.0, "patience": 0},
+            "evaluation": {"n": 2, "duration": 0.0, "chunk": 2, "dtype": "float32"}, "baseline": {"methods": []}}
+    ctx = build(cfg, load_tuning(overrides=over))
+    params_h, _, metrics, _, ratio = _stats_and_metrics(ctx, {"Table 2": ctx.theta0}, 2, ctx.problem, None)
+    assert np.asarray(params_h.plant.beta).dtype == ratio.dtype == np.float64
+    m = metrics["Table 2"]
+    assert m["rms_e1_late"].dtype == m["sat_fraction"].dtype == m["max_abs_e1"].dtype == np.float32
