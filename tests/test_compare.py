@@ -57,3 +57,14 @@ def test_flags_and_deviations_within_and_beyond_capacity(tmp_path, capsys):
     assert "not the same realizations" in capsys.readouterr().err
     with pytest.raises(ValueError, match="different gain sets"):
         cp.compare_heldout(a, {k: v for k, v in b.items() if not k.startswith("tuned_")})
+
+
+def test_a_realization_of_unknown_capacity_counts_beyond_it():
+    """A NaN capacity ratio (its reference's requirement not a number) is not known to be
+    within capacity: beyond, as in the sweep and the held-out table (capacity.beyond_capacity);
+    two sweeps holding it are still the same realizations."""
+    a = _sweep(np.random.default_rng(3))
+    a["capacity_ratio"][:] = 0.5
+    a["capacity_ratio"][[4, 7], 1] = [np.nan, 1.1]
+    out = cp.compare_heldout(a, {k: np.array(v, copy=True) for k, v in a.items()})
+    assert (out["tuned"]["within"]["n"], out["tuned"]["beyond"]["n"]) == (38, 2)

@@ -90,6 +90,18 @@ def test_resume_of_another_setup_is_refused_naming_what_changed(tmp_path):
         check_resumable(path, cfg, load_tuning(overrides={"tuning": {"seed": 12345}}, preset="quick"))
     # the baselines run after training, from their own budget: changing them resumes
     check_resumable(path, cfg, load_tuning(overrides={"baseline": {"methods": ["random"]}}, preset="quick"))
+    # with the capacity screen on, its window reaches the held-out horizon, which then
+    # decides the training and validation realizations: [evaluation] duration is refused
+    scr = load_tuning(overrides={"tuning": {"max_capacity_ratio": 0.9}}, preset="quick")
+    spath = tmp_path / "screened.npz"
+    cfg_s, backend = _training_config(cfg, scr)
+    fp, described = setup_fingerprint(cfg_s, scr, backend)
+    io.save_npz(spath, meta=np.asarray(json.dumps({"fingerprint": fp, "setup": described})))
+    check_resumable(spath, cfg, load_tuning(overrides={"tuning": {"max_capacity_ratio": 0.9},
+                                                       "evaluation": {"n": 3}}, preset="quick"))
+    with pytest.raises(hj.ConfigError, match=r"capacity window \[s\]: stored \(1\.0, 2\.0\), now \(1\.0, 30\.0\)"):
+        check_resumable(spath, cfg, load_tuning(overrides={"tuning": {"max_capacity_ratio": 0.9},
+                                                           "evaluation": {"duration": 30.0}}, preset="quick"))
 
 
 def test_validation_judges_gains_on_its_own_horizon_with_its_own_scales():

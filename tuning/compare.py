@@ -20,6 +20,8 @@ from typing import Mapping
 
 import numpy as np
 
+from hydrojax.capacity import beyond_capacity
+
 __all__ = ["compare_heldout", "format_comparison", "main"]
 
 _FLAGS = ("failed", "lost", "fail_reason")
@@ -39,9 +41,10 @@ def compare_heldout(a: Mapping[str, np.ndarray], b: Mapping[str, np.ndarray]) ->
     sets = _gainsets(a)
     if sets != _gainsets(b):
         raise ValueError(f"the sweeps hold different gain sets: {sets} against {_gainsets(b)}")
-    if not np.array_equal(np.asarray(a["capacity_ratio"]), np.asarray(b["capacity_ratio"])):
+    if not np.array_equal(np.asarray(a["capacity_ratio"]), np.asarray(b["capacity_ratio"]), equal_nan=True):
         raise ValueError("the sweeps' capacity ratios differ: not the same realizations")
-    beyond = np.any(np.asarray(a["capacity_ratio"]) > 1.0, axis=1)
+    # the sweep's and the held-out table's rule: a NaN ratio is not known to be within
+    beyond = beyond_capacity(a["capacity_ratio"])
     out = {}
     for g in sets:
         row = {f"{f}_changed": int(np.sum(np.asarray(a[f"{g}_{f}"]) != np.asarray(b[f"{g}_{f}"]))) for f in _FLAGS}

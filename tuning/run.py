@@ -103,7 +103,8 @@ def _training_config(cfg: Config, tcfg: TuningConfig) -> tuple[Config, str]:
 def setup_fingerprint(cfg_t: Config, tcfg: TuningConfig, backend: str) -> tuple[str, dict]:
     """What a checkpoint must match to be resumed: the training config ``cfg_t``
     (``_training_config``) and every tuning setting but the held-out evaluation and the
-    baselines.  Returns the hash and the setting-by-setting description (kept in the
+    baselines (with ``[tuning] max_capacity_ratio`` on, the screen's window, which the
+    evaluation's horizon can stretch, is part of it).  Returns the hash and the setting-by-setting description (kept in the
     checkpoint to name what changed)."""
     sections = sorted((s, sorted(v.items())) for s, v in tcfg.to_dict().items() if s not in ("evaluation", "baseline"))
     described = {f"[{s}] {k}": repr(v) for s, items in sections for k, v in items}
@@ -113,7 +114,14 @@ def setup_fingerprint(cfg_t: Config, tcfg: TuningConfig, backend: str) -> tuple[
     described["distribution backend"] = backend
     # What a stored theta means (tuning.space); a checkpoint of another parameterization is not resumed.
     described["theta"] = THETA_MEANING
-    return fingerprint(cfg_t.to_toml(), sections, backend, THETA_MEANING), described
+    parts = [cfg_t.to_toml(), sections, backend, THETA_MEANING]
+    if tcfg["tuning"]["max_capacity_ratio"]:
+        # The screen's window reaches the held-out horizon ([evaluation] duration), so
+        # there that key decides which realizations train and validate: part of the setup.
+        window = capacity_window(tcfg, cfg_t)
+        described["capacity window [s]"] = repr(window)
+        parts.append(window)
+    return fingerprint(*parts), described
 
 
 def check_resumable(path: Path, cfg: Config, tcfg: TuningConfig) -> None:
