@@ -292,26 +292,32 @@ def test_init_controller():
         np.testing.assert_array_equal(np.asarray(leaf), 0.0)
 
 
+@pytest.mark.parametrize("gains", list(CFGS))
 @pytest.mark.parametrize("mode", ct.ESAT_MODES)
-def test_saturation_auxiliary_modes(mode):
-    g = CFG.params("C1").gains
-    esat = jnp.array([0.2, -0.03])  # joint 1 outside e0 = 0.1, joint 2 inside
+def test_saturation_auxiliary_modes(mode, gains):
+    """With Table 2 both joints share e0 = 0.1 and ke = 5 and the radii coincide (M_V2 = M_V3,
+    M_W3 = M_Wdc): the distinct gains catch a law or clip that reads another gain or a constant."""
+    params = CFGS[gains].params("C1")
+    g = params.gains
+    e0, ke = np.asarray(g.e0, float), np.asarray(g.ke, float)
+    # joint 1 just outside its e0, joint 2 just inside its own (both sides of 0.1 when distinct)
+    esat = jnp.asarray([1.05 * e0[0], -0.95 * e0[1]])
     z3, du = jnp.array([40.0, -15.0]), jnp.array([-3e4, 2e3])
     r = np.asarray(ct._esat_rate(mode, g, esat, z3, du))
-    lin = np.asarray(-g.ke * esat + du)
+    e, zz, dd = np.asarray(esat), np.asarray(z3), np.asarray(du)
+    lin = -ke * e + dd
     if mode in ("clamp", "linear"):
         np.testing.assert_allclose(r, lin, rtol=1e-15)
     elif mode == "off":
         np.testing.assert_array_equal(r, 0.0)
     else:  # paper: outside |esat| >= e0 the printed law, inside frozen
-        e, zz, dd = 0.2, 40.0, -3e4
-        expect = -5.0 * e - (abs(zz * dd) + dd * dd / 2) / e ** 2 * e + dd
+        expect = -ke[0] * e[0] - (abs(zz[0] * dd[0]) + dd[0] ** 2 / 2) / e[0] ** 2 * e[0] + dd[0]
         assert r[0] == pytest.approx(expect, rel=1e-13)
         assert r[1] == 0.0
     # a tiny esat inside the dead zone (reachable in float32 at 1e-10) keeps a finite,
     # zero gradient: a division threshold of 0 gave NaN in reverse mode there
     for dt, tiny in ((jnp.float64, 1e-100), (jnp.float32, 1e-18), (jnp.float32, 1e-10)):
-        gd = CFG.params("C1", dtype=dt).gains
+        gd = CFGS[gains].params("C1", dtype=dt).gains
         es = jnp.asarray([tiny, -tiny], dt)
         grad = jax.grad(lambda s: jnp.sum(ct._esat_rate(mode, gd, s, z3.astype(dt), du.astype(dt))))(es)
         expect = -np.asarray(gd.ke) if mode in ("clamp", "linear") else 0.0
@@ -320,17 +326,17 @@ def test_saturation_auxiliary_modes(mode):
     # its radius (MODEL.md 2.8), so a post-step without Proj fails here
     cs = _random_state(np.random.default_rng(9), scale=10.0)
     radii = {name: float(getattr(g, "M_" + name)) for name in ("W2", "V2", "W3", "V3", "Wdc")}
-    cs = dataclasses.replace(cs, nets=mlnn.NetworkState(**{
-        name: getattr(cs.nets, name) * (10.0 * r / float(jnp.linalg.norm(getattr(cs.nets, name))))
-        for name, r in radii.items()}))
-    post = ct.controller_post_step(CFG.params("C1"), ct.ControllerOptions(esat_mode=mode), cs)
+    start = {name: getattr(cs.nets, name) * (10.0 * r / float(jnp.linalg.norm(getattr(cs.nets, name))))
+             for name, r in radii.items()}
+    cs = dataclasses.replace(cs, nets=mlnn.NetworkState(**start), esat=jnp.asarray([0.3, -0.25]))
+    post = ct.controller_post_step(params, ct.ControllerOptions(esat_mode=mode), cs)
     for name, r in radii.items():
         assert float(jnp.linalg.norm(getattr(post.nets, name))) == pytest.approx(r, rel=1e-13), name
-        np.testing.assert_array_equal(np.asarray(getattr(post.nets, name)),
-                                      np.asarray(getattr(mlnn.project(cs.nets, g), name)))
+        np.testing.assert_allclose(np.asarray(getattr(post.nets, name)), np.asarray(start[name]) / 10.0,
+                                   rtol=1e-13)  # radial: 10x the radius scaled back by 10
     if mode == "clamp":
-        np.testing.assert_array_equal(np.asarray(post.esat), np.clip(np.asarray(cs.esat), -0.1, 0.1))
-        assert np.abs(np.asarray(cs.esat)).max() > 0.1  # the clip did something
+        np.testing.assert_array_equal(np.asarray(post.esat), np.clip(np.asarray(cs.esat), -e0, e0))
+        assert np.all(np.abs(np.asarray(cs.esat)) > e0)  # the clip acts on both joints
     else:
         np.testing.assert_array_equal(np.asarray(post.esat), np.asarray(cs.esat))
 

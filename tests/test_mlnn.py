@@ -1,5 +1,6 @@
 """Neural networks of C1 (MODEL.md 2.1, 2.8): shapes, the quasi-random V(0),
 forward passes, the adaptation laws as gradients, and the projection radii."""
+import dataclasses
 import math
 
 import jax
@@ -98,16 +99,24 @@ def test_jump_features_use_megapascal_scale():
 
 
 def test_project_keeps_every_matrix_in_its_ball():
+    """Table 2's radii coincide (M_V2 = M_V3 = 20, M_W3 = M_Wdc = 1e5): with them a projection
+    that reads one matrix's radius for another's passes, so the balls get radii of their own."""
     rng = np.random.default_rng(2)
     big = mlnn.NetworkState(W2=jnp.asarray(rng.normal(size=(11, 2)) * 1e3),
                             V2=jnp.asarray(rng.normal(size=(5, 10)) * 1e2),
                             W3=jnp.asarray(rng.normal(size=(14, 2)) * 1e6),
                             V3=jnp.asarray(rng.normal(size=(7, 13)) * 1e2),
                             Wdc=jnp.asarray(rng.normal(size=(14, 2)) * 1e6))
-    out = mlnn.project(big, GAINS)
-    radii = {"W2": 50.0, "V2": 20.0, "W3": 1e5, "V3": 20.0, "Wdc": 1e5}  # MODEL.md 2.8
-    for name, r in radii.items():
-        assert float(jnp.linalg.norm(getattr(out, name))) == pytest.approx(r, rel=1e-13), name
+    table2 = {"W2": 50.0, "V2": 20.0, "W3": 1e5, "V3": 20.0, "Wdc": 1e5}  # MODEL.md 2.8
+    distinct = {"W2": 40.0, "V2": 7.0, "W3": 3e4, "V3": 13.0, "Wdc": 6e4}
+    own = dataclasses.replace(GAINS, **{"M_" + k: jnp.asarray(v) for k, v in distinct.items()})
+    for gains, radii in ((GAINS, table2), (own, distinct)):
+        out = mlnn.project(big, gains)
+        for name, r in radii.items():
+            assert float(jnp.linalg.norm(getattr(out, name))) == pytest.approx(r, rel=1e-13), name
+            # the projection is radial: the direction is kept
+            d = np.asarray(getattr(big, name))
+            np.testing.assert_allclose(np.asarray(getattr(out, name)), d * (r / np.linalg.norm(d)), rtol=1e-13)
     # the initial networks are inside every ball and pass unchanged (bitwise)
     nets = mlnn.init_networks(2, 10, 13, jnp.float64)
     same = mlnn.project(nets, GAINS)

@@ -75,6 +75,15 @@ def test_logratio_transform_is_scale_free_and_log1p_is_flat_far_below_table_2():
     # halving every error lowers logratio by the same log 4 wherever it starts...
     for t in ([0.01, 0.0004], [1e-5, 1e-6]):
         assert loss("logratio", t) - loss("logratio", np.array(t) / 4) == pytest.approx(np.log(4.0), rel=1e-5)
+    # "log" (the tuning config's default) is log1p of each joint's ratio, then weighted: at
+    # Table 2 (ratio 1) it is log 2, and away from it neither the identity ("none") nor
+    # log1p of the weighted mean gives these numbers (0.442 against 0.6875 and 0.523)
+    assert loss("log", [4.0, 2.0]) == pytest.approx(np.log(2.0), rel=1e-14)
+    x = np.array([8.0, 0.5]) / np.array([4.0, 2.0])  # ratios 2 and 0.25
+    want = (np.log1p(x[0]) + 3 * np.log1p(x[1])) / 4
+    assert abs(want - (x[0] + 3 * x[1]) / 4) > 0.2 and abs(want - np.log1p((x[0] + 3 * x[1]) / 4)) > 0.05
+    assert loss("log", [8.0, 0.5]) == pytest.approx(want, rel=1e-14)
+    assert loss("none", [8.0, 0.5]) == pytest.approx((x[0] + 3 * x[1]) / 4, rel=1e-14)
     # ...while log1p hardly moves once far below Table 2 (why the option exists)
     assert loss("log", [1e-5, 1e-7]) - loss("log", [2.5e-6, 2.5e-8]) < 1e-5
     assert "logratio" in ob.TRANSFORMS and load_tuning(overrides={"objective": {"transform": "logratio"}})
@@ -83,17 +92,25 @@ def test_logratio_transform_is_scale_free_and_log1p_is_flat_far_below_table_2():
 
 
 def test_cvar_weights_are_the_empirical_cvar():
+    """Against the tail mean written out (not ob.cvar_numpy, which shares the weights' formula):
+    13 losses at alpha = 0.25 are 3.25 realizations, the 4th worst counted a quarter."""
     rng = np.random.default_rng(0)
     losses = rng.lognormal(size=13)
+    s = np.sort(losses)[::-1]
+    hand = {0.1: (s[0] + 0.3 * s[1]) / 1.3, 0.25: (s[0] + s[1] + s[2] + 0.25 * s[3]) / 3.25,
+            0.5: (s[:6].sum() + 0.5 * s[6]) / 6.5, 1.0: s.mean()}
     ok = np.ones(13, bool)
-    for alpha in (0.1, 0.25, 0.5, 1.0):
+    for alpha, want in hand.items():
         spec = ob.ObjectiveSpec(n_steps=10, n_startup=0, aggregate="cvar", alpha=alpha)
         w = np.asarray(ob.aggregate_weights(spec, jnp.asarray(losses), jnp.asarray(ok)))
         assert np.all(w >= 0) and abs(w.sum() - 1) < 1e-14
-        assert abs(float(w @ losses) - ob.cvar_numpy(losses, alpha)) < 1e-12
+        assert float(w @ losses) == pytest.approx(want, rel=1e-13), alpha
+        assert ob.cvar_numpy(losses, alpha) == pytest.approx(want, rel=1e-13), alpha
     np.testing.assert_allclose(w, 1 / 13)  # alpha = 1 is the mean
-    # an unusable realization gets no weight, even if it is the worst
+    # an unusable realization gets no weight, even if it is the worst: 12 usable, 3 in the tail
     ok[np.argmax(losses)] = False
     spec = ob.ObjectiveSpec(n_steps=10, n_startup=0, aggregate="cvar", alpha=0.25)
     w = np.asarray(ob.aggregate_weights(spec, jnp.asarray(losses), jnp.asarray(ok)))
-    assert w[~ok] == 0 and abs(float(w @ losses) - ob.cvar_numpy(losses[ok], 0.25)) < 1e-12
+    assert w[~ok] == 0 and float(w @ losses) == pytest.approx(s[1:4].mean(), rel=1e-13)
+
+

@@ -191,7 +191,7 @@ def _numpy_two_link_derivative(c, x, u, t):
 # The paper's values share numbers (L10 = L11 = L12, both joints' Ctl and fd_freq, Pr = 0,
 # zero phases), which would hide a swapped length, joint or term: a variant where they differ.
 CFG2_DISTINCT = CFG2.with_values({
-    "plant": {"Pr": 3e5, "L11": 0.23, "L12": 0.18, "Ctl": [2.8e-12, 3.7e-12]},
+    "plant": {"Pr": 3e5, "Ps": 6.5e6, "kw": 20.0, "L11": 0.23, "L12": 0.18, "Ctl": [2.8e-12, 3.7e-12]},
     "scenario": {"fd_freq": [1.0, 1.3], "fd_phase": [0.4, 1.1], "Qd_phase": 0.7}})
 
 

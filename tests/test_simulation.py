@@ -10,7 +10,7 @@ import pytest
 import tomllib
 
 import hydrojax as hj
-from hydrojax import io
+from hydrojax import io, simulation
 from hydrojax.scenario import draw_noise
 
 BASE = hj.default_config()
@@ -29,17 +29,35 @@ def compared():
 
 @pytest.fixture(scope="module")
 def chunk_runs():
+    """The batch in one call and in four, with the jitted advance calls counted (the number
+    of record blocks each advanced): equal results mean nothing if both ran in one call."""
     pb = hj.stack_params([SHORT_CFG.params(c) for c in ("C1", "C2", "C3")])
     keys = _keys(4, 5, 6)
-    whole = hj.run_batch(pb, SHORT, keys)  # one chunk of 20 blocks
-    chunked = hj.run_batch(pb, SHORT, keys, chunk_steps=50)  # four chunks of 5 blocks
-    return whole, chunked
+    calls, real = [], simulation._cached
+
+    def spy(name, factory, *args):
+        f = real(name, factory, *args)
+        if name != "advance":
+            return f
+
+        def counted(*a):
+            calls.append(args[-1])  # blocks per call
+            return f(*a)
+        return counted
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(simulation, "_cached", spy)
+        whole = hj.run_batch(pb, SHORT, keys)  # one chunk of 20 blocks
+        whole_calls = list(calls)
+        calls.clear()
+        chunked = hj.run_batch(pb, SHORT, keys, chunk_steps=50)  # four chunks of 5 blocks
+    return whole, chunked, whole_calls, list(calls)
 
 
 def test_run_batch_records_length(chunk_runs):
     # N a multiple of R: N / R + 1 records (k = 0, R, ..., N), as "20 s with record_every = 100
     # keeps 2,001 samples"
-    whole, _ = chunk_runs
+    whole = chunk_runs[0]
     rec = whole.records
     assert set(rec) == set(hj.RECORD_FIELDS)
     assert rec["t"].shape == (3, 21)
@@ -74,7 +92,8 @@ def test_records_every_multiple_of_r_when_n_is_not_a_multiple():
 
 
 def test_chunking_does_not_change_results(chunk_runs):
-    whole, chunked = chunk_runs
+    whole, chunked, whole_calls, chunked_calls = chunk_runs
+    assert whole_calls == [20] and chunked_calls == [5, 5, 5, 5]  # the chunking happened
     la, lb = jax.tree_util.tree_leaves(whole), jax.tree_util.tree_leaves(chunked)
     assert len(la) == len(lb)
     for a, b in zip(la, lb):
@@ -89,7 +108,7 @@ def test_metrics_summary_normalizes_the_accumulators(chunk_runs):
     the accumulators cover at least every recorded state and input (records every 10
     steps; that they cover every step is checked against every-step records in
     test_closed_loop.py::test_jit_equals_eager)."""
-    whole, _ = chunk_runs
+    whole = chunk_runs[0]
     N = SHORT.n_steps
     assert N == 200 and SHORT.k_late == 100
     acc = {k: np.asarray(v) for k, v in whole.metrics._asdict().items()}
@@ -214,7 +233,7 @@ def test_batch_spread_over_two_host_devices_equals_one_device(tmp_path, chunk_ru
     out = tmp_path / "two.npz"
     subprocess.run([sys.executable, "-c", SPREAD_SCRIPT, str(out)], check=True, env=env, timeout=600)
     two = dict(np.load(out))
-    _, one = chunk_runs
+    one = chunk_runs[1]
     assert two["alive"].tolist() == [True, True, True]
     for name in hj.RECORD_FIELDS:
         a, b = two[name], one.records[name]

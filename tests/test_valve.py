@@ -25,11 +25,11 @@ def w(u):
     return 0.5 * (1.0 + math.tanh(KW * u))
 
 
-def hand_flows(u, pa, pb, j):
+def hand_flows(u, pa, pb, j, kw=KW, ps=PS, pr=PR):
     """MODEL.md 1.4 written out for joint j with Python floats."""
-    wu = w(u)
-    qa = KQ[j] * u * (wu * rt(PS - pa) + (1 - wu) * rt(pa - PR))
-    qb = KQ[j] * u * (wu * rt(pb - PR) + (1 - wu) * rt(PS - pb))
+    wu = 0.5 * (1.0 + math.tanh(kw * u))
+    qa = KQ[j] * u * (wu * rt(ps - pa) + (1 - wu) * rt(pa - pr))
+    qb = KQ[j] * u * (wu * rt(pb - pr) + (1 - wu) * rt(ps - pb))
     return qa, qb
 
 
@@ -45,13 +45,26 @@ CASES = [
 ]
 
 
+# Table 2's kw = 50, Ps = 5 MPa, Pr = 0 everywhere else in this file: a flow law with a
+# hard-coded spool gain or supply pressure passes there.
+P_OWN = hj.default_config().with_values({"plant": {"kw": 20.0, "Ps": 6.5e6, "Pr": 3e5}}).params("C1").plant
+PLANTS = {"table2": (P, dict(kw=KW, ps=PS, pr=PR)), "own": (P_OWN, dict(kw=20.0, ps=6.5e6, pr=3e5))}
+
+
+@pytest.mark.parametrize("plant", list(PLANTS))
 @pytest.mark.parametrize("u,pa,pb", CASES)
-def test_flows_match_hand_computation(u, pa, pb):
-    qa, qb = valve.flows(P, jnp.asarray(u), jnp.asarray(pa), jnp.asarray(pb))
+def test_flows_match_hand_computation(u, pa, pb, plant):
+    p, consts = PLANTS[plant]
+    qa, qb = valve.flows(p, jnp.asarray(u), jnp.asarray(pa), jnp.asarray(pb))
     for j in range(2):
-        ea, eb = hand_flows(u[j], pa[j], pb[j], j)
+        ea, eb = hand_flows(u[j], pa[j], pb[j], j, **consts)
         assert float(qa[j]) == pytest.approx(ea, rel=1e-13, abs=1e-25)
         assert float(qb[j]) == pytest.approx(eb, rel=1e-13, abs=1e-25)
+    if plant == "own" and u == CASES[2][0]:
+        # teeth: near u = 0 both orifices are weighted by w(u), which kw moves
+        # (w(0.01) = 0.731 -> 0.599, w(-0.02) = 0.269 -> 0.401)
+        other = np.asarray(valve.flows(P, jnp.asarray(u), jnp.asarray(pa), jnp.asarray(pb))[0])
+        assert np.all(np.abs(np.asarray(qa) - other) > 5e-3 * np.abs(other))
 
 
 def test_flow_numbers_of_one_case_written_out():
