@@ -91,6 +91,8 @@ def test_shared_calls_match_one_call_per_gain_set_with_fma(ctx):
     thetas = _thetas(ctx, 3)
     losses, aux = prob.forward_many(thetas, params_b, keys, st.refs, CHUNK)
     assert losses.shape == (3, 2) and aux["rms_e1_late"].shape == (3, 2, 2)
+    # the gain sets give different losses, so a mixed-up pairing would show
+    assert np.abs(np.diff(np.asarray(losses), axis=0)).min() > 1e-6 * np.abs(np.asarray(losses)).max()
     for g, th in enumerate(thetas):
         l1, a1 = prob.forward_fn()(th, params_b, keys, st.refs)
         np.testing.assert_allclose(losses[g], l1, rtol=1e-12)
