@@ -7,6 +7,7 @@ the tests share); durations are 0.02 s = 200 steps of dt = 1e-4.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -212,6 +213,39 @@ def test_compare_writes_metrics_by_controller_table_and_figures(tmp_path, capsys
         p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()) + ["notes.txt"]
 
 
+def test_a_command_may_write_again_into_its_own_results_folder(tmp_path, monkeypatch, capsys):
+    """The default --out results/compare holds an earlier comparison: compare runs again
+    there (simulate into it is refused), as simulate does in a simulate folder."""
+    class Reached(Exception):
+        pass
+
+    def reached(*a, **k):
+        raise Reached
+
+    monkeypatch.setattr(hj, "compare", reached)
+    monkeypatch.setattr(hj, "simulate", reached)
+    (tmp_path / "cmp").mkdir()
+    (tmp_path / "cmp" / "metrics.md").write_text("an earlier comparison")
+    (tmp_path / "sim").mkdir()
+    (tmp_path / "sim" / "trajectory.npz").write_text("an earlier run")
+    for command, out in (("compare", "cmp"), ("simulate", "sim")):
+        with pytest.raises(Reached):
+            cli.main([command, "--out", str(tmp_path / out), "-q"])
+    with pytest.raises(SystemExit) as info:
+        cli.main(["simulate", "--out", str(tmp_path / "cmp"), "-q"])
+    assert info.value.code == 2 and "hydrojax compare" in capsys.readouterr().err
+
+
+def test_metrics_table_shows_each_links_value_and_both_pressure_bounds():
+    m = {"rms_e1": [1e-3, 2e-3], "rms_e1_late": [3e-4, 4e-4], "max_abs_e1_after_2s": [5e-4, 6e-4],
+         "sat_fraction": [0.25, 0.5], "max_abs_tau": [12.0, 34.0], "finite": True, "p_min": 1.5e5, "p_max": 4.25e6}
+    table = cli.format_metrics_table({"C1": m})
+    assert "| RMS e1, whole run [rad] | 1 | 1.000e-03 |" in table and "|  | 2 | 2.000e-03 |" in table
+    assert "| max abs tau [V] | 1 | 12 |" in table and "|  | 2 | 34 |" in table
+    assert "| min chamber pressure [MPa] | | 0.1500 |" in table
+    assert "| max chamber pressure [MPa] | | 4.2500 |" in table
+
+
 def test_paper_claim_check():
     good = {c: {"rms_e1_late": [v, v], "max_abs_e1_after_2s": [2 * v, 2 * v], "finite": True,
                 "p_min": 0.0, "p_max": 5e6} for c, v in (("C1", 1.0), ("C2", 2.0), ("C3", 3.0))}
@@ -289,11 +323,17 @@ def test_bad_option_exits_2_naming_the_key(tmp_path, capsys, what, flags, needle
     _expect_exit_2(capsys, ["compare", "--out", str(out), "-q", *flags], needle, out)
 
 
-def test_out_that_cannot_be_a_folder_exits_2_before_running(tmp_path, capsys):
+def test_out_that_cannot_be_a_folder_exits_2_before_running(tmp_path, capsys, monkeypatch):
     """A file where the output folder should be is refused naming --out, before any simulation
     (a 20 s run must not be lost at the end for it)."""
     afile = tmp_path / "afile"
     afile.write_text("x")
+
+    def ran(*a, **k):
+        raise AssertionError("the run started before --out was checked")
+
+    monkeypatch.setattr(hj, "simulate", ran)
+    monkeypatch.setattr(hj, "compare", ran)
     for out in (afile, afile / "sub"):
         for argv in (["simulate", "--duration", "0.0005", "-q", "--out", str(out)],
                      ["compare", "--duration", "0.0005", "-q", "--out", str(out)],
@@ -411,7 +451,25 @@ def test_figures_plot_the_named_signals():
     assert np.array_equal(fig.axes[2].lines[1].get_ydata(),
                           r["F3hat"][:, 1] + r["Fdchat"][:, 1] + r["zhate3"][:, 1])
     assert np.array_equal(fig.axes[2].lines[0].get_ydata(), r["lumped3"][:, 1])
+    # Fig. 4: zhat2 against qdot (the error on the right), zhat3 against zeta3 of the true plant's areas
+    fig = plots.figure_state_estimates(rs["C1"], 0)
+    np.testing.assert_array_equal(fig.axes[0].lines[0].get_ydata(), r["qdot"][:, 0])
+    np.testing.assert_array_equal(fig.axes[0].lines[1].get_ydata(), r["zhat2"][:, 0])
+    np.testing.assert_array_equal(fig.axes[1].lines[0].get_ydata(), (r["zhat2"][:, 0] - r["qdot"][:, 0])[m])
+    perturbed = dataclasses.replace(rs["C1"], config=rs["C1"].config.with_values({"plant": {"Aa": [2e-3, 2e-4]}}))
+    np.testing.assert_array_equal(plots.figure_state_estimates(perturbed, 1).axes[2].lines[0].get_ydata(),
+                                  2e-4 * r["Pa"][:, 1] - p["Ab"][1] * r["Pb"][:, 1])
+    fig = plots.figure_disturbance_estimates(rs["C1"], 1)
+    np.testing.assert_array_equal(fig.axes[0].lines[0].get_ydata(), r["lumped2"][:, 1])
+    # Fig. 8-9: each network output of the link asked for, whole run and zoom
+    fig = plots.figure_network_estimates(rs["C1"], 1)
+    for row, key in enumerate(("F2hat", "F3hat", "Fdchat")):
+        np.testing.assert_array_equal(fig.axes[2 * row].lines[0].get_ydata(), r[key][:, 1])
+        np.testing.assert_array_equal(fig.axes[2 * row + 1].lines[0].get_ydata(), r[key][m, 1])
     fig = plots.figure_control_inputs(rs["C1"])
+    for j in (0, 1):  # tau and usat of each link on its own axes
+        np.testing.assert_array_equal(fig.axes[j].lines[0].get_ydata(), r["tau"][:, j])
+        np.testing.assert_array_equal(fig.axes[j].lines[1].get_ydata(), r["usat"][:, j])
     assert fig.axes[0].get_ylim() == (-13.0, 13.0)
     assert f"{rs['C1'].metrics['max_abs_tau'][0]:.3g} V over every step" in fig.axes[0].lines[0].get_label()
     # zeta3 is a force on the cylinder of link 1 and a torque on the vane motor of link 2

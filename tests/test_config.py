@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import hydrojax as hj
-from hydrojax.config import DT_MARGIN, RK4_REAL_LIMIT
+from hydrojax.config import DT_MARGIN, RK4_REAL_LIMIT, SIM_DEFAULTS
 from hydrojax.params import SCHEMA
 
 
@@ -175,6 +175,7 @@ def test_section_must_be_a_table():
 
 def test_valve_range_and_pressures_must_be_ordered():
     _raises({"gains": {"u_lo": [10.0, -10.0], "u_hi": [-10.0, 10.0]}}, "u_lo", "u_hi")
+    _raises({"gains": {"u_lo": [-10.0, 5.0], "u_hi": [10.0, 5.0]}}, "u_lo", "u_hi")  # an empty range too
     _raises({"plant": {"Pr": 6e6}}, "Ps", "Pr")
 
 
@@ -194,6 +195,23 @@ def test_physically_nonnegative_values_refuse_a_negative_one(section, key):
     assert SCHEMA[section][key][2] == "nonneg"
     _raises({section: {key: -1.0}}, f"[{section}] {key}", ">= 0")
     hj.load_config(overrides={section: {key: 0.0}})
+
+
+@pytest.mark.parametrize("section,key", [(s, k) for s in ("plant", "nominal") for k in (
+    "g", "Jm1", "Jm2", "JI1", "JI2", "S1", "S2", "Sc1", "Sc2", "L10", "L11", "L12", "Ps", "beta", "Aa", "Ab",
+    "kq", "Va0", "Vb0", "kw")] + [("scenario", "cmd_rate")])
+def test_physically_positive_values_refuse_zero(section, key):
+    """MODEL.md sec. 6: a mass, length, area, flow gain, dead volume, bulk modulus or supply
+    pressure is never 0 (a 0 dead volume divides by zero at the end of the stroke)."""
+    assert SCHEMA[section][key][2] == "pos"
+    kind = SCHEMA[section][key][0]
+    _raises({section: {key: 0.0 if kind == "scalar" else [1e-3, 0.0]}}, f"[{section}] {key}", "> 0")
+
+
+# every gain that sets a closed-loop rate [1/s] (params.Gains: k1..ke, observer and filter bandwidths)
+@pytest.mark.parametrize("key", ["k1", "k2", "k3", "ke", "wo1", "wo2", "wc1", "wc2"])
+def test_every_rate_gain_is_checked_against_dt(key):
+    _raises({"gains": {key: [2e4, 1.0]}}, f"[gains] {key}", "dt")  # 2e4 * 1e-4 = 2 > 0.5 x 2.785
 
 
 def test_params_of_unknown_controller_is_a_config_error():
@@ -305,6 +323,13 @@ def test_sim_config_maps_the_sim_table():
     hash(s)  # static: must be hashable for jit
 
 
+def test_sim_config_keeps_each_switch_apart():
+    """noise and pressure_limits are separate switches (the test above sets both off)."""
+    for noise, limits in ((True, False), (False, True)):
+        s = hj.default_config().with_sim(noise=noise, pressure_limits=limits).sim_config()
+        assert (s.noise, s.pressure_limits) == (noise, limits)
+
+
 def _assert_same(a: hj.Config, b: hj.Config):
     for sec in ("plant", "nominal", "scenario", "gains"):
         da, db = getattr(a, sec), getattr(b, sec)
@@ -336,6 +361,27 @@ def test_toml_round_trip(tmp_path, arm):
     assert float(hj.load_config(tmp_path / "cfg.toml").gains["k1"][0]) == 91.25
     d = tomllib_load(path)
     assert d["hydrojax"]["version"] == hj.__version__
+
+
+def test_toml_round_trip_keeps_every_key(tmp_path):
+    """Every key of every section set away from its default comes back from to_toml: a key
+    that to_toml dropped would come back as its default, which the round trips above
+    (mostly defaults) cannot tell from the value."""
+    base = hj.default_config()
+    table = {sec: {k: np.where(np.asarray(v) == 0, 0.125, 1.25 * np.asarray(v)).tolist()
+                   for k, v in getattr(base, sec).items()} for sec in ("plant", "nominal", "scenario", "gains")}
+    table["sim"] = {"controller": "C2", "duration": 0.5, "dt": 5e-5, "seed": 5, "noise": False, "record_every": 3,
+                    "esat_mode": "paper", "filter_rate": "exact", "hidden2": 7, "hidden3": 9,
+                    "pressure_limits": False, "dtype": "float32", "lumped": "nominal"}
+    table["C1"] = {"wo1": 300.0}
+    cfg = base.with_values(table)
+    assert {k for k in SIM_DEFAULTS if cfg.sim[k] == SIM_DEFAULTS[k]} == {"arm"}
+    (tmp_path / "all.toml").write_text(cfg.to_toml())
+    back = hj.load_config(tmp_path / "all.toml")
+    _assert_same(cfg, back)
+    for sec in ("plant", "nominal", "scenario", "gains"):
+        for k in getattr(base, sec):
+            assert not np.array_equal(getattr(back, sec)[k], getattr(base, sec)[k]), f"[{sec}] {k}"
 
 
 def tomllib_load(path):

@@ -49,6 +49,7 @@ def _law(**kw):
     ({"plant": {"Bv": {"law": "scale", "lo": 0.5, "hi": 2, "common": "yes"}}}, r"\[plant.Bv\] common"),
     ({"plant": {"JL": {"law": "uniform", "lo": -1, "hi": 25}}}, r"\[plant.JL\] uniform can draw -1 .* >= 0"),
     ({"plant": {"beta": {"law": "scale", "lo": -0.1, "hi": 1.3}}}, r"\[plant.beta\] scale can draw .* > 0"),
+    ({"plant": {"beta": {"law": "scale", "lo": 0.0, "hi": 1.3}}}, r"\[plant.beta\] scale can draw 0 but beta must be > 0"),
     ({"plant": {"beta": {"law": "normal", "mean": 1e9, "std": 5e8}}}, r"\[plant.beta\] normal .* min ="),
     ({"plant": {"Ps": {"law": "uniform", "lo": 1e5, "hi": 1e6}, "Pr": {"law": "uniform", "lo": 0, "hi": 2e5}}},
      r"\[plant.Ps\] / \[plant.Pr\]"),
@@ -259,6 +260,19 @@ def test_draw_depends_only_on_seed_and_index():
     t["plant"]["Jm1"] = {"law": "scale", "lo": 0.9, "hi": 1.1}
     e = dd.draw(_dist(t), CFG, 7, np.arange(64))
     assert all(np.array_equal(a[k], e[k]) for k in a) and "Jm1" in e
+
+
+def test_a_normal_is_checked_out_to_8_std():
+    """An untruncated normal on a key that must be > 0: 8 std above 0 passes, 7.7 std is refused."""
+    _dist({"plant": {"beta": {"law": "normal", "mean": 1e9, "std": 1.2e8}}})
+    with pytest.raises(ConfigError, match=r"\[plant.beta\] normal can draw .* > 0"):
+        _dist({"plant": {"beta": {"law": "normal", "mean": 1e9, "std": 1.3e8}}})
+
+
+def test_ranges_are_checked_against_the_configs_plant_value_not_the_nominal_one():
+    cfg = CFG.with_values({"plant": {"Bv": [1.0, 1.0]}})  # [nominal] keeps (30, 10)
+    with pytest.raises(ConfigError, match=r"\[plant.Bv\] .*offset can draw -4 but Bv must be >= 0"):
+        dd.load_distribution({"plant": {"Bv": {"law": "offset", "lo": -5.0, "hi": 5.0}}}, cfg)
 
 
 def test_scale_and_offset_use_the_configs_plant_value():

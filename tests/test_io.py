@@ -41,6 +41,19 @@ def test_a_write_that_fails_before_the_rename_keeps_the_old_file_and_no_temp(tmp
     np.testing.assert_array_equal(io.load_npz(tmp_path / "r.npz")["x"], np.arange(3))
 
 
+def test_the_data_is_on_disk_before_the_rename(tmp_path, monkeypatch):
+    """The temp file is fsynced before it replaces the result: a crash (power loss) right
+    after the rename must not leave an empty or partial file under the result's name."""
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+    monkeypatch.setattr(os, "fsync", lambda fd: (events.append(("fsync", os.fstat(fd).st_ino)), real_fsync(fd))[1])
+    monkeypatch.setattr(os, "replace", lambda src, dst: (events.append(("replace", os.stat(src).st_ino)),
+                                                         real_replace(src, dst))[1])
+    io.atomic_write_text(tmp_path / "summary.json", "new contents")
+    replaced = events.index(next(e for e in events if e[0] == "replace"))
+    assert ("fsync", events[replaced][1]) in events[:replaced], events
+
+
 def test_written_files_are_ordinary_files_under_the_umask(tmp_path):
     old = os.umask(0o022)
     try:
@@ -161,6 +174,10 @@ def test_a_rerun_removes_its_own_earlier_files_it_does_not_write_again(tmp_path)
     assert _files(c) == ["C1/config.toml", "C1/metrics.json", "C1/trajectory.npz", "C2/mine.txt", "config.toml",
                          "fig02_tracking_errors.png", "figure.png", "metrics.json", "metrics.md", "other/data.csv"]
     assert not (c / "C3").exists()  # emptied, so removed; C2 keeps the user's file
+    # a folder of the user's that is not a run (no metrics.json beside its config.toml) is not touched
+    _touch(c, "mine/config.toml")
+    io.clear_outputs(c, "compare", keep=keep)
+    assert (c / "mine" / "config.toml").is_file()
     assert io.clear_outputs(tmp_path / "missing", "tune") == []
 
 

@@ -311,3 +311,62 @@ def test_static_settings_built_directly_refuse_an_unknown_choice():
     with pytest.raises(ValueError, match=r"esat_mode = 'clip'; allowed: clamp, paper, linear, off"):
         ControllerOptions(esat_mode="clip")
     assert hj.SimConfig(lumped="nominal").lumped == "nominal" and ControllerOptions("paper").esat_mode == "paper"
+
+
+class _Reached(Exception):
+    """run_batch was reached (a stand-in that stops before compiling anything)."""
+
+
+def _stop_at_run_batch(monkeypatch):
+    from hydrojax import simulation
+    seen = {}
+
+    def run_batch(params_b, cfg, keys, **kw):
+        seen["keys"], seen["cfg"] = np.asarray(keys), cfg
+        raise _Reached
+
+    monkeypatch.setattr(simulation, "run_batch", run_batch)
+    return seen
+
+
+def test_a_failing_initial_state_is_refused_before_anything_runs(monkeypatch):
+    _stop_at_run_batch(monkeypatch)
+    bad = SHORT_CFG.with_values({"scenario": {"q0": [2.0, 0.2]}})  # Pa1(0) < Pr
+    for run in (lambda: hj.simulate(bad, "C1"), lambda: hj.compare(bad)):
+        with pytest.raises(hj.ConfigError, match=r"\[scenario\] q0"):
+            run()  # _Reached would mean it ran (compiled) first
+
+
+def test_seed_and_controller_arguments_override_the_config_and_default_to_it(monkeypatch):
+    """seed=0 is a seed (not "none given"); without a controller argument simulate runs the
+    config's [sim] controller (what ``--config DIR/config.toml`` of a C3 run repeats)."""
+    seen = _stop_at_run_batch(monkeypatch)
+    cfg = SHORT_CFG.with_sim(seed=5, controller="C3")
+    with pytest.raises(_Reached):
+        hj.compare(cfg, ("C1",), seed=0)
+    np.testing.assert_array_equal(seen["keys"][0], np.asarray(jax.random.PRNGKey(0)))
+    from hydrojax import simulation
+    called = {}
+
+    def compare(c, controllers, *a, **k):
+        called["controllers"] = controllers
+        return {controllers[0]: None}
+
+    monkeypatch.setattr(simulation, "compare", compare)
+    hj.simulate(cfg)
+    assert called["controllers"] == ("C3",)
+
+
+def test_result_metrics_reads_the_health_of_the_realization_asked_for():
+    """A batch where realization 1 failed: its metrics say so; 0's and 2's do not."""
+    from hydrojax import closed_loop as cl
+    z = np.zeros((3, 2))
+    metrics = cl.Metrics(sum_e2=z + 1.0, sum_e2_late=z + 0.5, max_e_after_2s=z, sat_count=z.astype(np.int32),
+                         max_tau=z, p_min=np.zeros(3), p_max=np.full(3, 5e6))
+    health = cl.Health(alive=np.array([True, False, True]), fail_step=np.array([-1, 57, -1], np.int32),
+                       reason=np.array([0, 2, 0], np.int32))
+    res = cl.RunResult(final=None, health=health, metrics=metrics, extra=None, records=None)
+    m = [hj.result_metrics(res, SHORT, i) for i in range(3)]
+    assert [x["finite"] for x in m] == [True, False, True]
+    assert [x["fail_reason"] for x in m] == ["ok", cl.FAIL_REASONS[2], "ok"]
+    assert m[1]["fail_time"] == pytest.approx(57 * SHORT.dt) and m[0]["fail_time"] is None is m[2]["fail_time"]
