@@ -114,3 +114,19 @@ def test_cvar_weights_are_the_empirical_cvar():
     assert w[~ok] == 0 and float(w @ losses) == pytest.approx(s[1:4].mean(), rel=1e-13)
 
 
+
+
+def test_saturation_penalty_counts_only_the_excess_beyond_an_asymmetric_range():
+    """over = (tau - u_hi)_+ + (u_lo - tau)_+ with u_lo != -u_hi: the excess beyond each side's own
+    limit (|tau| - u_hi, right only for a symmetric range, would charge nothing for tau = -6
+    when u_lo = -4)."""
+    spec = ob.ObjectiveSpec(n_steps=4, n_startup=0, sat_scale=1.0)
+    fn = ob.make_extra_fn(spec)
+    params = NS(gains=NS(u_hi=jnp.asarray([10.0, 10.0]), u_lo=jnp.asarray([-4.0, -4.0])))
+    tau = np.array([[-6.0, 3.0], [-3.0, 12.0], [9.0, -10.0], [0.0, 0.0]])
+    acc = ob.init_acc(2, jnp.float64)
+    for k in range(4):
+        aux = {"cmd": NS(q=jnp.zeros(2)), "tau": jnp.asarray(tau[k]), "usat": jnp.clip(jnp.asarray(tau[k]), -4.0, 10.0)}
+        acc = fn(params, jnp.int32(k), None, NS(plant=NS(q=jnp.zeros(2))), aux, acc)
+    over = np.maximum(tau - 10.0, 0) + np.maximum(-4.0 - tau, 0)  # 2 below, 2 above, 6 below
+    np.testing.assert_allclose(ob.raw_terms(spec, acc)["sat"], (np.sqrt(1 + over ** 2) - 1).sum(0) / 4, rtol=1e-14)

@@ -462,6 +462,9 @@ def test_resume_keeps_the_early_stopping_counter(monkeypatch, tmp_path):
     res = opt.train(_scripted(monkeypatch), THETA0, checkpoint_dir=tmp_path / "b", resume=True)
     assert (res.best_iteration, res.iterations_done, res.stopped_early) == \
         (full.best_iteration, full.iterations_done, full.stopped_early) == (3, 5, True)
+    # it goes on from the stored theta (iteration 4's), not from the best one (iteration 3's)
+    same(res.theta, full.theta)
+    same(res.best_theta, full.best_theta)
 
 
 def test_a_stratified_validations_failed_and_lost_rates_are_weighted_shares():
@@ -481,3 +484,69 @@ def test_a_score_equal_to_the_best_is_no_improvement(monkeypatch):
     r = opt.train(_scripted(monkeypatch), THETA0)
     assert (r.best_iteration, r.best_val, r.iterations_done, r.stopped_early) == (1, 0.5, 3, True)
     np.testing.assert_array_equal(r.best_theta["k1"], [1.0, 1.0])
+
+
+def test_the_optimizer_clips_the_global_norm_then_adam_then_the_schedule():
+    """make_optimizer = clip_by_global_norm -> Adam -> warm-up + cosine learning rate, against a
+    numpy Adam: a per-leaf or per-element clip, or a constant step, gives other updates."""
+    oc = opt.OptimizerConfig(learning_rate=0.1, warmup=2, schedule="cosine", final_fraction=0.1, clip_norm=1.0)
+    total = 6
+    o = opt.make_optimizer(oc, total)
+    grads = [{"a": np.array([3.0, 0.0]), "b": np.array(4.0)}, {"a": np.array([0.3, -0.1]), "b": np.array(0.2)},
+             {"a": np.array([-2.0, 1.0]), "b": np.array(0.5)}, {"a": np.array([0.1, 0.1]), "b": np.array(-0.1)},
+             {"a": np.array([0.0, 5.0]), "b": np.array(0.0)}, {"a": np.array([0.2, -0.3]), "b": np.array(0.1)}]
+    peak, end, warm = 0.1, 0.01, 2
+    lrs = [0.01 + (peak - 0.01) * k / warm if k < warm else
+           end + (peak - end) * 0.5 * (1 + np.cos(np.pi * (k - warm) / (total - warm))) for k in range(total)]
+    theta = {"a": jnp.zeros(2), "b": jnp.zeros(())}
+    state = o.init(theta)
+    m = {k: np.zeros_like(v) for k, v in grads[0].items()}
+    v = {k: np.zeros_like(x) for k, x in grads[0].items()}
+    for k, g in enumerate(grads):
+        with jax.numpy_dtype_promotion("standard"):  # as make_update: optax's int32 step count
+            upd, state = o.update({n: jnp.asarray(x) for n, x in g.items()}, state, theta)
+        norm = np.sqrt(sum(np.sum(x ** 2) for x in g.values()))
+        gc = {n: x * min(1.0, 1.0 / norm) for n, x in g.items()}
+        for n in g:
+            m[n] = 0.9 * m[n] + 0.1 * gc[n]
+            v[n] = 0.999 * v[n] + 0.001 * gc[n] ** 2
+            want = -lrs[k] * (m[n] / (1 - 0.9 ** (k + 1))) / (np.sqrt(v[n] / (1 - 0.999 ** (k + 1))) + 1e-8)
+            np.testing.assert_allclose(np.asarray(upd[n]), want, rtol=1e-6, atol=1e-12,  # optax: a float32 lr
+                                       err_msg=f"{n} step {k}")
+
+
+def _recorded_train(monkeypatch, iterations, val_every, skip_at=(), **kw):
+    """train() on a scripted update (theta k1 counts the applied updates; n_failed 1, n_lost 2)
+    and validation scores SCORES[k1]."""
+    calls = []
+
+    def update(theta, opt_state, params_b, keys, refs):
+        calls.append(1)
+        applied = len(calls) not in skip_at
+        info = {"loss": 0.0, "grad_norm": 1.0, "applied": applied, "n_dropped": 0 if applied else 2, "n_capped": 0,
+                "n_failed": 1, "n_lost": 2, "rms_e1_late": np.zeros((2, 2))}
+        return ({"k1": theta["k1"] + 1.0} if applied else theta), opt_state, info
+
+    setup = _scripted(monkeypatch, iterations=iterations, **kw)  # its validation scores; our update
+    monkeypatch.setattr(opt, "_cached_update", lambda prob, oc, total, o: update)
+    return opt.train(dataclasses.replace(setup, val_every=val_every), THETA0)
+
+
+def test_history_rows_skipped_updates_and_the_last_iterations_validation(monkeypatch):
+    r = _recorded_train(monkeypatch, iterations=5, val_every=2, skip_at=(3,), patience=0)
+    assert r.skipped == [3] and [h["applied"] for h in r.history] == [True, True, True, False, True, True]
+    assert [h["iteration"] for h in r.history if "val_score" in h] == [0, 2, 4, 5]  # the last one always
+    assert [(h["n_failed"], h["n_lost"]) for h in r.history[1:]] == [(1, 2)] * 5
+    assert r.history[3]["n_dropped"] == 2 and r.n_validations == 4
+    np.testing.assert_array_equal(r.theta["k1"], [4.0, 4.0])  # the skipped update moved nothing
+
+
+def test_min_delta_is_a_relative_improvement(monkeypatch):
+    """min_delta = 0.2: from 10, a score must go below 8 to count (9.0 does not, though it is
+    more than 0.2 lower); patience 1 then stops at once, keeping the start."""
+    monkeypatch.setitem(globals(), "SCORES", [10.0, 9.0, 7.0, 6.0, 5.0, 4.0, 3.0, 2.0, 1.0])
+    r = opt.train(dataclasses.replace(_scripted(monkeypatch, patience=1), min_delta=0.2), THETA0)
+    assert (r.best_iteration, r.best_val, r.iterations_done, r.stopped_early) == (0, 10.0, 1, True)
+    monkeypatch.setitem(globals(), "SCORES", [10.0, 7.9, 7.0, 6.0, 5.0, 4.0, 3.0, 2.0, 1.0])
+    r = opt.train(dataclasses.replace(_scripted(monkeypatch, patience=1), min_delta=0.2), THETA0)
+    assert (r.best_iteration, r.iterations_done, r.stopped_early) == (1, 2, True)  # 7.0 > 7.9 x 0.8

@@ -12,11 +12,11 @@ from tuning import problem as pr
 from tuning.space import make_space
 
 
-def _make(cfg=None, keys=None, n_startup=100, block=25, checkpoint=True):
+def _make(cfg=None, keys=None, n_startup=100, block=25, checkpoint=True, grad_mode="reverse"):
     cfg = cfg or hj.default_config().with_sim(duration=0.05)
     space = make_space(cfg, "C1", keys=keys)
     spec = ob.ObjectiveSpec(n_steps=cfg.n_steps, n_startup=n_startup)
-    return pr.make_problem(cfg, "C1", space, spec, block=block, checkpoint=checkpoint)
+    return pr.make_problem(cfg, "C1", space, spec, block=block, checkpoint=checkpoint, grad_mode=grad_mode)
 
 
 def test_an_equal_problem_is_the_earlier_one_with_its_compiled_functions():
@@ -27,6 +27,7 @@ def test_an_equal_problem_is_the_earlier_one_with_its_compiled_functions():
     assert a.records_fn(5) is not a.records_fn(10)
     base = hj.default_config().with_sim(duration=0.05)
     others = [_make(keys=["k1", "k2"]), _make(n_startup=101), _make(block=50), _make(checkpoint=False),
+              _make(grad_mode="forward"),
               _make(cfg=base.with_sim(duration=0.06)),
               _make(cfg=base.with_values({"plant": {"JL": 12.0}})),  # a constant, not only the shapes
               _make(cfg=base.with_values({"gains": {"k1": [30.0, 30.0]}}))]

@@ -102,3 +102,31 @@ def test_the_start_is_the_starting_gains_bit_for_bit(dtype):
         np.testing.assert_allclose(gm[k], np.clip(space.init[k] * np.exp(0.3), space.lo[k], space.hi[k]), rtol=1e-15)
         np.testing.assert_allclose(lo[k], np.log(space.lo[k] / space.init[k]), rtol=1e-15, atol=1e-15)
         np.testing.assert_allclose(hi[k], np.log(space.hi[k] / space.init[k]), rtol=1e-15, atol=1e-15)
+
+
+def test_a_per_joint_gain_is_tuned_per_joint():
+    """theta has each gain's own shape: a per-joint gain is two tuned numbers, so the joints
+    can move apart (a scalar theta broadcast over them would tie them)."""
+    cfg = hj.default_config()
+    space = make_space(cfg, "C1", keys=["k1", "G_W2"])
+    theta = space.init_theta()
+    assert np.shape(theta["k1"]) == (2,) and np.shape(theta["G_W2"]) == ()
+    assert space.ravel(theta).shape == (space.size,) == (3,) and space.names() == ["k1[0]", "k1[1]", "G_W2"]
+    d = jax.grad(lambda t: jnp.sum(jnp.log(space.gains(t)["k1"]) * jnp.asarray([1.0, -2.0])))(theta)
+    np.testing.assert_allclose(d["k1"], [1.0, -2.0], rtol=1e-15)
+
+
+def test_given_bounds_keep_the_rk4_limit_and_factors_reach_their_keys():
+    """A given [lo, hi] of a rate gain is still cut at the RK4 limit; each factor sizes its own
+    family of keys; a box with lo = hi is refused."""
+    cfg = hj.default_config()
+    lim = DT_MARGIN * RK4_REAL_LIMIT / cfg.sim["dt"]
+    sp = make_space(cfg, "C1", keys=["wc1"], bounds={"wc1": [100.0, 1e6]})
+    np.testing.assert_allclose(sp.hi["wc1"], [lim, lim])
+    sp = make_space(cfg, "C1", keys=["k1", "G_W2", "g_W2"],
+                    factors={"rate_factor": 2.0, "adapt_factor": 10.0, "leak_factor": 1000.0})
+    np.testing.assert_allclose(sp.lo["k1"], np.asarray(cfg.gains["k1"]) / 2.0)
+    np.testing.assert_allclose(sp.hi["G_W2"], np.asarray(cfg.gains["G_W2"]) * 10.0)
+    np.testing.assert_allclose(sp.lo["g_W2"], np.asarray(cfg.gains["g_W2"]) / 1000.0)
+    with pytest.raises(hj.ConfigError, match=r"\[bounds\] G_W2 = .*need lo < hi"):
+        make_space(cfg, "C1", keys=["G_W2"], bounds={"G_W2": [100.0, 100.0]})

@@ -149,6 +149,7 @@ def test_ref_scale_and_sat_ref_are_auto_or_finite_positive(key, bad):
 @pytest.mark.parametrize("sec, key, bad, needle", [
     ("optimizer", "b1", False, r"\[optimizer\] b1 = False: must be a number in \[0, 1\)"),
     ("optimizer", "b2", float("nan"), r"\[optimizer\] b2 = nan: must be a number in \[0, 1\)"),
+    ("optimizer", "b2", 1.0, r"\[optimizer\] b2 = 1.0: must be a number in \[0, 1\)"),  # Adam's 0 / 0
     ("optimizer", "final_fraction", 1.5, r"\[optimizer\] final_fraction = 1.5: must be in \[0, 1\]"),
     ("objective", "alpha", float("nan"), r"\[objective\] alpha = nan: must be a number in \(0, 1\]"),
     ("baseline", "cem_init_std", float("inf"), r"\[baseline\] cem_init_std = inf: must be a finite number > 0"),
@@ -248,3 +249,30 @@ def test_a_startup_window_between_steps_is_refused_not_rounded():
         tc.check_against(cfg)
     load_tuning(overrides={"tuning": {"duration": 0.2, "startup": 0.1}}).check_against(cfg)
     load_tuning(overrides={"tuning": {"duration": 0.2, "startup": 0.0}}).check_against(cfg)
+
+
+def test_every_objective_key_reaches_the_objective_spec(monkeypatch):
+    """tuning.run.build passes each [objective] key to ObjectiveSpec (none silently left at its
+    default); stopped at make_problem, so nothing is drawn or compiled."""
+    from tuning import run as tr
+
+    class Stop(Exception):
+        pass
+
+    seen = {}
+
+    def make_problem(cfg, controller, space, spec, **kw):
+        seen["spec"] = spec
+        raise Stop
+
+    monkeypatch.setattr(tr, "make_problem", make_problem)
+    ob = {"aggregate": "cvar", "alpha": 0.5, "joint_weights": [2.0, 1.0], "lambda_sat": 0.3, "sat_scale": 2.5,
+          "lambda_effort": 0.2, "lambda_chatter": 0.1, "fail_penalty": 7.0, "lost_threshold": 0.7,
+          "transform": "logratio"}
+    with pytest.raises(Stop):
+        tr.build(hj.default_config(), load_tuning(overrides={"objective": ob, "tuning": {"duration": 0.05,
+                                                                                        "startup": 0.01}}))
+    spec = seen["spec"]
+    for k, v in ob.items():
+        assert getattr(spec, k) == (tuple(v) if isinstance(v, list) else v), k
+    assert spec.n_startup == 100 and spec.n_steps == 500

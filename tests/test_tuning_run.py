@@ -261,6 +261,14 @@ def test_tune_resumed_after_a_crash_writes_the_files_of_an_uninterrupted_run(tmp
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # bitwise
     for name in ("tuned_gains.toml", "tuned_config.toml"):
         assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text()
+    # tuned_gains.toml holds the gains (inside the box, what `hydrojax simulate --config` loads),
+    # not theta = log(g / g0), which is ~0
+    from tuning.space import make_space
+    box = make_space(cfg, full["controller"], keys=list(full["tuned_gains"]))
+    back = hj.load_config(tmp_path / "a" / "tuned_gains.toml").gains_for(full["controller"])
+    for k, v in full["tuned_gains"].items():
+        np.testing.assert_array_equal(np.asarray(back[k]), v, err_msg=k)
+        assert np.all(box.lo[k] <= np.asarray(v)) and np.all(np.asarray(v) <= box.hi[k]), k
     rows = [without_timings(list(csv.DictReader(open(tmp_path / d / "history.csv")))) for d in "ab"]
     assert rows[0] == rows[1] and len(rows[0]) == 3  # Table 2 and two iterations
     with pytest.raises(hj.ConfigError, match=r"\[baseline\] cost_ratio = -1: expected \"measured\" or a finite number > 0"):
