@@ -352,6 +352,7 @@ def test_input_errors_are_raised_before_compiling(monkeypatch):
              (dict(duration=1e308), r"\[sim\] duration = 1e\+308 s is inf steps"), (dict(block=0), "--block"),
              (dict(distribution={"plant": {"betaa": {"law": "scale", "lo": 0.5, "hi": 2}}}), "betaa"),
              (dict(pin={99: {"beta": 1.0}}), "realization 99"), (dict(pin={0: {"JL": 1.0}}), "'JL'"),
+             (dict(trace_every=0), "trace_every 0"),
              (dict(distribution="no_such_distribution"), "no_such_distribution")]
     for kw, needle in cases:
         args = dict(controllers="C1", n=4, duration=0.01, distribution={"plant": {"beta": {
@@ -403,6 +404,33 @@ def test_chosen_trajectories_map_back_to_realization_indices():
     got = dict(mc._chosen(res, "C1"))
     # healthy scores: 1 (1), 2 (2), 3 (4), 0.5 (5), 4 (6): worst 6, (lower) median 2, first failure 0
     assert got == {"worst": 6, "median": 2, "first_failure": 0}
+    # an even count of healthy realizations: the lower of the two middle ones (1, [2], 3, 4)
+    finite[5] = False
+    res.metrics["C1"]["rms_e1_late"][5] = np.nan
+    assert dict(mc._chosen(res, "C1")) == {"worst": 6, "median": 2, "first_failure": 0}
+
+
+def test_each_controllers_traces_are_its_own_chosen_realizations(monkeypatch):
+    """_traces re-simulates, for every controller, that controller's worst/median/failure."""
+    from hydrojax import closed_loop as cl
+    score = {"C1": [1.0, 5.0, 2.0, 3.0], "C3": [4.0, 1.0, np.nan, 2.0]}
+    finite = {"C1": np.ones(4, bool), "C3": np.array([True, True, False, True])}
+    metrics = {c: {"rms_e1_late": np.stack([np.asarray(v), np.zeros(4)], 1)} for c, v in score.items()}
+    res = NS(controllers=("C1", "C3"), finite=finite, metrics=metrics)
+    calls = []
+
+    def fake(res_, c, idx, every):
+        calls.append((c, list(idx)))
+        k = len(idx)
+        out = {f: np.zeros((k, 3, 2)) for f in cl.RECORD_FIELDS}
+        out["fail_time"] = np.full(k, np.nan)
+        out["metrics"] = {"rms_e1_late": np.stack([metrics[c]["rms_e1_late"][i] for i in idx])}
+        return out
+
+    monkeypatch.setattr(mc, "resimulate", fake)
+    tr = mc._traces(res, 5)
+    assert calls == [("C1", [1, 2]), ("C3", [0, 3, 2])]
+    assert list(tr["C3_index"]) == [0, 3, 2] and list(tr["C3_role"]) == ["worst", "median", "first_failure"]
 
 
 def test_load_sweep_restores_the_pins_and_resimulate_refuses_indices_outside(tmp_path):
@@ -419,6 +447,11 @@ def test_load_sweep_restores_the_pins_and_resimulate_refuses_indices_outside(tmp
     assert list(back.pins) == [1] and list(back.pins[1]) == ["beta"] and float(back.pins[1]["beta"]) == 1e14
     np.testing.assert_array_equal(back.metrics["C2"]["p_min"], res.metrics["C2"]["p_min"])
     np.testing.assert_array_equal(back.capacity_ratio, res.capacity_ratio)
+    for c in res.controllers:  # each controller's own failures (C2 fails twice, C1 once)
+        np.testing.assert_array_equal(back.fail_reason[c], res.fail_reason[c])
+        for k in ("failure_rate", "n_failed", "failures"):
+            assert back.summary[c][k] == res.summary[c][k], (c, k)
+        assert back.summary[c]["rms_e1_late"] == res.summary[c]["rms_e1_late"]
     for bad in ([4], [0, 4], [-1]):
         with pytest.raises(ValueError, match=r"indices must lie in 0\.\.3"):
             mc.resimulate(back, "C1", bad)
@@ -625,3 +658,90 @@ def test_the_largest_realization_count_is_accepted():
         mc.sweep(controllers="C1", n=mc.MAX_REALIZATIONS, duration=0.01,
                  distribution={"plant": {"beta": {"law": "scale", "lo": 0.5, "hi": 2}}},
                  pin={mc.MAX_REALIZATIONS: {"beta": 1.0}}, traces=False, plots=False)
+
+
+def test_capacity_ratios_of_a_loaded_sweep_use_its_pinned_values():
+    """Files without a capacity_ratio column (the sweep's own blocks store none) are given
+    the capacity of each realization as it ran: with its pinned values."""
+    import hydrojax as hj
+    from hydrojax import distributions as dd
+    cfg = hj.default_config().with_sim(duration=0.02)
+    dist = dd.load_distribution({"scenario": {"fd_amp": {"law": "scale", "lo": 0.5, "hi": 1.5}}}, cfg)
+    n, pins = 3, {1: {"fd_amp": np.array([3000.0, 3000.0])}}
+    rec = {"param_fd_amp": dd.draw(dist, cfg, 0, np.arange(n))["fd_amp"]}
+    rec["param_fd_amp"][1] = pins[1]["fd_amp"]
+    rec.update({f"C1_{m}": np.ones((n, 2) if m in mc.JOINT_METRICS else n) for m in mc.METRICS})
+    rec.update(C1_finite=np.ones(n, bool), C1_fail_reason=np.array(["ok"] * n), C1_fail_time=np.full(n, np.nan))
+    res = mc._assemble(cfg, dist, 0, ("C1",), n, rec, None, pins)
+    free = mc.capacity_ratios(cfg, dist, 0, n)
+    np.testing.assert_array_equal(res.capacity_ratio, mc.capacity_ratios(cfg, dist, 0, n, pins))
+    np.testing.assert_array_equal(res.capacity_ratio[[0, 2]], free[[0, 2]])
+    assert not np.array_equal(res.capacity_ratio[1], free[1])
+
+
+def test_progress_bar_counts_the_realizations_and_traces_of_healthy_runs_have_no_fail_time(monkeypatch):
+    """An in-process sweep with a padded last block (3 realizations in blocks of 2): the bar's
+    total and final count are n (never the padding), realization_steps counts n runs, and the
+    re-simulated traces of healthy realizations carry fail_time NaN."""
+    import jax
+
+    import hydrojax as hj
+    from hydrojax import progress
+    bars = []
+
+    class Bar:
+        def __init__(self, total, initial, **kw):
+            self.total, self.n = total, initial
+            bars.append(self)
+
+        def update(self, k):
+            self.n += k
+
+        def set_postfix_str(self, *a, **k):
+            pass
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(progress, "progress_bar", Bar)
+    cfg = hj.default_config().with_sim(duration=0.002)
+    res = mc.sweep(config=cfg, distribution={"noise": {"enabled": False},
+                                             "plant": {"beta": {"law": "scale", "lo": 0.9, "hi": 1.1}}},
+                   controllers="C1", n=3, block=2, progress=True, traces=True, trace_every=5, plots=False,
+                   devices=jax.devices()[:1])
+    assert len(bars) == 1 and bars[0].total == 3 and bars[0].n == pytest.approx(3)
+    assert res.timing["realization_steps"] == 3 * res.config.n_steps and res.timing["block"] == 2
+    assert res.finite["C1"].all() and res.traces["C1_index"].size == 2
+    assert np.isnan(res.traces["C1_fail_time"]).all()
+
+
+def test_sweep_command_hands_devices_and_fma_to_the_host_setup_and_records_the_asked_block(monkeypatch, tmp_path):
+    """--devices and --allow-fma reach configure_host; on a resume that adopts the stored block
+    size (the same --block on another device count), requested.json keeps the --block asked for."""
+    import jax
+
+    import hydrojax as hj
+    from hydrojax import distributions as dd
+    from hydrojax import io, sweep_cli
+    from hydrojax import sweep_store as st
+    hosts, seen = [], []
+    monkeypatch.setattr(sweep_cli, "configure_host", lambda **kw: hosts.append(kw) or {})
+
+    def fake(**kw):
+        seen.append(kw["block"])
+        kw["after_block"](0)
+
+    monkeypatch.setattr(sweep_cli, "sweep", fake)
+    monkeypatch.chdir(tmp_path)
+    assert mc.main(["sweep", "--out", "a", "--quiet", "--devices", "3", "--allow-fma"]) == 0
+    assert mc.main(["sweep", "--out", "a", "--quiet"]) == 0
+    assert hosts == [dict(devices=3, allow_fma=True), dict(devices=None, allow_fma=False)]
+    cfg = hj.default_config()
+    m = st.manifest(cfg, dd.load_distribution("robustness", cfg), 1, ["C1"], 10, 6, "cpu-no-fma", {})
+    bdir = tmp_path / "o" / "blocks"
+    st.prepare_blocks_dir(bdir, m, overwrite=False, is_main=True)
+    io.save_json(bdir / st.REQUEST, {"manifest_sha256": st.digest(m), "requested_blocks": [5]})
+    monkeypatch.setattr(jax, "devices", lambda *a: [object()])  # one device: --block 5 stays 5, the stored is 6
+    assert mc.main(["sweep", "--n", "10", "--block", "5", "--out", "o", "--quiet"]) == 0
+    assert seen[-1] == 6
+    assert json.loads((bdir / st.REQUEST).read_text())["requested_blocks"] == [5]

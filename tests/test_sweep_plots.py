@@ -67,3 +67,41 @@ def test_write_plots_files_and_same_bytes_twice(tmp_path):
     assert [p.name for p in a] == ["cdf_rms_e1_late.png"] + [f"sensitivity_{m}.png" for m in ss.METRICS]
     for pa, pb in zip(a, b):
         assert pa.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and pa.read_bytes() == pb.read_bytes()
+
+
+def test_cdf_legend_gives_each_controller_its_own_failure_rate():
+    res = _result()
+    res.summary["C2"]["failure_rate"] = 0.5
+    for ax in sp.plot_cdf(res).get_axes():
+        assert [t.get_text() for t in ax.get_legend().get_texts()] == ["C1 (fail 8.3%)", "C2 (fail 50.0%)"]
+
+
+def test_sensitivity_titles_give_the_rho_of_the_plotted_metric():
+    res = _result()
+    for m in ("p_min", "max_abs_tau"):
+        titles = [ax.get_title() for ax in sp.plot_sensitivity(res, m).get_axes() if ax.axison]
+        sens = res.summary["C1"]["sensitivity"][m]
+        assert titles == [f"{k}  rho(C1) = {ss.fmt(sens[k], 2)}" for k in ("beta", "Bv_1", "Bv_2")]
+        assert sens != res.summary["C1"]["sensitivity"]["rms_e1_late"]  # (not trivially)
+
+
+def test_worst_trajectory_draws_each_controllers_own_worst_trace():
+    res = _result()
+    rng = np.random.default_rng(1)
+    tr = {}
+    for c, idx in (("C1", [5, 0]), ("C2", [7, 11])):
+        tr[f"{c}_index"] = np.asarray(idx)
+        tr[f"{c}_role"] = np.asarray(["median", "worst"])  # the worst is not always the first
+        tr[f"{c}_t"] = np.tile(np.linspace(0, 1, 6), (2, 1))
+        for f in ("e1", "usat", "Pa", "Pb"):
+            tr[f"{c}_{f}"] = rng.normal(size=(2, 6, 2))
+        tr[f"{c}_fail_time"] = np.array([np.nan, np.nan])
+    import dataclasses
+    fig = sp.plot_worst(dataclasses.replace(res, traces=tr))
+    axes = np.asarray(fig.get_axes()).reshape(3, 2)
+    for k, (c, i) in enumerate((("C1", 0), ("C2", 11))):
+        assert axes[0, k].get_title() == f"{c}: worst realization {i}"
+        for row, f in ((0, "e1"), (1, "usat")):
+            for j, line in enumerate(axes[row, k].get_lines()):
+                np.testing.assert_array_equal(line.get_ydata(), tr[f"{c}_{f}"][1][:, j])
+        np.testing.assert_array_equal(axes[2, k].get_lines()[1].get_ydata(), tr[f"{c}_Pb"][1][:, 0] / 1e6)

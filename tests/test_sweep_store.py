@@ -24,9 +24,14 @@ def test_a_manifest_changes_with_every_field_that_defines_the_results():
     base = _manifest()
     cfg = hj.default_config()
     for kw in (dict(seed=2), dict(n=9), dict(block=8), dict(controllers=["C1", "C2"]), dict(numerics="cpu-fma"),
-               dict(cfg=cfg.with_sim(duration=1.0)), dict(pins={3: {"beta": np.asarray(1e9)}}),
+               dict(cfg=cfg.with_sim(duration=1.0)), dict(cfg=cfg.with_sim(dtype="float32")),
+               dict(pins={3: {"beta": np.asarray(1e9)}}),
                dict(dist=dd.load_distribution({"plant": {"beta": {"law": "scale", "lo": 0.9, "hi": 1.1}}}, cfg))):
         assert st.digest(_manifest(**kw)) != st.digest(base), kw
+    # the same name, other bounds: another distribution
+    named = [dd.load_distribution({"distribution": {"name": "mine"},
+                                   "plant": {"beta": {"law": "scale", "lo": 0.9, "hi": hi}}}, cfg) for hi in (1.1, 1.2)]
+    assert st.digest(_manifest(dist=named[0])) != st.digest(_manifest(dist=named[1]))
     # the seed is its own field, not a "config differs"
     assert _manifest(cfg=cfg.with_sim(seed=5))["config_sha256"] == base["config_sha256"]
     assert st.digest(_manifest()) == st.digest(base)
@@ -73,6 +78,10 @@ def test_only_a_block_of_this_sweep_at_this_place_is_reused(tmp_path):
     assert st.load_block(p, "abc", 4, 3) is None  # another size (the last block of another n)
     with pytest.raises(SweepError, match="written by a different sweep"):
         st.load_block(p, "xyz", 4, 4)
+    q = tmp_path / "block_2.npz"  # an npz without a digest is no block of this sweep either
+    io.save_npz(q, index=np.arange(8, 12), _start=np.asarray(8), x=np.ones(4))
+    with pytest.raises(SweepError, match="written by a different sweep"):
+        st.load_block(q, "abc", 8, 4)
     p.write_bytes(b"not a zip")
     assert st.load_block(p, "abc", 4, 4) is None  # unreadable: recomputed
     assert st.load_block(tmp_path / "missing.npz", "abc", 4, 4) is None
@@ -146,3 +155,13 @@ def test_a_resume_on_another_device_count_adopts_the_stored_block_size_only_for_
     st.record_request(bdir, 5)
     assert json.loads((bdir / st.REQUEST).read_text())["manifest_sha256"] == st.digest(other)
     assert st.resume_block(bdir, 10, 5, 1)[0] == 6
+
+
+def test_a_failure_at_the_first_step_has_fail_time_zero():
+    """fail_step 0 (e.g. a link over centre at t = 0) is a failure at t = 0, not "healthy" NaN."""
+    scfg = hj.default_config().with_sim(dt=1e-4).sim_config()
+    code = {v: k for k, v in st.fail_reasons().items()}["non-finite state"]
+    summ = {name: np.ones((2, 2)) for name in st.METRICS}
+    health = {"alive": np.array([False, True]), "fail_step": np.array([0, -1]), "reason": np.array([code, 0])}
+    rec = st.block_record(["C1"], scfg, np.array([0, 1]), {}, {"C1": (summ, health)})
+    assert rec["C1_fail_time"][0] == 0.0 and np.isnan(rec["C1_fail_time"][1])

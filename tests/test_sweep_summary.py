@@ -220,3 +220,48 @@ def test_the_regenerate_command_carries_the_numerics_and_the_traces_decimation(t
     assert ss.regenerate_command(fma, 7, 8) == base + " --allow-fma --block 8 --devices 2 --trace-every 7 --out NEW_DIR"
     assert ss.regenerate_command(dataclasses.replace(fma, numerics="cpu-no-fma-no-ynn"), 7) == \
         base + " --trace-every 7 --out NEW_DIR"
+
+
+def test_each_controllers_columns_and_tables_are_its_own(tmp_path):
+    """The two controllers fail differently (C2 also at realization 2) and have their own
+    metrics: realizations.npz/.csv hold each one's failure reasons, and each controller's
+    section and within-capacity row of summary.md show that controller's statistics."""
+    res, manifest = synthetic_result(tmp_path)
+    ratio = np.full((res.n, 2), 0.8)  # every realization within capacity: C1 has 3 healthy ones there, C2 2
+    res = dataclasses.replace(res, capacity_ratio=ratio, summary={c: {
+        **ss.summarize(res.metrics[c], res.finite[c], res.fail_reason[c], ratio),
+        "sensitivity": res.summary[c]["sensitivity"]} for c in res.controllers})
+    ss.write_files(res, manifest, 4)
+    z = np.load(tmp_path / "realizations.npz")
+    for c in res.controllers:
+        np.testing.assert_array_equal(z[f"{c}_fail_reason"], res.fail_reason[c])
+    rows = (tmp_path / "realizations.csv").read_text().splitlines()
+    row2 = dict(zip(rows[0].split(","), rows[3].split(",")))
+    assert (row2["C1_fail_reason"], row2["C2_fail_reason"]) == ("ok", "non-finite state")
+    md = (tmp_path / "summary.md").read_text()
+    for c in res.controllers:
+        s = res.summary[c]
+        section = md.split(f"## {c}\n")[1].split("\n## ")[0]
+        for m in ss.METRICS:
+            st = s[m]
+            row = (f"| {m} | {ss.UNITS[m]} | " + " | ".join(ss.fmt(st[k]) for k in ss.STATS)
+                   + f" | {', '.join(str(i) for i in np.atleast_1d(st['worst_index']))} |")
+            assert row in section.splitlines(), (c, m)
+        w = s["within_capacity"]
+        assert (f"| {c} | {w['n']} | {ss.fmt(w['rms_e1_late']['mean'])} | {ss.fmt(w['rms_e1_late']['p50'])} | "
+                f"{ss.fmt(w['rms_e1_late']['p95'])} | {ss.fmt(s['rms_e1_late']['mean'])} |") in md.splitlines(), c
+    assert [res.summary[c]["within_capacity"]["n"] for c in res.controllers] == [3, 2]  # (not trivially)
+
+
+def test_summarize_excludes_failed_realizations_by_their_flag_not_by_nan():
+    """summarize is public: a failed realization's metrics count nowhere even when finite
+    (only the sweep's own files blank them to NaN)."""
+    rng = np.random.default_rng(8)
+    n = 12
+    m = _metrics(rng, n)
+    finite = np.ones(n, bool)
+    finite[[1, 6]] = False
+    blank = {k: np.where(finite.reshape((n,) + (1,) * (v.ndim - 1)), v, np.nan) for k, v in m.items()}
+    junk = {k: np.where(finite.reshape((n,) + (1,) * (v.ndim - 1)), v, 1e30) for k, v in m.items()}
+    ratio = rng.uniform(0.5, 1.2, (n, 2))
+    assert ss.summarize(junk, finite, None, ratio) == ss.summarize(blank, finite, None, ratio)

@@ -1,0 +1,17 @@
+"""The progress bar: the text bar where ipywidgets is missing (tqdm.auto would warn in a notebook)."""
+import importlib.util
+
+from hydrojax import progress
+
+
+def test_the_text_bar_without_ipywidgets_and_the_auto_bar_with_it(monkeypatch):
+    import tqdm
+    import tqdm.auto
+    real = importlib.util.find_spec
+    for present, cls in ((False, tqdm.std.tqdm), (True, tqdm.auto.tqdm)):
+        monkeypatch.setattr(importlib.util, "find_spec",
+                            lambda name, *a, present=present: (real("tqdm") if present else None)
+                            if name == "ipywidgets" else real(name, *a))
+        bar = progress.progress_bar(total=3, disable=True)
+        assert type(bar) is cls, present
+        bar.close()
