@@ -111,7 +111,8 @@ def add_sim_options(parser: argparse.ArgumentParser, names: Sequence[str] = SIM_
         "seed": dict(type=int, metavar="N", help="seed of the measurement-noise draw (default: [sim] seed, 0)"),
         "noise": dict(action=argparse.BooleanOptionalAction,
                       help="measurement noise on or off (default: [sim] noise, on)"),
-        "record_every": dict(type=int, metavar="K", help="keep every K-th step in the trajectory (default: [sim] record_every, 1; "
+        "record_every": dict(type=int, metavar="K",
+                             help="keep every K-th step in the trajectory (default: [sim] record_every, 1; "
                                   f"compare: {COMPARE_RECORD_EVERY})"),
         "dtype": dict(choices=("float64", "float32"), help="floating-point type of the run (default: float64)"),
     }

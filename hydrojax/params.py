@@ -67,9 +67,10 @@ class ScenarioParams:
     """Disturbances, uncertainties, sensors, command and initial state.
 
     fd_amp: (n,) joint disturbance amplitude [N m]; fd_freq: (n,) its angular
-    frequency [rad/s]; fd_phase: (n,) its phase [rad]; Qd_amp: (2,) flow disturbance into chamber A, B
-    [m^3/s]; Qd_freq: () [rad/s]; Qd_phase: () [rad]; Fe_coef: (6,) unmodelled
-    torque coefficients [SI: each makes its term of Fe a torque, N m];
+    frequency [rad/s]; fd_phase: (n,) its phase [rad]; Qd_amp: (2,) flow
+    disturbance into chamber A, B [m^3/s]; Qd_freq: () [rad/s]; Qd_phase: ()
+    [rad]; Fe_coef: (6,) unmodelled torque coefficients [SI: each makes its
+    term of Fe a torque, N m];
     Qe1_coef, Qe2_coef: (3,) unmodelled flow coefficients [SI: each makes its
     term a flow, m^3/s] (the forms are in MODEL.md sec. 6);
     sigma_q: (n,) encoder noise std per joint [rad] (one number in a

@@ -37,8 +37,9 @@ class SweepResult:
 
     controllers: the controllers run, in order; n: realizations; seed: the
     sweep's seed (realization i is drawn from (seed, i)); config: the base
-    Config; distribution: the Distribution drawn from; params: key -> (n,) or (n, m) float64 drawn values; metrics: controller ->
-    metric -> (n, joints) or (n,) (NaN where the realization failed);
+    Config; distribution: the Distribution drawn from; params: key -> (n,) or
+    (n, m) float64 drawn values; metrics: controller -> metric -> (n, joints)
+    or (n,) (NaN where the realization failed);
     finite: controller -> (n,) bool; fail_reason: controller -> (n,) str;
     fail_time: controller -> (n,) [s] (NaN when healthy); summary: as
     summary.json; traces: dict of decimated trajectories or None; out: DIR;
@@ -49,7 +50,8 @@ class SweepResult:
     "cpu-no-fma-no-ynn" under ``hydrojax sweep`` where the installed XLA has the
     YNNPACK flag, else "cpu-no-fma"), None if unknown; timing: compile_s, run_s [s],
     realization_steps, devices and block of the run (None when loaded); pins:
-    realization index -> {drawn key: value} set in place of its draw, or None. Metric units: ``UNITS``.
+    realization index -> {drawn key: value} set in place of its draw, or None.
+    Metric units: ``UNITS``.
     """
 
     controllers: tuple

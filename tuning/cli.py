@@ -48,11 +48,14 @@ def add_tune_parser(subparsers) -> argparse.ArgumentParser:
                         "[baseline]; see tuning/config.py)")
     p.add_argument("--iterations", type=int, metavar="N", default=None,
                    help=f"gradient iterations ([tuning] iterations; default {d['iterations']})")
-    p.add_argument("--batch", type=int, metavar="N", default=None, help=f"training realizations per iteration ([tuning] batch; default {d['batch']})")
-    p.add_argument("--duration", type=float, metavar="S", default=None, help=f"training horizon [s] ([tuning] duration; default {d['duration']:g})")
+    p.add_argument("--batch", type=int, metavar="N", default=None,
+                   help=f"training realizations per iteration ([tuning] batch; default {d['batch']})")
+    p.add_argument("--duration", type=float, metavar="S", default=None,
+                   help=f"training horizon [s] ([tuning] duration; default {d['duration']:g})")
     p.add_argument("--seed", type=int, metavar="N", default=None,
                    help="[tuning] seed, from which every realization stream's seed derives (0 <= N < 2^31 - 300008)")
-    p.add_argument("--controller", choices=("C1", "C2", "C3"), default=None, help=f"controller to tune ([tuning] controller; default {d['controller']})")
+    p.add_argument("--controller", choices=("C1", "C2", "C3"), default=None,
+                   help=f"controller to tune ([tuning] controller; default {d['controller']})")
     p.add_argument("--quick", action="store_true", help="the quick preset (minutes; short horizon, small batch)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz")
     p.add_argument("--out", metavar="DIR", type=io.folder_arg, required=True, help="output folder")

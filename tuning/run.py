@@ -104,8 +104,8 @@ def setup_fingerprint(cfg_t: Config, tcfg: TuningConfig, backend: str) -> tuple[
     """What a checkpoint must match to be resumed: the training config ``cfg_t``
     (``_training_config``) and every tuning setting but the held-out evaluation and the
     baselines (with ``[tuning] max_capacity_ratio`` on, the screen's window, which the
-    evaluation's horizon can stretch, is part of it).  Returns the hash and the setting-by-setting description (kept in the
-    checkpoint to name what changed)."""
+    evaluation's horizon can stretch, is part of it).  Returns the hash and the
+    setting-by-setting description (kept in the checkpoint to name what changed)."""
     sections = sorted((s, sorted(v.items())) for s, v in tcfg.to_dict().items() if s not in ("evaluation", "baseline"))
     described = {f"[{s}] {k}": repr(v) for s, items in sections for k, v in items}
     for s, table in cfg_t.to_dict().items():
