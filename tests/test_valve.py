@@ -21,13 +21,13 @@ def rt(x):
     return x / (x * x + D * D) ** 0.25
 
 
-def w(u):
-    return 0.5 * (1.0 + math.tanh(KW * u))
+def w(u, kw=KW):
+    return 0.5 * (1.0 + math.tanh(kw * u))
 
 
 def hand_flows(u, pa, pb, j, kw=KW, ps=PS, pr=PR):
     """MODEL.md 1.4 written out for joint j with Python floats."""
-    wu = 0.5 * (1.0 + math.tanh(kw * u))
+    wu = w(u, kw)
     qa = KQ[j] * u * (wu * rt(ps - pa) + (1 - wu) * rt(pa - pr))
     qb = KQ[j] * u * (wu * rt(pb - pr) + (1 - wu) * rt(ps - pb))
     return qa, qb
