@@ -47,8 +47,9 @@ CASES = [
 
 # Table 2's kw = 50, Ps = 5 MPa, Pr = 0 everywhere else in this file: a flow law with a
 # hard-coded spool gain or supply pressure passes there.
-P_OWN = hj.default_config().with_values({"plant": {"kw": 20.0, "Ps": 6.5e6, "Pr": 3e5}}).params("C1").plant
-PLANTS = {"table2": (P, dict(kw=KW, ps=PS, pr=PR)), "own": (P_OWN, dict(kw=20.0, ps=6.5e6, pr=3e5))}
+OWN = dict(kw=20.0, ps=6.5e6, pr=3e5)
+P_OWN = hj.default_config().with_values({"plant": {"kw": OWN["kw"], "Ps": OWN["ps"], "Pr": OWN["pr"]}}).params("C1").plant
+PLANTS = {"table2": (P, dict(kw=KW, ps=PS, pr=PR)), "own": (P_OWN, OWN)}
 
 
 @pytest.mark.parametrize("plant", list(PLANTS))
