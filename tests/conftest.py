@@ -3,7 +3,12 @@
 float32 behaviour is tested explicitly (tests that build float32 Params)."""
 import os
 
-import jax
+# Several JAX processes share one GPU in a test run (two xdist workers, the notebooks'
+# kernels, which inherit this environment): by default each would preallocate 75 % of
+# its memory and the second would run out. Set before JAX starts; a user's value wins.
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")

@@ -54,8 +54,18 @@ def test_xla_flag_lookup_in_the_installed_jaxlib():
     ("--xla_cpu_max_isa=AVX --xla_cpu_max_isa=AVX2", "cpu-fma"),
     ("--xla_cpu_experimental_ynn_fusion_type= --xla_cpu_experimental_ynn_fusion_type=+dot", "cpu-fma")])
 def test_numerics_digest_names_fma_and_ynnpack(monkeypatch, flags, expect):
+    import jax
+    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")  # the XLA:CPU names, whatever runs the tests
     monkeypatch.setenv("XLA_FLAGS", flags)
     assert host.numerics() == expect
+
+
+def test_numerics_of_another_platform_is_its_name(monkeypatch):
+    """On a GPU the XLA:CPU flags decide nothing: the digest names the platform."""
+    import jax
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=AVX --xla_cpu_experimental_ynn_fusion_type=")
+    assert host.numerics() == "gpu"
 
 
 @pytest.mark.parametrize("bad", [0, -1, 1.5, True])

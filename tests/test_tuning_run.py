@@ -244,8 +244,8 @@ def test_tune_resumed_after_a_crash_writes_the_files_of_an_uninterrupted_run(tmp
         rec = np.load(tmp_path / d / "tracking.npz")  # what tracking.png draws
         assert rec["table2_e1"].shape == rec["tuned_e1"].shape and rec["table2_e1"].shape[1] == 2
         assert not np.array_equal(rec["table2_e1"], rec["tuned_e1"]) or full["best_iteration"] == 0
-    assert full["regenerate"] == (f"hydrojax tune --config start_config.toml --tuning tuning.toml --devices "
-                                  f"{len(jax.devices())} --out NEW_DIR")
+    devices = f" --devices {len(jax.devices())}" if jax.default_backend() == "cpu" else ""  # host devices only
+    assert full["regenerate"] == f"hydrojax tune --config start_config.toml --tuning tuning.toml{devices} --out NEW_DIR"
     assert sorted(p.name for p in (tmp_path / "a").iterdir()) == sorted(
         ["notes.txt", "report.md"] + tr.report_files(tmp_path / "a", measured=False, heldout=True))
     assert full["budget"]["random search"]["n_forward"] == 2 * round(2 * kept["ratio"])  # iterations x ratio x batch
