@@ -15,7 +15,7 @@ import os
 import sys
 from typing import Optional
 
-__all__ = ["configure_host", "device_count", "numerics", "fma_allowed", "xla_knows", "NO_FMA_ISA", "distributed_options",
+__all__ = ["configure_host", "device_count", "numerics", "fma_allowed", "shape_independent", "xla_knows", "NO_FMA_ISA", "distributed_options",
            "start_distributed", "DistributedError"]
 
 NO_FMA_ISA = "AVX"  # the widest x86 instruction set without FMA
@@ -197,4 +197,13 @@ def fma_allowed(numerics_name: Optional[str]) -> bool:
     """Whether a ``numerics()`` name allows FMA contraction (whose last bits depend on the
     batch shape: block size and device count); False for None (unknown)."""
     return (numerics_name or "").startswith("cpu-fma")
+
+
+def shape_independent(numerics_name: Optional[str]) -> bool:
+    """Whether a ``numerics()`` name keeps a realization's bits independent of the batch
+    shape (block size and device count): XLA:CPU with FMA contraction off only (True for
+    None, unknown, as before the name was recorded).  XLA:GPU has no such switch (it
+    contracts multiply-adds and picks kernels, unrolling and tiling by shape), so a GPU
+    sweep is reproducible bit for bit on its own block size and device count only."""
+    return numerics_name is None or numerics_name.startswith("cpu-no-fma")
 

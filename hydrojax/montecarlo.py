@@ -39,7 +39,9 @@ contracts differently for different batch shapes, which would change the
 last bits of a realization with the block size.  ``configure_host()`` (which
 the CLI calls first) sets this, with one host device per core, before JAX
 starts its backend; ``allow_fma=True`` (``--allow-fma``) trades that
-guarantee for the wider vectors.
+guarantee for the wider vectors.  That guarantee is XLA:CPU's only: XLA:GPU
+has no such switch, so on GPUs (and under ``allow_fma``) the bits hold for
+the same block size and device count, which the resume digest then records.
 
 Failures.  A realization that goes non-finite, leaves [Pr, Ps], runs out of
 stroke, drives a link over centre (actuator moment arm H(q) <= 0, where the
@@ -80,7 +82,7 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 import numpy as np
 
 from . import io, sweep_store
-from .host import configure_host, numerics as _numerics
+from .host import configure_host, numerics as _numerics, shape_independent
 from .sweep_store import SweepError, fail_reasons
 from .sweep_summary import JOINT_METRICS, METRICS, STATS, SweepResult, sensitivity, summarize, write_files
 
@@ -376,7 +378,8 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
     C, n_calls = _chunking(cfg.n_steps)
     scfg = cfg.sim_config(record=False, noise=noise, record_every=C)
     numerics = _numerics()
-    manifest = sweep_store.manifest(cfg, dist, seed, controllers, n, B, numerics, pins)
+    manifest = sweep_store.manifest(cfg, dist, seed, controllers, n, B, numerics, pins,
+                                    devices=None if shape_independent(numerics) else ndev)
     digest = sweep_store.digest(manifest)
     is_main = jax.process_index() == 0
 

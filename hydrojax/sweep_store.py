@@ -38,17 +38,22 @@ def fail_reasons() -> dict:
     return dict(FAIL_REASONS)
 
 
-def manifest(cfg, dist, seed, controllers, n, block, numerics, pins) -> dict:
-    """What defines a sweep's per-realization results (``pins``: index -> {key: value})."""
+def manifest(cfg, dist, seed, controllers, n, block, numerics, pins, devices=None) -> dict:
+    """What defines a sweep's per-realization results (``pins``: index -> {key: value});
+    ``devices``, the device count, where the numerics make it matter (FMA contraction,
+    GPUs: ``hydrojax.host.shape_independent``), else None and left out."""
     from . import __version__
     pin_txt = json.dumps({str(i): {k: np.asarray(v).tolist() for k, v in sorted(r.items())}
                           for i, r in sorted(pins.items())}, sort_keys=True)
-    return {"format": FORMAT, "hydrojax": __version__,
+    out = {"format": FORMAT, "hydrojax": __version__,
             # the seed is a field of its own (it also sits in [sim]): name it, not "config differs"
             "config_sha256": hashlib.sha256(cfg.with_sim(seed=0).to_toml().encode()).hexdigest(),
             "distribution_sha256": dist.digest(), "seed": int(seed), "controllers": list(controllers),
             "n": int(n), "block": int(block), "numerics": numerics,
             "pins_sha256": hashlib.sha256(pin_txt.encode()).hexdigest()}
+    if devices is not None:
+        out["devices"] = int(devices)
+    return out
 
 
 def digest(manifest: dict) -> str:
@@ -59,7 +64,8 @@ def digest(manifest: dict) -> str:
 _WHAT = {"config_sha256": "config (--config/--duration/--dtype)", "distribution_sha256": "distribution",
          "seed": "seed", "controllers": "controllers", "n": "n", "block": "block size",
          "numerics": "numerics (XLA FMA setting / platform)", "hydrojax": "hydrojax version",
-         "format": "file format", "pins_sha256": "pinned values"}
+         "format": "file format", "pins_sha256": "pinned values",
+         "devices": "device count (it moves the last bits under FMA contraction and on GPUs)"}
 
 
 def effective_block(block: int, n: int, ndev: int) -> int:
@@ -109,7 +115,7 @@ def prepare_blocks_dir(bdir: Path, manifest: dict, overwrite: bool, is_main: boo
                              "--overwrite to discard the stored blocks")
         if diff:
             detail = "; ".join(f"{_WHAT.get(k, k)}: stored {old.get(k)!r}, now {manifest.get(k)!r}"
-                               if k in ("seed", "controllers", "n", "block", "numerics", "hydrojax")
+                               if k in ("seed", "controllers", "n", "block", "numerics", "hydrojax", "devices")
                                else f"{_WHAT.get(k, k)} differs" for k in diff)
             raise SweepError(f"{bdir} holds blocks of a different sweep ({detail}). Resume needs the same "
                              "config, distribution, seed, controllers, n, block and dtype; use another --out "

@@ -20,7 +20,7 @@ import numpy as np
 
 from . import io
 from .capacity import beyond_capacity
-from .host import fma_allowed
+from .host import fma_allowed, shape_independent
 
 __all__ = ["METRICS", "JOINT_METRICS", "STATS", "UNITS", "SweepResult", "summarize", "sensitivity",
            "realization_arrays", "summary_md", "write_files"]
@@ -256,8 +256,8 @@ def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[s
              f"noise {'on' if dist.noise_enabled(res.config) else 'off'}. Statistics are over the healthy "
              "realizations; std is numpy's (ddof = 0), percentiles numpy's linear ones; per-joint values "
              f"are listed {_joints(res)}.", "",
-             "Regenerate (bitwise" + ("" if fma_allowed(res.numerics) else
-                                      ", any block size or device count") + "):", "",
+             "Regenerate (bitwise" + (", any block size or device count" if shape_independent(res.numerics) else
+                                      _same_devices(res)) + "):", "",
              "    " + (command or regenerate_command(res)), ""]
     lines += ["## Failure rate", "", "| controller | failure rate | failed | reasons |", "|---|---|---|---|"]
     for c in res.controllers:
@@ -297,18 +297,28 @@ def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[s
     return "\n".join(lines)
 
 
+def _same_devices(res: SweepResult) -> str:
+    """Where the batch shape moves the last bits: on what the regenerated run must run."""
+    devices = (res.timing or {}).get("devices")
+    platform = "host" if (res.numerics or "").startswith("cpu") else str(res.numerics)
+    return f", on {int(devices)} {platform} device(s)" if devices else ", on the same device count"
+
+
 def regenerate_command(res: SweepResult, trace_every: Optional[int] = None, block: Optional[int] = None) -> str:
     """The command that recomputes this sweep's files from its own config.toml and
     distribution.toml, bit for bit: the traces' decimation (``--trace-every``,
     ``--no-traces``) too.  The block size and device count change no bit under the
-    sweep's numerics; with FMA contraction allowed (``--allow-fma``) they do, and the
-    command names them (``block``, and the device count of ``res.timing``)."""
+    sweep's numerics on CPU; with FMA contraction allowed (``--allow-fma``) or on GPUs
+    they do, and the command names them (``block``; on CPU the device count of
+    ``res.timing`` as ``--devices``, which sets host devices only: GPUs are chosen
+    outside, e.g. ``CUDA_VISIBLE_DEVICES``, and summary.md names their count)."""
     opts = [f"--controller {','.join(res.controllers)}", f"--n {res.n}", f"--seed {res.seed}"]
     if fma_allowed(res.numerics):
         opts.append("--allow-fma")
+    if not shape_independent(res.numerics):
         if block is not None:
             opts.append(f"--block {int(block)}")
-        if (res.timing or {}).get("devices"):
+        if (res.timing or {}).get("devices") and (res.numerics or "").startswith("cpu"):
             opts.append(f"--devices {int(res.timing['devices'])}")
     if not res.traces:
         opts.append("--no-traces")

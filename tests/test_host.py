@@ -66,6 +66,9 @@ def test_numerics_of_another_platform_is_its_name(monkeypatch):
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=AVX --xla_cpu_experimental_ynn_fusion_type=")
     assert host.numerics() == "gpu"
+    # ... and, as FMA contraction on CPU, does not free the bits from the batch shape
+    assert not host.shape_independent("gpu") and not host.shape_independent("cpu-fma-no-ynn")
+    assert host.shape_independent("cpu-no-fma-no-ynn") and host.shape_independent(None)
 
 
 @pytest.mark.parametrize("bad", [0, -1, 1.5, True])

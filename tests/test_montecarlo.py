@@ -745,3 +745,21 @@ def test_sweep_command_hands_devices_and_fma_to_the_host_setup_and_records_the_a
     assert mc.main(["sweep", "--n", "10", "--block", "5", "--out", "o", "--quiet"]) == 0
     assert seen[-1] == 6
     assert json.loads((bdir / st.REQUEST).read_text())["requested_blocks"] == [5]
+
+
+def test_a_sweep_whose_numerics_depend_on_the_batch_shape_records_its_device_count(monkeypatch, tmp_path):
+    """On a GPU (numerics "gpu": no XLA switch keeps the bits off the batch shape) the resume
+    digest holds the device count and the regenerate command the block size."""
+    import jax
+
+    import hydrojax as hj
+    monkeypatch.setattr(mc, "_numerics", lambda: "gpu")
+    cfg = hj.default_config().with_sim(duration=0.002)
+    mc.sweep(config=cfg, distribution={"noise": {"enabled": False},
+                                       "plant": {"beta": {"law": "scale", "lo": 0.9, "hi": 1.1}}},
+             controllers="C1", n=3, block=2, out=tmp_path, traces=False, plots=False, devices=jax.devices()[:1])
+    info = json.loads((tmp_path / "sweep.json").read_text())
+    assert info["manifest"]["numerics"] == "gpu" and info["manifest"]["devices"] == 1
+    assert json.loads((tmp_path / "blocks" / "manifest.json").read_text())["devices"] == 1
+    text = (tmp_path / "summary.md").read_text()
+    assert "Regenerate (bitwise, on 1 gpu device(s)):" in text and " --block 2 " in text

@@ -35,6 +35,9 @@ def test_a_manifest_changes_with_every_field_that_defines_the_results():
     # the seed is its own field, not a "config differs"
     assert _manifest(cfg=cfg.with_sim(seed=5))["config_sha256"] == base["config_sha256"]
     assert st.digest(_manifest()) == st.digest(base)
+    # the device count where it moves the bits (FMA contraction, GPUs); else left out
+    assert "devices" not in base and _manifest(numerics="gpu", devices=2)["devices"] == 2
+    assert st.digest(_manifest(numerics="gpu", devices=2)) != st.digest(_manifest(numerics="gpu", devices=4))
 
 
 def test_a_directory_of_another_sweep_is_refused_naming_what_differs(tmp_path):

@@ -220,6 +220,12 @@ def test_the_regenerate_command_carries_the_numerics_and_the_traces_decimation(t
     assert ss.regenerate_command(fma, 7, 8) == base + " --allow-fma --block 8 --devices 2 --trace-every 7 --out NEW_DIR"
     assert ss.regenerate_command(dataclasses.replace(fma, numerics="cpu-no-fma-no-ynn"), 7) == \
         base + " --trace-every 7 --out NEW_DIR"
+    # on a GPU the batch shape moves the last bits too (XLA:GPU contracts multiply-adds): the
+    # block size is named, the GPU count in the text (--devices sets host devices only)
+    gpu = dataclasses.replace(fma, numerics="gpu")
+    assert ss.regenerate_command(gpu, 7, 8) == base + " --block 8 --trace-every 7 --out NEW_DIR"
+    text = ss.summary_md(gpu, {"config_sha256": "a" * 64, "distribution_sha256": "b" * 64, "numerics": "gpu"}, 8)
+    assert "Regenerate (bitwise, on 2 gpu device(s)):" in text and "any block size" not in text
 
 
 def test_each_controllers_columns_and_tables_are_its_own(tmp_path):
