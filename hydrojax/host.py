@@ -158,16 +158,24 @@ def distributed_options(distributed: bool = False, coordinator: Optional[str] = 
     return {k: v for k, v in kw.items() if v is not None}
 
 
+SHUTDOWN_TIMEOUT_S = 24 * 3600  # how long a finished process waits at exit for the others
+
+
 def start_distributed(kw: dict) -> None:
     """``jax.distributed.initialize(**kw)`` (``kw`` from ``distributed_options``) with the gloo
-    collectives CPU processes need; a failure raises DistributedError, its message on one line."""
+    collectives CPU processes need; a failure raises DistributedError, its message on one line.
+
+    The other processes of a sweep are done once its last block is gathered, while process 0
+    still computes the traces and writes DIR; at exit they wait for it (JAX's shutdown
+    barrier), for ``SHUTDOWN_TIMEOUT_S`` rather than JAX's 300 s.  A process that dies
+    still ends the others at once (the coordination service's own error)."""
     import jax
     try:  # CPU processes need a collectives backend (GPUs and TPUs bring their own)
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
     except Exception:
         pass
     try:
-        jax.distributed.initialize(**kw)
+        jax.distributed.initialize(**{"shutdown_timeout_seconds": SHUTDOWN_TIMEOUT_S, **kw})
     except Exception as exc:  # JAX raises ValueError / RuntimeError / XlaRuntimeError here
         what = ", ".join(f"{k}={v!r}" for k, v in kw.items()) or "auto-detected settings"
         msg = " ".join(str(exc).split()).rstrip(".") or type(exc).__name__

@@ -383,11 +383,17 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
     digest = sweep_store.digest(manifest)
     is_main = jax.process_index() == 0
 
-    out_dir = io.check_out_dir(out, command="sweep") if out is not None else None
-    bdir = out_dir / "blocks" if out_dir is not None else None
+    # Process 0 alone reads and writes DIR (the other hosts need not reach it): it checks the
+    # folder and the stored blocks, then tells every process which blocks to skip, or that it
+    # refused DIR, so that none is left waiting for the others in a collective.
+    multi = jax.process_count() > 1
+    out_dir = Path(out) if out is not None else None
     done: dict[int, dict] = {}
-    if bdir is not None:
-        if is_main:
+    refused: Optional[Exception] = None
+    if out is not None and is_main:
+        try:
+            out_dir = io.check_out_dir(out, command="sweep")
+            bdir = out_dir / "blocks"
             sweep_store.prepare_blocks_dir(bdir, manifest, overwrite, is_main)
             for j in range(n_blocks):
                 p = bdir / f"block_{j:06d}.npz"
@@ -395,16 +401,19 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
                     d = sweep_store.load_block(p, digest, j * B, min(B, n - j * B))
                     if d is not None:
                         done[j] = d
-        if jax.process_count() > 1:  # every process must skip the same blocks
-            from jax.experimental import multihost_utils
-            mask = np.zeros(n_blocks, np.int32)
-            mask[list(done)] = 1
-            mask = np.asarray(multihost_utils.broadcast_one_to_all(mask))
-            todo_mask = mask
-        else:
-            todo_mask = np.isin(np.arange(n_blocks), list(done)).astype(np.int32)
-    else:
-        todo_mask = np.zeros(n_blocks, np.int32)
+        except (ConfigError, SweepError) as exc:
+            refused = exc
+    bdir = out_dir / "blocks" if out_dir is not None else None
+    todo_mask = np.isin(np.arange(n_blocks), list(done)).astype(np.int32)
+    if multi and out is not None:  # every process must skip the same blocks, or stop with process 0
+        from jax.experimental import multihost_utils
+        flags = np.concatenate([[int(refused is not None)], todo_mask]).astype(np.int32)
+        flags = np.asarray(multihost_utils.broadcast_one_to_all(flags))
+        if flags[0] and refused is None:
+            raise SweepError(f"process 0 refused --out {out} (its own error message says why)")
+        todo_mask = flags[1:]
+    if refused is not None:
+        raise refused
 
     from jax.sharding import NamedSharding, PartitionSpec as P
     mesh = _mesh(devs)

@@ -143,11 +143,14 @@ def test_a_failed_distributed_start_is_one_clean_error(monkeypatch):
     msg = str(err.value)
     assert "\n" not in msg and "coordinator_address should be defined" in msg and "(second line)" in msg
     assert "--coordinator HOST:PORT --num-processes P --process-id I" in msg
-    assert seen == [("jax_cpu_collectives_implementation", "gloo"), {}]
+    # a finished process waits at exit for process 0 (still writing DIR) longer than JAX's 300 s
+    assert seen == [("jax_cpu_collectives_implementation", "gloo"), {"shutdown_timeout_seconds": 86400}]
     with pytest.raises(host.DistributedError, match=r"coordinator_address='h:1', num_processes=2"):
         host.start_distributed(dict(coordinator_address="h:1", num_processes=2, process_id=0))
     monkeypatch.setattr(jax.distributed, "initialize", lambda **kw: seen.append(kw))
     host.start_distributed(dict(coordinator_address="h:1", num_processes=1, process_id=0))
-    assert seen[-1] == dict(coordinator_address="h:1", num_processes=1, process_id=0)
+    assert seen[-1] == dict(coordinator_address="h:1", num_processes=1, process_id=0, shutdown_timeout_seconds=86400)
+    host.start_distributed(dict(shutdown_timeout_seconds=5))  # a caller's own wins
+    assert seen[-1] == dict(shutdown_timeout_seconds=5)
     monkeypatch.undo()
     assert jax.config.jax_cpu_collectives_implementation == before

@@ -763,3 +763,34 @@ def test_a_sweep_whose_numerics_depend_on_the_batch_shape_records_its_device_cou
     assert json.loads((tmp_path / "blocks" / "manifest.json").read_text())["devices"] == 1
     text = (tmp_path / "summary.md").read_text()
     assert "Regenerate (bitwise, on 1 gpu device(s)):" in text and " --block 2 " in text
+
+
+@pytest.mark.parametrize("rank", [0, 1])
+def test_with_several_processes_a_folder_process_0_refuses_stops_them_all(monkeypatch, tmp_path, rank):
+    """Process 0 alone checks DIR: where it refuses it (here another command's results), it
+    says so in the broadcast of the blocks to skip, and every process raises before compiling
+    (none is left waiting in a collective for a process that has ended); the other processes
+    never look at DIR (their host need not reach it)."""
+    import jax
+    from jax.experimental import multihost_utils
+
+    from hydrojax import ConfigError, io
+    from hydrojax.sweep_store import SweepError
+    (tmp_path / "trajectory.npz").write_bytes(b"")  # a `simulate` folder
+    assert io.out_dir_owner(tmp_path) not in (None, "sweep")
+    sent = []
+
+    def broadcast(x):
+        sent.append(np.asarray(x).copy())
+        return np.concatenate([[1], np.asarray(x)[1:]])  # process 0 refused DIR
+
+    monkeypatch.setattr(jax, "process_count", lambda: 2)
+    monkeypatch.setattr(jax, "process_index", lambda: rank)
+    monkeypatch.setattr(multihost_utils, "broadcast_one_to_all", broadcast)
+    monkeypatch.setattr(mc, "_engine", lambda *a: (_ for _ in ()).throw(AssertionError("compiled")))
+    if rank == 1:
+        monkeypatch.setattr(io, "check_out_dir", lambda *a, **k: (_ for _ in ()).throw(AssertionError("looked")))
+    with pytest.raises(ConfigError if rank == 0 else SweepError, match="holds the results" if rank == 0 else
+                       "process 0 refused --out"):
+        mc.sweep(controllers="C1", n=3, block=2, duration=0.002, out=tmp_path, traces=False, plots=False)
+    assert len(sent) == 1 and sent[0][0] == (1 if rank == 0 else 0)
