@@ -15,8 +15,8 @@ import os
 import sys
 from typing import Optional
 
-__all__ = ["configure_host", "device_count", "numerics", "fma_allowed", "shape_independent", "xla_knows", "NO_FMA_ISA", "distributed_options",
-           "start_distributed", "DistributedError"]
+__all__ = ["configure_host", "device_count", "numerics", "fma_allowed", "shape_independent", "xla_knows",
+           "NO_FMA_ISA", "distributed_options", "start_distributed", "DistributedError"]
 
 NO_FMA_ISA = "AVX"  # the widest x86 instruction set without FMA
 
@@ -214,4 +214,3 @@ def shape_independent(numerics_name: Optional[str]) -> bool:
     contracts multiply-adds and picks kernels, unrolling and tiling by shape), so a GPU
     sweep is reproducible bit for bit on its own block size and device count only."""
     return numerics_name is None or numerics_name.startswith("cpu-no-fma")
-

@@ -401,7 +401,7 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
                     d = sweep_store.load_block(p, digest, j * B, min(B, n - j * B))
                     if d is not None:
                         done[j] = d
-        except (ConfigError, SweepError) as exc:
+        except Exception as exc:  # any error (a refusal, an unreadable DIR): the others must hear of it
             refused = exc
     bdir = out_dir / "blocks" if out_dir is not None else None
     todo_mask = np.isin(np.arange(n_blocks), list(done)).astype(np.int32)
