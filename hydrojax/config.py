@@ -384,6 +384,29 @@ def _check_x64(dtype):
     return dtype
 
 
+def _check_dtype_range(cfg: Config) -> None:
+    """Refuse a value that [sim] dtype cannot hold: beyond its largest number (cast to inf) or,
+    for a key that must be > 0, below its smallest normal number (a denormal, flushed to 0 by
+    XLA:CPU, or 0).  The checks above run in float64; the run casts every value to the dtype."""
+    dtype = str(cfg.sim["dtype"])
+    fi = np.finfo(dtype)
+    tables = [(sec, sec, getattr(cfg, sec)) for sec in SCHEMA]
+    tables += [(c, "gains", cfg.controllers.get(c, {})) for c in CONTROLLERS]
+    for name, schema_sec, d in tables:
+        for key, v in d.items():
+            a = np.abs(np.asarray(v, float))
+            if np.any(a > fi.max):
+                raise ConfigError(f"[{name}] {key} = {np.asarray(v).tolist()}: beyond the largest {dtype} number "
+                                  f"({fi.max:.4g}), so [sim] dtype = '{dtype}' would make it inf; expected "
+                                  f"|value| <= {fi.max:.4g}" + (" (or [sim] dtype = 'float64')"
+                                                                if dtype == "float32" else ""))
+            if SCHEMA[schema_sec][key][2] == "pos" and np.any((a > 0) & (a < fi.tiny)):  # 0: refused as <= 0
+                raise ConfigError(f"[{name}] {key} = {np.asarray(v).tolist()}: below the smallest normal {dtype} "
+                                  f"number ({fi.tiny:.4g}), which [sim] dtype = '{dtype}' flushes to 0, but {key} "
+                                  f"must be > 0; expected a value >= {fi.tiny:.4g}"
+                                  + (" (or [sim] dtype = 'float64')" if dtype == "float32" else ""))
+
+
 def _validate(cfg: Config) -> None:
     s = cfg.sim
     for key, choices in _SIM_CHOICES.items():
@@ -412,6 +435,7 @@ def _validate(cfg: Config) -> None:
             if np.shape(d[key]) != _shape_of(kind, n):
                 raise ConfigError(f"[{sec}] {key} has shape {np.shape(d[key])}; expected {_shape_of(kind, n)}")
             _check_range(sec, key, np.asarray(d[key]), check)
+    _check_dtype_range(cfg)
     for sec in ("plant", "nominal"):
         d = getattr(cfg, sec)
         if not d["Ps"] > d["Pr"]:

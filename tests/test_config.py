@@ -529,3 +529,30 @@ def test_gains_k3_is_c1_and_c3s_while_c2_keeps_its_own():
     own = hj.default_config().with_values({"C2": {"k3": 420.0}})
     k3 = {c: np.asarray(own.params(c).gains.k3).tolist() for c in ("C1", "C2", "C3")}
     assert k3 == {"C1": [300.0, 300.0], "C2": [420.0, 420.0], "C3": [300.0, 300.0]}
+
+
+@pytest.mark.parametrize("table, needle", [
+    ({"plant": {"beta": 1e39}}, r"\[plant\] beta = .*1e\+39.*largest float32 number .* inf"),
+    ({"nominal": {"Ps": 1e39}}, r"\[nominal\] Ps = .*largest float32"),
+    ({"scenario": {"fd_amp": [1e39, 1.0]}}, r"\[scenario\] fd_amp = .*largest float32"),
+    ({"gains": {"M_W3": 1e39}}, r"\[gains\] M_W3 = .*largest float32"),
+    ({"C2": {"G_W2": 1e39}}, r"\[C2\] G_W2 = .*largest float32"),
+    ({"plant": {"kq": 1e-46}}, r"\[plant\] kq = .*smallest normal float32 .* kq must be > 0"),
+    ({"gains": {"e0": [1e-40, 0.1]}}, r"\[gains\] e0 = .*smallest normal float32"),
+])
+def test_a_value_the_float32_run_cannot_hold_is_refused(table, needle):
+    """The checks run in float64, the run in [sim] dtype: a value it turns into inf, or a
+    positive one it flushes to 0, is refused naming the key (it ran and failed at t = 0
+    before, or ran with kq = 0 silently)."""
+    f32 = hj.default_config().with_sim(dtype="float32")
+    hj.load_config(overrides=table)  # float64 holds it
+    with pytest.raises(hj.ConfigError, match=needle):
+        hj.load_config(overrides=table, base=f32)
+    with pytest.raises(hj.ConfigError, match=needle):  # dtype given after the value
+        hj.load_config(overrides={**table, "sim": {"dtype": "float32"}})
+
+
+def test_float32_keeps_the_values_it_can_hold():
+    cfg = hj.load_config(overrides={"sim": {"dtype": "float32"}, "plant": {"beta": 3e38, "Ctl": 0.0},
+                                    "scenario": {"Qe2_coef": [8e-6, 1e-40, 3.5e-9]}})
+    assert cfg.sim["dtype"] == "float32"  # an "any" or ">= 0" value may be tiny or 0
