@@ -519,6 +519,10 @@ def _check_against(dist: Distribution, cfg: Config) -> None:
                 how = ("a normal law reaches it within 8 std: truncate it with min = ..."
                        if law.law == "normal" else "narrow the bounds")
                 raise ConfigError(f"{w} {law.law} can draw {lo:.4g} but {e.key} must be > 0; {how}")
+            if check == "pos" and lo < tiny:  # > 0, but a denormal (flushed to 0 by XLA:CPU) in the dtype
+                raise ConfigError(f"{w} {law.law} can draw {lo:.4g}, below the smallest normal {dtype} number "
+                                  f"({tiny:.4g}), which the run flushes to 0, but {e.key} must be > 0; narrow the "
+                                  f"law so that it draws values >= {tiny:.4g}")
             if check == "nonneg" and lo < 0:
                 how = ("a normal law reaches it within 8 std: truncate it with min = 0"
                        if law.law == "normal" else "narrow the bounds")

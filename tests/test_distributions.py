@@ -320,3 +320,18 @@ def test_perturbed_keys_draw_independent_variates():
     u1 = (x["JL"] - 5.0) / 20.0
     u2 = (x["beta"] / CFG.plant["beta"] - 0.5) / 1.0
     assert not np.allclose(u1, u2) and abs(np.corrcoef(u1, u2)[0, 1]) < 0.1
+
+
+def test_every_law_of_a_positive_key_is_checked_against_the_dtypes_smallest_normal():
+    """Not only the lognormal: a uniform (scale, offset, normal) law whose lower end is > 0 but
+    below float32's smallest normal number draws values the run flushes to 0."""
+    tiny = {"plant": {"kq": {"law": "uniform", "lo": 1e-46, "hi": 2e-46}}}
+    dd.load_distribution(tiny, CFG)  # float64 holds it
+    with pytest.raises(ConfigError, match=r"\[plant.kq\] .*uniform can draw 1e-46, below the smallest normal "
+                                          r"float32 number .* kq must be > 0"):
+        dd.load_distribution(tiny, CFG.with_sim(dtype="float32"))
+    scaled = {"plant": {"kq": {"law": "scale", "lo": 1e-31, "hi": 1.0}}}  # 3.2e-8 x 1e-31 = 3.2e-39
+    with pytest.raises(ConfigError, match=r"\[plant.kq\] .*scale can draw 3\.2e-39, below the smallest normal"):
+        dd.load_distribution(scaled, CFG.with_sim(dtype="float32"))
+    dd.load_distribution({"plant": {"Ctl": {"law": "uniform", "lo": 0.0, "hi": 1e-40}}},
+                         CFG.with_sim(dtype="float32"))  # >= 0 keys may be 0
