@@ -63,3 +63,15 @@ def test_capacity_strata_takes_each_stratum_in_order_weighted_by_its_share():
     with pytest.raises(hj.ConfigError, match=r"\[validation\] beyond_capacity = 2: of the first 768 realizations "
                                              r"768 stay within force capacity .* and 0 go beyond it"):
         capacity_strata("robustness", hj.default_config(), 7, 3, 2, *window, chunk=256, min_screened=128)
+
+
+def test_a_packaged_distribution_that_refuses_the_config_is_not_swapped_for_the_fallback():
+    """'robustness' is shipped by hydrojax.distributions: when its laws refuse the config (here
+    beta x 1.3 beyond float32's largest number), the error reaches the user instead of the
+    tuning fallback's own robustness laws being drawn in its place."""
+    from tuning.realizations import resolve
+    cfg = hj.load_config(overrides={"sim": {"dtype": "float32"}, "plant": {"beta": 3e38}})
+    with pytest.raises(hj.ConfigError, match=r"\[plant.beta\] scale can draw .* beyond the largest float32"):
+        resolve("robustness", cfg)
+    assert resolve("robustness", hj.default_config())[0] == "hydrojax.distributions"
+    assert resolve("nominal", cfg)[0] == "tuning fallback"  # a name it does not ship still falls back

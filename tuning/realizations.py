@@ -79,7 +79,11 @@ def resolve(dist, cfg: Config):
         try:
             return "hydrojax.distributions", d.load_distribution(dist, config=cfg)
         except (ConfigError, OSError):
-            if not (isinstance(dist, str) and dist in FALLBACK_DISTRIBUTIONS):
+            # the fallback stands in for a name hydrojax.distributions does not ship; one it
+            # ships but refuses (its laws against this config) is the user's error to see
+            ships = (isinstance(dist, str) and callable(getattr(d, "packaged_distributions", None))
+                     and dist in d.packaged_distributions())
+            if not (isinstance(dist, str) and dist in FALLBACK_DISTRIBUTIONS) or ships:
                 raise
     if isinstance(dist, str):
         if dist not in FALLBACK_DISTRIBUTIONS:
