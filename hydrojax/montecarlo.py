@@ -220,10 +220,14 @@ def _resolve_config(config, duration, dtype, seed):
     if dtype is not None:
         sim["dtype"] = str(dtype)
     if seed is not None:
-        sim["seed"] = int(seed)
-    cfg = cfg.with_sim(**sim) if sim else cfg
-    cfg.check_initial_state()
-    return cfg
+        sim["seed"] = seed  # the config checks it (a whole number in [0, 2^31), not 1.5 or True)
+    return cfg.with_sim(**sim) if sim else cfg
+
+
+def _whole(v) -> bool:
+    """A whole number (an int, or a float such as 4.0; not a bool, 4.5, nan or inf)."""
+    from .config import is_number
+    return is_number(v) and math.isfinite(v) and float(v).is_integer()
 
 
 def _check_pins(pin, dist, n):
@@ -358,15 +362,18 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
     seed = int(cfg.sim["seed"])  # in [0, 2^31): the config checks it
     controllers = check_controllers(controllers)
     dist = dd.load_distribution(distribution, cfg)
-    if isinstance(n, bool) or int(n) != n or not 1 <= n <= MAX_REALIZATIONS:
+    if not _whole(n) or not 1 <= n <= MAX_REALIZATIONS:
         raise ConfigError(f"--n {n!r}: expected a whole number in [1, 2^32 - 1] (realization i's draw is "
                           "keyed by (seed, i) with i a uint32)")
-    if isinstance(block, bool) or int(block) != block or block < 1:
+    if not _whole(block) or block < 1:
         raise ConfigError(f"--block {block!r}: expected a whole number >= 1")
-    if trace_every is not None and int(trace_every) < 1:
+    if trace_every is not None and (not _whole(trace_every) or trace_every < 1):
         raise ConfigError(f"trace_every {trace_every!r}: expected a whole number >= 1")
     n, block = int(n), int(block)
     pins = _check_pins(pin, dist, n)
+    # last: the initial-state check evaluates the plant (JAX ops, compiled on first use), so
+    # every input above is refused without it
+    cfg.check_initial_state()
     dd.require_x64()
 
     devs = list(jax.devices() if devices is None else devices)
