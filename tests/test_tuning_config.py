@@ -276,3 +276,22 @@ def test_every_objective_key_reaches_the_objective_spec(monkeypatch):
     for k, v in ob.items():
         assert getattr(spec, k) == (tuple(v) if isinstance(v, list) else v), k
     assert spec.n_startup == 100 and spec.n_steps == 500
+
+
+@pytest.mark.parametrize("over, needle", [
+    ({"tuning": {"keys": ["k9"]}}, r"\[tuning\] keys: 'k9' is not a gain"),
+    ({"bounds": {"k1": [2000.0, 10.0]}}, r"\[bounds\] k1 .*need lo < hi"),
+    ({"objective": {"joint_weights": [1.0, 1.0, 1.0]}}, r"\[objective\] joint_weights has 3 values"),
+])
+def test_tuning_input_errors_come_before_the_initial_state_is_evaluated(monkeypatch, over, needle):
+    """The initial-state check runs the plant through JAX ops (compiled on first use, seconds
+    on 2 cores): a bad tuned key, bound or weight is refused before it."""
+    from hydrojax.config import Config
+    from tuning.run import build
+
+    def boom(*a, **k):
+        raise AssertionError("evaluated the initial state before validating the tuning inputs")
+
+    monkeypatch.setattr(Config, "check_initial_state", boom)
+    with pytest.raises(hj.ConfigError, match=needle):
+        build(hj.default_config(), load_tuning(overrides=over))

@@ -146,7 +146,6 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
     t = tcfg["tuning"]
     dist = t["distribution"]
     cfg_t, backend = _training_config(cfg, tcfg)
-    cfg_t.check_initial_state()
     n = cfg_t.n_joints
     ob = tcfg["objective"]
     if len(ob["joint_weights"]) != n:
@@ -156,6 +155,8 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
     bounds = dict(tcfg["bounds"])
     factors = {k: bounds.pop(k) for k in list(bounds) if k.endswith("_factor")}
     space = make_space(cfg_t, t["controller"], t["keys"], bounds, factors)
+    # after the pure checks above: it evaluates the plant (JAX ops, compiled on first use)
+    cfg_t.check_initial_state()
     dt = float(cfg_t.sim["dt"])
     n_startup = int(round(t["startup"] / dt))
     spec = ObjectiveSpec(n_steps=cfg_t.n_steps, n_startup=n_startup,
