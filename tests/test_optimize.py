@@ -550,3 +550,14 @@ def test_min_delta_is_a_relative_improvement(monkeypatch):
     monkeypatch.setitem(globals(), "SCORES", [10.0, 7.9, 7.0, 6.0, 5.0, 4.0, 3.0, 2.0, 1.0])
     r = opt.train(dataclasses.replace(_scripted(monkeypatch, patience=1), min_delta=0.2), THETA0)
     assert (r.best_iteration, r.iterations_done, r.stopped_early) == (1, 2, True)  # 7.0 > 7.9 x 0.8
+
+
+def test_no_measurable_reference_scale_is_a_config_error_not_a_traceback():
+    """Every validation realization failing with the starting gains is decided by the inputs
+    (config, distribution, gains): a ConfigError, which the command line prints on one line
+    (exit 2), rather than a RuntimeError and its traceback."""
+    import hydrojax as hj
+    from tuning.optimize import _refs_from_pass
+    with pytest.raises(hj.ConfigError, match=r"every validation realization fails .* \[objective\] ref_scale "
+                                             r"and sat_ref"):
+        _refs_from_pass({"excluded": np.ones(3, bool)}, jnp.float64, None, None)

@@ -39,6 +39,7 @@ import numpy as np
 import optax
 
 from hydrojax import io, numerics
+from hydrojax.config import ConfigError
 from hydrojax.simulation import shard_batched
 
 from .objective import Refs, aggregate_weights, loss_from_raw, unit_refs
@@ -244,8 +245,11 @@ def _unit_pass(problem: Problem, theta0, params_v, keys_v) -> dict:
 def _refs_from_pass(aux, dtype, track_scale, sat_ref) -> Refs:
     good = ~np.asarray(aux["excluded"])
     if not good.any():
-        raise RuntimeError("every validation realization fails or loses the arm with the starting gains: "
-                           "no reference scale can be measured (set [objective] ref_scale and sat_ref)")
+        # the inputs decide it (config, distribution, starting gains): a one-line error on the
+        # command line (exit 2), not a traceback
+        raise ConfigError("every validation realization fails or loses the arm with the starting gains: "
+                          "no reference scale can be measured (set [objective] ref_scale and sat_ref, or "
+                          "check the --config plant and gains)")
     raw = {k: np.asarray(v)[good] for k, v in aux["raw"].items()}
 
     def scalar(x):
