@@ -67,6 +67,7 @@ def _shape_of(kind, n):
 
 # The step counter k is int32 in the scan carry (and on every device): more steps would wrap it.
 MAX_STEPS = 2 ** 31 - 1
+MAX_HIDDEN = 1024  # [sim] hidden2 / hidden3: far beyond MODEL.md's 10 and 13 (a typo of 10^7 would not fit memory)
 
 
 def whole_steps(duration: float, dt: float):
@@ -421,9 +422,12 @@ def _validate(cfg: Config) -> None:
     if not whole_steps(s["duration"], s["dt"]):  # None, or 0 steps
         raise ConfigError(f"[sim] duration = {s['duration']} is not a whole number of steps of "
                           f"dt = {s['dt']} ({steps:.6g} steps); choose a duration that is a multiple of dt")
-    for key in ("record_every", "hidden2", "hidden3"):
-        if s[key] < 1:
-            raise ConfigError(f"[sim] {key} = {s[key]}: must be >= 1")
+    if s["record_every"] < 1:
+        raise ConfigError(f"[sim] record_every = {s['record_every']}: must be >= 1")
+    for key in ("hidden2", "hidden3"):
+        if not 1 <= s[key] <= MAX_HIDDEN:
+            raise ConfigError(f"[sim] {key} = {s[key]}: expected a whole number in [1, {MAX_HIDDEN}] "
+                              "(MODEL.md's widths are 10 and 13)")
     if not 0 <= s["seed"] < 2 ** 31:  # every command draws its keys from a 31-bit seed
         raise ConfigError(f"[sim] seed = {s['seed']}: expected a whole number in [0, 2^31)")
     n = cfg.n_joints

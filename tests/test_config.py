@@ -120,7 +120,7 @@ def test_unknown_choice_is_named_with_the_allowed_ones(key, value):
 
 
 @pytest.mark.parametrize("key,value", [("noise", 1), ("record_every", 2.5), ("seed", True),
-                                       ("record_every", 0), ("hidden2", 0)])
+                                       ("record_every", 0), ("hidden2", 0), ("hidden3", 1025)])
 def test_sim_type_and_range_errors(key, value):
     _raises({"sim": {key: value}}, key)
 

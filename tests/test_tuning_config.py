@@ -154,8 +154,10 @@ def test_ref_scale_and_sat_ref_are_auto_or_finite_positive(key, bad):
     ("objective", "alpha", float("nan"), r"\[objective\] alpha = nan: must be a number in \(0, 1\]"),
     ("baseline", "cem_init_std", float("inf"), r"\[baseline\] cem_init_std = inf: must be a finite number > 0"),
     ("baseline", "cem_init_std", True, r"\[baseline\] cem_init_std = True: must be a finite number > 0"),
-    ("baseline", "cost_ratio", float("inf"), r"\[baseline\] cost_ratio = inf: expected \"measured\" or a finite "
-                                             r"number > 0"),
+    ("baseline", "cost_ratio", float("inf"), r"\[baseline\] cost_ratio = inf: expected \"measured\" or a number "
+                                             r"in \(0, 1000\]"),
+    ("baseline", "cost_ratio", 1e12, r"\[baseline\] cost_ratio = 1000000000000.0: expected \"measured\" or a number in "
+                                     r"\(0, 1000\] .* iterations x batch x cost_ratio"),
     ("evaluation", "duration", 0.5, r"\[evaluation\] duration = 0.5 s must be 0 \(the training duration\) or "
                                     r"longer than \[tuning\] startup = 1.0 s"),
 ])

@@ -371,12 +371,16 @@ def _validate(t):
         raise ConfigError(f"[baseline] cem_elite = {t['baseline']['cem_elite']} must be smaller than "
                           f"cem_population = {t['baseline']['cem_population']}")
     c = t["baseline"]["cost_ratio"]
-    if c != "measured" and not (_is_finite(c) and c > 0):
-        raise ConfigError(f"[baseline] cost_ratio = {c!r}: expected \"measured\" or a finite number > 0 (one "
-                          "gradient update's cost in forward runs)")
+    if c != "measured" and not (_is_finite(c) and 0 < c <= MAX_COST_RATIO):
+        raise ConfigError(f"[baseline] cost_ratio = {c!r}: expected \"measured\" or a number in (0, "
+                          f"{MAX_COST_RATIO:g}] (one gradient update's cost in forward runs; the baseline "
+                          "runs iterations x batch x cost_ratio candidate trajectories)")
     s = t["baseline"]["cem_init_std"]
     if not (_is_finite(s) and s > 0):
         raise ConfigError(f"[baseline] cem_init_std = {s!r}: must be a finite number > 0 [log units]")
+
+
+MAX_COST_RATIO = 1000.0  # a gradient costs a few forward runs (README: 9.9 measured); 10^12 would hang the baseline
 
 
 def load_tuning(path: str | Path | None = None, overrides: Mapping | None = None,
