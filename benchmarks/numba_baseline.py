@@ -1,15 +1,36 @@
 """Plain NumPy + numba implementation of the closed loop of MODEL.md (speed baseline).
 
-2-DOF hydraulic arm (MODEL.md sec. 1) + controller C1 / C2 / C3 (sec. 2-3), every
-default of MODEL.md, esat mode "clamp", classical RK4 at fixed dt over the joint
-plant + controller state, then (in order) pressure clip, esat clip, Proj.
+2-DOF hydraulic arm (MODEL.md sec. 1) + controller C1 / C2 / C3 (sec. 2-3), esat mode
+"clamp", classical RK4 at fixed dt over the joint plant + controller state, then (in
+order) pressure clip, esat clip, Proj. It does not import hydrojax: a second, independent
+implementation of MODEL.md.
 
-    python benchmarks/numba_baseline.py --validate   # against the golden file
+Constants: MODEL.md's defaults, written below (DEFAULTS). The environment variable
+HYDROJAX_BASELINE_CONFIG, read at import (numba freezes globals at compile time), may name
+a TOML file in hydrojax's layout that overrides them: tables [plant] (the true plant),
+[nominal] (the controller's model; defaults to the paper's values, not to [plant]),
+[scenario], [gains] and [C2] (k3), with MODEL.md sec. 6's key names (plus hydrojax's
+fd_phase, Qd_phase); any other table or key raises. Numba's on-disk cache is used at the
+defaults only.
+
+    python benchmarks/numba_baseline.py --validate   # against the golden file (defaults only)
     python benchmarks/numba_baseline.py --bench      # realization-steps / s
+    python benchmarks/numba_baseline.py --reference CASE.toml OUT.npz
+
+--reference writes the first 0.1 s of C1, C2, C3 at CASE.toml's values (noise off, dt 1e-4,
+every 10th step: the golden file's conventions; meta records the case file's text and
+sha256). tests/test_golden.py checks hydrojax against the shipped variant references;
+regenerate them after changing a case file (or a fix here) with
+    for c in B E; do python benchmarks/numba_baseline.py --reference \
+        tests/data/variant_$c.toml tests/data/variant_${c}_first_100ms.npz; done
 """
+import hashlib
+import json
 import math
+import os
 import sys
 import time
+import tomllib
 
 import numba as nb
 import numpy as np
@@ -19,23 +40,107 @@ def _v(*x):
     return np.array(x, dtype=np.float64)
 
 
-GRAV, JM1, JM2, JL, JI1, JI2 = 9.81, 5.2, 6.2, 15.2, 2.25, 1.25
-S1, S2, SC1, SC2, L10, L11, L12, TH0 = 0.5, 0.2, 0.2, 0.15, 0.2, 0.2, 0.2, 0.6
-PS, PR, BETA, KW, U_LO, U_HI = 5e6, 0.0, 1.26e9, 50.0, -10.0, 10.0
-AA, AB, CTL, KQ = _v(1e-3, 1.22e-4), _v(5e-4, 1.22e-4), _v(2.8e-12, 2.8e-12), _v(3.2e-8, 2.2e-8)
-VA0, VB0, BV, FC = _v(4e-5, 1.6e-4), _v(1.2e-4, 2.2e-4), _v(30.0, 10.0), _v(5.0, 2.0)
+# Defaults: MODEL.md's own values (sec. 1.5-1.8, 2.9, 3), written out here so that this
+# file stays independent of hydrojax. [nominal] (the controller's model) defaults to the
+# same values as [plant] (the paper's, NOT a copy of a changed [plant]).
+_PLANT = {"g": 9.81, "Jm1": 5.2, "Jm2": 6.2, "JL": 15.2, "JI1": 2.25, "JI2": 1.25, "S1": 0.5,
+          "S2": 0.2, "Sc1": 0.2, "Sc2": 0.15, "L10": 0.2, "L11": 0.2, "L12": 0.2, "theta0": 0.6,
+          "Ps": 5e6, "Pr": 0.0, "beta": 1.26e9, "Aa": (1e-3, 1.22e-4), "Ab": (5e-4, 1.22e-4),
+          "Ctl": (2.8e-12, 2.8e-12), "kq": (3.2e-8, 2.2e-8), "Va0": (4e-5, 1.6e-4),
+          "Vb0": (1.2e-4, 2.2e-4), "kw": 50.0, "Bv": (30.0, 10.0), "Fc": (5.0, 2.0)}
+DEFAULTS = {
+    "plant": _PLANT, "nominal": dict(_PLANT),
+    "scenario": {"fd_amp": (200.0, 150.0), "fd_freq": 1.0, "Qd_amp": (1.2e-6, 8e-6), "Qd_freq": 1.0,
+                 "Fe_coef": (0.5, 2.0, 1.5, 0.5, 2.0, 1.5), "Qe1_coef": (1e-6, 6e-20, 3.5e-9),
+                 "Qe2_coef": (8e-6, 1e-20, 3.5e-9), "sigma_q": 2e-5, "sigma_P": 2e4,
+                 "q0": (math.pi / 3, 0.2), "qdot0": 0.0, "cmd_amp": (0.42, 0.22),
+                 "cmd_freq": (1.25, 2.2), "cmd_offset": (1.05, 0.5), "cmd_rate": 0.5,
+                 # not in MODEL.md (hydrojax's extensions): phases of fd and Qd
+                 "fd_phase": 0.0, "Qd_phase": 0.0},
+    "gains": {"k1": (80.0, 500.0), "k2": (200.0, 500.0), "k3": (300.0, 300.0), "ke": 5.0,
+              "wo1": 350.0, "wo2": 500.0, "wc1": 3000.0, "wc2": 3200.0, "G_W2": 1e2, "G_V2": 1e4,
+              "G_W3": 8e1, "G_V3": 1e4, "G_dc": (1e3, 5e2), "g_W2": 0.1, "g_V2": 0.1, "g_W3": 0.1,
+              "g_V3": 0.1, "g_dc": 0.1, "e0": 0.1, "u_lo": -10.0, "u_hi": 10.0, "M_W2": 50.0,
+              "M_V2": 20.0, "M_W3": 1e5, "M_V3": 20.0, "M_Wdc": 1e5},
+    "C2": {"k3": (350.0, 350.0)},      # sec. 3: C2 is C1 with k3 = (350, 350)
+}
+# a per-joint value: a list of 2 numbers or one number for both joints (MODEL.md sec. 6);
+# fixed-length lists; every other key is one number
+_JOINT = {"Aa", "Ab", "Ctl", "kq", "Va0", "Vb0", "Bv", "Fc", "fd_amp", "fd_freq", "fd_phase",
+          "sigma_q", "q0", "qdot0", "cmd_amp", "cmd_freq", "cmd_offset", "k1", "k2", "k3", "ke",
+          "wo1", "wo2", "wc1", "wc2", "G_dc", "e0", "u_lo", "u_hi"}
+_LEN = {"Qd_amp": 2, "Fe_coef": 6, "Qe1_coef": 3, "Qe2_coef": 3}
+CONFIG_ENV = "HYDROJAX_BASELINE_CONFIG"
+
+
+def load_values(path=None):
+    """DEFAULTS overridden by the TOML file at path (hydrojax's layout: [plant], [nominal],
+    [scenario], [gains], [C2] with MODEL.md sec. 6's key names); an unknown table or key,
+    or a value of the wrong length, raises ValueError naming it."""
+    vals = {s: dict(kv) for s, kv in DEFAULTS.items()}
+    if path is None:
+        return vals
+    with open(path, "rb") as f:
+        table = tomllib.load(f)
+    for sec, kv in table.items():
+        if sec not in vals or not isinstance(kv, dict):
+            raise ValueError(f"{path}: unknown table [{sec}]; the baseline reads "
+                             f"{', '.join('[%s]' % s for s in vals)}")
+        for key, v in kv.items():
+            if key not in vals[sec]:
+                raise ValueError(f"{path}: unknown key [{sec}] {key}; allowed: {', '.join(vals[sec])}")
+            n = 2 if key in _JOINT else _LEN.get(key)
+            vs = v if isinstance(v, list) else [v]
+            ok = all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in vs) and (
+                len(vs) == n or (isinstance(v, (int, float)) and (n is None or key in _JOINT)))
+            if not ok:
+                want = "one number" if n is None else f"{n} numbers" + (" or one" if key in _JOINT else "")
+                raise ValueError(f"{path}: [{sec}] {key} = {v!r}: expected {want}")
+            vals[sec][key] = v
+    return vals
+
+
+CONFIG = os.environ.get(CONFIG_ENV) or None    # read once: numba freezes globals at compile time
+_CACHE = CONFIG is None                        # numba's on-disk cache holds the defaults' kernels only
+_C = load_values(CONFIG)
+_P, _N, _S, _G = _C["plant"], _C["nominal"], _C["scenario"], _C["gains"]
+
+
+def _j(x):
+    """A per-joint value as a (2,) array (one number: the same for both joints)."""
+    return _v(*x) if isinstance(x, (list, tuple)) else _v(x, x)
+
+
+# true plant (1.5)
+GRAV, JM1, JM2, JL, JI1, JI2 = (float(_P[k]) for k in ("g", "Jm1", "Jm2", "JL", "JI1", "JI2"))
+S1, S2, SC1, SC2, L10, L11, L12, TH0 = (float(_P[k]) for k in ("S1", "S2", "Sc1", "Sc2", "L10", "L11",
+                                                                 "L12", "theta0"))
+PS, PR, BETA, KW = float(_P["Ps"]), float(_P["Pr"]), float(_P["beta"]), float(_P["kw"])
+AA, AB, CTL, KQ = _j(_P["Aa"]), _j(_P["Ab"]), _j(_P["Ctl"]), _j(_P["kq"])
+VA0, VB0, BV, FC = _j(_P["Va0"]), _j(_P["Vb0"]), _j(_P["Bv"]), _j(_P["Fc"])
+# nominal: the controller's model (its g, Ctl, Bv, Fc are not used by the controller)
+NJM1, NJM2, NJL, NJI1, NJI2 = (float(_N[k]) for k in ("Jm1", "Jm2", "JL", "JI1", "JI2"))
+NS1, NS2, NSC1, NSC2, NL10, NL11, NL12, NTH0 = (float(_N[k]) for k in ("S1", "S2", "Sc1", "Sc2", "L10",
+                                                                         "L11", "L12", "theta0"))
+NPS, NPR, NBETA, NKW = float(_N["Ps"]), float(_N["Pr"]), float(_N["beta"]), float(_N["kw"])
+NAA, NAB, NKQ, NVA0, NVB0 = _j(_N["Aa"]), _j(_N["Ab"]), _j(_N["kq"]), _j(_N["Va0"]), _j(_N["Vb0"])
+U_LO, U_HI = _j(_G["u_lo"]), _j(_G["u_hi"])
 D_VALVE, D_RT0 = 1e4, 100.0
-# scenario (1.6-1.8); Fe uses its default coefficients (0.5, 2, 1.5, 0.5, 2, 1.5) inline
-FD_AMP, QD_AMP = _v(200.0, 150.0), _v(1.2e-6, 8e-6)      # QD_AMP: (Qd1, Qd2), same for all joints
-QE1, QE2 = _v(1e-6, 6e-20, 3.5e-9), _v(8e-6, 1e-20, 3.5e-9)
-CMD_AMP, CMD_FREQ, CMD_OFF, CMD_RATE = (0.42, 0.22), (1.25, 2.2), (1.05, 0.5), 0.5
-Q0, SIG_Q, SIG_P = _v(math.pi / 3, 0.2), 2e-5, 2e4
-# gains (2.9)
-K1, K2, K3_C1, K3_C2 = _v(80.0, 500.0), _v(200.0, 500.0), _v(300.0, 300.0), _v(350.0, 350.0)
-KE, E0, WO1, WO2 = _v(5.0, 5.0), _v(0.1, 0.1), _v(350.0, 350.0), _v(500.0, 500.0)
-WC1, WC2, G_DC = _v(3000.0, 3000.0), _v(3200.0, 3200.0), _v(1e3, 5e2)
-G_W2, G_V2, G_W3, G_V3, LEAK = 1e2, 1e4, 8e1, 1e4, 0.1
-M_W2, M_V2, M_W3, M_V3, M_WDC = 50.0, 20.0, 1e5, 20.0, 1e5
+# scenario (1.6-1.8, sec. 6): fd = fd_amp sin(fd_freq t + fd_phase), Qd = Qd_amp sin(Qd_freq t + Qd_phase)
+FD_AMP, QD_AMP = _j(_S["fd_amp"]), _v(*_S["Qd_amp"])   # QD_AMP: (Qd1, Qd2), same for all joints
+FD_FREQ, FD_PHASE = _j(_S["fd_freq"]), _j(_S["fd_phase"])
+QD_FREQ, QD_PHASE = float(_S["Qd_freq"]), float(_S["Qd_phase"])
+FE, QE1, QE2 = _v(*_S["Fe_coef"]), _v(*_S["Qe1_coef"]), _v(*_S["Qe2_coef"])
+CMD_AMP, CMD_FREQ, CMD_OFF = (tuple(float(a) for a in _j(_S[k])) for k in ("cmd_amp", "cmd_freq", "cmd_offset"))
+CMD_RATE = float(_S["cmd_rate"])
+Q0, QDOT0, SIG_Q, SIG_P = _j(_S["q0"]), _j(_S["qdot0"]), _j(_S["sigma_q"]), float(_S["sigma_P"])
+# gains (2.9, 3)
+K1, K2, K3_C1, K3_C2 = _j(_G["k1"]), _j(_G["k2"]), _j(_G["k3"]), _j(_C["C2"]["k3"])
+KE, E0, WO1, WO2 = _j(_G["ke"]), _j(_G["e0"]), _j(_G["wo1"]), _j(_G["wo2"])
+WC1, WC2, G_DC = _j(_G["wc1"]), _j(_G["wc2"]), _j(_G["G_dc"])
+G_W2, G_V2, G_W3, G_V3 = (float(_G[k]) for k in ("G_W2", "G_V2", "G_W3", "G_V3"))
+LW2, LV2, LW3, LV3, LDC = (float(_G[k]) for k in ("g_W2", "g_V2", "g_W3", "g_V3", "g_dc"))
+M_W2, M_V2, M_W3, M_V3, M_WDC = (float(_G[k]) for k in ("M_W2", "M_V2", "M_W3", "M_V3", "M_Wdc"))
 
 # ---------------------------------------------------------------- state layout (NX = 253)
 # plant q qd Pa Pb | zhat1 zhat2 zhate2 zhat3 zhate3 | a1c a1dc a2c a2dc |
@@ -49,12 +154,12 @@ NAUX = 6                                       # tau(2), a1(2), a2(2)
 CTRL_ID = {"C1": 1, "C2": 2, "C3": 3}
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=_CACHE, inline="always")
 def rt(x, d):
     return x / math.sqrt(math.sqrt(x * x + d * d))
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=_CACHE, inline="always")
 def inertia(q2):
     h = JM2 * S1 * SC2 + JL * S1 * S2
     c2 = math.cos(q2)
@@ -64,20 +169,37 @@ def inertia(q2):
     return j11, j12, j22, h
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=_CACHE, inline="always")
 def geom(q1):
     """yL1, H1 of the single-rod cylinder (link 2: yL2 = q2, H2 = 1)."""
     l1 = math.sqrt(L11 ** 2 + L12 ** 2 - 2.0 * L11 * L12 * math.cos(q1 + TH0))
     return l1 - L10, L11 * L12 * math.sin(q1 + TH0) / l1
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=_CACHE, inline="always")
+def ninertia(q2):
+    h = NJM2 * NS1 * NSC2 + NJL * NS1 * NS2
+    c2 = math.cos(q2)
+    j22 = NJI2 + NJM2 * NSC2 ** 2 + NJL * NS2 ** 2
+    j12 = j22 + h * c2
+    j11 = NJI1 + NJM1 * NSC1 ** 2 + (NJM2 + NJL) * NS1 ** 2 + j22 + 2.0 * h * c2
+    return j11, j12, j22, h
+
+
+@nb.njit(cache=_CACHE, inline="always")
+def ngeom(q1):
+    """geom with the nominal model's constants (the controller's side)."""
+    l1 = math.sqrt(NL11 ** 2 + NL12 ** 2 - 2.0 * NL11 * NL12 * math.cos(q1 + NTH0))
+    return l1 - NL10, NL11 * NL12 * math.sin(q1 + NTH0) / l1
+
+
+@nb.njit(cache=_CACHE, inline="always")
 def gravity(q1, q2):
     g2 = (JM2 * SC2 + JL * S2) * GRAV * math.cos(q1 + q2)
     return (JM1 * SC1 + (JM2 + JL) * S1) * GRAV * math.cos(q1) + g2, g2
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=_CACHE, inline="always")
 def command(t, i):
     """q_d, qdot_d, qddot_d of joint i (link 1: sin, link 2: cos)."""
     a, w = CMD_AMP[i], CMD_FREQ[i]
@@ -91,40 +213,41 @@ def command(t, i):
             a * (dds * e + 2.0 * ds * e1 + s * e2))
 
 
-RT_SH, RT_HR = rt(PS - 0.5 * PS, D_VALVE), rt(0.5 * PS - PR, D_VALVE)   # rt(Ps-Ps/2), rt(Ps/2-Pr)
+RT_SH, RT_HR = rt(NPS - 0.5 * NPS, D_VALVE), rt(0.5 * NPS - NPR, D_VALVE)  # nominal rt(Ps-Ps/2), rt(Ps/2-Pr)
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=_CACHE, inline="always")
 def valve_gain(i, w, r, va, vb):
-    """Ru(w) of eq. 6, floored at 1e-3 * Ru(w, Pa = Pb = Ps/2) (sec. 2.3);
+    """Ru(w) of eq. 6 with the nominal model, floored at 1e-3 * Ru(w, Pa = Pb = Ps/2) (sec. 2.3);
     r = (rt(Ps-Pa_m), rt(Pa_m-Pr), rt(Pb_m-Pr), rt(Ps-Pb_m))."""
-    c = BETA * KQ[i]
-    ru = c * (AA[i] / va * (w * r[0] + (1 - w) * r[1]) + AB[i] / vb * (w * r[2] + (1 - w) * r[3]))
-    lo = c * (AA[i] / va * (w * RT_SH + (1 - w) * RT_HR) + AB[i] / vb * (w * RT_HR + (1 - w) * RT_SH))
+    c = NBETA * NKQ[i]
+    ru = c * (NAA[i] / va * (w * r[0] + (1 - w) * r[1]) + NAB[i] / vb * (w * r[2] + (1 - w) * r[3]))
+    lo = c * (NAA[i] / va * (w * RT_SH + (1 - w) * RT_HR) + NAB[i] / vb * (w * RT_HR + (1 - w) * RT_SH))
     return max(ru, 1e-3 * lo)
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=_CACHE, inline="always")
 def nets(x):
     """Views W2, V2, W3, V3, Wdc into a state (or derivative) vector."""
     return (x[OW2:OV2].reshape((11, 2)), x[OV2:OW3].reshape((5, 10)), x[OW3:OV3].reshape((14, 2)),
             x[OV3:OWDC].reshape((7, 13)), x[OWDC:NX].reshape((14, 2)))
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=_CACHE)
 def deriv(t, x, nz, ctrl, dx, aux, wk):
     """dx = f(t, x) of the closed loop; nz = (n_q1, n_q2, n_Pa1, n_Pa2, n_Pb1, n_Pb2).
     aux <- (tau, a1, a2); wk: scratch of >= 118 floats."""
     nn = ctrl != 3                     # C3: no networks, no adaptation
     uze = 1.0 if ctrl == 1 else 0.0    # zhate terms in a2 and v (C1 only)
     dx[:] = 0.0
+    # ---- controller: the nominal model's constants (N*) only
     # ---- command and desired-compensation matrices at q_d
     qdes, vdes, adev = wk[0:2], wk[2:4], wk[4:6]
     for i in range(2):
         qdes[i], vdes[i], adev[i] = command(t, i)
-    j11, j12, j22, _ = inertia(qdes[1])
+    j11, j12, j22, _ = ninertia(qdes[1])
     det = j11 * j22 - j12 * j12
-    hd = (geom(qdes[0])[1], 1.0)
+    hd = (ngeom(qdes[0])[1], 1.0)
     jinv = ((j22 / det, -j12 / det), (-j12 / det, j11 / det))
     B = ((jinv[0][0] * hd[0], jinv[0][1] * hd[1]), (jinv[1][0] * hd[0], jinv[1][1] * hd[1]))
     Binv = ((j11 / hd[0], j12 / hd[0]), (j12 / hd[1], j22 / hd[1]))
@@ -135,11 +258,11 @@ def deriv(t, x, nz, ctrl, dx, aux, wk):
         qm[i] = x[Q + i] + nz[i]
         pam[i] = x[PA + i] + nz[2 + i]
         pbm[i] = x[PB + i] + nz[4 + i]
-        z3m[i] = AA[i] * pam[i] - AB[i] * pbm[i]
+        z3m[i] = NAA[i] * pam[i] - NAB[i] * pbm[i]
         pabm[i] = pam[i] - pbm[i]
-    ylm = (geom(qm[0])[0], qm[1])
+    ylm = (ngeom(qm[0])[0], qm[1])
     for i in range(2):
-        vam[i], vbm[i] = VA0[i] + AA[i] * ylm[i], VB0[i] - AB[i] * ylm[i]
+        vam[i], vbm[i] = NVA0[i] + NAA[i] * ylm[i], NVB0[i] - NAB[i] * ylm[i]
     # ---- neural networks (2.1)
     f2, f3, fdc = wk[20:22], wk[22:24], wk[24:26]
     h2, h3, x2, x3 = wk[26:37], wk[37:51], wk[51:56], wk[56:63]
@@ -149,7 +272,7 @@ def deriv(t, x, nz, ctrl, dx, aux, wk):
     if nn:
         x2[0], x2[1], x2[2], x2[3], x2[4] = 1.0, qdes[0], qdes[1], vdes[0], vdes[1]
         x3[:5] = x2
-        x3[5], x3[6] = pabm[0] / PS, pabm[1] / PS
+        x3[5], x3[6] = pabm[0] / NPS, pabm[1] / NPS
         h2[0] = 1.0
         h3[0] = 1.0
         for j in range(13):
@@ -197,12 +320,12 @@ def deriv(t, x, nz, ctrl, dx, aux, wk):
     for i in range(2):
         v = (-k3[i] * (e3[i] - x[ESAT + i]) - f3[i] - uze * x[ZE3 + i] - fdc[i] + x[A2DC + i]
              - (B[0][i] * z2h[0] + B[1][i] * z2h[1]))
-        r = (rt(PS - pam[i], D_VALVE), rt(pam[i] - PR, D_VALVE),
-             rt(pbm[i] - PR, D_VALVE), rt(PS - pbm[i], D_VALVE))
+        r = (rt(NPS - pam[i], D_VALVE), rt(pam[i] - NPR, D_VALVE),
+             rt(pbm[i] - NPR, D_VALVE), rt(NPS - pbm[i], D_VALVE))
         ru_c = valve_gain(i, 1.0 if v >= 0.0 else 0.0, r, vam[i], vbm[i])
         tau = v / ru_c
-        usat[i] = min(max(tau, U_LO), U_HI)
-        w = 0.5 * (1.0 + math.tanh(KW * usat[i]))
+        usat[i] = min(max(tau, U_LO[i]), U_HI[i])
+        w = 0.5 * (1.0 + math.tanh(NKW * usat[i]))
         ru_o = valve_gain(i, w, r, vam[i], vbm[i])
         aux[i], aux[2 + i], aux[4 + i] = tau, a1[i], a2[i]
         # observer (2.2)
@@ -231,33 +354,33 @@ def deriv(t, x, nz, ctrl, dx, aux, wk):
         dW2, dV2, dW3, dV3, dWdc = nets(dx)
         for r in range(11):
             for c in range(2):
-                dW2[r, c] = G_W2 * (h2[r] * s2[c] - LEAK * W2[r, c])
+                dW2[r, c] = G_W2 * (h2[r] * s2[c] - LW2 * W2[r, c])
         for r in range(14):
             for c in range(2):
-                dW3[r, c] = G_W3 * (h3[r] * s3[c] - LEAK * W3[r, c])
-                dWdc[r, c] = G_DC[c] * (psi[c, r] * s3[c] - LEAK * Wdc[r, c])
+                dW3[r, c] = G_W3 * (h3[r] * s3[c] - LW3 * W3[r, c])
+                dWdc[r, c] = G_DC[c] * (psi[c, r] * s3[c] - LDC * Wdc[r, c])
         for j in range(10):
             g = (1.0 - h2[j + 1] ** 2) * (W2[j + 1, 0] * s2[0] + W2[j + 1, 1] * s2[1])
             for r in range(5):
-                dV2[r, j] = G_V2 * (x2[r] * g - LEAK * V2[r, j])
+                dV2[r, j] = G_V2 * (x2[r] * g - LV2 * V2[r, j])
         for j in range(13):
             g = (1.0 - h3[j + 1] ** 2) * (W3[j + 1, 0] * s3[0] + W3[j + 1, 1] * s3[1])
             for r in range(7):
-                dV3[r, j] = G_V3 * (x3[r] * g - LEAK * V3[r, j])
+                dV3[r, j] = G_V3 * (x3[r] * g - LV3 * V3[r, j])
     # ---- plant (1.1-1.6), true state
     q1, q2, w1, w2 = x[Q], x[Q + 1], x[QD], x[QD + 1]
     j11, j12, j22, h = inertia(q2)
     yl1, h1 = geom(q1)
     yl, hh, gv = (yl1, q2), (h1, 1.0), gravity(q1, q2)
-    st, hs, c2 = math.sin(t), h * math.sin(q2), math.cos(q2)
-    fe = (0.5 * q1 * w1 + 2.0 * w1 * c2 + 1.5 * w2 * c2, 0.5 * q2 * w2 + 2.0 * q2 + 1.5 * w2)
+    sq, hs, c2 = math.sin(QD_FREQ * t + QD_PHASE), h * math.sin(q2), math.cos(q2)
+    fe = (FE[0] * q1 * w1 + FE[1] * w1 * c2 + FE[2] * w2 * c2, FE[3] * q2 * w2 + FE[4] * q2 + FE[5] * w2)
     vcq = (hs * (-w2 * w1 - (w1 + w2) * w2), hs * w1 * w1)
     rhs = wk[116:118]
     for i in range(2):
         pa, pb = x[PA + i], x[PB + i]
         qdi = x[QD + i]
         rhs[i] = (hh[i] * (AA[i] * pa - AB[i] * pb) - vcq[i] - gv[i]
-                  - (BV[i] * qdi + FC[i] * math.tanh(qdi / 0.01)) - fe[i] - FD_AMP[i] * st)
+                  - (BV[i] * qdi + FC[i] * math.tanh(qdi / 0.01)) - fe[i] - FD_AMP[i] * math.sin(FD_FREQ[i] * t + FD_PHASE[i]))
         u, w = usat[i], 0.5 * (1.0 + math.tanh(KW * usat[i]))
         qa = KQ[i] * u * (w * rt(PS - pa, D_VALVE) + (1 - w) * rt(pa - PR, D_VALVE))
         qb = KQ[i] * u * (w * rt(pb - PR, D_VALVE) + (1 - w) * rt(PS - pb, D_VALVE))
@@ -266,18 +389,19 @@ def deriv(t, x, nz, ctrl, dx, aux, wk):
         qe2 = QE2[0] * qiqd + QE2[1] * pab * pab + QE2[2] * rt(pab, D_RT0)
         va, vb = VA0[i] + AA[i] * yl[i], VB0[i] - AB[i] * yl[i]
         dx[Q + i] = qdi
-        dx[PA + i] = BETA / va * (qa - AA[i] * hh[i] * qdi - CTL[i] * pab + qe1 + QD_AMP[0] * st)
-        dx[PB + i] = BETA / vb * (-qb + AB[i] * hh[i] * qdi + CTL[i] * pab + qe2 + QD_AMP[1] * st)
+        dx[PA + i] = BETA / va * (qa - AA[i] * hh[i] * qdi - CTL[i] * pab + qe1 + QD_AMP[0] * sq)
+        dx[PB + i] = BETA / vb * (-qb + AB[i] * hh[i] * qdi + CTL[i] * pab + qe2 + QD_AMP[1] * sq)
     det = j11 * j22 - j12 * j12
     dx[QD] = (j22 * rhs[0] - j12 * rhs[1]) / det
     dx[QD + 1] = (-j12 * rhs[0] + j11 * rhs[1]) / det
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=_CACHE)
 def init_state(nz, x, aux, wk):
     """x_0 (1.7, 2.1-2.5); nz: the step-0 noise draw."""
     x[:] = 0.0
     x[Q:Q + 2] = Q0
+    x[QD:QD + 2] = QDOT0
     gv, hq = gravity(Q0[0], Q0[1]), (geom(Q0[0])[1], 1.0)
     for i in range(2):
         x[PB + i] = 0.4 * PS
@@ -289,7 +413,7 @@ def init_state(nz, x, aux, wk):
                 x[off + r * b + c] = math.sin(12.9898 * (r + 1) + 78.233 * (c + 1)) / math.sqrt(a)
     for i in range(2):
         x[ZH1 + i] = x[Q + i] + nz[i]
-        x[ZH3 + i] = AA[i] * (x[PA + i] + nz[2 + i]) - AB[i] * (x[PB + i] + nz[4 + i])
+        x[ZH3 + i] = NAA[i] * (x[PA + i] + nz[2 + i]) - NAB[i] * (x[PB + i] + nz[4 + i])
     dx = np.empty(NX)
     deriv(0.0, x, nz, 1, dx, aux, wk)      # a1 does not depend on the filter states
     x[A1C:A1C + 2] = aux[2:4]
@@ -297,7 +421,7 @@ def init_state(nz, x, aux, wk):
     x[A2C:A2C + 2] = aux[4:6]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=_CACHE)
 def rk4_step(t, dt, x, nz, ctrl, buf, aux, wk):
     """One RK4 step + pressure clip, esat clip, Proj. aux <- stage-1 (tau, a1, a2)."""
     k1, k2, k3, k4, xt, aux2 = buf[0], buf[1], buf[2], buf[3], buf[4], buf[5, :NAUX]
@@ -326,16 +450,16 @@ def rk4_step(t, dt, x, nz, ctrl, buf, aux, wk):
             m *= mmax / nrm
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=_CACHE, inline="always")
 def draw_noise(nz, noise):
     if noise:
         for i in range(2):
-            nz[i] = SIG_Q * np.random.standard_normal()
+            nz[i] = SIG_Q[i] * np.random.standard_normal()
         for i in range(2, 6):
             nz[i] = SIG_P * np.random.standard_normal()
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=_CACHE)
 def simulate_one(n_steps, dt, ctrl, noise, seed, rec_every):
     """Rows (t, q, qdot, Pa, Pb, tau, zhat2) at k = 0, R, 2R, ... and k = n_steps (final
     state): state x_k and the stage-1 command tau of step k."""
@@ -366,10 +490,16 @@ def simulate_one(n_steps, dt, ctrl, noise, seed, rec_every):
     return out
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=_CACHE)
+def late_start(n_steps):
+    """First step of the RMS window t_k >= T / 2 (T = n_steps dt): ceil(n_steps / 2)."""
+    return (n_steps + 1) // 2
+
+
+@nb.njit(cache=_CACHE, parallel=True)
 def _batch(n_real, n_steps, dt, ctrl, noise, seed):
     sse, emax = np.zeros((n_real, 2)), np.zeros((n_real, 2))
-    k_rms, k_max = n_steps // 2, int(round(2.0 / dt))
+    k_rms, k_max = late_start(n_steps), int(round(2.0 / dt))
     for r in nb.prange(n_real):
         np.random.seed(seed * 1000003 + r)    # per-thread generator, reseeded per realization
         x, nz, aux = np.empty(NX), np.zeros(6), np.zeros(NAUX)
@@ -393,8 +523,9 @@ def _batch(n_real, n_steps, dt, ctrl, noise, seed):
 
 def simulate_batch(n_real, n_steps, dt=1e-4, controller="C1", noise=True, seed=0):
     """n_real independent realizations (numba.prange). Returns per realization
-    sum_{k >= n_steps/2} e1^2 (n_real, 2) and max_{k >= 2/dt} |e1| (n_real, 2), e1 = q - q_d,
-    over the states x_k, k = 0..n_steps (the RMS divisor is n_steps - n_steps//2 + 1)."""
+    sum_{t_k >= T/2} e1^2 (n_real, 2) and max_{k >= 2/dt} |e1| (n_real, 2), e1 = q - q_d,
+    over the states x_k, k = 0..n_steps, T = n_steps dt (the RMS divisor is
+    n_steps + 1 - late_start(n_steps))."""
     return _batch(n_real, n_steps, dt, CTRL_ID[controller], noise, seed)
 
 
@@ -406,6 +537,9 @@ def simulate(n_steps, dt=1e-4, controller="C1", noise=True, seed=0, rec_every=1)
 
 
 def validate(golden="/work/shared/spec/golden/paper_noise_off.npz", full=True):
+    if CONFIG is not None:
+        raise ValueError(f"--validate compares with the golden file (MODEL.md's defaults); "
+                         f"unset {CONFIG_ENV} (= {CONFIG})")
     ref = np.load(golden)
     dt = 1e-4
     for c in ("C1", "C2", "C3"):
@@ -422,7 +556,7 @@ def validate(golden="/work/shared/spec/golden/paper_noise_off.npz", full=True):
             n_steps = int(round(20.0 / dt))
             t0 = time.perf_counter()
             sse, emax = simulate_batch(1, n_steps, dt, c, noise=False)
-            m = np.concatenate([np.sqrt(sse[0] / (n_steps - n_steps // 2 + 1)), emax[0]])
+            m = np.concatenate([np.sqrt(sse[0] / (n_steps + 1 - late_start(n_steps))), emax[0]])
             mref = ref[c + "_metrics_20s"]
             rel = np.abs(m / mref - 1)
             print(f"{c} 20 s metrics {np.array2string(m, precision=6)} ref "
@@ -446,8 +580,51 @@ def bench(n_real=256, n_steps=2000, repeats=2):
                   f" = {n_real * n_steps / min(el):.3e} realization-steps/s")
 
 
+def reference(case, out, duration=0.1, dt=1e-4, rec_every=10):
+    """Write the first `duration` s of C1, C2, C3 (noise off) at this module's constants,
+    which must be those of the TOML file `case`, to `out` (.npz), in the golden file's
+    conventions: C_t, C_q, C_Pa, C_Pb, C_tau, C_zhat2 at t_k = k dt, k = 0, R, 2R, ...
+    and the final step (stage-1 values of step k; the last row is the final state), and
+    `meta`, a JSON string naming the generator, the case file's text and sha256, dt and R."""
+    if CONFIG is None or os.path.realpath(CONFIG) != os.path.realpath(case):
+        raise ValueError(f"reference({case!r}): the module was imported with {CONFIG_ENV}={CONFIG!r}")
+    with open(case, "rb") as f:
+        raw = f.read()
+    n_steps = int(round(duration / dt))
+    res = {}
+    for c in ("C1", "C2", "C3"):
+        tr = simulate(n_steps, dt, c, noise=False, rec_every=rec_every)
+        for k in ("t", "q", "Pa", "Pb", "tau", "zhat2"):
+            res[f"{c}_{k}"] = tr[k]
+        if not np.all(np.isfinite(tr["q"])):
+            raise RuntimeError(f"{case}: {c} is not finite within {duration} s")
+    res["meta"] = np.array(json.dumps({
+        "generator": "benchmarks/numba_baseline.py --reference (hydrojax's independent NumPy/numba "
+                     "implementation of MODEL.md)",
+        "case_file": os.path.basename(case), "case_toml": raw.decode("utf-8"),
+        "case_sha256": hashlib.sha256(raw).hexdigest(), "controllers": ["C1", "C2", "C3"],
+        "duration": duration, "dt": dt, "record_every": rec_every, "noise": False,
+        "convention": "samples t_k = k dt for k = 0, R, 2R, ... and the final step N; stage-1 values "
+                      "of RK4 step k (state x_k, input applied at t_k); last record = final state",
+        "units": {"t": "s", "q": "rad", "Pa": "Pa", "Pb": "Pa", "tau": "V (before saturation)",
+                  "zhat2": "rad/s"},
+        "python": sys.version.split()[0], "numpy": np.__version__, "numba": nb.__version__}))
+    np.savez_compressed(out, **res)
+    print(f"wrote {out}: C1-C3, {n_steps} steps, every {rec_every}, case {case} "
+          f"(sha256 {hashlib.sha256(raw).hexdigest()[:12]})")
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
+    if "--reference" in argv:
+        i = argv.index("--reference")
+        case, out = argv[i + 1:i + 3]
+        if CONFIG is None or os.path.realpath(CONFIG) != os.path.realpath(case):
+            # the constants are read at import (numba freezes globals): run again with the case
+            env = dict(os.environ, **{CONFIG_ENV: os.path.abspath(case)})
+            os.execve(sys.executable, [sys.executable, os.path.abspath(__file__), "--reference", case, out], env)
+        reference(case, out)
+        return
     if "--validate" in argv:
         validate(full="--quick" not in argv)
     if "--bench" in argv:
