@@ -1,7 +1,13 @@
 """Fidelity against the independent implementation of MODEL.md in
 ../shared/spec/golden/ (noise off, dt = 1e-4 s, RK4), with the agreement its README
-says to expect, and a time-step convergence check that puts that agreement in scale."""
+says to expect, and a time-step convergence check that puts that agreement in scale.
+The same comparison at variant values (tests/data/variant_*.toml, where the paper's
+equal values differ and the true plant is not the nominal model) against references of
+the repository's second implementation, benchmarks/numba_baseline.py --reference."""
+import hashlib
 import json
+import re
+import tomllib
 from pathlib import Path
 
 import jax
@@ -20,6 +26,13 @@ GOLDEN = GOLDEN_DIR / "paper_noise_off.npz"
 SLICE = Path(__file__).resolve().parent / "data" / "golden_first_100ms.npz"
 CONTROLLERS = ("C1", "C2", "C3")
 GOLD_CFG = hj.default_config().with_sim(duration=0.1, noise=False, record_every=10)  # as test_closed_loop
+DATA = Path(__file__).resolve().parent / "data"
+MODEL_MD = GOLDEN_DIR.parent / "MODEL.md"
+# Variant cases (MODEL.md sec. 6 keys only) and their first 0.1 s from
+# benchmarks/numba_baseline.py --reference (regenerated as its docstring says):
+# B: MODEL.md's values changed, the true plant differs from the nominal model in 17 keys;
+# E: the true plant at MODEL.md's defaults, the nominal model, scenario and gains not.
+VARIANTS = ("B", "E")
 
 
 def _load(path):
@@ -58,23 +71,102 @@ def test_golden_conventions(ref):
         np.testing.assert_allclose(ref[f"{c}_t"], np.arange(n) * 1e-3, rtol=1e-12, atol=1e-15)
 
 
-@pytest.mark.parametrize("c", CONTROLLERS)
-def test_first_100ms_pointwise(ref, runs, c):
-    """README: over t <= 0.1 s, max|q - q_ref| <= 1e-9 rad and max|x - x_ref| / max|x_ref| <= 1e-8
-    for tau and zhat2 (records are stage-1 values at t_k; the last record is the final state)."""
-    rec = runs[c].records
-    n = rec["t"].shape[0]
-    assert n == 101  # k = 0, 10, ..., 1000
+def _deviation(rec, ref, c):
+    """(max|q - q_ref|, {f: max|f - f_ref| / max|f_ref|} for tau, zhat2, Pa, Pb) over the
+    first 101 records of controller c (t <= 0.1 s)."""
+    n = 101  # k = 0, 10, ..., 1000
+    assert rec["t"].shape[0] == n
     np.testing.assert_allclose(rec["t"], ref[f"{c}_t"][:n], rtol=0, atol=1e-15)
     dq = np.abs(rec["q"] - ref[f"{c}_q"][:n]).max()
-    assert dq <= 1e-9, dq
-    for f in ("tau", "zhat2", "Pa", "Pb"):
-        r = ref[f"{c}_{f}"][:n]
-        rel = np.abs(rec[f] - r).max() / np.abs(r).max()
-        assert rel <= 1e-8, (f, rel)
+    rel = {f: np.abs(rec[f] - ref[f"{c}_{f}"][:n]).max() / np.abs(ref[f"{c}_{f}"][:n]).max()
+           for f in ("tau", "zhat2", "Pa", "Pb")}
+    return dq, rel
+
+
+def _assert_first_100ms(rec, ref, c):
+    """README: over t <= 0.1 s, max|q - q_ref| <= 1e-9 rad and max|x - x_ref| / max|x_ref| <= 1e-8
+    for tau and zhat2 (also Pa, Pb; records are stage-1 values at t_k, the last the final state)."""
+    dq, rel = _deviation(rec, ref, c)
+    assert dq <= 1e-9, (c, dq)
+    for f, r in rel.items():
+        assert r <= 1e-8, (c, f, r)
+
+
+@pytest.mark.parametrize("c", CONTROLLERS)
+def test_first_100ms_pointwise(ref, runs, c):
+    """README's agreement over t <= 0.1 s (_assert_first_100ms)."""
+    rec = runs[c].records
+    n = rec["t"].shape[0]
+    _assert_first_100ms(rec, ref, c)
     # the comparison has teeth: the three controllers differ from each other by far more
     other = ref[f"{'C2' if c != 'C2' else 'C1'}_tau"][:n]
     assert np.abs(other - ref[f"{c}_tau"][:n]).max() / np.abs(ref[f"{c}_tau"][:n]).max() > 1e-4
+
+
+def _variant_config(name, **values):
+    """The variant's config with GOLD_CFG's [sim] (so the compiled closed loop is shared)."""
+    table = tomllib.loads((DATA / f"variant_{name}.toml").read_text())
+    for sec, kv in values.items():
+        table[sec] = kv
+    return hj.default_config().with_values(table).with_sim(**GOLD_CFG.sim)
+
+
+@pytest.fixture(scope="module")
+def variant_refs():
+    return {v: _load(DATA / f"variant_{v}_first_100ms.npz") for v in VARIANTS}
+
+
+@pytest.fixture(scope="module")
+def variant_runs():
+    return {v: hj.compare(_variant_config(v)) for v in VARIANTS}
+
+
+def test_variant_files_belong_together(variant_refs):
+    """Each reference records the sha256 and text of the TOML it was made from, the golden
+    file's conventions, and the TOMLs use only MODEL.md sec. 6's tables and keys."""
+    allowed = None
+    if MODEL_MD.is_file():  # sec. 6 rows: | `[section]` ... | key, key (default), ... |
+        rows = dict(re.findall(r"^\| `\[(\w+)\]`[^|]*\| (.*) \|$", MODEL_MD.read_text(), re.M))
+        allowed = {s: set(re.sub(r"\s*\([^)]*\)", "", rows[s]).split(", ")) for s in ("plant", "scenario", "gains")}
+        allowed["nominal"] = allowed["plant"]
+        assert "fd_phase" not in allowed["scenario"] and "Qe2_coef" in allowed["scenario"]
+    for v, r in variant_refs.items():
+        raw = (DATA / f"variant_{v}.toml").read_bytes()
+        meta = json.loads(str(r["meta"]))
+        assert meta["case_sha256"] == hashlib.sha256(raw).hexdigest(), v
+        assert meta["case_toml"] == raw.decode() and meta["case_file"] == f"variant_{v}.toml"
+        assert "numba_baseline.py" in meta["generator"]
+        assert meta["dt"] == 1e-4 and meta["record_every"] == 10 and meta["noise"] is False
+        assert sorted(r) == sorted([f"{c}_{f}" for c in CONTROLLERS
+                                    for f in ("t", "q", "Pa", "Pb", "tau", "zhat2")] + ["meta"])
+        for c in CONTROLLERS:
+            np.testing.assert_allclose(r[f"{c}_t"], np.arange(101) * 1e-3, rtol=1e-12, atol=1e-15)
+        table = tomllib.loads(raw.decode())
+        assert set(table) <= {"plant", "nominal", "scenario", "gains"}, (v, set(table))
+        if allowed is not None:
+            for sec, kv in table.items():
+                assert set(kv) <= allowed[sec], (v, sec, set(kv) - allowed[sec])
+
+
+@pytest.mark.parametrize("c", CONTROLLERS)
+@pytest.mark.parametrize("v", VARIANTS)
+def test_variant_first_100ms_pointwise(variant_refs, variant_runs, ref, v, c):
+    """The golden tolerances at the variant values, against the second implementation; the
+    comparison has teeth: the variant's reference is far from the paper case's golden run."""
+    _assert_first_100ms(variant_runs[v][c].records, variant_refs[v], c)
+    assert variant_runs[v][c].metrics["fail_reason"] == "ok"
+    dq, rel = _deviation({k: variant_refs[v][f"{c}_{k}"] for k in ("t", "q", "tau", "zhat2", "Pa", "Pb")}, ref, c)
+    assert dq > 1e-3 and min(rel.values()) > 1e-3, (v, c, dq, rel)
+
+
+def test_variant_nominal_model_matters(variant_refs):
+    """B with the controller's model set to the true plant moves the run far outside the
+    tolerances, so the comparison pins which constants each side reads."""
+    table = tomllib.loads((DATA / "variant_B.toml").read_text())
+    runs = hj.compare(_variant_config("B", nominal=table["plant"]))
+    for c in CONTROLLERS:
+        dq, rel = _deviation(runs[c].records, variant_refs["B"], c)
+        assert dq > 1e-4 and min(rel.values()) > 1e-2, (c, dq, rel)  # measured 8e-4, 4e-2
 
 
 def test_golden_run_is_healthy_and_saturated(runs):
