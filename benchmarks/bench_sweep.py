@@ -70,8 +70,12 @@ def worker(args) -> None:
 
 def numba_rates(steps: int, n_real: int, threads=(1, 2)) -> dict:
     import numba
+    # the baseline must run MODEL.md's defaults, as the JAX sweep does: not a variant case
+    # that HYDROJAX_BASELINE_CONFIG (the references' generator) may name
+    os.environ.pop("HYDROJAX_BASELINE_CONFIG", None)  # before the import, which reads it
     sys.path.insert(0, str(HERE))
     import numba_baseline as nbl
+    assert nbl.CONFIG is None
     nbl.simulate_batch(2, 10, controller="C1")  # compile (cached on disk after the first run)
     out = {}
     for nt in threads:
