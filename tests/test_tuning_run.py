@@ -271,7 +271,7 @@ def test_tune_resumed_after_a_crash_writes_the_files_of_an_uninterrupted_run(tmp
         assert np.all(box.lo[k] <= np.asarray(v)) and np.all(np.asarray(v) <= box.hi[k]), k
     rows = [without_timings(list(csv.DictReader(open(tmp_path / d / "history.csv")))) for d in "ab"]
     assert rows[0] == rows[1] and len(rows[0]) == 3  # Table 2 and two iterations
-    with pytest.raises(hj.ConfigError, match=r"\[baseline\] cost_ratio = -1: expected \"measured\" or a finite number > 0"):
+    with pytest.raises(hj.ConfigError, match=r"\[baseline\] cost_ratio = -1: expected \"measured\" or a number in \(0, 1000\]"):
         load_tuning(overrides={"baseline": {"cost_ratio": -1}})
 
 
