@@ -160,37 +160,42 @@ def rt(x, d):
 
 
 @nb.njit(cache=_CACHE, inline="always")
-def inertia(q2):
-    h = JM2 * S1 * SC2 + JL * S1 * S2
+def _inertia(q2, jm1, jm2, jl, ji1, ji2, s1, s2, sc1, sc2):
+    h = jm2 * s1 * sc2 + jl * s1 * s2
     c2 = math.cos(q2)
-    j22 = JI2 + JM2 * SC2 ** 2 + JL * S2 ** 2
+    j22 = ji2 + jm2 * sc2 ** 2 + jl * s2 ** 2
     j12 = j22 + h * c2
-    j11 = JI1 + JM1 * SC1 ** 2 + (JM2 + JL) * S1 ** 2 + j22 + 2.0 * h * c2
+    j11 = ji1 + jm1 * sc1 ** 2 + (jm2 + jl) * s1 ** 2 + j22 + 2.0 * h * c2
     return j11, j12, j22, h
+
+
+@nb.njit(cache=_CACHE, inline="always")
+def _geom(q1, l10, l11, l12, th0):
+    """yL1, H1 of the single-rod cylinder (link 2: yL2 = q2, H2 = 1)."""
+    l1 = math.sqrt(l11 ** 2 + l12 ** 2 - 2.0 * l11 * l12 * math.cos(q1 + th0))
+    return l1 - l10, l11 * l12 * math.sin(q1 + th0) / l1
+
+
+@nb.njit(cache=_CACHE, inline="always")
+def inertia(q2):
+    return _inertia(q2, JM1, JM2, JL, JI1, JI2, S1, S2, SC1, SC2)
 
 
 @nb.njit(cache=_CACHE, inline="always")
 def geom(q1):
-    """yL1, H1 of the single-rod cylinder (link 2: yL2 = q2, H2 = 1)."""
-    l1 = math.sqrt(L11 ** 2 + L12 ** 2 - 2.0 * L11 * L12 * math.cos(q1 + TH0))
-    return l1 - L10, L11 * L12 * math.sin(q1 + TH0) / l1
+    return _geom(q1, L10, L11, L12, TH0)
 
 
 @nb.njit(cache=_CACHE, inline="always")
 def ninertia(q2):
-    h = NJM2 * NS1 * NSC2 + NJL * NS1 * NS2
-    c2 = math.cos(q2)
-    j22 = NJI2 + NJM2 * NSC2 ** 2 + NJL * NS2 ** 2
-    j12 = j22 + h * c2
-    j11 = NJI1 + NJM1 * NSC1 ** 2 + (NJM2 + NJL) * NS1 ** 2 + j22 + 2.0 * h * c2
-    return j11, j12, j22, h
+    """inertia with the nominal model's constants (the controller's side)."""
+    return _inertia(q2, NJM1, NJM2, NJL, NJI1, NJI2, NS1, NS2, NSC1, NSC2)
 
 
 @nb.njit(cache=_CACHE, inline="always")
 def ngeom(q1):
     """geom with the nominal model's constants (the controller's side)."""
-    l1 = math.sqrt(NL11 ** 2 + NL12 ** 2 - 2.0 * NL11 * NL12 * math.cos(q1 + NTH0))
-    return l1 - NL10, NL11 * NL12 * math.sin(q1 + NTH0) / l1
+    return _geom(q1, NL10, NL11, NL12, NTH0)
 
 
 @nb.njit(cache=_CACHE, inline="always")
