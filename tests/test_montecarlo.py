@@ -341,42 +341,24 @@ def test_sweep_realization_equals_a_direct_core_run(runs):
 
 
 def test_input_errors_are_raised_before_compiling(monkeypatch):
+    """Every input error is raised before anything is compiled, also before the initial-state
+    check, which runs the plant through JAX (27 ops compiled on first use, 2-4 s on 2 cores);
+    a seed, n, block or trace_every that is not a whole number is refused, never truncated."""
     from hydrojax import ConfigError
+    from hydrojax.config import Config
 
     def boom(*a, **k):
-        raise AssertionError("compiled before validating")
+        raise AssertionError("compiled (or evaluated the initial state) before validating")
 
     monkeypatch.setattr(mc, "_engine", boom)
+    monkeypatch.setattr(Config, "check_initial_state", boom)
     cases = [(dict(controllers="C1,C9"), "C9"), (dict(controllers="C1,,C2"), "empty name"), (dict(n=0), "--n"),
              (dict(n=2 ** 32), r"--n 4294967296: expected a whole number in \[1, 2\^32 - 1\]"),
              (dict(duration=1e308), r"\[sim\] duration = 1e\+308 s is inf steps"), (dict(block=0), "--block"),
              (dict(distribution={"plant": {"betaa": {"law": "scale", "lo": 0.5, "hi": 2}}}), "betaa"),
              (dict(pin={99: {"beta": 1.0}}), "realization 99"), (dict(pin={0: {"JL": 1.0}}), "'JL'"),
              (dict(trace_every=0), "trace_every 0"),
-             (dict(distribution="no_such_distribution"), "no_such_distribution")]
-    for kw, needle in cases:
-        args = dict(controllers="C1", n=4, duration=0.01, distribution={"plant": {"beta": {
-            "law": "scale", "lo": 0.5, "hi": 2}}}, traces=False, plots=False)
-        args.update(kw)
-        with pytest.raises(ConfigError, match=needle):
-            mc.sweep(**args)
-
-
-def test_input_errors_come_before_the_initial_state_is_evaluated(monkeypatch):
-    """The initial-state check runs the plant through JAX (27 ops compiled on first use, 2-4 s
-    on 2 cores): every other input error is raised before it, and a seed, n, block or
-    trace_every that is not a whole number is refused, never truncated or a traceback."""
-    from hydrojax import ConfigError
-    from hydrojax.config import Config
-
-    def boom(*a, **k):
-        raise AssertionError("evaluated the initial state before validating the other inputs")
-
-    monkeypatch.setattr(mc, "_engine", boom)
-    monkeypatch.setattr(Config, "check_initial_state", boom)
-    cases = [(dict(controllers="C1,C9"), "C9"), (dict(n=0), "--n"), (dict(block=0), "--block"),
-             (dict(distribution={"plant": {"betaa": {"law": "scale", "lo": 0.5, "hi": 2}}}), "betaa"),
-             (dict(pin={99: {"beta": 1.0}}), "realization 99"), (dict(trace_every=0), "trace_every 0"),
+             (dict(distribution="no_such_distribution"), "no_such_distribution"),
              (dict(n=float("nan")), r"--n nan"), (dict(n=4.5), r"--n 4.5"), (dict(n=True), "--n True"),
              (dict(block=float("inf")), r"--block inf"), (dict(trace_every=1.5), r"trace_every 1.5"),
              (dict(seed=1.5), r"\[sim\] seed = 1.5: expected a whole number"),
