@@ -46,11 +46,11 @@ def manifest(cfg, dist, seed, controllers, n, block, numerics, pins, devices=Non
     pin_txt = json.dumps({str(i): {k: np.asarray(v).tolist() for k, v in sorted(r.items())}
                           for i, r in sorted(pins.items())}, sort_keys=True)
     out = {"format": FORMAT, "hydrojax": __version__,
-            # the seed is a field of its own (it also sits in [sim]): name it, not "config differs"
-            "config_sha256": hashlib.sha256(cfg.with_sim(seed=0).to_toml().encode()).hexdigest(),
-            "distribution_sha256": dist.digest(), "seed": int(seed), "controllers": list(controllers),
-            "n": int(n), "block": int(block), "numerics": numerics,
-            "pins_sha256": hashlib.sha256(pin_txt.encode()).hexdigest()}
+           # the seed is a field of its own (it also sits in [sim]): name it, not "config differs"
+           "config_sha256": hashlib.sha256(cfg.with_sim(seed=0).to_toml().encode()).hexdigest(),
+           "distribution_sha256": dist.digest(), "seed": int(seed), "controllers": list(controllers),
+           "n": int(n), "block": int(block), "numerics": numerics,
+           "pins_sha256": hashlib.sha256(pin_txt.encode()).hexdigest()}
     if devices is not None:
         out["devices"] = int(devices)
     return out
