@@ -1,6 +1,8 @@
 """tuning.compare: two held-out sweeps of the same realizations, on scripted metrics against numpy."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -68,3 +70,39 @@ def test_a_realization_of_unknown_capacity_counts_beyond_it():
     a["capacity_ratio"][[4, 7], 1] = [np.nan, 1.1]
     out = cp.compare_heldout(a, {k: np.array(v, copy=True) for k, v in a.items()})
     assert (out["tuned"]["within"]["n"], out["tuned"]["beyond"]["n"]) == (38, 2)
+
+
+def _two_sweeps(n=4):
+    a = {"capacity_ratio": np.array([[0.5, 0.5], [0.5, 0.5], [1.5, 0.5], [0.5, 0.5]])[:n]}
+    a["g_rms_e1_late"] = np.ones((n, 2))
+    for f, dt in (("failed", bool), ("lost", bool), ("fail_reason", np.int64)):
+        a[f"g_{f}"] = np.zeros(n, dt)
+    b = {k: np.array(v, copy=True) for k, v in a.items()}
+    b["g_rms_e1_late"] = np.full((n, 2), 1.02)  # 2 % off everywhere
+    b["g_lost"][0] = True
+    return a, b
+
+
+def test_the_comparison_table_shows_percent_and_each_strata_count(tmp_path, capsys):
+    a, b = _two_sweeps()
+    lines = cp.format_comparison(cp.compare_heldout(a, b)).splitlines()
+    assert lines[2] == "| g | within | 3 | 0, 1, 0 | 2, 2 | 2, 2 | 2, 2 | 2, 2 |"
+    assert lines[3] == "| g | beyond | 1 | 0, 1, 0 | 2, 2 | 2, 2 | 2, 2 | 2, 2 |"
+
+
+def test_an_empty_stratum_is_nan_per_joint_and_json_prints_the_comparison(tmp_path, capsys):
+    a, b = _two_sweeps()
+    a["capacity_ratio"][:] = 0.5
+    b["capacity_ratio"][:] = 0.5
+    out = cp.compare_heldout(a, b)
+    assert out["g"]["beyond"]["n"] == 0 and len(out["g"]["beyond"]["median"]) == 2  # joints, not realizations
+    assert np.all(np.isnan(out["g"]["beyond"]["worst"]))
+    np.savez(tmp_path / "a.npz", **a)
+    np.savez(tmp_path / "b.npz", **b)
+    assert cp.main([str(tmp_path / "a.npz"), str(tmp_path / "b.npz"), "--json"]) == 0
+    back = json.loads(capsys.readouterr().out)
+    assert back["g"]["within"] == out["g"]["within"] and back["g"]["lost_changed"] == 1
+    # a file that is no heldout.npz (no capacity_ratio): exit 2 and one line, no traceback
+    np.savez(tmp_path / "c.npz", **{k: v for k, v in b.items() if k != "capacity_ratio"})
+    assert cp.main([str(tmp_path / "a.npz"), str(tmp_path / "c.npz")]) == 2
+    assert "capacity_ratio" in capsys.readouterr().err
