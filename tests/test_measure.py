@@ -1,7 +1,11 @@
-"""tuning.measure's file: the rows with the arguments and versions that made them."""
+"""tuning.measure: its file (the rows with the arguments and versions that made them), each
+point's subprocess and arguments, and measure_point's ratio on a scripted problem and clock."""
 from __future__ import annotations
 
 import json
+import types
+
+import pytest
 
 import tuning.measure as tm
 from hydrojax import io
@@ -31,3 +35,86 @@ def test_out_file_keeps_rows_arguments_and_versions(tmp_path, monkeypatch, capsy
     assert data["versions"] == io.versions() and data["versions"]["jax"]
     table = capsys.readouterr().out
     assert "| 0.5 | 5000 | 4 | reverse (no ckpt) | 100 | 20 | 2.5 | 0.5 | 5 | 15.0 | 1800 |" in table
+
+
+def test_measure_runs_each_point_in_a_subprocess_with_its_arguments(monkeypatch):
+    """The subprocess's code calls measure_point with (horizon, batch, mode, checkpoint, block,
+    repeats); a point whose process fails is an error even if it printed a row."""
+    import contextlib
+    import io as _io
+
+    got = []
+    monkeypatch.setattr(tm, "measure_point", lambda *a: (got.append(a), {"args": list(a)})[1])
+    status = [0]
+
+    def run(cmd, **kw):
+        buf = _io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            exec(cmd[2], {})
+        return types.SimpleNamespace(returncode=status[0], stdout=buf.getvalue(), stderr="boom")
+
+    monkeypatch.setattr(tm.subprocess, "run", run)
+    rows = tm.measure([0.5, 1.0], [4], modes=("forward",), checkpoint=False, block=100, repeats=3)
+    assert got == [(0.5, 4, "forward", False, 100, 3), (1.0, 4, "forward", False, 100, 3)]
+    assert rows == [{"args": list(a)} for a in got]
+    status[0] = 1
+    with pytest.raises(RuntimeError, match=r"measure_point\(0.5, 4, reverse\) failed:\nboom"):
+        tm.measure([0.5], [4])
+
+
+def test_measure_main_passes_modes_block_and_repeats(monkeypatch, capsys):
+    seen = []
+    monkeypatch.setattr(tm, "measure", lambda *a, log=None: (seen.append(a), [])[1])
+    assert tm.main(["--horizons", "0.2", "--modes", "forward", "--block", "50", "--repeats", "5"]) == 0
+    assert seen == [([0.2], [2], ["forward"], True, 50, 5)]
+
+
+def test_measure_point_ratio_is_gradient_over_forward(monkeypatch):
+    """measure_point on a scripted problem and clock: the ratio is the gradient's median time
+    over the forward pass's, the objective's start-up window the first half of the horizon."""
+    import jax
+
+    import tuning.problem
+
+    made = {}
+
+    class Prob:
+        block = 7
+
+        def per_realization_grad(self):
+            return lambda theta, params, keys, refs: jax.tree_util.tree_map(lambda x: 2 * x, theta)
+
+        def forward_fn(self):
+            return lambda *a: clock.tick(1.0)
+
+    class Clock:
+        now, step = 0.0, None
+
+        def perf_counter(self):
+            return self.now
+
+        def tick(self, d):
+            self.now += d
+            return 0.0
+
+    clock = Clock()
+
+    def make_problem(cfg, controller, space, spec, **kw):
+        made.update(spec=spec, n_steps=cfg.n_steps, **kw)
+        return Prob()
+
+    monkeypatch.setattr(tuning.problem, "make_problem", make_problem)
+    monkeypatch.setattr(tm.time, "perf_counter", clock.perf_counter)
+    real_ready = jax.block_until_ready
+
+    def ready(x):  # the gradient's calls take 5 s on the scripted clock, the forward's 1 s
+        if isinstance(x, dict):
+            clock.tick(5.0)
+        return real_ready(x)
+
+    monkeypatch.setattr(jax, "block_until_ready", ready)
+    row = tm.measure_point(0.01, 1, mode="reverse", checkpoint=False, block=7, repeats=2)
+    assert (row["gradient_s"], row["forward_s"], row["ratio"]) == (5.0, 1.0, 5.0)
+    assert made["spec"].n_startup == made["n_steps"] // 2 == 50
+    assert (made["block"], made["checkpoint"], made["grad_mode"]) == (7, False, "reverse")
+    assert (row["steps"], row["batch"], row["block"], row["checkpoint"]) == (100, 1, 7, False)
