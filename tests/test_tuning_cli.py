@@ -140,3 +140,33 @@ def test_the_report_lists_only_the_files_the_run_left(capsys, tmp_path):
     on_disk = sorted(p.name for p in out.iterdir() if p.name != "report.md")
     assert sorted(files) == on_disk
     assert tr.COST_NAME not in files and tr.CHECKPOINT_NAME not in files and "heldout.npz" in files
+
+
+def test_quick_is_the_preset_and_the_command_line_is_recorded(fake_tune, tmp_path):
+    """--quick alone is the quick preset (tuning/configs/quick.toml), and tune() gets the command
+    line that the files' headers and report.md record."""
+    from tuning.config import load_tuning
+    assert tcli.main(["--quick", "-q", "--out", str(tmp_path / "o")]) == 0
+    got = fake_tune[-1]
+    assert got["tcfg"].to_dict() == load_tuning(preset="quick").to_dict() != load_tuning().to_dict()
+    assert got["command"] == tr.command_line() and got["command"].startswith("hydrojax")
+
+
+def test_the_heldout_means_are_logged_per_gain_set(monkeypatch, tmp_path, capsys):
+    """The closing log line: Table 2's and the tuned gains' held-out means, each under its name."""
+    st = {"Table 2": {"rms_e1_late": {"mean": [1.0, 2.0]}}, "tuned (gradient)": {"rms_e1_late": {"mean": [3.0, 4.0]}}}
+    monkeypatch.setattr(tr, "tune", lambda *a, **k: {"heldout": st})
+    assert tcli.main(["-q", "--out", str(tmp_path / "o")]) == 0
+    err = capsys.readouterr().err
+    assert "held-out mean rms_e1_late per joint: Table 2 1.000e+00, 2.000e+00; tuned 3.000e+00, 4.000e+00" in err
+
+
+def test_an_interrupted_tune_exits_130(monkeypatch, tmp_path, capsys):
+    """Ctrl-C in `python -m tuning.cli` (as in hydrojax.cli): exit 130 and one line, no traceback."""
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tr, "tune", interrupted)
+    with pytest.raises(SystemExit) as info:
+        tcli.main(["-q", "--out", str(tmp_path / "o")])
+    assert info.value.code == 130 and "hydrojax tune: interrupted" in capsys.readouterr().err
