@@ -133,3 +133,10 @@ def test_the_late_window_includes_its_first_point_half_the_horizon():
     batch = jax.tree_util.tree_map(lambda a: a[None], p)
     got = cap.late_window_ratios(batch.plant, batch.scenario, "two_link", 4.0, dt=2.0)
     np.testing.assert_allclose(got[0], r_half, rtol=1e-14)
+
+
+def test_a_one_point_window_is_the_ratio_there():
+    """t_from = t_to is a window of one grid point (0 <= t_from <= t_to), not an error."""
+    p = hj.default_config().params("C1")
+    got = cap.max_capacity_ratio(p.plant, p.scenario, "two_link", 2.0, 2.0)
+    np.testing.assert_allclose(got, cap.capacity_ratio(pl.TwoLinkArm(), p.plant, p.scenario, 2.0), rtol=1e-14)
