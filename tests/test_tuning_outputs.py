@@ -1,0 +1,297 @@
+"""What `hydrojax tune` writes and reports, on a scripted run (tuning.run with its
+training, baselines, held-out sweep and trajectories replaced by recorders: nothing
+is compiled), and the pieces around it: the gradient's measured cost, a stale
+cost.json, the resume refusal's message, the held-out sweep's stream and common
+realizations, the CDF plot's realizations."""
+from __future__ import annotations
+
+import json
+import types
+
+import numpy as np
+import pytest
+
+import hydrojax as hj
+from tuning import run as tr
+from tuning.config import load_tuning
+
+N_EVAL = 4
+RATIO = 3.0  # [baseline] cost_ratio: training units = 3 iterations x batch 2 x 3 = 18
+
+
+def _metrics(scale, n=N_EVAL):
+    rms = scale * np.array([[1.0, 2.0], [2.0, 1.0], [4.0, 3.0], [3.0, 4.0]])[:n]
+    failed = np.zeros(n, bool)
+    failed[1] = True
+    lost = np.zeros(n, bool)
+    lost[[2, 3]] = True
+    return {"rms_e1_late": rms, "sat_fraction": np.full((n, 2), 0.1), "failed": failed, "lost": lost,
+            "fail_reason": failed.astype(np.int64), "max_abs_e1": rms}
+
+
+@pytest.fixture
+def scripted(monkeypatch):
+    """tune() on C2 with training, baselines, the held-out sweep and the trajectories scripted."""
+    from tuning import evaluate as ev
+    from tuning.optimize import TrainResult
+    from tuning.space import make_space
+
+    cfg = hj.default_config()
+    tcfg = load_tuning(overrides={"tuning": {"controller": "C2", "iterations": 3, "batch": 2},
+                                  "validation": {"n": 2, "every": 1, "metric": "rms_e1_late"},
+                                  "evaluation": {"n": N_EVAL, "chunk": N_EVAL},
+                                  "baseline": {"methods": ["random", "cem"], "cost_ratio": RATIO,
+                                               "cem_population": 4, "cem_elite": 2}}, preset="quick")
+    cfg_t, backend = tr._training_config(cfg, tcfg)
+    space = make_space(cfg_t, "C2", tcfg["tuning"]["keys"])
+    theta0 = space.init_theta(cfg_t.dtype)
+    best = {k: np.asarray(v) + 0.1 for k, v in theta0.items()}
+    prob = types.SimpleNamespace(controller="C2", space=space, cfg=cfg_t,
+                                 spec=types.SimpleNamespace(lost_threshold=0.5, aggregate="mean", alpha=0.9))
+    setup = types.SimpleNamespace(draw_batch=lambda i: ("batch", i), refs="refs", fingerprint="fp",
+                                  validate_many=lambda ths, chunk: [{"score": 1.0} for _ in ths],
+                                  params_v={"x": np.arange(2.0)}, keys_v=np.arange(2))
+    ctx = tr.TuneContext(cfg=cfg_t, tcfg=tcfg, problem=prob, setup=setup, theta0=theta0, seeds=tcfg.seeds(),
+                         dist=tcfg["tuning"]["distribution"], backend=backend)
+    hist = [{"iteration": i, "loss": 1.0 / (i + 1), "val_objective": s, "val_score": s,
+             "val_rms_e1_late": [s, s], "val_sat_fraction": [0.1, 0.1], "train_rms_e1_late": [s, s]}
+            for i, s in enumerate([1.0, 0.8, 0.6, 0.7])]
+    res = TrainResult(best_theta=best, best_val=0.6, best_iteration=2, theta=best, opt_state=None, history=hist,
+                      skipped=[], stopped_early=False, iterations_done=3, n_validations=4)
+    seen = {"train": [], "plots": {}}
+
+    def train(setup_, theta0_, **kw):
+        seen["train"].append(kw)
+        return res
+
+    def baseline(name, best_val):
+        def run(*a, **k):
+            seen[name] = a
+            return types.SimpleNamespace(best_theta={k_: np.asarray(v) - 0.1 for k_, v in theta0.items()},
+                                         n_forward=11, n_validations=a[6 if name == "cem" else 3], seconds=1.0,
+                                         best_val=best_val)
+        return run
+
+    ratio = np.array([[0.5, 0.5], [0.5, 0.5], [1.5, 0.5], [0.5, 0.5]])  # realization 2 beyond capacity
+
+    def stats_and_metrics(ctx_, gainsets, n_eval, eval_problem, log):
+        metrics = {name: _metrics(1.0 + i) for i, name in enumerate(gainsets)}
+        common = ev.alive_in_all(metrics)
+        stats = {name: ev.statistics(m, ratio, common) for name, m in metrics.items()}
+        return {"x": np.arange(float(n_eval))}, np.arange(n_eval), metrics, stats, ratio
+
+    def trajectories(eval_problem, thetas, p, k, every):
+        return [{"t": np.arange(3.0), "e1": np.full((3, 2), float(np.asarray(th["k1"]).ravel()[0])),
+                 "usat": np.zeros((3, 2))} for th in thetas]
+
+    monkeypatch.setattr(tr, "build", lambda cfg_, tcfg_, log=None: ctx)
+    monkeypatch.setattr(tr, "train", train)
+    monkeypatch.setattr(tr.bl, "random_search", baseline("random", 0.7))
+    monkeypatch.setattr(tr.bl, "cem", baseline("cem", 0.65))
+    monkeypatch.setattr(tr, "_stats_and_metrics", stats_and_metrics)
+    monkeypatch.setattr(tr.ev, "trajectories", trajectories)
+    for name in ("plot_curves", "plot_cdf", "plot_tracking"):
+        monkeypatch.setattr(tr.rp, name, lambda path, *a, _n=name: (seen["plots"].__setitem__(_n, a),
+                                                                      path.write_text("png")))
+    return types.SimpleNamespace(cfg=cfg, tcfg=tcfg, ctx=ctx, res=res, seen=seen, ratio=ratio, theta0=theta0,
+                                 best=best)
+
+
+def test_a_scripted_tune_writes_what_the_readme_says(scripted, tmp_path, monkeypatch):
+    """The files of one run, against what went in: heldout.npz with capacity_ratio (what
+    `python -m tuning.compare` needs), tracking.npz's Table 2 / tuned trajectories the right
+    way round, the baselines' equal budget (random: units / batch candidates; CEM: units /
+    (population x batch) generations, seed baseline + 1), summary.json's Table 2 validation
+    (iteration 0), tuned_config.toml running the tuned controller, report.md's numbers;
+    a fresh run clears an earlier run's checkpoint; every text file is written atomically."""
+    from hydrojax import io
+    from tuning import compare as cp
+
+    s = scripted
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "checkpoint.npz").write_text("an earlier run's")  # the scripted training saves none
+    atomic = []
+    real_atomic = io.atomic_write_bytes
+    monkeypatch.setattr(io, "atomic_write_bytes", lambda p, data: (atomic.append(p.name), real_atomic(p, data))[1])
+    summary = tr.tune(s.cfg, s.tcfg, out, progress=False, command="hydrojax tune --x")
+    assert s.seen["train"][0]["resume"] is False
+    assert not (out / "checkpoint.npz").exists()
+    assert {"tuned_gains.toml", "tuned_config.toml", "history.csv", "report.md", "summary.json",
+            "heldout.npz", "tracking.npz", "start_config.toml", "tuning.toml"} <= set(atomic)
+
+    # heldout.npz: <gainset>_<metric> of every gain set and the capacity ratios
+    z = dict(np.load(out / "heldout.npz"))
+    np.testing.assert_array_equal(z["capacity_ratio"], s.ratio)
+    for g, scale in (("table", 1.0), ("tuned", 2.0), ("random", 3.0), ("cem", 4.0)):
+        np.testing.assert_array_equal(z[f"{g}_rms_e1_late"], _metrics(scale)["rms_e1_late"], err_msg=g)
+    cmp = cp.compare_heldout(z, z)  # the file is what tuning.compare reads
+    assert set(cmp) == {"table", "tuned", "random", "cem"} and cmp["tuned"]["beyond"]["n"] == 1
+    rec = np.load(out / "tracking.npz")
+    np.testing.assert_array_equal(rec["table2_e1"], np.full((3, 2), float(s.theta0["k1"].ravel()[0])))
+    np.testing.assert_array_equal(rec["tuned_e1"], np.full((3, 2), float(s.best["k1"].ravel()[0])))
+    assert s.seen["plots"]["plot_tracking"][1] == ["Table 2", "tuned"]
+
+    # the equal budget: 3 iterations x batch 2 x cost_ratio 3 = 18 forward-equivalent trajectories
+    seeds = s.tcfg.seeds()
+    r = s.seen["random"]
+    assert r[2:4] == (9, 4) and r[4] == ("batch", 0) and r[7] == seeds["baseline"]  # 18 / 2 candidates
+    c = s.seen["cem"]
+    assert c[2:5] == (2, 4, 2) and c[6] == 4 and c[10] == seeds["baseline"] + 1  # round(18 / (4 x 2)) generations
+    b = summary["budget"]
+    assert (b["training_units"], b["validations"], b["gradient_over_forward"]) == (18.0, 4, RATIO)
+
+    # summary.json: Table 2's validation is iteration 0's, the best the training's
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["table2_val"] == summary["table2_val"] == 1.0
+    assert (on_disk["best_val"], on_disk["best_iteration"], on_disk["iterations_done"]) == (0.6, 2, 3)
+    assert on_disk["heldout"]["Table 2"]["beyond_capacity_rate"] == 0.25
+
+    # tuned_config.toml: the whole scenario running the tuned controller with the tuned gains
+    back = hj.load_config(out / "tuned_config.toml")
+    assert back.sim["controller"] == "C2"
+    gains = s.ctx.problem.space.gains(s.best)
+    for k, v in gains.items():
+        np.testing.assert_array_equal(np.asarray(back.gains_for("C2")[k]), np.asarray(v), err_msg=k)
+    assert hj.load_config(out / "start_config.toml").to_toml() == s.cfg.to_toml()
+    head = (out / "tuned_gains.toml").read_text().splitlines()[0]
+    assert "iteration 2, validation score 0.6; Table 2 = 1)" in head
+
+    # report.md states these numbers
+    text = (out / "report.md").read_text()
+    assert text.startswith("# Gain tuning report: C2\n\nCommand: `hydrojax tune --x`")
+    assert "\n## Held-out comparison\n" in text and "\n## Files\n" in text
+    assert f"{N_EVAL} held-out realizations (seed {seeds['heldout']})" in text
+    assert "25.0 % of them" in text  # one of the four realizations is beyond capacity
+    assert "best validation score (rms_e1_late) 0.6 at iteration 2 (Table 2: 1)" in text
+    assert "3 iterations of batch 2 on" in text and "(no early stop)" in text
+    assert "A gradient counted as 3 forward runs" in text
+    assert "used 18 training realization-trajectories (forward-equivalent) and 4 validations of 2" in text
+    assert "| random search | 11 | 4 | 1.0 | 0.7 |" in text and "| CEM | 11 | 4 | 1.0 | 0.65 |" in text
+    lost_failed = [ln for ln in text.splitlines() if ln.startswith("| Table 2 |")][0].split(" | ")[-3:-1]
+    assert lost_failed == ["0.5", "0.25"]  # two lost of four, one failed
+
+
+def test_resume_passes_resume_to_training_and_keeps_the_checkpoint(scripted, tmp_path, monkeypatch):
+    monkeypatch.setattr(tr, "check_resumable", lambda *a: None)
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "checkpoint.npz").write_text("kept")
+    tr.tune(scripted.cfg, scripted.tcfg, out, resume=True, progress=False)
+    assert scripted.seen["train"][-1]["resume"] is True
+    assert (out / "checkpoint.npz").read_text() == "kept"
+    assert "checkpoint.npz" in (out / "report.md").read_text().split("## Files\n\n")[1]
+
+
+def test_the_measured_cost_is_the_minimum_of_the_timed_calls(monkeypatch):
+    """measure_ratio: the update's time over the forward pass's, each the minimum of its
+    calls (the first may compile); the batch is the training batch's size."""
+    calls = []
+    fwd_times, grad_times = iter([10.0, 1.0, 2.0]), iter([40.0, 3.0, 5.0])
+
+    class Clock:
+        now = 0.0
+
+        def perf_counter(self):
+            return self.now
+
+    clock = Clock()
+
+    def timed(durations, name):
+        def f(*a):
+            calls.append(name)
+            clock.now += next(durations)
+        return f
+
+    prob = types.SimpleNamespace(forward_fn=lambda: timed(fwd_times, "fwd"))
+    setup = types.SimpleNamespace(draw_batch=lambda i: ("params", np.arange(5)), optimizer=None, iterations=3,
+                                  refs=None)
+    opt = types.SimpleNamespace(init=lambda th: "state")
+    monkeypatch.setattr(tr, "make_optimizer", lambda o, it: opt)
+    monkeypatch.setattr(tr, "_cached_update", lambda *a: timed(grad_times, "grad"))
+    monkeypatch.setattr(tr.time, "perf_counter", clock.perf_counter)
+    monkeypatch.setattr(tr.jax, "block_until_ready", lambda x: x)
+    ctx = types.SimpleNamespace(problem=prob, setup=setup, theta0={})
+    cost = tr.measure_ratio(ctx, repeats=3)
+    assert cost == {"forward_seconds": 1.0, "gradient_seconds": 3.0, "ratio": 3.0, "batch": 5}
+    assert calls == ["fwd", "grad"] * 3  # alternately
+    with pytest.raises(ValueError, match="at least 2"):
+        tr.measure_ratio(ctx, repeats=1)
+
+
+def test_a_cost_file_of_another_setup_is_measured_again(tmp_path, monkeypatch):
+    ctx = types.SimpleNamespace(tcfg=load_tuning(preset="quick"), setup=types.SimpleNamespace(fingerprint="fp"))
+    monkeypatch.setattr(tr, "measure_ratio", lambda c: {"ratio": 7.0})
+    (tmp_path / tr.COST_NAME).write_text(json.dumps({"fingerprint": "another", "ratio": 5.0}))
+    assert tr.baseline_cost(ctx, tmp_path, resume=True)["ratio"] == 7.0
+    assert json.loads((tmp_path / tr.COST_NAME).read_text())["fingerprint"] == "fp"
+
+
+def test_the_resume_refusal_names_four_changes_and_counts_the_rest(tmp_path):
+    from hydrojax import io
+    from tuning import optimize as opt
+
+    cfg, tcfg = hj.default_config(), load_tuning(preset="quick")
+    cfg_t, backend = tr._training_config(cfg, tcfg)
+    fp, described = tr.setup_fingerprint(cfg_t, tcfg, backend)
+    path = tmp_path / opt.CHECKPOINT_NAME
+    io.save_npz(path, meta=np.asarray(json.dumps({"fingerprint": fp, "setup": described})))
+    changed = load_tuning(overrides={"optimizer": {"learning_rate": 0.5, "b1": 0.8, "warmup": 2},
+                                     "objective": {"lambda_sat": 0.5, "lambda_effort": 0.25, "sat_scale": 0.5}},
+                          preset="quick")
+    with pytest.raises(hj.ConfigError) as info:
+        tr.check_resumable(path, cfg, changed)
+    msg = str(info.value)
+    assert msg.count(": stored ") == 4 and "(and 2 more)" in msg
+    # the objective is what the gradient descends: part of what a checkpoint continues
+    with pytest.raises(hj.ConfigError, match=r"\[objective\] lambda_sat: stored"):
+        tr.check_resumable(path, cfg, load_tuning(overrides={"objective": {"lambda_sat": 0.5}}, preset="quick"))
+
+
+# -- tuning.report ---------------------------------------------------------------------
+
+
+def test_the_cdf_keeps_lost_realizations_and_drops_failed_ones(monkeypatch, tmp_path):
+    from tuning import report as rp
+    figs = []
+    monkeypatch.setattr(rp, "save_figure", lambda fig, path, **kw: figs.append(fig))
+    rp.plot_cdf(tmp_path / "c.png", {"Table 2": _metrics(1.0)}, "t")
+    lines = figs[0].axes[0].get_lines()
+    x = lines[0].get_xdata()
+    np.testing.assert_array_equal(x, [1.0, 3.0, 4.0])  # realization 1 failed, 2 and 3 (lost) stay
+    np.testing.assert_allclose(lines[0].get_ydata(), [1 / 3, 2 / 3, 1.0])
+
+
+def test_the_heldout_sweep_draws_the_heldout_stream_and_compares_on_common_realizations(monkeypatch):
+    """_stats_and_metrics: n realizations of the held-out seed's stream (not the validation's),
+    drawn in the training's problem, swept per gain set in chunks of at most n; each gain set's
+    statistics with the capacity ratios and the realizations no gain set failed."""
+    from tuning import evaluate as ev
+
+    drawn, swept = [], []
+    monkeypatch.setattr(tr, "draw", lambda dist, cfg, seed, idx, controller: (
+        drawn.append((dist, seed, list(idx), controller)), ({"x": np.arange(4.0)}, np.arange(4)))[1])
+    ratio = np.array([[0.5, 0.5], [0.5, 0.5], [1.5, 0.5], [0.5, 0.5]])
+    monkeypatch.setattr(tr.ev, "capacity_ratios", lambda prob, params: ratio)
+    monkeypatch.setattr(tr, "dtype_problem", lambda prob, dtype: prob)
+    monkeypatch.setattr(tr.ev, "cast_params", lambda params, dtype: params)
+    scale = {"a": 1.0, "b": 2.0}
+
+    def sweep(prob, th, params, keys, chunk):
+        swept.append((th, chunk))
+        m = _metrics(scale[th])
+        if th == "b":
+            m["failed"] = np.array([False, False, False, True])
+        return m
+
+    monkeypatch.setattr(tr.ev, "sweep_metrics", sweep)
+    tcfg = load_tuning(overrides={"evaluation": {"chunk": 256}}, preset="quick")
+    prob = types.SimpleNamespace(controller="C1", cfg=hj.default_config(), dtype=None)
+    ctx = types.SimpleNamespace(dist="robustness", seeds=tcfg.seeds(), problem=prob, tcfg=tcfg)
+    _, _, metrics, stats, r = tr._stats_and_metrics(ctx, {"Table 2": "a", "tuned": "b"}, 4, prob, None)
+    assert drawn == [("robustness", tcfg.seeds()["heldout"], [0, 1, 2, 3], "C1")]
+    assert swept == [("a", 4), ("b", 4)]
+    common = np.array([True, False, True, False])  # 1 failed under a, 3 under b
+    for name, th in (("Table 2", "a"), ("tuned", "b")):
+        assert stats[name] == ev.statistics(metrics[name], ratio, common)
+    assert stats["tuned"]["n_common"] == 2
