@@ -295,3 +295,19 @@ def test_the_heldout_sweep_draws_the_heldout_stream_and_compares_on_common_reali
     for name, th in (("Table 2", "a"), ("tuned", "b")):
         assert stats[name] == ev.statistics(metrics[name], ratio, common)
     assert stats["tuned"]["n_common"] == 2
+
+
+def test_a_run_without_baselines_says_so_instead_of_an_empty_table(scripted, tmp_path, monkeypatch):
+    """`[baseline] methods = []` (the --quick preset): report.md's budget section says no
+    baseline ran, with no header-only table and no "the baselines got the same"."""
+    import dataclasses
+
+    s = scripted
+    tcfg = load_tuning(overrides={**s.tcfg.to_dict(), "baseline": {**s.tcfg["baseline"], "methods": []}})
+    ctx = dataclasses.replace(s.ctx, tcfg=tcfg)
+    monkeypatch.setattr(tr, "build", lambda cfg_, tcfg_, log=None: ctx)
+    tr.tune(s.cfg, tcfg, tmp_path / "o", progress=False, command="hydrojax tune --x")
+    budget = (tmp_path / "o" / "report.md").read_text().split("Cost and equal budget", 1)[1].split("\n## ", 1)[0]
+    assert "no baseline ran (`[baseline] methods = []`)" in budget
+    assert "| baseline |" not in budget and "got the same" not in budget
+    assert "random" not in s.seen and "cem" not in s.seen

@@ -544,10 +544,11 @@ def _write_report(path, ctx, res, stats, summary, tuned):
                                    f"A gradient counted as {cost['ratio']:.6g} forward runs (`[baseline] "
                                    "cost_ratio`, not measured). ") + "The gradient run used "
                                   f"{b['training_units']:.0f} training realization-trajectories (forward-equivalent) "
-                                  f"and {b['validations']} validations of {b['validation_n']}; the baselines got the "
-                                  "same.\n\n| baseline | training trajectories | validations | seconds | "
-                                  "best validation |\n"
-                                  "|---|---|---|---|---|\n" + "\n".join(base)),
+                                  f"and {b['validations']} validations of {b['validation_n']}"
+                                  + ("; the baselines got the same.\n\n| baseline | training trajectories | "
+                                     "validations | seconds | best validation |\n"
+                                     "|---|---|---|---|---|\n" + "\n".join(base) if base else
+                                     "; no baseline ran (`[baseline] methods = []`).")),
         ("Gains and bounds", bounds),
         ("Regenerate", f"From this folder: `{summary['regenerate']}`"
                        + (f" (the same baselines need the measured ratio: `[baseline] cost_ratio = {cost['ratio']!r}` "
