@@ -191,6 +191,7 @@ def run_batch(params_b, cfg: cl.SimConfig, keys, progress: bool | str = False,
                 bar.update(per_call * cfg.record_every)
                 if t0 is None:
                     t0 = time.perf_counter()
+                    bar.set_postfix_str("compiled")  # the rate needs a second chunk; a one-chunk run ends here
                 else:
                     done += per_call * cfg.record_every
                     bar.set_postfix_str(f"{batch * done / (time.perf_counter() - t0):.3g} realization-steps/s")
