@@ -273,6 +273,7 @@ def test_a_few_iterations_lower_the_training_loss(tiny):
     assert math.isfinite(res.best_val)
 
 
+@pytest.mark.slow  # ~100 s (the preset's 2 s gradient compiled); the tiny problem's loss test above stays in CI
 def test_quick_preset_iterations_lower_the_training_loss():
     """Two iterations of the --quick preset's own problem (2 s horizon from the paper's
     initial state, its objective and optimizer) lower the training loss of their batch."""
