@@ -595,6 +595,7 @@ def reference(case, out, duration=0.1, dt=1e-4, rec_every=10):
         raise ValueError(f"reference({case!r}): the module was imported with {CONFIG_ENV}={CONFIG!r}")
     with open(case, "rb") as f:
         raw = f.read()
+    sha = hashlib.sha256(raw).hexdigest()
     n_steps = int(round(duration / dt))
     res = {}
     for c in ("C1", "C2", "C3"):
@@ -607,16 +608,17 @@ def reference(case, out, duration=0.1, dt=1e-4, rec_every=10):
         "generator": "benchmarks/numba_baseline.py --reference (hydrojax's independent NumPy/numba "
                      "implementation of MODEL.md)",
         "case_file": os.path.basename(case), "case_toml": raw.decode("utf-8"),
-        "case_sha256": hashlib.sha256(raw).hexdigest(), "controllers": ["C1", "C2", "C3"],
+        "case_sha256": sha, "controllers": ["C1", "C2", "C3"],
         "duration": duration, "dt": dt, "record_every": rec_every, "noise": False,
         "convention": "samples t_k = k dt for k = 0, R, 2R, ... and the final step N; stage-1 values "
                       "of RK4 step k (state x_k, input applied at t_k); last record = final state",
         "units": {"t": "s", "q": "rad", "Pa": "Pa", "Pb": "Pa", "tau": "V (before saturation)",
                   "zhat2": "rad/s"},
         "python": sys.version.split()[0], "numpy": np.__version__, "numba": nb.__version__}))
-    np.savez_compressed(out, **res)
-    print(f"wrote {out}: C1-C3, {n_steps} steps, every {rec_every}, case {case} "
-          f"(sha256 {hashlib.sha256(raw).hexdigest()[:12]})")
+    tmp = f"{out}.tmp.npz"  # then renamed: a crash never leaves a half-written reference
+    np.savez_compressed(tmp, **res)
+    os.replace(tmp, out)
+    print(f"wrote {out}: C1-C3, {n_steps} steps, every {rec_every}, case {case} (sha256 {sha[:12]})")
 
 
 def main(argv=None):
