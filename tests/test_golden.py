@@ -20,13 +20,13 @@ from hydrojax import closed_loop as cl
 
 GOLDEN_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "spec" / "golden"
 GOLDEN = GOLDEN_DIR / "paper_noise_off.npz"
+DATA = Path(__file__).resolve().parent / "data"
 # The golden file's first 0.1 s (records 0..100), its 20 s metrics and meta, kept in the
 # repository so that a checkout without shared/ beside it still runs the pointwise
 # comparison (it is the only pin on the closed loop's post-step operations and wiring).
-SLICE = Path(__file__).resolve().parent / "data" / "golden_first_100ms.npz"
+SLICE = DATA / "golden_first_100ms.npz"
 CONTROLLERS = ("C1", "C2", "C3")
 GOLD_CFG = hj.default_config().with_sim(duration=0.1, noise=False, record_every=10)  # as test_closed_loop
-DATA = Path(__file__).resolve().parent / "data"
 MODEL_MD = GOLDEN_DIR.parent / "MODEL.md"
 # Variant cases (MODEL.md sec. 6 keys only) and their first 0.1 s from
 # benchmarks/numba_baseline.py --reference (regenerated as its docstring says):
