@@ -58,12 +58,14 @@ _NOISE_STREAM = 1_000_000  # fold_in index of the noise key, apart from every pe
 
 
 def _external():
-    """hydrojax.distributions if it offers the API used here (load_distribution, draw, noise_keys)."""
+    """hydrojax.distributions if it offers the API used here (load_distribution, draw, noise_keys,
+    packaged_distributions)."""
     try:
         from hydrojax import distributions as d  # written in parallel (issue 3)
     except ImportError:
         return None
-    if all(callable(getattr(d, n, None)) for n in ("load_distribution", "draw", "noise_keys")):
+    if all(callable(getattr(d, n, None)) for n in ("load_distribution", "draw", "noise_keys",
+                                                  "packaged_distributions")):
         return d
     return None
 
@@ -81,8 +83,7 @@ def resolve(dist, cfg: Config):
         except (ConfigError, OSError):
             # the fallback stands in for a name hydrojax.distributions does not ship; one it
             # ships but refuses (its laws against this config) is the user's error to see
-            ships = (isinstance(dist, str) and callable(getattr(d, "packaged_distributions", None))
-                     and dist in d.packaged_distributions())
+            ships = isinstance(dist, str) and dist in d.packaged_distributions()
             if not (isinstance(dist, str) and dist in FALLBACK_DISTRIBUTIONS) or ships:
                 raise
     if isinstance(dist, str):
