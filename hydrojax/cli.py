@@ -14,7 +14,8 @@ repeats that run exactly.
 Exit status: 0 on success; 2 for a bad command line or configuration, an
 ``--out`` that is a file or not writable included (one line on stderr that names
 the key or option and what is allowed, before anything is compiled); 1 for any
-other failure (for example a disk that fills up); 130 on Ctrl-C.
+other failure (for example a disk that fills up); 130 on Ctrl-C; 141, silently, when
+the reader of stdout went away (``hydrojax simulate ... | head -1``).
 
 float64: the CLI always enables ``jax_enable_x64`` before it builds any array.
 ``--dtype float32`` then runs the whole closed loop with float32 parameters and
@@ -358,6 +359,28 @@ def _exit_now(status: int, message: str) -> None:
     os._exit(status)
 
 
+# 128 + SIGPIPE: what a shell reports for a tool the closed pipe killed (`yes | head`).
+BROKEN_PIPE_STATUS = 141
+
+
+def _reader_left(argv) -> None:
+    """End quietly after the reader of stdout went away (``hydrojax simulate | head -1``).
+
+    Python ignores SIGPIPE, so a write to a pipe whose reader exited raises
+    ``BrokenPipeError``, and nobody is left to read a message about it (every result
+    file was written, atomically, before).  What is still buffered would fail again in
+    the interpreter's final flush ("Exception ignored ... BrokenPipeError", status 120),
+    so the process's stdout is pointed at /dev/null first, as Python's documentation
+    of SIGPIPE advises.
+    """
+    if argv is None:  # the process itself; an embedding caller keeps its stdout
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):  # no file descriptor behind sys.stdout
+            pass
+    raise SystemExit(BROKEN_PIPE_STATUS)
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run the command line; returns 0 on success, raises ``SystemExit`` otherwise.
 
@@ -371,12 +394,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = parser.parse_args(argv)
     try:
         status = args.func(args)
+        sys.stdout.flush()  # a reader that left is seen here, not in the interpreter's shutdown
     except (hj.ConfigError, CLIError) as err:
         parser.exit(2, f"{PROG} {args.command}: error: {err}\n")
     except KeyboardInterrupt:
         if argv is None:  # the process itself (the script, python -m hydrojax)
             _exit_now(130, f"\n{PROG} {args.command}: interrupted\n")  # off a progress bar's line
         parser.exit(130, f"\n{PROG} {args.command}: interrupted\n")
+    except BrokenPipeError:
+        _reader_left(argv)
     except OSError as err:
         parser.exit(1, f"{PROG} {args.command}: error: {err}\n")
     status = 0 if status is None else int(status)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 import types
@@ -506,6 +507,40 @@ def test_ctrl_c_in_the_process_itself_exits_130_at_once(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 130, r.stderr
     assert r.stderr.strip() == "hydrojax simulate: interrupted" and "SHUTDOWN" not in r.stdout
+
+
+@pytest.mark.parametrize("lines", [3, 100000])
+def test_a_reader_that_left_ends_the_process_quietly_with_141(tmp_path, lines):
+    """`hydrojax simulate ... | head -1`: once the reader exits, the next write raises
+    BrokenPipeError.  The process ends with 141 (a shell's status for a tool SIGPIPE
+    killed) and nothing on stderr: no "[Errno 32] Broken pipe" and, for lines still
+    buffered when the command returns, no "Exception ignored" from the interpreter's
+    final flush of stdout."""
+    code = ("import sys\n"
+            "from hydrojax import cli\n"
+            "def chatty(args):\n"
+            f"    for i in range({lines}):\n"
+            "        print('line', i)\n"
+            "cli._simulate = chatty\n"
+            f"sys.argv = ['hydrojax', 'simulate', '--out', {str(tmp_path / 'o')!r}, '-q']\n"
+            "cli.main()\n")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # a pipe's stdout is buffered
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env=env)
+    proc.stdout.close()  # the reader leaves before the first line
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == cli.BROKEN_PIPE_STATUS == 141, err
+    assert err == ""
+
+
+def test_a_reader_that_left_is_status_141_for_an_embedding_caller_too(monkeypatch, capsys, tmp_path):
+    def reader_left(args):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(cli, "_simulate", reader_left)
+    with pytest.raises(SystemExit) as info:
+        cli.main(["simulate", "--out", str(tmp_path / "o"), "-q"])
+    assert info.value.code == 141 and capsys.readouterr().err == ""
 
 
 def test_a_failure_that_is_not_bad_input_exits_1_and_ctrl_c_130(monkeypatch, capsys, tmp_path):

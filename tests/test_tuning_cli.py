@@ -170,3 +170,14 @@ def test_an_interrupted_tune_exits_130(monkeypatch, tmp_path, capsys):
     with pytest.raises(SystemExit) as info:
         tcli.main(["-q", "--out", str(tmp_path / "o")])
     assert info.value.code == 130 and "hydrojax tune: interrupted" in capsys.readouterr().err
+
+
+def test_a_reader_of_stdout_that_left_exits_tune_with_141(monkeypatch, tmp_path, capsys):
+    """As in hydrojax.cli: `python -m tuning.cli ... | head -1` ends with 141 and says nothing."""
+    def reader_left(*a, **k):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(tr, "tune", reader_left)
+    with pytest.raises(SystemExit) as info:
+        tcli.main(["-q", "--out", str(tmp_path / "o")])
+    assert info.value.code == 141 and capsys.readouterr().err == ""

@@ -111,16 +111,20 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     add_tune_parser(sub)
     args = parser.parse_args(["tune", *(sys.argv[1:] if argv is None else argv)])
-    from hydrojax.cli import _exit_now
+    from hydrojax.cli import _exit_now, _reader_left
     from hydrojax.config import ConfigError
     try:
-        return int(args.func(args) or 0)
+        status = int(args.func(args) or 0)
+        sys.stdout.flush()  # as hydrojax.cli.main: a reader that left is seen here
+        return status
     except ConfigError as err:
         parser.exit(2, f"hydrojax tune: error: {err}\n")
     except KeyboardInterrupt:  # as hydrojax.cli.main: the process itself ends at once
         if argv is None:
             _exit_now(130, "\nhydrojax tune: interrupted\n")  # off a progress bar's line
         parser.exit(130, "\nhydrojax tune: interrupted\n")
+    except BrokenPipeError:
+        _reader_left(argv)
 
 
 if __name__ == "__main__":  # pragma: no cover
