@@ -19,7 +19,7 @@ from . import numerics, valve
 from ._pytree import pytree_dataclass
 from .controllers import (ControllerOptions, ControllerState, Measurement, controller_derivative,
                           controller_post_step, init_controller)
-from .params import Params, PlantParams
+from .params import Params, PlantParams, check_shapes
 from .plant import PlantState, chamber_volumes, get_arm, init_plant, plant_derivative
 from .scenario import Noise, command, draw_noise, zero_noise
 
@@ -360,6 +360,7 @@ def init_carry(params: Params, cfg: SimConfig, key, x0: Optional[ClosedLoopState
     An initial state that already breaks a health check (say, a perturbed q0
     over centre) is flagged at step 0 and stays frozen there.
     """
+    check_shapes(params, cfg.n_joints)
     if x0 is None:
         x0 = init_state(params, cfg, key)
     reason0 = _check(params, cfg, x0)

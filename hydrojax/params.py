@@ -12,10 +12,11 @@ and writes TOML through them.
 from __future__ import annotations
 
 import math
+from typing import Optional
 
 from ._pytree import pytree_dataclass
 
-__all__ = ["PlantParams", "ScenarioParams", "Gains", "Variant", "Params", "SCHEMA", "VARIANTS"]
+__all__ = ["PlantParams", "ScenarioParams", "Gains", "Variant", "Params", "SCHEMA", "VARIANTS", "check_shapes"]
 
 
 @pytree_dataclass
@@ -264,3 +265,29 @@ VARIANTS = {
     "C2": {"flags": {"use_nn": 1.0, "use_zhate": 0.0, "use_esat": 1.0}, "gains": {"k3": (350.0, 350.0)}},
     "C3": {"flags": {"use_nn": 0.0, "use_zhate": 0.0, "use_esat": 0.0}, "gains": {}},
 }
+
+
+def check_shapes(params: Params, n_joints: int, batch: Optional[int] = None) -> None:
+    """ValueError naming the first leaf whose shape is not SCHEMA's (behind a leading
+    axis of ``batch`` realizations, if given).
+
+    Shapes are static (a tracer has one too), so the closed loop checks them at trace
+    time, under ``jit``, ``vmap`` and ``grad`` alike, before anything compiles; a
+    leaf of another joint count would otherwise broadcast or fail deep inside the step.
+    """
+    import numpy as np
+
+    def expect(kind):
+        return () if kind == "scalar" else (n_joints,) if kind == "joint" else (kind,)
+
+    groups = {name: (getattr(params, name), {k: e[0] for k, e in SCHEMA[name].items()})
+              for name in ("plant", "nominal", "scenario", "gains")}
+    groups["variant"] = (params.variant, {k: "scalar" for k in VARIANTS["C1"]["flags"]})
+    for group, (tree, kinds) in groups.items():
+        for key, kind in kinds.items():
+            shape = tuple(np.shape(getattr(tree, key)))
+            want = (() if batch is None else (batch,)) + expect(kind)
+            if shape != want:
+                what = {"scalar": "a scalar", "joint": "one value per joint"}.get(kind, f"{kind} values")
+                lead = "" if batch is None else f", behind a batch axis of {batch} realizations, one per key"
+                raise ValueError(f"Params.{group}.{key}: shape {shape}, expected {want} ({what}{lead})")

@@ -19,6 +19,7 @@ import numpy as np
 from . import closed_loop as cl
 from . import io
 from .config import Config, default_config
+from .params import check_shapes
 
 __all__ = ["Result", "stack_params", "run_batch", "batch_sharding", "shard_batched", "simulate", "compare",
            "result_metrics", "write_result", "load_result", "TARGET_CHUNK_STEPS"]
@@ -50,6 +51,8 @@ class Result:
 
 def stack_params(params_list):
     """Stack Params pytrees along a new leading (realization) axis."""
+    if not params_list:
+        raise ValueError("stack_params: no Params to stack (the list is empty)")
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *params_list)
 
 
@@ -162,6 +165,7 @@ def run_batch(params_b, cfg: cl.SimConfig, keys, progress: bool | str = False,
     split over them (``_spread``).
     """
     batch = int(jax.tree_util.tree_leaves(keys)[0].shape[0])
+    check_shapes(params_b, cfg.n_joints, batch=batch)
     (params_b, keys), sharding = _spread((params_b, keys), batch)
     n_blocks = cfg.n_steps // cfg.record_every
     per_call = _chunk_blocks(n_blocks, cfg.record_every, chunk_steps) if n_blocks else 0

@@ -700,3 +700,36 @@ def test_fail_step_is_the_index_of_the_first_broken_state_and_that_state_is_reje
     # ... and the carried state is still the last healthy one, bitwise
     for a, b in zip(jax.tree_util.tree_leaves(c.x), jax.tree_util.tree_leaves(prev.x)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def _with_leaf(p, group, key, value):
+    return dataclasses.replace(p, **{group: dataclasses.replace(getattr(p, group), **{key: value})})
+
+
+@pytest.mark.parametrize("group, key, value, needle", [
+    ("plant", "Aa", jnp.ones(3), r"Params\.plant\.Aa: shape \(3,\), expected \(2,\) \(one value per joint\)"),
+    ("nominal", "kq", jnp.ones(1), r"Params\.nominal\.kq: shape \(1,\), expected \(2,\)"),
+    ("gains", "k1", jnp.asarray(80.0), r"Params\.gains\.k1: shape \(\), expected \(2,\)"),
+    ("scenario", "Qd_amp", jnp.ones(3), r"Params\.scenario\.Qd_amp: shape \(3,\), expected \(2,\) \(2 values\)"),
+    ("scenario", "cmd_rate", jnp.ones(2), r"Params\.scenario\.cmd_rate: shape \(2,\), expected \(\) \(a scalar\)"),
+    ("variant", "use_nn", jnp.ones(2), r"Params\.variant\.use_nn: shape \(2,\), expected \(\)"),
+])
+def test_a_leaf_of_another_shape_is_named_at_trace_time(group, key, value, needle):
+    """A leaf of another joint count (or a scalar where the schema has one per joint) is
+    refused by name when the loop is traced -- eagerly, under jit and under vmap alike --
+    instead of broadcasting into the step or failing there as an anonymous TypeError."""
+    bad = _with_leaf(P1, group, key, value)
+    for call in (lambda: cl.init_carry(bad, SHORT, jax.random.PRNGKey(0)),
+                 lambda: jax.jit(lambda p: cl.run(p, SHORT, jax.random.PRNGKey(0)))(bad),
+                 lambda: jax.vmap(lambda p: cl.init_carry(p, SHORT, jax.random.PRNGKey(0)))(hj.stack_params([bad]))):
+        with pytest.raises(ValueError, match=needle):
+            call()
+
+
+def test_every_configured_arm_passes_its_own_shape_check_and_not_another_arms():
+    from hydrojax.params import check_shapes
+    one = hj.default_config("one_link")
+    check_shapes(one.params("C1"), 1)
+    check_shapes(P1, 2)
+    with pytest.raises(ValueError, match=r"Params\.plant\.Aa: shape \(1,\), expected \(2,\)"):
+        check_shapes(one.params("C1"), 2)

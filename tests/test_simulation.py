@@ -370,3 +370,12 @@ def test_result_metrics_reads_the_health_of_the_realization_asked_for():
     assert [x["finite"] for x in m] == [True, False, True]
     assert [x["fail_reason"] for x in m] == ["ok", cl.FAIL_REASONS[2], "ok"]
     assert m[1]["fail_time"] == pytest.approx(57 * SHORT.dt) and m[0]["fail_time"] is None is m[2]["fail_time"]
+
+
+def test_run_batch_names_a_leaf_whose_batch_axis_is_not_the_number_of_keys():
+    pb = hj.stack_params([SHORT_CFG.params("C1")] * 2)
+    with pytest.raises(ValueError, match=r"Params\.plant\.g: shape \(2,\), expected \(3,\) "
+                                         r"\(a scalar, behind a batch axis of 3 realizations, one per key\)"):
+        hj.run_batch(pb, SHORT, _keys(0, 1, 2))
+    with pytest.raises(ValueError, match="stack_params: no Params to stack"):
+        hj.stack_params([])
