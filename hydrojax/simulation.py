@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
-from typing import Callable, Optional, Sequence
+from typing import Callable, Mapping, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -18,7 +18,7 @@ import numpy as np
 
 from . import closed_loop as cl
 from . import io
-from .config import Config, default_config
+from .config import Config
 from .params import check_shapes
 
 __all__ = ["Result", "stack_params", "run_batch", "batch_sharding", "shard_batched", "simulate", "compare",
@@ -227,10 +227,16 @@ def result_metrics(res: cl.RunResult, cfg: cl.SimConfig, i: Optional[int] = None
 
 
 def _resolve(config, seed, sim):
-    cfg = default_config() if config is None else config
-    if isinstance(cfg, (str, Path)):
-        from .config import load_config
-        cfg = load_config(cfg)
+    from .config import load_config
+    if config is None or isinstance(config, Mapping):
+        cfg = load_config(overrides=config)  # checked key by key, as a TOML file would be
+    elif isinstance(config, (str, Path)):
+        cfg = load_config(config)
+    elif isinstance(config, Config):
+        cfg = config
+    else:
+        raise TypeError(f"config: expected a Config, the path of a TOML file, a mapping of TOML tables "
+                        f"({{'gains': {{'k1': [90, 500]}}}}) or None; got {type(config).__name__}")
     if seed is not None:  # validated as [sim] seed: a whole number in [0, 2^31)
         sim = dict(sim, seed=seed)
     cfg = cfg.with_sim(**sim) if sim else cfg
@@ -238,11 +244,12 @@ def _resolve(config, seed, sim):
     return cfg
 
 
-def compare(config: Config | str | None = None, controllers: Sequence[str] = ("C1", "C2", "C3"),
+def compare(config: Config | str | Mapping | None = None, controllers: Sequence[str] = ("C1", "C2", "C3"),
             seed: Optional[int] = None, progress: bool = False, **sim) -> dict[str, Result]:
     """Run several controllers on the same scenario and the same noise draw, in one batch.
 
-    config: a Config, the path of a TOML file (``load_config``), or None (MODEL.md's defaults).
+    config: a Config, the path of a TOML file (``load_config``), a mapping of TOML tables
+        over MODEL.md's defaults (``{"gains": {"k1": [90, 500]}}``), or None (the defaults).
     controllers: names among "C1", "C2", "C3" (or one string "C1,C3").
     seed: the noise seed, overriding ``[sim] seed``.
     progress: show a progress bar.
@@ -266,7 +273,7 @@ def compare(config: Config | str | None = None, controllers: Sequence[str] = ("C
     return out
 
 
-def simulate(config: Config | str | None = None, controller: Optional[str] = None,
+def simulate(config: Config | str | Mapping | None = None, controller: Optional[str] = None,
              seed: Optional[int] = None, progress: bool = False, **sim) -> Result:
     """Simulate one controller (default: the config's [sim] controller) on one realization.
 

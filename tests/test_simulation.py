@@ -379,3 +379,25 @@ def test_run_batch_names_a_leaf_whose_batch_axis_is_not_the_number_of_keys():
         hj.run_batch(pb, SHORT, _keys(0, 1, 2))
     with pytest.raises(ValueError, match="stack_params: no Params to stack"):
         hj.stack_params([])
+
+
+def test_config_given_as_a_mapping_of_toml_tables_is_checked_and_run_as_that_config(monkeypatch):
+    """hj.simulate({"gains": {...}}) is load_config(overrides=...): the same Config (so the
+    same params and the same compiled program), a misspelt key refused by name, and a
+    wrong type a TypeError that says what config may be (it was an AttributeError)."""
+    from hydrojax import simulation
+    seen = {}
+
+    def compare(c, controllers, *a, **k):
+        seen["cfg"] = c
+        return {controllers[0]: None}
+
+    monkeypatch.setattr(simulation, "compare", compare)
+    table = {"gains": {"k1": [90.0, 500.0]}, "sim": {"duration": 0.02, "record_every": 10}}
+    hj.simulate(table, "C1")
+    assert seen["cfg"].to_toml() == hj.load_config(overrides=table).with_sim(controller="C1").to_toml()
+    np.testing.assert_array_equal(seen["cfg"].gains["k1"], [90.0, 500.0])
+    with pytest.raises(hj.ConfigError, match=r"unknown key \[gains\] k9"):
+        hj.simulate({"gains": {"k9": 1.0}})
+    with pytest.raises(TypeError, match="config: expected a Config, the path of a TOML file, a mapping"):
+        hj.simulate(42)
