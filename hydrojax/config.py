@@ -462,6 +462,20 @@ def _validate(cfg: Config) -> None:
                     f"use dt <= {limit / float(np.max(g[key])):.3g} s or a smaller {key}")
 
 
+def as_config(config: "Config | str | Path | Mapping | None") -> "Config":
+    """The Config that ``config`` names: a Config as it is, the path of a TOML file,
+    a mapping of TOML tables over MODEL.md's defaults (``{"gains": {"k1": [90, 500]}}``,
+    checked key by key as a file would be), or None (the defaults)."""
+    if isinstance(config, Config):
+        return config
+    if config is None or isinstance(config, Mapping):
+        return load_config(overrides=config)
+    if isinstance(config, (str, Path)):
+        return load_config(config)
+    raise TypeError(f"config: expected a Config, the path of a TOML file, a mapping of TOML tables "
+                    f"({{'gains': {{'k1': [90, 500]}}}}) or None; got {type(config).__name__}")
+
+
 def load_config(path: str | Path | None = None, overrides: Mapping[str, Mapping[str, Any]] | None = None,
                 base: Config | None = None) -> Config:
     """Defaults, then the TOML file at ``path``, then ``overrides`` (same layout)."""

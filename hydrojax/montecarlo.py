@@ -207,13 +207,8 @@ def _chunking(n_steps: int) -> tuple[int, int]:
 
 
 def _resolve_config(config, duration, dtype, seed):
-    from .config import Config, default_config, load_config
-    if config is None:
-        cfg = default_config()
-    elif isinstance(config, Config):
-        cfg = config
-    else:
-        cfg = load_config(config)
+    from .config import as_config
+    cfg = as_config(config)
     sim = {}
     if duration is not None:
         sim["duration"] = float(duration)
@@ -339,8 +334,8 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
           after_block: Optional[Callable[[int], None]] = None) -> SweepResult:
     """Run a Monte Carlo sweep (see the module docstring).
 
-    config: Config, TOML path or None (defaults); distribution: packaged name,
-    TOML path, table or Distribution; controllers: names or "C1,C2"; n:
+    config: Config, TOML path, mapping of TOML tables or None (``config.as_config``);
+    distribution: packaged name, TOML path, table or Distribution; controllers: names or "C1,C2"; n:
     realizations; seed: default the config's [sim] seed; block: realizations
     per block over all devices (at most n, rounded up to a multiple of
     the device count); out: DIR for files (None: nothing written, no resume);

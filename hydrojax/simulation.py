@@ -18,7 +18,7 @@ import numpy as np
 
 from . import closed_loop as cl
 from . import io
-from .config import Config
+from .config import Config, as_config
 from .params import check_shapes
 
 __all__ = ["Result", "stack_params", "run_batch", "batch_sharding", "shard_batched", "simulate", "compare",
@@ -227,16 +227,7 @@ def result_metrics(res: cl.RunResult, cfg: cl.SimConfig, i: Optional[int] = None
 
 
 def _resolve(config, seed, sim):
-    from .config import load_config
-    if config is None or isinstance(config, Mapping):
-        cfg = load_config(overrides=config)  # checked key by key, as a TOML file would be
-    elif isinstance(config, (str, Path)):
-        cfg = load_config(config)
-    elif isinstance(config, Config):
-        cfg = config
-    else:
-        raise TypeError(f"config: expected a Config, the path of a TOML file, a mapping of TOML tables "
-                        f"({{'gains': {{'k1': [90, 500]}}}}) or None; got {type(config).__name__}")
+    cfg = as_config(config)
     if seed is not None:  # validated as [sim] seed: a whole number in [0, 2^31)
         sim = dict(sim, seed=seed)
     cfg = cfg.with_sim(**sim) if sim else cfg

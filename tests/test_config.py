@@ -556,3 +556,21 @@ def test_float32_keeps_the_values_it_can_hold():
     cfg = hj.load_config(overrides={"sim": {"dtype": "float32"}, "plant": {"beta": 3e38, "Ctl": 0.0},
                                     "scenario": {"Qe2_coef": [8e-6, 1e-40, 3.5e-9]}})
     assert cfg.sim["dtype"] == "float32"  # an "any" or ">= 0" value may be tiny or 0
+
+
+def test_as_config_takes_a_config_a_path_a_mapping_or_none_and_refuses_anything_else(tmp_path):
+    """What simulate, compare and montecarlo.sweep accept as config, from one function."""
+    from hydrojax.config import as_config
+    cfg = hj.default_config().with_values({"gains": {"k1": [90.0, 500.0]}})
+    assert as_config(cfg) is cfg
+    path = tmp_path / "c.toml"
+    path.write_text(cfg.to_toml())
+    table = {"gains": {"k1": [90.0, 500.0]}}
+    for given in (str(path), path, table):
+        assert as_config(given).to_toml() == cfg.to_toml()
+    assert as_config(None).to_toml() == hj.default_config().to_toml()
+    with pytest.raises(hj.ConfigError, match=r"unknown key \[gains\] k9"):
+        as_config({"gains": {"k9": 1.0}})
+    with pytest.raises(TypeError, match="config: expected a Config, the path of a TOML file, a mapping of TOML "
+                                        r"tables .* or None; got list"):
+        as_config([("gains", {})])
