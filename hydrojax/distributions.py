@@ -428,6 +428,9 @@ def load_distribution(source: "str | Path | Mapping | Distribution" = "robustnes
         dist = source
     elif isinstance(source, Mapping):
         dist = parse_distribution(source, n)
+    elif not isinstance(source, (str, Path)):
+        raise TypeError(f"distribution: expected a packaged name, the path of a TOML file, a mapping of "
+                        f"TOML tables or a Distribution; got {type(source).__name__}")
     else:
         p = Path(source)
         if not p.is_file():

@@ -225,6 +225,13 @@ def _whole(v) -> bool:
     return is_number(v) and math.isfinite(v) and float(v).is_integer()
 
 
+def _check_every(name: str, every) -> None:
+    """A record interval: None (automatic) or a whole number of steps >= 1."""
+    if every is not None and (not _whole(every) or every < 1):
+        from .config import ConfigError
+        raise ConfigError(f"{name} {every!r}: expected a whole number >= 1")
+
+
 def _check_pins(pin, dist, n):
     from .config import ConfigError
     out = {}
@@ -362,8 +369,7 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
                           "keyed by (seed, i) with i a uint32)")
     if not _whole(block) or block < 1:
         raise ConfigError(f"--block {block!r}: expected a whole number >= 1")
-    if trace_every is not None and (not _whole(trace_every) or trace_every < 1):
-        raise ConfigError(f"trace_every {trace_every!r}: expected a whole number >= 1")
+    _check_every("trace_every", trace_every)
     n, block = int(n), int(block)
     pins = _check_pins(pin, dist, n)
     # last: the initial-state check evaluates the plant (JAX ops, compiled on first use), so
@@ -585,6 +591,7 @@ def resimulate(res: "SweepResult", controller: str, indices, record_every: Optio
         raise ValueError("resimulate: no realization given")
     if idx.min() < 0 or idx.max() >= res.n:
         raise ValueError(f"resimulate: realization indices must lie in 0..{res.n - 1}")
+    _check_every("resimulate: record_every", record_every)  # 0 ran as 1, 2.5 as 2
     note = _numerics_note(res)
     if note:
         import warnings

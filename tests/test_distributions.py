@@ -114,6 +114,9 @@ def test_errors_from_files_and_names(tmp_path):
         dd.load_distribution(bad)
     bad.write_text('[distribution]\nname = "mine"\n')
     assert dd.load_distribution(bad).name == "mine"
+    with pytest.raises(TypeError, match="distribution: expected a packaged name, the path of a TOML file, "
+                                        "a mapping of TOML tables or a Distribution; got int"):
+        dd.load_distribution(3)  # was "expected str, bytes or os.PathLike object, not int"
 
 
 def test_per_joint_count_follows_the_arm():

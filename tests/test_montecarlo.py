@@ -17,7 +17,7 @@ from types import SimpleNamespace as NS
 import numpy as np
 import pytest
 
-from hydrojax import montecarlo as mc
+from hydrojax import ConfigError, montecarlo as mc
 
 N, DURATION, PINNED, OVER = 10, 0.02, 3, 7
 OVER_CENTRE = "link over centre (actuator moment arm H(q) <= 0)"  # the core's FAIL_REASONS[5]
@@ -344,7 +344,6 @@ def test_input_errors_are_raised_before_compiling(monkeypatch):
     """Every input error is raised before anything is compiled, also before the initial-state
     check, which runs the plant through JAX (27 ops compiled on first use, 2-4 s on 2 cores);
     a seed, n, block or trace_every that is not a whole number is refused, never truncated."""
-    from hydrojax import ConfigError
     from hydrojax.config import Config
 
     def boom(*a, **k):
@@ -467,6 +466,9 @@ def test_load_sweep_restores_the_pins_and_resimulate_refuses_indices_outside(tmp
     for bad in ([4], [0, 4], [-1]):
         with pytest.raises(ValueError, match=r"indices must lie in 0\.\.3"):
             mc.resimulate(back, "C1", bad)
+    for every in (0, 2.5, float("nan"), True):  # 0 had run as 1 and 2.5 as 2, silently
+        with pytest.raises(ConfigError, match=rf"resimulate: record_every {every!r}: expected a whole number >= 1"):
+            mc.resimulate(back, "C1", [0], record_every=every)
     # the numerics the sweep ran under come back with it; a process under others is told that a
     # re-simulation agrees to rounding only
     from hydrojax import host
