@@ -311,3 +311,21 @@ def test_a_run_without_baselines_says_so_instead_of_an_empty_table(scripted, tmp
     assert "no baseline ran (`[baseline] methods = []`)" in budget
     assert "| baseline |" not in budget and "got the same" not in budget
     assert "random" not in s.seen and "cem" not in s.seen
+
+
+def test_build_and_tune_take_what_simulate_takes_as_config_and_refuse_a_plain_dict_as_tcfg(tmp_path):
+    """A dict where the TuningConfig goes was a KeyError deep inside build; it is a TypeError
+    naming load_tuning, raised before tune touches --out.  cfg may be a mapping of TOML
+    tables (as hydrojax.simulate's), checked key by key."""
+    from tuning import build, tune
+    tcfg = load_tuning(preset="quick")
+    table = {"gains": {"k1": [90.0, 500.0]}}
+    cfg, same = tr._inputs(table, tcfg)
+    assert same is tcfg and cfg.to_toml() == hj.load_config(overrides=table).to_toml()
+    for call in (lambda: build(hj.default_config(), {"tuning": {}}),
+                 lambda: tune(hj.default_config(), dict(tcfg.table), tmp_path / "out")):
+        with pytest.raises(TypeError, match=r"tcfg: expected a TuningConfig \(tuning\.load_tuning"):
+            call()
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(hj.ConfigError, match=r"unknown key \[gains\] k9"):
+        build({"gains": {"k9": 1.0}}, tcfg)

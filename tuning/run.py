@@ -34,7 +34,7 @@ import jax
 import numpy as np
 
 from hydrojax import io
-from hydrojax.config import Config, ConfigError
+from hydrojax.config import Config, ConfigError, as_config
 
 from . import baselines as bl
 from . import evaluate as ev
@@ -141,8 +141,21 @@ def check_resumable(path: Path, cfg: Config, tcfg: TuningConfig) -> None:
                       + (f" ({shown}{more})" if shown else "") + "; use a fresh --out or drop --resume")
 
 
+def _inputs(cfg, tcfg) -> tuple[Config, TuningConfig]:
+    """cfg as ``hydrojax.simulate`` takes it (Config, TOML path, mapping of tables, None);
+    tcfg a TuningConfig (a plain dict would fail deep inside with a KeyError)."""
+    if not isinstance(tcfg, TuningConfig):
+        raise TypeError(f"tcfg: expected a TuningConfig (tuning.load_tuning(path, overrides, preset)); "
+                        f"got {type(tcfg).__name__}")
+    return as_config(cfg), tcfg
+
+
 def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> TuneContext:
-    """Validate everything, draw the validation set and measure the reference scales."""
+    """Validate everything, draw the validation set and measure the reference scales.
+
+    cfg: a Config, TOML path, mapping of TOML tables or None (``hydrojax.config.as_config``);
+    tcfg: a TuningConfig (``load_tuning``)."""
+    cfg, tcfg = _inputs(cfg, tcfg)
     t = tcfg["tuning"]
     dist = t["distribution"]
     cfg_t, backend = _training_config(cfg, tcfg)
@@ -336,14 +349,15 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
          log: Optional[Callable] = None, command: Optional[str] = None) -> dict:
     """The full run, writing the files of the module docstring into ``out_dir``.
 
-    cfg: the simulation Config whose scenario is tuned (``--config``); tcfg: the
-    tuning config (``load_tuning``).  resume: continue from ``out_dir``'s checkpoint
+    cfg: the simulation Config whose scenario is tuned (``--config``; or what
+    ``build`` takes); tcfg: the tuning config (``load_tuning``).  resume: continue from ``out_dir``'s checkpoint
     (refused, before anything is compiled, if it was made by another setup) and end
     with the uninterrupted run's result.  progress: the training's progress bar.
     log: called with one line of text per stage (the command prints them).
     command: the command line recorded in the files' headers (None from Python).
     Returns summary.json's content.
     """
+    cfg, tcfg = _inputs(cfg, tcfg)
     out = io.check_out_dir(out_dir, command="tune")
     if resume:  # a checkpoint of another setup is refused before anything is drawn or compiled
         check_resumable(out / CHECKPOINT_NAME, cfg, tcfg)
