@@ -226,6 +226,21 @@ def test_convergence_order_is_at_least_two():
 
 
 @pytest.mark.slow
+def test_20s_metrics_at_half_the_step(ref):
+    """README (Time step): at dt / 2 (noise off) the four 20 s tracking metrics of every
+    controller are within 3e-4 relative of the golden ones at dt = 1e-4 (measured: 1.2e-4
+    at most, C2's link-2 rms; dt against dt / 4 at most 7.2e-5), so they are the model's,
+    not the step's. The step did change them (by more than 1e-7): the clips after each
+    step (pressure limits, esat, Proj) make the error first order in dt."""
+    out = hj.compare(hj.default_config(), noise=False, dt=5e-5, record_every=2000)
+    for c in CONTROLLERS:
+        m = out[c].metrics
+        got = np.array(m["rms_e1_late"] + m["max_abs_e1_after_2s"])
+        rel = np.abs(got / ref[f"{c}_metrics_20s"] - 1)
+        assert 1e-7 < rel.max() < 3e-4, (c, rel)
+
+
+@pytest.mark.slow
 def test_20s_metrics(ref):
     """README: the four 20 s metrics (rms over t >= 10 s, max |e1| over t >= 2 s, per link)
     within 1e-4 relative, for all three controllers (one batched run, ~1 min)."""
