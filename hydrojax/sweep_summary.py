@@ -3,7 +3,8 @@
 ``SweepResult`` carries one sweep's per-realization draws and metrics;
 ``summarize`` reduces one controller's metrics to the statistics of
 summary.json (numpy's mean, std and linear percentiles over the healthy
-realizations, worst values and failure rates); ``sensitivity`` ranks the
+realizations, worst values and failure rates, with 95 % intervals for the
+mean, the median, p95 and the failure rate); ``sensitivity`` ranks the
 perturbed values by Spearman correlation with each metric; ``write_files``
 writes realizations.npz/.csv, summary.json/.md and the sweep's definition.
 Everything here is host numpy: the engine is ``hydrojax.montecarlo``.
@@ -12,7 +13,9 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import io as _io
+import math
 from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence
 
@@ -28,6 +31,8 @@ __all__ = ["METRICS", "JOINT_METRICS", "STATS", "UNITS", "SweepResult", "summari
 METRICS = ("rms_e1", "rms_e1_late", "max_abs_e1_after_2s", "sat_fraction", "max_abs_tau", "p_min", "p_max")
 JOINT_METRICS = METRICS[:5]
 STATS = ("mean", "std", "p5", "p50", "p95", "p99", "worst")
+CONFIDENCE = 0.95  # of every interval in summary.json
+_Z = 1.959963984540054  # the standard normal's (1 + CONFIDENCE) / 2 quantile
 _LOWER_IS_WORSE = ("p_min",)  # every other metric is worse when larger
 
 
@@ -87,13 +92,75 @@ def _none_if_nan(a):
     return [None if not np.isfinite(v) else float(v) for v in a]
 
 
+@functools.lru_cache(maxsize=64)
+def _binom_cdf(k: int, q: float) -> np.ndarray:
+    """P(B <= i) for i = 0..k, B ~ Binomial(k, q), 0 < q < 1 (the pmf in log space, with
+    log i! as a cumulative sum: no overflow, no Python loop over k)."""
+    i = np.arange(k + 1)
+    log_fact = np.concatenate([[0.0], np.cumsum(np.log(np.arange(1, k + 1)))])
+    logpmf = log_fact[k] - log_fact - log_fact[::-1] + i * math.log(q) + (k - i) * math.log1p(-q)
+    pmf = np.exp(logpmf - logpmf.max())
+    return np.cumsum(pmf) / pmf.sum()
+
+
+def quantile_interval(x: np.ndarray, q: float):
+    """A distribution-free 95 % confidence interval for the q-quantile of the law
+    the rows of ``x`` (k, ...) are a sample of: order statistics x_(l) <= x_(u) with
+    P(x_(l) <= quantile <= x_(u)) >= 0.95 whatever the (continuous) law: the count of
+    samples below the quantile is Binomial(k, q).  Returns (lo, hi) arrays of x's trailing
+    shape, NaN where k is too small for that side (p95's upper end needs k >= 72)."""
+    x = np.sort(np.asarray(x, float), axis=0)
+    k = x.shape[0]
+    nan = np.full(x.shape[1:], np.nan)
+    if k == 0:
+        return nan, nan
+    cdf = _binom_cdf(k, q)  # cdf[i] = P(B <= i)
+    a = (1.0 - CONFIDENCE) / 2.0
+    # lower end x_(l) (1-based): the largest l with P(B <= l - 1) <= a; upper end x_(u):
+    # the smallest u with P(B <= u - 1) >= 1 - a
+    below = np.flatnonzero(cdf <= a)
+    above = np.flatnonzero(cdf >= 1.0 - a)
+    lo = x[below[-1]] if below.size else nan  # l - 1 = below[-1], 0-based index l - 1
+    hi = x[above[0]] if above.size and above[0] < k else nan
+    return lo, hi
+
+
+def wilson_interval(failed: int, n: int) -> tuple[float, float]:
+    """Wilson's 95 % score interval for a rate of ``failed`` in ``n`` (not the normal
+    approximation's, which collapses to [0, 0] when nothing failed)."""
+    if n == 0:
+        return (math.nan, math.nan)
+    p, z2 = failed / n, _Z * _Z
+    d = 1.0 + z2 / n
+    mid = (p + z2 / (2 * n)) / d
+    half = _Z * math.sqrt(p * (1.0 - p) / n + z2 / (4.0 * n * n)) / d
+    # the ends are exactly 0 and 1 when none or all failed (not -+ a rounding error away)
+    return (0.0 if failed == 0 else mid - half, 1.0 if failed == n else mid + half)
+
+
+def _intervals(x: np.ndarray) -> dict:
+    """mean_ci, p50_ci, p95_ci of the healthy sample x (k, ...) as summary.json holds them."""
+    k = x.shape[0]
+    nan = np.full(x.shape[1:], np.nan)
+    half = _Z * np.std(x, axis=0, ddof=1) / math.sqrt(k) if k >= 2 else nan
+    mean = np.mean(x, axis=0) if k else nan
+    out = {"mean_ci": (mean - half, mean + half)}
+    for q in (50, 95):
+        out[f"p{q}_ci"] = quantile_interval(x, q / 100)
+    return {key: {"lo": _none_if_nan(lo), "hi": _none_if_nan(hi)} for key, (lo, hi) in out.items()}
+
+
 def summarize(metrics: Mapping[str, np.ndarray], finite: np.ndarray, fail_reason=None,
               capacity_ratio=None) -> dict:
     """Statistics of one controller's per-realization metrics over its healthy realizations.
 
     For each metric: mean, std (numpy's, ddof = 0), p5, p50, p95, p99
     (numpy's linear percentiles), worst (max; min for p_min) and worst_index
-    (realization), per joint for per-joint metrics; then failure_rate, n,
+    (realization), per joint for per-joint metrics, and the uncertainty of these
+    estimates as 95 % intervals: mean_ci (mean -+ 1.96 x the standard error
+    std_ddof1 / sqrt(k)), p50_ci and p95_ci (distribution-free, from order
+    statistics: ``quantile_interval``), each {"lo": ..., "hi": ...} (None where k
+    is too small); then failure_rate with failure_rate_ci (Wilson), n,
     n_failed and the failures by reason; with ``capacity_ratio`` (n, joints)
     also ``beyond_capacity_rate`` (a joint's ratio > 1, or NaN: ``capacity.beyond_capacity``) and
     ``within_capacity``: n and rms_e1_late mean, p50, p95 over the healthy
@@ -120,8 +187,10 @@ def summarize(metrics: Mapping[str, np.ndarray], finite: np.ndarray, fail_reason
                 st[s] = np.full(shape, np.nan)
             st["worst_index"] = np.full(shape, -1)
         out[name] = {k: (_none_if_nan(v) if k != "worst_index" else np.asarray(v).tolist()) for k, v in st.items()}
+        out[name].update(_intervals(x))
     n_failed = n - int(ok.size)
     out["failure_rate"] = n_failed / n if n else 0.0
+    out["failure_rate_ci"] = dict(zip(("lo", "hi"), _none_if_nan(wilson_interval(n_failed, n))))
     out["n"] = n
     out["n_failed"] = n_failed
     if fail_reason is not None:
@@ -240,6 +309,15 @@ def fmt(v, digits=4):
     return f"{v:.{digits}g}"
 
 
+def _interval(ci: Mapping, digits=4) -> str:
+    """[lo, hi] per joint ("[a, b]; [c, d]"), an open side as "..": summary.json's *_ci."""
+    lo, hi = ci["lo"], ci["hi"]
+    if not isinstance(lo, list):
+        lo, hi = [lo], [hi]
+    return "; ".join(f"[{'..' if a is None else fmt(a, digits)}, {'..' if b is None else fmt(b, digits)}]"
+                     for a, b in zip(lo, hi))
+
+
 def _joints(res: SweepResult) -> str:
     return ", ".join(f"joint {j + 1}" for j in range(res.config.n_joints))
 
@@ -259,11 +337,13 @@ def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[s
              "Regenerate (bitwise" + (", any block size or device count" if shape_independent(res.numerics) else
                                       _same_devices(res)) + "):", "",
              "    " + (command or regenerate_command(res)), ""]
-    lines += ["## Failure rate", "", "| controller | failure rate | failed | reasons |", "|---|---|---|---|"]
+    lines += ["## Failure rate", "", "| controller | failure rate | 95 % interval (Wilson) | failed | reasons |",
+              "|---|---|---|---|---|"]
     for c in res.controllers:
         s = res.summary[c]
         why = ", ".join(f"{k}: {v}" for k, v in s.get("failures", {}).items()) or "-"
-        lines.append(f"| {c} | {s['failure_rate']:.4g} | {s['n_failed']} / {s['n']} | {why} |")
+        lines.append(f"| {c} | {s['failure_rate']:.4g} | {_interval(s['failure_rate_ci'])} | "
+                     f"{s['n_failed']} / {s['n']} | {why} |")
     if res.capacity_ratio is not None:
         first = res.summary[res.controllers[0]]
         lines += ["", "## Force capacity", "",
@@ -284,6 +364,12 @@ def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[s
             st = s[m]
             lines.append(f"| {m} | {UNITS[m]} | " + " | ".join(fmt(st[k]) for k in STATS)
                          + f" | {', '.join(str(int(i)) for i in np.atleast_1d(st['worst_index']))} |")
+        lines += ["", "95 % intervals of these estimates (the mean's from its standard error, the "
+                  "percentiles' distribution-free from order statistics; \"..\" where too few "
+                  "realizations bound that side):", "", "| metric | mean | p50 | p95 |", "|---|---|---|---|"]
+        for m in METRICS:
+            st = s[m]
+            lines.append(f"| {m} | " + " | ".join(_interval(st[f"{k}_ci"]) for k in ("mean", "p50", "p95")) + " |")
         sens = s["sensitivity"]["rms_e1_late"]
         ranked = sorted(((k, v) for k, v in sens.items()),
                         key=lambda kv: -max((abs(x) for x in np.atleast_1d(kv[1]) if x is not None), default=0))

@@ -47,7 +47,42 @@ def test_summarize_handles_all_failed_and_reasons():
     s = ss.summarize(metrics, np.zeros(3, bool), np.array(["runaway joint rate"] * 3))
     assert s["failure_rate"] == 1.0 and s["failures"] == {"runaway joint rate": 3}
     assert s["rms_e1_late"]["mean"] == [None, None] and s["p_min"]["worst"] is None
+    assert s["rms_e1_late"]["mean_ci"] == {"lo": [None, None], "hi": [None, None]}
+    assert s["p_min"]["p95_ci"] == {"lo": None, "hi": None} and s["failure_rate_ci"]["hi"] == 1.0
     json.dumps(s, allow_nan=False)
+
+
+def test_quantile_intervals_are_the_order_statistics_a_binomial_count_gives():
+    """The distribution-free 95 % intervals: the median of 100 between the 40th and 61st
+    values (the textbook ranks), p95 of 1000 between the 936th and 964th, p95's upper end
+    open below 72 realizations (0.95^71 > 0.025); and they cover: over 2000 samples of
+    an exponential law each interval holds the true quantile at least 95 % of the time."""
+    x = np.arange(100.0)[::-1]  # any order
+    assert ss.quantile_interval(x, 0.5) == (39.0, 60.0)
+    assert ss.quantile_interval(np.arange(1000.0), 0.95) == (935.0, 963.0)
+    lo, hi = ss.quantile_interval(np.arange(71.0), 0.95)
+    assert lo == 62.0 and np.isnan(hi)
+    assert ss.quantile_interval(np.arange(72.0), 0.95) == (63.0, 71.0)
+    two = np.stack([np.arange(100.0), 10 * np.arange(100.0)], axis=1)  # per joint
+    np.testing.assert_array_equal(ss.quantile_interval(two, 0.5), ([39.0, 390.0], [60.0, 600.0]))
+    rng = np.random.default_rng(0)
+    for k, q in ((100, 0.5), (100, 0.95), (1000, 0.95)):
+        xs = rng.exponential(size=(2000, k))
+        true = -np.log1p(-q)
+        ends = [ss.quantile_interval(row, q) for row in xs]
+        cover = np.mean([lo <= true <= hi for lo, hi in ends])
+        assert 0.95 <= cover < 0.99, (k, q, cover)
+
+
+def test_wilson_interval_of_the_failure_rate():
+    """Textbook values: 2 failures in 4 give [0.150, 0.850]; none in n give [0, z^2 / (n + z^2)]
+    exactly (the normal approximation's [0, 0] would claim certainty); all in n, [n / (n + z^2), 1]."""
+    z2 = 1.959963984540054 ** 2
+    np.testing.assert_allclose(ss.wilson_interval(2, 4), (0.15003898915214947, 0.8499610108478506), rtol=1e-12)
+    lo, hi = ss.wilson_interval(0, 100)
+    assert lo == 0.0 and hi == pytest.approx(z2 / (100 + z2), rel=1e-12)
+    lo, hi = ss.wilson_interval(100, 100)
+    assert hi == 1.0 and lo == pytest.approx(100 / (100 + z2), rel=1e-12)
 
 
 def test_summarize_equals_numpy_over_the_healthy_realizations():
@@ -70,7 +105,18 @@ def test_summarize_equals_numpy_over_the_healthy_realizations():
         np.testing.assert_array_equal(s[k]["worst"], worst)
         idx = np.asarray(s[k]["worst_index"])
         np.testing.assert_array_equal(m[k][idx, [0, 1]] if x.ndim > 1 else m[k][idx], worst)
+        # 95 % intervals: the mean's from its standard error, the percentiles' from order statistics
+        half = 1.959963984540054 * np.std(x, 0, ddof=1) / np.sqrt(x.shape[0])
+        np.testing.assert_allclose(s[k]["mean_ci"]["lo"], np.mean(x, 0) - half, rtol=1e-14)
+        np.testing.assert_allclose(s[k]["mean_ci"]["hi"], np.mean(x, 0) + half, rtol=1e-14)
+        for q in (50, 95):
+            lo, hi = ss.quantile_interval(x, q / 100)
+            assert s[k][f"p{q}_ci"] == {"lo": ss._none_if_nan(lo), "hi": ss._none_if_nan(hi)}
+        assert all(v is None for v in np.atleast_1d(s[k]["p95_ci"]["hi"]))  # < 72 healthy: p95 open above
+        p50, ci = np.atleast_1d(s[k]["p50"]), s[k]["p50_ci"]
+        assert np.all((np.atleast_1d(ci["lo"]) < p50) & (p50 < np.atleast_1d(ci["hi"])))
     assert s["n"] == n and s["n_failed"] == int((~finite).sum()) and s["failure_rate"] == np.mean(~finite)
+    assert s["failure_rate_ci"] == dict(zip(("lo", "hi"), ss.wilson_interval(s["n_failed"], n)))
     assert s["failures"] == {"non-finite state": int((~finite).sum())}
     within = finite & np.all(ratio <= 1, 1)
     assert s["within_capacity"]["n"] == int(within.sum())
@@ -187,7 +233,7 @@ def test_written_files_hold_each_controllers_columns_the_seed_and_the_pins(tmp_p
     assert info["command"].endswith("--controller C1,C2 --n 4 --seed 11 --no-traces --out NEW_DIR")
     md = (tmp_path / "summary.md").read_text()
     assert info["command"] in md
-    assert "| C2 | 0.5 | 2 / 4 | non-finite state: 2 |" in md
+    assert "| C2 | 0.5 | [0.15, 0.85] | 2 / 4 | non-finite state: 2 |" in md  # Wilson's interval of 2 in 4
     # the worst realization's index as the whole number it is (.4g made 12345 "1.234e+04")
     w = res.summary["C1"]["rms_e1_late"]["worst_index"]
     row = next(line for line in md.split("## C1")[1].splitlines() if line.startswith("| rms_e1_late |"))
