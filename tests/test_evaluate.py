@@ -78,6 +78,36 @@ def test_alive_under_every_gain_set_is_one_set_of_realizations():
     assert "alive under every gain set / Table 2" in rp.results_table(st) and "| 0.25, 0.25 |" in last
 
 
+def test_the_ratio_to_table_2_on_common_realizations_carries_a_paired_bootstrap_interval():
+    """ratio_interval resamples the realizations together: a gain set at exactly 0.25x on
+    every realization has the interval [0.25, 0.25] however spread the realizations are
+    (an unpaired interval would be wide); with realization-to-realization scatter the
+    interval holds the ratio and is the same on every call (fixed seed), and the report
+    prints it beside the ratio; Table 2's own row has none."""
+    rng = np.random.default_rng(6)
+    n = 400
+    rms = rng.lognormal(-8, 1, size=(n, 2))
+    lo, hi = ev.ratio_interval(0.25 * rms, rms)
+    np.testing.assert_allclose(lo, [0.25, 0.25], rtol=1e-12)
+    np.testing.assert_allclose(hi, [0.25, 0.25], rtol=1e-12)
+    noisy = 0.25 * rms * rng.lognormal(0, 0.5, size=(n, 2))
+    lo, hi = ev.ratio_interval(noisy, rms)
+    r = noisy.mean(0) / rms.mean(0)
+    assert np.all((np.array(lo) < r) & (r < np.array(hi))) and (lo, hi) == ev.ratio_interval(noisy, rms)
+    assert np.all(np.isnan(ev.ratio_interval(noisy[:1], rms[:1])))
+    zeros = np.zeros(n, bool)
+    metrics = {"Table 2": {"rms_e1_late": rms, "sat_fraction": np.zeros((n, 2)), "failed": zeros, "lost": zeros},
+               "tuned": {"rms_e1_late": noisy, "sat_fraction": np.zeros((n, 2)), "failed": zeros, "lost": zeros}}
+    common = ev.alive_in_all(metrics)
+    st = {k: ev.statistics(m, None, common, base=metrics["Table 2"]) for k, m in metrics.items()}
+    c = st["tuned"]["rms_e1_late_common"]
+    np.testing.assert_allclose(c["ratio"], r, rtol=1e-14)
+    assert (c["ratio_lo"], c["ratio_hi"]) == (lo, hi)
+    table = rp.results_table(st).splitlines()
+    want = ", ".join(f"{x:.3g} [{a:.3g}, {b:.3g}]" for x, a, b in zip(r, lo, hi))
+    assert f"| {want} |" in table[-1] and "[" not in table[-2].split("|")[-5]  # Table 2's row: no interval
+
+
 def test_tuned_gains_toml_is_a_config_that_reproduces_the_gains(tmp_path):
     cfg = hj.default_config()
     tuned = {"k1": np.array([123.456789012345, 654.321]), "k3": np.array([333.3, 444.4]), "G_W2": np.array(77.7)}

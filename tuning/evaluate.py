@@ -13,7 +13,11 @@ from hydrojax import capacity
 from .objective import unit_refs
 from .problem import Problem
 
-__all__ = ["cast_params", "sweep_metrics", "capacity_ratios", "statistics", "alive_in_all", "trajectories"]
+__all__ = ["cast_params", "sweep_metrics", "capacity_ratios", "statistics", "ratio_interval", "alive_in_all",
+           "trajectories"]
+
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_SEED = 0  # fixed: a report's intervals are a function of its metrics
 
 
 def cast_params(params, dtype):
@@ -48,7 +52,23 @@ def capacity_ratios(problem: Problem, params_all) -> np.ndarray:
                                                   problem.cfg.sim["duration"]))
 
 
-def statistics(m: Mapping[str, np.ndarray], capacity_ratio=None, common=None) -> dict:
+def ratio_interval(x: np.ndarray, x_base: np.ndarray) -> tuple[list, list]:
+    """A 95 % interval for mean(x) / mean(x_base) per joint, x and x_base (k, joints) the
+    same k realizations under two gain sets: the percentile bootstrap with the
+    realizations resampled together (paired, so what the realizations share cancels),
+    BOOTSTRAP_RESAMPLES draws from a fixed seed.  NaN with fewer than 2 realizations."""
+    x, xb = np.asarray(x, float), np.asarray(x_base, float)
+    k = x.shape[0]
+    if k < 2:
+        nan = [float("nan")] * x.shape[1]
+        return nan, nan
+    idx = np.random.default_rng(BOOTSTRAP_SEED).integers(0, k, size=(BOOTSTRAP_RESAMPLES, k))
+    ratios = x[idx].mean(1) / xb[idx].mean(1)  # (resamples, joints)
+    lo, hi = np.percentile(ratios, [2.5, 97.5], axis=0)
+    return lo.tolist(), hi.tolist()
+
+
+def statistics(m: Mapping[str, np.ndarray], capacity_ratio=None, common=None, base=None) -> dict:
     """Statistics of a sweep's metrics.
 
     rms_e1_late: mean, p50, p95, worst per joint over the realizations that did
@@ -63,7 +83,10 @@ def statistics(m: Mapping[str, np.ndarray], capacity_ratio=None, common=None) ->
     with ``common`` (n,) bool (``alive_in_all``: the realizations no compared gain
     set failed) also rms_e1_late_common over those, the same realizations for
     every gain set: gains that keep a hard realization alive add its error to
-    their plain mean, while gains that fail it leave it out of theirs.
+    their plain mean, while gains that fail it leave it out of theirs.  With
+    ``common`` and ``base`` (the metrics of the gain set compared against, Table 2's)
+    rms_e1_late_common also holds ``ratio``, its mean over base's there, and that
+    ratio's 95 % interval ``ratio_lo``, ``ratio_hi`` (``ratio_interval``).
     """
     failed = np.asarray(m["failed"], bool)
     lost = np.asarray(m["lost"], bool) & ~failed
@@ -87,6 +110,11 @@ def statistics(m: Mapping[str, np.ndarray], capacity_ratio=None, common=None) ->
         common = np.asarray(common, bool)
         extra["rms_e1_late_common"] = pct(r_all[common & ~failed])
         extra["n_common"] = int(common.sum())
+        if base is not None:
+            x, xb = r_all[common & ~failed], np.asarray(base["rms_e1_late"])[common & ~failed]
+            c = extra["rms_e1_late_common"]
+            c["ratio"] = (x.mean(0) / xb.mean(0)).tolist() if x.shape[0] else [float("nan")] * r_all.shape[1]
+            c["ratio_lo"], c["ratio_hi"] = ratio_interval(x, xb)
     return {**extra, "rms_e1_late": pct(r_all[~failed]), "rms_e1_late_tracking": pct(r_all[~failed & ~lost]),
             "sat_fraction": {"mean": (s.mean(0) if s.size else np.full(s_all.shape[1], np.nan)).tolist(),
                              "p95": (np.percentile(s, 95, axis=0) if s.size

@@ -152,7 +152,8 @@ def results_table(stats: Mapping[str, dict], base: str = "Table 2") -> str:
     tracking, the lost and failure rates and the mean saturated fraction.  The median
     sits beside the mean because a few realizations can set the mean of a sweep.
     With the statistics' ``rms_e1_late_within_capacity`` and ``rms_e1_late_common``
-    (the realizations no gain set failed), their means and ratios to Table 2's too."""
+    (the realizations no gain set failed), their means and ratios to Table 2's too; the
+    latter with its 95 % interval (``evaluate.ratio_interval``) where the statistics hold one."""
     extra = [(key, label) for key, label in (("rms_e1_late_within_capacity", "within capacity"),
                                              ("rms_e1_late_common", "alive under every gain set"))
              if all(key in s for s in stats.values())]
@@ -168,7 +169,11 @@ def results_table(stats: Mapping[str, dict], base: str = "Table 2") -> str:
         cols = ""
         for key, _ in extra:
             w, wb = np.asarray(s[key]["mean"]), np.asarray(stats[base][key]["mean"])
-            cols += f"{_fmt(w.tolist())} | {_fmt((w / wb).tolist())} | "
+            ratio = _fmt((w / wb).tolist())
+            if "ratio_lo" in s[key] and name != base:  # paired bootstrap: the same realizations
+                ratio = ", ".join(f"{_fmt(r)} [{_fmt(lo)}, {_fmt(hi)}]" for r, lo, hi in
+                                  zip((w / wb).tolist(), s[key]["ratio_lo"], s[key]["ratio_hi"]))
+            cols += f"{_fmt(w.tolist())} | {ratio} | "
         lines.append(f"| {name} | {_fmt(m.tolist())} | {_fmt(r['p50'])} | {_fmt(r['p95'])} | "
                      f"{_fmt((m / b).tolist())} | {_fmt((m50 / b50).tolist())} | "
                      f"{_fmt(s['rms_e1_late_tracking']['mean'])} | {cols}"

@@ -341,7 +341,7 @@ def _stats_and_metrics(ctx, gainsets: dict, n_eval: int, eval_problem, log):
                 f"{ev.statistics(m)['rms_e1_late']['mean']} "
                 f"({time.perf_counter() - t0:.1f} s)")
     common = ev.alive_in_all(metrics)
-    stats = {name: ev.statistics(m, ratio, common) for name, m in metrics.items()}
+    stats = {name: ev.statistics(m, ratio, common, base=metrics["Table 2"]) for name, m in metrics.items()}
     return params_h, keys_h, metrics, stats, ratio
 
 
@@ -532,7 +532,9 @@ def _write_report(path, ctx, res, stats, summary, tuned):
                                  "them); 'alive under every gain set' takes the "
                                  f"{next(iter(stats.values())).get('n_common', 0)} realizations that no gain set "
                                  "below failed, the same for each: the fair reading of the means when one gain "
-                                 "set keeps alive hard realizations another fails.\n\n"
+                                 "set keeps alive hard realizations another fails; its ratio to Table 2 comes "
+                                 "with a 95 % interval [lo, hi] (a paired bootstrap over those realizations: how "
+                                 "closely this many realizations pin the ratio down).\n\n"
                                  + rp.results_table(stats)) if stats else
          "skipped ([evaluation] n = 0)"),
         ("Training", f"{res.iterations_done} iterations of batch {tc['tuning']['batch']} on "
