@@ -14,6 +14,8 @@ from __future__ import annotations
 import math
 from typing import Optional
 
+import numpy as np
+
 from ._pytree import pytree_dataclass
 
 __all__ = ["PlantParams", "ScenarioParams", "Gains", "Variant", "Params", "SCHEMA", "VARIANTS", "check_shapes"]
@@ -275,8 +277,6 @@ def check_shapes(params: Params, n_joints: int, batch: Optional[int] = None) -> 
     time, under ``jit``, ``vmap`` and ``grad`` alike, before anything compiles; a
     leaf of another joint count would otherwise broadcast or fail deep inside the step.
     """
-    import numpy as np
-
     def expect(kind):
         return () if kind == "scalar" else (n_joints,) if kind == "joint" else (kind,)
 
