@@ -265,7 +265,8 @@ def test_the_cdf_keeps_lost_realizations_and_drops_failed_ones(monkeypatch, tmp_
 def test_the_heldout_sweep_draws_the_heldout_stream_and_compares_on_common_realizations(monkeypatch):
     """_stats_and_metrics: n realizations of the held-out seed's stream (not the validation's),
     drawn in the training's problem, swept per gain set in chunks of at most n; each gain set's
-    statistics with the capacity ratios and the realizations no gain set failed."""
+    statistics with the capacity ratios, the realizations no gain set failed and Table 2's
+    metrics as the base of the ratio."""
     from tuning import evaluate as ev
 
     drawn, swept = [], []
@@ -293,7 +294,8 @@ def test_the_heldout_sweep_draws_the_heldout_stream_and_compares_on_common_reali
     assert swept == [("a", 4), ("b", 4)]
     common = np.array([True, False, True, False])  # 1 failed under a, 3 under b
     for name, th in (("Table 2", "a"), ("tuned", "b")):
-        assert stats[name] == ev.statistics(metrics[name], ratio, common)
+        # the ratio on the common realizations, and its interval, are to Table 2's metrics
+        assert stats[name] == ev.statistics(metrics[name], ratio, common, base=metrics["Table 2"])
     assert stats["tuned"]["n_common"] == 2
 
 
