@@ -84,7 +84,7 @@ import numpy as np
 from . import io, sweep_store
 from .host import configure_host, numerics as _numerics, shape_independent
 from .sweep_store import SweepError, fail_reasons
-from .sweep_summary import JOINT_METRICS, METRICS, STATS, SweepResult, sensitivity, summarize, write_files
+from .sweep_summary import JOINT_METRICS, METRICS, STATS, SweepResult, summaries, summarize, write_files
 
 __all__ = ["DEFAULT_BLOCK", "METRICS", "JOINT_METRICS", "STATS", "SweepResult", "SweepError", "configure_host",
            "sweep", "capacity_ratios", "resimulate", "summarize", "load_sweep", "fail_reasons", "write_plots",
@@ -518,15 +518,11 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
 def _assemble(cfg, dist, seed, controllers, n, rec, out_dir, pins=None) -> SweepResult:
     params = {k: rec[f"param_{k}"] for k in dist.names}
     ratio = rec["capacity_ratio"] if "capacity_ratio" in rec else capacity_ratios(cfg, dist, seed, n, pins)
-    metrics, finite, reason, ftime, summary = {}, {}, {}, {}, {}
-    for c in controllers:
-        metrics[c] = {m: rec[f"{c}_{m}"] for m in METRICS}
-        finite[c] = rec[f"{c}_finite"]
-        reason[c] = rec[f"{c}_fail_reason"]
-        ftime[c] = rec[f"{c}_fail_time"]
-        s = summarize(metrics[c], finite[c], reason[c], ratio)
-        s["sensitivity"] = sensitivity(params, metrics[c], finite[c])
-        summary[c] = s
+    metrics = {c: {m: rec[f"{c}_{m}"] for m in METRICS} for c in controllers}
+    finite = {c: rec[f"{c}_finite"] for c in controllers}
+    reason = {c: rec[f"{c}_fail_reason"] for c in controllers}
+    ftime = {c: rec[f"{c}_fail_time"] for c in controllers}
+    summary = summaries(controllers, params, metrics, finite, reason, ratio)
     return SweepResult(controllers=tuple(controllers), n=n, seed=seed, params=params, metrics=metrics,
                        finite=finite, fail_reason=reason, fail_time=ftime, summary=summary, traces=None,
                        config=cfg, distribution=dist, out=out_dir, capacity_ratio=ratio)

@@ -12,7 +12,7 @@ from pathlib import Path
 from . import io
 from .host import configure_host, device_count
 from .montecarlo import DEFAULT_BLOCK, TRACE_EVERY, SweepError, sweep
-from .sweep_summary import fmt
+from .sweep_summary import fmt, fmt_interval
 
 __all__ = ["add_sweep_parser", "sweep_command", "main"]
 
@@ -121,8 +121,13 @@ def sweep_command(args) -> int:
     if res is not None and not args.quiet:
         for c in res.controllers:
             s = res.summary[c]
-            print(f"{c}: rms_e1_late p50 {fmt(s['rms_e1_late']['p50'])} p95 {fmt(s['rms_e1_late']['p95'])} "
-                  f"rad, failure rate {s['failure_rate']:.4g}")
+            line = (f"{c}: rms_e1_late p50 {fmt(s['rms_e1_late']['p50'])} p95 {fmt(s['rms_e1_late']['p95'])} "
+                    f"rad, failure rate {s['failure_rate']:.4g}")
+            if "paired" in s:  # the comparison on common random numbers, which the separate statistics blur
+                r, ref = s["paired"]["rms_e1_late"], s["paired"]["reference"]
+                line += (f"; mean / {ref}'s {fmt(r['ratio'], 3)} (95 % {fmt_interval(r['ratio_ci'], 3)}) "
+                         f"on the {s['paired']['n']} realizations all kept healthy")
+            print(line)
         print(f"wrote {args.out}/summary.md")
     return 0
 

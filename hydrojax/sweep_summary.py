@@ -4,7 +4,10 @@
 ``summarize`` reduces one controller's metrics to the statistics of
 summary.json (numpy's mean, std and linear percentiles over the healthy
 realizations, worst values and failure rates, with 95 % intervals for the
-mean, the median, p95 and the failure rate); ``sensitivity`` ranks the
+mean, the median, p95 and the failure rate); ``paired`` compares each
+controller with the first on the realizations every one kept healthy (common
+random numbers: ratio of means with a paired bootstrap interval, share of
+realizations lower); ``sensitivity`` ranks the
 perturbed values by Spearman correlation with each metric; ``write_files``
 writes realizations.npz/.csv, summary.json/.md and the sweep's definition.
 Everything here is host numpy: the engine is ``hydrojax.montecarlo``.
@@ -25,7 +28,8 @@ from . import io
 from .capacity import beyond_capacity
 from .host import fma_allowed, shape_independent
 
-__all__ = ["METRICS", "JOINT_METRICS", "STATS", "UNITS", "SweepResult", "summarize", "sensitivity",
+__all__ = ["METRICS", "JOINT_METRICS", "STATS", "UNITS", "SweepResult", "summarize", "summaries", "paired",
+           "sensitivity", "quantile_interval", "wilson_interval", "paired_ratio_interval", "fmt", "fmt_interval",
            "realization_arrays", "summary_md", "write_files"]
 
 METRICS = ("rms_e1", "rms_e1_late", "max_abs_e1_after_2s", "sat_fraction", "max_abs_tau", "p_min", "p_max")
@@ -34,6 +38,8 @@ STATS = ("mean", "std", "p5", "p50", "p95", "p99", "worst")
 CONFIDENCE = 0.95  # of every interval in summary.json
 _Z = 1.959963984540054  # the standard normal's (1 + CONFIDENCE) / 2 quantile
 _LOWER_IS_WORSE = ("p_min",)  # every other metric is worse when larger
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_SEED = 0  # fixed: a file's intervals are a function of its metrics
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,6 +144,59 @@ def wilson_interval(failed: int, n: int) -> tuple[float, float]:
     return (0.0 if failed == 0 else mid - half, 1.0 if failed == n else mid + half)
 
 
+def paired_ratio_interval(x: np.ndarray, x_base: np.ndarray) -> tuple[list, list]:
+    """A 95 % interval for mean(x) / mean(x_base) per joint, x and x_base (k, joints) the
+    same k realizations under two controllers or gain sets: the percentile bootstrap with
+    the realizations resampled together (paired, so what the realizations share cancels),
+    BOOTSTRAP_RESAMPLES draws from a fixed seed.  NaN with fewer than 2 realizations;
+    inf or NaN where a resample's base mean is 0."""
+    x, xb = np.asarray(x, float), np.asarray(x_base, float)
+    k = x.shape[0]
+    if k < 2:
+        nan = [float("nan")] * x.shape[1]
+        return nan, nan
+    idx = np.random.default_rng(BOOTSTRAP_SEED).integers(0, k, size=(BOOTSTRAP_RESAMPLES, k))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratios = x[idx].mean(1) / xb[idx].mean(1)  # (resamples, joints)
+    lo, hi = np.percentile(ratios, [2.5, 97.5], axis=0)
+    return lo.tolist(), hi.tolist()
+
+
+def paired(metrics: Mapping[str, Mapping[str, np.ndarray]], finite: Mapping[str, np.ndarray],
+           controllers: Sequence[str]) -> dict:
+    """Each controller after the first against the first (the reference), on the same
+    realizations: those every controller of ``controllers`` kept healthy, so a controller
+    that fails a hard realization does not drop it from its own side only.
+
+    Returns ``{controller: {"reference": name, "n": k, <metric>: {...}}}`` for every
+    per-joint metric (``JOINT_METRICS``): ``ratio`` = mean / the reference's mean over those
+    k, its ``ratio_ci`` (``paired_ratio_interval``), ``lower_share`` (the share of the k
+    where this controller's value is below the reference's) with ``lower_share_ci``
+    (Wilson), and ``equal_share``.  Each per joint; None where not finite."""
+    ref = controllers[0]
+    common = np.logical_and.reduce([np.asarray(finite[c], bool) for c in controllers])
+    k = int(common.sum())
+    out = {}
+    for c in controllers[1:]:
+        row: dict[str, Any] = {"reference": ref, "n": k}
+        for m in JOINT_METRICS:
+            x = np.asarray(metrics[c][m], float)[common]
+            xb = np.asarray(metrics[ref][m], float)[common]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = x.mean(0) / xb.mean(0) if k else np.full(x.shape[1:], np.nan)
+            lo, hi = paired_ratio_interval(x, xb)
+            lower = np.sum(x < xb, axis=0)
+            share = [wilson_interval(int(v), k) for v in np.atleast_1d(lower)]
+            row[m] = {"ratio": _none_if_nan(ratio), "ratio_ci": {"lo": _none_if_nan(lo), "hi": _none_if_nan(hi)},
+                      "lower_share": _none_if_nan(lower / k if k else np.full(lower.shape, np.nan)),
+                      "lower_share_ci": {"lo": _none_if_nan([a for a, _ in share]),
+                                         "hi": _none_if_nan([b for _, b in share])},
+                      "equal_share": _none_if_nan(np.sum(x == xb, axis=0) / k if k
+                                                  else np.full(lower.shape, np.nan))}
+        out[c] = row
+    return out
+
+
 def _intervals(x: np.ndarray) -> dict:
     """mean_ci, p50_ci, p95_ci of the healthy sample x (k, ...) as summary.json holds them."""
     k = x.shape[0]
@@ -205,6 +264,21 @@ def summarize(metrics: Mapping[str, np.ndarray], finite: np.ndarray, fail_reason
               "p50": _percentile(x, 50) if sel.any() else nan, "p95": _percentile(x, 95) if sel.any() else nan}
         out["beyond_capacity_rate"] = float(beyond.mean()) if n else 0.0
         out["within_capacity"] = {"n": int(sel.sum()), "rms_e1_late": {k: _none_if_nan(v) for k, v in st.items()}}
+    return out
+
+
+def summaries(controllers: Sequence[str], params: Mapping[str, np.ndarray], metrics, finite, fail_reason=None,
+              capacity_ratio=None) -> dict:
+    """summary.json: ``{controller: summarize(...)}`` with each controller's ``sensitivity``
+    to the drawn ``params`` and, after the first, its ``paired`` comparison with the first."""
+    out = {}
+    for c in controllers:
+        s = summarize(metrics[c], finite[c], None if fail_reason is None else fail_reason[c], capacity_ratio)
+        s["sensitivity"] = sensitivity(params, metrics[c], finite[c])
+        out[c] = s
+    # common random numbers: every controller met the same realizations
+    for c, row in paired(metrics, finite, controllers).items():
+        out[c]["paired"] = row
     return out
 
 
@@ -309,7 +383,7 @@ def fmt(v, digits=4):
     return f"{v:.{digits}g}"
 
 
-def _interval(ci: Mapping, digits=4) -> str:
+def fmt_interval(ci: Mapping, digits=4) -> str:
     """[lo, hi] per joint ("[a, b]; [c, d]"), an open side as "..": summary.json's *_ci."""
     lo, hi = ci["lo"], ci["hi"]
     if not isinstance(lo, list):
@@ -342,7 +416,7 @@ def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[s
     for c in res.controllers:
         s = res.summary[c]
         why = ", ".join(f"{k}: {v}" for k, v in s.get("failures", {}).items()) or "-"
-        lines.append(f"| {c} | {s['failure_rate']:.4g} | {_interval(s['failure_rate_ci'])} | "
+        lines.append(f"| {c} | {s['failure_rate']:.4g} | {fmt_interval(s['failure_rate_ci'])} | "
                      f"{s['n_failed']} / {s['n']} | {why} |")
     if res.capacity_ratio is not None:
         first = res.summary[res.controllers[0]]
@@ -356,6 +430,22 @@ def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[s
             w = res.summary[c]["within_capacity"]
             lines.append(f"| {c} | {w['n']} | {fmt(w['rms_e1_late']['mean'])} | {fmt(w['rms_e1_late']['p50'])} | "
                          f"{fmt(w['rms_e1_late']['p95'])} | {fmt(res.summary[c]['rms_e1_late']['mean'])} |")
+    if len(res.controllers) > 1:
+        ref, first = res.controllers[0], res.summary[res.controllers[1]]["paired"]
+        lines += ["", f"## Paired comparison with {ref}", "",
+                  f"Every controller met the same realizations (common random numbers). On the {first['n']} "
+                  f"that every one kept healthy, each against {ref}: its mean over {ref}'s, with a 95 % paired "
+                  "bootstrap interval (the realizations resampled together, so what they share cancels), and "
+                  f"the share of those realizations where its value is below {ref}'s, with a 95 % Wilson "
+                  "interval (ties are neither).", "",
+                  f"| controller | metric | mean / {ref}'s | 95 % interval | share below {ref}'s | 95 % interval |",
+                  "|---|---|---|---|---|---|"]
+        for c in res.controllers[1:]:
+            pr = res.summary[c]["paired"]
+            for m in JOINT_METRICS:
+                r = pr[m]
+                lines.append(f"| {c} | {m} | {fmt(r['ratio'], 3)} | {fmt_interval(r['ratio_ci'], 3)} | "
+                             f"{fmt(r['lower_share'], 3)} | {fmt_interval(r['lower_share_ci'], 3)} |")
     for c in res.controllers:
         s = res.summary[c]
         lines += ["", f"## {c}", "", "| metric | unit | " + " | ".join(STATS) + " | worst realization |",
@@ -369,7 +459,7 @@ def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[s
                   "realizations bound that side):", "", "| metric | mean | p50 | p95 |", "|---|---|---|---|"]
         for m in METRICS:
             st = s[m]
-            lines.append(f"| {m} | " + " | ".join(_interval(st[f"{k}_ci"]) for k in ("mean", "p50", "p95")) + " |")
+            lines.append(f"| {m} | " + " | ".join(fmt_interval(st[f"{k}_ci"]) for k in ("mean", "p50", "p95")) + " |")
         sens = s["sensitivity"]["rms_e1_late"]
         ranked = sorted(((k, v) for k, v in sens.items()),
                         key=lambda kv: -max((abs(x) for x in np.atleast_1d(kv[1]) if x is not None), default=0))

@@ -219,6 +219,24 @@ def test_summary_statistics_equal_numpys(runs):
             assert np.array_equal(at, ref["worst"]), (c, m)
 
 
+def test_controllers_are_compared_paired_on_the_realizations_both_kept_healthy(runs):
+    """--controller C1,C2: C2's summary holds its comparison with C1 over the N - 2
+    realizations neither failed, from the same per-realization metrics realizations.npz holds."""
+    root, _ = runs
+    z = _npz(root / "b4" / "realizations.npz")
+    s = json.loads((root / "b4" / "summary.json").read_text())
+    both = z["C1_finite"] & z["C2_finite"]
+    assert "paired" not in s["C1"] and s["C2"]["paired"]["n"] == both.sum() == N - 2
+    for m in mc.JOINT_METRICS:
+        x1, x2 = z[f"C1_{m}"][both], z[f"C2_{m}"][both]
+        r = s["C2"]["paired"][m]
+        assert np.array_equal(np.asarray(r["ratio"], float), x2.mean(0) / x1.mean(0)), m
+        assert np.array_equal(np.asarray(r["lower_share"], float), np.sum(x2 < x1, 0) / (N - 2)), m
+    # and not trivially: the two laws' commands differ (in 20 ms of saturated start-up both
+    # apply the same +-10 V, so their errors do not yet)
+    assert all(abs(r - 1.0) > 1e-3 for r in s["C2"]["paired"]["max_abs_tau"]["ratio"])
+
+
 def test_resume_after_interruption_gives_the_same_files(runs):
     root, info = runs
     assert info["two"]["after_interrupt"] == ["block_000000.npz", "block_000001.npz"]
@@ -524,6 +542,25 @@ def test_sweep_command_passes_every_option_and_exits_2_on_bad_input(monkeypatch,
         assert mc.main(["sweep", "--n", str(n), "--out", "o", "--quiet"]) == 2
         err = capsys.readouterr().err
         assert err.startswith("hydrojax sweep: error: ") and needle in err and err.count("\n") == 1
+
+
+def test_sweep_command_prints_each_controllers_paired_ratio_to_the_first(monkeypatch, capsys):
+    """The command's closing lines: each controller's p50, p95 and failure rate, and after
+    the first its mean over the first's on common realizations, with the interval."""
+    import types
+
+    from hydrojax import sweep_cli
+    st = {"rms_e1_late": {"p50": [1e-4, 2e-5], "p95": [3e-3, 4e-4]}, "failure_rate": 0.125}
+    pr = {"reference": "C1", "n": 14, "rms_e1_late": {"ratio": [1.8, 2.25], "ratio_ci": {"lo": [1.5, 1.9],
+                                                                                         "hi": [2.2, None]}}}
+    res = types.SimpleNamespace(controllers=("C1", "C2"), summary={"C1": st, "C2": {**st, "paired": pr}})
+    monkeypatch.setattr(sweep_cli, "sweep", lambda **kw: res)
+    assert mc.main(["sweep", "--controller", "C1,C2", "--n", "16", "--out", "o"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out == ["C1: rms_e1_late p50 0.0001, 2e-05 p95 0.003, 0.0004 rad, failure rate 0.125",
+                   "C2: rms_e1_late p50 0.0001, 2e-05 p95 0.003, 0.0004 rad, failure rate 0.125; mean / C1's "
+                   "1.8, 2.25 (95 % [1.5, 2.2]; [1.9, ..]) on the 14 realizations all kept healthy",
+                   "wrote o/summary.md"]
 
 
 @pytest.mark.parametrize("extra, needle", [

@@ -23,12 +23,11 @@ def synthetic_result(out, n=4, seed=11):
     reason = {c: np.where(f, "ok", "non-finite state") for c, f in finite.items()}
     ftime = {"C1": np.array([np.nan, 0.0125, np.nan, np.nan]), "C2": np.array([np.nan, 0.0031, 0.0187, np.nan])}
     ratio = rng.uniform(0.5, 1.5, (n, 2))
-    metrics, summary = {}, {}
+    metrics = {}
     for c in finite:
         m = _metrics(rng, n)
         metrics[c] = {k: np.where(finite[c].reshape((n,) + (1,) * (v.ndim - 1)), v, np.nan) for k, v in m.items()}
-        summary[c] = ss.summarize(metrics[c], finite[c], reason[c], ratio)
-        summary[c]["sensitivity"] = ss.sensitivity(params, metrics[c], finite[c])
+    summary = ss.summaries(("C1", "C2"), params, metrics, finite, reason, ratio)
     res = ss.SweepResult(controllers=("C1", "C2"), n=n, seed=seed, params=params, metrics=metrics, finite=finite,
                          fail_reason=reason, fail_time=ftime, summary=summary, traces=None, config=cfg,
                          distribution=dist, out=out, pins={1: {"beta": np.asarray(1e14)}},
@@ -281,8 +280,8 @@ def test_each_controllers_columns_and_tables_are_its_own(tmp_path):
     res, manifest = synthetic_result(tmp_path)
     ratio = np.full((res.n, 2), 0.8)  # every realization within capacity: C1 has 3 healthy ones there, C2 2
     res = dataclasses.replace(res, capacity_ratio=ratio, summary={c: {
-        **ss.summarize(res.metrics[c], res.finite[c], res.fail_reason[c], ratio),
-        "sensitivity": res.summary[c]["sensitivity"]} for c in res.controllers})
+        **res.summary[c], **ss.summarize(res.metrics[c], res.finite[c], res.fail_reason[c], ratio)}
+        for c in res.controllers})
     ss.write_files(res, manifest, 4)
     z = np.load(tmp_path / "realizations.npz")
     for c in res.controllers:
@@ -317,3 +316,90 @@ def test_summarize_excludes_failed_realizations_by_their_flag_not_by_nan():
     junk = {k: np.where(finite.reshape((n,) + (1,) * (v.ndim - 1)), v, 1e30) for k, v in m.items()}
     ratio = rng.uniform(0.5, 1.2, (n, 2))
     assert ss.summarize(junk, finite, None, ratio) == ss.summarize(blank, finite, None, ratio)
+
+
+def _three_controllers(n=80, seed=21):
+    """Per-realization metrics of C1, C2 = 0.5 x C1 exactly, C3 = C1 x scatter, with
+    each controller failing realizations of its own (a failed one's metrics are junk)."""
+    rng = np.random.default_rng(seed)
+    m1 = _metrics(rng, n)
+    m2 = {k: 0.5 * v for k, v in m1.items()}
+    m3 = {k: v * rng.lognormal(0.0, 0.4, v.shape) for k, v in m1.items()}
+    m3["sat_fraction"][:40] = m1["sat_fraction"][:40]  # ties, which are neither below nor above
+    finite = {c: np.ones(n, bool) for c in ("C1", "C2", "C3")}
+    finite["C1"][[3, 9]] = False
+    finite["C2"][[9, 17]] = False
+    finite["C3"][[30]] = False
+    metrics = {}
+    for c, m in (("C1", m1), ("C2", m2), ("C3", m3)):
+        metrics[c] = {k: np.where(finite[c].reshape((n,) + (1,) * (v.ndim - 1)), v, 1e30) for k, v in m.items()}
+    return metrics, finite
+
+
+def test_paired_comparison_is_over_the_realizations_every_controller_kept_healthy():
+    """Common random numbers: each controller after the first against the first on the
+    same realizations (those no controller failed: 76 of 80 here), its mean over the
+    reference's equal to numpy's there, an exact 0.5x controller's interval [0.5, 0.5]
+    however spread the realizations (a paired interval), the share below the reference
+    counted with ties excluded and its Wilson interval; a single controller has none."""
+    metrics, finite = _three_controllers()
+    pr = ss.paired(metrics, finite, ("C1", "C2", "C3"))
+    assert set(pr) == {"C2", "C3"}
+    common = finite["C1"] & finite["C2"] & finite["C3"]
+    k = int(common.sum())
+    assert k == 76 and pr["C2"]["n"] == pr["C3"]["n"] == k and pr["C3"]["reference"] == "C1"
+    for m in ss.JOINT_METRICS:
+        x1, x2, x3 = (metrics[c][m][common] for c in ("C1", "C2", "C3"))
+        np.testing.assert_allclose(pr["C2"][m]["ratio"], [0.5, 0.5], rtol=1e-14)
+        np.testing.assert_allclose(pr["C2"][m]["ratio_ci"]["lo"], [0.5, 0.5], rtol=1e-12)
+        np.testing.assert_allclose(pr["C2"][m]["ratio_ci"]["hi"], [0.5, 0.5], rtol=1e-12)
+        assert pr["C2"][m]["lower_share"] == [1.0, 1.0] and pr["C2"][m]["equal_share"] == [0.0, 0.0]
+        r = pr["C3"][m]
+        np.testing.assert_array_equal(r["ratio"], x3.mean(0) / x1.mean(0))
+        assert np.all((np.array(r["ratio_ci"]["lo"]) < r["ratio"]) & (np.array(r["ratio"]) < r["ratio_ci"]["hi"]))
+        below = np.sum(x3 < x1, axis=0)
+        np.testing.assert_array_equal(r["lower_share"], below / k)
+        np.testing.assert_array_equal(r["equal_share"], np.sum(x3 == x1, axis=0) / k)
+        for j in range(2):
+            assert (r["lower_share_ci"]["lo"][j], r["lower_share_ci"]["hi"][j]) == ss.wilson_interval(int(below[j]), k)
+    assert pr["C3"]["sat_fraction"]["equal_share"] == [36 / k] * 2  # the 40 ties, less 4 failed
+    # the failed realizations' junk reaches nothing: the same result with other junk there
+    other = {c: {m: np.where(np.isin(v, 1e30), 7.0, v) for m, v in mc.items()} for c, mc in metrics.items()}
+    assert ss.paired(other, finite, ("C1", "C2", "C3")) == pr
+    assert ss.paired(metrics, finite, ("C2",)) == {}
+    # the reference is the first named: C2 against C3 is another comparison
+    assert ss.paired(metrics, finite, ("C2", "C1"))["C1"]["rms_e1_late"]["ratio"] == pytest.approx([2.0, 2.0])
+    json.dumps(pr, allow_nan=False)
+
+
+def test_the_paired_interval_covers_the_ratio_of_means_at_its_level():
+    """Over 300 samples of 200 realizations (2 joints: 600 intervals), base errors lognormal
+    with a tenfold spread, the compared controller 0.6x on average with 30 % scatter of its
+    own: the paired bootstrap interval holds the true 0.6 about 95 % of the time (an
+    unpaired interval would be far wider and hold it nearly always)."""
+    rng = np.random.default_rng(12)
+    hits = []
+    for _ in range(300):
+        base = rng.lognormal(-8, 1, size=(200, 2))
+        x = 0.6 * base * rng.lognormal(-0.045, 0.3, size=(200, 2))  # E[lognormal(-0.045, 0.3)] = 1
+        lo, hi = ss.paired_ratio_interval(x, base)
+        hits += [a <= 0.6 <= b for a, b in zip(lo, hi)]
+    assert 0.91 <= np.mean(hits) <= 0.98
+
+
+def test_summary_md_and_json_carry_the_paired_comparison(tmp_path):
+    """write_files: summary.json's second controller holds its paired comparison with the
+    first; summary.md tabulates it (ratio, interval, share below) for every per-joint metric."""
+    res, manifest = synthetic_result(tmp_path)
+    ss.write_files(res, manifest, 4)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert "paired" not in summary["C1"] and summary["C2"]["paired"]["n"] == 2  # realizations 0 and 3
+    r = summary["C2"]["paired"]["rms_e1_late"]
+    x1, x2 = (res.metrics[c]["rms_e1_late"][[0, 3]] for c in ("C1", "C2"))
+    np.testing.assert_allclose(r["ratio"], x2.mean(0) / x1.mean(0), rtol=1e-15)
+    md = (tmp_path / "summary.md").read_text()
+    assert "## Paired comparison with C1" in md and "On the 2 that every one kept healthy" in md
+    for m in ss.JOINT_METRICS:
+        q = summary["C2"]["paired"][m]
+        assert (f"| C2 | {m} | {ss.fmt(q['ratio'], 3)} | {ss.fmt_interval(q['ratio_ci'], 3)} | "
+                f"{ss.fmt(q['lower_share'], 3)} | {ss.fmt_interval(q['lower_share_ci'], 3)} |") in md.splitlines(), m

@@ -9,15 +9,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from hydrojax import capacity
+# the sweep's paired interval: one bootstrap for a gain set against Table 2 and a controller against another
+from hydrojax.sweep_summary import paired_ratio_interval as ratio_interval
 
 from .objective import unit_refs
 from .problem import Problem
 
 __all__ = ["cast_params", "sweep_metrics", "capacity_ratios", "statistics", "ratio_interval", "alive_in_all",
            "trajectories"]
-
-BOOTSTRAP_RESAMPLES = 2000
-BOOTSTRAP_SEED = 0  # fixed: a report's intervals are a function of its metrics
 
 
 def cast_params(params, dtype):
@@ -50,22 +49,6 @@ def capacity_ratios(problem: Problem, params_all) -> np.ndarray:
     the reference is beyond the arm there, whatever the gains."""
     return np.asarray(capacity.late_window_ratios(params_all.plant, params_all.scenario, problem.cfg.sim["arm"],
                                                   problem.cfg.sim["duration"]))
-
-
-def ratio_interval(x: np.ndarray, x_base: np.ndarray) -> tuple[list, list]:
-    """A 95 % interval for mean(x) / mean(x_base) per joint, x and x_base (k, joints) the
-    same k realizations under two gain sets: the percentile bootstrap with the
-    realizations resampled together (paired, so what the realizations share cancels),
-    BOOTSTRAP_RESAMPLES draws from a fixed seed.  NaN with fewer than 2 realizations."""
-    x, xb = np.asarray(x, float), np.asarray(x_base, float)
-    k = x.shape[0]
-    if k < 2:
-        nan = [float("nan")] * x.shape[1]
-        return nan, nan
-    idx = np.random.default_rng(BOOTSTRAP_SEED).integers(0, k, size=(BOOTSTRAP_RESAMPLES, k))
-    ratios = x[idx].mean(1) / xb[idx].mean(1)  # (resamples, joints)
-    lo, hi = np.percentile(ratios, [2.5, 97.5], axis=0)
-    return lo.tolist(), hi.tolist()
 
 
 def statistics(m: Mapping[str, np.ndarray], capacity_ratio=None, common=None, base=None) -> dict:
