@@ -30,7 +30,7 @@ from .host import fma_allowed, shape_independent
 
 __all__ = ["METRICS", "JOINT_METRICS", "STATS", "UNITS", "SweepResult", "summarize", "summaries", "paired",
            "sensitivity", "quantile_interval", "wilson_interval", "paired_ratio_interval", "fmt", "fmt_interval",
-           "realization_arrays", "summary_md", "write_files"]
+           "paired_cells", "realization_arrays", "summary_md", "write_files"]
 
 METRICS = ("rms_e1", "rms_e1_late", "max_abs_e1_after_2s", "sat_fraction", "max_abs_tau", "p_min", "p_max")
 JOINT_METRICS = METRICS[:5]
@@ -392,6 +392,12 @@ def fmt_interval(ci: Mapping, digits=4) -> str:
                      for a, b in zip(lo, hi))
 
 
+def paired_cells(r: Mapping) -> str:
+    """A paired comparison's table cells: ratio | its interval | share below | its interval."""
+    return (f"{fmt(r['ratio'], 3)} | {fmt_interval(r['ratio_ci'], 3)} | {fmt(r['lower_share'], 3)} | "
+            f"{fmt_interval(r['lower_share_ci'], 3)}")
+
+
 def _joints(res: SweepResult) -> str:
     return ", ".join(f"joint {j + 1}" for j in range(res.config.n_joints))
 
@@ -444,8 +450,7 @@ def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[s
             pr = res.summary[c]["paired"]
             for m in JOINT_METRICS:
                 r = pr[m]
-                lines.append(f"| {c} | {m} | {fmt(r['ratio'], 3)} | {fmt_interval(r['ratio_ci'], 3)} | "
-                             f"{fmt(r['lower_share'], 3)} | {fmt_interval(r['lower_share_ci'], 3)} |")
+                lines.append(f"| {c} | {m} | {paired_cells(r)} |")
     for c in res.controllers:
         s = res.summary[c]
         lines += ["", f"## {c}", "", "| metric | unit | " + " | ".join(STATS) + " | worst realization |",
