@@ -105,7 +105,13 @@ def test_the_ratio_to_table_2_on_common_realizations_carries_a_paired_bootstrap_
     assert (c["ratio_lo"], c["ratio_hi"]) == (lo, hi)
     table = rp.results_table(st).splitlines()
     want = ", ".join(f"{x:.3g} [{a:.3g}, {b:.3g}]" for x, a, b in zip(r, lo, hi))
-    assert f"| {want} |" in table[-1] and "[" not in table[-2].split("|")[-5]  # Table 2's row: no interval
+    assert f"| {want} |" in table[-1] and "[" not in table[-2].split("|")[-6]  # Table 2's row: no interval
+    # and on how many of the realizations each is below Table 2 (Table 2's own row: none)
+    below = (noisy < rms).mean(0)
+    assert c["lower_share"] == below.tolist() and 0.9 < below.min()
+    assert table[0].split("|")[-5].strip() == "share of those below Table 2"
+    assert table[-1].split("|")[-5].strip() == ", ".join(f"{v:.3g}" for v in below)
+    assert table[-2].split("|")[-5].strip() == "-"
 
 
 def test_tuned_gains_toml_is_a_config_that_reproduces_the_gains(tmp_path):

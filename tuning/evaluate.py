@@ -68,8 +68,9 @@ def statistics(m: Mapping[str, np.ndarray], capacity_ratio=None, common=None, ba
     every gain set: gains that keep a hard realization alive add its error to
     their plain mean, while gains that fail it leave it out of theirs.  With
     ``common`` and ``base`` (the metrics of the gain set compared against, Table 2's)
-    rms_e1_late_common also holds ``ratio``, its mean over base's there, and that
-    ratio's 95 % interval ``ratio_lo``, ``ratio_hi`` (``ratio_interval``).
+    rms_e1_late_common also holds ``ratio``, its mean over base's there, that
+    ratio's 95 % interval ``ratio_lo``, ``ratio_hi`` (``ratio_interval``), and
+    ``lower_share``, the share of those realizations where it is below base's.
     """
     failed = np.asarray(m["failed"], bool)
     lost = np.asarray(m["lost"], bool) & ~failed
@@ -98,6 +99,8 @@ def statistics(m: Mapping[str, np.ndarray], capacity_ratio=None, common=None, ba
             c = extra["rms_e1_late_common"]
             c["ratio"] = (x.mean(0) / xb.mean(0)).tolist() if x.shape[0] else [float("nan")] * r_all.shape[1]
             c["ratio_lo"], c["ratio_hi"] = ratio_interval(x, xb)
+            # the mean can move on a few large errors: on how many realizations is it lower?
+            c["lower_share"] = ((x < xb).mean(0) if x.shape[0] else np.full(r_all.shape[1], np.nan)).tolist()
     return {**extra, "rms_e1_late": pct(r_all[~failed]), "rms_e1_late_tracking": pct(r_all[~failed & ~lost]),
             "sat_fraction": {"mean": (s.mean(0) if s.size else np.full(s_all.shape[1], np.nan)).tolist(),
                              "p95": (np.percentile(s, 95, axis=0) if s.size

@@ -153,14 +153,19 @@ def results_table(stats: Mapping[str, dict], base: str = "Table 2") -> str:
     sits beside the mean because a few realizations can set the mean of a sweep.
     With the statistics' ``rms_e1_late_within_capacity`` and ``rms_e1_late_common``
     (the realizations no gain set failed), their means and ratios to Table 2's too; the
-    latter with its 95 % interval (``evaluate.ratio_interval``) where the statistics hold one."""
+    latter with its 95 % interval (``evaluate.ratio_interval``) and the share of those
+    realizations below Table 2's where the statistics hold them."""
     extra = [(key, label) for key, label in (("rms_e1_late_within_capacity", "within capacity"),
                                              ("rms_e1_late_common", "alive under every gain set"))
              if all(key in s for s in stats.values())]
+    # the share of the common realizations on which a gain set is below Table 2: where the
+    # statistics were given Table 2 as the base (``evaluate.statistics``)
+    shares = any("lower_share" in s.get("rms_e1_late_common", {}) for s in stats.values())
     lines = ["| gains | mean rms_e1_late [rad] | p50 [rad] | p95 [rad] | mean / Table 2 | p50 / Table 2 | "
              "mean, tracking only [rad] | " + "".join(f"mean, {label} [rad] | {label} / Table 2 | "
-                                                      for _, label in extra) + "lost | failed | mean sat_fraction |",
-             "|---|---|---|---|---|---|---|" + "---|---|" * len(extra) + "---|---|---|"]
+                                                      for _, label in extra)
+             + ("share of those below Table 2 | " if shares else "") + "lost | failed | mean sat_fraction |",
+             "|---|---|---|---|---|---|---|" + "---|---|" * len(extra) + "---|" * shares + "---|---|---|"]
     b = np.asarray(stats[base]["rms_e1_late"]["mean"])
     b50 = np.asarray(stats[base]["rms_e1_late"]["p50"])
     for name, s in stats.items():
@@ -174,6 +179,8 @@ def results_table(stats: Mapping[str, dict], base: str = "Table 2") -> str:
                 ratio = ", ".join(f"{_fmt(r)} [{_fmt(lo)}, {_fmt(hi)}]" for r, lo, hi in
                                   zip((w / wb).tolist(), s[key]["ratio_lo"], s[key]["ratio_hi"]))
             cols += f"{_fmt(w.tolist())} | {ratio} | "
+        if shares:
+            cols += f"{_fmt(s['rms_e1_late_common']['lower_share']) if name != base else '-'} | "
         lines.append(f"| {name} | {_fmt(m.tolist())} | {_fmt(r['p50'])} | {_fmt(r['p95'])} | "
                      f"{_fmt((m / b).tolist())} | {_fmt((m50 / b50).tolist())} | "
                      f"{_fmt(s['rms_e1_late_tracking']['mean'])} | {cols}"
