@@ -38,7 +38,7 @@ OUTPUT_FILES = {
     "compare": ("metrics.json", "metrics.md", "config.toml", "fig[0-9][0-9]_*.png"),  # + the runs' folders
     "sweep": ("realizations.npz", "realizations.csv", "summary.json", "summary.md", "config.toml",
               "distribution.toml", "sweep.json", "traces.npz", "cdf_rms_e1_late.png", "sensitivity_*.png",
-              "worst_trajectory.png"),  # blocks/ is the resume state, kept (prepare_blocks_dir)
+              "worst_trajectory.png", "paired_rms_e1_late.png"),  # blocks/ is the resume state, kept (prepare_blocks_dir)
     # in the order tune's report lists them (tuning.run.RESULT_FILES)
     "tune": ("tuned_gains.toml", "tuned_config.toml", "start_config.toml", "tuning.toml", "history.csv",
              "checkpoint.npz", "cost.json", "heldout.npz", "tracking.npz", "summary.json", "loss.png",

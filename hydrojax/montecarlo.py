@@ -88,8 +88,8 @@ from .sweep_summary import JOINT_METRICS, METRICS, STATS, SweepResult, summaries
 
 __all__ = ["DEFAULT_BLOCK", "METRICS", "JOINT_METRICS", "STATS", "SweepResult", "SweepError", "configure_host",
            "sweep", "capacity_ratios", "resimulate", "summarize", "load_sweep", "fail_reasons", "write_plots",
-           "plot_cdf", "plot_sensitivity", "plot_worst", "add_sweep_parser", "main"]
-_PLOTS = ("write_plots", "plot_cdf", "plot_sensitivity", "plot_worst")
+           "plot_cdf", "plot_sensitivity", "plot_worst", "plot_paired", "add_sweep_parser", "main"]
+_PLOTS = ("write_plots", "plot_cdf", "plot_sensitivity", "plot_worst", "plot_paired")
 
 DEFAULT_BLOCK = 256  # realizations per block (all devices together)
 MAX_REALIZATIONS = 2 ** 32 - 1  # realization indices are uint32 (distributions.realization_keys)

@@ -1,4 +1,5 @@
-"""The plots of a sweep: CDF per controller, sensitivity scatter, worst trajectory.
+"""The plots of a sweep: CDF per controller, sensitivity scatter, worst trajectory,
+and, with several controllers, each against the first realization by realization.
 
 Each ``plot_*`` returns a ``matplotlib.figure.Figure`` on its own Agg canvas
 (no pyplot: no backend switch, no open-figure list; a notebook still shows
@@ -13,7 +14,7 @@ import numpy as np
 from .plots import new_figure, save_figure
 from .sweep_summary import METRICS, UNITS, SweepResult, columns, fmt
 
-__all__ = ["plot_cdf", "plot_sensitivity", "plot_worst", "write_plots"]
+__all__ = ["plot_cdf", "plot_sensitivity", "plot_worst", "plot_paired", "write_plots"]
 
 DPI = 110
 
@@ -97,6 +98,46 @@ def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
     return fig
 
 
+def plot_paired(res: SweepResult, metric: str = "rms_e1_late"):
+    """Each controller after the first against the first, one point per realization that no
+    controller failed (summary.json's ``paired`` set), one panel per joint, with the
+    diagonal: above it the first controller is the better on that realization."""
+    ref, others = res.controllers[0], res.controllers[1:]
+    common = np.logical_and.reduce([np.asarray(res.finite[c], bool) for c in res.controllers])
+    x0 = np.asarray(res.metrics[ref][metric])
+    nj = x0.shape[1] if x0.ndim > 1 else 1
+    fig, axes = new_figure(1, nj, figsize=(4.2 * nj, 4.0))
+    log = _log_scale(res, metric)
+    for j in range(nj):
+        ax = axes[0, j]
+        x = x0[common, j] if x0.ndim > 1 else x0[common]
+        for ci, c in enumerate(others, start=1):
+            y = np.asarray(res.metrics[c][metric])
+            y = y[common, j] if y.ndim > 1 else y[common]
+            share = res.summary[c]["paired"][metric]["lower_share"]
+            share = share[j] if isinstance(share, list) else share
+            below = "-" if share is None else f"{100 * share:.3g} %"
+            ax.scatter(x, y, s=8, alpha=0.6, color=f"C{ci}", label=f"{c} (below {ref} on {below})")
+        if x.size:
+            both = np.concatenate([x] + [np.asarray(res.metrics[c][metric])[common].ravel() for c in others])
+            lo, hi = np.nanmin(both), np.nanmax(both)
+            ax.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="equal")
+        if log:
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+        unit = UNITS.get(metric, "")
+        joint = f", joint {j + 1}" if nj > 1 else ""
+        ax.set_xlabel(f"{ref}: {metric}{joint} [{unit}]")
+        ax.set_ylabel(f"other controller: {metric}{joint} [{unit}]")
+        ax.grid(True, which="both", alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    fig.suptitle(f"{metric} per realization against {ref}'s ({int(common.sum())} realizations no controller "
+                 f"failed; above the line {ref} is better)", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
 def plot_worst(res: SweepResult):
     """Trajectory of each controller's worst realization (tracking error, valve input, pressures)."""
     tr = res.traces or {}
@@ -129,10 +170,13 @@ def plot_worst(res: SweepResult):
 
 
 def write_plots(res: SweepResult, out) -> list[Path]:
-    """cdf_rms_e1_late.png, sensitivity_<metric>.png for every metric, worst_trajectory.png."""
+    """cdf_rms_e1_late.png, sensitivity_<metric>.png for every metric, worst_trajectory.png
+    (with traces) and paired_rms_e1_late.png (with several controllers)."""
     out = Path(out)
     paths = []
     figs = [("cdf_rms_e1_late.png", plot_cdf(res, "rms_e1_late"))]
+    if len(res.controllers) > 1:
+        figs.append(("paired_rms_e1_late.png", plot_paired(res, "rms_e1_late")))
     figs += [(f"sensitivity_{m}.png", plot_sensitivity(res, m)) for m in METRICS]
     if res.traces:
         figs.append(("worst_trajectory.png", plot_worst(res)))

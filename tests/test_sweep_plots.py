@@ -12,7 +12,7 @@ class _Dist:
 def _result(n=12):
     rng = np.random.default_rng(0)
     params = {"beta": rng.uniform(1e9, 2e9, n), "Bv": rng.uniform(0.5, 2, (n, 2))}
-    metrics, finite, summary = {}, {}, {}
+    metrics, finite = {}, {}
     for i, c in enumerate(("C1", "C2")):
         m = {k: rng.lognormal(-6 + i, 1, (n, 2)) if k in ss.JOINT_METRICS else rng.uniform(1e5, 2e7, n)
              for k in ss.METRICS}
@@ -21,8 +21,7 @@ def _result(n=12):
         for k in m:
             m[k][~f] = np.nan
         metrics[c], finite[c] = m, f
-        summary[c] = ss.summarize(m, f)
-        summary[c]["sensitivity"] = ss.sensitivity(params, m, f)
+    summary = ss.summaries(("C1", "C2"), params, metrics, finite)
     return ss.SweepResult(controllers=("C1", "C2"), n=n, seed=0, params=params, metrics=metrics, finite=finite,
                           fail_reason={}, fail_time={}, summary=summary, traces=None, config=None,
                           distribution=_Dist(), out=None)
@@ -64,7 +63,11 @@ def test_write_plots_files_and_same_bytes_twice(tmp_path):
     res = _result()
     a = sp.write_plots(res, tmp_path / "a")
     b = sp.write_plots(res, tmp_path / "b")
-    assert [p.name for p in a] == ["cdf_rms_e1_late.png"] + [f"sensitivity_{m}.png" for m in ss.METRICS]
+    assert [p.name for p in a] == ["cdf_rms_e1_late.png", "paired_rms_e1_late.png"] + [
+        f"sensitivity_{m}.png" for m in ss.METRICS]
+    import dataclasses
+    one = dataclasses.replace(res, controllers=("C1",))  # nothing to pair
+    assert "paired_rms_e1_late.png" not in [p.name for p in sp.write_plots(one, tmp_path / "c")]
     for pa, pb in zip(a, b):
         assert pa.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and pa.read_bytes() == pb.read_bytes()
 
@@ -105,3 +108,26 @@ def test_worst_trajectory_draws_each_controllers_own_worst_trace():
             for j, line in enumerate(axes[row, k].get_lines()):
                 np.testing.assert_array_equal(line.get_ydata(), tr[f"{c}_{f}"][1][:, j])
         np.testing.assert_array_equal(axes[2, k].get_lines()[1].get_ydata(), tr[f"{c}_Pb"][1][:, 0] / 1e6)
+
+
+def test_paired_plot_draws_each_controller_against_the_first_on_the_common_realizations():
+    """One point per realization neither controller failed (C1 fails 3, C2 fails 4): x is
+    C1's value, y C2's, per joint; the diagonal spans the points; the legend gives C2's
+    share below C1 from summary.json's paired entry."""
+    res = _result()
+    fig = sp.plot_paired(res)
+    axes = fig.get_axes()
+    assert len(axes) == 2
+    common = res.finite["C1"] & res.finite["C2"]
+    assert common.sum() == 10
+    for j, ax in enumerate(axes):
+        pts = ax.collections[0].get_offsets()
+        np.testing.assert_array_equal(pts[:, 0], res.metrics["C1"]["rms_e1_late"][common, j])
+        np.testing.assert_array_equal(pts[:, 1], res.metrics["C2"]["rms_e1_late"][common, j])
+        (diag,) = ax.get_lines()
+        x, y = diag.get_data()
+        np.testing.assert_array_equal(x, y)
+        share = res.summary["C2"]["paired"]["rms_e1_late"]["lower_share"][j]
+        assert ax.get_legend().get_texts()[0].get_text() == f"C2 (below C1 on {100 * share:.3g} %)"
+        assert 0 < share < 1
+        assert ax.get_xscale() == ax.get_yscale() == "log"
