@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .plots import new_figure, save_figure
-from .sweep_summary import METRICS, UNITS, SweepResult, columns, fmt
+from .sweep_summary import METRICS, UNITS, SweepResult, columns, fmt, healthy_under_all
 
 __all__ = ["plot_cdf", "plot_sensitivity", "plot_worst", "plot_paired", "write_plots"]
 
@@ -103,7 +103,7 @@ def plot_paired(res: SweepResult, metric: str = "rms_e1_late"):
     controller failed (summary.json's ``paired`` set), one panel per joint, with the
     diagonal: above it the first controller is the better on that realization."""
     ref, others = res.controllers[0], res.controllers[1:]
-    common = np.logical_and.reduce([np.asarray(res.finite[c], bool) for c in res.controllers])
+    common = healthy_under_all(res.finite, res.controllers)
     x0 = np.asarray(res.metrics[ref][metric])
     nj = x0.shape[1] if x0.ndim > 1 else 1
     fig, axes = new_figure(1, nj, figsize=(4.2 * nj, 4.0))
@@ -111,16 +111,17 @@ def plot_paired(res: SweepResult, metric: str = "rms_e1_late"):
     for j in range(nj):
         ax = axes[0, j]
         x = x0[common, j] if x0.ndim > 1 else x0[common]
+        drawn = [x]
         for ci, c in enumerate(others, start=1):
             y = np.asarray(res.metrics[c][metric])
             y = y[common, j] if y.ndim > 1 else y[common]
+            drawn.append(y)
             share = res.summary[c]["paired"][metric]["lower_share"]
             share = share[j] if isinstance(share, list) else share
             below = "-" if share is None else f"{100 * share:.3g} %"
             ax.scatter(x, y, s=8, alpha=0.6, color=f"C{ci}", label=f"{c} (below {ref} on {below})")
-        if x.size:
-            both = np.concatenate([x] + [np.asarray(res.metrics[c][metric])[common].ravel() for c in others])
-            lo, hi = np.nanmin(both), np.nanmax(both)
+        if x.size:  # the diagonal across this panel's points
+            lo, hi = np.min(np.concatenate(drawn)), np.max(np.concatenate(drawn))
             ax.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="equal")
         if log:
             ax.set_xscale("log")

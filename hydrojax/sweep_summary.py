@@ -29,8 +29,8 @@ from .capacity import beyond_capacity
 from .host import fma_allowed, shape_independent
 
 __all__ = ["METRICS", "JOINT_METRICS", "STATS", "UNITS", "SweepResult", "summarize", "summaries", "paired",
-           "sensitivity", "quantile_interval", "wilson_interval", "paired_ratio_interval", "fmt", "fmt_interval",
-           "paired_cells", "realization_arrays", "summary_md", "write_files"]
+           "healthy_under_all", "sensitivity", "quantile_interval", "wilson_interval", "paired_ratio_interval", "fmt",
+           "fmt_interval", "paired_cells", "realization_arrays", "summary_md", "write_files"]
 
 METRICS = ("rms_e1", "rms_e1_late", "max_abs_e1_after_2s", "sat_fraction", "max_abs_tau", "p_min", "p_max")
 JOINT_METRICS = METRICS[:5]
@@ -162,6 +162,11 @@ def paired_ratio_interval(x: np.ndarray, x_base: np.ndarray) -> tuple[list, list
     return lo.tolist(), hi.tolist()
 
 
+def healthy_under_all(finite: Mapping[str, np.ndarray], controllers: Sequence[str]) -> np.ndarray:
+    """(n,) bool: the realizations no controller of ``controllers`` failed (``paired``'s set)."""
+    return np.logical_and.reduce([np.asarray(finite[c], bool) for c in controllers])
+
+
 def paired(metrics: Mapping[str, Mapping[str, np.ndarray]], finite: Mapping[str, np.ndarray],
            controllers: Sequence[str]) -> dict:
     """Each controller after the first against the first (the reference), on the same
@@ -174,7 +179,7 @@ def paired(metrics: Mapping[str, Mapping[str, np.ndarray]], finite: Mapping[str,
     where this controller's value is below the reference's) with ``lower_share_ci``
     (Wilson), and ``equal_share``.  Each per joint; None where not finite."""
     ref = controllers[0]
-    common = np.logical_and.reduce([np.asarray(finite[c], bool) for c in controllers])
+    common = healthy_under_all(finite, controllers)
     k = int(common.sum())
     out = {}
     for c in controllers[1:]:

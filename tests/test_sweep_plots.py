@@ -127,6 +127,7 @@ def test_paired_plot_draws_each_controller_against_the_first_on_the_common_reali
         (diag,) = ax.get_lines()
         x, y = diag.get_data()
         np.testing.assert_array_equal(x, y)
+        assert (x[0], x[-1]) == (pts.min(), pts.max())  # across this panel's points
         share = res.summary["C2"]["paired"]["rms_e1_late"]["lower_share"][j]
         assert ax.get_legend().get_texts()[0].get_text() == f"C2 (below C1 on {100 * share:.3g} %)"
         assert 0 < share < 1
