@@ -29,8 +29,8 @@ from .capacity import beyond_capacity
 from .host import fma_allowed, shape_independent
 
 __all__ = ["METRICS", "JOINT_METRICS", "STATS", "UNITS", "SweepResult", "summarize", "summaries", "paired",
-           "healthy_under_all", "sensitivity", "quantile_interval", "wilson_interval", "paired_ratio_interval", "fmt",
-           "fmt_interval", "paired_cells", "realization_arrays", "summary_md", "write_files"]
+           "healthy_under_all", "sensitivity", "quantile_interval", "wilson_interval", "paired_ratio_interval",
+           "paired_stats", "fmt", "fmt_interval", "paired_cells", "realization_arrays", "summary_md", "write_files"]
 
 METRICS = ("rms_e1", "rms_e1_late", "max_abs_e1_after_2s", "sat_fraction", "max_abs_tau", "p_min", "p_max")
 JOINT_METRICS = METRICS[:5]
@@ -162,6 +162,23 @@ def paired_ratio_interval(x: np.ndarray, x_base: np.ndarray) -> tuple[list, list
     return lo.tolist(), hi.tolist()
 
 
+def paired_stats(x: np.ndarray, x_base: np.ndarray) -> dict:
+    """The same k realizations (rows of x, x_base: (k, joints)) under two controllers or
+    gain sets: ``ratio`` = mean(x) / mean(x_base) (in the arrays' own precision), its
+    interval ``ratio_lo``, ``ratio_hi`` (``paired_ratio_interval``, in float64),
+    ``lower_share`` and ``equal_share`` (x below, equal to x_base), and ``lower`` (the count
+    below); arrays per joint, NaN where k = 0."""
+    x, xb = np.asarray(x), np.asarray(x_base)
+    k = x.shape[0]
+    nan = np.full(x.shape[1:], np.nan)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = x.mean(0) / xb.mean(0) if k else nan
+    lo, hi = paired_ratio_interval(x, xb)
+    lower = np.sum(x < xb, axis=0)
+    return {"ratio": ratio, "ratio_lo": np.asarray(lo), "ratio_hi": np.asarray(hi), "lower": lower,
+            "lower_share": lower / k if k else nan, "equal_share": np.sum(x == xb, axis=0) / k if k else nan}
+
+
 def healthy_under_all(finite: Mapping[str, np.ndarray], controllers: Sequence[str]) -> np.ndarray:
     """(n,) bool: the realizations no controller of ``controllers`` failed (``paired``'s set)."""
     return np.logical_and.reduce([np.asarray(finite[c], bool) for c in controllers])
@@ -185,19 +202,14 @@ def paired(metrics: Mapping[str, Mapping[str, np.ndarray]], finite: Mapping[str,
     for c in controllers[1:]:
         row: dict[str, Any] = {"reference": ref, "n": k}
         for m in JOINT_METRICS:
-            x = np.asarray(metrics[c][m], float)[common]
-            xb = np.asarray(metrics[ref][m], float)[common]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ratio = x.mean(0) / xb.mean(0) if k else np.full(x.shape[1:], np.nan)
-            lo, hi = paired_ratio_interval(x, xb)
-            lower = np.sum(x < xb, axis=0)
-            share = [wilson_interval(int(v), k) for v in np.atleast_1d(lower)]
-            row[m] = {"ratio": _none_if_nan(ratio), "ratio_ci": {"lo": _none_if_nan(lo), "hi": _none_if_nan(hi)},
-                      "lower_share": _none_if_nan(lower / k if k else np.full(lower.shape, np.nan)),
+            st = paired_stats(np.asarray(metrics[c][m], float)[common], np.asarray(metrics[ref][m], float)[common])
+            share = [wilson_interval(int(v), k) for v in np.atleast_1d(st["lower"])]
+            row[m] = {"ratio": _none_if_nan(st["ratio"]),
+                      "ratio_ci": {"lo": _none_if_nan(st["ratio_lo"]), "hi": _none_if_nan(st["ratio_hi"])},
+                      "lower_share": _none_if_nan(st["lower_share"]),
                       "lower_share_ci": {"lo": _none_if_nan([a for a, _ in share]),
                                          "hi": _none_if_nan([b for _, b in share])},
-                      "equal_share": _none_if_nan(np.sum(x == xb, axis=0) / k if k
-                                                  else np.full(lower.shape, np.nan))}
+                      "equal_share": _none_if_nan(st["equal_share"])}
         out[c] = row
     return out
 

@@ -9,8 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from hydrojax import capacity
-# the sweep's paired interval: one bootstrap for a gain set against Table 2 and a controller against another
+# the sweep's paired statistics: one computation for a gain set against Table 2 and a controller against another
 from hydrojax.sweep_summary import paired_ratio_interval as ratio_interval
+from hydrojax.sweep_summary import paired_stats
 
 from .objective import unit_refs
 from .problem import Problem
@@ -95,12 +96,10 @@ def statistics(m: Mapping[str, np.ndarray], capacity_ratio=None, common=None, ba
         extra["rms_e1_late_common"] = pct(r_all[common & ~failed])
         extra["n_common"] = int(common.sum())
         if base is not None:
-            x, xb = r_all[common & ~failed], np.asarray(base["rms_e1_late"])[common & ~failed]
-            c = extra["rms_e1_late_common"]
-            c["ratio"] = (x.mean(0) / xb.mean(0)).tolist() if x.shape[0] else [float("nan")] * r_all.shape[1]
-            c["ratio_lo"], c["ratio_hi"] = ratio_interval(x, xb)
-            # the mean can move on a few large errors: on how many realizations is it lower?
-            c["lower_share"] = ((x < xb).mean(0) if x.shape[0] else np.full(r_all.shape[1], np.nan)).tolist()
+            # the mean can move on a few large errors: also on how many realizations it is lower
+            st = paired_stats(r_all[common & ~failed], np.asarray(base["rms_e1_late"])[common & ~failed])
+            extra["rms_e1_late_common"].update({k: st[k].tolist() for k in ("ratio", "ratio_lo", "ratio_hi",
+                                                                            "lower_share")})
     return {**extra, "rms_e1_late": pct(r_all[~failed]), "rms_e1_late_tracking": pct(r_all[~failed & ~lost]),
             "sat_fraction": {"mean": (s.mean(0) if s.size else np.full(s_all.shape[1], np.nan)).tolist(),
                              "p95": (np.percentile(s, 95, axis=0) if s.size
