@@ -93,7 +93,9 @@ def test_written_config_resolves_every_value_and_the_run(run_dir):
     cfg = hj.load_config(run_dir / "config.toml")
     assert cfg.sim["controller"] == "C1" and cfg.sim["seed"] == 3 and cfg.sim["noise"] is True
     assert cfg.sim["duration"] == DURATION and cfg.sim["dt"] == DT and cfg.sim["record_every"] == 1
-    assert cfg.to_dict() == hj.load_config(run_dir / "config.toml").to_dict()
+    # every other value is MODEL.md's default, which the command line did not change
+    expect = hj.default_config().with_sim(controller="C1", seed=3, noise=True, duration=DURATION, record_every=1)
+    assert cfg.to_dict() == expect.to_dict()
     assert "version" in (run_dir / "config.toml").read_text()
 
 

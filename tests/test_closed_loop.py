@@ -32,6 +32,10 @@ P_B = dataclasses.replace(P1, plant=dataclasses.replace(P1.plant, beta=1.2 * P1.
                           gains=dataclasses.replace(P1.gains, k1=1.5 * P1.gains.k1))
 P_C = dataclasses.replace(P1, plant=dataclasses.replace(P1.plant, JL=2.0 * P1.plant.JL),
                           gains=dataclasses.replace(P1.gains, wo1=0.8 * P1.gains.wo1))
+# Started on the command: the paper's start (q2 0.3 rad off) holds both valve inputs at
+# their limit for SHORT's whole 0.02 s, where the plant sees +-10 V whatever the control
+# law computes; from here the inputs stay inside the limits and the plant follows them.
+P_D = dataclasses.replace(P1, scenario=dataclasses.replace(P1.scenario, q0=jnp.asarray([1.05, 0.5])))
 
 
 @jax.jit
@@ -62,18 +66,19 @@ def _leaves_equal(a, b):
 
 @pytest.fixture(scope="module")
 def single_runs():
-    """jit(run) of P1 for seeds 0, 1, 2 and seed 0 a second time; then P_B on seed 1 and
-    P_C on seed 2 (the batch's realizations 1 and 2)."""
+    """jit(run) of P1 for seeds 0, 1, 2 and seed 0 a second time; then P_B on seed 1,
+    P_C on seed 2 and P_D on seed 3 (the batch's realizations 1, 2 and 3); P_D on seed 4."""
     runs = [jax.device_get(_jrun(P1, jax.random.PRNGKey(s))) for s in (0, 1, 2, 0)]
     runs += [jax.device_get(_jrun(P_B, jax.random.PRNGKey(1))), jax.device_get(_jrun(P_C, jax.random.PRNGKey(2)))]
+    runs += [jax.device_get(_jrun(P_D, jax.random.PRNGKey(s))) for s in (3, 4)]
     return runs
 
 
 @pytest.fixture(scope="module")
 def batch_run():
-    """run_batch (vmap) of C1 with parameters P1, P_B, P_C on seeds 0, 1, 2."""
-    pb = hj.stack_params([P1, P_B, P_C])
-    return hj.run_batch(pb, SHORT, _keys(0, 1, 2))
+    """run_batch (vmap) of C1 with parameters P1, P_B, P_C, P_D on seeds 0, 1, 2, 3."""
+    pb = hj.stack_params([P1, P_B, P_C, P_D])
+    return hj.run_batch(pb, SHORT, _keys(0, 1, 2, 3))
 
 
 # --------------------------------------------------------------------------
@@ -86,8 +91,11 @@ def batch_run():
 # (F3hat alternates between about -1e5 and -3e5 within the first millisecond), which
 # amplifies last-bit differences in F3hat and what it feeds; measured jit - eager after
 # 10 steps (two noise generators): tau <= 5e-9, zhat3 <= 4e-8, zhate3 <= 1.1e-7,
-# F3hat <= 1.6e-5; every other field <= 6e-15. vmap - loop: F3hat 3e-7, others <= 2e-15.
+# F3hat <= 1.6e-5; every other field <= 6e-15.
 CHATTER_TOL = {"tau": 1e-7, "zhat3": 1e-6, "zhate3": 2e-6, "F3hat": 3e-4}
+# vmap - loop, the same jitted arithmetic batched (measured over the four realizations:
+# F3hat 2.7e-7, zhat3 7.9e-9, zhate3 6.2e-9, tau 8.1e-12, every other field <= 1.8e-15).
+VMAP_TOL = {"tau": 1e-10, "zhat3": 1e-7, "zhate3": 1e-7, "F3hat": 3e-6}
 
 
 def test_jit_equals_eager(single_runs):
@@ -139,11 +147,11 @@ def _check_metrics_against_records(res, cfg):
 
 def test_vmap_over_realizations_equals_a_python_loop(single_runs, batch_run):
     """Each realization of the vmapped batch (its own parameters and key) is its own jit(run)."""
-    for i, one in enumerate([single_runs[0], single_runs[4], single_runs[5]]):
+    for i, one in enumerate([single_runs[0], single_runs[4], single_runs[5], single_runs[6]]):
         for name in hj.RECORD_FIELDS:
             a, b = np.asarray(batch_run.records[name][i]), np.asarray(one.records[name])
             scale = max(np.abs(b).max(), 1e-300)
-            tol = CHATTER_TOL.get(name, 1e-14)
+            tol = VMAP_TOL.get(name, 1e-14)
             np.testing.assert_allclose(a, b, rtol=0, atol=tol * scale, err_msg=f"{name} seed {i}")
         for a, b in zip(jax.tree_util.tree_leaves(batch_run.final.plant), jax.tree_util.tree_leaves(one.final.plant)):
             a, b = np.asarray(a)[i], np.asarray(b)
@@ -165,12 +173,20 @@ def test_same_seed_is_bitwise_reproducible(single_runs):
 
 def test_different_seeds_draw_different_noise(single_runs):
     r0, r1 = single_runs[0].records, single_runs[1].records
-    # the controller sees the noise at once: the first applied input differs ...
+    # the controller sees the noise at once: the first computed input differs ...
     assert np.all(r0["tau"][0] != r1["tau"][0])
-    # ... and the true trajectory follows
+    # ... and so do its estimates
     assert np.abs(r0["zhat2"][1:] - r1["zhat2"][1:]).max() > 1e-6
     # but the plant starts at the same (noise-free) state
     np.testing.assert_array_equal(r0["q"][0], r1["q"][0])
+    # From the paper's start both valve inputs sit at their limit throughout, so the true
+    # trajectory is the same for every seed; started on the command (P_D), the inputs act
+    # inside their limits and the true trajectory follows the noise (3.3e-5 rad apart).
+    assert np.all(np.abs(r0["usat"]) == 10.0)
+    np.testing.assert_array_equal(r0["q"], r1["q"])
+    d0, d1 = single_runs[6].records, single_runs[7].records
+    assert np.all(np.abs(d0["usat"]) < 10.0) and np.array_equal(d0["usat"], d0["tau"])
+    assert np.abs(d0["q"] - d1["q"]).max() > 1e-6
 
 
 def test_noise_depends_only_on_key_and_step():
@@ -357,6 +373,20 @@ def test_post_step_clips_both_chambers_to_the_pressure_limits():
     np.testing.assert_array_equal(np.asarray(off.plant.Pb), np.asarray(Pb))
 
 
+def test_without_the_pressure_limits_the_paper_run_leaves_them_at_3_9_ms():
+    """The README's account of `pressure_limits = false` (C1, the paper's scenario, noise
+    off): a chamber leaves [Pr, Ps] at 3.9 ms, where the health check flags the run
+    (reason 2) and freezes it, so no recorded pressure is beyond the check's tolerance."""
+    cfg = BASE.with_sim(duration=0.006, pressure_limits=False, noise=False)
+    r = hj.simulate(cfg, "C1")
+    m = r.metrics
+    assert m["fail_reason"] == cl.FAIL_REASONS[2] and m["finite"] is False
+    assert m["fail_time"] == pytest.approx(3.9e-3, abs=0.5e-4)
+    assert 4.99e6 < m["p_max"] <= 5e6 and m["p_min"] >= 0.0
+    # with the limits (the default) the same run stays healthy
+    assert hj.simulate(cfg.with_sim(pressure_limits=True), "C1").metrics["fail_reason"] == "ok"
+
+
 def test_pressure_limits_hold(gold64, batch_run):
     """Pr <= P <= Ps at every record, and the relief limit is reached (the clip is active
     from ~1.2 ms on, when chamber A of link 1 fills to supply pressure: without it the
@@ -410,7 +440,7 @@ def _absurd(p):
 
 
 def test_failing_realization_is_flagged_and_does_not_touch_the_others(batch_run):
-    bad = hj.run_batch(hj.stack_params([P1, _absurd(P1), P_C]), SHORT, _keys(0, 1, 2))
+    bad = hj.run_batch(hj.stack_params([P1, _absurd(P1), P_C, P_D]), SHORT, _keys(0, 1, 2, 3))
     assert not bool(bad.health.alive[1])
     assert int(bad.health.reason[1]) in cl.FAIL_REASONS and int(bad.health.reason[1]) != 0
     fs = int(bad.health.fail_step[1])
@@ -431,7 +461,7 @@ def test_failing_realization_is_flagged_and_does_not_touch_the_others(batch_run)
     assert m["finite"] is False and m["fail_reason"] != "ok"
     assert m["fail_time"] == pytest.approx(fs * SHORT.dt)
     # the healthy realizations of the batch are bitwise those of a batch without it
-    for i in (0, 2):
+    for i in (0, 2, 3):
         for name in hj.RECORD_FIELDS:
             np.testing.assert_array_equal(bad.records[name][i], batch_run.records[name][i], err_msg=name)
         assert _leaves_equal(jax.tree_util.tree_map(lambda x: np.asarray(x)[i], bad.final),
@@ -678,6 +708,14 @@ def test_failure_reason_priority_and_codes():
         stroke = dataclasses.replace(x0, plant=dataclasses.replace(x0.plant, q=x0.plant.q.at[1].set(q2)))
         assert int(cl._check(P1, SHORT, stroke)) == want, q2
     assert "stroke" in cl.FAIL_REASONS[3]
+    # each chamber's pressure against each bound, with the check's tolerance of 1e-6 Ps
+    # (the clip to [Pr, Ps] leaves rounding only): 1e-5 Ps beyond a bound fails, 1e-7 does not
+    Ps, Pr = float(p.Ps), float(p.Pr)
+    for field in ("Pa", "Pb"):
+        for value, want in ((Ps * (1 + 1e-5), 2), (Ps * (1 + 1e-7), 0), (Pr - 1e-5 * Ps, 2), (Pr - 1e-7 * Ps, 0)):
+            arr = getattr(x0.plant, field).at[0].set(value)
+            off = dataclasses.replace(x0, plant=dataclasses.replace(x0.plant, **{field: arr}))
+            assert int(cl._check(P1, SHORT, off)) == want, (field, value)
     # not finite wins over everything
     nan = dataclasses.replace(both, plant=dataclasses.replace(both.plant, qdot=jnp.asarray([jnp.nan, 0.0])))
     assert int(cl._check(P1, SHORT, nan)) == 1

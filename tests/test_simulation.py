@@ -170,6 +170,24 @@ def test_compare_results_carry_their_own_runs_metrics(compared):
     assert runs["C1"].metrics["max_abs_tau"] != runs["C3"].metrics["max_abs_tau"]
 
 
+def test_written_config_keeps_every_section_and_repeats_the_run(tmp_path):
+    """config.toml holds the values of every section, not only [sim]: gains, plant,
+    nominal model, scenario and a controller's own overrides, each off its default here
+    (the static SimConfig unchanged, so the compile is shared), and the run repeats from it
+    bit for bit; those values did change the run."""
+    cfg = SHORT_CFG.with_values({"gains": {"k1": [90, 450]}, "plant": {"beta": 1.1e9}, "nominal": {"JL": 17.0},
+                                 "scenario": {"q0": [1.05, 0.5]}, "C2": {"k3": 400}})
+    r = hj.compare(cfg, seed=2)["C2"]
+    out = hj.write_result(r, tmp_path / "run")
+    back = hj.load_config(out / "config.toml")
+    assert back.to_toml() == cfg.with_sim(controller="C2", seed=2).to_toml()
+    again = hj.compare(back)["C2"]
+    plain = hj.compare(SHORT_CFG.with_values({"scenario": {"q0": [1.05, 0.5]}}), seed=2)["C2"]
+    for name in ("q", "tau", "zhat2"):
+        np.testing.assert_array_equal(again.records[name], r.records[name], err_msg=name)
+        assert np.abs(plain.records[name] - r.records[name]).max() > 0, name
+
+
 def test_run_repeated_from_written_config_is_bitwise_identical(tmp_path, compared):
     """write_result's config.toml names the controller and seed: loading it and running
     again gives the same trajectory bit for bit (repeated here through compare(), which

@@ -51,11 +51,21 @@ def test_two_sweeps_of_the_same_realizations_are_compared_pairwise(tmp_path):
     json.dumps(cmp, allow_nan=False)
 
 
+def _other_distribution(res):
+    from hydrojax import distributions as dd
+    return dd.load_distribution({"distribution": {"name": "tiny"},
+                                 "plant": {"beta": {"law": "scale", "lo": 0.8, "hi": 1.1}},
+                                 "scenario": {"q0": {"law": "offset", "lo": -0.01, "hi": 0.01}}}, res.config)
+
+
 @pytest.mark.parametrize("change, needle", [
     (lambda r: dataclasses.replace(r, seed=12), "seed (11 against 12)"),
     (lambda r: dataclasses.replace(r, n=5), "n (4 against 5)"),
     (lambda r: dataclasses.replace(r, config=r.config.with_sim(duration=0.03)), "[sim] duration"),
+    (lambda r: dataclasses.replace(r, config=r.config.with_sim(dt=5e-5)), "[sim] dt (0.0001 against 5e-05)"),
     (lambda r: dataclasses.replace(r, params={**r.params, "beta": r.params["beta"] * 1.01}), "values of beta"),
+    # another law's bounds with the same drawn values: only the distribution's digest tells
+    (lambda r: dataclasses.replace(r, distribution=_other_distribution(r)), "differ in distribution"),
 ])
 def test_sweeps_of_other_realizations_are_refused_naming_what_differs(tmp_path, change, needle):
     a, _ = synthetic_result(tmp_path)

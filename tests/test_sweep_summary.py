@@ -212,6 +212,10 @@ def test_written_files_hold_each_controllers_columns_the_seed_and_the_pins(tmp_p
     import hydrojax as hj
     from hydrojax import distributions as dd
     res, manifest = synthetic_result(tmp_path)
+    # values off the defaults in every section, so that config.toml shows it keeps them all
+    res = dataclasses.replace(res, config=res.config.with_values(
+        {"gains": {"k1": [90, 450]}, "plant": {"beta": 1.1e9}, "nominal": {"JL": 17.0},
+         "scenario": {"q0": [1.05, 0.5]}, "C2": {"k3": 400}}))
     ss.write_files(res, manifest, 4)
     z = np.load(tmp_path / "realizations.npz")
     for c in res.controllers:
@@ -245,6 +249,8 @@ def test_written_files_hold_each_controllers_columns_the_seed_and_the_pins(tmp_p
     assert summary["C2"]["n_failed"] == 2 and summary["C1"]["failure_rate"] == 0.25
     back = hj.load_config(tmp_path / "config.toml")
     assert back.to_toml() == res.config.to_toml() and back.sim["seed"] == 11
+    assert back.gains["k1"].tolist() == [90, 450] and back.controllers["C2"]["k3"].tolist() == [400, 400]
+    assert back.plant["beta"] == 1.1e9 and back.nominal["JL"] == 17.0 and back.scenario["q0"].tolist() == [1.05, 0.5]
     dist = dd.load_distribution(tmp_path / "distribution.toml", back)
     assert dist.digest() == res.distribution.digest() and dist.name == "tiny"
     assert tomllib.loads((tmp_path / "config.toml").read_text())["sim"]["duration"] == 0.02
