@@ -562,3 +562,10 @@ def test_a_failure_that_is_not_bad_input_exits_1_and_ctrl_c_130(monkeypatch, cap
         assert info.value.code == code
         err = capsys.readouterr().err
         assert err.strip() == needle and "Traceback" not in err
+
+
+def test_version_prints_the_package_version_and_exits_0(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--version"])
+    assert e.value.code == 0
+    assert capsys.readouterr().out.strip() == f"hydrojax {hj.__version__}"

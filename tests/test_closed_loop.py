@@ -193,10 +193,17 @@ def test_noise_depends_only_on_key_and_step():
     sc = P1.scenario
     key = jax.random.PRNGKey(3)
     a = draw_noise(sc, key, jnp.int32(7), 2, jnp.float64)
-    b = draw_noise(sc, key, jnp.int32(7), 2, jnp.float64)
+    # the same (key, k) inside a jitted batch of steps and keys: step 7's draw, whatever
+    # else the batch holds (a draw that read anything but (key, k) would differ here)
+    ks = jnp.arange(5, 10, dtype=jnp.int32)
+    batch = jax.jit(jax.vmap(lambda k, kk: draw_noise(sc, kk, k, 2, jnp.float64)))(
+        ks, jnp.stack([key] * 5))
+    b = jax.tree_util.tree_map(lambda x: x[2], batch)
     c = draw_noise(sc, key, jnp.int32(8), 2, jnp.float64)
     assert _leaves_equal(a, b)
     assert np.all(np.asarray(a.q) != np.asarray(c.q))
+    other = draw_noise(sc, jax.random.PRNGKey(4), jnp.int32(7), 2, jnp.float64)
+    assert np.all(np.asarray(a.q) != np.asarray(other.q))
 
 
 @pytest.mark.parametrize("key", [jax.random.PRNGKey(3), jax.random.split(jax.random.PRNGKey(0), 5)[4]],

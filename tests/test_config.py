@@ -555,7 +555,12 @@ def test_a_value_the_float32_run_cannot_hold_is_refused(table, needle):
 def test_float32_keeps_the_values_it_can_hold():
     cfg = hj.load_config(overrides={"sim": {"dtype": "float32"}, "plant": {"beta": 3e38, "Ctl": 0.0},
                                     "scenario": {"Qe2_coef": [8e-6, 1e-40, 3.5e-9]}})
-    assert cfg.sim["dtype"] == "float32"  # an "any" or ">= 0" value may be tiny or 0
+    # an "any" or ">= 0" value may be tiny or 0: kept as given, and in the float32 params
+    assert cfg.sim["dtype"] == "float32"
+    assert cfg.plant["beta"] == 3e38 and np.all(cfg.plant["Ctl"] == 0.0) and cfg.scenario["Qe2_coef"][1] == 1e-40
+    p = cfg.params("C1")
+    assert p.plant.beta.dtype == np.float32 and p.plant.beta == np.float32(3e38) and np.isfinite(p.plant.beta)
+    assert np.all(p.plant.Ctl == 0.0) and p.scenario.Qe2_coef[1] == np.float32(1e-40) != 0.0
 
 
 def test_as_config_takes_a_config_a_path_a_mapping_or_none_and_refuses_anything_else(tmp_path):

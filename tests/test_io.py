@@ -220,6 +220,13 @@ def test_results_configs_name_the_versions_that_made_them(tmp_path):
     first = text.splitlines()[0]
     assert first.startswith(f"# made by hydrojax {hj.__version__} with jax {jax.__version__}, jaxlib ")
     assert "numpy " + np.__version__ in first
+    import platform
+
+    import matplotlib
+    import optax
+    for part in (f"optax {optax.__version__}", f"matplotlib {matplotlib.__version__}",
+                 f"Python {platform.python_version()}"):
+        assert part in first, part
     assert text.endswith(cfg.to_toml())  # a comment only: the values and digests are to_toml's
     p = io.atomic_write_text(tmp_path / "config.toml", text)
     assert hj.load_config(p).to_toml() == cfg.to_toml()

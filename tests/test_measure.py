@@ -85,7 +85,7 @@ def test_measure_point_ratio_is_gradient_over_forward(monkeypatch):
             return lambda theta, params, keys, refs: jax.tree_util.tree_map(lambda x: 2 * x, theta)
 
         def forward_fn(self):
-            return lambda *a: clock.tick(1.0)
+            return lambda *a: clock.tick(next(fwd_times))
 
     class Clock:
         now, step = 0.0, None
@@ -107,14 +107,18 @@ def test_measure_point_ratio_is_gradient_over_forward(monkeypatch):
     monkeypatch.setattr(tm.time, "perf_counter", clock.perf_counter)
     real_ready = jax.block_until_ready
 
-    def ready(x):  # the gradient's calls take 5 s on the scripted clock, the forward's 1 s
+    # scripted durations whose median is neither their mean, first, last, min nor max
+    grad_times = iter([5.0, 1.0, 9.0, 8.0, 3.0])
+    fwd_times = iter([100.0, 1.0, 3.0, 2.0, 7.0, 0.5])  # the first call warms up, not timed
+
+    def ready(x):  # a gradient is a dict of arrays; the forward's tick happened in its call
         if isinstance(x, dict):
-            clock.tick(5.0)
+            clock.tick(next(grad_times))
         return real_ready(x)
 
     monkeypatch.setattr(jax, "block_until_ready", ready)
-    row = tm.measure_point(0.01, 1, mode="reverse", checkpoint=False, block=7, repeats=2)
-    assert (row["gradient_s"], row["forward_s"], row["ratio"]) == (5.0, 1.0, 5.0)
+    row = tm.measure_point(0.01, 1, mode="reverse", checkpoint=False, block=7, repeats=5)
+    assert (row["gradient_s"], row["forward_s"], row["ratio"]) == (5.0, 2.0, 2.5)
     assert made["spec"].n_startup == made["n_steps"] // 2 == 50
     assert (made["block"], made["checkpoint"], made["grad_mode"]) == (7, False, "reverse")
     assert (row["steps"], row["batch"], row["block"], row["checkpoint"]) == (100, 1, 7, False)

@@ -37,6 +37,12 @@ def _ids(paths):
     return [p.stem for p in paths]
 
 
+def test_the_three_notebooks_are_there():
+    """The parametrized tests below would pass with no notebook at all."""
+    assert [p.name for p in NOTEBOOKS] == ["01_paper_reproduction.ipynb", "02_monte_carlo.ipynb",
+                                           "03_gain_tuning.ipynb"]
+
+
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=_ids(NOTEBOOKS))
 def test_notebook_is_committed_without_outputs(path):
     nb = nbformat.read(path, as_version=4)

@@ -149,8 +149,13 @@ def test_compare_gives_every_controller_the_same_noise(compared):
     expect = np.asarray(nom.Aa * (rec["Pa"][0] + n.Pa) - nom.Ab * (rec["Pb"][0] + n.Pb))
     np.testing.assert_allclose(z["C1"], expect, rtol=0, atol=1e-12)
     assert np.all(runs1["C1"].records["zhat3"][0] != z["C1"])
-    # the same plant start, different controllers: their inputs differ at once
+    # the same plant start, different controllers. At t = 0 C1's first input is C3's: what
+    # C3 leaves out (networks, extended states in the laws, esat) all starts at 0 (W = 0,
+    # zhate = 0, esat = 0); ten steps later they differ
+    tau1, tau3 = runs["C1"].records["tau"], runs["C3"].records["tau"]
     np.testing.assert_array_equal(runs["C1"].records["q"][0], runs["C3"].records["q"][0])
+    np.testing.assert_array_equal(tau1[0], tau3[0])
+    assert np.all(tau1[1] != tau3[1])
     assert runs["C1"].seed == 0 and runs1["C1"].seed == 1
     assert runs["C2"].controller == "C2" and runs["C2"].config.sim["duration"] == 0.02
 
