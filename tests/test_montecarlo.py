@@ -75,8 +75,12 @@ SCRIPT = textwrap.dedent(r'''
     [scenario.fd_amp]
     law = "scale"
     lo = [0.5, 0.8]
-    hi = [1.5, 1.2]
+    hi = [5.0, 1.2]
     common = true
+    [scenario.fd_phase]
+    law = "uniform"
+    lo = 1.2
+    hi = 1.9
     [scenario.q0]
     law = "offset"
     lo = -0.05
@@ -119,7 +123,7 @@ SCRIPT = textwrap.dedent(r'''
         cfg = hj.load_config(root / "cli" / "config.toml")
         i = 6
         plant = {k: z["param_" + k][i].tolist() for k in ("beta", "Ctl", "Bv")}
-        scen = {k: z["param_" + k][i].tolist() for k in ("fd_amp", "q0")}
+        scen = {k: z["param_" + k][i].tolist() for k in ("fd_amp", "fd_phase", "q0")}
         p = cfg.with_values({"plant": plant, "scenario": scen}).params("C3")
         key = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(5), i))[1]  # [noise] seed = 5
         r = hj.run_batch(hj.stack_params([p]), cfg.sim_config(record=False, noise=True), key[None])
@@ -293,8 +297,20 @@ def test_cli_outputs(runs):
     assert (z["param_beta"] >= 6e8).all()  # the truncated normal
     assert np.array_equal(z["param_Bv"][:, 1], np.full(N, 10.0))  # per_joint: joint 2 "nominal"
     ratio = z["param_fd_amp"] / np.array([200.0, 150.0])
-    u = (ratio - np.array([0.5, 0.8])) / np.array([1.0, 0.4])  # common = true: one variate for both joints
+    u = (ratio - np.array([0.5, 0.8])) / np.array([4.5, 0.4])  # common = true: one variate for both joints
     np.testing.assert_allclose(u[:, 0], u[:, 1], rtol=1e-12)
+    # link 1's disturbance up to 5x nominal, near its peak over the window (fd_phase), takes
+    # some realizations beyond the actuator's force: the within-capacity statistics leave
+    # out those, and only those
+    r = z["capacity_ratio"]
+    beyond = np.any(r > 1.0, axis=1)
+    assert 0 < beyond.sum() < N
+    s = json.loads((d / "summary.json").read_text())
+    for c in ("C1", "C3"):
+        ok = z[f"{c}_finite"] & ~beyond
+        w = s[c]["within_capacity"]
+        assert w["n"] == int(ok.sum()) and s[c]["beyond_capacity_rate"] == float(beyond.mean())
+        np.testing.assert_array_equal(w["rms_e1_late"]["mean"], np.mean(z[f"{c}_rms_e1_late"][ok], 0))
     header = (d / "realizations.csv").read_text().splitlines()[0].split(",")
     assert header[0] == "index" and len(header) == len(set(header))
     for col in ("C1_rms_e1_late_1", "C1_rms_e1_late_2", "C3_p_min", "C1_finite", "C1_fail_reason", "param_beta",
@@ -496,6 +512,24 @@ def test_load_sweep_restores_the_pins_and_resimulate_refuses_indices_outside(tmp
     assert "configure_host()" in note and "to rounding" in note
     assert mc._numerics_note(dataclasses.replace(back, numerics=host.numerics())) == ""
     assert mc._numerics_note(dataclasses.replace(back, numerics=None)) == ""
+    # and resimulate says so as a UserWarning before it runs (stopped here at its first
+    # look at the devices, before anything is compiled)
+    import warnings
+
+    import jax
+
+    def stop(*a, **k):
+        raise RuntimeError("stopped before compiling")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(jax, "devices", stop)
+        with pytest.warns(UserWarning, match=r"configure_host\(\)") as rec, \
+                pytest.raises(RuntimeError, match="stopped before compiling"):
+            mc.resimulate(dataclasses.replace(back, numerics="cpu-elsewhere"), "C1", [0])
+        assert len(rec) == 1 and "'cpu-elsewhere'" in str(rec[0].message)
+        with pytest.raises(RuntimeError, match="stopped before compiling"), warnings.catch_warnings():
+            warnings.simplefilter("error")  # the same numerics: no warning
+            mc.resimulate(dataclasses.replace(back, numerics=host.numerics()), "C1", [0])
 
 
 def test_a_pin_at_index_n_is_outside_the_sweep(monkeypatch):
