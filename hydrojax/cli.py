@@ -235,8 +235,9 @@ def _compare(args) -> int:
     cfg = config_from_args(args, defaults={"record_every": COMPARE_RECORD_EVERY})
     out = io.check_out_dir(args.out, command="compare")
     runs = hj.compare(cfg, progress=not args.quiet)
+    from hydrojax.simulation import _write_run
     for name, res in runs.items():
-        hj.write_result(res, out / name)
+        _write_run(res, out / name)  # inside this comparison's own folder, checked above
     metrics = {name: res.metrics for name, res in runs.items()}
     table = format_metrics_table(metrics)
     holds, bad = paper_claim(metrics, float(cfg.plant["Pr"]), float(cfg.plant["Ps"]))

@@ -305,6 +305,8 @@ class Config:
 
 def default_config(arm: str = "two_link") -> Config:
     """MODEL.md's defaults (the paper's scenario) for ``arm``."""
+    if arm not in _SIM_CHOICES["arm"]:
+        raise ConfigError(f"default_config: arm = {arm!r}; allowed: {', '.join(map(str, _SIM_CHOICES['arm']))}")
     n = get_arm(arm).n
     sections = {s: _default_section(s, n) for s in SCHEMA}
     controllers = {}
@@ -414,9 +416,9 @@ def _validate(cfg: Config) -> None:
         if s[key] not in choices:
             raise ConfigError(f"[sim] {key} = {s[key]!r}; allowed: {', '.join(map(str, choices))}")
     if not (s["dt"] > 0 and math.isfinite(s["dt"])):
-        raise ConfigError(f"[sim] dt = {s['dt']!r}: must be > 0")
+        raise ConfigError(f"[sim] dt = {s['dt']!r}: must be a finite number > 0")
     if not (s["duration"] > 0 and math.isfinite(s["duration"])):
-        raise ConfigError(f"[sim] duration = {s['duration']!r}: must be > 0")
+        raise ConfigError(f"[sim] duration = {s['duration']!r}: must be a finite number > 0")
     check_step_count("[sim] duration", s["duration"], s["dt"])
     steps = s["duration"] / s["dt"]
     if not whole_steps(s["duration"], s["dt"]):  # None, or 0 steps

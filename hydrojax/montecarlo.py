@@ -647,7 +647,10 @@ def _traces(res: "SweepResult", every: int) -> dict:
 
 
 def load_sweep(out) -> SweepResult:
-    """Read a finished sweep back from DIR (realizations.npz, summary.json, traces.npz, config, distribution)."""
+    """Read a finished sweep back from DIR (realizations.npz, summary.json, traces.npz, config, distribution).
+
+    Raises SweepError if DIR's config.toml or distribution.toml is not the one that made
+    the sweep (sweep.json's manifest holds their digests)."""
     from . import distributions as dd
     from .config import load_config
     out = Path(out)
@@ -655,6 +658,7 @@ def load_sweep(out) -> SweepResult:
     info = json.loads((out / "sweep.json").read_text())
     cfg = load_config(out / "config.toml")
     dist = dd.load_distribution(out / "distribution.toml", cfg)
+    sweep_store.check_files_made_it(out, cfg, dist, info)
     pins = {int(i): {k: np.asarray(v, float) for k, v in row.items()} for i, row in info.get("pins", {}).items()}
     res = _assemble(cfg, dist, int(info["seed"]), tuple(info["controllers"]), int(info["n"]), rec, out, pins)
     tr = io.load_npz(out / "traces.npz") if (out / "traces.npz").exists() else None

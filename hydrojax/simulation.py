@@ -284,8 +284,16 @@ def write_result(result: Result, out_dir) -> Path:
     config.toml names the controller in [sim] controller, so
     ``hydrojax simulate --config DIR/config.toml`` reruns this very run: bit for bit
     for a run of simulate, to rounding for one of compare's batch (compiled for its size).
+    A folder ``hydrojax simulate --out`` would refuse is refused (``ConfigError``, before
+    anything is written): one holding another command's results (a sweep's, a tune's, a
+    comparison's) or a run inside a comparison's folder.
     """
-    out = Path(out_dir)
+    return _write_run(result, io.check_out_dir(out_dir, "write_result: out_dir", command="simulate"))
+
+
+def _write_run(result: Result, out: Path) -> Path:
+    """write_result without the folder check: compare's own runs, DIR/C1, ... of its folder."""
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     # a run without records must not leave an earlier run's trajectory beside its metrics
     io.clear_outputs(out, "simulate", keep=("metrics.json", "config.toml")
@@ -304,8 +312,14 @@ def load_result(run_dir) -> Result:
     comparison, ``plots.paper_figures`` draws its figures again, byte for byte."""
     import json
 
-    from .config import load_config
+    from .config import ConfigError, load_config
     d = Path(run_dir)
+    missing = [f for f in ("metrics.json", "config.toml") if not (d / f).is_file()]
+    owner = io.out_dir_owner(d) if d.is_dir() else None
+    if missing or owner not in (None, "simulate"):
+        what = f"it holds the results of `hydrojax {owner}`" if owner else f"no {' or '.join(missing)} there"
+        raise ConfigError(f"load_result: {d} is not a run's folder ({what}); `hydrojax simulate --out DIR` "
+                          "or one of compare's DIR/C1, DIR/C2, DIR/C3 is")
     metrics = json.loads((d / "metrics.json").read_text())
     controller, seed = metrics.pop("controller"), metrics.pop("seed")
     records = io.load_npz(d / "trajectory.npz") if (d / "trajectory.npz").is_file() else None

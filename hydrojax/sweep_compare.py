@@ -39,16 +39,20 @@ def _load(x) -> SweepResult:
 
 
 def _check_same_realizations(a: SweepResult, b: SweepResult) -> None:
-    for what, va, vb in (("seed", a.seed, b.seed), ("n", a.n, b.n),
-                         ("[sim] duration", a.config.sim["duration"], b.config.sim["duration"]),
-                         ("[sim] dt", a.config.sim["dt"], b.config.sim["dt"]),
-                         ("distribution", a.distribution.digest(), b.distribution.digest())):
-        if va != vb:
-            raise SweepError(f"the sweeps differ in {what} ({va} against {vb}): not the same realizations")
-    for k in a.params:
-        if not np.array_equal(np.asarray(a.params[k]), np.asarray(b.params[k]), equal_nan=True):
-            raise SweepError(f"the sweeps drew other values of {k} (another nominal plant or pinned values): "
-                             "not the same realizations")
+    """SweepError naming every difference that makes them other realizations."""
+    diff = [f"{what} ({va} against {vb})"
+            for what, va, vb in (("seed", a.seed, b.seed), ("n", a.n, b.n),
+                                 ("[sim] duration", a.config.sim["duration"], b.config.sim["duration"]),
+                                 ("[sim] dt", a.config.sim["dt"], b.config.sim["dt"]),
+                                 ("distribution", a.distribution.digest()[:12], b.distribution.digest()[:12]))
+            if va != vb]
+    if diff:
+        raise SweepError(f"the sweeps differ in {'; '.join(diff)}: not the same realizations")
+    drawn = [k for k in a.params
+             if not np.array_equal(np.asarray(a.params[k]), np.asarray(b.params[k]), equal_nan=True)]
+    if drawn:
+        raise SweepError(f"the sweeps drew other values of {', '.join(drawn)} (another nominal plant or pinned "
+                         "values): not the same realizations")
 
 
 def compare_sweeps(a, b) -> dict:

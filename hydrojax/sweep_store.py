@@ -21,7 +21,7 @@ import numpy as np
 from . import io
 from .sweep_summary import METRICS
 
-__all__ = ["FORMAT", "SweepError", "manifest", "digest", "prepare_blocks_dir", "load_block", "block_record",
+__all__ = ["FORMAT", "SweepError", "manifest", "config_digest", "check_files_made_it", "digest", "prepare_blocks_dir", "load_block", "block_record",
            "fail_reasons", "effective_block", "resume_devices", "record_request", "resume_block"]
 
 FORMAT = 1  # of the stored blocks: a change refuses to resume older ones
@@ -47,13 +47,34 @@ def manifest(cfg, dist, seed, controllers, n, block, numerics, pins, devices=Non
                           for i, r in sorted(pins.items())}, sort_keys=True)
     out = {"format": FORMAT, "hydrojax": __version__,
            # the seed is a field of its own (it also sits in [sim]): name it, not "config differs"
-           "config_sha256": hashlib.sha256(cfg.with_sim(seed=0).to_toml().encode()).hexdigest(),
+           "config_sha256": config_digest(cfg),
            "distribution_sha256": dist.digest(), "seed": int(seed), "controllers": list(controllers),
            "n": int(n), "block": int(block), "numerics": numerics,
            "pins_sha256": hashlib.sha256(pin_txt.encode()).hexdigest()}
     if devices is not None:
         out["devices"] = int(devices)
     return out
+
+
+def config_digest(cfg) -> str:
+    """sha256 of a sweep's config, its seed left out (the manifest names the seed itself)."""
+    return hashlib.sha256(cfg.with_sim(seed=0).to_toml().encode()).hexdigest()
+
+
+def check_files_made_it(out: Path, cfg, dist, info: dict) -> None:
+    """Refuse a finished sweep's DIR whose config.toml or distribution.toml is not the one
+    that made its realizations (edited, or written over) by the digests of sweep.json's
+    manifest; a sweep of another hydrojax version (whose config text differs) is taken as is."""
+    from . import __version__
+    m = info.get("manifest") or {}
+    if m.get("hydrojax") != __version__:
+        return
+    for what, name, got in (("config_sha256", "config.toml", config_digest(cfg)),
+                            ("distribution_sha256", "distribution.toml", dist.digest())):
+        if what in m and m[what] != got:
+            raise SweepError(f"{out / name} is not the file that made this sweep (its digest differs from "
+                             f"sweep.json's manifest): the realizations no longer follow from it; restore it or "
+                             "run the sweep again")
 
 
 def digest(manifest: dict) -> str:

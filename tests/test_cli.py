@@ -289,9 +289,11 @@ BAD_FLAGS = [
     ("zero dt", ["--dt", "0"], "dt"),
     ("negative dt", ["--dt=-1e-4"], "dt"),
     # a separate negative value in exponent form reaches the range check ('[sim] dt = -0.0001:
-    # must be > 0'), not argparse's 'expected one argument'
-    ("negative dt as its own word", ["--dt", "-1e-4"], "[sim] dt = -0.0001: must be > 0"),
-    ("negative duration as its own word", ["--duration", "-2E0"], "[sim] duration = -2.0: must be > 0"),
+    # must be a finite number > 0'), not argparse's 'expected one argument'
+    ("negative dt as its own word", ["--dt", "-1e-4"], "[sim] dt = -0.0001: must be a finite number > 0"),
+    ("infinite dt", ["--dt", "inf"], "[sim] dt = inf: must be a finite number > 0"),
+    ("negative duration as its own word", ["--duration", "-2E0"], "[sim] duration = -2.0: must be a finite number > 0"),
+    ("not-a-number duration", ["--duration", "nan"], "[sim] duration = nan: must be a finite number > 0"),
     ("zero duration", ["--duration", "0"], "duration"),
     ("negative duration", ["--duration=-0.01"], "duration"),
     ("not a whole number of steps", ["--duration", "0.00015"], "duration"),

@@ -296,6 +296,13 @@ def test_scalar_broadcasts_to_every_joint():
     _raises({"scenario": {"Fe_coef": 1.0}}, "Fe_coef")
 
 
+def test_default_config_names_the_arms_it_knows():
+    assert hj.default_config("one_link").n_joints == 1 and hj.default_config().n_joints == 2
+    assert hj.default_config("one_link").gains["k1"].tolist() == [hj.default_config().gains["k1"][0]]
+    with pytest.raises(hj.ConfigError, match=r"default_config: arm = 'three'; allowed: two_link, one_link"):
+        hj.default_config("three")
+
+
 def test_params_have_the_right_shapes_and_dtypes():
     import jax.numpy as jnp
     cfg = hj.default_config()

@@ -191,6 +191,26 @@ def test_write_result_without_records_leaves_no_earlier_trajectory(tmp_path):
     assert hj.load_config(tmp_path / "config.toml").sim["seed"] == 3
 
 
+def test_write_result_refuses_the_folders_simulate_would(tmp_path):
+    """The Python writer keeps the command's promise: a sweep's, a tune's or a comparison's
+    folder, or a run inside a comparison's, is refused before anything is written (it
+    replaced a sweep's config.toml, which then no longer made its realizations)."""
+    res = hj.Result(controller="C1", records={"t": np.arange(3.0)}, metrics={"rms_e1": [1.0, 2.0]},
+                    config=hj.default_config(), seed=0)
+    _touch(tmp_path / "sw", "sweep.json", "config.toml")
+    _touch(tmp_path / "tn", "history.csv")
+    _touch(tmp_path / "cmp", "metrics.md", "C1/trajectory.npz", "C1/metrics.json", "C1/config.toml")
+    for d, owner in (("sw", "sweep"), ("tn", "tune"), ("cmp", "compare")):
+        before = {p: p.read_bytes() for p in (tmp_path / d).rglob("*") if p.is_file()}
+        with pytest.raises(hj.ConfigError, match=rf"write_result: out_dir .*{d} holds the results of "
+                                                 rf"`hydrojax {owner}`"):
+            hj.write_result(res, tmp_path / d)
+        assert {p: p.read_bytes() for p in (tmp_path / d).rglob("*") if p.is_file()} == before
+    with pytest.raises(hj.ConfigError, match=r"cmp/C1 is inside .*cmp, which holds the results of `hydrojax compare`"):
+        hj.write_result(res, tmp_path / "cmp" / "C1")
+    assert hj.write_result(res, tmp_path / "new") == tmp_path / "new"
+
+
 def test_a_run_folder_inside_a_compare_folder_is_refused(tmp_path):
     _touch(tmp_path / "cmp", "metrics.md", "C1/trajectory.npz", "C1/metrics.json", "C1/config.toml")
     with pytest.raises(hj.ConfigError, match=r"--out .*cmp/C1 is inside .*cmp, which holds the results of "
@@ -230,3 +250,16 @@ def test_results_configs_name_the_versions_that_made_them(tmp_path):
     assert text.endswith(cfg.to_toml())  # a comment only: the values and digests are to_toml's
     p = io.atomic_write_text(tmp_path / "config.toml", text)
     assert hj.load_config(p).to_toml() == cfg.to_toml()
+
+
+def test_load_result_refuses_a_folder_that_is_no_run_naming_what_it_holds(tmp_path):
+    _touch(tmp_path / "sw", "sweep.json", "config.toml")
+    _touch(tmp_path / "cmp", "metrics.md", "metrics.json", "config.toml")
+    for d, what in (("sw", r"it holds the results of `hydrojax sweep`"),
+                    ("cmp", r"it holds the results of `hydrojax compare`"),
+                    ("none", r"no metrics\.json or config\.toml there")):
+        with pytest.raises(hj.ConfigError, match=rf"load_result: .*{d} is not a run's folder \({what}\)"):
+            hj.load_result(tmp_path / d)
+    res = hj.Result(controller="C2", records=None, metrics={"rms_e1": [1.0, 2.0]}, config=hj.default_config(), seed=4)
+    back = hj.load_result(hj.write_result(res, tmp_path / "run"))  # no trajectory: still a run
+    assert (back.controller, back.seed, back.records, back.metrics) == ("C2", 4, None, {"rms_e1": [1.0, 2.0]})

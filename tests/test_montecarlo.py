@@ -532,6 +532,38 @@ def test_load_sweep_restores_the_pins_and_resimulate_refuses_indices_outside(tmp
             mc.resimulate(dataclasses.replace(back, numerics=host.numerics()), "C1", [0])
 
 
+def test_load_sweep_refuses_a_config_or_distribution_that_did_not_make_it(tmp_path):
+    """sweep.json's manifest holds the digests of the config and the distribution: a
+    config.toml written over (as write_result once did) or an edited distribution.toml is
+    refused by name rather than read back as the sweep's; the untouched folder loads."""
+    from test_sweep_summary import synthetic_result
+
+    import hydrojax as hj
+    from hydrojax import sweep_store
+    from hydrojax import sweep_summary as ss
+    res, manifest = synthetic_result(tmp_path)
+    manifest = {**manifest, "hydrojax": hj.__version__, "config_sha256": sweep_store.config_digest(res.config),
+                "distribution_sha256": res.distribution.digest()}
+    ss.write_files(res, manifest, 4)
+    assert mc.load_sweep(tmp_path).config.to_toml() == res.config.to_toml()
+    good = (tmp_path / "config.toml").read_text()
+    (tmp_path / "config.toml").write_text(res.config.with_sim(duration=0.03).to_toml())
+    with pytest.raises(mc.SweepError, match=r"config\.toml is not the file that made this sweep"):
+        mc.load_sweep(tmp_path)
+    (tmp_path / "config.toml").write_text(good)
+    d = (tmp_path / "distribution.toml").read_text()
+    assert "hi = 1.1" in d
+    (tmp_path / "distribution.toml").write_text(d.replace("hi = 1.1", "hi = 1.2"))
+    with pytest.raises(mc.SweepError, match=r"distribution\.toml is not the file that made this sweep"):
+        mc.load_sweep(tmp_path)
+    # a sweep of another version is read as it is (its config's text holds that version)
+    import json
+    info = json.loads((tmp_path / "sweep.json").read_text())
+    info["manifest"]["hydrojax"] = "0.0.0"
+    (tmp_path / "sweep.json").write_text(json.dumps(info))
+    assert mc.load_sweep(tmp_path).n == 4
+
+
 def test_a_pin_at_index_n_is_outside_the_sweep(monkeypatch):
     from hydrojax import ConfigError
 

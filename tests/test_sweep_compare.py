@@ -74,6 +74,17 @@ def test_sweeps_of_other_realizations_are_refused_naming_what_differs(tmp_path, 
     assert needle in str(e.value)
 
 
+def test_every_difference_is_named_at_once(tmp_path):
+    a, _ = synthetic_result(tmp_path)
+    b = dataclasses.replace(a, seed=12, n=5, config=a.config.with_sim(duration=0.03))
+    with pytest.raises(SweepError, match=r"differ in seed \(11 against 12\); n \(4 against 5\); \[sim\] duration "
+                                         r"\(0\.02 against 0\.03\): not the same realizations"):
+        sc.compare_sweeps(a, b)
+    c = dataclasses.replace(a, params={k: v * 1.01 for k, v in a.params.items()})
+    with pytest.raises(SweepError, match=r"other values of beta, q0 \("):
+        sc.compare_sweeps(a, c)
+
+
 def test_the_command_prints_the_table_or_json_and_refuses_a_folder_that_is_no_sweep(tmp_path, capsys):
     a, _ = synthetic_result(tmp_path / "a")
     ss.write_files(a, MANIFEST, 4)
