@@ -40,9 +40,9 @@ OUTPUT_FILES = {
               "distribution.toml", "sweep.json", "traces.npz", "cdf_rms_e1_late.png", "sensitivity_*.png",
               "worst_trajectory.png", "paired_rms_e1_late.png"),  # blocks/ is the resume state, kept (prepare_blocks_dir)
     # in the order tune's report lists them (tuning.run.RESULT_FILES)
-    "tune": ("tuned_gains.toml", "tuned_config.toml", "start_config.toml", "tuning.toml", "history.csv",
-             "checkpoint.npz", "cost.json", "heldout.npz", "tracking.npz", "summary.json", "loss.png",
-             "tracking.png", "cdf_rms_e1_late.png", "report.md"),
+    "tune": ("tuned_gains.toml", "tuned_config.toml", "start_config.toml", "tuning.toml", "distribution.toml",
+             "history.csv", "checkpoint.npz", "cost.json", "heldout.npz", "tracking.npz", "summary.json",
+             "loss.png", "tracking.png", "cdf_rms_e1_late.png", "report.md"),
 }
 
 

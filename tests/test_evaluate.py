@@ -182,3 +182,26 @@ def test_heldout_sweep_in_float32_keeps_every_flag_and_the_metrics_within_tolera
     assert m32["rms_e1_late"].dtype == np.float32
     np.testing.assert_allclose(m32["rms_e1_late"][ok], m64["rms_e1_late"][ok], rtol=RTOL_FLOAT32)
     np.testing.assert_allclose(m32["sat_fraction"][ok], m64["sat_fraction"][ok], rtol=0, atol=SAT_ATOL_FLOAT32)
+
+
+
+def test_trajectories_hand_the_program_host_arrays_wherever_theta_lives():
+    """tracking.npz of a resumed run (theta read back from the checkpoint, on the host) must
+    be the uninterrupted run's (theta from training, replicated over the devices).  With a
+    replicated theta the program compiled for it gave other last bits (`hydrojax tune
+    --quick --iterations 1 --batch 2 --duration 0.3` on two host devices: F3hat 0.026 apart
+    between a run and its resume), so trajectories hands the program host arrays only."""
+    import jax
+    import jax.numpy as jnp
+    seen = []
+
+    class Prob:
+        def records_fn(self, every):
+            def f(th, params, key):
+                seen.append([type(x) for x in jax.tree_util.tree_leaves((th, params, key))])
+                return {"e1": jnp.stack([th["k1"], th["k1"]]).T}
+            return f
+
+    on_device = {"k1": jax.device_put(np.array([1.0, 2.0]))}
+    ev.trajectories(Prob(), [{"k1": np.array([0.0, 0.0])}, on_device], {"beta": jnp.ones(2)}, jnp.zeros(2), 1)
+    assert seen and all(t is np.ndarray for t in seen[0]), seen

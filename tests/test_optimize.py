@@ -535,7 +535,7 @@ def _recorded_train(monkeypatch, iterations, val_every, skip_at=(), **kw):
 
 def test_history_rows_skipped_updates_and_the_last_iterations_validation(monkeypatch):
     r = _recorded_train(monkeypatch, iterations=5, val_every=2, skip_at=(3,), patience=0)
-    assert r.skipped == [3] and [h["applied"] for h in r.history] == [True, True, True, False, True, True]
+    assert r.skipped == [3] and [h["applied"] for h in r.history] == [None, True, True, False, True, True]
     assert [h["iteration"] for h in r.history if "val_score" in h] == [0, 2, 4, 5]  # the last one always
     assert [(h["n_failed"], h["n_lost"]) for h in r.history[1:]] == [(1, 2)] * 5
     assert r.history[3]["n_dropped"] == 2 and r.n_validations == 4

@@ -104,6 +104,51 @@ def test_resume_of_another_setup_is_refused_naming_what_changed(tmp_path):
                                                            "evaluation": {"duration": 30.0}}, preset="quick"))
 
 
+def test_a_distribution_file_is_kept_in_the_folder_and_its_content_is_part_of_the_setup(tmp_path, monkeypatch):
+    """[tuning] distribution as a path relative to where the run started: the run's folder
+    keeps a copy (distribution.toml) and its tuning.toml names that copy, so the regenerate
+    line run in the folder finds the same distribution; a packaged name is kept as is.  The
+    file's content, not only its path, is what a checkpoint continues: an edited file is
+    refused on --resume, naming the distribution digest."""
+    from types import SimpleNamespace
+
+    from hydrojax import distributions as dd
+    from hydrojax import io
+    from tuning.run import _folder_inputs, _training_config, check_resumable, setup_fingerprint
+
+    cfg = hj.default_config()
+    start = tmp_path / "start"
+    (start / "dist").mkdir(parents=True)
+    text = ('[distribution]\nname = "mine"\n[plant.beta]\nlaw = "scale"\nlo = 0.8\nhi = 1.2\n')
+    (start / "dist" / "mine.toml").write_text(text)
+    monkeypatch.chdir(start)
+    tcfg = load_tuning(overrides={"tuning": {"distribution": "dist/mine.toml"}}, preset="quick")
+    out = tmp_path / "run"
+    out.mkdir()
+    kept = _folder_inputs(tcfg, SimpleNamespace(cfg=cfg), out)
+    assert kept["tuning"]["distribution"] == "distribution.toml"
+    assert {k: v for k, v in kept.to_dict().items() if k != "tuning"} == \
+        {k: v for k, v in tcfg.to_dict().items() if k != "tuning"}
+    (out / "tuning.toml").write_text(kept.to_toml())
+    monkeypatch.chdir(out)  # where the regenerate line runs
+    again = load_tuning(out / "tuning.toml")
+    assert dd.load_distribution(again["tuning"]["distribution"], cfg).digest() == \
+        dd.load_distribution(start / "dist" / "mine.toml", cfg).digest()
+    packaged = load_tuning(preset="quick")
+    assert _folder_inputs(packaged, SimpleNamespace(cfg=cfg), tmp_path / "p") is packaged
+    assert not (tmp_path / "p").exists()
+    # resume: the same file passes, the file edited is refused
+    monkeypatch.chdir(start)
+    cfg_t, backend = _training_config(cfg, tcfg)
+    fp, described = setup_fingerprint(cfg_t, tcfg, backend)
+    path = tmp_path / opt.CHECKPOINT_NAME
+    io.save_npz(path, meta=np.asarray(json.dumps({"fingerprint": fp, "setup": described})))
+    check_resumable(path, cfg, tcfg)
+    (start / "dist" / "mine.toml").write_text(text.replace("hi = 1.2", "hi = 1.3"))
+    with pytest.raises(hj.ConfigError, match=r"different tuning setup \(distribution digest: stored"):
+        check_resumable(path, cfg, tcfg)
+
+
 def test_validation_judges_gains_on_its_own_horizon_with_its_own_scales():
     """[validation] duration: the best gains (and early stopping, and the baselines'
     choice) are judged on the validation horizon, normalized there by Table 2."""
@@ -259,6 +304,10 @@ def test_tune_resumed_after_a_crash_writes_the_files_of_an_uninterrupted_run(tmp
     assert set(a.files) == set(b.files) and any(k.startswith("random_") for k in a.files)
     for k in a.files:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # bitwise
+    a, b = np.load(tmp_path / "a" / "tracking.npz"), np.load(tmp_path / "b" / "tracking.npz")
+    assert set(a.files) == set(b.files)
+    for k in a.files:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     for name in ("tuned_gains.toml", "tuned_config.toml"):
         assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text()
     # tuned_gains.toml holds the gains (inside the box, what `hydrojax simulate --config` loads),

@@ -113,7 +113,13 @@ def alive_in_all(metrics: Mapping[str, Mapping[str, np.ndarray]]) -> np.ndarray:
 
 
 def trajectories(problem: Problem, thetas: list, params_one, key, record_every: int) -> list[dict]:
-    """Decimated records (numpy, RECORD_FIELDS) of one realization under each theta."""
-    th = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *thetas)
+    """Decimated records (numpy, RECORD_FIELDS) of one realization under each theta.
+
+    The inputs go in as host arrays: a theta straight from training may be replicated over
+    the devices, and XLA compiles a program for that placement whose last bits differ from
+    the one a theta read back from a checkpoint gets (a resumed run must write the
+    uninterrupted run's tracking.npz)."""
+    th = jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *thetas)
+    params_one, key = jax.device_get((params_one, key))
     recs = jax.device_get(problem.records_fn(record_every)(th, params_one, key))
     return [{k: np.asarray(v[i]) for k, v in recs.items()} for i in range(len(thetas))]

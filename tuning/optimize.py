@@ -474,7 +474,8 @@ def train(setup: TrainSetup, theta0: Mapping, checkpoint_dir: Optional[Path] = N
     if st is None:
         t0 = time.perf_counter()
         val = setup.validate_start(theta0)
-        row = {"iteration": 0, "loss": float("nan"), "grad_norm": float("nan"), "applied": True, "n_dropped": 0,
+        # iteration 0 is the starting point: no update was made, so none was applied or skipped
+        row = {"iteration": 0, "loss": float("nan"), "grad_norm": float("nan"), "applied": None, "n_dropped": 0,
                "n_capped": 0, "n_failed": 0, "n_lost": 0, "val_objective": val["objective"], "val_score": val["score"],
                "val_rms_e1_late": val["rms_e1_late"],
                "val_sat_fraction": val["sat_fraction"], "val_failure_rate": val["failure_rate"],

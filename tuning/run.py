@@ -7,7 +7,9 @@ held-out evaluation, files.
   start_config.toml  the --config as resolved (the starting gains), and
   tuning.toml        the tuning table as resolved (--quick and options merged):
                      ``hydrojax tune --config start_config.toml --tuning tuning.toml``
-                     (REGENERATE) runs this run again
+                     (REGENERATE) runs this run again, in out_dir
+  distribution.toml  the distribution, when [tuning] distribution is a file path (which
+                     the caller's folder resolves): tuning.toml names this copy instead
   history.csv        one row per iteration (loss, gradient norm, validation metrics, timings)
   checkpoint.npz     the resumable training state (atomic, every K iterations)
   heldout.npz        per-realization held-out metrics of every gain set
@@ -112,9 +114,14 @@ def setup_fingerprint(cfg_t: Config, tcfg: TuningConfig, backend: str) -> tuple[
         for k, v in (table.items() if isinstance(table, dict) else ()):
             described[f"config [{s}] {k}"] = repr(v)
     described["distribution backend"] = backend
+    # the distribution's content, not only its name or path: a file edited between the
+    # run and its resume draws other realizations
+    _, dist = resolve(tcfg["tuning"]["distribution"], cfg_t)
+    dist_id = dist.digest() if hasattr(dist, "digest") else repr(dist)
+    described["distribution digest"] = dist_id
     # What a stored theta means (tuning.space); a checkpoint of another parameterization is not resumed.
     described["theta"] = THETA_MEANING
-    parts = [cfg_t.to_toml(), sections, backend, THETA_MEANING]
+    parts = [cfg_t.to_toml(), sections, backend, dist_id, THETA_MEANING]
     if tcfg["tuning"]["max_capacity_ratio"]:
         # The screen's window reaches the held-out horizon ([evaluation] duration), so
         # there that key decides which realizations train and validate: part of the setup.
@@ -292,6 +299,7 @@ def measure_ratio(ctx: TuneContext, repeats: int = 2) -> dict:
 
 
 COST_NAME = "cost.json"
+DISTRIBUTION_NAME = "distribution.toml"  # a --tuning file's distribution file, kept in the folder
 
 
 def baseline_cost(ctx: TuneContext, out: Path, resume: bool) -> dict:
@@ -371,7 +379,8 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
               f"`{regenerate}` runs it again", f"command: {command or '(python API)'}"]
     head = "".join(f"# {h}\n" for h in inputs)
     io.atomic_write_text(out / "start_config.toml", head + cfg.to_result_toml())
-    io.atomic_write_text(out / "tuning.toml", head + io.versions_comment() + tcfg.to_toml())
+    kept = _folder_inputs(tcfg, ctx, out)
+    io.atomic_write_text(out / "tuning.toml", head + io.versions_comment() + kept.to_toml())
     prob, setup = ctx.problem, ctx.setup
     n = ctx.cfg.n_joints
     res = train(setup, ctx.theta0, checkpoint_dir=out, resume=resume, progress=progress, log=log)
@@ -465,6 +474,18 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
     measured = cost.get("source", "measured") == "measured"
     io.clear_outputs(out, "tune", keep=["report.md"] + report_files(out, measured, bool(stats)))
     return summary
+
+
+def _folder_inputs(tcfg: TuningConfig, ctx, out: Path) -> TuningConfig:
+    """The tuning table as the run's folder keeps it.  A distribution given as a file path
+    (relative to where the run started) is copied into the folder as distribution.toml,
+    which the kept table names, so that the regenerate line, run in the folder, finds it."""
+    src = tcfg["tuning"]["distribution"]
+    if not Path(src).is_file():  # a packaged name
+        return tcfg
+    _, dist = resolve(src, ctx.cfg)
+    io.atomic_write_text(out / DISTRIBUTION_NAME, dist.to_toml())
+    return tcfg.with_values({"tuning": {"distribution": DISTRIBUTION_NAME}})
 
 
 def regenerate_command() -> str:
