@@ -240,10 +240,11 @@ def test_20s_metrics_at_half_the_step(ref):
         assert 1e-7 < rel.max() < 3e-4, (c, rel)
 
 
-@pytest.mark.slow
 def test_20s_metrics(ref):
     """README: the four 20 s metrics (rms over t >= 10 s, max |e1| over t >= 2 s, per link)
-    within 1e-4 relative, for all three controllers (one batched run, ~1 min)."""
+    within 1e-4 relative, for all three controllers, and the paper's ordering (one batched
+    run, ~25 s here: in every test run, since the pointwise comparison above covers only
+    the saturated first 0.1 s)."""
     out = hj.compare(hj.default_config(), noise=False, record_every=1000)
     for c in CONTROLLERS:
         m = out[c].metrics
