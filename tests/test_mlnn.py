@@ -64,6 +64,27 @@ def test_explicit_v_replaces_the_draw():
     np.testing.assert_array_equal(np.asarray(nets.V2), V2)
 
 
+def test_explicit_v_reaches_a_run_through_its_initial_state():
+    """MODEL.md 2.1 lets explicit matrices replace the quasi-random V: the README's route
+    is run(..., x0=closed_loop.init_state(params, cfg, key, V2, V3)). Given the draw
+    itself it is the default state; given others, the networks' outputs follow them once
+    W has adapted (F2hat = W^T h is 0 at t = 0 whatever V is)."""
+    from hydrojax import closed_loop as cl
+    cfg = hj.default_config().with_sim(duration=0.002, noise=False, record_every=1)
+    p, scfg, key = cfg.params("C1"), cfg.sim_config(), jax.random.PRNGKey(0)
+    x_def = cl.init_state(p, scfg, key)
+    x_same = cl.init_state(p, scfg, key, V2=mlnn.quasi_random_weights(5, 10), V3=mlnn.quasi_random_weights(7, 13))
+    for a, b in zip(jax.tree_util.tree_leaves(x_def), jax.tree_util.tree_leaves(x_same)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    V2 = 0.5 * np.asarray(x_def.ctrl.nets.V2)[::-1]
+    x_new = cl.init_state(p, scfg, key, V2=V2)
+    np.testing.assert_array_equal(np.asarray(x_new.ctrl.nets.V2), V2)
+    run = jax.jit(lambda x0: hj.run(p, scfg, key, x0=x0).records["F2hat"])
+    fa, fb = np.asarray(run(x_def)), np.asarray(run(x_new))
+    assert np.all(fa[0] == 0.0) and np.all(fb[0] == 0.0)
+    assert np.abs(fa[-1] - fb[-1]).max() > 1e-6 * np.abs(fa[-1]).max() > 0
+
+
 def test_forward_is_w_transpose_augmented_tanh():
     rng = np.random.default_rng(0)
     W, V, x = rng.normal(size=(11, 2)), rng.normal(size=(5, 10)), rng.normal(size=5)
