@@ -24,17 +24,21 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
         description="Run controllers on n realizations of a perturbed plant (common random numbers) and "
                     "write per-realization metrics, statistics, failure rates and plots to --out. "
                     "Run the same command again to resume an interrupted sweep.")
-    p.add_argument("--controller", metavar="C1,C2,...", default="C1", help="controllers, comma separated, e.g. C1,C2,C3 (default C1)")
+    p.add_argument("--controller", metavar="C1,C2,...", default="C1",
+                   help="controllers, comma separated, e.g. C1,C2,C3 (default C1)")
     p.add_argument("--n", metavar="N", type=int, default=4096, help="number of realizations (default 4096)")
     p.add_argument("--distribution", metavar="NAME|F.toml", default="robustness",
                    help="packaged distribution name or TOML file (default robustness)")
-    p.add_argument("--config", metavar="F.toml", default=None, help="config TOML (default: MODEL.md's paper scenario)")
-    p.add_argument("--duration", metavar="S", type=float, default=None, help="simulated time [s] (default: the config's)")
+    p.add_argument("--config", metavar="F.toml", default=None,
+                   help="config TOML (default: MODEL.md's paper scenario)")
+    p.add_argument("--duration", metavar="S", type=float, default=None,
+                   help="simulated time [s] (default: the config's)")
     p.add_argument("--seed", metavar="N", type=int, default=None, help="sweep seed (default: the config's [sim] seed)")
     p.add_argument("--dtype", choices=("float32", "float64"), default=None, help="floating-point type (default: the config's, float64)")
     p.add_argument("--block", metavar="N", type=int, default=DEFAULT_BLOCK,
                    help=f"realizations per block over all devices (default {DEFAULT_BLOCK}; results do not depend on it)")
-    p.add_argument("--out", metavar="DIR", type=io.folder_arg, required=True, help="output directory (resumes the sweep stored there)")
+    p.add_argument("--out", metavar="DIR", type=io.folder_arg, required=True,
+                   help="output directory (resumes the sweep stored there)")
     p.add_argument("--trace-every", metavar="K", type=int, default=None,
                    help="steps per record of the re-simulated worst/median/failed trajectories "
                         f"(default {TRACE_EVERY}, fewer for short runs)")
@@ -52,8 +56,10 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
                         "--coordinator/--num-processes/--process-id then override what it detects")
     g.add_argument("--coordinator", metavar="HOST:PORT", default=None,
                    help="HOST:PORT of process 0 (needs --num-processes and --process-id)")
-    g.add_argument("--num-processes", metavar="P", type=int, default=None, help="number of processes P (>= 1), one per host")
-    g.add_argument("--process-id", metavar="I", type=int, default=None, help="this process's index, 0 <= I < P (0 writes --out)")
+    g.add_argument("--num-processes", metavar="P", type=int, default=None,
+                   help="number of processes P (>= 1), one per host")
+    g.add_argument("--process-id", metavar="I", type=int, default=None,
+                   help="this process's index, 0 <= I < P (0 writes --out)")
     p.set_defaults(func=sweep_command)
     return p
 

@@ -21,8 +21,9 @@ import numpy as np
 from . import io
 from .sweep_summary import METRICS
 
-__all__ = ["FORMAT", "SweepError", "manifest", "config_digest", "check_files_made_it", "digest", "prepare_blocks_dir", "load_block", "block_record",
-           "fail_reasons", "effective_block", "resume_devices", "record_request", "resume_block"]
+__all__ = ["FORMAT", "SweepError", "manifest", "config_digest", "check_files_made_it", "digest",
+           "prepare_blocks_dir", "load_block", "block_record", "fail_reasons", "effective_block",
+           "resume_devices", "record_request", "resume_block"]
 
 FORMAT = 1  # of the stored blocks: a change refuses to resume older ones
 REQUEST = "requested.json"  # beside manifest.json: the --block values the stored sweep was run with
