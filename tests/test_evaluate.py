@@ -124,6 +124,16 @@ def test_tuned_gains_toml_is_a_config_that_reproduces_the_gains(tmp_path):
         for k, v in tuned.items():
             np.testing.assert_array_equal(g[k], v)  # bitwise: TOML floats round-trip
         assert set(back.to_dict()) >= {"gains"}
+    # C2's own k3, tuned, stays in [C2]: C1 and C3 read [gains], whose k3 stays Table 2's
+    back = hj.load_config(tmp_path / "C2.toml")
+    assert back.gains["k3"].tolist() == cfg.gains["k3"].tolist() == [300.0, 300.0]
+    assert back.gains_for("C1")["k3"].tolist() == [300.0, 300.0]
+    assert back.gains_for("C2")["k3"].tolist() == [333.3, 444.4]
+    assert back.gains_for("C1")["k1"].tolist() == tuned["k1"].tolist()  # a shared gain is shared
+    # k3 not tuned: C2 keeps its own 350, C1 its 300
+    p = rp.write_tuned_gains(tmp_path / "C2k1.toml", cfg, "C2", {"k1": tuned["k1"]}, ["test"])
+    back = hj.load_config(p)
+    assert back.gains_for("C2")["k3"].tolist() == [350.0, 350.0] and back.gains_for("C1")["k3"].tolist() == [300.0, 300.0]
 
 
 def test_history_csv_names_each_joints_column_and_leaves_missing_validations_empty(tmp_path):

@@ -20,16 +20,22 @@ __all__ = ["gains_table", "write_tuned_gains", "write_history", "plot_curves", "
 def gains_table(cfg: Config, controller: str, tuned: Mapping[str, np.ndarray]) -> dict:
     """TOML tables that make ``controller`` use ``tuned`` on top of ``cfg``'s gains.
 
-    [gains] holds every gain of the controller (so the file stands alone); a
-    [C2]-style table repeats the tuned keys the controller overrides by
-    default (C2's k3), which would otherwise shadow [gains].
+    [gains] holds every shared gain (so the file stands alone): ``cfg``'s, with the
+    tuned ones the controller does not override.  The controller's own table ([C2]:
+    k3 by default) holds its overrides, tuned where tuned.  So a value that is the
+    controller's own (C2's k3, tuned or its 350) never lands in [gains], which C1 and
+    C3 read too.
     """
-    g = {k: np.asarray(v, float) for k, v in cfg.gains_for(controller).items()}
-    g.update({k: np.asarray(v, float) for k, v in tuned.items()})
-    out = {"gains": {k: (v.tolist() if v.ndim else float(v)) for k, v in g.items()}}
-    over = {k: out["gains"][k] for k in cfg.controllers.get(controller, {}) if k in tuned}
-    if over:
-        out[controller] = over
+    def lst(v):
+        v = np.asarray(v, float)
+        return v.tolist() if v.ndim else float(v)
+
+    own = cfg.controllers.get(controller, {})
+    g = {k: lst(v) for k, v in cfg.gains.items()}
+    g.update({k: lst(v) for k, v in tuned.items() if k not in own})
+    out = {"gains": g}
+    if own:
+        out[controller] = {k: lst(tuned.get(k, v)) for k, v in own.items()}
     return out
 
 

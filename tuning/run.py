@@ -387,12 +387,15 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
     rp.write_history(out / "history.csv", res.history, n)
     t_train = time.perf_counter() - t_start
     tuned = {k: np.asarray(v) for k, v in prob.space.gains(res.best_theta).items()}
+    # the gains-only file runs MODEL.md's default controller, C1, unless told otherwise
+    use_controller = "" if prob.controller == "C1" else f" --controller {prob.controller}"
     header = [f"hydrojax tune: best-validation gains of {prob.controller} (iteration {res.best_iteration}, "
               f"validation score {res.best_val:.6g}; Table 2 = {res.history[0]['val_score']:.6g})",
               f"command: {command or '(python API)'}",
               f"training: seed {tcfg['tuning']['seed']}, distribution {ctx.dist} ({ctx.backend}), "
               f"{ctx.cfg.sim['duration']} s horizon, batch {tcfg['tuning']['batch']}",
-              "use: hydrojax simulate --config tuned_gains.toml (gains only; tuned_config.toml has the whole scenario)"]
+              f"use: hydrojax simulate --config tuned_gains.toml{use_controller} (gains only; tuned_config.toml "
+              "has the whole scenario)"]
     rp.write_tuned_gains(out / "tuned_gains.toml", ctx.cfg, prob.controller, tuned, header)
     rp.write_tuned_config(out / "tuned_config.toml", cfg, prob.controller, tuned, header)
 
