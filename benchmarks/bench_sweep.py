@@ -147,9 +147,13 @@ def main(argv=None) -> int:
 
     print(f"\nmachine: {_cpu_name()}, {os.cpu_count()} logical cores; jax {meta.get('jax')}; "
           f"XLA numerics {meta.get('numerics')}; load average {os.getloadavg()[0]:.1f}")
-    print(f"C1 closed loop, robustness distribution, noise on, {args.steps} steps of 1e-4 s per realization, "
-          f"{args.reps} block(s) per measurement\n")
-    print(f"| dtype | devices | block | compile [s] | realization-steps/s | JAX / numba ({'same cores'}) |")
+    print(f"JAX: hydrojax's C1 closed loop on realizations of the robustness distribution (perturbed plants "
+          f"as data, health checks, every metric), noise on, {args.steps} steps of 1e-4 s per realization, "
+          f"{args.reps} block(s) per measurement.")
+    print("numba (benchmarks/numba_baseline.py, prange over realizations): the same C1 step on MODEL.md's "
+          "nominal plant, its constants compiled in, noise on, two accumulated sums; it agrees with the golden "
+          "file (numba_baseline.py --validate, not run here).\n")
+    print("| dtype | devices | block | compile [s] | realization-steps/s | JAX / numba (on min(devices, cores) threads) |")
     print("|---|---|---|---|---|---|")
     for r in results:
         # host devices beyond the cores share them: compare with numba on the cores they occupy
@@ -157,7 +161,7 @@ def main(argv=None) -> int:
         ratio = f"{r['rate'] / base:.2f}" if base else "-"
         print(f"| {r['dtype']} | {r['devices']} | {r['block']} | {r['compile_s']:.1f} | {r['rate']:.3g} | {ratio} |")
     for nt, rate in nb.items():
-        print(f"| numba float64 | {nt} thread(s) | {args.numba_n} | - | {rate:.3g} | 1 |")
+        print(f"| numba float64 | {nt} thread(s) | {args.numba_n} realizations | - | {rate:.3g} | 1 |")
     best = {dt: max((r["rate"] for r in results if r["dtype"] == dt), default=0.0)
             for dt in args.dtypes.split(",")}
     if best.get("float64") and best.get("float32"):
