@@ -210,7 +210,9 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
     theta0 = space.init_theta(cfg_t.dtype)
     if log:
         log(f"realizations: {backend} ({dist}); training horizon {cfg_t.sim['duration']} s = {cfg_t.n_steps} steps, "
-            f"checkpoint block {problem.block}; validation {V} realizations x {tcfg.val_duration()} s; "
+            + (f"reverse-mode gradient, checkpoint block {problem.block}" if problem.grad_mode == "reverse"
+               else "forward-mode gradient (one jvp per tuned scalar, nothing checkpointed)")
+            + f"; validation {V} realizations x {tcfg.val_duration()} s; "
             "measuring Table 2 reference scales on "
             + (f"the first {V - K} realizations of the validation stream, unstratified" if K else "them"))
     ref_scale = None if ob["ref_scale"] == "auto" else np.broadcast_to(np.asarray(ob["ref_scale"], float), (n,))
@@ -532,7 +534,7 @@ def _write_report(path, ctx, res, stats, summary, tuned):
              f"Command: `{summary['command'] or '(python API)'}`\n\n"
              f"Realizations: `{ctx.dist}` ({ctx.backend}); training horizon {summary['train_duration']} s "
              f"(start-up window {tc['tuning']['startup']} s excluded from tracking), held-out horizon "
-             f"{summary['eval_duration']} s; seeds {summary['seeds']}. "
+             f"{summary['eval_duration']} s; seeds {summary['seeds']}; {tc['tuning']['grad_mode']}-mode gradient. "
              + (f"Training and validation only on realizations whose reference stays within "
                 f"{tc['tuning']['max_capacity_ratio']} of every joint's force capacity over "
                 f"[{tc['tuning']['startup']}, {summary['capacity_window_end']}] s (hydrojax.capacity); the "
