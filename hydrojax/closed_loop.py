@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from typing import Callable, NamedTuple, Optional
 
 import jax
@@ -21,7 +22,7 @@ from .controllers import (ControllerOptions, ControllerState, Measurement, contr
                           controller_post_step, init_controller)
 from .params import Params, PlantParams, check_shapes
 from .plant import PlantState, chamber_volumes, get_arm, init_plant, plant_derivative
-from .scenario import Noise, command, draw_noise, zero_noise
+from .scenario import Noise, check_key, command, draw_noise, zero_noise
 
 __all__ = ["SimConfig", "ClosedLoopState", "Health", "Metrics", "RunResult", "Carry", "init_state",
            "vector_field", "step", "init_carry", "advance", "finish", "run", "FAIL_REASONS", "RECORD_FIELDS"]
@@ -66,9 +67,17 @@ class SimConfig:
     lumped: str = "plant"
 
     def __post_init__(self):
-        # built directly (not from a Config), a misspelt choice would otherwise run as "plant"
+        # built directly (not from a Config, which checks all of this with the [sim] key's
+        # name), a misspelt choice would otherwise run as "plant", a negative dt backwards
         if self.lumped not in LUMPED_CONSTANTS:
-            raise ValueError(f"lumped = {self.lumped!r}; allowed: {', '.join(LUMPED_CONSTANTS)}")
+            raise ValueError(f"SimConfig.lumped = {self.lumped!r}; allowed: {', '.join(LUMPED_CONSTANTS)}")
+        if isinstance(self.dt, bool) or not isinstance(self.dt, numbers.Real) or not (
+                math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"SimConfig.dt = {self.dt!r}: must be a finite number > 0 [s]")
+        for name, low in (("n_steps", 1), ("record_every", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
+                raise ValueError(f"SimConfig.{name} = {v!r}: must be a whole number >= {low}")
 
     @property
     def n_joints(self) -> int:
@@ -361,6 +370,7 @@ def init_carry(params: Params, cfg: SimConfig, key, x0: Optional[ClosedLoopState
     over centre) is flagged at step 0 and stays frozen there.
     """
     check_shapes(params, cfg.n_joints)
+    check_key(key)
     if x0 is None:
         x0 = init_state(params, cfg, key)
     reason0 = _check(params, cfg, x0)
@@ -430,7 +440,11 @@ def run(params: Params, cfg: SimConfig, key, x0: Optional[ClosedLoopState] = Non
     acc) -> acc`` (with initial value ``extra_init``) adds a user accumulator
     to the carry, e.g. a tuning cost.  Records (if ``cfg.record``) are taken
     at k = 0, R, 2R, ... and at the final step N, in ``RECORD_FIELDS``.
+    Shapes and dtypes are checked when traced, values (MODEL.md sec. 6's ranges, the
+    RK4 margin at ``cfg.dt``) where concrete: called outside ``jit``.
     """
+    from .config import check_values  # (config imports this module) values, where they are concrete
+    check_values(params, cfg.dt)
     carry = init_carry(params, cfg, key, x0, extra_init)
     carry, records = advance(params, cfg, key, carry, cfg.n_steps // cfg.record_every, extra_fn)
     return finish(params, cfg, key, carry, records, extra_fn)

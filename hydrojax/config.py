@@ -14,7 +14,7 @@ import difflib
 import math
 import tomllib
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Optional
 
 import jax
 import jax.numpy as jnp
@@ -27,7 +27,7 @@ from .params import SCHEMA, VARIANTS, Gains, Params, PlantParams, ScenarioParams
 from .plant import ARMS, get_arm
 
 __all__ = ["ConfigError", "Config", "load_config", "default_config", "SIM_DEFAULTS",
-           "RK4_REAL_LIMIT", "DT_MARGIN", "rate_gains"]
+           "RK4_REAL_LIMIT", "DT_MARGIN", "rate_gains", "check_values"]
 
 RK4_REAL_LIMIT = 2.785  # |lambda dt| where RK4's stability region ends on the real axis
 DT_MARGIN = 0.5  # fraction of that limit a gain may use (headroom for coupling and noise)
@@ -163,11 +163,38 @@ def _coerce(section: str, key: str, value, kind, n: int) -> np.ndarray:
     return arr
 
 
-def _check_range(section, key, arr, check):
+def _out_of_range(arr, check):
+    """(where ``arr`` breaks SCHEMA's range ``check``, what it must be), or None: the one
+    rule a Config (``_check_range``) and hand-made Params (``check_values``) are held to."""
     if check == "pos" and np.any(arr <= 0):
-        raise ConfigError(f"[{section}] {key} = {arr.tolist()}: must be > 0")
+        return arr <= 0, "must be > 0"
     if check == "nonneg" and np.any(arr < 0):
-        raise ConfigError(f"[{section}] {key} = {arr.tolist()}: must be >= 0")
+        return arr < 0, "must be >= 0"
+    return None
+
+
+def _check_range(section, key, arr, check):
+    bad = _out_of_range(arr, check)
+    if bad is not None:
+        raise ConfigError(f"[{section}] {key} = {arr.tolist()}: {bad[1]}")
+
+
+def _rk4_excess(gains: Mapping[str, Any], dt: float):
+    """(key, its values) of the first rate gain with a value beyond the RK4 margin at ``dt``
+    (g dt > DT_MARGIN x RK4_REAL_LIMIT), or None: the test a Config and hand-made Params share."""
+    limit = DT_MARGIN * RK4_REAL_LIMIT
+    for key in RATE_GAINS:
+        a = np.asarray(gains[key], np.float64)
+        if np.any(a * dt > limit):
+            return key, a
+    return None
+
+
+def _rk4_advice(key: str, a, at: str = "") -> str:
+    """'exceeds 1.39 (0.5 x the RK4 stability limit 2.785)<at>; use dt <= ... or a smaller <key>'."""
+    limit = DT_MARGIN * RK4_REAL_LIMIT
+    return (f"exceeds {limit:.3g} ({DT_MARGIN} x the RK4 stability limit {RK4_REAL_LIMIT}){at}; "
+            f"use dt <= {limit / float(np.max(a)):.3g} s or a smaller {key}")
 
 
 def _default_section(section: str, n: int) -> dict[str, np.ndarray]:
@@ -423,7 +450,7 @@ def _validate(cfg: Config) -> None:
     steps = s["duration"] / s["dt"]
     if not whole_steps(s["duration"], s["dt"]):  # None, or 0 steps
         raise ConfigError(f"[sim] duration = {s['duration']} is not a whole number of steps of "
-                          f"dt = {s['dt']} ({steps:.6g} steps); choose a duration that is a multiple of dt")
+                          f"dt = {s['dt']} ({steps:.12g} steps); choose a duration that is a multiple of dt")
     if s["record_every"] < 1:
         raise ConfigError(f"[sim] record_every = {s['record_every']}: must be >= 1")
     for key in ("hidden2", "hidden3"):
@@ -446,6 +473,8 @@ def _validate(cfg: Config) -> None:
         d = getattr(cfg, sec)
         if not d["Ps"] > d["Pr"]:
             raise ConfigError(f"[{sec}] Ps = {d['Ps']} must exceed Pr = {d['Pr']}")
+    if not cfg.nominal["Pr"] <= 0.5 * cfg.nominal["Ps"]:
+        raise ConfigError(f"[nominal] Pr = {cfg.nominal['Pr']}: {NOMINAL_PR_NEED} (Ps/2 = {0.5 * cfg.nominal['Ps']})")
     for c in CONTROLLERS:
         g = cfg.gains_for(c)
         where = "[gains]" if not cfg.controllers.get(c) else f"[gains] with [{c}]"
@@ -454,14 +483,67 @@ def _validate(cfg: Config) -> None:
         if np.any(g["u_hi"] <= g["u_lo"]):
             raise ConfigError(f"{where} u_lo = {g['u_lo'].tolist()}, u_hi = {g['u_hi'].tolist()}: "
                               "need u_lo < u_hi")
-        limit = DT_MARGIN * RK4_REAL_LIMIT
-        for key in RATE_GAINS:
-            worst = float(np.max(g[key])) * s["dt"]
-            if worst > limit:
-                raise ConfigError(
-                    f"{where} {key} = {g[key].tolist()} with [sim] dt = {s['dt']}: {key}*dt = {worst:.3g} "
-                    f"exceeds {limit:.3g} ({DT_MARGIN} x the RK4 stability limit {RK4_REAL_LIMIT}); "
-                    f"use dt <= {limit / float(np.max(g[key])):.3g} s or a smaller {key}")
+        over = _rk4_excess(g, s["dt"])
+        if over is not None:
+            key, a = over
+            raise ConfigError(f"{where} {key} = {g[key].tolist()} with [sim] dt = {s['dt']}: {key}*dt = "
+                              f"{float(np.max(a)) * s['dt']:.3g} " + _rk4_advice(key, a))
+
+
+# MODEL.md 2.3 floors the controller's valve gain at 1e-3 of its value at Pa = Pb = Ps/2, which
+# is positive (the floor keeps tau = v / Ru finite and of the sign of v) only where Ps/2 >= Pr:
+# above it that reference state lies below the return pressure and its root is negative.
+NOMINAL_PR_NEED = ("must be <= Ps/2: MODEL.md 2.3 floors the controller's valve gain at 1e-3 of its value at "
+                   "Pa = Pb = Ps/2, which is positive only where Ps/2 >= Pr")
+
+
+def check_values(params: Params, dt: float, batch: Optional[int] = None) -> None:
+    """ValueError naming the first leaf of a Params built or changed by hand whose value a
+    Config refuses (``_validate``: finite, MODEL.md sec. 6's ranges, Ps > Pr, u_lo < u_hi, the
+    rate gains inside the RK4 margin at ``dt``), and with ``batch`` the realization.
+
+    Only concrete values are checked: ``simulation.run_batch``'s, and ``closed_loop.run``'s
+    called outside ``jit``; under a transformation a leaf has no value to check."""
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(params)):
+        return
+
+    def refuse(name, a, bad, need, other=None):
+        """``need`` may name ``{other}``, the value ``a`` is compared with (the realization's)."""
+        if batch is None:
+            raise ValueError(f"Params.{name} = {a.tolist()}: " + need.format(other=np.asarray(other).tolist()))
+        i = int(np.argmax(np.reshape(bad, (bad.shape[0], -1)).any(axis=1)))
+        mine = None if other is None else np.asarray(other)[i]
+        raise ValueError(f"Params.{name} = {a[i].tolist()} in realization {i} of the batch: "
+                         + need.format(other=np.asarray(mine).tolist()))
+
+    def arr(v):
+        return np.asarray(v, np.float64)
+
+    for group in SCHEMA:
+        tree = getattr(params, group)
+        for key, (_, _, check) in SCHEMA[group].items():
+            a = arr(getattr(tree, key))
+            if not np.all(np.isfinite(a)):
+                refuse(f"{group}.{key}", a, ~np.isfinite(a), "values must be finite")
+            bad = _out_of_range(a, check)
+            if bad is not None:
+                refuse(f"{group}.{key}", a, *bad)
+    for group in ("plant", "nominal"):
+        Ps, Pr = arr(getattr(params, group).Ps), arr(getattr(params, group).Pr)
+        if np.any(Ps <= Pr):
+            refuse(f"{group}.Ps", Ps, Ps <= Pr, "must exceed Pr = {other}", Pr)
+    Ps, Pr = arr(params.nominal.Ps), arr(params.nominal.Pr)
+    if np.any(Pr > 0.5 * Ps):
+        refuse("nominal.Pr", Pr, Pr > 0.5 * Ps, NOMINAL_PR_NEED + " (Ps/2 = {other})", 0.5 * Ps)
+    g = params.gains
+    lo, hi = arr(g.u_lo), arr(g.u_hi)
+    if np.any(hi <= lo):
+        refuse("gains.u_hi", hi, hi <= lo, "must exceed u_lo = {other}", lo)
+    over = _rk4_excess({k: getattr(g, k) for k in RATE_GAINS}, dt)
+    if over is not None:
+        key, a = over
+        refuse(f"gains.{key}", a, a * dt > DT_MARGIN * RK4_REAL_LIMIT,
+               f"{key}*dt " + _rk4_advice(key, a, at=f" at dt = {dt}"))
 
 
 def as_config(config: "Config | str | Path | Mapping | None") -> "Config":

@@ -285,7 +285,17 @@ def check_shapes(params: Params, n_joints: int, batch: Optional[int] = None) -> 
     groups["variant"] = (params.variant, {k: "scalar" for k in VARIANTS["C1"]["flags"]})
     for group, (tree, kinds) in groups.items():
         for key, kind in kinds.items():
-            shape = tuple(np.shape(getattr(tree, key)))
+            leaf = getattr(tree, key)
+            # a list or an integer array would fail deep inside the step (a list has no
+            # unary minus; an integer q0 makes the whole state integer)
+            if isinstance(leaf, (list, tuple)):
+                raise ValueError(f"Params.{group}.{key}: a {type(leaf).__name__}; expected an array "
+                                 "(jnp.asarray of floats)")
+            dtype = getattr(leaf, "dtype", None)
+            if dtype is not None and not np.issubdtype(dtype, np.floating):
+                raise ValueError(f"Params.{group}.{key}: dtype {dtype}; expected a floating dtype "
+                                 "(float64, or float32)")
+            shape = tuple(np.shape(leaf))
             want = (() if batch is None else (batch,)) + expect(kind)
             if shape != want:
                 what = {"scalar": "a scalar", "joint": "one value per joint"}.get(kind, f"{kind} values")

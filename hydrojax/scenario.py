@@ -60,6 +60,27 @@ def _fmix32(h):
     return h ^ (h >> 16)
 
 
+def check_key(key, batch: bool = False) -> None:
+    """ValueError unless ``key`` is one PRNG key (``batch``: one per realization, a leading
+    axis): a raw ``jax.random.PRNGKey`` (2,) uint32 or a typed ``jax.random.key`` ().
+    Another array would be read as some other key (its first and last words), and give
+    every realization noise no key of its own gives.  Shapes are static: checked at trace time."""
+    shape, dtype = tuple(np.shape(key)), getattr(key, "dtype", None)
+    typed = dtype is not None and jnp.issubdtype(dtype, jax.dtypes.prng_key)
+    lead = shape[:1] if batch else ()
+    ok = (typed and shape == lead) or (dtype == jnp.uint32 and len(shape) == len(lead) + 1 and shape[-1] == 2)
+    if ok and (not batch or shape):
+        return
+    if batch:
+        want = "one key per realization: (B, 2) uint32 (jax.random.split(key, B)) or (B,) typed keys"
+        single = (typed and shape == ()) or (dtype == jnp.uint32 and shape == (2,))
+        hint = "; this is a single key" if single else ""
+        raise ValueError(f"keys: shape {shape}, dtype {dtype}; expected {want}{hint}")
+    raise ValueError(f"key: shape {shape}, dtype {dtype}; expected one PRNG key: jax.random.PRNGKey(seed), "
+                     "(2,) uint32, or jax.random.key(seed), () (for a batch, hydrojax.run_batch takes one per "
+                     "realization)")
+
+
 def _key_words(key):
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
         key = jax.random.key_data(key)

@@ -18,8 +18,9 @@ import numpy as np
 
 from . import closed_loop as cl
 from . import io
-from .config import Config, as_config
+from .config import Config, as_config, check_values
 from .params import check_shapes
+from .scenario import check_key
 
 __all__ = ["Result", "stack_params", "run_batch", "batch_sharding", "shard_batched", "simulate", "compare",
            "result_metrics", "write_result", "load_result", "TARGET_CHUNK_STEPS"]
@@ -164,8 +165,10 @@ def run_batch(params_b, cfg: cl.SimConfig, keys, progress: bool | str = False,
     (a string sets its label).  With several local devices the batch is
     split over them (``_spread``).
     """
+    check_key(keys, batch=True)
     batch = int(jax.tree_util.tree_leaves(keys)[0].shape[0])
     check_shapes(params_b, cfg.n_joints, batch=batch)
+    check_values(params_b, cfg.dt, batch=batch)
     (params_b, keys), sharding = _spread((params_b, keys), batch)
     n_blocks = cfg.n_steps // cfg.record_every
     per_call = _chunk_blocks(n_blocks, cfg.record_every, chunk_steps) if n_blocks else 0
@@ -295,9 +298,9 @@ def _write_run(result: Result, out: Path) -> Path:
     """write_result without the folder check: compare's own runs, DIR/C1, ... of its folder."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    # a run without records must not leave an earlier run's trajectory beside its metrics
-    io.clear_outputs(out, "simulate", keep=("metrics.json", "config.toml")
-                     + (("trajectory.npz",) if result.records is not None else ()))
+    # an earlier run's files go first: a run without records must not leave its trajectory
+    # beside this one's metrics, nor one stopped while writing an earlier run's metrics
+    io.clear_outputs(out, "simulate")
     if result.records is not None:
         io.save_npz(out / "trajectory.npz", **result.records)
     io.save_json(out / "metrics.json", {"controller": result.controller, "seed": result.seed, **result.metrics})

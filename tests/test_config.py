@@ -3,6 +3,7 @@ before anything is compiled; TOML round trips; scalars broadcast to joints.
 
 All of these are pure-numpy checks (no closed-loop compile), so they are fast.
 """
+import dataclasses
 import math
 
 import jax
@@ -184,6 +185,22 @@ def test_the_nominal_model_pressures_must_be_ordered_too():
     _raises({"nominal": {"Pr": 6e6}}, "[nominal] Ps = 5000000.0 must exceed Pr = 6000000.0")
     _raises({"nominal": {"Ps": 1e5, "Pr": 1e5}}, "[nominal] Ps", "Pr")
     hj.load_config(overrides={"nominal": {"Ps": 2e5, "Pr": 1e5}})  # ordered: accepted
+
+
+def test_the_nominal_return_pressure_must_leave_the_valve_gain_floor_positive():
+    """MODEL.md 2.3 floors the controller's Ru at 1e-3 of its value at Pa = Pb = Ps/2: above
+    Ps/2, Pr puts that state below the return pressure, and the floor went to 0 (tau = v / 0)
+    or negative (tau of the wrong sign) at legal measured pressures.  The true plant's Pr is
+    not in that formula and is free below Ps."""
+    from hydrojax import valve
+    _raises({"nominal": {"Pr": 3e6}}, "[nominal] Pr = 3000000.0: must be <= Ps/2", "(Ps/2 = 2500000.0)")
+    hj.load_config(overrides={"nominal": {"Pr": 2.5e6}})
+    hj.load_config(overrides={"plant": {"Pr": 3e6}})
+    # why: the floor's reference at w = 0 with Pr = 4 MPa is not positive
+    nom = hj.default_config().with_values({"nominal": {"Pr": 2.5e6}}).params("C1").nominal
+    bad = dataclasses.replace(nom, Pr=jnp.asarray(4e6))
+    assert float(valve.valve_gain(bad, 0.0, 4e6, 5e6, 1e-4, 1e-4)[0]) <= 0.0
+    assert np.all(np.asarray(valve.valve_gain(nom, 0.0, 2.5e6, 5e6, 1e-4, 1e-4)) > 0.0)
 
 
 @pytest.mark.parametrize("section,key", [("plant", "Pr"), ("nominal", "Pr"), ("plant", "JL"), ("plant", "Ctl"),

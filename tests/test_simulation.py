@@ -334,6 +334,81 @@ def test_static_settings_built_directly_refuse_an_unknown_choice():
     with pytest.raises(ValueError, match=r"esat_mode = 'clip'; allowed: clamp, paper, linear, off"):
         ControllerOptions(esat_mode="clip")
     assert hj.SimConfig(lumped="nominal").lumped == "nominal" and ControllerOptions("paper").esat_mode == "paper"
+    # and their numbers: a negative dt ran time backwards, record_every = 0 failed deep in tracing
+    for kw, needle in ((dict(dt=-1e-4), r"SimConfig\.dt = -0\.0001: must be a finite number > 0"),
+                       (dict(dt=float("nan")), r"SimConfig\.dt = nan"),
+                       (dict(record_every=0), r"SimConfig\.record_every = 0: must be a whole number >= 1"),
+                       (dict(n_steps=0), r"SimConfig\.n_steps = 0: must be a whole number >= 1"),
+                       (dict(n_steps=2.5), r"SimConfig\.n_steps = 2\.5"),
+                       (dict(record_every=True), r"SimConfig\.record_every = True")):
+        with pytest.raises(ValueError, match=needle):
+            hj.SimConfig(**kw)
+    assert hj.SimConfig(dt=np.float32(1e-4), n_steps=np.int64(3)).n_steps == 3  # numpy scalars are numbers
+
+
+def _gains(p, **kw):
+    return dataclasses.replace(p, gains=dataclasses.replace(p.gains, **kw))
+
+
+@pytest.mark.parametrize("change, leaf, value, need", [
+    (lambda p: _gains(p, k1=jnp.array([-80.0, 500.0])), r"gains\.k1", r"\[-80\.0, 500\.0\]", "must be > 0"),
+    (lambda p: _gains(p, u_lo=jnp.array([10.0, 10.0]), u_hi=jnp.array([-10.0, -10.0])), r"gains\.u_hi",
+     r"\[-10\.0, -10\.0\]", r"must exceed u_lo = \[10\.0, 10\.0\]$"),
+    (lambda p: _gains(p, wc2=jnp.array([3200.0, 3e4])), r"gains\.wc2", r"\[3200\.0, 30000\.0\]",
+     r"wc2\*dt exceeds 1\.39 \(0\.5 x the RK4 stability limit 2\.785\) at dt = 0\.0001"),
+    (lambda p: dataclasses.replace(p, plant=dataclasses.replace(p.plant, beta=jnp.asarray(jnp.inf))),
+     r"plant\.beta", "inf", "values must be finite"),
+    (lambda p: dataclasses.replace(p, nominal=dataclasses.replace(p.nominal, Pr=p.nominal.Ps)),
+     r"nominal\.Ps", r"[0-9.e+]+", r"must exceed Pr = [0-9.e+]+$"),
+    (lambda p: dataclasses.replace(p, nominal=dataclasses.replace(p.nominal, Pr=jnp.asarray(3e6))),
+     r"nominal\.Pr", r"3000000\.0", r"must be <= Ps/2: MODEL\.md 2\.3 .* \(Ps/2 = 2500000\.0\)$"),
+])
+def test_hand_made_params_are_held_to_the_configs_ranges_where_concrete(change, leaf, value, need):
+    """Params changed by hand (dataclasses.replace) run only with values a Config accepts:
+    eager ``run`` and ``run_batch`` refuse them by name (a batch names the realization and
+    its own values) before anything is compiled; under ``jit`` a leaf has no value, and runs
+    unchecked."""
+    p = SHORT_CFG.params("C1")
+    bad = change(p)
+    with pytest.raises(ValueError, match=rf"^Params\.{leaf} = {value}: {need}"):
+        hj.run(bad, SHORT, jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match=rf"^Params\.{leaf} = {value} in realization 1 of the batch: {need}"):
+        hj.run_batch(hj.stack_params([p, bad]), SHORT, _keys(0, 1))
+    from hydrojax.config import check_values
+    check_values(p, SHORT.dt)  # the paper's own pass
+    check_values(hj.stack_params([p, p]), SHORT.dt, batch=2)
+
+
+@pytest.mark.parametrize("value, needle", [
+    ([80.0, 500.0], r"Params\.gains\.k1: a list; expected an array"),
+    (jnp.array([80, 500]), r"Params\.gains\.k1: dtype int(32|64); expected a floating dtype"),
+])
+def test_a_leaf_that_is_not_a_float_array_is_named(value, needle):
+    """A list (no unary minus inside the step) or an integer array (an integer q0 made the
+    whole state integer, an OverflowError far from the cause) is refused by name at trace time."""
+    from hydrojax.params import check_shapes
+    with pytest.raises(ValueError, match=needle):
+        check_shapes(_gains(SHORT_CFG.params("C1"), k1=value), 2)
+
+
+def test_keys_of_the_wrong_shape_are_refused():
+    """One key per realization: run_batch given a single key read one word of it as each
+    realization's key, and run given (3, 2) keys ran on its first and last words."""
+    p = SHORT_CFG.params("C1")
+    with pytest.raises(ValueError, match=r"keys: shape \(2,\), dtype uint32; expected one key per realization.*"
+                                         r"this is a single key"):
+        hj.run_batch(hj.stack_params([p, p]), SHORT, jax.random.PRNGKey(7))
+    with pytest.raises(ValueError, match=r"keys: shape \(2, 3\)"):
+        hj.run_batch(hj.stack_params([p, p]), SHORT, jnp.zeros((2, 3), jnp.uint32))
+    with pytest.raises(ValueError, match=r"key: shape \(3, 2\), dtype uint32; expected one PRNG key"):
+        hj.run(p, SHORT, jax.random.split(jax.random.PRNGKey(7), 3))
+    with pytest.raises(ValueError, match=r"key: shape \(2,\), dtype int32"):
+        hj.run(p, SHORT, jnp.array([0, 7], jnp.int32))
+    from hydrojax.scenario import check_key
+    check_key(jax.random.PRNGKey(0))
+    check_key(jax.random.key(0))
+    check_key(jax.random.split(jax.random.key(0), 3), batch=True)
+    check_key(_keys(0, 1, 2), batch=True)
 
 
 class _Reached(Exception):
