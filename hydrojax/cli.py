@@ -236,6 +236,10 @@ def _compare(args) -> int:
     out = io.check_out_dir(args.out, command="compare")
     runs = hj.compare(cfg, progress=not args.quiet)
     from hydrojax.simulation import _write_run
+    # An earlier comparison's files go before any of this one's is written (its metrics.md,
+    # the mark of a finished comparison, first): stopped while writing its figures, a run
+    # leaves part of one comparison and no metrics.md, never two comparisons' figures mixed.
+    io.clear_outputs(out, "compare")
     for name, res in runs.items():
         _write_run(res, out / name)  # inside this comparison's own folder, checked above
     metrics = {name: res.metrics for name, res in runs.items()}
@@ -252,11 +256,6 @@ def _compare(args) -> int:
     io.save_json(out / "metrics.json", metrics)
     io.atomic_write_text(out / "config.toml", cfg.to_result_toml())
     figures = plots.paper_figures(runs, out)
-    # what an earlier comparison in this folder wrote and this one did not (a controller
-    # or a figure fewer) goes, before metrics.md marks the folder complete
-    runs_files = [f"{name}/{f}" for name in runs for f in io.OUTPUT_FILES["simulate"]]
-    io.clear_outputs(out, "compare", keep=["metrics.json", "metrics.md", "config.toml"]
-                     + [p.name for p in figures] + runs_files)
     md = "\n\n".join([
         "# hydrojax compare: C1, C2, C3 on the paper's scenario (one noise draw)",
         _run_summary(cfg) + f" (hydrojax {hj.__version__})", table, _FOOTNOTE, claim,

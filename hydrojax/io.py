@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["check_out_dir", "out_dir_owner", "clear_outputs", "OUTPUT_FILES", "versions", "versions_comment",
+__all__ = ["check_out_dir", "out_dir_owner", "clear_outputs", "changed_settings", "OUTPUT_FILES", "versions", "versions_comment",
            "atomic_write_bytes", "atomic_write_text", "jsonable", "save_json", "npz_bytes", "save_npz", "load_npz"]
 
 
@@ -44,6 +44,15 @@ OUTPUT_FILES = {
              "history.csv", "checkpoint.npz", "cost.json", "heldout.npz", "tracking.npz", "summary.json",
              "loss.png", "tracking.png", "cdf_rms_e1_late.png", "report.md"),
 }
+
+
+def changed_settings(before, now, limit: int = 4) -> str:
+    """'key: stored a, now b; ...' for each key whose value differs between two flat
+    mappings of setting -> text (a key missing on one side reads '(none)'), at most ``limit``
+    of them and '(and N more)': how a refused resume names what changed."""
+    diff = [k for k in sorted(set(before) | set(now)) if before.get(k) != now.get(k)]
+    shown = "; ".join(f"{k}: stored {before.get(k, '(none)')}, now {now.get(k, '(none)')}" for k in diff[:limit])
+    return shown + (f" (and {len(diff) - limit} more)" if len(diff) > limit else "")
 
 
 def clear_outputs(path, command: str, keep=()) -> list[str]:

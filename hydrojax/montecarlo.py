@@ -84,7 +84,8 @@ import numpy as np
 from . import io, sweep_store
 from .host import configure_host, numerics as _numerics, shape_independent
 from .sweep_store import SweepError, fail_reasons
-from .sweep_summary import JOINT_METRICS, METRICS, STATS, SweepResult, summaries, summarize, write_files
+from .sweep_summary import (JOINT_METRICS, METRICS, STATS, SweepResult, summaries, summarize, write_files,
+                            write_marker)
 
 __all__ = ["DEFAULT_BLOCK", "METRICS", "JOINT_METRICS", "STATS", "SweepResult", "SweepError", "configure_host",
            "sweep", "capacity_ratios", "resimulate", "summarize", "load_sweep", "fail_reasons", "write_plots",
@@ -402,7 +403,8 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
         try:
             out_dir = io.check_out_dir(out, command="sweep")
             bdir = out_dir / "blocks"
-            sweep_store.prepare_blocks_dir(bdir, manifest, overwrite, is_main)
+            sweep_store.prepare_blocks_dir(bdir, manifest, overwrite, is_main,
+                                           config_toml=cfg.with_sim(seed=0).to_toml())
             for j in range(n_blocks):
                 p = bdir / f"block_{j:06d}.npz"
                 if p.exists():
@@ -505,12 +507,16 @@ def sweep(config=None, distribution="robustness", controllers: Sequence[str] | s
         every = int(trace_every) if trace_every is not None else _auto_every(cfg.n_steps)
         res = dataclasses.replace(res, traces=_traces(res, every))
     if out_dir is not None:
-        written = write_files(res, manifest, B, every)
+        # An earlier sweep's files go before this one's are written (its sweep.json, the mark of
+        # a finished sweep, with them): a run stopped while writing leaves a folder that holds
+        # part of one sweep and no sweep.json, never one sweep's plots beside another's numbers.
+        # Its blocks/ is kept: prepare_blocks_dir has kept only this sweep's.
+        io.clear_outputs(out_dir, "sweep")
+        write_files(res, manifest, B, every, marker=False)
         if plots:
             from .sweep_plots import write_plots
-            written += write_plots(res, out_dir)
-        # an earlier sweep's traces or plots this one did not write (--no-traces, --no-plots)
-        io.clear_outputs(out_dir, "sweep", keep=[Path(w).name for w in written])
+            write_plots(res, out_dir)
+        write_marker(res, manifest, B, every)
         log(f"done in {time.perf_counter() - t_start:.1f} s; results in {out_dir}")
     return res
 
@@ -654,6 +660,10 @@ def load_sweep(out) -> SweepResult:
     from . import distributions as dd
     from .config import load_config
     out = Path(out)
+    if not (out / "sweep.json").is_file():
+        what = ("a sweep stopped before it finished writing, or still running: the same command again "
+                "finishes it from its blocks" if (out / "blocks" / "manifest.json").is_file() else "no sweep")
+        raise SweepError(f"{out} holds no finished sweep (its sweep.json, written last, is missing): {what}")
     rec = io.load_npz(out / "realizations.npz")
     info = json.loads((out / "sweep.json").read_text())
     cfg = load_config(out / "config.toml")

@@ -12,7 +12,7 @@ from pathlib import Path
 from . import io
 from .host import configure_host, device_count
 from .montecarlo import DEFAULT_BLOCK, TRACE_EVERY, SweepError, sweep
-from .sweep_summary import fmt, fmt_interval
+from .sweep_summary import RATIO_PIVOTS, fmt, fmt_interval
 
 __all__ = ["add_sweep_parser", "sweep_command", "main"]
 
@@ -131,7 +131,8 @@ def sweep_command(args) -> int:
                     f"rad, failure rate {s['failure_rate']:.4g}")
             if "paired" in s:  # the comparison on common random numbers, which the separate statistics blur
                 r, ref = s["paired"]["rms_e1_late"], s["paired"]["reference"]
-                line += (f"; mean / {ref}'s {fmt(r['ratio'], 3)} (95 % {fmt_interval(r['ratio_ci'], 3)}) "
+                line += (f"; mean / {ref}'s {fmt(r['ratio'], 3, RATIO_PIVOTS)} "
+                         f"(95 % {fmt_interval(r['ratio_ci'], 3, RATIO_PIVOTS)}) "
                          f"on the {s['paired']['n']} realizations all kept healthy")
             print(line)
         print(f"wrote {args.out}/summary.md")

@@ -117,15 +117,40 @@ def _resume_hint(stored: int, n: int) -> str:
             "device count)")
 
 
-def prepare_blocks_dir(bdir: Path, manifest: dict, overwrite: bool, is_main: bool) -> None:
+CONFIG_NAME = "config.toml"  # beside manifest.json: the config its digest is of (to name what changed)
+
+
+def _config_changes(bdir: Path, config_toml: Optional[str], limit: int = 4) -> str:
+    """'[sim] duration: stored 0.05, now 0.1; ...' between the config stored beside the
+    manifest and ``config_toml`` (the seed left out, as the digest leaves it), or ""."""
+    import tomllib
+    try:
+        old = tomllib.loads((bdir / CONFIG_NAME).read_text())
+        new = tomllib.loads(config_toml or "")
+    except (OSError, ValueError):
+        return ""
+    def flat(t):
+        return {f"[{s}] {k}": repr(v) for s, table in t.items() if isinstance(table, dict)
+                for k, v in table.items() if (s, k) != ("sim", "seed")}
+
+    return io.changed_settings(flat(old), flat(new), limit)
+
+
+def prepare_blocks_dir(bdir: Path, manifest: dict, overwrite: bool, is_main: bool,
+                       config_toml: Optional[str] = None) -> None:
     """Refuse a DIR/blocks of another sweep (naming what differs) unless ``overwrite``, which
-    deletes its blocks; process 0 (``is_main``) then writes the manifest.  Where only the block
+    deletes its blocks and the results made from them; process 0 (``is_main``) then writes the
+    manifest.  A manifest with no block beside it is simply replaced.  Where only the block
     size differs (another device count rounds ``--block`` up to another multiple), the message
     says which ``--block`` and device counts resume the stored blocks.  A manifest that cannot
     be read (damaged outside hydrojax, which writes it atomically) is written again: each
-    block carries the digest of its sweep (``load_block``), which keeps another sweep's out."""
+    block carries the digest of its sweep (``load_block``), which keeps another sweep's out.
+    ``config_toml``, the sweep's config as text, is kept beside the manifest, so that a
+    config that differs is named key by key rather than by its digest."""
     mpath = bdir / "manifest.json"
-    old = _read_json(mpath) if mpath.exists() and not overwrite else None
+    # a manifest with no block beside it (a sweep stopped while compiling) holds nothing to resume
+    stored_blocks = any(bdir.glob("block_*.npz")) if bdir.is_dir() else False
+    old = _read_json(mpath) if mpath.exists() and not overwrite and stored_blocks else None
     if isinstance(old, dict):
         diff = [k for k in sorted(set(old) | set(manifest)) if old.get(k) != manifest.get(k)]
         stored = old.get("block")
@@ -136,8 +161,10 @@ def prepare_blocks_dir(bdir: Path, manifest: dict, overwrite: bool, is_main: boo
                              f"per device): {_resume_hint(stored, manifest['n'])}; or use another --out, or pass "
                              "--overwrite to discard the stored blocks")
         if diff:
+            changes = _config_changes(bdir, config_toml) if "config_sha256" in diff else ""
             detail = "; ".join(f"{_WHAT.get(k, k)}: stored {old.get(k)!r}, now {manifest.get(k)!r}"
                                if k in ("seed", "controllers", "n", "block", "numerics", "hydrojax", "devices")
+                               else f"config: {changes}" if k == "config_sha256" and changes
                                else f"{_WHAT.get(k, k)} differs" for k in diff)
             raise SweepError(f"{bdir} holds blocks of a different sweep ({detail}). Resume needs the same "
                              "config, distribution, seed, controllers, n, block and dtype; use another --out "
@@ -147,6 +174,11 @@ def prepare_blocks_dir(bdir: Path, manifest: dict, overwrite: bool, is_main: boo
             for p in bdir.glob("block_*.npz"):
                 p.unlink()
             (bdir / REQUEST).unlink(missing_ok=True)
+            # and the discarded sweep's results: stopped before it writes its own, this sweep
+            # must not leave the folder looking like the one it replaces
+            io.clear_outputs(bdir.parent, "sweep")
+        if config_toml is not None:
+            io.atomic_write_text(bdir / CONFIG_NAME, config_toml)
         io.save_json(mpath, manifest)
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import decimal
 import functools
 import io as _io
 import math
@@ -392,27 +393,60 @@ def csv_columns(arrays: dict):
     return cols
 
 
-def fmt(v, digits=4):
+RATIO_PIVOTS = (1.0,)  # a ratio's landmark: printed as 1 only when it is 1
+SHARE_PIVOTS = (0.0, 0.5, 1.0)  # a share's: none, half, all
+_MAX_DIGITS = 12
+
+
+def _sig(v: float, digits: int, rounding: str) -> str:
+    """``v`` to ``digits`` significant digits, rounded in decimal (``decimal.ROUND_*``: the
+    float's own shortest digits, so 1.0004 floors to 1.0004, not to 1.0003 by binary noise)."""
+    if v == 0 or not math.isfinite(v):
+        return f"{v:.{digits}g}"
+    d = decimal.Decimal(repr(v))
+    r = d.quantize(decimal.Decimal(1).scaleb(d.adjusted() - digits + 1), rounding=rounding)
+    return f"{float(r):.{digits}g}"
+
+
+def _shown(v, digits: int, rounding, pivots) -> str:
+    """As many digits as ``digits`` or more, until the text is no landmark of ``pivots`` that
+    ``v`` is not (0.9996 is not printed as 1, nor an interval that excludes 1 as one that holds it)."""
+    v = float(v)
+    for d in range(digits, _MAX_DIGITS + 1):
+        text = _sig(v, d, rounding)
+        if not any(float(text) == p != v for p in pivots):
+            return text
+    return repr(v)
+
+
+def fmt(v, digits=4, pivots=()):
+    """A value to ``digits`` significant digits (lists joined by ", ", None as "-"); with
+    ``pivots``, more digits where the rounded value would read as one it is not."""
     if v is None:
         return "-"
     if isinstance(v, list):
-        return ", ".join(fmt(x, digits) for x in v)
-    return f"{v:.{digits}g}"
+        return ", ".join(fmt(x, digits, pivots) for x in v)
+    if not pivots:
+        return f"{v:.{digits}g}"
+    return _shown(v, digits, decimal.ROUND_HALF_EVEN, pivots)
 
 
-def fmt_interval(ci: Mapping, digits=4) -> str:
-    """[lo, hi] per joint ("[a, b]; [c, d]"), an open side as "..": summary.json's *_ci."""
+def fmt_interval(ci: Mapping, digits=4, pivots=()) -> str:
+    """[lo, hi] per joint ("[a, b]; [c, d]"), an open side as "..": summary.json's *_ci.
+    Rounded outward (lo down, hi up), so the printed interval holds the computed one; with
+    ``pivots``, more digits where an end would otherwise print as a landmark it is not."""
     lo, hi = ci["lo"], ci["hi"]
     if not isinstance(lo, list):
         lo, hi = [lo], [hi]
-    return "; ".join(f"[{'..' if a is None else fmt(a, digits)}, {'..' if b is None else fmt(b, digits)}]"
+    return "; ".join(f"[{'..' if a is None else _shown(a, digits, decimal.ROUND_FLOOR, pivots)}, "
+                     f"{'..' if b is None else _shown(b, digits, decimal.ROUND_CEILING, pivots)}]"
                      for a, b in zip(lo, hi))
 
 
 def paired_cells(r: Mapping) -> str:
     """A paired comparison's table cells: ratio | its interval | share below | its interval."""
-    return (f"{fmt(r['ratio'], 3)} | {fmt_interval(r['ratio_ci'], 3)} | {fmt(r['lower_share'], 3)} | "
-            f"{fmt_interval(r['lower_share_ci'], 3)}")
+    return (f"{fmt(r['ratio'], 3, RATIO_PIVOTS)} | {fmt_interval(r['ratio_ci'], 3, RATIO_PIVOTS)} | "
+            f"{fmt(r['lower_share'], 3, SHARE_PIVOTS)} | {fmt_interval(r['lower_share_ci'], 3, SHARE_PIVOTS)}")
 
 
 def _joints(res: SweepResult) -> str:
@@ -439,13 +473,14 @@ def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[s
     for c in res.controllers:
         s = res.summary[c]
         why = ", ".join(f"{k}: {v}" for k, v in s.get("failures", {}).items()) or "-"
-        lines.append(f"| {c} | {s['failure_rate']:.4g} | {fmt_interval(s['failure_rate_ci'])} | "
+        lines.append(f"| {c} | {fmt(s['failure_rate'], 4, SHARE_PIVOTS)} | "
+                     f"{fmt_interval(s['failure_rate_ci'], 4, SHARE_PIVOTS)} | "
                      f"{s['n_failed']} / {s['n']} | {why} |")
     if res.capacity_ratio is not None:
         first = res.summary[res.controllers[0]]
         lines += ["", "## Force capacity", "",
-                  f"{100 * first['beyond_capacity_rate']:.1f} % of the realizations ask a joint, somewhere in the "
-                  "late window, for more torque than its pressure limits allow (`capacity_ratio` > 1 in "
+                  f"{fmt(100 * first['beyond_capacity_rate'], 3, (0.0, 100.0))} % of the realizations ask a "
+                  "joint, somewhere in the late window, for more torque than its pressure limits allow (`capacity_ratio` > 1 in "
                   "realizations.npz: required / available torque along the reference, hydrojax.capacity); "
                   "no controller tracks them there. rms_e1_late over the healthy realizations within capacity:",
                   "", "| controller | n | mean | p50 | p95 | mean of all healthy |", "|---|---|---|---|---|---|"]
@@ -474,14 +509,17 @@ def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[s
                   "|---|---|" + "---|" * len(STATS) + "---|"]
         for m in METRICS:
             st = s[m]
-            lines.append(f"| {m} | {UNITS[m]} | " + " | ".join(fmt(st[k]) for k in STATS)
+            # pressures to 7 digits: a p_max of 4.9996e6 is not Ps = 5e6
+            lines.append(f"| {m} | {UNITS[m]} | " + " | ".join(fmt(st[k], 7 if UNITS[m] == "Pa" else 4)
+                                                                for k in STATS)
                          + f" | {', '.join(str(int(i)) for i in np.atleast_1d(st['worst_index']))} |")
         lines += ["", "95 % intervals of these estimates (the mean's from its standard error, the "
                   "percentiles' distribution-free from order statistics; \"..\" where too few "
                   "realizations bound that side):", "", "| metric | mean | p50 | p95 |", "|---|---|---|---|"]
         for m in METRICS:
             st = s[m]
-            lines.append(f"| {m} | " + " | ".join(fmt_interval(st[f"{k}_ci"]) for k in ("mean", "p50", "p95")) + " |")
+            lines.append(f"| {m} | " + " | ".join(fmt_interval(st[f"{k}_ci"], 7 if UNITS[m] == "Pa" else 4)
+                                                  for k in ("mean", "p50", "p95")) + " |")
         sens = s["sensitivity"]["rms_e1_late"]
         ranked = sorted(((k, v) for k, v in sens.items()),
                         key=lambda kv: -max((abs(x) for x in np.atleast_1d(kv[1]) if x is not None), default=0))
@@ -525,10 +563,12 @@ def regenerate_command(res: SweepResult, trace_every: Optional[int] = None, bloc
     return "hydrojax sweep --config config.toml --distribution distribution.toml " + " ".join(opts) + " --out NEW_DIR"
 
 
-def write_files(res: SweepResult, manifest: dict, block: int, trace_every: Optional[int] = None) -> list[Path]:
-    """realizations.npz/.csv, summary.json/.md, config.toml, distribution.toml, sweep.json
-    and traces.npz of a finished sweep into ``res.out``, each written atomically.
-    Returns the paths written."""
+def write_files(res: SweepResult, manifest: dict, block: int, trace_every: Optional[int] = None,
+                marker: bool = True) -> list[Path]:
+    """realizations.npz/.csv, summary.json/.md, config.toml, distribution.toml, traces.npz
+    and sweep.json of a finished sweep into ``res.out``, each written atomically.  sweep.json,
+    which marks the folder a finished sweep (``load_sweep``), comes last; ``marker`` False
+    leaves it out (``write_marker``, after the plots).  Returns the paths written."""
     out = res.out
     arrays = realization_arrays(res)
     command = regenerate_command(res, trace_every, block)
@@ -538,11 +578,18 @@ def write_files(res: SweepResult, manifest: dict, block: int, trace_every: Optio
                io.atomic_write_text(out / "summary.md", summary_md(res, manifest, block, command)),
                io.atomic_write_text(out / "config.toml", res.config.to_result_toml()),
                io.atomic_write_text(out / "distribution.toml", res.distribution.to_toml())]
-    pins = {str(i): {k: np.asarray(v).tolist() for k, v in row.items()} for i, row in sorted((res.pins or {}).items())}
-    written.append(io.save_json(out / "sweep.json", {
-        "controllers": list(res.controllers), "n": res.n, "seed": res.seed, "distribution": res.distribution.name,
-        "manifest": manifest, "pins": pins, "trace_every": None if not res.traces else trace_every,
-        "versions": io.versions(), "command": command}))
     if res.traces:
         written.append(io.save_npz(out / "traces.npz", **res.traces))
+    if marker:
+        written.append(write_marker(res, manifest, block, trace_every))
     return written
+
+
+def write_marker(res: SweepResult, manifest: dict, block: int, trace_every: Optional[int] = None) -> Path:
+    """DIR/sweep.json: what made the sweep (its manifest, pins, versions, command), written
+    after every other file of it, so that a folder holding it holds the whole sweep."""
+    pins = {str(i): {k: np.asarray(v).tolist() for k, v in row.items()} for i, row in sorted((res.pins or {}).items())}
+    return io.save_json(res.out / "sweep.json", {
+        "controllers": list(res.controllers), "n": res.n, "seed": res.seed, "distribution": res.distribution.name,
+        "manifest": manifest, "pins": pins, "trace_every": None if not res.traces else trace_every,
+        "versions": io.versions(), "command": regenerate_command(res, trace_every, block)})

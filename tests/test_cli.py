@@ -571,3 +571,37 @@ def test_version_prints_the_package_version_and_exits_0(capsys):
         cli.main(["--version"])
     assert e.value.code == 0
     assert capsys.readouterr().out.strip() == f"hydrojax {hj.__version__}"
+
+
+def test_a_compare_stopped_while_drawing_leaves_no_earlier_comparison_beside_it(tmp_path, monkeypatch):
+    """compare into the folder of an earlier one, stopped while its figures are drawn: the
+    earlier comparison's figures, runs and metrics.md (the mark of a finished comparison)
+    are gone before the first new file is written, never left beside the new numbers."""
+    from hydrojax import cli as hcli
+    from hydrojax import plots
+
+    out = tmp_path / "cmp"
+    (out / "C1").mkdir(parents=True)
+    for f in ("metrics.md", "metrics.json", "config.toml", "fig04_old.png", "C1/trajectory.npz", "C1/metrics.json",
+              "C1/config.toml"):
+        (out / f).write_text("the earlier comparison's")
+    (out / "notes.txt").write_text("the user's")
+    runs = _fake_results()
+    monkeypatch.setattr(hj, "compare", lambda cfg, progress=True: runs)
+    monkeypatch.setattr(hcli, "format_metrics_table", lambda m: "table")
+    monkeypatch.setattr(hcli, "paper_claim", lambda *a: (True, []))
+
+    class Stop(Exception):
+        pass
+
+    def stop(runs_, folder):
+        assert not (folder / "metrics.md").exists() and not (folder / "fig04_old.png").exists()
+        raise Stop
+
+    monkeypatch.setattr(plots, "paper_figures", stop)
+    with pytest.raises(Stop):
+        hcli.main(["compare", "--duration", "0.0005", "-q", "--out", str(out)])
+    assert not (out / "metrics.md").exists() and not (out / "fig04_old.png").exists()
+    assert (out / "notes.txt").read_text() == "the user's"
+    assert json.loads((out / "C1" / "metrics.json").read_text())["controller"] == "C1"  # the new run's
+    assert sorted(p.name for p in (out / "C1").iterdir()) == ["config.toml", "metrics.json", "trajectory.npz"]

@@ -767,6 +767,42 @@ def test_the_written_config_states_the_noise_the_distribution_decided(tmp_path):
     assert not np.array_equal(on.metrics["C1"]["max_abs_tau"], res.metrics["C1"]["max_abs_tau"])
 
 
+def test_a_sweep_stopped_while_writing_over_another_leaves_no_mixture_and_no_finished_mark(tmp_path, monkeypatch):
+    """--overwrite of a finished sweep, stopped while its plots are drawn: the earlier sweep's
+    plots and numbers are gone before the new numbers are written (they stood beside them,
+    unmarked), sweep.json (written last) is absent, so load_sweep refuses the folder saying
+    how to finish it, and the same command finishes it from its blocks."""
+    from hydrojax import sweep_plots
+
+    common = dict(distribution={"noise": {"enabled": False}, "plant": {"beta": {"law": "scale", "lo": 0.9, "hi": 1.1}}},
+                  controllers="C1", n=2, duration=0.002, traces=False, progress=False)
+    out = tmp_path / "s"
+    mc.sweep(out=out, seed=0, plots=False, **common)
+    (out / "cdf_rms_e1_late.png").write_bytes(b"the seed-0 sweep's plot")
+    first = (out / "realizations.npz").read_bytes()
+
+    class Stop(Exception):
+        pass
+
+    def stop(res, out_dir):
+        assert not (out_dir / "sweep.json").exists() and not (out_dir / "cdf_rms_e1_late.png").exists()
+        raise Stop
+
+    monkeypatch.setattr(sweep_plots, "write_plots", stop)
+    with pytest.raises(Stop):
+        mc.sweep(out=out, seed=1, plots=True, overwrite=True, **common)
+    assert not (out / "sweep.json").exists() and not (out / "cdf_rms_e1_late.png").exists()
+    assert (out / "realizations.npz").read_bytes() != first  # the seed-1 sweep's, alone
+    with pytest.raises(mc.SweepError, match=r"holds no finished sweep \(its sweep\.json, written last, is missing\): "
+                                            r"a sweep stopped .* the same command again finishes it from its blocks"):
+        mc.load_sweep(out)
+    ran = []
+    mc.sweep(out=out, seed=1, plots=False, after_block=ran.append, **common)
+    assert ran == [] and mc.load_sweep(out).seed == 1
+    with pytest.raises(mc.SweepError, match=r"holds no finished sweep .*: no sweep"):
+        mc.load_sweep(tmp_path)
+
+
 def test_the_largest_realization_count_is_accepted():
     """--n's bound 2^32 - 1 is inclusive: n = 2^32 - 1 passes the count check (the pin check
     after it then names the first realization past the end), before anything is drawn."""

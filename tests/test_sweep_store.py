@@ -1,6 +1,7 @@
 """The resumable block store of a sweep (hydrojax.sweep_store): what a manifest
 refuses and names, which stored blocks are reused, and one block's arrays."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -54,6 +55,26 @@ def test_a_directory_of_another_sweep_is_refused_naming_what_differs(tmp_path):
     assert (bdir / "block_0.npz").exists()  # refused: nothing deleted
     st.prepare_blocks_dir(bdir, other, overwrite=True, is_main=True)
     assert not (bdir / "block_0.npz").exists() and json.loads((bdir / "manifest.json").read_text()) == other
+
+
+def test_a_manifest_without_blocks_is_replaced_and_overwrite_discards_the_results_too(tmp_path):
+    """A sweep stopped while compiling leaves blocks/manifest.json and no block: nothing to
+    resume, so another sweep (or the same one on another device count) simply starts there.
+    --overwrite discards the stored blocks and the results made from them, nothing else."""
+    bdir = tmp_path / "blocks"
+    st.prepare_blocks_dir(bdir, _manifest(), overwrite=False, is_main=True)
+    other = _manifest(seed=2, block=8)
+    st.prepare_blocks_dir(bdir, other, overwrite=False, is_main=True)
+    assert json.loads((bdir / "manifest.json").read_text()) == other
+    io.save_npz(bdir / "block_0.npz", index=np.arange(4))
+    for f in ("sweep.json", "realizations.npz", "summary.md", "cdf_rms_e1_late.png", "sensitivity_beta.png",
+              "notes.txt"):
+        (tmp_path / f).write_text("the discarded sweep's" if f != "notes.txt" else "the user's")
+    with pytest.raises(SweepError, match="different sweep"):
+        st.prepare_blocks_dir(bdir, _manifest(), overwrite=False, is_main=True)
+    assert (tmp_path / "sweep.json").exists()  # refused: nothing deleted
+    st.prepare_blocks_dir(bdir, _manifest(), overwrite=True, is_main=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["blocks", "notes.txt"]
 
 
 @pytest.mark.parametrize("damage", ["", '{"format": 1, "n": ', "[1, 2]", "null", "\xff\xfe"])
@@ -124,6 +145,7 @@ def test_block_rounding_and_the_device_counts_that_resume_a_block_size():
 def test_another_block_size_only_is_refused_saying_what_resumes_it(tmp_path):
     bdir = tmp_path / "blocks"
     st.prepare_blocks_dir(bdir, _manifest(n=10, block=6), overwrite=False, is_main=True)
+    io.save_npz(bdir / "block_0.npz", index=np.arange(6))  # a stored block: something to resume
     with pytest.raises(SweepError, match=r"blocks of this sweep of 6 realizations each, but this run asks for blocks "
                                          r"of 5 .* resume with --block 6 on 1, 2, 3 or 6 devices .*--overwrite"):
         st.prepare_blocks_dir(bdir, _manifest(n=10, block=5), overwrite=False, is_main=True)
@@ -168,3 +190,24 @@ def test_a_failure_at_the_first_step_has_fail_time_zero():
     health = {"alive": np.array([False, True]), "fail_step": np.array([0, -1]), "reason": np.array([code, 0])}
     rec = st.block_record(["C1"], scfg, np.array([0, 1]), {}, {"C1": (summ, health)})
     assert rec["C1_fail_time"][0] == 0.0 and np.isnan(rec["C1_fail_time"][1])
+
+
+def test_a_changed_config_is_named_key_by_key():
+    """The manifest holds the config's digest only; the config kept beside it names what
+    changed ('config differs' told nothing), the seed left out as the digest leaves it."""
+    import tempfile
+    cfg = hj.default_config().with_sim(duration=0.05)
+    new = cfg.with_sim(duration=0.1, dtype="float32", seed=5)
+    with tempfile.TemporaryDirectory() as d:
+        bdir = Path(d) / "blocks"
+        st.prepare_blocks_dir(bdir, _manifest(cfg=cfg), overwrite=False, is_main=True,
+                              config_toml=cfg.with_sim(seed=0).to_toml())
+        io.save_npz(bdir / "block_0.npz", index=np.arange(4))
+        with pytest.raises(SweepError, match=r"different sweep \(config: \[sim\] dtype: stored 'float64', now "
+                                             r"'float32'; \[sim\] duration: stored 0\.05, now 0\.1\)"):
+            st.prepare_blocks_dir(bdir, _manifest(cfg=new), overwrite=False, is_main=True,
+                                  config_toml=new.with_sim(seed=0).to_toml())
+        (bdir / st.CONFIG_NAME).unlink()  # a sweep stored before the config was kept: the digest only
+        with pytest.raises(SweepError, match=r"different sweep \(config \(--config/--duration/--dtype\) differs\)"):
+            st.prepare_blocks_dir(bdir, _manifest(cfg=new), overwrite=False, is_main=True,
+                                  config_toml=new.with_sim(seed=0).to_toml())

@@ -301,7 +301,7 @@ def test_each_controllers_columns_and_tables_are_its_own(tmp_path):
         section = md.split(f"## {c}\n")[1].split("\n## ")[0]
         for m in ss.METRICS:
             st = s[m]
-            row = (f"| {m} | {ss.UNITS[m]} | " + " | ".join(ss.fmt(st[k]) for k in ss.STATS)
+            row = (f"| {m} | {ss.UNITS[m]} | " + " | ".join(ss.fmt(st[k], 7 if ss.UNITS[m] == "Pa" else 4) for k in ss.STATS)
                    + f" | {', '.join(str(i) for i in np.atleast_1d(st['worst_index']))} |")
             assert row in section.splitlines(), (c, m)
         w = s["within_capacity"]
@@ -407,5 +407,21 @@ def test_summary_md_and_json_carry_the_paired_comparison(tmp_path):
     assert "## Paired comparison with C1" in md and "On the 2 that every one kept healthy" in md
     for m in ss.JOINT_METRICS:
         q = summary["C2"]["paired"][m]
-        assert (f"| C2 | {m} | {ss.fmt(q['ratio'], 3)} | {ss.fmt_interval(q['ratio_ci'], 3)} | "
-                f"{ss.fmt(q['lower_share'], 3)} | {ss.fmt_interval(q['lower_share_ci'], 3)} |") in md.splitlines(), m
+        assert f"| C2 | {m} | {ss.paired_cells(q)} |" in md.splitlines(), m
+
+
+def test_printed_statistics_never_read_as_a_landmark_they_are_not():
+    """summary.md rounds to 3-4 digits.  An interval that excludes 1 ([0.9993, 0.9998]) read
+    '[0.999, 1]', a share of 0.9996 '1' ("always lower"), 3 of 10,000 realizations beyond
+    capacity '0.0 %', a p_max of 4.9996e6 '5e+06' (Ps).  Interval ends round outward, and
+    take more digits where they would print a landmark (1 for a ratio; 0, 0.5, 1 for a
+    share) they are not; pressures print 7 digits."""
+    r = {"ratio": 0.9996, "ratio_ci": {"lo": 0.9993, "hi": 0.9998}, "lower_share": 0.9996,
+         "lower_share_ci": {"lo": 0.9991, "hi": 0.9998}}
+    assert ss.paired_cells(r) == "0.9996 | [0.999, 0.9998] | 0.9996 | [0.999, 0.9998]"
+    assert ss.fmt_interval({"lo": [1.0004, None], "hi": [1.2, 0.3]}, 3, ss.RATIO_PIVOTS) == "[1.0004, 1.2]; [.., 0.3]"
+    assert ss.fmt_interval({"lo": 0.548, "hi": 1.0}, 3, ss.RATIO_PIVOTS) == "[0.548, 1]"  # 1 itself is 1
+    assert ss.fmt_interval({"lo": 0.12345, "hi": 0.12345}) == "[0.1234, 0.1235]"  # outward
+    assert ss.fmt(0.03, 3, (0.0, 100.0)) == "0.03" and ss.fmt(4.9996e6, 7) == "4999600"
+    assert ss.fmt(0.126, 3, ss.SHARE_PIVOTS) == "0.126" and ss.fmt(0.49996, 3, ss.SHARE_PIVOTS) == "0.49996"
+    assert ss.fmt(None) == "-" and ss.fmt([1.23456, 2.0]) == "1.235, 2"
