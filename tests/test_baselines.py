@@ -27,10 +27,25 @@ def ctx():
 
 
 def _thetas(ctx, n, seed=4):
+    """Table 2, then random search's candidates 1 .. n-1: log-uniform in the box, one draw."""
     space = ctx.problem.space
     lo, hi = space.flat_log_bounds(ctx.problem.dtype)
     u = jax.random.uniform(jax.random.PRNGKey(seed), (n, space.size), dtype=lo.dtype)
     return [ctx.theta0] + [space.unravel(lo + (hi - lo) * u[i]) for i in range(1, n)]
+
+
+def test_random_candidates_do_not_depend_on_the_budget(ctx):
+    """The candidate count follows the measured cost ratio, which follows the machine's load:
+    a run given fewer candidates searches the first of the same ones (JAX's partitionable
+    threefry, its default, makes row c of one draw independent of the draw's length; this
+    fails if that default changes).  So a lower ratio shortens the list, it does not redraw it."""
+    space, dtype = ctx.problem.space, ctx.problem.dtype
+    a, b = bl.random_candidates(space, dtype, 3, 5), bl.random_candidates(space, dtype, 3, 9)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[:5])
+    lo, hi = space.flat_log_bounds(dtype)
+    assert np.all(np.asarray(b) >= np.asarray(lo)) and np.all(np.asarray(b) <= np.asarray(hi))
+    assert len({tuple(np.asarray(r).tolist()) for r in b}) == 9
+    assert not np.array_equal(np.asarray(bl.random_candidates(space, dtype, 4, 5)), np.asarray(a))
 
 
 SHARED_SCRIPT = r'''

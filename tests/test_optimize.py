@@ -414,6 +414,10 @@ def test_excluded_realizations_give_no_gradient_and_a_skipped_update_changes_not
     th3, s3, info = update(th1, s1, _batch([1.0, 1.0], [[np.inf, 0.0], [3.0, 4.0]], [False, False]), keys, None)
     assert bool(info["applied"]) and int(info["n_dropped"]) == 1
     np.testing.assert_array_equal(info["grad"]["k1"], [3.0, 4.0])
+    # no finite loss at all: the batch loss is NaN (it read 0.0, a perfect batch), the update skipped
+    th4, s4, info = update(th1, s1, _batch([np.nan, np.inf], [[1.0, 2.0], [3.0, 4.0]], [False, False]), keys, None)
+    assert not bool(info["applied"]) and np.isnan(float(info["loss"]))
+    same(th4, th1)
 
 
 SCORES = [1.0, 0.5, 0.7, 0.4, 0.6, 0.6, 0.3, 0.2, 0.1]  # validation score after iteration i
@@ -551,6 +555,36 @@ def test_min_delta_is_a_relative_improvement(monkeypatch):
     monkeypatch.setitem(globals(), "SCORES", [10.0, 7.9, 7.0, 6.0, 5.0, 4.0, 3.0, 2.0, 1.0])
     r = opt.train(dataclasses.replace(_scripted(monkeypatch, patience=1), min_delta=0.2), THETA0)
     assert (r.best_iteration, r.iterations_done, r.stopped_early) == (1, 2, True)  # 7.0 > 7.9 x 0.8
+
+
+def test_min_delta_is_relative_to_the_size_of_a_negative_score_too(monkeypatch):
+    """The "logratio" objective scores below 0 once the error is below Table 2's.  There
+    best x (1 - min_delta) moved the bar towards 0, and worse scores (-1.9 after -2.0)
+    counted as improvements: now a score must beat best - min_delta |best|."""
+    monkeypatch.setitem(globals(), "SCORES", [-2.0, -1.9, -1.85, -1.81, -1.5, -1.0, -1.0, -1.0, -1.0])
+    r = opt.train(dataclasses.replace(_scripted(monkeypatch, patience=2), min_delta=0.1), THETA0)
+    assert (r.best_iteration, r.best_val, r.iterations_done, r.stopped_early) == (0, -2.0, 2, True)
+    monkeypatch.setitem(globals(), "SCORES", [-2.0, -2.1, -2.3, -2.6, -1.0, -1.0, -1.0, -1.0, -1.0])
+    r = opt.train(dataclasses.replace(_scripted(monkeypatch, patience=2), min_delta=0.1), THETA0)
+    assert (r.best_iteration, r.best_val) == (3, -2.6)  # -2.1 is not 10 % better than -2.0; -2.3 is; -2.6 too
+    assert opt.improves(-2.3, -2.0, 0.1) and not opt.improves(-2.1, -2.0, 0.1)
+    assert opt.improves(5.0, float("inf"), 0.1) and not opt.improves(float("nan"), 1.0, 0.0)
+    assert not opt.improves(1.0, 1.0, 0.0) and opt.improves(-1e-9, 0.0, 0.5)
+
+
+def test_saturation_counts_in_the_score_where_the_reference_never_saturates():
+    """A reference (the starting gains) that never saturates gave a relative excess of 0 for
+    any share: 99 % saturated scored as well as none.  Below SAT_FLOOR the excess is taken
+    over the floor."""
+    spec = ob.ObjectiveSpec(n_steps=100, n_startup=10, joint_weights=(1.0, 1.0), lambda_sat=1.0)
+    ref = {"rms_e1_late": [1e-3, 1e-3], "sat_fraction": [0.0, 0.0], "failure_rate": 0.0, "lost_rate": 0.0}
+    score = lambda share: opt.validation_score(dict(ref, sat_fraction=[share, 0.0]), "rms_e1_late", ref, spec)
+    assert score(0.0) == score(opt.SAT_FLOOR) == 1.0
+    assert score(0.99) == pytest.approx(1.0 + 0.5 * (0.99 / opt.SAT_FLOOR - 1.0))
+    # above the floor, as before: the excess relative to the reference's own share
+    ref2 = dict(ref, sat_fraction=[0.1, 0.1])
+    assert opt.validation_score(dict(ref2, sat_fraction=[0.15, 0.1]), "rms_e1_late", ref2, spec) == \
+        pytest.approx(1.0 + 0.5 * 0.5)
 
 
 def test_no_measurable_reference_scale_is_a_config_error_not_a_traceback():

@@ -130,3 +130,37 @@ def test_given_bounds_keep_the_rk4_limit_and_factors_reach_their_keys():
     np.testing.assert_allclose(sp.lo["g_W2"], np.asarray(cfg.gains["g_W2"]) / 1000.0)
     with pytest.raises(hj.ConfigError, match=r"\[bounds\] G_W2 = .*need lo < hi"):
         make_space(cfg, "C1", keys=["G_W2"], bounds={"G_W2": [100.0, 100.0]})
+
+
+@pytest.mark.parametrize("dt, dtype", [(7.7e-5, "float64"), (1.29e-4, "float64"), (1.54e-4, "float64"),
+                                       (5.1e-5, "float32"), (1e-4, "float32")])
+def test_gains_tuned_onto_the_rk4_cap_are_accepted_by_the_config(dt, dtype):
+    """margin / dt could round one ulp above what the config accepts (g dt <= margin), and a
+    float32 gain clipped to the float64 cap could round above it: a tune whose best gains sat
+    on the cap crashed writing tuned_config.toml.  The cap is the config's own test, and a
+    clipped gain rounds into the box."""
+    from tuning.report import gains_table
+    from tuning.space import rate_limit
+    assert rate_limit(dt) * dt <= DT_MARGIN * RK4_REAL_LIMIT and rate_limit(dt) > 0.999999 * DT_MARGIN * RK4_REAL_LIMIT / dt
+    cfg = hj.load_config(None, {"sim": {"dt": dt, "dtype": dtype, "duration": dt * 100}})
+    sp = make_space(cfg, "C1")
+    jd = jnp.float64 if dtype == "float64" else jnp.float32
+    for push in (50.0, -50.0):
+        th = sp.project({k: jnp.full(np.shape(sp.init[k]), push, jd) for k in sp.keys})
+        g = {k: np.asarray(v) for k, v in sp.gains(th).items()}
+        for k in sp.keys:
+            assert np.all(g[k].astype(np.float64) <= sp.hi[k]) and np.all(g[k].astype(np.float64) >= sp.lo[k]), k
+        cfg.with_values(gains_table(cfg, "C1", g))  # accepted: no ConfigError
+
+
+def test_a_bound_in_float32_rounds_into_the_box():
+    """The float32 nearest to the RK4 cap at dt = 5.1e-5 lies above it (so a float32 gain
+    clipped there, written out, would be refused); _inside rounds towards the box's inside."""
+    from tuning.space import _inside, rate_limit
+    hi = rate_limit(5.1e-5)
+    assert float(np.float32(hi)) > hi  # what round-to-nearest gives
+    assert float(_inside(hi, np.float32, up=False)) <= hi and float(_inside(hi, np.float32, up=False)) * 5.1e-5 <= \
+        DT_MARGIN * RK4_REAL_LIMIT
+    lo = np.array([0.1, 1e-3])
+    assert np.all(_inside(lo, np.float32, up=True).astype(np.float64) >= lo)
+    np.testing.assert_array_equal(_inside(lo, np.float64, up=True), lo)  # float64: the bound itself

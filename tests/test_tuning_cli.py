@@ -152,13 +152,15 @@ def test_quick_is_the_preset_and_the_command_line_is_recorded(fake_tune, tmp_pat
     assert got["command"] == tr.command_line() and got["command"].startswith("hydrojax")
 
 
-def test_the_heldout_means_are_logged_per_gain_set(monkeypatch, tmp_path, capsys):
-    """The closing log line: Table 2's and the tuned gains' held-out means, each under its name."""
-    st = {"Table 2": {"rms_e1_late": {"mean": [1.0, 2.0]}}, "tuned (gradient)": {"rms_e1_late": {"mean": [3.0, 4.0]}}}
-    monkeypatch.setattr(tr, "tune", lambda *a, **k: {"heldout": st})
+@pytest.mark.parametrize("start", ["Table 2", "starting gains"])
+def test_the_heldout_means_are_logged_per_gain_set(monkeypatch, tmp_path, capsys, start):
+    """The closing log line: the starting gains' and the tuned gains' held-out means, each
+    under its name (summary.json's start_gains: Table 2 or not)."""
+    st = {start: {"rms_e1_late": {"mean": [1.0, 2.0]}}, "tuned (gradient)": {"rms_e1_late": {"mean": [3.0, 4.0]}}}
+    monkeypatch.setattr(tr, "tune", lambda *a, **k: {"heldout": st, "start_gains": start})
     assert tcli.main(["-q", "--out", str(tmp_path / "o")]) == 0
     err = capsys.readouterr().err
-    assert "held-out mean rms_e1_late per joint: Table 2 1.000e+00, 2.000e+00; tuned 3.000e+00, 4.000e+00" in err
+    assert f"held-out mean rms_e1_late per joint: {start} 1.000e+00, 2.000e+00; tuned 3.000e+00, 4.000e+00" in err
 
 
 def test_an_interrupted_tune_exits_130(monkeypatch, tmp_path, capsys):

@@ -172,6 +172,74 @@ def test_a_scripted_tune_writes_what_the_readme_says(scripted, tmp_path, monkeyp
     assert lost_failed == ["0.5", "0.25"]  # two lost of four, one failed
 
 
+def test_start_label_names_table2_only_for_model_md_gains():
+    """Table 2 is MODEL.md's gains of the controller tuned (C2: its own k3 = 350 of sec. 3);
+    any other starting gains, a [gains] value or a [C2] override off the paper's, are not."""
+    cfg = hj.default_config()
+    assert [tr.start_label(cfg, c) for c in ("C1", "C2", "C3")] == ["Table 2"] * 3
+    k1 = cfg.with_values({"gains": {"k1": [81.0, 500.0]}})
+    assert [tr.start_label(k1, c) for c in ("C1", "C2", "C3")] == ["starting gains"] * 3
+    c2 = cfg.with_values({"C2": {"k3": [300.0, 300.0]}})  # Table 2's shared k3, not C2's
+    assert [tr.start_label(c2, c) for c in ("C1", "C2")] == ["Table 2", "starting gains"]
+    assert tr.start_phrase("Table 2") == "the Table 2 gains"
+    assert tr.start_phrase("starting gains") == "the starting gains"
+    assert tr.heldout_prefix("starting gains", "starting gains") == "table"
+    assert tr.heldout_prefix("tuned (gradient)", "starting gains") == "tuned"
+
+
+def test_a_run_trained_with_the_noise_off_is_warned_about_its_gradient():
+    """Noise off, C1's and C2's pathwise gradient after the start-up says little about the
+    cost (README): such a run is warned in its log and report; C3 (no networks) and a run
+    with the noise on are not."""
+    cfg = hj.default_config()
+    off = cfg.with_sim(noise=False)
+    assert tr.noise_off_warning(cfg, "C1") == "" == tr.noise_off_warning(off, "C3")
+    for c in ("C1", "C2"):
+        assert tr.noise_off_warning(off, c).startswith(f"warning: trained with the sensor noise off; {c}'s pathwise")
+
+
+def test_the_report_of_a_noise_off_run_carries_the_warning(scripted, tmp_path, monkeypatch):
+    import dataclasses
+
+    s = scripted
+    monkeypatch.setattr(tr, "build", lambda cfg_, tcfg_, log=None: dataclasses.replace(
+        s.ctx, cfg=s.ctx.cfg.with_sim(noise=False)))
+    tr.tune(s.cfg, s.tcfg, tmp_path / "o", progress=False)
+    text = (tmp_path / "o" / "report.md").read_text()
+    assert "Noise off." in text and "**Warning: trained with the sensor noise off; C2's pathwise gradient" in text
+
+
+def test_a_run_from_other_gains_does_not_call_them_table2(scripted, tmp_path, monkeypatch):
+    """Tuning on from gains that are not Table 2's (an earlier run's tuned_config.toml): the
+    report, the plots, the log line, tuned_gains.toml's header and summary.json name them
+    "starting gains"; heldout.npz keeps its ``table_`` prefix for them (what scripts and
+    tuning.compare read); the C2 run from MODEL.md's gains says which Table 2 it means."""
+    import dataclasses
+
+    s = scripted
+    out = tmp_path / "c2"
+    tr.tune(s.cfg, s.tcfg, out, progress=False)
+    assert "MODEL.md's Table 2 with C2's own k3 = (350, 350)" in (out / "report.md").read_text()
+
+    cfg_o = s.ctx.cfg.with_values({"gains": {"k2": [250.0, 500.0]}})
+    monkeypatch.setattr(tr, "build", lambda cfg_, tcfg_, log=None: dataclasses.replace(s.ctx, cfg=cfg_o))
+    out = tmp_path / "o"
+    summary = tr.tune(cfg_o, s.tcfg, out, progress=False)
+    assert summary["start_gains"] == "starting gains"
+    assert set(summary["heldout"]) == {"starting gains", "tuned (gradient)", "random search", "CEM"}
+    text = (out / "report.md").read_text()
+    assert text.count("Table 2") == 1  # the sentence that says these are not Table 2's
+    assert "| starting gains |" in text and "mean / starting gains" in text
+    assert "which are not MODEL.md's Table 2 for C2" in text
+    assert "| gain | lower | starting gains | upper | tuned |" in text
+    assert "(starting gains: 1)" in text
+    assert "Table 2" not in (out / "tuned_gains.toml").read_text().splitlines()[0]
+    assert s.seen["plots"]["plot_tracking"][1] == ["starting gains", "tuned"]
+    assert s.seen["plots"]["plot_curves"][3] == "starting gains"
+    z = np.load(out / "heldout.npz")
+    np.testing.assert_array_equal(z["table_rms_e1_late"], _metrics(1.0)["rms_e1_late"])
+
+
 def test_resume_passes_resume_to_training_and_keeps_the_checkpoint(scripted, tmp_path, monkeypatch):
     monkeypatch.setattr(tr, "check_resumable", lambda *a: None)
     out = tmp_path / "o"

@@ -90,6 +90,17 @@ def test_resume_of_another_setup_is_refused_naming_what_changed(tmp_path):
         check_resumable(path, cfg, load_tuning(overrides={"tuning": {"seed": 12345}}, preset="quick"))
     # the baselines run after training, from their own budget: changing them resumes
     check_resumable(path, cfg, load_tuning(overrides={"baseline": {"methods": ["random"]}}, preset="quick"))
+    # another device count moves the batch reductions' last bits: the resumed run would not
+    # end as the uninterrupted one (it did, silently), so it is refused with the count to use
+    import jax
+
+    from tuning import run as tr
+    here = len(jax.devices())
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(tr.jax, "devices", lambda *a: [None] * (here + 2))
+        with pytest.raises(hj.ConfigError, match=rf"devices: stored cpu x{here}, now cpu x{here + 2}\); "
+                                                 rf"resume it with --devices {here} \(or use a fresh --out"):
+            check_resumable(path, cfg, tcfg)
     # with the capacity screen on, its window reaches the held-out horizon, which then
     # decides the training and validation realizations: [evaluation] duration is refused
     scr = load_tuning(overrides={"tuning": {"max_capacity_ratio": 0.9}}, preset="quick")

@@ -8,8 +8,8 @@ over time of the jitted forward pass on the same batch), spent
 the same training units and the same number of validations:
 
 * random search: candidate 0 is the starting gains, the others are
-  log-uniform in the same box; each is scored on the same training batch of B
-  realizations (common random numbers), the best ``n_validate`` by training
+  log-uniform in the same box (candidate c the same whatever the budget); each is
+  scored on the same training batch of B realizations (common random numbers), the best ``n_validate`` by training
   score are validated, and the best on validation wins.
 * CEM (written in JAX): a diagonal Gaussian in log-gain space, clipped to the
   box; each generation draws P candidates, scores them on that generation's
@@ -38,7 +38,7 @@ import numpy as np
 from .objective import aggregate_weights
 from .problem import Problem
 
-__all__ = ["BaselineResult", "random_search", "cem", "batch_objective", "objective_of"]
+__all__ = ["BaselineResult", "random_search", "random_candidates", "cem", "batch_objective", "objective_of"]
 
 
 @dataclasses.dataclass
@@ -69,6 +69,17 @@ def batch_objective(problem: Problem, theta, params_b, keys, refs) -> float:
     return objective_of(problem.spec, losses)
 
 
+def random_candidates(space, dtype, seed: int, n: int):
+    """(n, size) flat thetas log-uniform in ``space``'s box, one uniform draw from PRNGKey(seed).
+    With JAX's partitionable threefry (its default, ``jax_threefry_partitionable``) row c does
+    not depend on n, so a larger budget extends a smaller one's list: the budget follows the
+    measured cost ratio, and a run given fewer candidates (a lower ratio) searched the first
+    of the same ones (tests/test_baselines.py)."""
+    lo, hi = space.flat_log_bounds(dtype)
+    u = jax.random.uniform(jax.random.PRNGKey(seed), (int(n), space.size), dtype=lo.dtype)
+    return lo + (hi - lo) * u
+
+
 def random_search(problem: Problem, theta0, n_candidates: int, n_validate: int, train_batch, refs,
                   validate_many: Callable, seed: int, log: Callable | None = None,
                   chunk: int = 256) -> BaselineResult:
@@ -78,11 +89,8 @@ def random_search(problem: Problem, theta0, n_candidates: int, n_validate: int, 
     ``chunk``: (candidate, realization) pairs per compiled call."""
     t0 = time.perf_counter()
     space = problem.space
-    lo, hi = space.flat_log_bounds(problem.dtype)
     n_candidates = max(1, int(n_candidates))
-    u = jax.random.uniform(jax.random.PRNGKey(seed), (n_candidates, space.size), dtype=lo.dtype)
-    flat = lo + (hi - lo) * u
-    flat = flat.at[0].set(space.ravel(theta0))
+    flat = random_candidates(space, problem.dtype, seed, n_candidates).at[0].set(space.ravel(theta0))
     params_b, keys = train_batch
     thetas = [space.unravel(flat[c]) for c in range(n_candidates)]
     losses, _ = problem.forward_many(thetas, params_b, keys, refs, chunk)

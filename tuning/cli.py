@@ -97,9 +97,10 @@ def handler(args) -> int:
                    command=command_line())
     st = summary["heldout"]
     if st:
-        b = st["Table 2"]["rms_e1_late"]["mean"]
+        start = summary["start_gains"]
+        b = st[start]["rms_e1_late"]["mean"]
         t = st["tuned (gradient)"]["rms_e1_late"]["mean"]
-        _log("held-out mean rms_e1_late per joint: Table 2 " + ", ".join(f"{x:.3e}" for x in b) +
+        _log(f"held-out mean rms_e1_late per joint: {start} " + ", ".join(f"{x:.3e}" for x in b) +
              "; tuned " + ", ".join(f"{x:.3e}" for x in t))
     _log(f"report: {Path(args.out) / 'report.md'}")
     return 0

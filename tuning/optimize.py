@@ -136,7 +136,8 @@ def make_update(problem: Problem, optimizer: optax.GradientTransformation, reali
         n_capped = jnp.zeros((), jnp.int32)
         if realization_clip:
             grads, n_capped = cap_realization_grads(grads, ok, realization_clip)
-        loss = jnp.sum(jnp.where(finite_loss, w_loss * losses, 0.0))
+        # no finite loss in the batch: NaN in history.csv, not a 0 that reads as a perfect batch
+        loss = jnp.where(jnp.any(finite_loss), jnp.sum(jnp.where(finite_loss, w_loss * losses, 0.0)), jnp.nan)
         grad = jax.tree_util.tree_map(
             lambda g: jnp.tensordot(w_grad, jnp.where(ok.reshape((-1,) + (1,) * (g.ndim - 1)), g, 0.0), axes=1),
             grads)
@@ -336,6 +337,24 @@ class TrainSetup:
 VAL_METRICS = ("objective", "rms_e1_late")
 
 
+def improves(score: float, best: float, min_delta: float) -> bool:
+    """Whether a validation ``score`` beats ``best`` by the fraction ``min_delta`` of |best|.
+
+    |best|, not best: a score may be negative (the "logratio" objective below Table 2's
+    error), where best x (1 - min_delta) would move the bar towards 0 and let a worse score
+    count as better.  Any finite score beats an infinite best; a non-finite one never counts."""
+    if not np.isfinite(score):
+        return False
+    if not np.isfinite(best):
+        return True
+    return bool(score < best - min_delta * abs(best))
+
+
+# The saturated share below which the rms_e1_late score's saturation term compares with this
+# floor instead (gains whose reference never saturates would otherwise go unpenalized).
+SAT_FLOOR = 1e-3
+
+
 def validation_score(val: dict, metric: str, ref: Optional[dict], spec) -> float:
     """The number early stopping and best-gain selection minimize.
 
@@ -344,7 +363,8 @@ def validation_score(val: dict, metric: str, ref: Optional[dict], spec) -> float
     mean over joints of the mean late RMS (realizations that neither fail nor
     lose the arm) over ``ref``'s (Table 2's validation summary), plus
     ``fail_penalty`` x the failed and lost shares, plus ``lambda_sat`` x how far
-    a joint's mean saturated share exceeds ``ref``'s (relative): 1 + the
+    a joint's mean saturated share exceeds ``ref``'s (relative, to at least ``SAT_FLOOR``: a
+    reference that never saturates leaves the term as the share over 1e-3): 1 + the
     penalties for Table 2.
     """
     if metric == "objective":
@@ -356,7 +376,7 @@ def validation_score(val: dict, metric: str, ref: Optional[dict], spec) -> float
     rms, rms0 = np.asarray(val["rms_e1_late"], float), np.asarray(ref["rms_e1_late"], float)
     sat, sat0 = np.asarray(val["sat_fraction"], float), np.asarray(ref["sat_fraction"], float)
     track = float(np.sum(w * rms / np.where(rms0 > 0, rms0, 1.0)))
-    over = np.maximum(0.0, sat / np.where(sat0 > 0, sat0, 1.0) - 1.0) if np.all(np.isfinite(sat)) else np.inf
+    over = np.maximum(0.0, sat / np.maximum(sat0, SAT_FLOOR) - 1.0) if np.all(np.isfinite(sat)) else np.inf
     score = track + spec.fail_penalty * (val["failure_rate"] + val["lost_rate"]) + spec.lambda_sat * float(
         np.sum(w * over))
     return score if np.isfinite(score) else float("inf")
@@ -517,7 +537,7 @@ def train(setup: TrainSetup, theta0: Mapping, checkpoint_dir: Optional[Path] = N
             row.update(val_objective=val["objective"], val_score=val["score"], val_rms_e1_late=val["rms_e1_late"],
                        val_sat_fraction=val["sat_fraction"], val_failure_rate=val["failure_rate"],
                        val_lost_rate=val["lost_rate"])
-            if np.isfinite(val["score"]) and val["score"] < st["best_val"] * (1.0 - setup.min_delta):
+            if improves(val["score"], st["best_val"], setup.min_delta):
                 st["best_val"], st["best_iteration"], st["best_theta"], st["bad"] = val["score"], i, theta, 0
             else:
                 st["bad"] += 1

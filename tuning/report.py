@@ -78,9 +78,10 @@ def write_history(path, history: list, n_joints: int):
     return io.atomic_write_text(path, buf.getvalue())
 
 
-def plot_curves(path, history: list, best_iteration: int, metric: str = "objective"):
+def plot_curves(path, history: list, best_iteration: int, metric: str = "objective", start: str = "Table 2"):
     """Training loss and validation objective (left; with ``metric`` "rms_e1_late" also the
-    score that selects the best gains, Table 2 = 1), validation late RMS per joint (right)."""
+    score that selects the best gains, ``start``, the starting gains, = 1), validation late RMS
+    per joint (right)."""
     fig, ax = new_figure(1, 2, figsize=(11, 3.8))
     ax = ax[0]
     it = [r["iteration"] for r in history if r["iteration"] > 0]
@@ -92,7 +93,7 @@ def plot_curves(path, history: list, best_iteration: int, metric: str = "objecti
                    label="validation objective" + (" (selects)" if metric == "objective" else ""))
     if metric != "objective":
         ax[0].semilogy(vi, [r["val_score"] for r in validated], "s--",
-                       label=f"validation score ({metric}, selects; Table 2 = 1)")
+                       label=f"validation score ({metric}, selects; {start} = 1)")
     ax[0].axvline(best_iteration, color="k", ls=":", lw=1, label=f"best (it {best_iteration})")
     ax[0].set_xlabel("iteration")
     ax[0].set_ylabel("objective, score")
@@ -154,7 +155,7 @@ def _fmt(v):
 
 def results_table(stats: Mapping[str, dict], base: str = "Table 2") -> str:
     """Markdown: per gain set, mean, p50 and p95 of rms_e1_late per joint (all realizations
-    that did not fail), mean and p50 / Table 2's, the mean over realizations that kept
+    that did not fail), mean and p50 / ``base``'s (the starting gains), the mean over realizations that kept
     tracking, the lost and failure rates and the mean saturated fraction.  The median
     sits beside the mean because a few realizations can set the mean of a sweep.
     With the statistics' ``rms_e1_late_within_capacity`` and ``rms_e1_late_common``
@@ -167,10 +168,10 @@ def results_table(stats: Mapping[str, dict], base: str = "Table 2") -> str:
     # the share of the common realizations on which a gain set is below Table 2: where the
     # statistics were given Table 2 as the base (``evaluate.statistics``)
     shares = any("lower_share" in s.get("rms_e1_late_common", {}) for s in stats.values())
-    lines = ["| gains | mean rms_e1_late [rad] | p50 [rad] | p95 [rad] | mean / Table 2 | p50 / Table 2 | "
-             "mean, tracking only [rad] | " + "".join(f"mean, {label} [rad] | {label} / Table 2 | "
+    lines = [f"| gains | mean rms_e1_late [rad] | p50 [rad] | p95 [rad] | mean / {base} | p50 / {base} | "
+             "mean, tracking only [rad] | " + "".join(f"mean, {label} [rad] | {label} / {base} | "
                                                       for _, label in extra)
-             + ("share of those below Table 2 | " if shares else "") + "lost | failed | mean sat_fraction |",
+             + (f"share of those below {base} | " if shares else "") + "lost | failed | mean sat_fraction |",
              "|---|---|---|---|---|---|---|" + "---|---|" * len(extra) + "---|" * shares + "---|---|---|"]
     b = np.asarray(stats[base]["rms_e1_late"]["mean"])
     b50 = np.asarray(stats[base]["rms_e1_late"]["p50"])

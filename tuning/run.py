@@ -36,7 +36,7 @@ import jax
 import numpy as np
 
 from hydrojax import io
-from hydrojax.config import Config, ConfigError, as_config
+from hydrojax.config import Config, ConfigError, as_config, default_config
 
 from . import baselines as bl
 from . import evaluate as ev
@@ -49,7 +49,7 @@ from .problem import make_problem
 from .realizations import capacity_strata, draw, noise_enabled, resolve, within_capacity
 from .space import THETA_MEANING, make_space
 
-__all__ = ["TuneContext", "build", "tune", "measure_ratio", "horizon_problem"]
+__all__ = ["TuneContext", "build", "tune", "measure_ratio", "horizon_problem", "start_label"]
 
 
 @dataclasses.dataclass(eq=False)
@@ -64,6 +64,55 @@ class TuneContext:
     seeds: dict
     dist: object
     backend: str
+
+
+TABLE2 = "Table 2"
+OTHER_START = "starting gains"
+
+
+def start_label(cfg: Config, controller: str) -> str:
+    """What a run's files call the gains it starts from (and compares with): "Table 2" where
+    they are MODEL.md's for ``controller`` (sec. 2.9; C2 with its own k3 of sec. 3), "starting
+    gains" where ``--config`` set others, as a run continued from an earlier run's
+    tuned_config.toml does: its report must not call those Table 2."""
+    paper, own = default_config(cfg.sim["arm"]).gains_for(controller), cfg.gains_for(controller)
+    same = set(paper) == set(own) and all(np.array_equal(np.asarray(paper[k]), np.asarray(own[k])) for k in paper)
+    return TABLE2 if same else OTHER_START
+
+
+def heldout_prefix(name: str, start: str) -> str:
+    """A gain set's prefix in heldout.npz: ``table`` for the starting gains whatever their
+    label (scripts and ``tuning.compare`` read one name), else the name's first word."""
+    return "table" if name == start else name.split(" ")[0].lower()
+
+
+def start_sentence(label: str, controller: str) -> str:
+    """The report's account of what every ratio is to."""
+    if label != TABLE2:
+        return ("The gains are compared with the starting gains, those of start_config.toml, which are not "
+                f"MODEL.md's Table 2 for {controller}.")
+    own = " with C2's own k3 = (350, 350) (MODEL.md sec. 3)" if controller == "C2" else ""
+    return f"The gains are compared with the starting gains, MODEL.md's Table 2{own}."
+
+
+def noise_off_warning(cfg_t: Config, controller: str) -> str:
+    """The warning a run trained with the sensor noise off gets (log and report), or "".
+
+    Noise off, the networks' adaptation (C1, C2) leaves the start-up in a locally unstable
+    regime where the pathwise derivative of a late tracking cost is 33x-1.5e5x its central
+    differences, some of the other sign (README, Quick start; tests/test_closed_loop.py):
+    the gradient then says little about the cost."""
+    from hydrojax.params import VARIANTS
+    if cfg_t.sim["noise"] or not VARIANTS[controller]["flags"]["use_nn"]:
+        return ""
+    return (f"warning: trained with the sensor noise off; {controller}'s pathwise gradient after the start-up is "
+            "then dominated by a local instability of its network adaptation, not by the cost (README, Quick "
+            "start): tune with the noise on")
+
+
+def start_phrase(label: str) -> str:
+    """``start_label`` inside a sentence: "the Table 2 gains", "the starting gains"."""
+    return f"the {label} gains" if label == TABLE2 else f"the {label}"
 
 
 def horizon_problem(prob, duration: float):
@@ -114,6 +163,9 @@ def setup_fingerprint(cfg_t: Config, tcfg: TuningConfig, backend: str) -> tuple[
         for k, v in (table.items() if isinstance(table, dict) else ()):
             described[f"config [{s}] {k}"] = repr(v)
     described["distribution backend"] = backend
+    # the device count moves a batch reduction's last bits, and a descent amplifies them
+    # (regenerate_command): resumed on another, a run would not end as the uninterrupted one
+    described["devices"] = f"{jax.default_backend()} x{len(jax.devices())}"
     # the distribution's content, not only its name or path: a file edited between the
     # run and its resume draws other realizations
     _, dist = resolve(tcfg["tuning"]["distribution"], cfg_t)
@@ -121,7 +173,7 @@ def setup_fingerprint(cfg_t: Config, tcfg: TuningConfig, backend: str) -> tuple[
     described["distribution digest"] = dist_id
     # What a stored theta means (tuning.space); a checkpoint of another parameterization is not resumed.
     described["theta"] = THETA_MEANING
-    parts = [cfg_t.to_toml(), sections, backend, dist_id, THETA_MEANING]
+    parts = [cfg_t.to_toml(), sections, backend, dist_id, THETA_MEANING, described["devices"]]
     if tcfg["tuning"]["max_capacity_ratio"]:
         # The screen's window reaches the held-out horizon ([evaluation] duration), so
         # there that key decides which realizations train and validate: part of the setup.
@@ -141,11 +193,13 @@ def check_resumable(path: Path, cfg: Config, tcfg: TuningConfig) -> None:
     if stored["fingerprint"] == fp:
         return
     before = stored.get("setup") or {}
-    diff = [k for k in sorted(set(before) | set(now)) if before.get(k) != now.get(k)]
-    shown = "; ".join(f"{k}: stored {before.get(k, '(none)')}, now {now.get(k, '(none)')}" for k in diff[:4])
-    more = f" (and {len(diff) - 4} more)" if len(diff) > 4 else ""
+    shown = io.changed_settings(before, now)
+    devices = before.get("devices", "")
+    way = "use a fresh --out or drop --resume"
+    if before.get("devices") != now.get("devices") and devices.startswith("cpu x"):
+        way = f"resume it with --devices {devices.rsplit('x', 1)[-1]} (or {way})"
     raise ConfigError(f"--resume: {path} was written by a different tuning setup"
-                      + (f" ({shown}{more})" if shown else "") + "; use a fresh --out or drop --resume")
+                      + (f" ({shown})" if shown else "") + "; " + way)
 
 
 def _inputs(cfg, tcfg) -> tuple[Config, TuningConfig]:
@@ -213,8 +267,11 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
             + (f"reverse-mode gradient, checkpoint block {problem.block}" if problem.grad_mode == "reverse"
                else "forward-mode gradient (one jvp per tuned scalar, nothing checkpointed)")
             + f"; validation {V} realizations x {tcfg.val_duration()} s; "
-            "measuring Table 2 reference scales on "
+            f"measuring the reference scales of {start_phrase(start_label(cfg_t, controller))} on "
             + (f"the first {V - K} realizations of the validation stream, unstratified" if K else "them"))
+    warning = noise_off_warning(cfg_t, controller)
+    if log and warning:
+        log(warning)
     ref_scale = None if ob["ref_scale"] == "auto" else np.broadcast_to(np.asarray(ob["ref_scale"], float), (n,))
     sat_ref = None if ob["sat_ref"] == "auto" else float(ob["sat_ref"])
     # Validation picks the best gains (and stops early) on its own horizon, with
@@ -351,7 +408,8 @@ def _stats_and_metrics(ctx, gainsets: dict, n_eval: int, eval_problem, log):
                 f"{ev.statistics(m)['rms_e1_late']['mean']} "
                 f"({time.perf_counter() - t0:.1f} s)")
     common = ev.alive_in_all(metrics)
-    stats = {name: ev.statistics(m, ratio, common, base=metrics["Table 2"]) for name, m in metrics.items()}
+    base = next(iter(gainsets))  # the starting gains come first: what every ratio is to
+    stats = {name: ev.statistics(m, ratio, common, base=metrics[base]) for name, m in metrics.items()}
     return params_h, keys_h, metrics, stats, ratio
 
 
@@ -385,6 +443,7 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
     io.atomic_write_text(out / "tuning.toml", head + io.versions_comment() + kept.to_toml())
     prob, setup = ctx.problem, ctx.setup
     n = ctx.cfg.n_joints
+    start = start_label(ctx.cfg, prob.controller)
     res = train(setup, ctx.theta0, checkpoint_dir=out, resume=resume, progress=progress, log=log)
     rp.write_history(out / "history.csv", res.history, n)
     t_train = time.perf_counter() - t_start
@@ -392,7 +451,7 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
     # the gains-only file runs MODEL.md's default controller, C1, unless told otherwise
     use_controller = "" if prob.controller == "C1" else f" --controller {prob.controller}"
     header = [f"hydrojax tune: best-validation gains of {prob.controller} (iteration {res.best_iteration}, "
-              f"validation score {res.best_val:.6g}; Table 2 = {res.history[0]['val_score']:.6g})",
+              f"validation score {res.best_val:.6g}; {start} = {res.history[0]['val_score']:.6g})",
               f"command: {command or '(python API)'}",
               f"training: seed {tcfg['tuning']['seed']}, distribution {ctx.dist} ({ctx.backend}), "
               f"{ctx.cfg.sim['duration']} s horizon, batch {tcfg['tuning']['batch']}",
@@ -429,16 +488,16 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
     # -- held-out evaluation -----------------------------------------------
     d_eval = tcfg.eval_duration()
     eval_problem = horizon_problem(prob, d_eval)
-    gainsets = {"Table 2": ctx.theta0, "tuned (gradient)": res.best_theta}
+    gainsets = {start: ctx.theta0, "tuned (gradient)": res.best_theta}
     for name, r in base_results.items():
         gainsets[name] = r.best_theta
     n_eval = tcfg["evaluation"]["n"]
-    rp.plot_curves(out / "loss.png", res.history, res.best_iteration, tcfg["validation"]["metric"])
+    rp.plot_curves(out / "loss.png", res.history, res.best_iteration, tcfg["validation"]["metric"], start)
     stats, metrics = {}, {}
     if n_eval:
         params_h, keys_h, metrics, stats, ratio = _stats_and_metrics(ctx, gainsets, n_eval, eval_problem, log)
         io.save_npz(out / "heldout.npz", capacity_ratio=ratio,
-                    **{f"{name.split(' ')[0].lower()}_{k}": v for name, m in metrics.items() for k, v in m.items()})
+                    **{f"{heldout_prefix(name, start)}_{k}": v for name, m in metrics.items() for k, v in m.items()})
         rp.plot_cdf(out / "cdf_rms_e1_late.png", metrics,
                     f"held-out sweep: {n_eval} realizations of {ctx.dist}, {d_eval} s, seed {ctx.seeds['heldout']}")
         p_one, k_one, which = jax.tree_util.tree_map(lambda x: x[0], params_h), keys_h[0], "held-out"
@@ -446,7 +505,7 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
         p_one, k_one, which = jax.tree_util.tree_map(lambda x: x[0], setup.params_v), setup.keys_v[0], "validation"
     rec_every = max(1, eval_problem.cfg.n_steps // 4000)
     recs = ev.trajectories(eval_problem, [ctx.theta0, res.best_theta], p_one, k_one, rec_every)
-    rp.plot_tracking(out / "tracking.png", recs, ["Table 2", "tuned"],
+    rp.plot_tracking(out / "tracking.png", recs, [start, "tuned"],
                      f"{which} realization 0, {prob.controller}, {d_eval} s")
     io.save_npz(out / "tracking.npz", **{f"{who}_{k}": v for who, rec in zip(("table2", "tuned"), recs)
                                          for k, v in rec.items()})
@@ -463,7 +522,7 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
                "capacity_window_end": capacity_window(tcfg, ctx.cfg)[1],
                "val_duration": tcfg.val_duration(),
                "best_iteration": res.best_iteration, "best_val": res.best_val,
-               "table2_val": res.history[0]["val_score"], "stopped_early": res.stopped_early,
+               "start_gains": start, "table2_val": res.history[0]["val_score"], "stopped_early": res.stopped_early,
                "skipped_updates": res.skipped, "iterations_done": res.iterations_done, "cost": cost,
                "budget": budget, "heldout": stats, "tuned_gains": {k: v.tolist() for k, v in tuned.items()},
                "baseline_gains": {name: {k: np.asarray(v).tolist() for k, v in prob.space.gains(r.best_theta).items()}
@@ -520,10 +579,12 @@ def _write_report(path, ctx, res, stats, summary, tuned):
     prob = ctx.problem
     tc = ctx.tcfg
     cost = summary["cost"]
+    start = summary["start_gains"]
+    warning = noise_off_warning(ctx.cfg, prob.controller)
     measured = cost.get("source", "measured") == "measured"
     b = summary["budget"]
     sp = prob.space
-    bounds = "\n".join(["| gain | lower | Table 2 | upper | tuned |", "|---|---|---|---|---|"] +
+    bounds = "\n".join([f"| gain | lower | {start} | upper | tuned |", "|---|---|---|---|---|"] +
                        [f"| {k} | {rp._fmt(lo)} | {rp._fmt(g0)} | {rp._fmt(hi)} | "
                         f"{rp._fmt(np.asarray(tuned[k]).tolist())} |"
                         for k, lo, g0, hi in sp.describe()])
@@ -539,7 +600,8 @@ def _write_report(path, ctx, res, stats, summary, tuned):
                 f"{tc['tuning']['max_capacity_ratio']} of every joint's force capacity over "
                 f"[{tc['tuning']['startup']}, {summary['capacity_window_end']}] s (hydrojax.capacity); the "
                 "held-out realizations are all of them. " if tc['tuning']['max_capacity_ratio'] else "") +
-             f"Noise {'on' if ctx.cfg.sim['noise'] else 'off'}.\n\n"
+             f"Noise {'on' if ctx.cfg.sim['noise'] else 'off'}. " + start_sentence(start, prob.controller)
+             + (f"\n\n**W{warning[1:]}.**" if warning else "") + "\n\n"
              f"Machine: {summary['machine']}. Total time {summary['total_seconds']:.0f} s "
              f"(training {summary['train_seconds']:.0f} s)."),
         ("Held-out comparison", (f"{tc['evaluation']['n']} held-out realizations (seed {ctx.seeds['heldout']}), "
@@ -558,10 +620,10 @@ def _write_report(path, ctx, res, stats, summary, tuned):
                                  "them); 'alive under every gain set' takes the "
                                  f"{next(iter(stats.values())).get('n_common', 0)} realizations that no gain set "
                                  "below failed, the same for each: the fair reading of the means when one gain "
-                                 "set keeps alive hard realizations another fails; its ratio to Table 2 comes "
+                                 f"set keeps alive hard realizations another fails; its ratio to {start} comes "
                                  "with a 95 % interval [lo, hi] (a paired bootstrap over those realizations: how "
                                  "closely this many realizations pin the ratio down).\n\n"
-                                 + rp.results_table(stats)) if stats else
+                                 + rp.results_table(stats, base=start)) if stats else
          "skipped ([evaluation] n = 0)"),
         ("Training", f"{res.iterations_done} iterations of batch {tc['tuning']['batch']} on "
                      f"{summary['train_duration']} s horizons, validated on {tc['validation']['n']} realizations "
@@ -571,7 +633,7 @@ def _write_report(path, ctx, res, stats, summary, tuned):
                         if tc['validation']['beyond_capacity'] else "") +
                      f"({'stopped early on validation' if res.stopped_early else 'no early stop'}); best validation "
                      f"score ({tc['validation']['metric']}) {res.best_val:.4g} at iteration {res.best_iteration} "
-                     "(Table 2: "
+                     f"({start}: "
                      f"{summary['table2_val']:.4g}). Skipped updates (no usable gradient: every realization "
                      "non-finite, failed or lost): "
                      f"{res.skipped or 'none'}. Aggregation: {prob.spec.aggregate}"

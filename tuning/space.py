@@ -49,8 +49,23 @@ DEFAULT_FACTORS = {"rate_factor": 10.0, "adapt_factor": 100.0, "leak_factor": 10
 
 
 def rate_limit(dt: float) -> float:
-    """Largest rate gain [1/s] that the fixed RK4 step integrates with the config's margin."""
-    return DT_MARGIN * RK4_REAL_LIMIT / dt
+    """Largest rate gain [1/s] that the fixed RK4 step integrates with the config's margin:
+    the largest float64 g with g * dt <= DT_MARGIN * RK4_REAL_LIMIT, the very test the config
+    applies (margin / dt can round one ulp above it: a gain tuned onto that cap was refused)."""
+    margin = DT_MARGIN * RK4_REAL_LIMIT
+    g = margin / dt
+    while g * dt > margin:
+        g = float(np.nextafter(g, 0.0))
+    return g
+
+
+def _inside(bound, dtype, up: bool):
+    """``bound`` (float64) in ``dtype``, rounded into the box (up for a lower bound, down for
+    an upper one): a float32 run's clipped gain, written out, stays inside the float64 box."""
+    b = np.asarray(bound, np.float64)
+    c = b.astype(dtype)
+    wrong = c.astype(np.float64) < b if up else c.astype(np.float64) > b
+    return np.where(wrong, np.nextafter(c, np.asarray(np.inf if up else 0.0, dtype)), c)
 
 
 def _clip_straight_through(x, lo, hi):
@@ -112,7 +127,9 @@ class GainSpace:
             g0 = jnp.asarray(self.init[k], t.dtype)
             g = g0 * jnp.exp(_clip_straight_through(t, *self._log_box(k, t.dtype)))
             # g0 * exp(log(hi / g0)) can round one ulp above hi: clip the value too.
-            out[k] = _clip_straight_through(g, jnp.asarray(self.lo[k], t.dtype), jnp.asarray(self.hi[k], t.dtype))
+            dt_ = np.dtype(t.dtype)
+            out[k] = _clip_straight_through(g, jnp.asarray(_inside(self.lo[k], dt_, up=True)),
+                                            jnp.asarray(_inside(self.hi[k], dt_, up=False)))
         return out
 
     def apply(self, params: Params, theta: Mapping) -> Params:
