@@ -441,9 +441,11 @@ def test_records_are_stage_one_values_at_t_k(single_runs):
 # --------------------------------------------------------------------------
 
 def _absurd(p):
-    """An observer bandwidth far beyond RK4's stability at dt = 1e-4 (wo1 dt = 5), set on
-    Params directly (the config would refuse it): the observer diverges within steps."""
-    return dataclasses.replace(p, gains=dataclasses.replace(p.gains, wo1=jnp.array([5e4, 350.0])))
+    """An absurd bulk modulus (1e14 Pa, 1e5 x the nominal; in range, as a sweep may draw
+    one): the pressure dynamics far beyond RK4's stability at dt = 1e-4, the true plant
+    diverges within steps.  (An observer gain beyond it, wo1 dt = 5, is refused by name
+    before the batch runs: tests/test_simulation.py.)"""
+    return dataclasses.replace(p, plant=dataclasses.replace(p.plant, beta=jnp.asarray(1e14)))
 
 
 def test_failing_realization_is_flagged_and_does_not_touch_the_others(batch_run):
@@ -628,6 +630,52 @@ def test_gradient_is_finite_over_one_second():
     for g in (gk, gw):
         g = np.asarray(g)
         assert np.all(np.isfinite(g)) and np.all(g != 0)
+
+
+def _late_cost_and_jacobian(noise: bool):
+    """2 s from the paper's start: mean square e1 after 1 s per joint, summed, as a function
+    of log-scale factors on k1 and k2 (2, joints); its value, its forward-mode derivative,
+    and central differences with log steps 1e-2 (the same run, plain)."""
+    cfg = BASE.with_sim(duration=2.0, noise=noise)
+    sim = cfg.sim_config(record=False)
+    p0 = cfg.params("C1")
+
+    def acc(params, k, t, x, aux, a):
+        e1 = x.plant.q - aux["cmd"].q
+        return a + jnp.where(t >= 1.0, jnp.sum(e1 * e1), 0.0)
+
+    def cost(logs):
+        g = dataclasses.replace(p0.gains, k1=p0.gains.k1 * jnp.exp(logs[0]), k2=p0.gains.k2 * jnp.exp(logs[1]))
+        r = cl.run(dataclasses.replace(p0, gains=g), sim, jax.random.PRNGKey(0), extra_init=jnp.zeros(()),
+                   extra_fn=acc)
+        return r.extra / sim.n_steps
+
+    z = jnp.zeros((2, 2))
+    jac = np.asarray(jax.jit(jax.jacfwd(cost))(z))
+    f = jax.jit(cost)
+    fd = np.zeros((2, 2))
+    for i in range(2):
+        for j in range(2):
+            e = np.zeros((2, 2))
+            e[i, j] = 1e-2
+            fd[i, j] = (float(f(z + e)) - float(f(z - e))) / 2e-2
+    return jac, fd
+
+
+@pytest.mark.slow
+def test_pathwise_derivative_after_the_start_up_matches_differences_with_noise_on_only():
+    """The README's account of long-horizon derivatives (Quick start).  Noise on (what every
+    sweep and tuning run simulates), the pathwise derivative of the late tracking cost by
+    the log of k1 and k2 equals central differences: measured 0.05 % on link 1, 7-13 % on
+    link 2 (whose entries are 15x smaller).  Noise off, the F3 hidden-layer adaptation's
+    local instability makes it 100x-2000x the differences (which agree with one another at
+    steps 1e-3 to 5e-2), for some entries of the other sign."""
+    jac, fd = _late_cost_and_jacobian(noise=True)
+    assert np.all(np.isfinite(jac)) and np.all(fd < 0)  # higher loop gains: less late error
+    np.testing.assert_allclose(jac[:, 0], fd[:, 0], rtol=5e-3, err_msg="link 1, noise on")
+    np.testing.assert_allclose(jac[:, 1], fd[:, 1], rtol=0.25, err_msg="link 2, noise on")
+    jac, fd = _late_cost_and_jacobian(noise=False)
+    assert np.all(np.isfinite(jac)) and np.all(np.abs(jac) > 30 * np.abs(fd)), (jac, fd)
 
 
 # --------------------------------------------------------------------------
