@@ -14,7 +14,8 @@ float64 on the same realizations.
 Each device count runs in its own subprocess, because the host device count
 (``XLA_FLAGS=--xla_force_host_platform_device_count``) must be set before
 JAX starts.  Timings exclude compilation (reported separately) and include
-everything else a sweep does per block (drawing, transfers, metrics).
+everything else a sweep does per block (drawing, transfers, metrics).  Each row,
+JAX's and numba's alike, is the best of ``--trials`` measurements (default 2).
 """
 from __future__ import annotations
 
@@ -52,9 +53,13 @@ def worker(args) -> None:
     rows, metrics = [], {}
     for dtype in args.dtypes.split(","):
         for block in [int(b) for b in args.blocks.split(",")]:
-            r = mc.sweep(controllers="C1", n=block * args.reps, block=block, duration=duration, dtype=dtype,
-                         seed=args.seed, traces=False, plots=False)
-            t = r.timing
+            # best of --trials runs, as numba_rates takes for the baseline: on a shared
+            # machine a single run measures its neighbours as much as the code.  The first
+            # run compiles; the others reuse what it compiled (their compile_s is ~0).
+            runs = [mc.sweep(controllers="C1", n=block * args.reps, block=block, duration=duration, dtype=dtype,
+                             seed=args.seed, traces=False, plots=False) for _ in range(max(1, args.trials))]
+            r, t = runs[0], dict(runs[0].timing)
+            t["run_s"] = min(x.timing["run_s"] for x in runs)
             rows.append({"dtype": dtype, "devices": t["devices"], "block": t["block"],
                          "compile_s": t["compile_s"], "run_s": t["run_s"],
                          "rate": t["realization_steps"] / max(t["run_s"], 1e-9),
@@ -68,7 +73,7 @@ def worker(args) -> None:
     Path(args.json).write_text(json.dumps(out))
 
 
-def numba_rates(steps: int, n_real: int, threads=(1, 2)) -> dict:
+def numba_rates(steps: int, n_real: int, threads=(1, 2), trials: int = 2) -> dict:
     import numba
     # the baseline must run MODEL.md's defaults, as the JAX sweep does: not a variant case
     # that HYDROJAX_BASELINE_CONFIG (the references' generator) may name
@@ -83,7 +88,7 @@ def numba_rates(steps: int, n_real: int, threads=(1, 2)) -> dict:
             continue
         numba.set_num_threads(nt)
         best = float("inf")
-        for _ in range(2):
+        for _ in range(max(1, trials)):
             t0 = time.perf_counter()
             nbl.simulate_batch(n_real, steps, controller="C1", noise=True)
             best = min(best, time.perf_counter() - t0)
@@ -111,6 +116,8 @@ def main(argv=None) -> int:
     p.add_argument("--devices", default="1,2", help="host device counts (one subprocess each)")
     p.add_argument("--dtypes", default="float64,float32")
     p.add_argument("--reps", type=int, default=1, help="blocks per measurement")
+    p.add_argument("--trials", type=int, default=2,
+                   help="measurements per row, JAX and numba alike; the best (fastest) is reported")
     p.add_argument("--numba-n", type=int, default=256, help="realizations of the numba baseline")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--allow-fma", action="store_true", help="let XLA:CPU use FMA (not bitwise across blocks)")
@@ -132,7 +139,7 @@ def main(argv=None) -> int:
             js = Path(tmp) / "out.json"
             cmd = [sys.executable, __file__, "--worker", "--ndev", str(ndev), "--json", str(js),
                    "--steps", str(args.steps), "--blocks", args.blocks, "--dtypes", args.dtypes,
-                   "--reps", str(args.reps), "--seed", str(args.seed)] + (["--allow-fma"] if args.allow_fma else [])
+                   "--reps", str(args.reps), "--trials", str(args.trials), "--seed", str(args.seed)] + (["--allow-fma"] if args.allow_fma else [])
             env = dict(os.environ)
             env.pop("XLA_FLAGS", None)
             env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={ndev}"
@@ -143,13 +150,14 @@ def main(argv=None) -> int:
             metrics = d["metrics"]
         meta = d
     print("numba baseline ...", file=sys.stderr, flush=True)
-    nb = numba_rates(args.steps, args.numba_n)
+    nb = numba_rates(args.steps, args.numba_n, trials=args.trials)
 
     print(f"\nmachine: {_cpu_name()}, {os.cpu_count()} logical cores; jax {meta.get('jax')}; "
           f"XLA numerics {meta.get('numerics')}; load average {os.getloadavg()[0]:.1f}")
     print(f"JAX: hydrojax's C1 closed loop on realizations of the robustness distribution (perturbed plants "
           f"as data, health checks, every metric), noise on, {args.steps} steps of 1e-4 s per realization, "
-          f"{args.reps} block(s) per measurement.")
+          f"{args.reps} block(s) per measurement; each row the best of {args.trials} measurements, "
+          "as numba's.")
     print("numba (benchmarks/numba_baseline.py, prange over realizations): the same C1 step on MODEL.md's "
           "nominal plant, its constants compiled in, noise on, two accumulated sums; it agrees with the golden "
           "file (numba_baseline.py --validate, not run here).\n")
