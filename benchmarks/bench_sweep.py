@@ -15,7 +15,8 @@ Each device count runs in its own subprocess, because the host device count
 (``XLA_FLAGS=--xla_force_host_platform_device_count``) must be set before
 JAX starts.  Timings exclude compilation (reported separately) and include
 everything else a sweep does per block (drawing, transfers, metrics).  Each row,
-JAX's and numba's alike, is the best of ``--trials`` measurements (default 2).
+JAX's and numba's alike, is the best of ``--trials`` measurements (default 2);
+numba is measured before and after the JAX runs, and the ratios are to the faster.
 """
 from __future__ import annotations
 
@@ -134,6 +135,10 @@ def main(argv=None) -> int:
     metrics = {}
     meta = {}
     t_all = time.perf_counter()
+    # numba before and after the JAX runs: on a shared machine the rate drifts over the
+    # minutes between them, and the ratios are taken against the faster of the two
+    print("numba baseline (before) ...", file=sys.stderr, flush=True)
+    nb_before = numba_rates(args.steps, args.numba_n, trials=args.trials)
     for ndev in [int(d) for d in args.devices.split(",")]:
         with tempfile.TemporaryDirectory() as tmp:
             js = Path(tmp) / "out.json"
@@ -149,8 +154,9 @@ def main(argv=None) -> int:
         if ndev == 1 or not metrics:
             metrics = d["metrics"]
         meta = d
-    print("numba baseline ...", file=sys.stderr, flush=True)
-    nb = numba_rates(args.steps, args.numba_n, trials=args.trials)
+    print("numba baseline (after) ...", file=sys.stderr, flush=True)
+    nb_after = numba_rates(args.steps, args.numba_n, trials=args.trials)
+    nb = {nt: max(rate, nb_after.get(nt, 0.0)) for nt, rate in nb_before.items()}
 
     print(f"\nmachine: {_cpu_name()}, {os.cpu_count()} logical cores; jax {meta.get('jax')}; "
           f"XLA numerics {meta.get('numerics')}; load average {os.getloadavg()[0]:.1f}")
@@ -169,7 +175,8 @@ def main(argv=None) -> int:
         ratio = f"{r['rate'] / base:.2f}" if base else "-"
         print(f"| {r['dtype']} | {r['devices']} | {r['block']} | {r['compile_s']:.1f} | {r['rate']:.3g} | {ratio} |")
     for nt, rate in nb.items():
-        print(f"| numba float64 | {nt} thread(s) | {args.numba_n} realizations | - | {rate:.3g} | 1 |")
+        print(f"| numba float64 | {nt} thread(s) | {args.numba_n} realizations | - | {rate:.3g} (before the JAX "
+              f"runs {nb_before[nt]:.3g}, after {nb_after.get(nt, float('nan')):.3g}) | 1 |")
     best = {dt: max((r["rate"] for r in results if r["dtype"] == dt), default=0.0)
             for dt in args.dtypes.split(",")}
     if best.get("float64") and best.get("float32"):
