@@ -144,7 +144,8 @@ def main(argv=None) -> int:
             js = Path(tmp) / "out.json"
             cmd = [sys.executable, __file__, "--worker", "--ndev", str(ndev), "--json", str(js),
                    "--steps", str(args.steps), "--blocks", args.blocks, "--dtypes", args.dtypes,
-                   "--reps", str(args.reps), "--trials", str(args.trials), "--seed", str(args.seed)] + (["--allow-fma"] if args.allow_fma else [])
+                   "--reps", str(args.reps), "--trials", str(args.trials), "--seed", str(args.seed)]
+            cmd += ["--allow-fma"] if args.allow_fma else []
             env = dict(os.environ)
             env.pop("XLA_FLAGS", None)
             env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={ndev}"

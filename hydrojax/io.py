@@ -14,8 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["check_out_dir", "out_dir_owner", "clear_outputs", "changed_settings", "OUTPUT_FILES", "versions", "versions_comment",
-           "atomic_write_bytes", "atomic_write_text", "jsonable", "save_json", "npz_bytes", "save_npz", "load_npz"]
+__all__ = ["check_out_dir", "out_dir_owner", "clear_outputs", "changed_settings", "OUTPUT_FILES", "versions",
+           "versions_comment", "atomic_write_bytes", "atomic_write_text", "jsonable", "save_json", "npz_bytes",
+           "save_npz", "load_npz"]
 
 
 # What each command leaves in its --out, by a file only that command writes there

@@ -449,6 +449,12 @@ def paired_cells(r: Mapping) -> str:
             f"{fmt(r['lower_share'], 3, SHARE_PIVOTS)} | {fmt_interval(r['lower_share_ci'], 3, SHARE_PIVOTS)}")
 
 
+def _digits(metric: str) -> int:
+    """Significant digits summary.md prints a metric's statistics to: pressures 7 (a p_max
+    of 4.9996e6 is not Ps = 5e6), the others 4."""
+    return 7 if UNITS[metric] == "Pa" else 4
+
+
 def _joints(res: SweepResult) -> str:
     return ", ".join(f"joint {j + 1}" for j in range(res.config.n_joints))
 
@@ -480,7 +486,8 @@ def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[s
         first = res.summary[res.controllers[0]]
         lines += ["", "## Force capacity", "",
                   f"{fmt(100 * first['beyond_capacity_rate'], 3, (0.0, 100.0))} % of the realizations ask a "
-                  "joint, somewhere in the late window, for more torque than its pressure limits allow (`capacity_ratio` > 1 in "
+                  "joint, somewhere in the late window, for more torque than its pressure limits allow "
+                  "(`capacity_ratio` > 1 in "
                   "realizations.npz: required / available torque along the reference, hydrojax.capacity); "
                   "no controller tracks them there. rms_e1_late over the healthy realizations within capacity:",
                   "", "| controller | n | mean | p50 | p95 | mean of all healthy |", "|---|---|---|---|---|---|"]
@@ -509,8 +516,7 @@ def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[s
                   "|---|---|" + "---|" * len(STATS) + "---|"]
         for m in METRICS:
             st = s[m]
-            # pressures to 7 digits: a p_max of 4.9996e6 is not Ps = 5e6
-            lines.append(f"| {m} | {UNITS[m]} | " + " | ".join(fmt(st[k], 7 if UNITS[m] == "Pa" else 4)
+            lines.append(f"| {m} | {UNITS[m]} | " + " | ".join(fmt(st[k], _digits(m))
                                                                 for k in STATS)
                          + f" | {', '.join(str(int(i)) for i in np.atleast_1d(st['worst_index']))} |")
         lines += ["", "95 % intervals of these estimates (the mean's from its standard error, the "
@@ -518,7 +524,7 @@ def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[s
                   "realizations bound that side):", "", "| metric | mean | p50 | p95 |", "|---|---|---|---|"]
         for m in METRICS:
             st = s[m]
-            lines.append(f"| {m} | " + " | ".join(fmt_interval(st[f"{k}_ci"], 7 if UNITS[m] == "Pa" else 4)
+            lines.append(f"| {m} | " + " | ".join(fmt_interval(st[f"{k}_ci"], _digits(m))
                                                   for k in ("mean", "p50", "p95")) + " |")
         sens = s["sensitivity"]["rms_e1_late"]
         ranked = sorted(((k, v) for k, v in sens.items()),

@@ -141,7 +141,8 @@ def test_gains_tuned_onto_the_rk4_cap_are_accepted_by_the_config(dt, dtype):
     clipped gain rounds into the box."""
     from tuning.report import gains_table
     from tuning.space import rate_limit
-    assert rate_limit(dt) * dt <= DT_MARGIN * RK4_REAL_LIMIT and rate_limit(dt) > 0.999999 * DT_MARGIN * RK4_REAL_LIMIT / dt
+    margin = DT_MARGIN * RK4_REAL_LIMIT
+    assert rate_limit(dt) * dt <= margin and rate_limit(dt) > 0.999999 * margin / dt
     cfg = hj.load_config(None, {"sim": {"dt": dt, "dtype": dtype, "duration": dt * 100}})
     sp = make_space(cfg, "C1")
     jd = jnp.float64 if dtype == "float64" else jnp.float32

@@ -301,7 +301,8 @@ def test_each_controllers_columns_and_tables_are_its_own(tmp_path):
         section = md.split(f"## {c}\n")[1].split("\n## ")[0]
         for m in ss.METRICS:
             st = s[m]
-            row = (f"| {m} | {ss.UNITS[m]} | " + " | ".join(ss.fmt(st[k], 7 if ss.UNITS[m] == "Pa" else 4) for k in ss.STATS)
+            digits = 7 if ss.UNITS[m] == "Pa" else 4  # pressures to 7
+            row = (f"| {m} | {ss.UNITS[m]} | " + " | ".join(ss.fmt(st[k], digits) for k in ss.STATS)
                    + f" | {', '.join(str(i) for i in np.atleast_1d(st['worst_index']))} |")
             assert row in section.splitlines(), (c, m)
         w = s["within_capacity"]
