@@ -664,7 +664,7 @@ def _late_cost_and_jacobian(noise: bool):
 
 @pytest.mark.slow
 def test_pathwise_derivative_after_the_start_up_matches_differences_with_noise_on_only():
-    """The README's account of long-horizon derivatives (Quick start).  Noise on (what every
+    """The README's account of long-horizon derivatives (*Differentiating the closed loop*).  Noise on (what every
     sweep and tuning run simulates), the pathwise derivative of the late tracking cost by
     the log of k1 and k2 equals central differences: measured 0.05 % on link 1, 7-13 % on
     link 2 (whose entries are 15x smaller).  Noise off, the F3 hidden-layer adaptation's

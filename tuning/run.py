@@ -100,14 +100,14 @@ def noise_off_warning(cfg_t: Config, controller: str) -> str:
 
     Noise off, the networks' adaptation (C1, C2) leaves the start-up in a locally unstable
     regime where the pathwise derivative of a late tracking cost is 33x-1.5e5x its central
-    differences, some of the other sign (README, Quick start; tests/test_closed_loop.py):
+    differences, some of the other sign (README, *Differentiating the closed loop*; tests/test_closed_loop.py):
     the gradient then says little about the cost."""
     from hydrojax.params import VARIANTS
     if cfg_t.sim["noise"] or not VARIANTS[controller]["flags"]["use_nn"]:
         return ""
     return (f"warning: trained with the sensor noise off; {controller}'s pathwise gradient after the start-up is "
-            "then dominated by a local instability of its network adaptation, not by the cost (README, Quick "
-            "start): tune with the noise on")
+            "then dominated by a local instability of its network adaptation, not by the cost (README, "
+            "Differentiating the closed loop): tune with the noise on")
 
 
 def start_phrase(label: str) -> str:
