@@ -444,7 +444,7 @@ def run(params: Params, cfg: SimConfig, key, x0: Optional[ClosedLoopState] = Non
     RK4 margin at ``cfg.dt``) where concrete: called outside ``jit``.
     """
     from .config import check_values  # (config imports this module) values, where they are concrete
-    check_values(params, cfg.dt)
+    check_values(params, cfg.dt, ru_floor=cfg.controller.ru_floor)
     carry = init_carry(params, cfg, key, x0, extra_init)
     carry, records = advance(params, cfg, key, carry, cfg.n_steps // cfg.record_every, extra_fn)
     return finish(params, cfg, key, carry, records, extra_fn)

@@ -25,6 +25,7 @@ from .closed_loop import LUMPED_CONSTANTS, SimConfig
 from .controllers import ESAT_MODES, ControllerOptions
 from .params import SCHEMA, VARIANTS, Gains, Params, PlantParams, ScenarioParams, Variant
 from .plant import ARMS, get_arm
+from .valve import RU_FLOOR_REFS
 
 __all__ = ["ConfigError", "Config", "load_config", "default_config", "SIM_DEFAULTS",
            "RK4_REAL_LIMIT", "DT_MARGIN", "rate_gains", "check_values"]
@@ -37,13 +38,13 @@ RATE_GAINS = ("k1", "k2", "k3", "ke", "wo1", "wo2", "wc1", "wc2")
 SIM_DEFAULTS: dict[str, Any] = {
     "controller": "C1", "duration": 20.0, "dt": 1e-4, "seed": 0, "noise": True, "record_every": 1,
     "arm": "two_link", "esat_mode": "clamp", "filter_rate": "state", "hidden2": 10,
-    "hidden3": 13, "pressure_limits": True, "dtype": "float64", "lumped": "plant",
+    "hidden3": 13, "pressure_limits": True, "dtype": "float64", "lumped": "plant", "ru_floor": "half_supply",
 }
 _SIM_TYPES = {"controller": str, "duration": float, "dt": float, "seed": int, "noise": bool, "record_every": int,
               "arm": str, "esat_mode": str, "filter_rate": str, "hidden2": int, "hidden3": int,
-              "pressure_limits": bool, "dtype": str, "lumped": str}
+              "pressure_limits": bool, "dtype": str, "lumped": str, "ru_floor": str}
 _SIM_CHOICES = {"controller": ("C1", "C2", "C3"), "arm": tuple(ARMS), "esat_mode": ESAT_MODES, "filter_rate": ("state", "exact"),
-                "dtype": ("float64", "float32"), "lumped": LUMPED_CONSTANTS}
+                "dtype": ("float64", "float32"), "lumped": LUMPED_CONSTANTS, "ru_floor": RU_FLOOR_REFS}
 CONTROLLERS = tuple(VARIANTS)
 
 
@@ -267,7 +268,8 @@ class Config:
                   pressure_limits=bool(s["pressure_limits"]), lumped=str(s["lumped"]),
                   controller=ControllerOptions(esat_mode=s["esat_mode"],
                                                exact_filter_rate=s["filter_rate"] == "exact",
-                                               hidden2=int(s["hidden2"]), hidden3=int(s["hidden3"])))
+                                               hidden2=int(s["hidden2"]), hidden3=int(s["hidden3"]),
+                                               ru_floor=str(s["ru_floor"])))
         kw.update(overrides)
         return SimConfig(**kw)
 
@@ -473,7 +475,7 @@ def _validate(cfg: Config) -> None:
         d = getattr(cfg, sec)
         if not d["Ps"] > d["Pr"]:
             raise ConfigError(f"[{sec}] Ps = {d['Ps']} must exceed Pr = {d['Pr']}")
-    if not cfg.nominal["Pr"] <= 0.5 * cfg.nominal["Ps"]:
+    if s["ru_floor"] == "half_supply" and not cfg.nominal["Pr"] <= 0.5 * cfg.nominal["Ps"]:
         raise ConfigError(f"[nominal] Pr = {cfg.nominal['Pr']}: {NOMINAL_PR_NEED} (Ps/2 = {0.5 * cfg.nominal['Ps']})")
     for c in CONTROLLERS:
         g = cfg.gains_for(c)
@@ -493,14 +495,17 @@ def _validate(cfg: Config) -> None:
 # MODEL.md 2.3 floors the controller's valve gain at 1e-3 of its value at Pa = Pb = Ps/2, which
 # is positive (the floor keeps tau = v / Ru finite and of the sign of v) only where Ps/2 >= Pr:
 # above it that reference state lies below the return pressure and its root is negative.
+# [sim] ru_floor = "mid_range" references the floor at (Ps + Pr)/2 instead (valve.valve_gain).
 NOMINAL_PR_NEED = ("must be <= Ps/2: MODEL.md 2.3 floors the controller's valve gain at 1e-3 of its value at "
-                   "Pa = Pb = Ps/2, which is positive only where Ps/2 >= Pr")
+                   "Pa = Pb = Ps/2, which is sure to be positive only where Ps/2 >= Pr; [sim] ru_floor = \"mid_range\" "
+                   "references it at (Ps + Pr)/2 instead")
 
 
-def check_values(params: Params, dt: float, batch: Optional[int] = None) -> None:
+def check_values(params: Params, dt: float, batch: Optional[int] = None, ru_floor: str = "half_supply") -> None:
     """ValueError naming the first leaf of a Params built or changed by hand whose value a
     Config refuses (``_validate``: finite, MODEL.md sec. 6's ranges, Ps > Pr, u_lo < u_hi, the
-    rate gains inside the RK4 margin at ``dt``), and with ``batch`` the realization.
+    rate gains inside the RK4 margin at ``dt``, the nominal Pr <= Ps/2 unless ``ru_floor`` is
+    "mid_range"), and with ``batch`` the realization.
 
     Only concrete values are checked: ``simulation.run_batch``'s, and ``closed_loop.run``'s
     called outside ``jit``; under a transformation a leaf has no value to check."""
@@ -533,7 +538,7 @@ def check_values(params: Params, dt: float, batch: Optional[int] = None) -> None
         if np.any(Ps <= Pr):
             refuse(f"{group}.Ps", Ps, Ps <= Pr, "must exceed Pr = {other}", Pr)
     Ps, Pr = arr(params.nominal.Ps), arr(params.nominal.Pr)
-    if np.any(Pr > 0.5 * Ps):
+    if ru_floor == "half_supply" and np.any(Pr > 0.5 * Ps):
         refuse("nominal.Pr", Pr, Pr > 0.5 * Ps, NOMINAL_PR_NEED + " (Ps/2 = {other})", 0.5 * Ps)
     g = params.gains
     lo, hi = arr(g.u_lo), arr(g.u_hi)

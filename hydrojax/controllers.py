@@ -31,18 +31,23 @@ class ControllerOptions:
 
     esat_mode: "clamp" (default), "paper", "linear" or "off" (sec. 2.7);
     exact_filter_rate: use a_c' instead of a_dc as adot_c (sec. 2.4);
-    hidden2, hidden3: hidden widths of the F2 and F3 networks.
+    hidden2, hidden3: hidden widths of the F2 and F3 networks;
+    ru_floor: where Ru's floor is referenced, "half_supply" (sec. 2.3) or "mid_range"
+    (``valve.valve_gain``).
     """
 
     esat_mode: str = "clamp"
     exact_filter_rate: bool = False
     hidden2: int = 10
     hidden3: int = 13
+    ru_floor: str = "half_supply"
 
     def __post_init__(self):
         # built directly (not from a Config), a misspelt mode would otherwise run as "off"
         if self.esat_mode not in ESAT_MODES:
             raise ValueError(f"esat_mode = {self.esat_mode!r}; allowed: {', '.join(ESAT_MODES)}")
+        if self.ru_floor not in valve.RU_FLOOR_REFS:
+            raise ValueError(f"ru_floor = {self.ru_floor!r}; allowed: {', '.join(valve.RU_FLOOR_REFS)}")
 
 
 @pytree_dataclass
@@ -164,13 +169,13 @@ def controller_derivative(arm, params: Params, opts: ControllerOptions, cs: Cont
     v = (-g.k3 * (e3 - cs.esat) - F3 - var.use_zhate * obs.zhate3 - Fdc + a2dot_c - numerics.vecmat(z2hat, B))
     yL, _ = arm.geometry(nom, m.q)
     Va, Vb = chamber_volumes(nom, yL)
-    ru_c = valve.valve_gain(nom, (v >= 0).astype(v.dtype), m.Pa, m.Pb, Va, Vb)
+    ru_c = valve.valve_gain(nom, (v >= 0).astype(v.dtype), m.Pa, m.Pb, Va, Vb, ref=opts.ru_floor)
     tau = v / ru_c
     usat = numerics.clip(tau, g.u_lo, g.u_hi)
     du = ru_c * usat - v
 
     # Observers (their Ru weights the applied input smoothly).
-    ru_o = valve.valve_gain(nom, valve.spool_weight(nom.kw, usat), m.Pa, m.Pb, Va, Vb)
+    ru_o = valve.valve_gain(nom, valve.spool_weight(nom.kw, usat), m.Pa, m.Pb, Va, Vb, ref=opts.ru_floor)
     dobs, e_o1, eps_o1 = observer_derivative(obs, g.wo1, g.wo2, m.q, zeta3, zbar3, F2, F3, Fdc,
                                              ru_o * usat)
 

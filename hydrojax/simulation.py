@@ -168,7 +168,7 @@ def run_batch(params_b, cfg: cl.SimConfig, keys, progress: bool | str = False,
     check_key(keys, batch=True)
     batch = int(jax.tree_util.tree_leaves(keys)[0].shape[0])
     check_shapes(params_b, cfg.n_joints, batch=batch)
-    check_values(params_b, cfg.dt, batch=batch)
+    check_values(params_b, cfg.dt, batch=batch, ru_floor=cfg.controller.ru_floor)
     (params_b, keys), sharding = _spread((params_b, keys), batch)
     n_blocks = cfg.n_steps // cfg.record_every
     per_call = _chunk_blocks(n_blocks, cfg.record_every, chunk_steps) if n_blocks else 0

@@ -6,7 +6,12 @@ import jax.numpy as jnp
 from .numerics import rt
 from .params import PlantParams
 
-__all__ = ["ORIFICE_D", "spool_weight", "flows", "valve_gain"]
+__all__ = ["ORIFICE_D", "RU_FLOOR_REFS", "spool_weight", "flows", "valve_gain"]
+
+# Where the valve gain's floor is referenced (MODEL.md 2.3: at Pa = Pb = Ps/2).  "mid_range", at
+# Pa = Pb = (Ps + Pr)/2, is the same state where Pr = 0 and stays positive for every Pr < Ps,
+# where Ps/2 lies below the return pressure once Pr > Ps/2 (the floor is then 0 or negative).
+RU_FLOOR_REFS = ("half_supply", "mid_range")
 
 ORIFICE_D = 1e4  # [Pa] smoothing width of the orifice root rt (sec. 1.4)
 
@@ -29,16 +34,20 @@ def flows(p: PlantParams, usat, Pa, Pb):
     return p.kq * usat * ra, p.kq * usat * rb
 
 
-def valve_gain(p: PlantParams, w, Pa, Pb, Va, Vb, floor=1e-3):
+def valve_gain(p: PlantParams, w, Pa, Pb, Va, Vb, floor=1e-3, ref="half_supply"):
     """Ru(w) [N/s/V per joint]: d zeta3/dt per volt of valve input (eq. 6).
 
-    Floored at ``floor`` times its value at Pa = Pb = Ps/2 with the same w
-    and volumes, so tau = v / Ru never divides by a vanishing or negative gain.
+    Floored at ``floor`` times its value at a reference state with the same w and
+    volumes, so tau = v / Ru never divides by a vanishing or negative gain: Pa = Pb =
+    Ps/2 (``ref = "half_supply"``, MODEL.md 2.3; positive where Pr <= Ps/2) or Pa = Pb =
+    (Ps + Pr)/2 (``"mid_range"``, the middle of [Pr, Ps]; positive for every Pr < Ps).
     """
+    if ref not in RU_FLOOR_REFS:
+        raise ValueError(f"ref = {ref!r}; allowed: {', '.join(RU_FLOOR_REFS)}")
     ra, rb = _orifice_terms(p, w, Pa, Pb)
     ru = p.beta * p.kq * (p.Aa / Va * ra + p.Ab / Vb * rb)
-    half = 0.5 * p.Ps
-    r_sup, r_ret = rt(p.Ps - half, ORIFICE_D), rt(half - p.Pr, ORIFICE_D)  # _orifice_terms at Pa = Pb = Ps/2
+    half = 0.5 * p.Ps if ref == "half_supply" else 0.5 * (p.Ps + p.Pr)
+    r_sup, r_ret = rt(p.Ps - half, ORIFICE_D), rt(half - p.Pr, ORIFICE_D)  # _orifice_terms at Pa = Pb = half
     ra0 = w * r_sup + (1.0 - w) * r_ret
     rb0 = w * r_ret + (1.0 - w) * r_sup
     ru_ref = p.beta * p.kq * (p.Aa / Va * ra0 + p.Ab / Vb * rb0)

@@ -114,7 +114,8 @@ def test_dt_check_sees_controller_overrides():
 
 
 @pytest.mark.parametrize("key,value", [("controller", "C4"), ("arm", "three_link"), ("esat_mode", "hard"),
-                                       ("filter_rate", "exactly"), ("dtype", "float16")])
+                                       ("filter_rate", "exactly"), ("dtype", "float16"),
+                                       ("ru_floor", "quarter")])
 def test_unknown_choice_is_named_with_the_allowed_ones(key, value):
     msg = _raises({"sim": {key: value}}, key, value)
     assert "allowed" in msg
@@ -193,9 +194,13 @@ def test_the_nominal_return_pressure_must_leave_the_valve_gain_floor_positive():
     or negative (tau of the wrong sign) at legal measured pressures.  The true plant's Pr is
     not in that formula and is free below Ps."""
     from hydrojax import valve
-    _raises({"nominal": {"Pr": 3e6}}, "[nominal] Pr = 3000000.0: must be <= Ps/2", "(Ps/2 = 2500000.0)")
+    msg = _raises({"nominal": {"Pr": 3e6}}, "[nominal] Pr = 3000000.0: must be <= Ps/2", "(Ps/2 = 2500000.0)")
+    assert 'ru_floor = "mid_range"' in msg  # the way out is named
     hj.load_config(overrides={"nominal": {"Pr": 2.5e6}})
     hj.load_config(overrides={"plant": {"Pr": 3e6}})
+    # the floor referenced at (Ps + Pr)/2 is positive for every Pr < Ps: accepted there
+    ok = hj.load_config(overrides={"nominal": {"Pr": 3e6}, "sim": {"ru_floor": "mid_range"}})
+    assert ok.sim_config().controller.ru_floor == "mid_range"
     # why: the floor's reference at w = 0 with Pr = 4 MPa is not positive
     nom = hj.default_config().with_values({"nominal": {"Pr": 2.5e6}}).params("C1").nominal
     bad = dataclasses.replace(nom, Pr=jnp.asarray(4e6))
@@ -337,12 +342,14 @@ def test_params_have_the_right_shapes_and_dtypes():
 
 def test_sim_config_maps_the_sim_table():
     cfg = hj.default_config().with_sim(duration=0.5, dt=5e-5, record_every=20, noise=False, esat_mode="linear",
-                                       filter_rate="exact", hidden2=6, pressure_limits=False, arm="one_link")
+                                       filter_rate="exact", hidden2=6, pressure_limits=False, arm="one_link",
+                                       ru_floor="mid_range")
     s = cfg.sim_config(record=False)
     assert (s.arm, s.dt, s.n_steps, s.record_every, s.noise, s.pressure_limits, s.record) == \
         ("one_link", 5e-5, 10_000, 20, False, False, False)
     assert s.controller.esat_mode == "linear" and s.controller.exact_filter_rate is True
-    assert s.controller.hidden2 == 6 and s.controller.hidden3 == 13
+    assert s.controller.hidden2 == 6 and s.controller.hidden3 == 13 and s.controller.ru_floor == "mid_range"
+    assert cfg.with_sim(ru_floor="half_supply").sim_config().controller.ru_floor == "half_supply"
     assert s.n_joints == 1
     hash(s)  # static: must be hashable for jit
 
@@ -396,7 +403,7 @@ def test_toml_round_trip_keeps_every_key(tmp_path):
                    for k, v in getattr(base, sec).items()} for sec in ("plant", "nominal", "scenario", "gains")}
     table["sim"] = {"controller": "C2", "duration": 0.5, "dt": 5e-5, "seed": 5, "noise": False, "record_every": 3,
                     "esat_mode": "paper", "filter_rate": "exact", "hidden2": 7, "hidden3": 9,
-                    "pressure_limits": False, "dtype": "float32", "lumped": "nominal"}
+                    "pressure_limits": False, "dtype": "float32", "lumped": "nominal", "ru_floor": "mid_range"}
     table["C1"] = {"wo1": 300.0}
     cfg = base.with_values(table)
     assert {k for k in SIM_DEFAULTS if cfg.sim[k] == SIM_DEFAULTS[k]} == {"arm"}

@@ -48,9 +48,10 @@ def _np(x):
     return np.asarray(x, dtype=float)
 
 
-def _reference(params, cs, m, cmd, exact=False):
+def _reference(params, cs, m, cmd, exact=False, ru_floor="half_supply"):
     """MODEL.md 2.1-2.8 and sec. 3 written out (NumPy, arm and valve helpers tested elsewhere);
-    ``exact``: the filters' rates adot_c as a_c' = a_dc + 2 wc (a - a_c) (sec. 2.4's option)."""
+    ``exact``: the filters' rates adot_c as a_c' = a_dc + 2 wc (a - a_c) (sec. 2.4's option);
+    ``ru_floor``: where Ru's floor is referenced (sec. 2.3's Ps/2, or the "mid_range" option)."""
     g, nom, var = params.gains, params.nominal, params.variant
     G = {k: _np(getattr(g, k)) for k in g.__dataclass_fields__}
     use_nn, use_ze, use_es = (float(getattr(var, k)) for k in ("use_nn", "use_zhate", "use_esat"))
@@ -90,12 +91,12 @@ def _reference(params, cs, m, cmd, exact=False):
     v = -G["k3"] * (e3 - esat) - F3 - use_ze * o["zhate3"] - Fdc + a2dot - B.T @ z2hat
     yL, _ = ARM.geometry(nom, m.q)
     Va, Vb = chamber_volumes(nom, yL)
-    ru_c = _np(valve.valve_gain(nom, jnp.asarray((v >= 0).astype(float)), m.Pa, m.Pb, Va, Vb))
+    ru_c = _np(valve.valve_gain(nom, jnp.asarray((v >= 0).astype(float)), m.Pa, m.Pb, Va, Vb, ref=ru_floor))
     tau = v / ru_c
     usat = np.clip(tau, G["u_lo"], G["u_hi"])
     du = ru_c * usat - v
     w = 0.5 * (1 + np.tanh(float(nom.kw) * usat))
-    ru_o = _np(valve.valve_gain(nom, jnp.asarray(w), m.Pa, m.Pb, Va, Vb))
+    ru_o = _np(valve.valve_gain(nom, jnp.asarray(w), m.Pa, m.Pb, Va, Vb, ref=ru_floor))
     e_o1, eps_o1 = qm - o["zhat1"], zeta3 - o["zhat3"]
     wo1, wo2 = G["wo1"], G["wo2"]
     d = {"zhat1": o["zhat2"] + 3 * wo1 * e_o1, "zhat2": zbar3 + F2 + o["zhate2"] + 3 * wo1 ** 2 * e_o1,
@@ -189,6 +190,34 @@ def test_exact_filter_rate_option_matches_spec(controller):
         # the option changes the law here (the filters lag their inputs)
         _, rtau0, _, _ = _reference(params, cs, m, cmd, exact=False)
         assert np.abs(rtau - rtau0).max() > 1e-6 * np.abs(rtau0).max()
+
+
+@pytest.mark.parametrize("controller", ["C1", "C3"])
+def test_ru_floor_option_reaches_the_law_and_the_observer(controller):
+    """ControllerOptions(ru_floor="mid_range") with the nominal Pr = 4 MPa > Ps/2 (which a
+    Config accepts only with that option): measured pressures at the open orifices' ends
+    (Pa = Ps, Pb = Pr) put the controller's and the observer's Ru on their floor, referenced
+    at (Ps + Pr)/2: tau = v / Ru and zhat3' as the reference gives them, positive Ru, tau of
+    the sign of v; the spec's floor, referenced at Ps/2, would give another Ru there."""
+    cfg = CFG.with_values({"nominal": {"Pr": 4e6}, "sim": {"ru_floor": "mid_range"}})
+    opts = cfg.sim_config().controller
+    assert opts.ru_floor == "mid_range"
+    params = cfg.params(controller)
+    differs = 0
+    for seed in (0, 1):
+        for pa, pb in ((5e6, 4e6), (4e6, 5e6)):  # the ends of either direction's open orifices
+            rng = np.random.default_rng(seed)
+            cs = _random_state(rng)
+            m = ct.Measurement(q=jnp.array([1.045, 0.51]), Pa=jnp.full(2, pa), Pb=jnp.full(2, pb))
+            cmd = command(params.scenario, jnp.asarray(1.3 + seed))
+            d, tau, aux = ct.controller_derivative(ARM, params, opts, cs, m, cmd)
+            rd, rtau, _, raux = _reference(params, cs, m, cmd, ru_floor="mid_range")
+            np.testing.assert_allclose(np.asarray(tau), rtau, rtol=1e-11)
+            np.testing.assert_allclose(np.asarray(d.obs.zhat3), rd["zhat3"], rtol=1e-10)
+            assert np.all(np.sign(np.asarray(tau)) == np.sign(raux["v"])) and np.all(raux["ru"] > 0)
+            _, _, _, spec = _reference(params, cs, m, cmd)  # the spec's floor at these pressures
+            differs += int(np.sum(np.abs(spec["ru"] - raux["ru"]) > 1e-6 * np.abs(raux["ru"])))
+    assert differs > 0  # the cases above reach the floor, where the two references differ
 
 
 def test_reference_cases_exercise_both_valve_directions_and_saturation():

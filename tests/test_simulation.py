@@ -379,6 +379,37 @@ def test_hand_made_params_are_held_to_the_configs_ranges_where_concrete(change, 
     check_values(hj.stack_params([p, p]), SHORT.dt, batch=2)
 
 
+class _Checked(Exception):
+    """The value check passed (a stand-in raised by the first stage after it)."""
+
+
+def test_a_nominal_return_pressure_above_half_supply_passes_the_check_with_the_mid_range_floor(monkeypatch):
+    """MODEL.md 2.3's floor (referenced at Ps/2) needs the nominal Pr <= Ps/2; a SimConfig whose
+    controller references it at (Ps + Pr)/2 (``[sim] ru_floor = "mid_range"``) lets ``run`` and
+    ``run_batch`` take such Params: the option reaches their check (stopped right after it, so
+    nothing compiles here; tests/test_controllers.py runs the law at such a state)."""
+    from hydrojax import closed_loop, simulation
+    from hydrojax.config import check_values
+    p = SHORT_CFG.params("C1")
+    hi = dataclasses.replace(p, nominal=dataclasses.replace(p.nominal, Pr=jnp.asarray(3e6)))
+    mid = dataclasses.replace(SHORT, controller=dataclasses.replace(SHORT.controller, ru_floor="mid_range"))
+    check_values(hi, SHORT.dt, ru_floor="mid_range")
+    with pytest.raises(ValueError, match=r"nominal\.Pr = 3000000\.0: must be <= Ps/2"):
+        check_values(hi, SHORT.dt)
+
+    def stop(*a, **k):
+        raise _Checked
+
+    monkeypatch.setattr(closed_loop, "init_carry", stop)
+    monkeypatch.setattr(simulation, "_spread", stop)
+    with pytest.raises(_Checked):
+        hj.run(hi, mid, jax.random.PRNGKey(0))
+    with pytest.raises(_Checked):
+        hj.run_batch(hj.stack_params([p, hi]), mid, _keys(0, 1))
+    with pytest.raises(ValueError, match=r"nominal\.Pr = 3000000\.0 in realization 1 of the batch"):
+        hj.run_batch(hj.stack_params([p, hi]), SHORT, _keys(0, 1))
+
+
 @pytest.mark.parametrize("value, needle", [
     ([80.0, 500.0], r"Params\.gains\.k1: a list; expected an array"),
     (jnp.array([80, 500]), r"Params\.gains\.k1: dtype int(32|64); expected a floating dtype"),

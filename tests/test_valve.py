@@ -157,3 +157,30 @@ def test_valve_gain_floor_with_a_return_pressure():
         ra0 = wv * rt(PS - half) + (1 - wv) * rt(half - pr)
         rb0 = wv * rt(half - pr) + (1 - wv) * rt(PS - half)
         np.testing.assert_allclose(np.asarray(ru), 1e-3 * BETA * KQ * (AA / va * ra0 + AB / vb * rb0), rtol=1e-12)
+
+
+def test_valve_gain_floor_referenced_mid_range():
+    """``ref = "mid_range"`` references the floor at Pa = Pb = (Ps + Pr)/2: the spec's Ps/2 bit
+    for bit where Pr = 0, and positive where Pr > Ps/2, where the spec's reference is not."""
+    va, vb = np.array([9e-5, 1.7e-4]), np.array([7.5e-5, 2.1e-4])
+    pa, pb = jnp.full(2, PS), jnp.full(2, PR)  # w = 1: both open orifices without a drop, floored
+    for wv in (1.0, 0.0, 0.3):
+        a = valve.valve_gain(P, jnp.asarray(wv), pa, pb, jnp.asarray(va), jnp.asarray(vb))
+        b = valve.valve_gain(P, jnp.asarray(wv), pa, pb, jnp.asarray(va), jnp.asarray(vb), ref="mid_range")
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    pr = 4e6  # Pr > Ps/2 = 2.5 MPa
+    p = hj.default_config().with_values({"plant": {"Pr": pr}}).params("C1").plant
+    mid = (PS + pr) / 2
+    # the spec's floor there: not positive on the cylinder (Aa > Ab) at equal volumes
+    assert float(valve.valve_gain(p, jnp.asarray(0.0), jnp.full(2, pr), jnp.full(2, PS), 1e-4, 1e-4)[0]) <= 0.0
+    assert np.all(np.asarray(valve.valve_gain(p, jnp.asarray(0.0), jnp.full(2, pr), jnp.full(2, PS), 1e-4, 1e-4,
+                                              ref="mid_range")) > 0.0)
+    for wv, pa, pb in ((1.0, PS, pr), (0.0, pr, PS)):
+        args = (p, jnp.asarray(wv), jnp.full(2, pa), jnp.full(2, pb), jnp.asarray(va), jnp.asarray(vb))
+        ru = np.asarray(valve.valve_gain(*args, ref="mid_range"))
+        ra0 = wv * rt(PS - mid) + (1 - wv) * rt(mid - pr)
+        rb0 = wv * rt(mid - pr) + (1 - wv) * rt(PS - mid)
+        np.testing.assert_allclose(ru, 1e-3 * BETA * KQ * (AA / va * ra0 + AB / vb * rb0), rtol=1e-12)
+        assert np.all(ru > 0)
+    with pytest.raises(ValueError, match=r"ref = 'middle'; allowed: half_supply, mid_range"):
+        valve.valve_gain(P, 1.0, pa, pb, jnp.asarray(va), jnp.asarray(vb), ref="middle")
