@@ -501,6 +501,28 @@ def test_link_over_centre_is_a_failure_from_the_initial_state_on():
         np.testing.assert_allclose(np.asarray(got)[1], np.asarray(want), rtol=1e-13, atol=0)
 
 
+def test_a_disturbance_pushing_with_the_start_up_throws_link_1_over_centre_from_the_papers_q0_only():
+    """README (Monte Carlo, *Why so many realizations fail*): from MODEL.md's q0 (link 2 0.3
+    rad below its command) both valves sit at +10 V for the first 0.11 s and throw link 1 up;
+    a link-1 disturbance pushing the same way (fd_phase = 3 pi/2: fd1 = -200 cos t N m)
+    carries it over centre within the first second.  The same disturbance started on the
+    command (q0 = q_d(0)) is tracked to ~1e-3 rad, and from the paper's q0 a disturbance
+    pushing the other way (fd_phase = pi/2) leaves link 1 alive.  Noise off, 1 s."""
+    cfg = BASE.with_values({"scenario": {"fd_phase": [1.5 * np.pi, 0.0]},
+                            "sim": {"duration": 1.0, "noise": False, "record_every": 100}})
+    ps = [cfg.params("C1"), cfg.with_values({"scenario": {"q0": [1.05, 0.5]}}).params("C1"),
+          cfg.with_values({"scenario": {"fd_phase": [0.5 * np.pi, 0.0]}}).params("C1")]
+    scfg = cfg.sim_config()
+    res = hj.run_batch(hj.stack_params(ps), scfg, _keys(0, 0, 0))
+    m = [hj.result_metrics(res, scfg, i) for i in range(3)]
+    usat, t = np.asarray(res.records["usat"]), np.asarray(res.records["t"])[0]
+    assert np.all(usat[0][t < 0.1] == 10.0)  # both valves at their upper limit at the start
+    assert m[0]["fail_reason"] == cl.FAIL_REASONS[5] and 0.3 < m[0]["fail_time"] < 1.0
+    assert m[1]["fail_reason"] == "ok" and m[2]["fail_reason"] == "ok"
+    e1 = np.abs(np.asarray(res.records["q"]) - np.asarray(res.records["q_d"]))[..., 0]
+    assert e1[1].max() < 5e-3 < 0.05 < e1[2].max()  # on the command: tracked; the paper's q0: thrown
+
+
 def test_initial_carry_has_the_types_of_a_stepped_one():
     """Same shapes, dtypes and weak types before and after a step: otherwise every
     chunked run (and the sweep's ahead-of-time compiled advance) compiles the scan twice."""
