@@ -528,7 +528,7 @@ def _assemble(cfg, dist, seed, controllers, n, rec, out_dir, pins=None) -> Sweep
     finite = {c: rec[f"{c}_finite"] for c in controllers}
     reason = {c: rec[f"{c}_fail_reason"] for c in controllers}
     ftime = {c: rec[f"{c}_fail_time"] for c in controllers}
-    summary = summaries(controllers, params, metrics, finite, reason, ratio)
+    summary = summaries(controllers, params, metrics, finite, reason, ratio, ftime)
     return SweepResult(controllers=tuple(controllers), n=n, seed=seed, params=params, metrics=metrics,
                        finite=finite, fail_reason=reason, fail_time=ftime, summary=summary, traces=None,
                        config=cfg, distribution=dist, out=out_dir, capacity_ratio=ratio)

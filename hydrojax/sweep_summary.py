@@ -41,6 +41,9 @@ _Z = 1.959963984540054  # the standard normal's (1 + CONFIDENCE) / 2 quantile
 _LOWER_IS_WORSE = ("p_min",)  # every other metric is worse when larger
 BOOTSTRAP_RESAMPLES = 2000
 BOOTSTRAP_SEED = 0  # fixed: a file's intervals are a function of its metrics
+# the start-up MODEL.md's max_abs_e1_after_2s leaves out: a failure before it is the
+# transient's (README, Monte Carlo: from the paper's q0 most failures are), not the tracking's
+STARTUP_S = 2.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -228,7 +231,7 @@ def _intervals(x: np.ndarray) -> dict:
 
 
 def summarize(metrics: Mapping[str, np.ndarray], finite: np.ndarray, fail_reason=None,
-              capacity_ratio=None) -> dict:
+              capacity_ratio=None, fail_time=None) -> dict:
     """Statistics of one controller's per-realization metrics over its healthy realizations.
 
     For each metric: mean, std (numpy's, ddof = 0), p5, p50, p95, p99
@@ -241,7 +244,9 @@ def summarize(metrics: Mapping[str, np.ndarray], finite: np.ndarray, fail_reason
     n_failed and the failures by reason; with ``capacity_ratio`` (n, joints)
     also ``beyond_capacity_rate`` (a joint's ratio > 1, or NaN: ``capacity.beyond_capacity``) and
     ``within_capacity``: n and rms_e1_late mean, p50, p95 over the healthy
-    realizations within capacity on every joint.
+    realizations within capacity on every joint; with ``fail_time`` (n,) [s] (NaN where
+    healthy) ``fail_times``: min, p50, max over the failed realizations and
+    ``before_startup_end``, how many failed before ``STARTUP_S`` (the start-up).
     """
     finite = np.asarray(finite, bool)
     n = int(finite.size)
@@ -273,6 +278,12 @@ def summarize(metrics: Mapping[str, np.ndarray], finite: np.ndarray, fail_reason
     if fail_reason is not None:
         reasons, counts = np.unique(np.asarray(fail_reason)[~finite], return_counts=True)
         out["failures"] = {str(r): int(c) for r, c in zip(reasons, counts)}
+    if fail_time is not None:
+        ft = np.asarray(fail_time, float)[~finite]
+        st = {"min": np.min(ft), "p50": np.median(ft), "max": np.max(ft)} if ft.size else \
+            {"min": np.nan, "p50": np.nan, "max": np.nan}
+        out["fail_times"] = {**{k: _none_if_nan(v) for k, v in st.items()},
+                             "startup_end": STARTUP_S, "before_startup_end": int(np.sum(ft < STARTUP_S))}
     if capacity_ratio is not None:
         beyond = beyond_capacity(capacity_ratio)
         sel = finite & ~beyond
@@ -286,12 +297,13 @@ def summarize(metrics: Mapping[str, np.ndarray], finite: np.ndarray, fail_reason
 
 
 def summaries(controllers: Sequence[str], params: Mapping[str, np.ndarray], metrics, finite, fail_reason=None,
-              capacity_ratio=None) -> dict:
+              capacity_ratio=None, fail_time=None) -> dict:
     """summary.json: ``{controller: summarize(...)}`` with each controller's ``sensitivity``
     to the drawn ``params`` and, after the first, its ``paired`` comparison with the first."""
     out = {}
     for c in controllers:
-        s = summarize(metrics[c], finite[c], None if fail_reason is None else fail_reason[c], capacity_ratio)
+        s = summarize(metrics[c], finite[c], None if fail_reason is None else fail_reason[c], capacity_ratio,
+                      None if fail_time is None else fail_time[c])
         s["sensitivity"] = sensitivity(params, metrics[c], finite[c])
         out[c] = s
     # common random numbers: every controller met the same realizations
@@ -474,14 +486,18 @@ def summary_md(res: SweepResult, manifest: dict, block: int, command: Optional[s
              "Regenerate (bitwise" + (", any block size or device count" if shape_independent(res.numerics) else
                                       _same_devices(res)) + "):", "",
              "    " + (command or regenerate_command(res)), ""]
-    lines += ["## Failure rate", "", "| controller | failure rate | 95 % interval (Wilson) | failed | reasons |",
-              "|---|---|---|---|---|"]
+    lines += ["## Failure rate", "", "| controller | failure rate | 95 % interval (Wilson) | failed | reasons | "
+              f"failed before {STARTUP_S:g} s | fail time min / p50 / max [s] |",
+              "|---|---|---|---|---|---|---|"]
     for c in res.controllers:
         s = res.summary[c]
         why = ", ".join(f"{k}: {v}" for k, v in s.get("failures", {}).items()) or "-"
+        ft = s.get("fail_times")
+        early = "-" if ft is None else str(ft["before_startup_end"])
+        when = "-" if not ft or ft["min"] is None else " / ".join(f"{ft[k]:.4g}" for k in ("min", "p50", "max"))
         lines.append(f"| {c} | {fmt(s['failure_rate'], 4, SHARE_PIVOTS)} | "
                      f"{fmt_interval(s['failure_rate_ci'], 4, SHARE_PIVOTS)} | "
-                     f"{s['n_failed']} / {s['n']} | {why} |")
+                     f"{s['n_failed']} / {s['n']} | {why} | {early} | {when} |")
     if res.capacity_ratio is not None:
         first = res.summary[res.controllers[0]]
         lines += ["", "## Force capacity", "",

@@ -27,7 +27,7 @@ def synthetic_result(out, n=4, seed=11):
     for c in finite:
         m = _metrics(rng, n)
         metrics[c] = {k: np.where(finite[c].reshape((n,) + (1,) * (v.ndim - 1)), v, np.nan) for k, v in m.items()}
-    summary = ss.summaries(("C1", "C2"), params, metrics, finite, reason, ratio)
+    summary = ss.summaries(("C1", "C2"), params, metrics, finite, reason, ratio, ftime)
     res = ss.SweepResult(controllers=("C1", "C2"), n=n, seed=seed, params=params, metrics=metrics, finite=finite,
                          fail_reason=reason, fail_time=ftime, summary=summary, traces=None, config=cfg,
                          distribution=dist, out=out, pins={1: {"beta": np.asarray(1e14)}},
@@ -426,3 +426,30 @@ def test_printed_statistics_never_read_as_a_landmark_they_are_not():
     assert ss.fmt(0.03, 3, (0.0, 100.0)) == "0.03" and ss.fmt(4.9996e6, 7) == "4999600"
     assert ss.fmt(0.126, 3, ss.SHARE_PIVOTS) == "0.126" and ss.fmt(0.49996, 3, ss.SHARE_PIVOTS) == "0.49996"
     assert ss.fmt(None) == "-" and ss.fmt([1.23456, 2.0]) == "1.235, 2"
+
+
+def test_failure_times_tell_the_start_up_from_the_tracking(tmp_path):
+    """summary.json's fail_times are numpy's min / median / max over the failed realizations'
+    fail_time, with the count before STARTUP_S (2 s, the window max_abs_e1_after_2s leaves
+    out); summary.md prints them in each controller's failure row; a sweep with no failures
+    has none (null) and counts 0."""
+    n = 6
+    finite = np.array([True, False, False, True, False, True])
+    ftime = np.array([np.nan, 0.45, 7.2, np.nan, 1.999, np.nan])
+    metrics = {m: np.where(finite.reshape((n,) + (1,) * (v.ndim - 1)), v, np.nan)
+               for m, v in _metrics(np.random.default_rng(0), n).items()}
+    s = ss.summarize(metrics, finite, np.where(finite, "ok", "runaway joint rate"), None, ftime)
+    ft = s["fail_times"]
+    assert (ft["min"], ft["p50"], ft["max"]) == (0.45, float(np.median([0.45, 7.2, 1.999])), 7.2)
+    assert ft["before_startup_end"] == 2 and ft["startup_end"] == ss.STARTUP_S == 2.0
+    none = ss.summarize(metrics, np.ones(n, bool), None, None, np.full(n, np.nan))["fail_times"]
+    assert none["before_startup_end"] == 0 and none["min"] is None and none["max"] is None
+    assert "fail_times" not in ss.summarize(metrics, finite)  # only where the times are given
+    res, manifest = synthetic_result(tmp_path)  # C1 fails realization 1 at 0.0125 s; C2 1 and 2
+    ss.write_files(res, manifest, 4)
+    md = (tmp_path / "summary.md").read_text().splitlines()
+    row = {c: next(line for line in md if line.startswith(f"| {c} | ")) for c in ("C1", "C2")}  # the failure table's
+    assert row["C1"].endswith(" | 1 | 0.0125 / 0.0125 / 0.0125 |")
+    assert row["C2"].endswith(" | 2 | 0.0031 / 0.0109 / 0.0187 |")
+    js = json.loads((tmp_path / "summary.json").read_text())
+    assert js["C2"]["fail_times"]["before_startup_end"] == 2
