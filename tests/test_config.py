@@ -610,3 +610,22 @@ def test_as_config_takes_a_config_a_path_a_mapping_or_none_and_refuses_anything_
     with pytest.raises(TypeError, match="config: expected a Config, the path of a TOML file, a mapping of TOML "
                                         r"tables .* or None; got list"):
         as_config([("gains", {})])
+
+
+def test_on_command_is_a_named_config_starting_at_the_commands_initial_value():
+    """hydrojax/data/on_command.toml: the paper's scenario but q0 = q_d(0) (README, Monte
+    Carlo: from MODEL.md's q0 the start-up decides most failures); every other value is the
+    default's."""
+    from importlib import resources
+
+    from hydrojax.scenario import command
+    cfg = hj.load_config(str(resources.files("hydrojax").joinpath("data", "on_command.toml")))
+    d = hj.default_config()
+    np.testing.assert_array_equal(np.asarray(command(cfg.params("C1").scenario, jnp.asarray(0.0)).q),
+                                  cfg.scenario["q0"])
+    assert not np.array_equal(cfg.scenario["q0"], d.scenario["q0"])
+    for sec in ("plant", "nominal", "scenario", "gains"):
+        for k, v in getattr(d, sec).items():
+            if (sec, k) != ("scenario", "q0"):
+                np.testing.assert_array_equal(getattr(cfg, sec)[k], v, err_msg=f"[{sec}] {k}")
+    assert cfg.sim == d.sim
