@@ -10,7 +10,7 @@ __all__ = ["ORIFICE_D", "RU_FLOOR_REFS", "spool_weight", "flows", "valve_gain"]
 
 # Where the valve gain's floor is referenced (MODEL.md 2.3: at Pa = Pb = Ps/2).  "mid_range", at
 # Pa = Pb = (Ps + Pr)/2, is the same state where Pr = 0 and stays positive for every Pr < Ps,
-# where Ps/2 lies below the return pressure once Pr > Ps/2 (the floor is then 0 or negative).
+# where Ps/2 lies below the return pressure once Pr > Ps/2 (the floor can then be 0 or negative).
 RU_FLOOR_REFS = ("half_supply", "mid_range")
 
 ORIFICE_D = 1e4  # [Pa] smoothing width of the orifice root rt (sec. 1.4)
@@ -44,11 +44,9 @@ def valve_gain(p: PlantParams, w, Pa, Pb, Va, Vb, floor=1e-3, ref="half_supply")
     """
     if ref not in RU_FLOOR_REFS:
         raise ValueError(f"ref = {ref!r}; allowed: {', '.join(RU_FLOOR_REFS)}")
-    ra, rb = _orifice_terms(p, w, Pa, Pb)
-    ru = p.beta * p.kq * (p.Aa / Va * ra + p.Ab / Vb * rb)
-    half = 0.5 * p.Ps if ref == "half_supply" else 0.5 * (p.Ps + p.Pr)
-    r_sup, r_ret = rt(p.Ps - half, ORIFICE_D), rt(half - p.Pr, ORIFICE_D)  # _orifice_terms at Pa = Pb = half
-    ra0 = w * r_sup + (1.0 - w) * r_ret
-    rb0 = w * r_ret + (1.0 - w) * r_sup
-    ru_ref = p.beta * p.kq * (p.Aa / Va * ra0 + p.Ab / Vb * rb0)
-    return jnp.maximum(ru, floor * ru_ref)
+    def gain(pa, pb):
+        ra, rb = _orifice_terms(p, w, pa, pb)
+        return p.beta * p.kq * (p.Aa / Va * ra + p.Ab / Vb * rb)
+
+    p_ref = 0.5 * p.Ps if ref == "half_supply" else 0.5 * (p.Ps + p.Pr)
+    return jnp.maximum(gain(Pa, Pb), floor * gain(p_ref, p_ref))
