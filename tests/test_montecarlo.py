@@ -176,6 +176,64 @@ def test_bitwise_across_device_counts(runs):
     assert np.unique(two["C1_rms_e1_late"][:, 0][np.isfinite(two["C1_rms_e1_late"][:, 0])]).size == N - 2
 
 
+PROCESS_SCRIPT = textwrap.dedent(r'''
+    import json, sys, warnings
+    from pathlib import Path
+    from hydrojax import host, montecarlo as mc
+    assert mc.configure_host(devices=1)["applied"]
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    coordinator, rank, out = sys.argv[1], int(sys.argv[2]), Path(sys.argv[3])
+    host.start_distributed(dict(coordinator_address=coordinator, num_processes=2, process_id=rank))
+    assert jax.process_count() == 2 and len(jax.devices()) == 2 and len(jax.local_devices()) == 1
+    warnings.simplefilter("error")  # a re-simulated trace that differs from its realization warns
+    pin = {3: {"beta": 1e14}, 7: {"q0": [2.6, 0.2]}}
+    res = mc.sweep(controllers=("C1", "C2"), n=10, duration=0.02, block=4, out=out, pin=pin,
+                   traces=True, trace_every=4, plots=False)
+    print(json.dumps({"rank": jax.process_index(), "returned": res is not None}))
+''')
+
+
+def test_two_processes_through_jax_distributed_give_the_one_process_sweep(runs, tmp_path):
+    """The several-hosts path run for real: two processes on this machine, one CPU device
+    each, joined by ``jax.distributed`` (the gloo collectives) as `--coordinator` does,
+    each given its own --out (on several hosts DIR need not be reachable from the others).
+    Process 0 writes the realizations of the one-process sweep bit for bit, and its traces
+    (re-simulated on its own device) match their realizations; process 1 returns None and
+    writes nothing."""
+    import socket
+    root, _ = runs
+    script = tmp_path / "proc.py"
+    script.write_text(PROCESS_SCRIPT)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    outs = [tmp_path / "p0", tmp_path / "p1"]
+    procs = [subprocess.Popen([sys.executable, str(script), f"127.0.0.1:{port}", str(r), str(outs[r])], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for r in (0, 1)]
+    res = []
+    try:
+        for p in procs:
+            out, err = p.communicate(timeout=600)
+            assert p.returncode == 0, err[-4000:]
+            res.append(json.loads(out.splitlines()[-1]))
+    finally:
+        for p in procs:
+            p.kill()
+    assert res == [{"rank": 0, "returned": True}, {"rank": 1, "returned": False}]
+    assert not outs[1].exists()
+    _assert_same_arrays(_npz(root / "one_b4" / "realizations.npz"), _npz(outs[0] / "realizations.npz"))
+    assert json.loads((outs[0] / "summary.json").read_text()) == json.loads((root / "one_b4" / "summary.json").read_text())
+    manifest = json.loads((outs[0] / "blocks" / "manifest.json").read_text())
+    assert manifest["block"] == 4 and len(list((outs[0] / "blocks").glob("block_*.npz"))) == 3
+    tr = _npz(outs[0] / "traces.npz")
+    for c in CTRL:  # worst, median and the first failure (realization 3, the absurd beta)
+        assert list(tr[f"{c}_role"]) == ["worst", "median", "first_failure"] and tr[f"{c}_index"][2] == PINNED
+        assert tr[f"{c}_e1"].shape[:2] == (3, 200 // 4 + 1)
+
+
 def test_forced_failures_are_flagged_and_excluded(runs):
     root, _ = runs
     z = _npz(root / "b4" / "realizations.npz")
