@@ -10,6 +10,7 @@ float64 on the same realizations.
     python benchmarks/bench_sweep.py                      # default: 2000 steps, a few minutes
     python benchmarks/bench_sweep.py --steps 500 --blocks 64,256 --devices 1,2   # quick check
     python benchmarks/bench_sweep.py --steps 20000 --blocks 256,1024 --reps 2    # longer, steadier
+    python benchmarks/bench_sweep.py --devices 2 --processes 2 --dtypes float64  # 2 host devices vs 2 processes
 
 Each device count runs in its own subprocess, because the host device count
 (``XLA_FLAGS=--xla_force_host_platform_device_count``) must be set before
@@ -43,11 +44,15 @@ def _cpu_name() -> str:
 
 
 def worker(args) -> None:
-    """Runs inside a subprocess whose XLA_FLAGS fix the device count."""
+    """Runs inside a subprocess whose XLA_FLAGS fix the device count; with --nproc P > 1,
+    one of P such processes joined by jax.distributed (rank --rank; rank 0 writes --json)."""
     from hydrojax import host, montecarlo as mc
     host.configure_host(devices=args.ndev, allow_fma=args.allow_fma)
     import jax
     jax.config.update("jax_enable_x64", True)
+    if args.nproc > 1:
+        host.start_distributed(dict(coordinator_address=args.coordinator, num_processes=args.nproc,
+                                    process_id=args.rank))
     import numpy as np
 
     duration = args.steps * 1e-4
@@ -59,9 +64,11 @@ def worker(args) -> None:
             # run compiles; the others reuse what it compiled (their compile_s is ~0).
             runs = [mc.sweep(controllers="C1", n=block * args.reps, block=block, duration=duration, dtype=dtype,
                              seed=args.seed, traces=False, plots=False) for _ in range(max(1, args.trials))]
+            if runs[0] is None:  # a rank > 0 of several processes: rank 0 reports
+                continue
             r, t = runs[0], dict(runs[0].timing)
             t["run_s"] = min(x.timing["run_s"] for x in runs)
-            rows.append({"dtype": dtype, "devices": t["devices"], "block": t["block"],
+            rows.append({"dtype": dtype, "devices": t["devices"], "processes": args.nproc, "block": t["block"],
                          "compile_s": t["compile_s"], "run_s": t["run_s"],
                          "rate": t["realization_steps"] / max(t["run_s"], 1e-9),
                          "failure_rate": r.summary["C1"]["failure_rate"]})
@@ -71,7 +78,15 @@ def worker(args) -> None:
                 metrics[dtype] = {m: np.asarray(r.metrics["C1"][m]).tolist() for m in mc.METRICS}
     out = {"rows": rows, "metrics": metrics, "numerics": host.numerics(),
            "jax": jax.__version__, "devices": [str(d) for d in jax.devices()]}
-    Path(args.json).write_text(json.dumps(out))
+    if jax.process_index() == 0:
+        Path(args.json).write_text(json.dumps(out))
+
+
+def _free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def numba_rates(steps: int, n_real: int, threads=(1, 2), trials: int = 2) -> dict:
@@ -115,6 +130,9 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=2000, help="RK4 steps per realization (dt = 1e-4 s)")
     p.add_argument("--blocks", default="64,256,1024", help="block sizes (realizations per block, all devices)")
     p.add_argument("--devices", default="1,2", help="host device counts (one subprocess each)")
+    p.add_argument("--processes", default="",
+                   help="also run the sweep as P processes of one host device each, joined by jax.distributed "
+                        "over 127.0.0.1 as on several hosts (comma separated P values; default: none)")
     p.add_argument("--dtypes", default="float64,float32")
     p.add_argument("--reps", type=int, default=1, help="blocks per measurement")
     p.add_argument("--trials", type=int, default=2,
@@ -125,6 +143,9 @@ def main(argv=None) -> int:
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--ndev", type=int, default=1, help=argparse.SUPPRESS)
     p.add_argument("--json", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--nproc", type=int, default=1, help=argparse.SUPPRESS)
+    p.add_argument("--rank", type=int, default=0, help=argparse.SUPPRESS)
+    p.add_argument("--coordinator", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
         worker(args)
@@ -139,7 +160,9 @@ def main(argv=None) -> int:
     # minutes between them, and the ratios are taken against the faster of the two
     print("numba baseline (before) ...", file=sys.stderr, flush=True)
     nb_before = numba_rates(args.steps, args.numba_n, trials=args.trials)
-    for ndev in [int(d) for d in args.devices.split(",")]:
+    setups = [(int(d), 1) for d in args.devices.split(",")]
+    setups += [(1, int(P)) for P in args.processes.split(",") if P.strip()]
+    for ndev, nproc in setups:
         with tempfile.TemporaryDirectory() as tmp:
             js = Path(tmp) / "out.json"
             cmd = [sys.executable, __file__, "--worker", "--ndev", str(ndev), "--json", str(js),
@@ -149,10 +172,17 @@ def main(argv=None) -> int:
             env = dict(os.environ)
             env.pop("XLA_FLAGS", None)
             env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={ndev}"
-            subprocess.run(cmd, env=env, check=True)
+            if nproc == 1:
+                subprocess.run(cmd, env=env, check=True)
+            else:
+                cmd += ["--nproc", str(nproc), "--coordinator", f"127.0.0.1:{_free_port()}"]
+                procs = [subprocess.Popen(cmd + ["--rank", str(r)], env=env) for r in range(nproc)]
+                codes = [q.wait() for q in procs]
+                if any(codes):
+                    raise SystemExit(f"bench_sweep: a process of the {nproc}-process run failed: {codes}")
             d = json.loads(js.read_text())
         results += d["rows"]
-        if ndev == 1 or not metrics:
+        if (ndev == 1 and nproc == 1) or not metrics:
             metrics = d["metrics"]
         meta = d
     print("numba baseline (after) ...", file=sys.stderr, flush=True)
@@ -174,7 +204,9 @@ def main(argv=None) -> int:
         # host devices beyond the cores share them: compare with numba on the cores they occupy
         base = nb.get(min(r["devices"], os.cpu_count() or 1))
         ratio = f"{r['rate'] / base:.2f}" if base else "-"
-        print(f"| {r['dtype']} | {r['devices']} | {r['block']} | {r['compile_s']:.1f} | {r['rate']:.3g} | {ratio} |")
+        procs = r.get("processes", 1)
+        devs = f"{r['devices']} ({procs} processes)" if procs > 1 else f"{r['devices']}"
+        print(f"| {r['dtype']} | {devs} | {r['block']} | {r['compile_s']:.1f} | {r['rate']:.3g} | {ratio} |")
     for nt, rate in nb.items():
         print(f"| numba float64 | {nt} thread(s) | {args.numba_n} realizations | - | {rate:.3g} (before the JAX "
               f"runs {nb_before[nt]:.3g}, after {nb_after.get(nt, float('nan')):.3g}) | 1 |")
