@@ -211,17 +211,20 @@ def test_two_processes_through_jax_distributed_give_the_one_process_sweep(runs, 
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["JAX_PLATFORMS"] = "cpu"
     outs = [tmp_path / "p0", tmp_path / "p1"]
-    procs = [subprocess.Popen([sys.executable, str(script), f"127.0.0.1:{port}", str(r), str(outs[r])], env=env,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for r in (0, 1)]
-    res = []
+    logs = [tmp_path / f"log{r}.txt" for r in (0, 1)]  # files, not pipes: neither can block the other
+    procs = []
     try:
-        for p in procs:
-            out, err = p.communicate(timeout=600)
-            assert p.returncode == 0, err[-4000:]
-            res.append(json.loads(out.splitlines()[-1]))
+        for r in (0, 1):
+            with open(logs[r], "w") as log:
+                procs.append(subprocess.Popen([sys.executable, str(script), f"127.0.0.1:{port}", str(r),
+                                               str(outs[r])], env=env, stdout=log, stderr=subprocess.STDOUT))
+        for p, log in zip(procs, logs):
+            assert p.wait(timeout=600) == 0, log.read_text()[-4000:]
     finally:
         for p in procs:
             p.kill()
+    # the script's own line (gloo and JAX may log around it)
+    res = [json.loads([s for s in log.read_text().splitlines() if s.startswith('{"rank"')][-1]) for log in logs]
     assert res == [{"rank": 0, "returned": True}, {"rank": 1, "returned": False}]
     assert not outs[1].exists()
     _assert_same_arrays(_npz(root / "one_b4" / "realizations.npz"), _npz(outs[0] / "realizations.npz"))
