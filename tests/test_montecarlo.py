@@ -194,6 +194,29 @@ PROCESS_SCRIPT = textwrap.dedent(r'''
 ''')
 
 
+def _two_processes(tmp_path, command):
+    """Run ``command(rank, coordinator)`` as processes 0 and 1 of one jax.distributed job on
+    this machine (127.0.0.1, one CPU device each); returns what each printed."""
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        coordinator = f"127.0.0.1:{s.getsockname()[1]}"
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    logs = [tmp_path / f"log{r}.txt" for r in (0, 1)]  # files, not pipes: neither can block the other
+    procs = []
+    try:
+        for r in (0, 1):
+            with open(logs[r], "w") as log:
+                procs.append(subprocess.Popen(command(r, coordinator), env=env, stdout=log, stderr=subprocess.STDOUT))
+        for p, log in zip(procs, logs):
+            assert p.wait(timeout=600) == 0, log.read_text()[-4000:]
+    finally:
+        for p in procs:
+            p.kill()
+    return [log.read_text() for log in logs]
+
+
 def test_two_processes_through_jax_distributed_give_the_one_process_sweep(runs, tmp_path):
     """The several-hosts path run for real: two processes on this machine, one CPU device
     each, joined by ``jax.distributed`` (the gloo collectives) as `--coordinator` does,
@@ -201,30 +224,14 @@ def test_two_processes_through_jax_distributed_give_the_one_process_sweep(runs, 
     Process 0 writes the realizations of the one-process sweep bit for bit, and its traces
     (re-simulated on its own device) match their realizations; process 1 returns None and
     writes nothing."""
-    import socket
     root, _ = runs
     script = tmp_path / "proc.py"
     script.write_text(PROCESS_SCRIPT)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    env["JAX_PLATFORMS"] = "cpu"
     outs = [tmp_path / "p0", tmp_path / "p1"]
-    logs = [tmp_path / f"log{r}.txt" for r in (0, 1)]  # files, not pipes: neither can block the other
-    procs = []
-    try:
-        for r in (0, 1):
-            with open(logs[r], "w") as log:
-                procs.append(subprocess.Popen([sys.executable, str(script), f"127.0.0.1:{port}", str(r),
-                                               str(outs[r])], env=env, stdout=log, stderr=subprocess.STDOUT))
-        for p, log in zip(procs, logs):
-            assert p.wait(timeout=600) == 0, log.read_text()[-4000:]
-    finally:
-        for p in procs:
-            p.kill()
+    logs = _two_processes(tmp_path, lambda r, coordinator: [sys.executable, str(script), coordinator, str(r),
+                                                            str(outs[r])])
     # the script's own line (gloo and JAX may log around it)
-    res = [json.loads([s for s in log.read_text().splitlines() if s.startswith('{"rank"')][-1]) for log in logs]
+    res = [json.loads([s for s in log.splitlines() if s.startswith('{"rank"')][-1]) for log in logs]
     assert res == [{"rank": 0, "returned": True}, {"rank": 1, "returned": False}]
     assert not outs[1].exists()
     _assert_same_arrays(_npz(root / "one_b4" / "realizations.npz"), _npz(outs[0] / "realizations.npz"))
@@ -235,6 +242,24 @@ def test_two_processes_through_jax_distributed_give_the_one_process_sweep(runs, 
     for c in CTRL:  # worst, median and the first failure (realization 3, the absurd beta)
         assert list(tr[f"{c}_role"]) == ["worst", "median", "first_failure"] and tr[f"{c}_index"][2] == PINNED
         assert tr[f"{c}_e1"].shape[:2] == (3, 200 // 4 + 1)
+
+
+def test_two_processes_of_the_sweep_command_write_the_one_process_files(runs, tmp_path):
+    """`hydrojax sweep --coordinator ... --num-processes 2 --process-id I` as the README
+    says (so the command's own start of jax.distributed and its broadcast of the block size
+    run too), on the fixture's CLI sweep (a custom distribution, C1 and C3, traces): process
+    0 writes that one-process sweep's files byte for byte, process 1 none."""
+    root, _ = runs
+    argv = ["sweep", "--controller", "C1,C3", "--n", "10", "--duration", "0.02", "--block", "4",
+            "--distribution", str(root / "custom.toml"), "--seed", "11", "--quiet", "--devices", "1", "--no-plots"]
+    outs = [tmp_path / "p0", tmp_path / "p1"]
+    _two_processes(tmp_path, lambda r, coordinator: [sys.executable, "-m", "hydrojax", *argv, "--coordinator",
+                                                     coordinator, "--num-processes", "2", "--process-id", str(r),
+                                                     "--out", str(outs[r])])
+    assert not outs[1].exists()
+    for f in ("realizations.npz", "realizations.csv", "summary.json", "summary.md", "traces.npz", "config.toml",
+              "distribution.toml"):
+        assert (outs[0] / f).read_bytes() == (root / "cli" / f).read_bytes(), f
 
 
 def test_forced_failures_are_flagged_and_excluded(runs):
