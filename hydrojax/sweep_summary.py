@@ -162,7 +162,7 @@ def paired_ratio_interval(x: np.ndarray, x_base: np.ndarray) -> tuple[list, list
     idx = np.random.default_rng(BOOTSTRAP_SEED).integers(0, k, size=(BOOTSTRAP_RESAMPLES, k))
     with np.errstate(divide="ignore", invalid="ignore"):
         ratios = x[idx].mean(1) / xb[idx].mean(1)  # (resamples, joints)
-    lo, hi = np.percentile(ratios, [2.5, 97.5], axis=0)
+        lo, hi = np.percentile(ratios, [2.5, 97.5], axis=0)  # inf - inf where a base mean is 0
     return lo.tolist(), hi.tolist()
 
 

@@ -1,6 +1,7 @@
 """Sweep statistics and tables: numpy's numbers over the healthy realizations, strict JSON."""
 import dataclasses
 import json
+import warnings
 
 import numpy as np
 import pytest
@@ -453,3 +454,108 @@ def test_failure_times_tell_the_start_up_from_the_tracking(tmp_path):
     assert row["C2"].endswith(" | 2 | 0.0031 / 0.0109 / 0.0187 |")
     js = json.loads((tmp_path / "summary.json").read_text())
     assert js["C2"]["fail_times"]["before_startup_end"] == 2
+
+
+def test_the_bootstrap_resamples_every_realization_and_needs_two():
+    """numpy's integers(0, k) excludes k: of two realizations (ratios 1 and 3 to a base of 1)
+    each resample is both of the first (1), both of the second (3) or one of each (2), the
+    first two with probability 1/4, so the 2.5 % and 97.5 % points are exactly 1 and 3 (an
+    off-by-one that never draws the last realization gives [1, 1]); one realization has no
+    interval (NaN), not a zero-width one that claims certainty."""
+    lo, hi = ss.paired_ratio_interval(np.array([[1.0], [3.0]]), np.array([[1.0], [1.0]]))
+    assert (lo, hi) == ([1.0], [3.0])
+    lo, hi = ss.paired_ratio_interval(np.array([[1.0, 2.0]]), np.array([[2.0, 2.0]]))
+    assert np.all(np.isnan(lo)) and np.all(np.isnan(hi))
+    metrics, finite = _three_controllers()
+    for c in finite:
+        finite[c][1:] = False
+    one = ss.paired(metrics, finite, ("C1", "C2"))["C2"]["rms_e1_late"]
+    assert one["ratio"] == pytest.approx([0.5, 0.5]) and one["ratio_ci"] == {"lo": [None, None], "hi": [None, None]}
+
+
+def test_a_ratio_to_a_zero_mean_is_null_not_inf():
+    """A reference that never saturates (sat_fraction 0 on every common realization) makes
+    the ratio x / 0: null in the paired block, so that strict JSON (sweep_compare --json)
+    can hold it and summary.md prints '-' rather than 'inf'."""
+    metrics, finite = _three_controllers()
+    metrics["C1"]["sat_fraction"] = np.zeros_like(metrics["C1"]["sat_fraction"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # and quietly: no RuntimeWarning reaches the user
+        r = ss.paired(metrics, finite, ("C1", "C2"))["C2"]["sat_fraction"]
+    assert r["ratio"] == [None, None]
+    json.dumps(r, allow_nan=False)
+
+
+def test_each_controllers_sensitivity_is_over_its_own_healthy_realizations():
+    """C2 and C3 fail realizations C1 keeps (9 and 17, 30) and keep one C1 fails (3): each
+    one's Spearman rho is over its own healthy set, not the first controller's."""
+    metrics, finite = _three_controllers()
+    params = {"beta": np.random.default_rng(1).uniform(size=80)}
+    s = ss.summaries(("C1", "C2", "C3"), params, metrics, finite)
+    for c in ("C1", "C2", "C3"):
+        assert s[c]["sensitivity"] == ss.sensitivity(params, metrics[c], finite[c]), c
+    assert s["C3"]["sensitivity"] != ss.sensitivity(params, metrics["C3"], finite["C1"])
+
+
+def test_a_failure_at_the_start_up_end_itself_is_a_tracking_failure():
+    """fail_time is step x dt, and step 20,000 at dt = 1e-4 is 2.0 s exactly: it lies in the
+    window max_abs_e1_after_2s measures (t >= 2 s), so it is not counted before the start-up end."""
+    finite = np.array([False, False, True, True])
+    ft = np.array([1.9999, 20000 * 1e-4, np.nan, np.nan])
+    m = {k: np.ones((4, 2)) if k in ss.JOINT_METRICS else np.ones(4) for k in ss.METRICS}
+    assert ss.summarize(m, finite, None, None, ft)["fail_times"]["before_startup_end"] == 1
+
+
+def _with_summary(res, controller, **entries):
+    s = {c: dict(res.summary[c]) for c in res.controllers}
+    s[controller].update(entries)
+    return dataclasses.replace(res, summary=s)
+
+
+def _section(md, controller):
+    return md.split(f"## {controller}\n")[1].split("\n## ")[0].splitlines()
+
+
+def test_summary_md_prints_the_intervals_failures_capacity_and_ranking_it_is_given(tmp_path):
+    """summary.md's tables read summary.json's numbers in their own columns: the 95 %
+    interval table's mean | p50 | p95 (p50 and p95 differ here), the failure rate's
+    interval without rounding 0.49996 to 0.5, fail times to 4 digits, the share beyond
+    capacity in per cent, the sensitivity table largest |rho| first."""
+    res, man = synthetic_result(tmp_path)
+    md = ss.summary_md(res, man, 4)
+    sec = _section(md, "C1")
+    for m in ss.METRICS:
+        st, d = res.summary["C1"][m], (7 if ss.UNITS[m] == "Pa" else 4)
+        row = f"| {m} | " + " | ".join(ss.fmt_interval(st[f"{k}_ci"], d) for k in ("mean", "p50", "p95")) + " |"
+        assert row in sec, m
+    assert res.summary["C1"]["rms_e1"]["p50_ci"] != res.summary["C1"]["rms_e1"]["p95_ci"]
+    ratio = np.array([[0.5, 0.9], [1.2, 0.3], [0.8, 0.8], [0.2, 1.01]])  # 2 of 4 beyond: 50 %
+    summ = ss.summaries(res.controllers, res.params, res.metrics, res.finite, res.fail_reason, ratio, res.fail_time)
+    half = ss.summary_md(dataclasses.replace(res, capacity_ratio=ratio, summary=summ), man, 4)
+    assert "\n50 % of the realizations ask a joint" in half
+    md = ss.summary_md(_with_summary(res, "C1", failure_rate_ci={"lo": 0.4, "hi": 0.49996}), man, 4)
+    assert "| C1 | 0.25 | [0.4, 0.49996] |" in md
+    ft = {**res.summary["C1"]["fail_times"], "min": 0.01234, "p50": 0.01234, "max": 0.01234}
+    assert "| 0.01234 / 0.01234 / 0.01234 |" in ss.summary_md(_with_summary(res, "C1", fail_times=ft), man, 4)
+    sens = {**res.summary["C1"]["sensitivity"], "rms_e1_late": {"small": [0.1, -0.2], "big": [0.05, -0.9]}}
+    sec = _section(ss.summary_md(_with_summary(res, "C1", sensitivity=sens), man, 4), "C1")
+    assert sec.index("| big | 0.05, -0.9 |") < sec.index("| small | 0.1, -0.2 |")
+
+
+def test_summary_md_gives_each_later_controller_its_own_paired_rows(tmp_path):
+    """Three controllers: C3 (2x C1's metrics, C1's failures) has its own rows in the paired
+    table (ratio 2), not C2's."""
+    res, man = synthetic_result(tmp_path)
+    ctr = ("C1", "C2", "C3")
+    metrics = {**res.metrics, "C3": {k: 2.0 * v for k, v in res.metrics["C1"].items()}}
+    finite = {**res.finite, "C3": res.finite["C1"]}
+    reason = {**res.fail_reason, "C3": res.fail_reason["C1"]}
+    ftime = {**res.fail_time, "C3": res.fail_time["C1"]}
+    summ = ss.summaries(ctr, res.params, metrics, finite, reason, res.capacity_ratio, ftime)
+    r3 = dataclasses.replace(res, controllers=ctr, metrics=metrics, finite=finite, fail_reason=reason,
+                             fail_time=ftime, summary=summ)
+    lines = ss.summary_md(r3, man, 4).splitlines()
+    assert summ["C3"]["paired"]["rms_e1"]["ratio"] == pytest.approx([2.0, 2.0])
+    for m in ss.JOINT_METRICS:
+        assert f"| C3 | {m} | {ss.paired_cells(summ['C3']['paired'][m])} |" in lines, m
+        assert summ["C3"]["paired"][m] != summ["C2"]["paired"][m]
