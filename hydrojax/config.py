@@ -69,6 +69,9 @@ def _shape_of(kind, n):
 # The step counter k is int32 in the scan carry (and on every device): more steps would wrap it.
 MAX_STEPS = 2 ** 31 - 1
 MAX_HIDDEN = 1024  # [sim] hidden2 / hidden3: far beyond MODEL.md's 10 and 13 (a typo of 10^7 would not fit memory)
+# what the whole-number [sim] keys take, said by a refusal of their type as by one of their range
+_SIM_WHOLE = {"seed": "a whole number in [0, 2^31)", "record_every": "a whole number >= 1",
+              "hidden2": f"a whole number in [1, {MAX_HIDDEN}]", "hidden3": f"a whole number in [1, {MAX_HIDDEN}]"}
 
 
 def whole_steps(duration: float, dt: float):
@@ -191,11 +194,25 @@ def _rk4_excess(gains: Mapping[str, Any], dt: float):
     return None
 
 
-def _rk4_advice(key: str, a, at: str = "") -> str:
-    """'exceeds 1.39 (0.5 x the RK4 stability limit 2.785)<at>; use dt <= ... or a smaller <key>'."""
+def _rk4_advice(key: str, a, gains: Mapping[str, Any], dt: float, at: str = "") -> str:
+    """'exceeds 1.39 (0.5 x the RK4 stability limit 2.785)<at>; use dt <= ... or smaller gains':
+    the dt named is the one every rate gain supports (not only ``key``), so that following the
+    advice is not refused again for the next gain, which is named where it sets that dt."""
     limit = DT_MARGIN * RK4_REAL_LIMIT
-    return (f"exceeds {limit:.3g} ({DT_MARGIN} x the RK4 stability limit {RK4_REAL_LIMIT}){at}; "
-            f"use dt <= {limit / float(np.max(a)):.3g} s or a smaller {key}")
+    peak = {k: float(np.max(np.asarray(gains[k], np.float64))) for k in RATE_GAINS}
+    worst = max(peak, key=peak.get)
+    others = [k for k in RATE_GAINS if k != key and peak[k] * dt > limit]
+    also = f" ({', '.join(others)} too)" if others else ""
+    by = "" if worst == key else f", set by {worst} = {peak[worst]:.6g}"
+    return (f"exceeds {limit:.3g} ({DT_MARGIN} x the RK4 stability limit {RK4_REAL_LIMIT}){at}{also}; "
+            f"use dt <= {_floor_digits(limit / peak[worst], 3):.3g} s{by}, or smaller gains")
+
+
+def _floor_digits(x: float, digits: int) -> float:
+    """x rounded down to ``digits`` significant digits, so that an advised bound taken as
+    printed still holds (0.00043515 -> 0.000435, never up to a value that fails)."""
+    step = 10.0 ** (math.floor(math.log10(x)) - digits + 1)
+    return math.floor(x / step * (1 + 1e-12)) * step
 
 
 def _default_section(section: str, n: int) -> dict[str, np.ndarray]:
@@ -350,6 +367,9 @@ _PROVENANCE_KEYS = ("version",)
 
 
 def _apply(base: Config, table: Mapping[str, Mapping[str, Any]]) -> Config:
+    if not isinstance(table, Mapping):  # a list of pairs read as section names: "unknown section [('gains', ..)]"
+        raise ConfigError(f"expected a mapping of TOML tables, {{section: {{key: value}}}} such as "
+                          f"{{'gains': {{'k1': [90, 500]}}}}; got {type(table).__name__}")
     for sec in table:
         if sec not in _TOP_SECTIONS:
             raise ConfigError(f"unknown section [{sec}]{did_you_mean(sec, _TOP_SECTIONS)}; "
@@ -375,10 +395,11 @@ def _apply(base: Config, table: Mapping[str, Mapping[str, Any]]) -> Config:
         if typ is str and not isinstance(value, str):
             raise ConfigError(f"[sim] {key} = {value!r}: expected a string")
         if typ in (int, float):
+            need = _SIM_WHOLE.get(key, "a number")
             if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ConfigError(f"[sim] {key} = {value!r}: expected a number")
+                raise ConfigError(f"[sim] {key} = {value!r}: expected {need}")
             if typ is int and not float(value).is_integer():
-                raise ConfigError(f"[sim] {key} = {value!r}: expected a whole number")
+                raise ConfigError(f"[sim] {key} = {value!r}: expected {need}")
         sim[key] = typ(value)
     # A different arm changes n: rebuild per-joint defaults before applying values.
     if sim["arm"] != base.sim["arm"]:
@@ -489,7 +510,7 @@ def _validate(cfg: Config) -> None:
         if over is not None:
             key, a = over
             raise ConfigError(f"{where} {key} = {g[key].tolist()} with [sim] dt = {s['dt']}: {key}*dt = "
-                              f"{float(np.max(a)) * s['dt']:.3g} " + _rk4_advice(key, a))
+                              f"{float(np.max(a)) * s['dt']:.3g} " + _rk4_advice(key, a, g, s["dt"]))
 
 
 # MODEL.md 2.3 floors the controller's valve gain at 1e-3 of its value at Pa = Pb = Ps/2, which
@@ -544,11 +565,12 @@ def check_values(params: Params, dt: float, batch: Optional[int] = None, ru_floo
     lo, hi = arr(g.u_lo), arr(g.u_hi)
     if np.any(hi <= lo):
         refuse("gains.u_hi", hi, hi <= lo, "must exceed u_lo = {other}", lo)
-    over = _rk4_excess({k: getattr(g, k) for k in RATE_GAINS}, dt)
+    rate = {k: getattr(g, k) for k in RATE_GAINS}
+    over = _rk4_excess(rate, dt)
     if over is not None:
         key, a = over
         refuse(f"gains.{key}", a, a * dt > DT_MARGIN * RK4_REAL_LIMIT,
-               f"{key}*dt " + _rk4_advice(key, a, at=f" at dt = {dt}"))
+               f"{key}*dt " + _rk4_advice(key, a, rate, dt, at=f" at dt = {dt}"))
 
 
 def as_config(config: "Config | str | Path | Mapping | None") -> "Config":

@@ -5,6 +5,7 @@ All of these are pure-numpy checks (no closed-loop compile), so they are fast.
 """
 import dataclasses
 import math
+import re
 
 import jax
 import jax.numpy as jnp
@@ -107,6 +108,20 @@ def test_dt_the_gains_cannot_support():
     hj.load_config(overrides={"gains": {"wc2": 3e4}, "sim": {"dt": 2e-5, "duration": 0.02}})
     # ... and a too-large dt is refused for the default gains (wc1 = 3000: limit 4.64e-4 s)
     _raises({"sim": {"dt": 5e-4, "duration": 0.5}}, "wc1", "dt")
+
+
+@pytest.mark.parametrize("dt", [5e-4, 1e-2, 4.4e-4])
+def test_the_advised_dt_is_one_every_rate_gain_supports(dt):
+    """The refusal names the first rate gain beyond the margin but advises the dt the
+    largest one supports (wc2 = 3200 of the defaults: 1.3925 / 3200 = 4.3516e-4 s, printed
+    rounded down, 0.000435): taken as printed, it is accepted, not refused for the next gain."""
+    msg = _raises({"sim": {"dt": dt, "duration": 1000 * dt}}, "dt", "use dt <=")
+    advised = float(re.search(r"use dt <= ([0-9.e+-]+) s", msg).group(1))
+    assert advised == 0.000435
+    first_is_wc2 = dt * 3000 <= DT_MARGIN * RK4_REAL_LIMIT  # wc1 = 3000 still within: wc2 is the one named
+    assert msg.startswith("[gains] wc2 = ") == first_is_wc2
+    assert ("set by wc2 = 3200" in msg) == ("wc2 too" in msg) == (not first_is_wc2)
+    hj.load_config(overrides={"sim": {"dt": advised, "duration": 1000 * advised}})
 
 
 def test_dt_check_sees_controller_overrides():
@@ -629,3 +644,19 @@ def test_on_command_is_a_named_config_starting_at_the_commands_initial_value():
             if (sec, k) != ("scenario", "q0"):
                 np.testing.assert_array_equal(getattr(cfg, sec)[k], v, err_msg=f"[{sec}] {k}")
     assert cfg.sim == d.sim
+
+
+def test_with_values_of_something_not_a_mapping_says_what_it_expects():
+    """A list of (section, table) pairs had been read as section names ("unknown section
+    [('gains', {})]"): it is refused as what it is."""
+    with pytest.raises(hj.ConfigError, match=r"expected a mapping of TOML tables, .*; got list"):
+        hj.default_config().with_values([("gains", {"k1": [90, 500]})])
+
+
+@pytest.mark.parametrize("key, value, need", [("seed", True, r"a whole number in \[0, 2\^31\)"),
+                                              ("record_every", "2", "a whole number >= 1"),
+                                              ("hidden2", 2.5, r"a whole number in \[1, 1024\]"),
+                                              ("dt", "1e-4", "a number")])
+def test_a_sim_number_of_the_wrong_type_is_told_its_range(key, value, need):
+    with pytest.raises(hj.ConfigError, match=rf"\[sim\] {key} = {re.escape(repr(value))}: expected {need}$"):
+        hj.default_config().with_values({"sim": {key: value}})

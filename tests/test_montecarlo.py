@@ -481,7 +481,7 @@ def test_input_errors_are_raised_before_compiling(monkeypatch):
              (dict(n=float("nan")), r"--n nan"), (dict(n=4.5), r"--n 4.5"), (dict(n=True), "--n True"),
              (dict(block=float("inf")), r"--block inf"), (dict(trace_every=1.5), r"trace_every 1.5"),
              (dict(seed=1.5), r"\[sim\] seed = 1.5: expected a whole number"),
-             (dict(seed=True), r"\[sim\] seed = True: expected a number"),
+             (dict(seed=True), r"\[sim\] seed = True: expected a whole number in \[0, 2\^31\)"),
              (dict(config={"gains": {"k9": 1.0}}), r"unknown key \[gains\] k9")]
     for kw, needle in cases:
         args = dict(controllers="C1", n=4, duration=0.01, distribution={"plant": {"beta": {

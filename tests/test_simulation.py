@@ -277,11 +277,11 @@ def test_compare_names_its_controllers_or_refuses():
         hj.compare(SHORT_CFG, "C1,,C2")
 
 
-@pytest.mark.parametrize("seed,needle", [(1.5, "whole number"), ("7", "expected a number"), (True, "a number"),
-                                         (-1, r"\[0, 2\^31\)")])
+@pytest.mark.parametrize("seed,needle", [(1.5, "whole number"), ("7", "expected a whole number"),
+                                         (True, "a whole number"), (-1, "")])
 def test_a_seed_argument_is_checked_as_sim_seed_not_coerced(seed, needle):
     """simulate(seed=1.5) ran seed 1 (int() before the check); the TOML path refused it."""
-    with pytest.raises(hj.ConfigError, match=r"\[sim\] seed .*" + needle):
+    with pytest.raises(hj.ConfigError, match=r"\[sim\] seed .*" + needle + r".* in \[0, 2\^31\)"):
         hj.simulate(SHORT_CFG, "C1", seed=seed)
 
 
