@@ -433,14 +433,25 @@ def load_distribution(source: "str | Path | Mapping | Distribution" = "robustnes
                         f"TOML tables or a Distribution; got {type(source).__name__}")
     else:
         p = Path(source)
-        if not p.is_file():
+        packaged = not p.is_file()
+        if packaged:
             known = packaged_distributions()
             if str(source) in known:
                 p = known[str(source)]
             else:
                 raise ConfigError(f"distribution {str(source)!r} is neither a file nor a packaged distribution "
                                   f"(packaged: {', '.join(sorted(known)) or 'none'})")
-        dist = parse_distribution(read_toml(p, "distribution file"), n, name=p.stem)
+        table = read_toml(p, "distribution file")  # its errors name the file already
+        try:
+            dist = parse_distribution(table, n, name=p.stem)
+            if config is not None:
+                dist.check(config)
+        except ConfigError as e:
+            if packaged:
+                raise
+            # a bare "[plant.beta] ..." from the file `tune` reads reads like its --config's [plant] beta
+            raise ConfigError(f"distribution file {str(p)!r}: {e}") from None
+        return dist
     if config is not None:
         dist.check(config)
     return dist
@@ -519,7 +530,9 @@ def _check_against(dist: Distribution, cfg: Config) -> None:
                                   f"smallest normal {dtype} number ({tiny:.4g}), but {e.key} must be > 0; "
                                   f"raise mu or lower sigma (mu - 8 sigma >= {math.log(tiny):.6g})")
             if check == "pos" and lo <= 0:
-                how = ("a normal law reaches it within 8 std: truncate it with min = ..."
+                how = ("a normal law reaches it within 8 std: truncate it with a min > 0 (min = 0 can still "
+                       "draw 0)" + (f", e.g. min = {0.1 * law.a:.3g} (a tenth of the mean)" if law.a > 0 else
+                                    ", or give it a mean > 0")
                        if law.law == "normal" else "narrow the bounds")
                 raise ConfigError(f"{w} {law.law} can draw {lo:.4g} but {e.key} must be > 0; {how}")
             if check == "pos" and lo < tiny:  # > 0, but a denormal (flushed to 0 by XLA:CPU) in the dtype

@@ -106,6 +106,9 @@ def test_errors_from_files_and_names(tmp_path):
     bad.write_text('[plant.beta]\nlaw = "scale"\nlo = 2.0\nhi = 1.0\n')
     with pytest.raises(ConfigError, match=r"\[plant.beta\] scale: lo = 2"):
         dd.load_distribution(bad)
+    with pytest.raises(ConfigError) as err:  # a file's error names the file: tune reads two that have [plant]
+        dd.load_distribution(bad, CFG)
+    assert str(err.value).startswith(f"distribution file {str(bad)!r}: [plant.beta] scale: lo = 2")
     bad.write_text('[plant.beta]\nlaw = "lognormal"\nmu = 700\nsigma = 10\n')  # was an OverflowError
     with pytest.raises(ConfigError, match=r"\[plant.beta\] lognormal: mu \+ 8 sigma = 780"):
         dd.load_distribution(bad, CFG)
@@ -270,6 +273,20 @@ def test_a_normal_is_checked_out_to_8_std():
     _dist({"plant": {"beta": {"law": "normal", "mean": 1e9, "std": 1.2e8}}})
     with pytest.raises(ConfigError, match=r"\[plant.beta\] normal can draw .* > 0"):
         _dist({"plant": {"beta": {"law": "normal", "mean": 1e9, "std": 1.3e8}}})
+
+
+def test_a_normal_that_reaches_zero_is_told_a_truncation_that_works():
+    """The refusal of a normal that can draw <= 0 on a key that must be > 0 advises a min
+    (a tenth of the mean) that, taken as printed, is accepted; min = 0 is still refused."""
+    law = {"law": "normal", "mean": 3.2e-8, "std": 2e-8}
+    with pytest.raises(ConfigError, match=r"truncate it with a min > 0 .* min = 3\.2e-09") as err:
+        _dist({"plant": {"kq": law}})
+    advised = float(str(err.value).split("min = ")[-1].split()[0])
+    _dist({"plant": {"kq": {**law, "min": advised}}})
+    with pytest.raises(ConfigError, match=r"kq must be > 0"):
+        _dist({"plant": {"kq": {**law, "min": 0.0}}})
+    with pytest.raises(ConfigError, match=r"give it a mean > 0"):
+        _dist({"plant": {"kq": {"law": "normal", "mean": -1e-8, "std": 1e-8}}})
 
 
 def test_ranges_are_checked_against_the_configs_plant_value_not_the_nominal_one():
