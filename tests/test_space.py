@@ -69,8 +69,8 @@ def test_bounds_must_contain_the_starting_gain_on_both_sides():
     """A box whose upper end is below the Table 2 gain (k1 = [80, 500]) is refused like
     one whose lower end is above it; one that contains it is taken as given."""
     cfg = hj.default_config()
-    with pytest.raises(hj.ConfigError, match=r"\[bounds\] k1 = \[\[10.0, 10.0\], \[300.0, 300.0\]\] does not "
-                                             r"contain the starting gain \[80.0, 500.0\]"):
+    with pytest.raises(hj.ConfigError, match=r"\[bounds\] k1 = \[10.0, 300.0\] does not contain the starting "
+                                             r"gain \[80.0, 500.0\] \(lo = \[10.0, 10.0\], hi = \[300.0, 300.0\]\)"):
         make_space(cfg, "C1", keys=["k1"], bounds={"k1": [10.0, 300.0]})
     with pytest.raises(hj.ConfigError, match=r"\[bounds\] G_W2 .*does not contain the starting gain 100.0"):
         make_space(cfg, "C1", keys=["G_W2"], bounds={"G_W2": [1.0, 99.0]})
@@ -130,6 +130,29 @@ def test_given_bounds_keep_the_rk4_limit_and_factors_reach_their_keys():
     np.testing.assert_allclose(sp.lo["g_W2"], np.asarray(cfg.gains["g_W2"]) / 1000.0)
     with pytest.raises(hj.ConfigError, match=r"\[bounds\] G_W2 = .*need lo < hi"):
         make_space(cfg, "C1", keys=["G_W2"], bounds={"G_W2": [100.0, 100.0]})
+
+
+def test_a_bounds_refusal_quotes_the_bounds_as_written_and_per_joint():
+    """[bounds] k1 = [2000.0, 10.0] had been echoed as the broadcast [[2000, 2000], [10, 10]]:
+    the message quotes what the file says, then the per-joint lo and hi it resolves to, and
+    says where the RK4 cap made hi meet lo."""
+    cfg = hj.default_config()
+    cases = [({"k1": [2000.0, 10.0]}, "[bounds] k1 = [2000.0, 10.0]: need lo < hi (lo = [2000.0, 2000.0], "
+                                      "hi = [10.0, 10.0])"),
+             ({"k1": [-10.0, 100.0]}, "[bounds] k1 = [-10.0, 100.0]: bounds must be finite and > 0 "
+                                      "(lo = [-10.0, -10.0], hi = [100.0, 100.0])"),
+             ({"k1": [[10.0, 20.0], [100.0, 30.0]]}, "[bounds] k1 = [[10.0, 20.0], [100.0, 30.0]] does not contain "
+                                                     "the starting gain [80.0, 500.0] (lo = [10.0, 20.0], "
+                                                     "hi = [100.0, 30.0])")]
+    lim = DT_MARGIN * RK4_REAL_LIMIT / cfg.sim["dt"]
+    cases.append(({"wc1": [lim, 1e9]}, f"hi = [{lim!r}, {lim!r}]; hi capped at the RK4 limit {lim:.6g} 1/s)"))
+    for bounds, text in cases:
+        with pytest.raises(hj.ConfigError) as err:
+            make_space(cfg, "C1", keys=list(bounds), bounds=bounds)
+        assert text in str(err.value), str(err.value)
+    with pytest.raises(hj.ConfigError) as err:
+        make_space(cfg, "C1", keys=["k1"], bounds={"k1": [2000.0, 1e4]})
+    assert "capped" not in str(err.value)  # k1 under the limit: nothing capped
 
 
 @pytest.mark.parametrize("dt, dtype", [(7.7e-5, "float64"), (1.29e-4, "float64"), (1.54e-4, "float64"),

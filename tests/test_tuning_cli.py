@@ -130,11 +130,14 @@ def test_report_files_lists_what_this_run_wrote(tmp_path):
 @pytest.mark.slow  # ~45 s; report_files itself is tested above
 def test_the_report_lists_only_the_files_the_run_left(capsys, tmp_path):
     """A real (tiny) run with [baseline] cost_ratio fixed and no iterations: no cost.json and no
-    checkpoint are written, and report.md's Files section must not list them."""
+    checkpoint are written, and report.md's Files section must not list them; the log says
+    that nothing is trained."""
     path = _write(tmp_path, _tiny(duration=0.02, startup=0.01, extra="cost_ratio = 3.0\n"))
     out = tmp_path / "o"
     assert tcli.main(["--tuning", path, "-q", "--out", str(out)]) == 0
-    capsys.readouterr()
+    err = capsys.readouterr().err
+    assert ("[tuning] iterations = 0: no training; the result is the Table 2 gains, validated and evaluated "
+            "as they are") in " ".join(err.split())
     text = (out / "report.md").read_text()
     files = text.split("## Files\n\n", 1)[1].strip().split(", ")
     on_disk = sorted(p.name for p in out.iterdir() if p.name != "report.md")

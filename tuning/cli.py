@@ -47,7 +47,8 @@ def add_tune_parser(subparsers) -> argparse.ArgumentParser:
                    help="tuning config ([tuning] [objective] [bounds] [optimizer] [validation] [evaluation] "
                         "[baseline]; see tuning/config.py)")
     p.add_argument("--iterations", type=int, metavar="N", default=None,
-                   help=f"gradient iterations ([tuning] iterations; default {d['iterations']})")
+                   help=f"gradient iterations ([tuning] iterations; default {d['iterations']}; "
+                        "0 trains nothing: the starting gains are validated and evaluated as the result)")
     p.add_argument("--batch", type=int, metavar="N", default=None,
                    help=f"training realizations per iteration ([tuning] batch; default {d['batch']})")
     p.add_argument("--duration", type=float, metavar="S", default=None,

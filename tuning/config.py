@@ -9,7 +9,7 @@ this table written out)::
     keys = [...]                # tuned gains (default: tuning.space.DEFAULT_KEYS)
     duration = 4.0              # [s] training horizon (overrides [sim] duration); 20 = the paper's
     startup = 1.0               # [s] excluded from the tracking/effort/chatter terms
-    batch = 4                   # training realizations per iteration (a multiple of the devices)
+    batch = 4                   # training realizations per iteration (a multiple of the devices: else on one)
     iterations = 24
     seed = 0                    # training, validation, held-out and baseline seeds derive from it
                                 # (adding up to 300008: it must be below 2^31 - 300008)

@@ -272,6 +272,9 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
     warning = noise_off_warning(cfg_t, controller)
     if log and warning:
         log(warning)
+    if log and tcfg["tuning"]["iterations"] == 0:
+        log(f"[tuning] iterations = 0: no training; the result is {start_phrase(start_label(cfg_t, controller))}, "
+            "validated and evaluated as they are")
     ref_scale = None if ob["ref_scale"] == "auto" else np.broadcast_to(np.asarray(ob["ref_scale"], float), (n,))
     sat_ref = None if ob["sat_ref"] == "auto" else float(ob["sat_ref"])
     # Validation picks the best gains (and stops early) on its own horizon, with

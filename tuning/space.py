@@ -248,14 +248,20 @@ def make_space(cfg: Config, controller: str = "C1", keys: Sequence[str] | None =
             if np.any(l > lim):
                 raise ConfigError(f"[bounds] {k} lower bound {l.tolist()} exceeds the RK4 limit {lim:.6g} 1/s "
                                   f"at dt = {dt} ({DT_MARGIN} x {RK4_REAL_LIMIT} / dt)")
+            capped = np.any(h > lim)
             h = np.minimum(h, lim)
+        # the bounds as written where they were (a number stands for every joint), else as resolved
+        said = f"[bounds] {k} = {list(bounds[k])!r}" if k in bounds else f"{k}'s bounds [{l.tolist()}, {h.tolist()}]"
+        per_joint = f"lo = {l.tolist()}, hi = {h.tolist()}"
         if not (np.all(np.isfinite(l)) and np.all(np.isfinite(h)) and np.all(l > 0)):
-            raise ConfigError(f"[bounds] {k} = [{l.tolist()}, {h.tolist()}]: bounds must be finite and > 0")
+            raise ConfigError(f"{said}: bounds must be finite and > 0 ({per_joint})")
         if np.any(l >= h):
-            raise ConfigError(f"[bounds] {k} = [{l.tolist()}, {h.tolist()}]: need lo < hi")
+            raise ConfigError(f"{said}: need lo < hi ({per_joint}"
+                              + (f"; hi capped at the RK4 limit {rate_limit(dt):.6g} 1/s" if k in RATE_GAINS and capped
+                                 else "")
+                              + ")")
         if np.any(start < l) or np.any(start > h):
-            raise ConfigError(f"[bounds] {k} = [{l.tolist()}, {h.tolist()}] does not contain the starting "
-                              f"gain {start.tolist()}")
+            raise ConfigError(f"{said} does not contain the starting gain {start.tolist()} ({per_joint})")
         lo[k], hi[k], init[k] = l, h, start
     return GainSpace(keys=keys, lo=lo, hi=hi, init=init)
 
