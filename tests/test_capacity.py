@@ -24,8 +24,10 @@ def _params(name):
 @pytest.mark.parametrize("t", [0.3, 2.7, 13.1])
 def test_required_torque_makes_the_plant_follow_the_reference(name, arm, t):
     """On q = q_d, qdot = qd_d with chamber pressures giving Tc = Tc_req, the
-    plant's own vector field accelerates exactly as the reference does."""
+    plant's own vector field accelerates exactly as the reference does; with the
+    disturbance's phases nonzero, as the robustness distribution draws them."""
     p = _params(name)
+    p = dataclasses.replace(p, scenario=dataclasses.replace(p.scenario, fd_phase=jnp.asarray([0.7, 2.1][:arm.n])))
     c = command(p.scenario, jnp.asarray(t))
     tau = cap.required_torque(arm, p.plant, p.scenario, t)
     _, H = arm.geometry(p.plant, c.q)
@@ -57,6 +59,7 @@ def test_at_rest_the_required_torque_is_the_balanced_start(name, arm):
 
 def test_limits_are_the_torque_at_the_pressure_bounds_and_the_ratio_reaches_one_there():
     arm, p = pl.TwoLinkArm(), _params("two_link")
+    p = dataclasses.replace(p, plant=dataclasses.replace(p.plant, Pr=jnp.asarray(2e5)))  # MODEL.md's 0 hides Pr
     q = jnp.asarray([0.9, 0.4])
     _, H = arm.geometry(p.plant, q)
     lo, hi = cap.torque_limits(arm, p.plant, q)
@@ -140,3 +143,14 @@ def test_a_one_point_window_is_the_ratio_there():
     p = hj.default_config().params("C1")
     got = cap.max_capacity_ratio(p.plant, p.scenario, "two_link", 2.0, 2.0)
     np.testing.assert_allclose(got, cap.capacity_ratio(pl.TwoLinkArm(), p.plant, p.scenario, 2.0), rtol=1e-14)
+
+
+def test_a_window_that_is_a_whole_number_of_grid_steps_keeps_its_end_point():
+    """(0.3 - 0.1) / 0.2 is 0.9999999999999999 in floating point: the grid is still 0.1,
+    0.3 (the end point kept), and here the larger ratio is at the end."""
+    p = hj.default_config().params("C1")
+    arm = pl.TwoLinkArm()
+    r = [np.asarray(cap.capacity_ratio(arm, p.plant, p.scenario, t)) for t in (0.1, 0.3)]
+    assert (0.3 - 0.1) / 0.2 < 1 and np.all(r[1] > r[0])
+    got = cap.max_capacity_ratio(p.plant, p.scenario, "two_link", 0.1, 0.3, 0.2)
+    np.testing.assert_allclose(got, r[1], rtol=1e-14)

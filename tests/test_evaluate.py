@@ -37,6 +37,37 @@ def test_heldout_statistics_and_the_within_capacity_column():
     table = rp.results_table({"Table 2": st, "tuned": ev.statistics(half, ratio)})
     assert "within capacity / Table 2" in table and table.splitlines()[-1].count("0.5, 0.5") == 3
     assert "within capacity" not in rp.results_table({"Table 2": ev.statistics(m)})
+    assert st["n"] == n  # the sweep's size, failures included
+    # every column of the table holds its own statistic (lognormal errors: p95 far from the
+    # worst, the median from the mean; the saturation's mean from its p95)
+    lines = rp.results_table({"Table 2": st}).splitlines()
+    hdr, row = ([c.strip() for c in line.split("|")] for line in (lines[0], lines[2]))
+    f = lambda a: ", ".join(f"{v:.3g}" for v in a)  # noqa: E731
+    sat = m["sat_fraction"]
+    expect = {"mean rms_e1_late [rad]": f(rms[~failed].mean(0)), "p50 [rad]": f(np.percentile(rms[~failed], 50, 0)),
+              "p95 [rad]": f(np.percentile(rms[~failed], 95, 0)),
+              "mean, tracking only [rad]": f(rms[~failed & ~lost].mean(0)),
+              "mean, within capacity [rad]": f(rms[within].mean(0)), "lost": f"{1 / n:.3g}",
+              "failed": f"{2 / n:.3g}", "mean sat_fraction": f(sat[~failed].mean(0))}
+    for col, text in expect.items():
+        assert row[hdr.index(col)] == text, col
+    assert len(set(expect.values())) == len(expect)  # no two columns could be confused
+
+
+def test_an_empty_subset_has_nan_statistics_not_zeros():
+    """Where every realization failed, or none is within capacity, the subset's mean, p50,
+    p95 and worst are NaN (a table shows 'nan'), never 0, which would read as perfect tracking."""
+    rng = np.random.default_rng(4)
+    n = 6
+    m = {"rms_e1_late": rng.lognormal(-8, 1, (n, 2)), "sat_fraction": rng.uniform(0, 0.1, (n, 2)),
+         "failed": np.ones(n, bool), "lost": np.zeros(n, bool)}
+    st = ev.statistics(m)
+    for k in ("mean", "p50", "p95", "worst"):
+        assert np.all(np.isnan(st["rms_e1_late"][k])) and np.all(np.isnan(st["rms_e1_late_tracking"][k])), k
+    assert np.all(np.isnan(st["sat_fraction"]["mean"])) and st["failure_rate"] == 1.0
+    beyond = ev.statistics(dict(m, failed=np.zeros(n, bool)), np.full((n, 2), 2.0))
+    assert all(np.all(np.isnan(v)) for v in beyond["rms_e1_late_within_capacity"].values())
+    assert beyond["beyond_capacity_rate"] == 1.0 and np.all(np.isfinite(beyond["rms_e1_late"]["mean"]))
 
 
 def test_heldout_statistics_exclude_failures_from_saturation_and_report_the_worst():
@@ -48,7 +79,10 @@ def test_heldout_statistics_exclude_failures_from_saturation_and_report_the_wors
     sat = rng.uniform(0, 0.1, (n, 2))
     sat[failed] = 1.0  # a failed realization saturates: it must not count
     rms[failed] = 1e3
-    st = ev.statistics({"rms_e1_late": rms, "sat_fraction": sat, "failed": failed, "lost": np.zeros(n, bool)})
+    lost = np.zeros(n, bool)
+    lost[[3, 8]] = True
+    sat[lost] = 0.9  # a realization that lost the arm without failing saturates, and counts
+    st = ev.statistics({"rms_e1_late": rms, "sat_fraction": sat, "failed": failed, "lost": lost})
     np.testing.assert_allclose(st["sat_fraction"]["mean"], sat[~failed].mean(0), rtol=1e-14)
     np.testing.assert_allclose(st["sat_fraction"]["p95"], np.percentile(sat[~failed], 95, 0), rtol=1e-14)
     np.testing.assert_array_equal(st["rms_e1_late"]["worst"], rms[~failed].max(0))
@@ -209,9 +243,33 @@ def test_trajectories_hand_the_program_host_arrays_wherever_theta_lives():
         def records_fn(self, every):
             def f(th, params, key):
                 seen.append([type(x) for x in jax.tree_util.tree_leaves((th, params, key))])
-                return {"e1": jnp.stack([th["k1"], th["k1"]]).T}
+                return {"e1": jnp.repeat(th["k1"][:, None, :], 3, axis=1)}  # (theta, time, joint)
             return f
 
     on_device = {"k1": jax.device_put(np.array([1.0, 2.0]))}
-    ev.trajectories(Prob(), [{"k1": np.array([0.0, 0.0])}, on_device], {"beta": jnp.ones(2)}, jnp.zeros(2), 1)
+    recs = ev.trajectories(Prob(), [{"k1": np.array([0.0, 0.0])}, on_device], {"beta": jnp.ones(2)},
+                           jnp.zeros(2), 1)
     assert seen and all(t is np.ndarray for t in seen[0]), seen
+    # each theta gets its own records (tracking.npz's table2_e1 and tuned_e1)
+    assert [r["e1"].shape for r in recs] == [(3, 2), (3, 2)]
+    assert recs[0]["e1"][0].tolist() == [0.0, 0.0] and recs[1]["e1"][0].tolist() == [1.0, 2.0]
+
+
+def test_capacity_ratios_are_over_the_late_window_of_the_problems_arm():
+    """evaluate.capacity_ratios (tune's 'within capacity' column) is the per-realization
+    maximum of capacity_ratio over [T/2, T] of the problem's horizon, on its arm."""
+    from types import SimpleNamespace
+
+    import jax
+    from hydrojax import capacity
+    from hydrojax.plant import get_arm
+    from tuning.realizations import draw
+    for arm in ("two_link", "one_link"):
+        cfg = hj.default_config().with_values({"sim": {"arm": arm, "duration": 1.0}})
+        params, _ = draw("robustness", cfg, 7, range(2))
+        got = ev.capacity_ratios(SimpleNamespace(cfg=cfg), params)
+        t = 0.5 + 1e-3 * np.arange(501)
+        for i in range(2):
+            p = jax.tree_util.tree_map(lambda x: x[i], params)
+            want = np.max([np.asarray(capacity.capacity_ratio(get_arm(arm), p.plant, p.scenario, tk)) for tk in t], 0)
+            np.testing.assert_allclose(got[i], want, rtol=1e-12, err_msg=arm)
