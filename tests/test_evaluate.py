@@ -261,6 +261,7 @@ def test_capacity_ratios_are_over_the_late_window_of_the_problems_arm():
     from types import SimpleNamespace
 
     import jax
+    import jax.numpy as jnp
     from hydrojax import capacity
     from hydrojax.plant import get_arm
     from tuning.realizations import draw
@@ -269,7 +270,7 @@ def test_capacity_ratios_are_over_the_late_window_of_the_problems_arm():
         params, _ = draw("robustness", cfg, 7, range(2))
         got = ev.capacity_ratios(SimpleNamespace(cfg=cfg), params)
         t = 0.5 + 1e-3 * np.arange(501)
-        for i in range(2):
-            p = jax.tree_util.tree_map(lambda x: x[i], params)
-            want = np.max([np.asarray(capacity.capacity_ratio(get_arm(arm), p.plant, p.scenario, tk)) for tk in t], 0)
-            np.testing.assert_allclose(got[i], want, rtol=1e-12, err_msg=arm)
+        on_grid = jax.vmap(jax.vmap(lambda p, tk: capacity.capacity_ratio(get_arm(arm), p.plant, p.scenario, tk),
+                                    in_axes=(None, 0)), in_axes=(0, None))  # (realization, t, joint)
+        want = np.max(np.asarray(on_grid(params, jnp.asarray(t))), axis=1)
+        np.testing.assert_allclose(got, want, rtol=1e-12, err_msg=arm)
