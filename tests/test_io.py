@@ -3,6 +3,7 @@ a half-written one; no temp file is left behind; results are ordinary files (uma
 an output folder that cannot be written is refused naming the option."""
 import os
 import stat
+import time
 from pathlib import Path
 
 import numpy as np
@@ -263,3 +264,151 @@ def test_load_result_refuses_a_folder_that_is_no_run_naming_what_it_holds(tmp_pa
     res = hj.Result(controller="C2", records=None, metrics={"rms_e1": [1.0, 2.0]}, config=hj.default_config(), seed=4)
     back = hj.load_result(hj.write_result(res, tmp_path / "run"))  # no trajectory: still a run
     assert (back.controller, back.seed, back.records, back.metrics) == ("C2", 4, None, {"rms_e1": [1.0, 2.0]})
+
+
+# ---------------------------------------------------------------- io: atomic writes
+
+def test_the_whole_data_is_in_the_file_when_it_is_fsynced(tmp_path, monkeypatch):
+    """fsync before flush syncs an empty file (the data still in Python's buffer):
+    a power loss right after the rename leaves an empty result."""
+    sizes = []
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        st_ = os.fstat(fd)
+        if stat.S_ISREG(st_.st_mode):
+            sizes.append(st_.st_size)
+        return real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    io.atomic_write_text(tmp_path / "summary.json", "new contents")
+    assert sizes and sizes[0] == len(b"new contents"), sizes
+
+
+def test_two_writers_of_one_file_do_not_share_a_temp_file(tmp_path, monkeypatch):
+    """a fixed temp name: a second writer of the same result (another process, a
+    second sweep into the same --out) truncates and renames the first one's temp file,
+    whose own rename then fails (or renames the other's data)."""
+    path = tmp_path / "summary.json"
+    real_replace = os.replace
+    nested = []
+
+    def replace(src, dst):
+        if not nested:
+            nested.append(1)
+            io.atomic_write_text(path, "second")  # another writer, between the first one's write and rename
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace)
+    io.atomic_write_text(path, "first")
+    assert path.read_text() == "first" and _leftovers(tmp_path) == []
+
+
+def test_an_interrupted_write_leaves_no_temp_file(tmp_path, monkeypatch):
+    """Ctrl-C (KeyboardInterrupt, not an Exception) during a write must not leave
+    a .tmp file in the results folder."""
+    path = tmp_path / "summary.json"
+    path.write_text("old")
+
+    def interrupted(src, dst):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, "replace", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        io.atomic_write_text(path, "new")
+    assert path.read_text() == "old" and _leftovers(tmp_path) == []
+
+
+def test_the_folder_is_fsynced_after_the_rename(tmp_path, monkeypatch):
+    """io10, io11: without an fsync of the folder after the rename (none, or one before it),
+    a power loss can lose the rename: the old result (or none) comes back."""
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):
+        s = os.fstat(fd)
+        events.append(("fsync-dir" if stat.S_ISDIR(s.st_mode) else "fsync-file", s.st_ino))
+        return real_fsync(fd)
+
+    def replace(src, dst):
+        events.append(("replace", None))
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    io.atomic_write_text(tmp_path / "summary.json", "x")
+    i = events.index(("replace", None))
+    assert ("fsync-dir", os.stat(tmp_path).st_ino) in events[i + 1:], events
+
+
+def test_missing_folders_are_created_at_any_depth(tmp_path):
+    """a result two or more folders below an existing one (--out a/b/c)."""
+    p = io.atomic_write_text(tmp_path / "a" / "b" / "c" / "r.txt", "x")
+    assert p.read_text() == "x"
+
+
+# ---------------------------------------------------------------- io: what a rerun clears
+
+def test_a_sweep_rerun_clears_every_file_an_earlier_sweep_wrote(tmp_path):
+    """every file a sweep writes (write_files + write_plots, two controllers: the
+    paired figure too) is one that clear_outputs removes; else a rerun with one controller
+    (or --no-plots, or --overwrite) keeps the earlier sweep's paired_rms_e1_late.png."""
+    from test_sweep_summary import synthetic_result
+
+    from hydrojax import sweep_plots as sp
+    from hydrojax import sweep_summary as ss
+    res, manifest = synthetic_result(tmp_path)
+    ss.write_files(res, manifest, 4)
+    written = [p.name for p in sp.write_plots(res, tmp_path)]
+    assert "paired_rms_e1_late.png" in written
+    (tmp_path / "notes.txt").write_text("the user's")
+    io.clear_outputs(tmp_path, "sweep")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
+def test_a_fresh_tune_run_clears_the_earlier_report(tmp_path):
+    """a fresh `hydrojax tune` into its own folder clears the earlier run's files
+    first (tuning.run: clear_outputs(out, "tune")); report.md, written last, must go too,
+    else an interrupted new run leaves the old report describing files that are no longer it."""
+    for f in io.OUTPUT_FILES["tune"]:
+        (tmp_path / f).write_text("earlier run")
+    (tmp_path / "report.md").write_text("earlier run")
+    io.clear_outputs(tmp_path, "tune")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_folder_that_cannot_be_entered_is_refused(tmp_path, monkeypatch):
+    """a folder with write but no search (x) permission: nothing can be created in
+    it, so it is refused before any work (as a user, not root, sees permissions)."""
+    def access(p, mode):
+        m = os.stat(p).st_mode
+        return all(m & bit for flag, bit in ((os.R_OK, 0o400), (os.W_OK, 0o200), (os.X_OK, 0o100)) if mode & flag)
+
+    monkeypatch.setattr(os, "access", access)
+    d = tmp_path / "noexec"
+    d.mkdir()
+    d.chmod(0o600)
+    try:
+        with pytest.raises(hj.ConfigError, match=r"--out .*noexec.* is not writable"):
+            io.check_out_dir(d / "new")
+    finally:
+        d.chmod(0o700)
+
+
+# ---------------------------------------------------------------- io: reproducible npz bytes
+
+def test_npz_bytes_do_not_depend_on_when_they_are_written(monkeypatch):
+    """A resumed sweep's blocks (and a repeated run's results) must be byte-identical to an
+    uninterrupted one's, though written at another time (no clock in the zip's entries)."""
+    arrays = {"x": np.arange(5.0)}
+    a = io.npz_bytes(arrays)
+    later = time.localtime(time.time() + 86400 * 400)
+    monkeypatch.setattr(time, "localtime", lambda *args: later)
+    monkeypatch.setattr(time, "time", lambda: 1e10)
+    assert io.npz_bytes(arrays) == a
+
+
+def test_npz_bytes_do_not_depend_on_the_order_of_the_names():
+    """npz_bytes promises bytes that depend only on the arrays (sorted names)."""
+    x, y = np.arange(3), np.ones(2)
+    assert io.npz_bytes({"a": x, "b": y}) == io.npz_bytes({"b": y, "a": x})

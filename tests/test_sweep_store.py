@@ -211,3 +211,102 @@ def test_a_changed_config_is_named_key_by_key():
         with pytest.raises(SweepError, match=r"different sweep \(config \(--config/--duration/--dtype\) differs\)"):
             st.prepare_blocks_dir(bdir, _manifest(cfg=new), overwrite=False, is_main=True,
                                   config_toml=new.with_sim(seed=0).to_toml())
+
+
+# ---------------------------------------------------------------- sweep_store: digest
+
+def test_another_pinned_value_is_another_sweep(tmp_path):
+    """--pin 3:beta=1e9 then --pin 3:beta=2e9 into the same --out must not resume
+    the blocks computed with the old pinned value."""
+    a = _manifest(pins={3: {"beta": np.asarray(1e9)}})
+    b = _manifest(pins={3: {"beta": np.asarray(2e9)}})
+    assert st.digest(a) != st.digest(b)
+    bdir = tmp_path / "blocks"
+    st.prepare_blocks_dir(bdir, a, overwrite=False, is_main=True)
+    io.save_npz(bdir / "block_000000.npz", index=np.arange(4), _start=np.asarray(0), _digest=np.asarray(st.digest(a)))
+    with pytest.raises(SweepError, match="pinned values differs"):
+        st.prepare_blocks_dir(bdir, b, overwrite=False, is_main=True)
+
+
+def test_other_controllers_of_the_same_count_are_another_sweep(tmp_path):
+    """--controller C2 into a folder of a --controller C1 sweep is refused naming the
+    controllers (not accepted, and then a KeyError for the missing C2 columns)."""
+    a, b = _manifest(controllers=["C1"]), _manifest(controllers=["C2"])
+    assert st.digest(a) != st.digest(b)
+    bdir = tmp_path / "blocks"
+    st.prepare_blocks_dir(bdir, a, overwrite=False, is_main=True)
+    io.save_npz(bdir / "block_000000.npz", index=np.arange(4), _start=np.asarray(0), _digest=np.asarray(st.digest(a)))
+    with pytest.raises(SweepError, match=r"controllers: stored \['C1'\], now \['C2'\]"):
+        st.prepare_blocks_dir(bdir, b, overwrite=False, is_main=True)
+
+
+def test_a_block_of_another_hydrojax_version_is_refused_by_its_digest(tmp_path):
+    """where the manifest is gone or damaged (written again), the blocks' digests are
+    what keeps another sweep out (prepare_blocks_dir's docstring); the version must be in it."""
+    m = _manifest()
+    old = dict(m, hydrojax="0.0.0")
+    assert st.digest(old) != st.digest(m)
+    bdir = tmp_path / "blocks"
+    st.prepare_blocks_dir(bdir, m, overwrite=False, is_main=True)
+    io.save_npz(bdir / "block_000000.npz", index=np.arange(4), _start=np.asarray(0), _digest=np.asarray(st.digest(old)))
+    (bdir / "manifest.json").write_text("{")  # damaged
+    st.prepare_blocks_dir(bdir, m, overwrite=False, is_main=True)
+    with pytest.raises(SweepError, match="written by a different sweep"):
+        st.load_block(bdir / "block_000000.npz", st.digest(m), 0, 4)
+
+
+def test_the_manifest_is_replaced_not_written_in_place(tmp_path):
+    """prepare_blocks_dir's docstring says hydrojax writes the manifest atomically:
+    a reader of the old manifest (another process checking the folder) sees the old one
+    whole, never a truncated or half-written file."""
+    bdir = tmp_path / "blocks"
+    a = _manifest()
+    st.prepare_blocks_dir(bdir, a, overwrite=False, is_main=True)
+    with open(bdir / "manifest.json") as reader:  # opened before the manifest is replaced
+        st.prepare_blocks_dir(bdir, _manifest(seed=2), overwrite=False, is_main=True)  # no block: replaced
+        assert json.loads(reader.read()) == a
+    assert json.loads((bdir / "manifest.json").read_text()) == _manifest(seed=2)
+
+
+# ---------------------------------------------------------------- sweep_store: blocks
+
+def test_a_shorter_block_is_not_reused(tmp_path):
+    """load_block returns None for a block of another size, shorter as well as longer."""
+    p = tmp_path / "block_000001.npz"
+    io.save_npz(p, index=np.arange(4, 7), _start=np.asarray(4), _digest=np.asarray("abc"))
+    assert st.load_block(p, "abc", 4, 4) is None
+    assert st.load_block(p, "abc", 4, 3) is not None
+
+
+def test_realization_indices_past_2_31_are_kept():
+    """--n is up to 2^32 - 1: the stored index must not wrap at 2^31."""
+    scfg = hj.default_config().with_sim(dt=1e-4).sim_config()
+    index = np.array([2 ** 31 - 1, 2 ** 31, 2 ** 32 - 2], np.int64)
+    summ = {name: np.ones((3, 2)) for name in st.METRICS}
+    health = {"alive": np.ones(3, bool), "fail_step": np.full(3, -1), "reason": np.zeros(3, int)}
+    rec = st.block_record(["C1"], scfg, index, {}, {"C1": (summ, health)})
+    np.testing.assert_array_equal(rec["index"], index)
+
+
+def test_the_fail_reason_dtype_does_not_depend_on_what_failed():
+    """one string dtype whatever fails, so that sweeps with and without failures
+    (or a resumed one) write the same realizations.npz dtypes."""
+    scfg = hj.default_config().with_sim(dt=1e-4).sim_config()
+    code = {v: k for k, v in st.fail_reasons().items()}["non-finite state"]
+    summ = {name: np.ones((2, 2)) for name in st.METRICS}
+    ok = {"alive": np.ones(2, bool), "fail_step": np.full(2, -1), "reason": np.zeros(2, int)}
+    bad = {"alive": np.array([False, True]), "fail_step": np.array([5, -1]), "reason": np.array([code, 0])}
+    a = st.block_record(["C1"], scfg, np.arange(2), {}, {"C1": (summ, ok)})
+    b = st.block_record(["C1"], scfg, np.arange(2), {}, {"C1": (summ, bad)})
+    assert a["C1_fail_reason"].dtype == b["C1_fail_reason"].dtype
+
+
+def test_every_recorded_block_request_adopts_the_stored_block_size(tmp_path):
+    """--block 5 on 2 devices, then --block 6 on 1 device (both blocks of 6): a later
+    --block 5 on 1 device still resumes the stored blocks (the first request not forgotten)."""
+    bdir = tmp_path / "blocks"
+    st.prepare_blocks_dir(bdir, _manifest(n=10, block=6), overwrite=False, is_main=True)
+    st.record_request(bdir, 5)
+    st.record_request(bdir, 6)
+    assert st.resume_block(bdir, 10, 5, 1)[0] == 6
+    assert st.resume_block(bdir, 10, 6, 1) == (6, "")
