@@ -64,13 +64,17 @@ def test_written_files_are_ordinary_files_under_the_umask(tmp_path):
     assert stat.S_IMODE(p.stat().st_mode) == 0o644  # not mkstemp's 0600
 
 
-def test_an_out_folder_that_cannot_be_written_is_refused_naming_the_option(tmp_path, monkeypatch):
-    # As a user (not root) sees permissions: the owner's bits decide.
+def _owner_bits_access(monkeypatch):
+    """os.access as a user (not root) sees permissions: the owner's bits decide."""
     def access(p, mode):
         m = os.stat(p).st_mode
         return all(m & bit for flag, bit in ((os.R_OK, 0o400), (os.W_OK, 0o200), (os.X_OK, 0o100)) if mode & flag)
 
     monkeypatch.setattr(os, "access", access)
+
+
+def test_an_out_folder_that_cannot_be_written_is_refused_naming_the_option(tmp_path, monkeypatch):
+    _owner_bits_access(monkeypatch)
     ro = tmp_path / "ro"
     ro.mkdir()
     ro.chmod(0o500)  # readable and enterable, not writable
@@ -269,7 +273,7 @@ def test_load_result_refuses_a_folder_that_is_no_run_naming_what_it_holds(tmp_pa
 # ---------------------------------------------------------------- io: atomic writes
 
 def test_the_whole_data_is_in_the_file_when_it_is_fsynced(tmp_path, monkeypatch):
-    """fsync before flush syncs an empty file (the data still in Python's buffer):
+    """Fsync before flush syncs an empty file (the data still in Python's buffer):
     a power loss right after the rename leaves an empty result."""
     sizes = []
     real_fsync = os.fsync
@@ -286,7 +290,7 @@ def test_the_whole_data_is_in_the_file_when_it_is_fsynced(tmp_path, monkeypatch)
 
 
 def test_two_writers_of_one_file_do_not_share_a_temp_file(tmp_path, monkeypatch):
-    """a fixed temp name: a second writer of the same result (another process, a
+    """A fixed temp name: a second writer of the same result (another process, a
     second sweep into the same --out) truncates and renames the first one's temp file,
     whose own rename then fails (or renames the other's data)."""
     path = tmp_path / "summary.json"
@@ -320,7 +324,7 @@ def test_an_interrupted_write_leaves_no_temp_file(tmp_path, monkeypatch):
 
 
 def test_the_folder_is_fsynced_after_the_rename(tmp_path, monkeypatch):
-    """io10, io11: without an fsync of the folder after the rename (none, or one before it),
+    """Without an fsync of the folder after the rename (none, or one before it),
     a power loss can lose the rename: the old result (or none) comes back."""
     events = []
     real_fsync, real_replace = os.fsync, os.replace
@@ -342,7 +346,7 @@ def test_the_folder_is_fsynced_after_the_rename(tmp_path, monkeypatch):
 
 
 def test_missing_folders_are_created_at_any_depth(tmp_path):
-    """a result two or more folders below an existing one (--out a/b/c)."""
+    """A result two or more folders below an existing one (--out a/b/c)."""
     p = io.atomic_write_text(tmp_path / "a" / "b" / "c" / "r.txt", "x")
     assert p.read_text() == "x"
 
@@ -350,7 +354,7 @@ def test_missing_folders_are_created_at_any_depth(tmp_path):
 # ---------------------------------------------------------------- io: what a rerun clears
 
 def test_a_sweep_rerun_clears_every_file_an_earlier_sweep_wrote(tmp_path):
-    """every file a sweep writes (write_files + write_plots, two controllers: the
+    """Every file a sweep writes (write_files + write_plots, two controllers: the
     paired figure too) is one that clear_outputs removes; else a rerun with one controller
     (or --no-plots, or --overwrite) keeps the earlier sweep's paired_rms_e1_late.png."""
     from test_sweep_summary import synthetic_result
@@ -367,7 +371,7 @@ def test_a_sweep_rerun_clears_every_file_an_earlier_sweep_wrote(tmp_path):
 
 
 def test_a_fresh_tune_run_clears_the_earlier_report(tmp_path):
-    """a fresh `hydrojax tune` into its own folder clears the earlier run's files
+    """A fresh `hydrojax tune` into its own folder clears the earlier run's files
     first (tuning.run: clear_outputs(out, "tune")); report.md, written last, must go too,
     else an interrupted new run leaves the old report describing files that are no longer it."""
     for f in io.OUTPUT_FILES["tune"]:
@@ -378,13 +382,9 @@ def test_a_fresh_tune_run_clears_the_earlier_report(tmp_path):
 
 
 def test_a_folder_that_cannot_be_entered_is_refused(tmp_path, monkeypatch):
-    """a folder with write but no search (x) permission: nothing can be created in
+    """A folder with write but no search (x) permission: nothing can be created in
     it, so it is refused before any work (as a user, not root, sees permissions)."""
-    def access(p, mode):
-        m = os.stat(p).st_mode
-        return all(m & bit for flag, bit in ((os.R_OK, 0o400), (os.W_OK, 0o200), (os.X_OK, 0o100)) if mode & flag)
-
-    monkeypatch.setattr(os, "access", access)
+    _owner_bits_access(monkeypatch)
     d = tmp_path / "noexec"
     d.mkdir()
     d.chmod(0o600)

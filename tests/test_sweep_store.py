@@ -241,7 +241,7 @@ def test_other_controllers_of_the_same_count_are_another_sweep(tmp_path):
 
 
 def test_a_block_of_another_hydrojax_version_is_refused_by_its_digest(tmp_path):
-    """where the manifest is gone or damaged (written again), the blocks' digests are
+    """Where the manifest is gone or damaged (written again), the blocks' digests are
     what keeps another sweep out (prepare_blocks_dir's docstring); the version must be in it."""
     m = _manifest()
     old = dict(m, hydrojax="0.0.0")
@@ -289,7 +289,7 @@ def test_realization_indices_past_2_31_are_kept():
 
 
 def test_the_fail_reason_dtype_does_not_depend_on_what_failed():
-    """one string dtype whatever fails, so that sweeps with and without failures
+    """One string dtype whatever fails, so that sweeps with and without failures
     (or a resumed one) write the same realizations.npz dtypes."""
     scfg = hj.default_config().with_sim(dt=1e-4).sim_config()
     code = {v: k for k, v in st.fail_reasons().items()}["non-finite state"]
