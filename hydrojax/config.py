@@ -194,7 +194,7 @@ def _rk4_excess(gains: Mapping[str, Any], dt: float):
     return None
 
 
-def _rk4_advice(key: str, a, gains: Mapping[str, Any], dt: float, at: str = "") -> str:
+def _rk4_advice(key: str, gains: Mapping[str, Any], dt: float, at: str = "") -> str:
     """'exceeds 1.39 (0.5 x the RK4 stability limit 2.785)<at>; use dt <= ... or smaller gains':
     the dt named is the one every rate gain supports (not only ``key``), so that following the
     advice is not refused again for the next gain, which is named where it sets that dt."""
@@ -510,7 +510,7 @@ def _validate(cfg: Config) -> None:
         if over is not None:
             key, a = over
             raise ConfigError(f"{where} {key} = {g[key].tolist()} with [sim] dt = {s['dt']}: {key}*dt = "
-                              f"{float(np.max(a)) * s['dt']:.3g} " + _rk4_advice(key, a, g, s["dt"]))
+                              f"{float(np.max(a)) * s['dt']:.3g} " + _rk4_advice(key, g, s["dt"]))
 
 
 # MODEL.md 2.3 floors the controller's valve gain at 1e-3 of its value at Pa = Pb = Ps/2, which
@@ -570,7 +570,7 @@ def check_values(params: Params, dt: float, batch: Optional[int] = None, ru_floo
     if over is not None:
         key, a = over
         refuse(f"gains.{key}", a, a * dt > DT_MARGIN * RK4_REAL_LIMIT,
-               f"{key}*dt " + _rk4_advice(key, a, rate, dt, at=f" at dt = {dt}"))
+               f"{key}*dt " + _rk4_advice(key, rate, dt, at=f" at dt = {dt}"))
 
 
 def as_config(config: "Config | str | Path | Mapping | None") -> "Config":

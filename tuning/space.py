@@ -243,6 +243,7 @@ def make_space(cfg: Config, controller: str = "C1", keys: Sequence[str] | None =
         else:
             f = _factor_for(k, factors)
             l, h = start / f, start * f
+        capped = False  # hi cut at the RK4 limit
         if k in RATE_GAINS:
             lim = rate_limit(dt)
             if np.any(l > lim):
@@ -251,14 +252,13 @@ def make_space(cfg: Config, controller: str = "C1", keys: Sequence[str] | None =
             capped = np.any(h > lim)
             h = np.minimum(h, lim)
         # the bounds as written where they were (a number stands for every joint), else as resolved
-        said = f"[bounds] {k} = {list(bounds[k])!r}" if k in bounds else f"{k}'s bounds [{l.tolist()}, {h.tolist()}]"
+        said = f"[bounds] {k} = {list(bounds[k])!r}" if k in bounds else f"{k}'s bounds (from its [bounds] factor)"
         per_joint = f"lo = {l.tolist()}, hi = {h.tolist()}"
         if not (np.all(np.isfinite(l)) and np.all(np.isfinite(h)) and np.all(l > 0)):
             raise ConfigError(f"{said}: bounds must be finite and > 0 ({per_joint})")
         if np.any(l >= h):
             raise ConfigError(f"{said}: need lo < hi ({per_joint}"
-                              + (f"; hi capped at the RK4 limit {rate_limit(dt):.6g} 1/s" if k in RATE_GAINS and capped
-                                 else "")
+                              + (f"; hi capped at the RK4 limit {rate_limit(dt):.6g} 1/s" if capped else "")
                               + ")")
         if np.any(start < l) or np.any(start > h):
             raise ConfigError(f"{said} does not contain the starting gain {start.tolist()} ({per_joint})")
