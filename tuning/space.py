@@ -258,7 +258,7 @@ def make_space(cfg: Config, controller: str = "C1", keys: Sequence[str] | None =
             raise ConfigError(f"{said}: bounds must be finite and > 0 ({per_joint})")
         if np.any(l >= h):
             raise ConfigError(f"{said}: need lo < hi ({per_joint}"
-                              + (f"; hi capped at the RK4 limit {rate_limit(dt):.6g} 1/s" if capped else "")
+                              + (f"; hi capped at the RK4 limit {lim:.6g} 1/s" if capped else "")
                               + ")")
         if np.any(start < l) or np.any(start > h):
             raise ConfigError(f"{said} does not contain the starting gain {start.tolist()} ({per_joint})")
