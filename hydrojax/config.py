@@ -150,7 +150,7 @@ def _coerce(section: str, key: str, value, kind, n: int) -> np.ndarray:
     if any(isinstance(v, (str, bytes)) for v in scalar_leaves(value)):  # np.asarray would parse "90"
         raise ConfigError(f"{where} = {value!r}: expected a number or a list of numbers, not a string")
     try:
-        arr = np.asarray(value, dtype=float)
+        arr = np.array(value, dtype=float)  # a copy: a caller's array changed later must not change the Config
     except (TypeError, ValueError):
         raise ConfigError(f"{where} = {value!r}: expected a number or a list of numbers") from None
     shape = _shape_of(kind, n)
@@ -205,7 +205,17 @@ def _rk4_advice(key: str, gains: Mapping[str, Any], dt: float, at: str = "") -> 
     also = f" ({', '.join(others)} too)" if others else ""
     by = "" if worst == key else f", set by {worst} = {peak[worst]:.6g}"
     return (f"exceeds {limit:.3g} ({DT_MARGIN} x the RK4 stability limit {RK4_REAL_LIMIT}){at}{also}; "
-            f"use dt <= {_floor_digits(limit / peak[worst], 3):.3g} s{by}, or smaller gains")
+            f"use dt <= {_advised_dt(limit, peak[worst]):.3g} s{by}, or smaller gains")
+
+
+def _advised_dt(limit: float, peak: float) -> float:
+    """The largest dt of three significant digits with peak * dt <= limit, as printed: the
+    floor of limit / peak, one unit of its last digit lower where the division's rounding
+    left the printed value itself refused (peak = limit / 0.00109 gives 0.00109 + 1 ulp)."""
+    dt = float(f"{_floor_digits(limit / peak, 3):.3g}")
+    while peak * dt > limit:
+        dt = float(f"{_floor_digits(dt * (1 - 1e-9), 3):.3g}")
+    return dt
 
 
 def _floor_digits(x: float, digits: int) -> float:

@@ -660,3 +660,68 @@ def test_with_values_of_something_not_a_mapping_says_what_it_expects():
 def test_a_sim_number_of_the_wrong_type_is_told_its_range(key, value, need):
     with pytest.raises(hj.ConfigError, match=rf"\[sim\] {key} = {re.escape(repr(value))}: expected {need}$"):
         hj.default_config().with_values({"sim": {key: value}})
+
+
+@pytest.mark.parametrize("gains, dt, advised", [
+    ({"wc2": [3200.0, 6000.0]}, 3e-4, 0.000232),  # per joint: link 2's 6000 sets it (1.3925 / 6000 = 2.3208e-4)
+    ({"wc2": 3188.0}, 5e-4, 0.000436),  # 1.3925 / 3188 = 4.3679e-4: down to 0.000436, not up to 0.000437
+    ({"wc1": 1114.0, "wc2": 1114.0}, 2e-3, 0.00125),  # 1.3925 / 1114 = 0.00125 exactly: that dt itself
+    # g = 1.3925 / 0.00109 in float64: g * 0.00109 is 1 ulp above 1.3925, so 0.00109 itself is refused
+    ({"wc1": 1.3925 / 0.00109, "wc2": 1.3925 / 0.00109}, 0.00218, 0.00108),
+])
+def test_the_advised_dt_is_the_largest_three_digit_dt_the_gains_support(gains, dt, advised):
+    """The advised dt is the largest value of three significant digits that every joint of
+    every rate gain supports: accepted as printed, one unit of its last digit more refused;
+    the refusal's g*dt is the largest joint's.  Hand-made Params get the same advice."""
+    msg = _raises({"gains": gains, "sim": {"dt": dt, "duration": 1000 * dt}}, "use dt <=")
+    got = float(re.search(r"use dt <= ([0-9.e+-]+) s", msg).group(1))
+    assert got == advised
+    key = re.match(r"\[gains\] (\w+) = ", msg).group(1)
+    peak = float(np.max(hj.default_config().with_values({"gains": gains}).gains[key]))
+    assert f"{key}*dt = {peak * dt:.3g} " in msg
+    hj.load_config(overrides={"gains": gains, "sim": {"dt": got, "duration": 1000 * got}})
+    above = advised + 10.0 ** (math.floor(math.log10(advised)) - 2)
+    _raises({"gains": gains, "sim": {"dt": above, "duration": 1000 * above}}, "use dt <=")
+    from hydrojax.config import check_values
+    with pytest.raises(ValueError, match=rf"use dt <= {got:.3g} s"):
+        check_values(hj.default_config().with_values({"gains": gains}).params("C1"), dt)
+
+
+def test_the_whole_number_sim_ranges_include_both_ends():
+    """[sim] hidden2 / hidden3 take [1, 1024] and seed [0, 2^31), as the refusals say: each
+    end is accepted, one past it refused."""
+    cfg = hj.default_config()
+    for key in ("hidden2", "hidden3"):
+        for ok in (1, 1024):
+            assert cfg.with_sim(**{key: ok}).sim[key] == ok
+        for bad in (0, 1025):
+            _raises({"sim": {key: bad}}, f"[sim] {key} = {bad}: expected a whole number in [1, 1024]")
+    for ok in (0, 2 ** 31 - 1):
+        assert cfg.with_sim(seed=ok).sim["seed"] == ok
+    for bad in (-1, 2 ** 31):
+        _raises({"sim": {"seed": bad}}, f"[sim] seed = {bad}: expected a whole number in [0, 2^31)")
+
+
+def test_written_toml_names_every_key_even_at_its_default(tmp_path):
+    """to_toml writes every [sim] key and every key of every section, those at MODEL.md's
+    default too: read back over another base (compare's record_every = 100) a config.toml
+    still repeats its own run rather than taking the base's value."""
+    import tomllib
+    cfg = hj.default_config()
+    d = tomllib.loads(cfg.to_toml())
+    assert set(d["sim"]) == set(SIM_DEFAULTS)
+    for sec in ("plant", "nominal", "scenario", "gains"):
+        assert set(d[sec]) == set(SCHEMA[sec]), sec
+    (tmp_path / "c.toml").write_text(cfg.to_toml())
+    back = hj.load_config(tmp_path / "c.toml", base=hj.default_config().with_sim(record_every=100, seed=4))
+    assert back.sim["record_every"] == 1 and back.sim["seed"] == 0
+
+
+def test_a_config_keeps_its_own_copy_of_a_callers_array():
+    """with_values copies an array it is given: the caller changing it afterwards changes
+    neither the validated Config nor the Params it makes."""
+    a = np.array([80.0, 500.0])
+    cfg = hj.default_config().with_values({"gains": {"wc1": a}})
+    a[:] = 1e9
+    assert cfg.gains["wc1"].tolist() == [80.0, 500.0]
+    assert np.asarray(cfg.params("C1").gains.wc1).tolist() == [80.0, 500.0]
