@@ -605,3 +605,58 @@ def test_a_compare_stopped_while_drawing_leaves_no_earlier_comparison_beside_it(
     assert (out / "notes.txt").read_text() == "the user's"
     assert json.loads((out / "C1" / "metrics.json").read_text())["controller"] == "C1"  # the new run's
     assert sorted(p.name for p in (out / "C1").iterdir()) == ["config.toml", "metrics.json", "trajectory.npz"]
+
+
+def test_paper_claim_needs_each_controller_strictly_below_the_next():
+    """C1 < C2 < C3 on every link: a tie is a violation, and so is C3 below C2 where C1 is
+    below both (each neighbouring pair is compared, not only against C1)."""
+    good = {c: {"rms_e1_late": [v, v], "max_abs_e1_after_2s": [2 * v, 2 * v], "finite": True,
+                "p_min": 0.0, "p_max": 5e6} for c, v in (("C1", 1.0), ("C2", 2.0), ("C3", 3.0))}
+    tie = json.loads(json.dumps(good))
+    tie["C2"]["rms_e1_late"][0] = 1.0
+    holds, why = cli.paper_claim(tie, 0.0, 5e6)
+    assert not holds and why == ["rms_e1_late link 1: C1 1.000e+00 >= C2 1.000e+00"]
+    swapped = json.loads(json.dumps(good))
+    swapped["C3"]["max_abs_e1_after_2s"][1] = 3.0  # C1 2 < C3 3 < C2 4
+    holds, why = cli.paper_claim(swapped, 0.0, 5e6)
+    assert not holds and why == ["max_abs_e1_after_2s link 2: C2 4.000e+00 >= C3 3.000e+00"]
+
+
+def test_compare_checks_the_claim_on_runs_of_4_s_against_the_true_plants_pressures(tmp_path, monkeypatch):
+    """The claim is checked from CLAIM_MIN_DURATION = 4 s on (not below), its pressure
+    bounds those of [plant] (the pressures the run had), not of the controller's [nominal]."""
+    from hydrojax import plots
+    runs = _fake_results()
+    seen = []
+    monkeypatch.setattr(hj, "compare", lambda cfg, progress=True: runs)
+    monkeypatch.setattr(cli, "format_metrics_table", lambda m: "table")
+    monkeypatch.setattr(cli, "paper_claim", lambda m, Pr, Ps: seen.append((Pr, Ps)) or (True, []))
+    monkeypatch.setattr(plots, "paper_figures", lambda runs_, folder: [])
+    f = tmp_path / "c.toml"
+    f.write_text("[plant]\nPr = 2.0e5\nPs = 4.5e6\n")
+    for duration, checked in (("4", True), ("3.9999", False)):
+        out = tmp_path / duration
+        assert cli.main(["compare", "--config", str(f), "--duration", duration, "-q", "--out", str(out)]) == 0
+        md = (out / "metrics.md").read_text()
+        assert ("The paper's claim holds" in md) == checked and ("is not checked" in md) == (not checked)
+    assert seen[0] == (2.0e5, 4.5e6)
+
+
+def test_quiet_turns_the_progress_bar_off_and_compare_takes_dtype(tmp_path, monkeypatch):
+    """simulate and compare show a progress bar unless -q; compare takes --dtype as simulate does."""
+    class Reached(Exception):
+        pass
+
+    seen = []
+
+    def spy(cfg, progress=None):
+        seen.append((cfg.sim["dtype"], progress))
+        raise Reached
+
+    monkeypatch.setattr(hj, "simulate", spy)
+    monkeypatch.setattr(hj, "compare", spy)
+    for command in ("simulate", "compare"):
+        for extra in ([], ["-q", "--dtype", "float32"]):
+            with pytest.raises(Reached):
+                cli.main([command, "--out", str(tmp_path / command), *extra])
+    assert seen == [("float64", True), ("float32", False)] * 2

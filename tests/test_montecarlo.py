@@ -1033,3 +1033,37 @@ def test_with_several_processes_a_folder_process_0_refuses_stops_them_all(monkey
                        "process 0 refused --out"):
         mc.sweep(controllers="C1", n=3, block=2, duration=0.002, out=tmp_path, traces=False, plots=False)
     assert len(sent) == 1 and sent[0][0] == (1 if rank == 0 else 0)
+
+
+def test_sweep_command_with_overwrite_runs_the_block_asked_for_and_quiet_prints_nothing(monkeypatch, tmp_path, capsys):
+    """--overwrite discards the stored sweep, so its block size is not adopted (the --block
+    given runs); -q prints neither the adoption note nor the closing statistics."""
+    import types
+
+    import jax
+
+    import hydrojax as hj
+    from hydrojax import distributions as dd
+    from hydrojax import io, sweep_cli
+    from hydrojax import sweep_store as st
+    seen = []
+    stats = {"rms_e1_late": {"p50": [1e-4, 2e-5], "p95": [3e-3, 4e-4]}, "failure_rate": 0.0}
+    res = types.SimpleNamespace(controllers=("C1",), summary={"C1": stats})
+    monkeypatch.setattr(sweep_cli, "configure_host", lambda **kw: {})
+    monkeypatch.setattr(sweep_cli, "sweep", lambda **kw: seen.append(kw["block"]) or res)
+    monkeypatch.chdir(tmp_path)
+    cfg = hj.default_config()
+    m = st.manifest(cfg, dd.load_distribution("robustness", cfg), 1, ["C1"], 10, 6, "cpu-no-fma", {})
+    bdir = tmp_path / "o" / "blocks"
+    st.prepare_blocks_dir(bdir, m, overwrite=False, is_main=True)
+    io.save_json(bdir / st.REQUEST, {"manifest_sha256": st.digest(m), "requested_blocks": [5]})
+    monkeypatch.setattr(jax, "devices", lambda *a: [object()])  # one device: the stored 6 would be adopted
+    capsys.readouterr()
+    assert mc.main(["sweep", "--n", "10", "--block", "5", "--out", "o", "--overwrite", "--quiet"]) == 0
+    assert seen[-1] == 5
+    assert mc.main(["sweep", "--n", "10", "--block", "5", "--out", "o", "--quiet"]) == 0
+    assert seen[-1] == 6  # without --overwrite the stored sweep resumes with its own blocks
+    assert capsys.readouterr() == ("", "")
+    assert mc.main(["sweep", "--n", "10", "--block", "5", "--out", "o"]) == 0
+    out, err = capsys.readouterr()
+    assert "resuming the stored blocks of 6" in err and out.startswith("C1: rms_e1_late p50")

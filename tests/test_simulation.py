@@ -530,3 +530,74 @@ def test_config_given_as_a_mapping_of_toml_tables_is_checked_and_run_as_that_con
         hj.simulate({"gains": {"k9": 1.0}})
     with pytest.raises(TypeError, match="config: expected a Config, the path of a TOML file, a mapping"):
         hj.simulate(42)
+
+
+def test_a_realization_failed_at_its_initial_state_has_failure_time_zero():
+    """A realization flagged at t = 0 (its drawn initial state fails the health check:
+    fail_step 0) reports fail_time 0.0 s, not None, which means healthy."""
+    from hydrojax import closed_loop as cl
+    z = np.zeros((2, 2))
+    metrics = cl.Metrics(sum_e2=z, sum_e2_late=z, max_e_after_2s=z, sat_count=z.astype(np.int32), max_tau=z,
+                         p_min=np.zeros(2), p_max=np.full(2, 5e6))
+    health = cl.Health(alive=np.array([False, True]), fail_step=np.array([0, -1], np.int32),
+                       reason=np.array([5, 0], np.int32))
+    res = cl.RunResult(final=None, health=health, metrics=metrics, extra=None, records=None)
+    m0, m1 = hj.result_metrics(res, SHORT, 0), hj.result_metrics(res, SHORT, 1)
+    assert m0["finite"] is False and m0["fail_reason"] == cl.FAIL_REASONS[5] and m0["fail_time"] == 0.0
+    assert m1["fail_time"] is None
+
+
+def test_a_run_without_records_written_over_an_earlier_run_leaves_no_trajectory(tmp_path, compared):
+    """write_result clears the folder's earlier run first: a run without records written
+    where one with records was leaves no trajectory.npz of the other run beside its metrics."""
+    runs, runs1 = compared
+    out = hj.write_result(runs["C1"], tmp_path / "run")
+    assert (out / "trajectory.npz").is_file()
+    hj.write_result(dataclasses.replace(runs1["C3"], records=None), out)
+    assert sorted(p.name for p in out.iterdir()) == ["config.toml", "metrics.json"]
+    back = hj.load_result(out)
+    assert back.records is None and back.controller == "C3" and back.seed == 1
+
+
+def test_simulate_and_compare_hand_their_progress_switch_to_the_batch(monkeypatch):
+    """progress=True shows the bar (labelled with the controllers), the default does not."""
+    from hydrojax import simulation
+    seen = []
+
+    def run_batch(params_b, cfg, keys, progress=False, **kw):
+        seen.append(progress)
+        raise _Reached
+
+    monkeypatch.setattr(simulation, "run_batch", run_batch)
+    for call in (lambda: hj.simulate(SHORT_CFG, "C2", progress=True), lambda: hj.simulate(SHORT_CFG, "C2"),
+                 lambda: hj.compare(SHORT_CFG, "C1,C3", progress=True), lambda: hj.compare(SHORT_CFG)):
+        with pytest.raises(_Reached):
+            call()
+    assert seen == ["simulate C2", False, "simulate C1,C3", False]
+
+
+def test_the_progress_bar_ends_at_every_step_of_a_run_with_a_partial_last_block(monkeypatch):
+    """25 steps recorded every 10: the chunks advance the bar by 10 and 10, the 5 steps of
+    the partial block (run by finish) complete it: the bar ends at its total, then closes."""
+    from hydrojax import progress
+    bars = []
+
+    class Bar:
+        def __init__(self, total, **kw):
+            self.total, self.n, self.closed, self.desc = total, 0, False, kw.get("desc")
+            bars.append(self)
+
+        def update(self, k):
+            self.n += k
+
+        def set_postfix_str(self, *a, **k):
+            pass
+
+        def close(self):
+            self.closed = True
+
+    monkeypatch.setattr(progress, "progress_bar", Bar)
+    cfg = dataclasses.replace(SHORT, n_steps=25, record=False)
+    res = hj.run_batch(hj.stack_params([SHORT_CFG.params("C1")]), cfg, _keys(0), progress="mine", chunk_steps=10)
+    assert bool(res.health.alive[0]) and res.records is None
+    assert len(bars) == 1 and bars[0].desc == "mine" and bars[0].total == 25 and bars[0].n == 25 and bars[0].closed
