@@ -56,7 +56,8 @@ def scripted(monkeypatch):
     hist = [{"iteration": i, "loss": 1.0 / (i + 1), "val_objective": s, "val_score": s,
              "val_rms_e1_late": [s, s], "val_sat_fraction": [0.1, 0.1], "train_rms_e1_late": [s, s]}
             for i, s in enumerate([1.0, 0.8, 0.6, 0.7])]
-    res = TrainResult(best_theta=best, best_val=0.6, best_iteration=2, theta=best, opt_state=None, history=hist,
+    last = {k: np.asarray(v) + 0.2 for k, v in theta0.items()}  # the last iterate is not the best one
+    res = TrainResult(best_theta=best, best_val=0.6, best_iteration=2, theta=last, opt_state=None, history=hist,
                       skipped=[], stopped_early=False, iterations_done=3, n_validations=4)
     seen = {"train": [], "plots": {}}
 
@@ -75,6 +76,7 @@ def scripted(monkeypatch):
     ratio = np.array([[0.5, 0.5], [0.5, 0.5], [1.5, 0.5], [0.5, 0.5]])  # realization 2 beyond capacity
 
     def stats_and_metrics(ctx_, gainsets, n_eval, eval_problem, log):
+        seen["gainsets"] = gainsets
         metrics = {name: _metrics(1.0 + i) for i, name in enumerate(gainsets)}
         common = ev.alive_in_all(metrics)
         stats = {name: ev.statistics(m, ratio, common) for name, m in metrics.items()}
@@ -131,6 +133,12 @@ def test_a_scripted_tune_writes_what_the_readme_says(scripted, tmp_path, monkeyp
     np.testing.assert_array_equal(rec["table2_e1"], np.full((3, 2), float(s.theta0["k1"].ravel()[0])))
     np.testing.assert_array_equal(rec["tuned_e1"], np.full((3, 2), float(s.best["k1"].ravel()[0])))
     assert s.seen["plots"]["plot_tracking"][1] == ["Table 2", "tuned"]
+    # the held-out sweep scores the best-validation gains, not the last iterate
+    held = s.seen["gainsets"]
+    assert list(held)[:2] == ["Table 2", "tuned (gradient)"]
+    for k in s.best:
+        np.testing.assert_array_equal(np.asarray(held["tuned (gradient)"][k]), s.best[k], err_msg=k)
+        np.testing.assert_array_equal(np.asarray(held["Table 2"][k]), np.asarray(s.theta0[k]), err_msg=k)
 
     # the equal budget: 3 iterations x batch 2 x cost_ratio 3 = 18 forward-equivalent trajectories
     seeds = s.tcfg.seeds()
