@@ -9,6 +9,7 @@ import os
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
@@ -43,3 +44,28 @@ def pytest_collection_finish(session):
         start = getattr(mod, "start_beside_tests", None)
         if start is not None:
             start([i for i in session.items if _module_of(i) is mod])
+
+
+class _RecordingBar:
+    """A stand-in for ``hydrojax.progress.progress_bar`` that records what a run tells its bar."""
+
+    def __init__(self, total, initial=0, **kw):
+        self.total, self.n, self.closed, self.desc = total, initial, False, kw.get("desc")
+
+    def update(self, k):
+        self.n += k
+
+    def set_postfix_str(self, *a, **k):
+        pass
+
+    def close(self):
+        self.closed = True
+
+
+@pytest.fixture
+def fake_bars(monkeypatch):
+    """Every progress bar a test's run opens, as a list of recording bars (none drawn)."""
+    from hydrojax import progress
+    bars = []
+    monkeypatch.setattr(progress, "progress_bar", lambda *a, **kw: bars.append(_RecordingBar(*a, **kw)) or bars[-1])
+    return bars

@@ -918,31 +918,14 @@ def test_capacity_ratios_of_a_loaded_sweep_use_its_pinned_values():
     assert not np.array_equal(res.capacity_ratio[1], free[1])
 
 
-def test_progress_bar_counts_the_realizations_and_traces_of_healthy_runs_have_no_fail_time(monkeypatch):
+def test_progress_bar_counts_the_realizations_and_traces_of_healthy_runs_have_no_fail_time(fake_bars):
     """An in-process sweep with a padded last block (3 realizations in blocks of 2): the bar's
     total and final count are n (never the padding), realization_steps counts n runs, and the
     re-simulated traces of healthy realizations carry fail_time NaN."""
     import jax
 
     import hydrojax as hj
-    from hydrojax import progress
-    bars = []
-
-    class Bar:
-        def __init__(self, total, initial, **kw):
-            self.total, self.n = total, initial
-            bars.append(self)
-
-        def update(self, k):
-            self.n += k
-
-        def set_postfix_str(self, *a, **k):
-            pass
-
-        def close(self):
-            pass
-
-    monkeypatch.setattr(progress, "progress_bar", Bar)
+    bars = fake_bars
     cfg = hj.default_config().with_sim(duration=0.002)
     res = mc.sweep(config=cfg, distribution={"noise": {"enabled": False},
                                              "plant": {"beta": {"law": "scale", "lo": 0.9, "hi": 1.1}}},

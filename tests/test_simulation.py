@@ -576,28 +576,11 @@ def test_simulate_and_compare_hand_their_progress_switch_to_the_batch(monkeypatc
     assert seen == ["simulate C2", False, "simulate C1,C3", False]
 
 
-def test_the_progress_bar_ends_at_every_step_of_a_run_with_a_partial_last_block(monkeypatch):
+def test_the_progress_bar_ends_at_every_step_of_a_run_with_a_partial_last_block(fake_bars):
     """25 steps recorded every 10: the chunks advance the bar by 10 and 10, the 5 steps of
     the partial block (run by finish) complete it: the bar ends at its total, then closes."""
-    from hydrojax import progress
-    bars = []
-
-    class Bar:
-        def __init__(self, total, **kw):
-            self.total, self.n, self.closed, self.desc = total, 0, False, kw.get("desc")
-            bars.append(self)
-
-        def update(self, k):
-            self.n += k
-
-        def set_postfix_str(self, *a, **k):
-            pass
-
-        def close(self):
-            self.closed = True
-
-    monkeypatch.setattr(progress, "progress_bar", Bar)
     cfg = dataclasses.replace(SHORT, n_steps=25, record=False)
     res = hj.run_batch(hj.stack_params([SHORT_CFG.params("C1")]), cfg, _keys(0), progress="mine", chunk_steps=10)
     assert bool(res.health.alive[0]) and res.records is None
+    bars = fake_bars
     assert len(bars) == 1 and bars[0].desc == "mine" and bars[0].total == 25 and bars[0].n == 25 and bars[0].closed
