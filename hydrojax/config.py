@@ -211,7 +211,7 @@ def _rk4_advice(key: str, gains: Mapping[str, Any], dt: float, at: str = "") -> 
 def _advised_dt(limit: float, peak: float) -> float:
     """The largest dt of three significant digits with peak * dt <= limit, as printed: the
     floor of limit / peak, one unit of its last digit lower where the division's rounding
-    left the printed value itself refused (peak = limit / 0.00109 gives 0.00109 + 1 ulp)."""
+    left the printed value itself refused (peak = limit / 0.00109: peak x 0.00109 is 1 ulp over limit)."""
     dt = float(f"{_floor_digits(limit / peak, 3):.3g}")
     while peak * dt > limit:
         dt = float(f"{_floor_digits(dt * (1 - 1e-9), 3):.3g}")
