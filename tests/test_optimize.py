@@ -596,3 +596,57 @@ def test_no_measurable_reference_scale_is_a_config_error_not_a_traceback():
     with pytest.raises(hj.ConfigError, match=r"every validation realization fails .* \[objective\] ref_scale "
                                              r"and sat_ref"):
         _refs_from_pass({"excluded": np.ones(3, bool)}, jnp.float64, None, None)
+
+
+def test_an_infinite_score_is_no_improvement_on_an_infinite_best(monkeypatch):
+    """Starting gains whose validation scores inf (every realization failing): a later inf (or
+    NaN) is no improvement, so it neither becomes the best iteration nor resets the early
+    stop's count; the first finite score is one."""
+    inf = float("inf")
+    assert not opt.improves(inf, inf, 0.0) and not opt.improves(float("nan"), inf, 0.0)
+    monkeypatch.setitem(globals(), "SCORES", [inf, inf, inf, 0.5, 0.4, 0.3, 0.2, 0.1, 0.0])
+    r = opt.train(_scripted(monkeypatch, patience=2), THETA0)
+    assert (r.best_iteration, r.best_val, r.iterations_done, r.stopped_early) == (0, inf, 2, True)
+    monkeypatch.setitem(globals(), "SCORES", [inf, inf, 0.5, 0.6, 0.4, 0.3, 0.2, 0.1, 0.0])
+    r = opt.train(_scripted(monkeypatch, patience=2), THETA0)
+    assert (r.best_iteration, r.best_val) == (8, 0.0)
+
+
+def test_one_non_finite_loss_leaves_the_batch_loss_of_the_others():
+    """A realization whose loss is not finite is dropped from the reported batch loss (the
+    mean of the finite ones), which is NaN only when none is finite."""
+    update, o, space = _fake_update()
+    theta0 = space.init_theta()
+    keys = jnp.zeros((2, 2), jnp.uint32)
+    _, _, info = update(theta0, o.init(theta0), _batch([2.0, np.inf], [[1.0, 2.0], [3.0, 4.0]], [False, False]),
+                        keys, None)
+    assert float(info["loss"]) == 2.0 and bool(info["applied"]) and int(info["n_dropped"]) == 1
+    np.testing.assert_array_equal(info["grad"]["k1"], [1.0, 2.0])
+
+
+def test_a_reference_saturating_less_than_the_floor_is_compared_with_the_floor():
+    """A reference share of saturation above 0 but below SAT_FLOOR = 1e-3 (1e-4 here) counts
+    as the floor: a 2 % share is 19 x the floor over it (score 1 + 0.5 x 19 with lambda_sat
+    1 and equal joints), not 199 x over the reference's 1e-4."""
+    spec = ob.ObjectiveSpec(n_steps=100, n_startup=10, joint_weights=(1.0, 1.0), lambda_sat=1.0)
+    ref = {"rms_e1_late": [1e-3, 1e-3], "sat_fraction": [1e-4, 0.0], "failure_rate": 0.0, "lost_rate": 0.0}
+    got = opt.validation_score(dict(ref, sat_fraction=[0.02, 0.0]), "rms_e1_late", ref, spec)
+    assert got == pytest.approx(1.0 + 0.5 * 19.0, rel=1e-12)
+    assert opt.validation_score(dict(ref, sat_fraction=[1e-3, 0.0]), "rms_e1_late", ref, spec) == 1.0
+
+
+def test_the_last_iteration_is_checkpointed_whatever_checkpoint_every_says(monkeypatch, tmp_path):
+    """checkpoint_every = 0 (only at the end), or one that the last iteration is no multiple of
+    (3 with 5 iterations), or an early stop between two: the checkpoint holds the iteration
+    training ended at, and resuming it trains nothing more."""
+    for every, iterations, patience, end in ((0, 5, 0, 5), (3, 5, 0, 5), (4, 8, 2, 5)):
+        d = tmp_path / f"{every}_{iterations}"
+        setup = dataclasses.replace(_scripted(monkeypatch, patience=patience, iterations=iterations),
+                                    checkpoint_every=every)
+        r = opt.train(setup, THETA0, checkpoint_dir=d)
+        assert r.iterations_done == end
+        meta = json.loads(str(np.load(d / opt.CHECKPOINT_NAME)["meta"]))
+        assert meta["iteration"] == end and len(meta["history"]) == end + 1
+        again = opt.train(setup, THETA0, checkpoint_dir=d, resume=True)
+        assert again.iterations_done == end and _strip(again.history) == _strip(r.history)
+        same(again.theta, r.theta)

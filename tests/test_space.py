@@ -188,3 +188,33 @@ def test_a_bound_in_float32_rounds_into_the_box():
     lo = np.array([0.1, 1e-3])
     assert np.all(_inside(lo, np.float32, up=True).astype(np.float64) >= lo)
     np.testing.assert_array_equal(_inside(lo, np.float64, up=True), lo)  # float64: the bound itself
+
+
+def test_a_bound_rounds_to_the_nearest_float32_on_the_inside_of_the_box():
+    """_inside is the float32 nearest the bound on the box's side, whichever way round-to-nearest
+    went: float32(0.7) lies below 0.7 (a lower bound goes one ulp up, an upper bound stays),
+    float32(0.1) above 0.1 (a lower bound stays, an upper bound goes one ulp down)."""
+    from tuning.space import _inside
+    b = np.array([0.7, 0.1])
+    f = b.astype(np.float32)
+    assert f[0] < b[0] and f[1] > b[1]
+    lo, hi = _inside(b, np.float32, up=True), _inside(b, np.float32, up=False)
+    assert lo.dtype == hi.dtype == np.float32
+    np.testing.assert_array_equal(lo, [np.nextafter(f[0], np.float32(1.0)), f[1]])
+    np.testing.assert_array_equal(hi, [f[0], np.nextafter(f[1], np.float32(0.0))])
+    assert np.all(lo.astype(np.float64) >= b) and np.all(hi.astype(np.float64) <= b)
+
+
+def test_a_per_joint_bound_is_checked_joint_by_joint():
+    """One joint's bad bound refuses the box though the other joint's is fine (k1 starts at
+    [80, 500]): a lower bound above that joint's start, lo = hi there (a box of no width),
+    a lower bound <= 0 there (log(lo / g0) would be NaN)."""
+    cfg = hj.default_config()
+    cases = [([[100.0, 10.0], 1000.0], "does not contain the starting gain [80.0, 500.0] (lo = [100.0, 10.0]"),
+             ([[80.0, 10.0], [80.0, 1000.0]], "need lo < hi (lo = [80.0, 10.0], hi = [80.0, 1000.0])"),
+             ([[-1.0, 10.0], 1000.0], "bounds must be finite and > 0 (lo = [-1.0, 10.0]"),
+             ([10.0, [1000.0, 400.0]], "does not contain the starting gain [80.0, 500.0]")]
+    for b, text in cases:
+        with pytest.raises(hj.ConfigError) as err:
+            make_space(cfg, "C1", keys=["k1"], bounds={"k1": b})
+        assert f"[bounds] k1 = {b!r}" in str(err.value) and text in str(err.value), str(err.value)

@@ -186,3 +186,27 @@ def test_a_reader_of_stdout_that_left_exits_tune_with_141(monkeypatch, tmp_path,
     with pytest.raises(SystemExit) as info:
         tcli.main(["-q", "--out", str(tmp_path / "o")])
     assert info.value.code == 141 and capsys.readouterr().err == ""
+
+
+def test_devices_reaches_the_host_setup_before_jax_starts(fake_tune, monkeypatch, tmp_path):
+    """--devices N is the host device count tune's batches are split over (the regenerate line
+    of a run passes the count it ran with); left out, one per core."""
+    from hydrojax import host
+    seen = []
+    monkeypatch.setattr(host, "configure_host", lambda devices=None, **kw: seen.append(devices) or {})
+    assert tcli.main(["--devices", "3", "-q", "--out", str(tmp_path / "o")]) == 0
+    assert tcli.main(["-q", "--out", str(tmp_path / "p")]) == 0
+    assert seen == [3, None]
+
+
+def test_resume_without_a_checkpoint_says_it_starts_from_the_beginning(fake_tune, tmp_path, capsys):
+    """--resume into a folder with no checkpoint.npz is a fresh start, and the log says so;
+    with a checkpoint there, nothing is said (training logs where it resumes)."""
+    out = tmp_path / "o"
+    assert tcli.main(["--resume", "-q", "--out", str(out)]) == 0
+    assert f"hydrojax tune: --resume: no checkpoint in {out}; starting from the beginning" in capsys.readouterr().err
+    out.mkdir()
+    (out / "checkpoint.npz").write_text("kept")
+    assert tcli.main(["--resume", "-q", "--out", str(out)]) == 0
+    assert "no checkpoint" not in capsys.readouterr().err
+    assert [c["resume"] for c in fake_tune] == [True, True]

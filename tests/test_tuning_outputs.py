@@ -407,3 +407,73 @@ def test_build_and_tune_take_what_simulate_takes_as_config_and_refuse_a_plain_di
     assert not (tmp_path / "out").exists()
     with pytest.raises(hj.ConfigError, match=r"unknown key \[gains\] k9"):
         build({"gains": {"k9": 1.0}}, tcfg)
+
+
+def test_the_files_carry_the_best_validation_gains_of_every_tuned_key(scripted, tmp_path, monkeypatch):
+    """Training that ends away from its best validation: the held-out sweep, tracking.npz,
+    summary.json and tuned_gains.toml hold the best-validation gains, every tuned key per joint
+    (C2 reads them back, C1's shared k3 is left as it was); tuned_config.toml is the base
+    scenario (its horizon, not the training one) with those gains; history.csv has one column
+    per joint of every per-joint quantity, each joint's own value."""
+    import csv
+    import dataclasses
+
+    from tuning import report as rp
+
+    s = scripted
+    last = {k: np.asarray(v) + 0.3 for k, v in s.theta0.items()}  # where training ended
+    hist = [dict(r, val_rms_e1_late=[r["val_score"], 10 * r["val_score"]],
+                 val_sat_fraction=[0.1, 0.2], train_rms_e1_late=[r["loss"], 3 * r["loss"]]) for r in s.res.history]
+    res = dataclasses.replace(s.res, theta=last, history=hist)
+    monkeypatch.setattr(tr, "train", lambda setup_, theta0_, **kw: res)
+    swept = {}
+    scripted_sweep = tr._stats_and_metrics
+
+    def sweep(ctx_, gainsets, *a):
+        swept.update(gainsets)
+        return scripted_sweep(ctx_, gainsets, *a)
+
+    monkeypatch.setattr(tr, "_stats_and_metrics", sweep)
+    out = tmp_path / "o"
+    summary = tr.tune(s.cfg, s.tcfg, out, progress=False)
+    space = s.ctx.problem.space
+    want = {k: np.asarray(v) for k, v in space.gains(s.best).items()}
+    assert "k3" in want and "k1" in want and np.shape(want["k1"]) == (2,)
+    for k in space.keys:
+        np.testing.assert_array_equal(swept["tuned (gradient)"][k], s.best[k], err_msg=k)
+        np.testing.assert_array_equal(summary["tuned_gains"][k], want[k], err_msg=k)
+    rec = np.load(out / "tracking.npz")  # the scripted trajectories' e1 is the gain set's theta k1[0]
+    np.testing.assert_array_equal(rec["tuned_e1"], np.full((3, 2), float(s.best["k1"][0])))
+    back = hj.load_config(out / "tuned_gains.toml")
+    for k, v in want.items():
+        np.testing.assert_array_equal(np.asarray(back.gains_for("C2")[k]), v, err_msg=k)
+    np.testing.assert_array_equal(back.gains_for("C1")["k3"], s.cfg.gains_for("C1")["k3"])
+    config = hj.load_config(out / "tuned_config.toml")
+    assert config.sim["duration"] == s.cfg.sim["duration"] != s.ctx.cfg.sim["duration"]
+    assert config.to_toml() == s.cfg.with_values({**rp.gains_table(s.cfg, "C2", want),
+                                                  "sim": {"controller": "C2"}}).to_toml()
+    with open(out / "history.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == len(hist)
+    for name in ("train_rms_e1_late", "val_rms_e1_late", "val_sat_fraction"):
+        assert [c for c in rows[0] if c.startswith(name)] == [f"{name}_1", f"{name}_2"]
+        for row, h in zip(rows, hist):
+            assert [float(row[f"{name}_{j}"]) for j in (1, 2)] == h[name], name
+
+
+def test_the_baselines_get_the_iterations_done_at_the_gradients_cost(scripted, tmp_path, monkeypatch):
+    """A run stopped early gives the baselines the budget it used, not its configured one:
+    2 of 3 iterations x batch 2 x cost_ratio 2.9 = 11.6 forward-equivalent trajectories, so
+    round(11.6 / 2) = 6 random candidates (not 5, a truncation) and round(11.6 / (4 x 2)) = 1 CEM
+    generation."""
+    import dataclasses
+
+    s = scripted
+    tcfg = load_tuning(overrides={**s.tcfg.to_dict(), "baseline": {**s.tcfg["baseline"], "cost_ratio": 2.9}})
+    monkeypatch.setattr(tr, "build", lambda cfg_, tcfg_, log=None: dataclasses.replace(s.ctx, tcfg=tcfg))
+    res = dataclasses.replace(s.res, iterations_done=2, stopped_early=True, history=s.res.history[:3])
+    monkeypatch.setattr(tr, "train", lambda setup_, theta0_, **kw: res)
+    summary = tr.tune(s.cfg, tcfg, tmp_path / "o", progress=False)
+    assert s.seen["random"][2] == 6 and s.seen["cem"][2] == 1
+    assert summary["budget"]["training_units"] == pytest.approx(11.6, rel=1e-15)
+    assert summary["budget"]["iterations"] == 2 and summary["stopped_early"] is True

@@ -395,3 +395,47 @@ def test_the_heldout_sweep_runs_in_the_evaluation_dtype():
     assert np.asarray(params_h.plant.beta).dtype == ratio.dtype == np.float64
     m = metrics["Table 2"]
     assert m["rms_e1_late"].dtype == m["sat_fraction"].dtype == m["max_abs_e1"].dtype == np.float32
+
+
+def test_the_start_up_window_is_the_whole_step_count_of_startup(monkeypatch):
+    """[tuning] startup = 0.3 s at dt = 1e-4 s is 3000 steps, though 0.3 / 1e-4 is
+    2999.9999999999995 in floating point: the objective's window starts at step 3000, not one
+    step early."""
+    from tuning import run as tr
+    seen = {}
+
+    def problem(cfg, controller, space, spec, **kw):
+        seen["spec"] = spec
+        raise Crash  # nothing past the objective is needed
+
+    monkeypatch.setattr(tr, "make_problem", problem)
+    assert 0.3 / 1e-4 < 3000
+    with pytest.raises(Crash):
+        tr.build(hj.default_config(), load_tuning(overrides={"tuning": {"duration": 0.5, "startup": 0.3}},
+                                                   preset="quick"))
+    assert (seen["spec"].n_startup, seen["spec"].n_steps) == (3000, 5000)
+
+
+def test_a_problem_on_another_horizon_averages_its_terms_over_that_horizon():
+    """horizon_problem (the validation and held-out horizons): the objective's time averages are
+    over the new horizon's own steps and window (a fixed [objective] ref_scale compares them
+    with a mean square error), so an error of 1 rad at every step of the window gives a
+    tracking term of 1, whatever the training horizon."""
+    import jax.numpy as jnp
+
+    from tuning import objective as ob
+    from tuning.problem import make_problem
+    from tuning.run import horizon_problem
+    from tuning.space import make_space
+    cfg = hj.default_config().with_sim(duration=0.03)
+    spec = ob.ObjectiveSpec(n_steps=cfg.n_steps, n_startup=100, joint_weights=(1.0, 1.0))
+    prob = make_problem(cfg, "C1", make_space(cfg, "C1", ["k1"]), spec)
+    assert horizon_problem(prob, 0.03) is prob
+    for duration, steps in ((0.06, 600), (0.02, 200)):
+        other = horizon_problem(prob, duration)
+        assert (other.cfg.n_steps, other.spec.n_steps, other.spec.n_startup) == (steps, steps, 100)
+        win = steps - 100
+        acc = ob.init_acc(2, jnp.float64)._replace(track=jnp.full(2, float(win)), sat=jnp.full(2, float(steps)))
+        raw = ob.raw_terms(other.spec, acc)
+        np.testing.assert_allclose(raw["track"], 1.0, rtol=1e-15)
+        np.testing.assert_allclose(raw["sat"], 1.0, rtol=1e-15)
