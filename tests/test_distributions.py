@@ -355,3 +355,172 @@ def test_every_law_of_a_positive_key_is_checked_against_the_dtypes_smallest_norm
         dd.load_distribution(scaled, CFG.with_sim(dtype="float32"))
     dd.load_distribution({"plant": {"Ctl": {"law": "uniform", "lo": 0.0, "hi": 1e-40}}},
                          CFG.with_sim(dtype="float32"))  # >= 0 keys may be 0
+
+
+# --- key derivation, truncations, per-element checks and names (pinned by a mutation audit)
+def test_draws_follow_the_documented_key_derivation():
+    """Realization i of seed s: fold_in(PRNGKey(s), i) split in two, the first half the parameter
+    key; key ``<section>.<key>`` draws from fold_in(that, crc32(name) & 0x7FFFFFFF) and element e
+    from fold_in(that, e).  Pinned here: stored sweeps regenerate their realizations from it."""
+    import zlib
+
+    import jax
+    d = _dist({"plant": {"beta": {"law": "scale", "lo": 0.7, "hi": 1.3}},
+               "scenario": {"fd_phase": {"law": "uniform", "lo": 0.0, "hi": 2 * math.pi}}})
+    idx = np.array([0, 5, 1000])
+    x = dd.draw(d, CFG, 7, idx)
+
+    def u(i, name, e):
+        pk = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(7), i))[0]
+        k = jax.random.fold_in(pk, zlib.crc32(name.encode()) & 0x7FFFFFFF)
+        return float(jax.random.uniform(jax.random.fold_in(k, e), (), np.float64))
+
+    for r, i in enumerate(idx):  # to rounding (XLA may contract lo + (hi - lo) * u)
+        np.testing.assert_allclose(x["beta"][r], 1.26e9 * (0.7 + (1.3 - 0.7) * u(int(i), "plant.beta", 0)),
+                                   rtol=1e-14)
+        for e in (0, 1):
+            np.testing.assert_allclose(x["fd_phase"][r, e], 2 * math.pi * u(int(i), "scenario.fd_phase", e),
+                                       rtol=1e-14)
+
+
+def test_a_normal_with_zero_std_draws_its_mean():
+    d = _dist({"scenario": {"fd_phase": {"law": "normal", "mean": 0.5, "std": 0.0}}})
+    x = dd.draw(d, CFG, 0, np.arange(5))["fd_phase"]
+    assert x.shape == (5, 2) and (x == 0.5).all()
+
+
+def test_normal_truncation_bounds_are_checked_at_their_edges():
+    """min == max is refused; a mean on min or max (a half-normal) is accepted and drawn so."""
+    with pytest.raises(ConfigError, match=r"\[plant.beta\] normal: min = 1\.2e\+09 must be < max = 1\.2e\+09"):
+        _dist(_law(law="normal", mean=1.2e9, std=1e8, min=1.2e9, max=1.2e9))
+    d = _dist({"plant": {"Fc": {"law": "normal", "mean": 4.0, "std": 2.0, "min": 4.0, "max": 9.0}},
+               "scenario": {"fd_phase": {"law": "normal", "mean": 1.0, "std": 0.5, "min": -1.0, "max": 1.0}}})
+    x = dd.draw(d, CFG, 1, np.arange(4000))
+    assert x["Fc"].min() >= 4.0 and x["Fc"].max() <= 9.0 and x["fd_phase"].max() <= 1.0
+    phi = lambda z: math.exp(-z * z / 2) / math.sqrt(2 * math.pi)  # noqa: E731
+    Phi = lambda z: 0.5 * (1 + math.erf(z / math.sqrt(2)))  # noqa: E731
+    m = 4 + 2 * (phi(0.0) - phi(2.5)) / (Phi(2.5) - Phi(0.0))
+    assert abs(x["Fc"].mean() - m) < 0.05
+
+
+@pytest.mark.parametrize("lo, hi", [(0.05, -0.05), (0.05, 0.05)])
+def test_an_offset_needs_lo_below_hi(lo, hi):
+    with pytest.raises(ConfigError, match=rf"\[scenario.q0\] offset: lo = {lo:g} must be < hi = {hi:g}"):
+        _dist({"scenario": {"q0": {"law": "offset", "lo": lo, "hi": hi}}})
+
+
+def test_each_element_is_range_checked_against_its_own_config_value():
+    cfg = CFG.with_values({"plant": {"Bv": [30.0, 1.0]}})
+    with pytest.raises(ConfigError, match=r"\[plant.Bv\] \[element 1\] offset can draw -4 but Bv must be >= 0"):
+        dd.load_distribution({"plant": {"Bv": {"law": "offset", "lo": -5.0, "hi": 5.0}}}, cfg)
+    dd.load_distribution({"plant": {"Bv": {"law": "offset", "lo": -5.0, "hi": 5.0}}},
+                         CFG.with_values({"plant": {"Bv": [30.0, 6.0]}}))
+
+
+def test_drawn_arrays_are_writable_copies():
+    x = dd.draw(_dist({"plant": {"JL": {"law": "uniform", "lo": 5.0, "hi": 25.0}}}), CFG, 0, np.arange(3))
+    assert x["JL"].flags.writeable
+    x["JL"][0] = 0.0
+    assert x["JL"][0] == 0.0
+
+
+def test_fixed_length_keys_keep_their_length_whatever_the_arm():
+    """Fe_coef (6), Qe1_coef (3) and Qd_amp (2) are not per-joint: their length is theirs, on the
+    2-DOF arm and on the 1-DOF one (where fd_amp has one element)."""
+    d = _dist({"scenario": {"Fe_coef": {"law": "scale", "lo": 0.5, "hi": [1.5] * 6},
+                            "Qe1_coef": {"law": "offset", "lo": -1e-7, "hi": 1e-7}}})
+    assert d.entry("Fe_coef").shape == (6,) and len(d.entry("Fe_coef").laws) == 6
+    x = dd.draw(d, CFG, 0, np.arange(200))
+    assert x["Fe_coef"].shape == (200, 6) and x["Qe1_coef"].shape == (200, 3)
+    r = x["Fe_coef"] / np.asarray(CFG.scenario["Fe_coef"])
+    assert r.min() >= 0.5 and r.max() <= 1.5 and np.ptp(r, axis=0).min() > 0.8
+    cfg1 = hj.default_config("one_link")
+    d1 = dd.load_distribution({"scenario": {"Qd_amp": {"law": "scale", "lo": [0.5, 0.6], "hi": 1.5},
+                                            "fd_amp": {"law": "scale", "lo": 0.5, "hi": 1.5}}}, cfg1)
+    assert d1.entry("Qd_amp").shape == (2,) and d1.entry("fd_amp").shape == (1,)
+    x1 = dd.draw(d1, cfg1, 0, np.arange(4))
+    assert x1["Qd_amp"].shape == (4, 2) and x1["fd_amp"].shape == (4, 1)
+
+
+def test_per_element_truncation_bounds_and_one_sided_truncations():
+    """max (and min) given per joint truncate each joint by its own bound; a normal truncated on one
+    side only keeps that side through distribution.toml and draws on that side."""
+    d = _dist({"plant": {"Fc": {"law": "normal", "mean": [5.0, 2.0], "std": 1.0, "min": 0.0, "max": [9.0, 2.5]}},
+               "scenario": {"fd_phase": {"law": "normal", "mean": 0.0, "std": 1.0, "max": 0.5},
+                            "fd_amp": {"law": "normal", "mean": 200.0, "std": 10.0, "min": 190.0}}})
+    assert [law.hi for law in d.entry("Fc").laws] == [9.0, 2.5]
+    x = dd.draw(d, CFG, 2, np.arange(2000))
+    assert x["Fc"][:, 1].max() <= 2.5 and x["Fc"][:, 0].max() > 2.5
+    assert x["fd_phase"].max() <= 0.5 and x["fd_phase"].min() < -1.0
+    assert x["fd_amp"].min() >= 190.0 and x["fd_amp"].max() > 210.0
+    again = _dist(tomllib.loads(d.to_toml()))
+    assert again.entries == d.entries and again.digest() == d.digest()
+    law = again.entry("fd_phase").laws[0]
+    assert (law.lo, law.hi) == (-math.inf, 0.5)
+    assert again.entry("fd_amp").laws[0].lo == 190.0
+
+
+def test_one_law_for_every_element_is_written_once():
+    """distribution.toml (and the digest a stored sweep resumes by) writes a key with one law for
+    all its elements as that law, not as per_joint."""
+    d = dd.load_distribution("robustness", CFG)
+    assert d.to_dict()["plant"]["Bv"] == {"law": "scale", "lo": 0.5, "hi": 2.0}
+    assert d.to_dict()["scenario"]["q0"] == {"law": "offset", "lo": -0.05, "hi": 0.05}
+    assert "per_joint" not in d.to_toml()
+
+
+def test_common_noise_is_one_sequence_in_every_block():
+    common = _dist({"noise": {"common": True}})
+    a = dd.noise_keys(common, 3, np.arange(4))
+    b = dd.noise_keys(common, 3, np.arange(256, 260))
+    assert (a == a[0]).all() and np.array_equal(a, b)
+    assert np.array_equal(a[0], dd.noise_keys(_dist({}), 3, np.arange(1))[0])
+
+
+def test_two_distributions_with_the_same_keys_draw_their_own_laws():
+    a = dd.draw(_dist({"plant": {"JL": {"law": "uniform", "lo": 5.0, "hi": 6.0}}}), CFG, 0, np.arange(50))["JL"]
+    b = dd.draw(_dist({"plant": {"JL": {"law": "uniform", "lo": 20.0, "hi": 21.0}}}), CFG, 0, np.arange(50))["JL"]
+    assert a.max() <= 6.0 and b.min() >= 20.0
+    np.testing.assert_allclose(b - a, 15.0, rtol=0, atol=1e-12)
+
+
+def test_a_law_that_can_draw_a_huge_negative_value_is_refused():
+    """The dtype's largest number bounds both ends: lo = -1e39 is beyond float32 as much as hi = 1e39."""
+    f32 = CFG.with_sim(dtype="float32")
+    with pytest.raises(ConfigError, match=r"\[scenario.fd_amp\] .*uniform can draw -1e\+39, beyond the largest "
+                                          r"float32 number"):
+        dd.load_distribution({"scenario": {"fd_amp": {"law": "uniform", "lo": -1e39, "hi": 0.0}}}, f32)
+    with pytest.raises(ConfigError, match=r"\[scenario.fd_amp\] .*scale can draw -2e\+39, beyond the largest"):
+        dd.load_distribution({"scenario": {"fd_amp": {"law": "scale", "lo": -1e37, "hi": 1.0}}}, f32)
+    dd.load_distribution({"scenario": {"fd_amp": {"law": "uniform", "lo": -1e38, "hi": 0.0}}}, f32)
+
+
+@pytest.mark.parametrize("sec", ["sim", "C1", "C3"])
+def test_controller_and_sim_tables_cannot_be_perturbed(sec):
+    with pytest.raises(ConfigError, match=rf"\[{sec}\] cannot be perturbed"):
+        _dist({sec: {"dt": {"law": "scale", "lo": 0.5, "hi": 2}}})
+
+
+def test_a_file_without_a_name_is_named_after_the_file(tmp_path):
+    p = tmp_path / "wide_payload.toml"
+    p.write_text('[plant.JL]\nlaw = "uniform"\nlo = 5.0\nhi = 45.0\n')
+    d = dd.load_distribution(p, CFG)
+    assert d.name == "wide_payload" and d.to_dict()["distribution"]["name"] == "wide_payload"
+
+
+def test_per_joint_laws_draw_independently_unless_common():
+    pj = [{"law": "scale", "lo": 0.5, "hi": 2.0}] * 2
+    d = _dist({"plant": {"Bv": {"per_joint": pj}}})
+    assert not d.entry("Bv").common
+    r = dd.draw(d, CFG, 0, np.arange(200))["Bv"] / np.array([30.0, 10.0])
+    assert not np.any(r[:, 0] == r[:, 1]) and abs(np.corrcoef(r.T)[0, 1]) < 0.2
+    c = dd.draw(_dist({"plant": {"Bv": {"per_joint": pj, "common": True}}}), CFG, 0, np.arange(200))["Bv"]
+    np.testing.assert_allclose(c[:, 0] / 30.0, c[:, 1] / 10.0, rtol=1e-15)
+
+
+@pytest.mark.parametrize("lo, needle", [([0.5, "x"], r"\[plant.Bv\] lo\[1\] = 'x': expected a number"),
+                                        ([math.inf, 0.5], r"\[plant.Bv\] lo\[0\] = inf: must be finite"),
+                                        ([0.5, True], r"\[plant.Bv\] lo\[1\] = True: expected a number")])
+def test_a_bad_per_element_value_is_named_by_its_index(lo, needle):
+    with pytest.raises(ConfigError, match=needle):
+        _dist({"plant": {"Bv": {"law": "scale", "lo": lo, "hi": 2.0}}})

@@ -154,3 +154,80 @@ def test_a_failed_distributed_start_is_one_clean_error(monkeypatch):
     assert seen[-1] == dict(shutdown_timeout_seconds=5)
     monkeypatch.undo()
     assert jax.config.jax_cpu_collectives_implementation == before
+
+
+# --- coordinator, counts, numerics names and failed starts (pinned by a mutation audit)
+def test_coordinator_port_bounds_and_host_are_checked_exactly():
+    """PORT 65535 is the largest accepted (65536 refused); a blank HOST is refused."""
+    from hydrojax import ConfigError
+    assert host.distributed_options(coordinator="h:65535", num_processes=1, process_id=0)["coordinator_address"] \
+        == "h:65535"
+    assert host.distributed_options(coordinator="h:1", num_processes=1, process_id=0)["coordinator_address"] == "h:1"
+    for bad in ("h:65536", " :8476", "h:", "h:84x6"):
+        with pytest.raises(ConfigError, match=r"--coordinator .*expected HOST:PORT"):
+            host.distributed_options(coordinator=bad, num_processes=1, process_id=0)
+
+
+@pytest.mark.parametrize("kw", [dict(num_processes=True), dict(process_id=False), dict(num_processes=2.0),
+                                dict(distributed=True, process_id=True)])
+def test_several_hosts_counts_must_be_whole_numbers_not_booleans(kw):
+    from hydrojax import ConfigError
+    with pytest.raises(ConfigError, match=r"expected a whole number"):
+        host.distributed_options(**{"coordinator": "h:1", **kw})
+
+
+def test_numerics_reads_the_max_isa_as_xla_does_case_insensitively(monkeypatch):
+    """XLA upper-cases --xla_cpu_max_isa (CpuFeatureFromString): 'avx' turns FMA off too."""
+    import jax
+    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
+    for flags, expect in (("--xla_cpu_max_isa=avx", "cpu-no-fma"), ("--xla_cpu_max_isa=sse4_2", "cpu-no-fma"),
+                          ("--xla_cpu_max_isa=avx2", "cpu-fma")):
+        monkeypatch.setenv("XLA_FLAGS", flags)
+        assert host.numerics() == expect, flags
+
+
+def test_fma_allowed_names():
+    assert host.fma_allowed("cpu-fma") and host.fma_allowed("cpu-fma-no-ynn")
+    assert not host.fma_allowed("cpu-no-fma") and not host.fma_allowed("cpu-no-fma-no-ynn")
+    assert not host.fma_allowed(None) and not host.fma_allowed("gpu")
+
+
+def test_a_failed_distributed_start_hints_at_the_options_unless_a_coordinator_was_given(monkeypatch):
+    """The hint is there whenever no coordinator was given (settings passed but not its address),
+    and a very long message from JAX is cut to 400 characters."""
+    import jax
+
+    def fail(**kw):
+        raise RuntimeError("x" * 1000)
+
+    monkeypatch.setattr(jax.distributed, "initialize", fail)
+    monkeypatch.setattr(jax.config, "update", lambda name, value: None)
+    with pytest.raises(host.DistributedError) as err:
+        host.start_distributed(dict(num_processes=2, process_id=1))
+    msg = str(err.value)
+    assert msg.startswith("jax.distributed.initialize(num_processes=2, process_id=1) failed: ")
+    assert ": " + "x" * 400 + " ...; off a SLURM cluster or TPU pod give --coordinator HOST:PORT" in msg
+    assert "x" * 401 not in msg
+    with pytest.raises(host.DistributedError) as err:
+        host.start_distributed(dict(coordinator_address="h:1", num_processes=2, process_id=1))
+    assert str(err.value).endswith("x" * 400 + " ...")
+
+
+@pytest.mark.parametrize("text", ["abc", "1.5", "", "two"])
+def test_device_count_refuses_text_that_is_not_a_number(text):
+    import argparse
+    with pytest.raises(argparse.ArgumentTypeError, match="whole number >= 1"):
+        host.device_count(text)
+
+
+def test_an_unknown_backend_state_counts_as_started_once_jax_is_imported(monkeypatch):
+    """Should jax move its private xla_bridge, configure_host assumes the worst (the backend may
+    have started: flags would be ignored) rather than reporting flags as applied."""
+    import sys
+
+    import jax._src
+    monkeypatch.delattr(jax._src, "xla_bridge")
+    monkeypatch.setitem(sys.modules, "jax._src.xla_bridge", None)  # the import now fails
+    assert host._backend_started() is True
+    monkeypatch.setenv("XLA_FLAGS", "")
+    assert host.configure_host() == {"xla_flags": "", "applied": False}
