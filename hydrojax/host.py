@@ -8,17 +8,31 @@ fusions off (slower on the networks' small batched reductions).  Flags only
 act before the backend starts, so ``configure_host()`` is the first thing
 ``hydrojax sweep`` and ``hydrojax tune`` call; ``numerics()`` names what it
 chose, for the digest that decides whether stored sweep blocks can be resumed.
+
+The FMA switch is x86's only: XLA's ``--xla_cpu_max_isa`` names x86 instruction
+sets, and on other CPUs (ARM: Apple silicon, Graviton) fused multiply-add is
+part of the base instruction set, so no flag keeps LLVM from contracting.
+There ``configure_host()`` leaves the cap out and ``numerics()`` says
+``cpu-fma``: a sweep's bits then hold for its own block size and device count
+(which the resume digest records), as on GPUs.
 """
 from __future__ import annotations
 
 import os
+import platform
 import sys
 from typing import Optional
 
 __all__ = ["configure_host", "device_count", "numerics", "fma_allowed", "shape_independent", "xla_knows",
-           "NO_FMA_ISA", "distributed_options", "start_distributed", "DistributedError"]
+           "NO_FMA_ISA", "fma_switchable", "distributed_options", "start_distributed", "DistributedError"]
 
 NO_FMA_ISA = "AVX"  # the widest x86 instruction set without FMA
+_X86 = ("x86_64", "amd64", "x86", "i386", "i686")
+
+
+def fma_switchable() -> bool:
+    """Whether this CPU's FMA contraction can be switched off (an x86 host: see the module docstring)."""
+    return platform.machine().lower() in _X86
 
 
 def _backend_started() -> bool:
@@ -74,8 +88,8 @@ def configure_host(devices: Optional[int] = None, allow_fma: bool = False) -> di
     """Set ``XLA_FLAGS`` for sweeps before JAX starts its backend.
 
     Adds ``--xla_force_host_platform_device_count`` (``devices``, default
-    ``os.cpu_count()``), unless ``allow_fma`` ``--xla_cpu_max_isa=AVX`` (see
-    the module docstring), and ``--xla_cpu_experimental_ynn_fusion_type=``
+    ``os.cpu_count()``), unless ``allow_fma`` ``--xla_cpu_max_isa=AVX`` on an
+    x86 host (elsewhere there is no such switch: see the module docstring), and ``--xla_cpu_experimental_ynn_fusion_type=``
     (an empty list: no YNNPACK fusions) where the installed XLA has that flag,
     each only when ``XLA_FLAGS`` does not already set it.  XLA:CPU hands the
     networks' small batched reductions (x^T V under vmap, (B, 7, 13) -> (B, 13))
@@ -94,7 +108,7 @@ def configure_host(devices: Optional[int] = None, allow_fma: bool = False) -> di
     add = []
     if "xla_force_host_platform_device_count" not in flags:
         add.append(f"--xla_force_host_platform_device_count={int(devices or os.cpu_count() or 1)}")
-    if not allow_fma and "xla_cpu_max_isa" not in flags:
+    if not allow_fma and "xla_cpu_max_isa" not in flags and fma_switchable():
         add.append(f"--xla_cpu_max_isa={NO_FMA_ISA}")
     if _YNN_FLAG not in flags and xla_knows(_YNN_FLAG):
         add.append(f"--{_YNN_FLAG}=")
@@ -196,7 +210,8 @@ def numerics() -> str:
     flags = os.environ.get("XLA_FLAGS", "")
     isa = re.findall(r"--xla_cpu_max_isa=(\S+)", flags)
     ynn = re.findall(r"--xla_cpu_experimental_ynn_fusion_type=(\S*)", flags)
-    base = "cpu-no-fma" if isa and isa[-1].upper() in ("SSE4_2", "AVX") else "cpu-fma"
+    off = fma_switchable() and isa and isa[-1].upper() in ("SSE4_2", "AVX")  # an x86 cap below FMA
+    base = "cpu-no-fma" if off else "cpu-fma"
     # YNNPACK's reductions may add in another order than XLA's loops.
     return base + ("-no-ynn" if ynn and not ynn[-1] else "")
 

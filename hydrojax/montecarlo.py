@@ -32,15 +32,16 @@ failure of each controller), re-simulated after the sweep.
 Reproducibility.  Realization ``i`` depends only on (seed, i): its draws and
 its noise key come from ``fold_in(PRNGKey(seed), i)``.  Its metrics are
 bitwise the same for any block size and any number of devices: the last
-block is padded with the realizations after ``n`` (then dropped), and on CPU
-the sweep caps XLA's instruction set at AVX (``--xla_cpu_max_isa=AVX``),
+block is padded with the realizations after ``n`` (then dropped), and on an
+x86 CPU the sweep caps XLA's instruction set at AVX (``--xla_cpu_max_isa=AVX``),
 because XLA:CPU always allows fused multiply-add contraction and LLVM
 contracts differently for different batch shapes, which would change the
 last bits of a realization with the block size.  ``configure_host()`` (which
 the CLI calls first) sets this, with one host device per core, before JAX
 starts its backend; ``allow_fma=True`` (``--allow-fma``) trades that
-guarantee for the wider vectors.  That guarantee is XLA:CPU's only: XLA:GPU
-has no such switch, so on GPUs (and under ``allow_fma``) the bits hold for
+guarantee for the wider vectors.  That guarantee is XLA:CPU's on x86 only:
+XLA:GPU has no such switch, nor has an ARM CPU (fused multiply-add is in its
+base instruction set), so there (and under ``allow_fma``) the bits hold for
 the same block size and device count, which the resume digest then records.
 
 Failures.  A realization that goes non-finite, leaves [Pr, Ps], runs out of

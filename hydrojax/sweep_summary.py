@@ -566,7 +566,8 @@ def regenerate_command(res: SweepResult, trace_every: Optional[int] = None, bloc
     """The command that recomputes this sweep's files from its own config.toml and
     distribution.toml, bit for bit: the traces' decimation (``--trace-every``,
     ``--no-traces``) too.  The block size and device count change no bit under the
-    sweep's numerics on CPU; with FMA contraction allowed (``--allow-fma``) or on GPUs
+    sweep's numerics on an x86 CPU; with FMA contraction allowed (``--allow-fma``; on an
+    ARM CPU always, where the command then names it though it changes nothing) or on GPUs
     they do, and the command names them (``block``; on CPU the device count of
     ``res.timing`` as ``--devices``, which sets host devices only: GPUs are chosen
     outside, e.g. ``CUDA_VISIBLE_DEVICES``, and summary.md names their count)."""

@@ -6,6 +6,14 @@ import pytest
 from hydrojax import host
 
 
+@pytest.fixture(autouse=True)
+def x86(monkeypatch):
+    """These tests pin the x86 host's setup (the FMA cap), whatever machine runs them; the ARM
+    host's is tested by name below."""
+    import platform
+    monkeypatch.setattr(platform, "machine", lambda: "x86_64")
+
+
 def test_configure_host_does_not_touch_a_started_backend(monkeypatch):
     import jax
     jax.devices()
@@ -69,6 +77,27 @@ def test_numerics_of_another_platform_is_its_name(monkeypatch):
     # ... and, as FMA contraction on CPU, does not free the bits from the batch shape
     assert not host.shape_independent("gpu") and not host.shape_independent("cpu-fma-no-ynn")
     assert host.shape_independent("cpu-no-fma-no-ynn") and host.shape_independent(None)
+
+
+@pytest.mark.parametrize("machine, switchable", [("x86_64", True), ("AMD64", True), ("i686", True),
+                                                 ("arm64", False), ("aarch64", False), ("ppc64le", False)])
+def test_fma_can_be_switched_off_on_x86_only(monkeypatch, machine, switchable):
+    """Off x86 (ARM: Apple silicon, Graviton) XLA's ISA cap names no instruction set of the host
+    and fused multiply-add is in the base set: configure_host leaves the cap out, numerics()
+    says cpu-fma (so the resume digest records the device count) whatever XLA_FLAGS says."""
+    import platform
+
+    import jax
+    monkeypatch.setattr(platform, "machine", lambda: machine)
+    monkeypatch.setattr(host, "_backend_started", lambda: False)
+    monkeypatch.setattr(host, "xla_knows", lambda flag: False)
+    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
+    assert host.fma_switchable() is switchable
+    monkeypatch.setenv("XLA_FLAGS", "")
+    flags = host.configure_host(devices=2)["xla_flags"].split()
+    assert flags == ["--xla_force_host_platform_device_count=2"] + (["--xla_cpu_max_isa=AVX"] if switchable else [])
+    assert host.numerics() == ("cpu-no-fma" if switchable else "cpu-fma")
+    assert host.shape_independent(host.numerics()) is switchable
 
 
 @pytest.mark.parametrize("bad", [0, -1, 1.5, True])

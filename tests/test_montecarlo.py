@@ -17,7 +17,7 @@ from types import SimpleNamespace as NS
 import numpy as np
 import pytest
 
-from hydrojax import ConfigError, montecarlo as mc
+from hydrojax import ConfigError, host, montecarlo as mc
 
 N, DURATION, PINNED, OVER = 10, 0.02, 3, 7
 OVER_CENTRE = "link over centre (actuator moment arm H(q) <= 0)"  # the core's FAIL_REASONS[5]
@@ -163,11 +163,19 @@ def _assert_same_arrays(a, b, rows=None):
         assert x.dtype == y.dtype and np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), k
 
 
+# The bits of a realization are independent of the batch shape where FMA contraction is off:
+# an x86 host (hydrojax.host); elsewhere a sweep promises them for its own shape only.
+shape_independent_host = pytest.mark.skipif(not host.fma_switchable(), reason="FMA contraction cannot be "
+                                            "switched off on this CPU: bits hold for one batch shape only")
+
+
+@shape_independent_host
 def test_bitwise_across_block_sizes(runs):
     root, _ = runs
     _assert_same_arrays(_npz(root / "b4" / "realizations.npz"), _npz(root / "b8" / "realizations.npz"))
 
 
+@shape_independent_host
 def test_bitwise_across_device_counts(runs):
     root, _ = runs
     one, two = _npz(root / "one_b4" / "realizations.npz"), _npz(root / "b4" / "realizations.npz")
@@ -417,6 +425,7 @@ def test_cli_outputs(runs):
     assert tr["C1_index"][list(tr["C1_role"]).index("worst")] == np.argmax(score)
 
 
+@shape_independent_host
 def test_regenerated_sweep_is_bitwise_identical(runs):
     """The command sweep.json and summary.md record, run in the sweep's folder (with
     another block size), writes the same realizations, traces and figures bit for bit."""
@@ -444,6 +453,7 @@ def test_a_sweep_run_again_without_traces_and_plots_leaves_none_of_the_earlier_o
     assert mc.load_sweep(root / "rerun").traces in (None, {})
 
 
+@shape_independent_host
 def test_resimulate_reproduces_realizations_bitwise(runs):
     _, info = runs
     assert info["one"]["resim_equal"]
@@ -591,8 +601,7 @@ def test_load_sweep_restores_the_pins_and_resimulate_refuses_indices_outside(tmp
             mc.resimulate(back, "C1", [0], record_every=every)
     # the numerics the sweep ran under come back with it; a process under others is told that a
     # re-simulation agrees to rounding only
-    from hydrojax import host
-    assert back.numerics == manifest["numerics"] == "cpu-no-fma"
+    assert back.numerics == manifest["numerics"] == ("cpu-no-fma" if host.fma_switchable() else "cpu-fma")
     note = mc._numerics_note(dataclasses.replace(back, numerics="cpu-elsewhere"))
     assert "'cpu-elsewhere'" in note and repr(host.numerics()) in note
     assert "configure_host()" in note and "to rounding" in note
