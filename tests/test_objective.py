@@ -130,3 +130,64 @@ def test_saturation_penalty_counts_only_the_excess_beyond_an_asymmetric_range():
         acc = fn(params, jnp.int32(k), None, NS(plant=NS(q=jnp.zeros(2))), aux, acc)
     over = np.maximum(tau - 10.0, 0) + np.maximum(-4.0 - tau, 0)  # 2 below, 2 above, 6 below
     np.testing.assert_allclose(ob.raw_terms(spec, acc)["sat"], (np.sqrt(1 + over ** 2) - 1).sum(0) / 4, rtol=1e-14)
+
+
+def test_effort_and_chatter_normalize_by_the_half_range_of_an_asymmetric_range():
+    """u_half = (u_hi - u_lo) / 2: 7 V for [-4, 10] (not u_hi, which a symmetric range hides)."""
+    N, k0 = 5, 1
+    spec = ob.ObjectiveSpec(n_steps=N, n_startup=k0)
+    fn = ob.make_extra_fn(spec)
+    params = NS(gains=NS(u_hi=jnp.asarray([10.0, 10.0]), u_lo=jnp.asarray([-4.0, -4.0])))
+    usat = np.array([[1.0, -2.0], [7.0, -4.0], [3.5, 0.0], [-4.0, 10.0], [0.0, 7.0]])
+    acc = ob.init_acc(2, jnp.float64)
+    for k in range(N):
+        aux = {"cmd": NS(q=jnp.zeros(2)), "tau": jnp.asarray(usat[k]), "usat": jnp.asarray(usat[k])}
+        acc = fn(params, jnp.int32(k), None, NS(plant=NS(q=jnp.zeros(2))), aux, acc)
+    raw = ob.raw_terms(spec, acc)
+    un = usat / 7.0
+    np.testing.assert_allclose(raw["effort"], (un[k0:] ** 2).sum(0) / (N - k0), rtol=1e-14)
+    np.testing.assert_allclose(raw["chatter"], (np.diff(un, axis=0)[k0:] ** 2).sum(0) / (N - k0 - 1), rtol=1e-14)
+
+
+def test_lost_threshold_is_strict_and_zero_turns_it_off():
+    z = jnp.zeros(2)
+    acc = ob.Acc(track=z, sat=z, effort=z, chatter=z, prev_u=z, emax=jnp.asarray([0.5, 1.0]))
+    spec = ob.ObjectiveSpec(n_steps=11, n_startup=1, lost_threshold=1.0)
+    assert not bool(ob.is_lost(spec, acc))  # |e1| = threshold is not beyond it
+    assert bool(ob.is_lost(spec, acc._replace(emax=jnp.asarray([0.5, 1.0 + 1e-12]))))
+    off = ob.ObjectiveSpec(n_steps=11, n_startup=1, lost_threshold=0.0)
+    assert not bool(ob.is_lost(off, acc._replace(emax=jnp.asarray([50.0, 1e3]))))
+    refs = ob.unit_refs(2)
+    loss, _, excluded = ob.realization_loss(off, refs, acc._replace(emax=jnp.asarray([50.0, 1e3])), jnp.asarray(False))
+    assert not bool(excluded) and float(loss) == 0.0
+
+
+def test_mean_weights_are_uniform_over_the_usable_and_no_usable_gives_zeros():
+    losses = jnp.asarray([1.0, 50.0, 3.0, 2.0])
+    ok = jnp.asarray([True, False, True, True])
+    mean = ob.ObjectiveSpec(n_steps=10, n_startup=0)
+    np.testing.assert_array_equal(ob.aggregate_weights(mean, losses, ok), [1 / 3, 0.0, 1 / 3, 1 / 3])
+    none = jnp.zeros(4, bool)
+    for spec in (mean, ob.ObjectiveSpec(n_steps=10, n_startup=0, aggregate="cvar", alpha=0.5)):
+        w = np.asarray(ob.aggregate_weights(spec, losses, none))
+        np.testing.assert_array_equal(w, np.zeros(4))  # weights 0, not NaN: the update is skipped
+
+
+def test_objective_spec_refuses_a_window_of_one_step_and_alpha_zero_and_keeps_its_defaults():
+    ob.ObjectiveSpec(n_steps=10, n_startup=8)  # 2 steps left: the chatter term has one difference
+    with pytest.raises(ValueError, match="startup window of 9 steps must leave at least 2 of the 10 steps"):
+        ob.ObjectiveSpec(n_steps=10, n_startup=9)
+    with pytest.raises(ValueError, match=r"alpha = 0.0: must be in \(0, 1\]"):
+        ob.ObjectiveSpec(n_steps=10, n_startup=0, aggregate="cvar", alpha=0.0)
+    s = ob.ObjectiveSpec(n_steps=10, n_startup=0)
+    assert (s.joint_weights, s.lambda_sat, s.lambda_effort, s.lambda_chatter, s.sat_scale, s.fail_penalty,
+            s.aggregate, s.alpha, s.lost_threshold, s.transform) == ((1.0, 1.0), 1.0, 0.0, 0.0, 1.0, 10.0, "mean",
+                                                                      0.25, 1.0, "none")
+
+
+def test_unit_refs_are_ones_in_the_given_dtype():
+    r = ob.unit_refs(3, jnp.float32)
+    for leaf in r:
+        assert leaf.dtype == jnp.float32
+        np.testing.assert_array_equal(leaf, 1.0)
+    assert r.track.shape == (3,) and r.sat.shape == ()

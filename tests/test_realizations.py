@@ -3,6 +3,7 @@ only, and the within-capacity screening.
 """
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -37,6 +38,11 @@ def test_within_capacity_screens_realizations_by_seed_and_index_only():
     np.testing.assert_array_equal(within_capacity("robustness", cfg, 3, 5, thr, 1.0, 6.0, chunk=7), idx[:5])
     with pytest.raises(hj.ConfigError, match=r"\[tuning\] max_capacity_ratio = 1e-06"):
         within_capacity("robustness", cfg, 3, 2, 1e-6, 1.0, 6.0, chunk=16)
+    # a realization exactly at the ratio passes ("no more than max_ratio")
+    at = float(np.sort(r[:16])[8])  # 9 of the first 16 pass, one of them exactly at the ratio
+    got = within_capacity("robustness", cfg, 3, 9, at, 1.0, 6.0, chunk=16)
+    np.testing.assert_array_equal(got, np.flatnonzero(r[:16] <= at))
+    assert np.flatnonzero(r == at)[0] in got
 
 
 def test_capacity_strata_takes_each_stratum_in_order_weighted_by_its_share():
@@ -75,3 +81,96 @@ def test_a_packaged_distribution_that_refuses_the_config_is_not_swapped_for_the_
         resolve("robustness", cfg)
     assert resolve("robustness", hj.default_config())[0] == "hydrojax.distributions"
     assert resolve("nominal", cfg)[0] == "tuning fallback"  # a name it does not ship still falls back
+
+
+def test_the_local_fallback_draws_each_law_from_its_own_uniform_by_seed_and_index():
+    """The fallback (a tuple of laws, or the 'nominal' name): "scale" multiplies by U(a, b),
+    "uniform" replaces by U(a, b), "offset" adds U(a, b), each entry from its own uniform;
+    realization i depends only on (seed, i), its noise key too."""
+    from tuning.realizations import LOCAL_ROBUSTNESS
+    cfg = hj.default_config()
+    p, k = draw(LOCAL_ROBUSTNESS, cfg, 5, range(16))
+    beta = np.asarray(p.plant.beta) / cfg.plant["beta"]
+    ctl = np.asarray(p.plant.Ctl) / cfg.plant["Ctl"]
+    jl = np.asarray(p.plant.JL)
+    dq0 = np.asarray(p.scenario.q0) - cfg.scenario["q0"]
+    phase = np.asarray(p.scenario.fd_phase)
+    assert 0.7 <= beta.min() < 0.8 and 1.2 < beta.max() <= 1.3  # x U(0.7, 1.3), spread over it
+    assert 5.0 <= jl.min() < 8.0 and 22.0 < jl.max() <= 25.0  # ~ U(5, 25), not around the nominal
+    assert np.abs(dq0).max() <= 0.05 and np.abs(dq0).max() > 0.03  # + U(-0.05, 0.05)
+    assert 0.0 <= phase.min() and phase.max() <= 2 * np.pi
+    # beta and Ctl from different uniforms (their unit positions in their ranges differ)
+    assert np.abs((beta.reshape(16, -1) - 0.7) / 0.6 - (ctl.reshape(16, -1) - 0.5) / 1.5).max() > 0.1
+    # Bv and Fc share a law (x U(0.5, 2)) and a shape, but not their draws
+    assert np.abs(np.asarray(p.plant.Bv) / cfg.plant["Bv"] - np.asarray(p.plant.Fc) / cfg.plant["Fc"]).max() > 0.1
+    q, kq = draw(LOCAL_ROBUSTNESS, cfg, 5, [3, 1])
+    np.testing.assert_array_equal(np.asarray(q.plant.beta), np.asarray(p.plant.beta)[[3, 1]])
+    np.testing.assert_array_equal(np.asarray(q.scenario.q0), np.asarray(p.scenario.q0)[[3, 1]])
+    np.testing.assert_array_equal(np.asarray(kq), np.asarray(k)[[3, 1]])
+    assert len({tuple(np.asarray(x).tolist()) for x in k}) == 16  # a noise key per realization
+    # the noise of step k is drawn from fold_in(noise key, k) (hydrojax.scenario): no step's key is
+    # one a perturbation drew from (beta, the first law, would be a function of step 0's noise)
+    import jax
+    for kk in range(len(LOCAL_ROBUSTNESS)):
+        u = np.asarray(jax.vmap(lambda key: jax.random.uniform(jax.random.fold_in(key, kk), (), jnp.float64))(k))
+        assert np.abs(0.7 + 0.6 * u - beta).max() > 1e-3, kk
+    n, kn = draw("nominal", cfg, 5, [3, 1])  # no perturbation, the same noise keys
+    np.testing.assert_array_equal(np.asarray(n.plant.beta), np.full(2, cfg.plant["beta"]))
+    np.testing.assert_array_equal(np.asarray(kn), np.asarray(kq))
+
+
+def test_draws_are_the_distributions_values_and_noise_keys_for_the_controller_asked_for():
+    """A realization's values and noise key are the ones hydrojax.distributions (and so
+    ``hydrojax sweep``) gives it, around the asked-for controller's gains; the fallback's noise
+    is the config's [sim] noise; no realization asked for is refused."""
+    from hydrojax import distributions as dd
+    from tuning.realizations import noise_enabled
+    cfg = hj.default_config()
+    _, keys = draw("robustness", cfg, 5, [0, 1, 2, 3])
+    want = dd.noise_keys(dd.load_distribution("robustness", config=cfg), 5, np.arange(4))
+    np.testing.assert_array_equal(np.asarray(keys), want)
+    # the plant and scenario values are distributions.draw's, for the controller asked for
+    p, _ = draw("robustness", cfg, 5, [0, 1, 2, 3], "C3")
+    vals = dd.draw(dd.load_distribution("robustness", config=cfg), cfg, 5, np.arange(4))
+    for sec, f in (("plant", "beta"), ("plant", "JL"), ("scenario", "q0"), ("scenario", "fd_amp")):
+        np.testing.assert_array_equal(np.asarray(getattr(getattr(p, sec), f)), vals[f], err_msg=f)
+    want_p = cfg.params("C3")
+    for part in ("gains", "variant"):
+        for f, v in vars(getattr(want_p, part)).items():
+            np.testing.assert_array_equal(np.asarray(getattr(getattr(p, part), f))[1], np.asarray(v), err_msg=f)
+    assert noise_enabled("nominal", cfg.with_sim(noise=False)) is False
+    assert noise_enabled("nominal", cfg.with_sim(noise=True)) is True
+    with pytest.raises(ValueError, match="non-empty 1-d list"):
+        draw("robustness", cfg, 5, [])
+
+
+def test_realizations_are_drawn_in_the_configs_dtype():
+    cfg32 = hj.default_config().with_sim(dtype="float32")
+    p, _ = draw("robustness", cfg32, 5, [0, 1])
+    for f in ("beta", "JL", "Ctl", "Bv"):
+        assert getattr(p.plant, f).dtype == np.float32, f
+    for f in ("fd_amp", "q0"):
+        assert getattr(p.scenario, f).dtype == np.float32, f
+
+
+def test_capacity_strata_leaves_nan_ratios_out_and_refuses_an_empty_stratum(monkeypatch):
+    """A realization whose ratio is NaN is in neither stratum, and the shares are over the
+    classified ones (the weights still sum to 1); a stratum of 0 realizations is refused.
+    The screen is replaced by fixed ratios, so nothing is drawn or compiled."""
+    from tuning import realizations as tr
+    ratios = np.array([0.5, np.nan, 2.0, 0.9, np.nan, 1.0, 3.0, 0.2])
+
+    def screen(dist, base_cfg, seed, start, chunk, t_from, t_to, controller):
+        idx = np.arange(start, start + chunk)
+        return idx, ratios[idx % ratios.size]
+
+    monkeypatch.setattr(tr, "_screen", screen)
+    idx, w, share = tr.capacity_strata("robustness", None, 0, 2, 1, 0.0, 1.0, chunk=8, min_screened=8)
+    np.testing.assert_array_equal(idx, [0, 3, 2])  # within: 0, 3 (1.0 is within); beyond: 2 (not NaN 1)
+    assert idx.dtype == np.int64
+    assert share == 2 / 6  # 2 beyond of the 6 classified (2 NaN left out)
+    np.testing.assert_allclose(w, [(4 / 6) / 2] * 2 + [2 / 6], rtol=1e-15)
+    assert np.sum(w) == pytest.approx(1.0, rel=1e-15)
+    for n_within, n_beyond in ((0, 2), (2, 0)):
+        with pytest.raises(ValueError, match="each stratum needs a realization"):
+            tr.capacity_strata("robustness", None, 0, n_within, n_beyond, 0.0, 1.0)

@@ -297,3 +297,125 @@ def test_tuning_input_errors_come_before_the_initial_state_is_evaluated(monkeypa
     monkeypatch.setattr(Config, "check_initial_state", boom)
     with pytest.raises(hj.ConfigError, match=needle):
         build(hj.default_config(), load_tuning(overrides=over))
+
+
+# --- boundaries, normalization and layering (pinned by a mutation audit)
+def test_counts_boundaries_validation_needs_one_evaluation_may_have_none():
+    """[validation] n >= 1 (a validation of nothing selects nothing); [evaluation] n >= 0
+    (0 = no held-out sweep)."""
+    with pytest.raises(hj.ConfigError, match=r"^\[validation\] n = 0: expected a whole number >= 1$"):
+        load_tuning(overrides={"validation": {"n": 0}})
+    assert load_tuning(overrides={"evaluation": {"n": 0}})["evaluation"]["n"] == 0
+    with pytest.raises(hj.ConfigError, match=r"^\[evaluation\] n = -1: expected a whole number >= 0$"):
+        load_tuning(overrides={"evaluation": {"n": -1}})
+
+
+def test_numbers_are_normalized_to_int_and_float():
+    """A whole number written 4.0 reads as the int 4, a float key written 2 as 2.0 (and the TOML
+    written back says so)."""
+    t = load_tuning(overrides={"tuning": {"batch": 4.0, "iterations": 6.0, "duration": 2, "startup": 1},
+                               "objective": {"lambda_sat": 0}})
+    for key, want, typ in (("batch", 4, int), ("iterations", 6, int), ("duration", 2.0, float),
+                           ("startup", 1.0, float)):
+        assert type(t["tuning"][key]) is typ and t["tuning"][key] == want, key
+    assert type(t["objective"]["lambda_sat"]) is float
+    text = t.to_toml()
+    assert "batch = 4\n" in text and "duration = 2.0\n" in text
+
+
+@pytest.mark.parametrize("sec, key", [("tuning", "startup"), ("tuning", "max_capacity_ratio"),
+                                      ("objective", "lambda_sat"), ("objective", "lambda_effort"),
+                                      ("objective", "lambda_chatter"), ("objective", "fail_penalty"),
+                                      ("objective", "lost_threshold"), ("optimizer", "final_fraction"),
+                                      ("optimizer", "realization_clip"), ("validation", "min_delta"),
+                                      ("validation", "duration"), ("evaluation", "duration")])
+def test_each_nonnegative_key_refuses_a_negative_value(sec, key):
+    """Written out (not read from _NONNEG, so a key dropped from that set is noticed)."""
+    with pytest.raises(hj.ConfigError, match=rf"^\[{sec}\] {key} = -1.0: must be >= 0$"):
+        load_tuning(overrides={sec: {key: -1.0}})
+
+
+def test_range_boundaries_inside_are_accepted_outside_refused():
+    # a held-out / validation horizon equal to the start-up window leaves nothing to score
+    with pytest.raises(hj.ConfigError, match=r"^\[validation\] duration = 1.0 s must be 0"):
+        load_tuning(overrides={"validation": {"duration": 1.0}})
+    with pytest.raises(hj.ConfigError, match=r"^\[evaluation\] duration = 1.0 s must be 0"):
+        load_tuning(overrides={"evaluation": {"duration": 1.0}})
+    # alpha in (0, 1]: 1 (the mean) accepted, 0 refused
+    assert load_tuning(overrides={"objective": {"alpha": 1.0}})["objective"]["alpha"] == 1.0
+    with pytest.raises(hj.ConfigError, match=r"^\[objective\] alpha = 0.0: must be a number in \(0, 1\]"):
+        load_tuning(overrides={"objective": {"alpha": 0.0}})
+    # b1, b2 in [0, 1): 0 accepted; final_fraction in [0, 1]: 1 accepted; cost_ratio in (0, 1000]
+    t = load_tuning(overrides={"optimizer": {"b1": 0.0, "b2": 0.0, "final_fraction": 1.0},
+                               "baseline": {"cost_ratio": 1000.0}})
+    assert (t["optimizer"]["b1"], t["optimizer"]["b2"], t["optimizer"]["final_fraction"],
+            t["baseline"]["cost_ratio"]) == (0.0, 0.0, 1.0, 1000.0)
+    with pytest.raises(hj.ConfigError, match=r"^\[baseline\] cost_ratio = 0.0: expected"):
+        load_tuning(overrides={"baseline": {"cost_ratio": 0.0}})
+
+
+def test_layers_apply_in_order_preset_then_file_then_overrides(tmp_path):
+    f = tmp_path / "t.toml"
+    f.write_text("[tuning]\nbatch = 3\niterations = 9\n")
+    t = load_tuning(f, preset="quick")
+    assert t["tuning"]["batch"] == 3 and t["tuning"]["iterations"] == 9  # the file over the preset
+    assert t["tuning"]["duration"] == 2.0 and t["optimizer"]["learning_rate"] == 0.1  # the preset's elsewhere
+    t = load_tuning(f, overrides={"tuning": {"batch": 5}}, preset="quick")
+    assert t["tuning"]["batch"] == 5 and t["tuning"]["iterations"] == 9  # overrides over the file
+
+
+def test_unknown_preset_names_the_allowed_ones():
+    with pytest.raises(hj.ConfigError, match=r"^tuning preset 'cheap_encoder' is unknown; allowed: default, quick$"):
+        load_tuning(preset="cheap_encoder")
+
+
+def test_with_values_shares_no_list_with_its_source():
+    a = load_tuning()
+    b = a.with_values({"tuning": {"seed": 1}})
+    b["tuning"]["keys"].append("k9")
+    b["objective"]["joint_weights"][0] = 5.0
+    assert "k9" not in a["tuning"]["keys"] and a["objective"]["joint_weights"] == [1.0, 1.0]
+
+
+def test_a_zero_horizon_is_the_training_duration():
+    t = load_tuning(overrides={"evaluation": {"duration": 0.0}})  # validation stays 20 s
+    assert t.eval_duration() == 4.0 and t.val_duration() == 20.0
+    t = load_tuning(overrides={"validation": {"duration": 0.0}})
+    assert t.val_duration() == 4.0 and t.eval_duration() == 20.0
+    assert load_tuning(preset="quick").eval_duration() == 2.0
+
+
+def test_objective_numbers_that_underflow_the_sim_dtype_are_refused():
+    """ref_scale 1e-25 rad squares to 1e-50 (0 in float32: a division by 0); sat_ref 1e-50 is 0 there."""
+    c64, c32 = hj.default_config(), hj.default_config().with_sim(dtype="float32")
+    for over, needle in (({"ref_scale": 1e-25}, r"^\[objective\] ref_scale = 1e-25: in \[sim\] dtype = float32"),
+                         ({"sat_ref": 1e-50}, r"^\[objective\] sat_ref = 1e-50: in \[sim\] dtype = float32")):
+        t = load_tuning(overrides={"objective": over})
+        t.check_against(c64)
+        with pytest.raises(hj.ConfigError, match=needle):
+            t.check_against(c32)
+
+
+def test_baseline_methods_are_a_list_of_known_names():
+    for bad in (["random", "grid"], "random", ["CEM"]):
+        with pytest.raises(hj.ConfigError, match=r"^\[baseline\] methods = .*: a list of \"random\", \"cem\""):
+            load_tuning(overrides={"baseline": {"methods": bad}})
+    for good in ([], ["cem"], ["random", "cem"]):
+        assert load_tuning(overrides={"baseline": {"methods": good}})["baseline"]["methods"] == good
+
+
+def test_to_toml_reads_back_as_the_same_config(tmp_path):
+    t = load_tuning(preset="quick", overrides={"baseline": {"methods": ["cem"], "cem_population": 6},
+                                               "objective": {"ref_scale": [1e-3, 2e-3], "aggregate": "cvar"},
+                                               "bounds": {"k1": [10.0, 2000.0]}})
+    f = tmp_path / "again.toml"
+    f.write_text(t.to_toml())
+    assert load_tuning(f).to_dict() == t.to_dict()
+
+
+def test_sim_config_takes_the_training_or_the_given_horizon():
+    cfg = hj.default_config()
+    t = load_tuning(preset="quick")
+    assert t.sim_config(cfg).sim["duration"] == 2.0
+    assert t.sim_config(cfg, 20.0).sim["duration"] == 20.0
+    assert t.sim_config(cfg, t.eval_duration()).sim["duration"] == 2.0
