@@ -57,6 +57,17 @@ SCRIPT = textwrap.dedent(r'''
         mc.sweep(block=4, out=root / "resumed", pin=pin, after_block=ran.append, **common)
         info["rerun_ran"] = ran
         mc.sweep(block=3, out=root / "b3", pin=pin, **common)        # rounded up to 4: 2 per device
+        # re-simulated on both devices: 3 realizations padded to 4 (2 per device), then dropped
+        res = mc.load_sweep(root / "b4")
+        r = mc.resimulate(res, "C1", [8, 0, 5], record_every=50)
+        from hydrojax import host
+        info["resim_two"] = {"equal": all(np.array_equal(r["metrics"][m], res.metrics["C1"][m][[8, 0, 5]])
+                                          for m in mc.METRICS),
+                             "close": all(np.allclose(r["metrics"][m], res.metrics["C1"][m][[8, 0, 5]], rtol=1e-12,
+                                                      atol=0) for m in mc.METRICS),
+                             "bits_kept": host.shape_independent(host.numerics()),
+                             "shape": list(r["e1"].shape), "index": r["index"].tolist(),
+                             "finite": r["finite"].tolist(), "fail_time": np.isnan(r["fail_time"]).tolist()}
     else:
         mc.sweep(block=4, out=root / "one_b4", pin=pin, **common)    # 4 per device
         dist = root / "custom.toml"
@@ -366,6 +377,18 @@ def test_resimulating_a_pinned_realization_uses_its_pinned_values(runs):
     assert r["fail_time"] == r["stored"] and r["fail_time"][1] == 0.0
 
 
+def test_resimulating_on_two_devices_pads_to_whole_blocks_per_device(runs):
+    """resimulate on 2 devices of 3 realizations (padded to 4): their own metrics (bit for bit
+    where the numerics keep the bits whatever the batch shape), and a record every 50 steps of
+    each, in the order asked for."""
+    _, info = runs
+    r = dict(info["two"]["resim_two"])
+    equal, bits_kept = r.pop("equal"), r.pop("bits_kept")
+    assert r == {"close": True, "shape": [3, 200 // 50 + 1, 2], "index": [8, 0, 5], "finite": [True] * 3,
+                 "fail_time": [True] * 3}
+    assert equal or not bits_kept
+
+
 def test_resume_refuses_a_different_sweep(runs, tmp_path):
     import shutil
     root, _ = runs
@@ -590,7 +613,8 @@ def test_load_sweep_restores_the_pins_and_resimulate_refuses_indices_outside(tmp
     np.testing.assert_array_equal(back.capacity_ratio, res.capacity_ratio)
     for c in res.controllers:  # each controller's own failures (C2 fails twice, C1 once)
         np.testing.assert_array_equal(back.fail_reason[c], res.fail_reason[c])
-        for k in ("failure_rate", "n_failed", "failures"):
+        np.testing.assert_array_equal(back.fail_time[c], res.fail_time[c])
+        for k in ("failure_rate", "n_failed", "failures", "fail_times"):
             assert back.summary[c][k] == res.summary[c][k], (c, k)
         assert back.summary[c]["rms_e1_late"] == res.summary[c]["rms_e1_late"]
     for bad in ([4], [0, 4], [-1]):
@@ -935,15 +959,21 @@ def test_progress_bar_counts_the_realizations_and_traces_of_healthy_runs_have_no
 
     import hydrojax as hj
     bars = fake_bars
+    import warnings
     cfg = hj.default_config().with_sim(duration=0.002)
-    res = mc.sweep(config=cfg, distribution={"noise": {"enabled": False},
-                                             "plant": {"beta": {"law": "scale", "lo": 0.9, "hi": 1.1}}},
-                   controllers="C1", n=3, block=2, progress=True, traces=True, trace_every=5, plots=False,
-                   devices=jax.devices()[:1])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = mc.sweep(config=cfg, distribution={"noise": {"enabled": False},
+                                                 "plant": {"beta": {"law": "scale", "lo": 0.9, "hi": 1.1}}},
+                       controllers="C1", n=3, block=2, progress=True, traces=True, trace_every=5, plots=False,
+                       devices=jax.devices()[:1])
+    # the traces, re-simulated in one call of the whole run, have the sweep's metrics (in this process)
+    assert not [w for w in caught if "re-simulated trajectories differ" in str(w.message)]
     assert len(bars) == 1 and bars[0].total == 3 and bars[0].n == pytest.approx(3)
     assert res.timing["realization_steps"] == 3 * res.config.n_steps and res.timing["block"] == 2
     assert res.finite["C1"].all() and res.traces["C1_index"].size == 2
     assert np.isnan(res.traces["C1_fail_time"]).all()
+    assert res.traces["C1_e1"].shape[:2] == (2, 20 // 5 + 1)  # a record every trace_every steps, and the last
 
 
 def test_sweep_command_hands_devices_and_fma_to_the_host_setup_and_records_the_asked_block(monkeypatch, tmp_path):
@@ -1059,3 +1089,160 @@ def test_sweep_command_with_overwrite_runs_the_block_asked_for_and_quiet_prints_
     assert mc.main(["sweep", "--n", "10", "--block", "5", "--out", "o"]) == 0
     out, err = capsys.readouterr()
     assert "resuming the stored blocks of 6" in err and out.startswith("C1: rms_e1_late p50")
+
+
+# --- chunking, block inputs, progress on resume, records and traces (pinned by a mutation audit)
+def test_chunks_and_trace_intervals_depend_on_the_step_count_alone():
+    """_chunking: a divisor of n_steps in [1000, 2000] where there is one (nothing left for
+    finish), else ceil(n / 2000) equal calls and a remainder under one call; a run under 1000
+    steps is one call of all its steps. _auto_every: 100 steps per record, n_steps // 200 (at
+    least 1) for short runs."""
+    assert [mc._chunking(n) for n in (1, 20, 999, 1000, 1999, 2000, 3000, 50000)] == [
+        (1, 1), (20, 1), (999, 1), (1000, 1), (1999, 1), (2000, 1), (1500, 2), (2000, 25)]
+    assert mc._chunking(2003) == (1001, 2) and mc._chunking(12345) == (1763, 7)  # no divisor in [1000, 2000]
+    assert mc._chunking(2_003_000) == (1000, 2003)  # 1000 itself is the only divisor in [1000, 2000]
+    for n in (1, 7, 999, 1000, 1999, 2003, 4001, 12345, 250000):
+        c, calls = mc._chunking(n)
+        assert 1 <= c <= mc.CHUNK_STEPS and calls == max(1, -(-n // mc.CHUNK_STEPS)) and 0 <= n - c * calls < calls
+    assert [mc._auto_every(n) for n in (1, 20, 399, 400, 1000, 20000, 20001, 10 ** 6)] == [1, 1, 1, 2, 5, 100, 100, 100]
+
+
+def test_the_worst_trajectory_is_the_largest_error_over_both_joints():
+    """The worst realization is the one of largest norm of rms_e1_late over the joints, not of
+    joint 1 alone (realization 1: 3 on joint 1 but 4 on joint 2, norm 5 > 4.1)."""
+    rms = np.array([[4.1, 0.0], [3.0, 4.0], [1.0, 1.0], [2.0, 0.0], [0.5, 0.5]])
+    res = NS(finite={"C1": np.ones(5, bool)}, metrics={"C1": {"rms_e1_late": rms}})
+    # norms 4.1, 5, 1.41, 2, 0.71: worst 1, median 3 (the third of five)
+    assert dict(mc._chosen(res, "C1")) == {"worst": 1, "median": 3}
+
+
+def test_block_inputs_apply_the_pins_and_the_run_dtype_to_drawn_and_fixed_fields():
+    """The batched plant and scenario of realizations idx: drawn fields per realization (the pinned
+    ones replaced where the pinned index occurs), fixed fields broadcast from the config, every
+    field in the run's dtype, and the noise keys of (seed, i)."""
+    import hydrojax as hj
+    from hydrojax import distributions as dd
+    cfg = hj.default_config().with_sim(duration=0.02)
+    dist = dd.load_distribution({"plant": {"Bv": {"law": "scale", "lo": 0.5, "hi": 2.0}},
+                                 "scenario": {"fd_amp": {"law": "scale", "lo": 0.5, "hi": 1.5}}}, cfg)
+    idx = np.array([4, 7, 2])
+    pins = mc._check_pins({7: {"fd_amp": 3000.0, "Bv": [1.0, 2.0]}}, dist, 10)
+    np.testing.assert_array_equal(pins[7]["fd_amp"], [3000.0, 3000.0])  # a scalar: every joint
+    free = dd.draw(dist, cfg, 5, idx)
+    for dtype, npdt in (("float64", np.float64), ("float32", np.float32)):
+        draws, pl, sc, keys = mc._block_inputs(cfg, dist, 5, idx, dtype, pins)
+        assert all(v.dtype == npdt and v.shape[0] == 3 for v in (*pl.values(), *sc.values()))
+        np.testing.assert_array_equal(pl["Bv"], np.array([free["Bv"][0], [1.0, 2.0], free["Bv"][2]], npdt))
+        np.testing.assert_array_equal(sc["fd_amp"], np.array([free["fd_amp"][0], [3000.0] * 2, free["fd_amp"][2]],
+                                                             npdt))
+        np.testing.assert_array_equal(draws["fd_amp"][1], [3000.0, 3000.0])
+        np.testing.assert_array_equal(pl["beta"], np.full(3, cfg.plant["beta"], npdt))  # not drawn: the config's
+        np.testing.assert_array_equal(sc["q0"], np.broadcast_to(np.asarray(cfg.scenario["q0"], npdt), (3, 2)))
+        np.testing.assert_array_equal(keys, dd.noise_keys(dist, 5, idx))
+    with pytest.raises(ConfigError, match=r"pin: Bv of realization 7 has shape \(3,\); expected \(2,\)"):
+        mc._check_pins({7: {"Bv": [1.0, 2.0, 3.0]}}, dist, 10)
+    with pytest.raises(ConfigError, match=r"pin: 'beta' is not drawn by the distribution \(drawn: Bv, fd_amp\)"):
+        mc._check_pins({7: {"beta": 1.0}}, dist, 10)
+
+
+def test_a_resumed_sweeps_bar_starts_at_its_stored_realizations_and_every_step_is_counted(fake_bars, tmp_path,
+                                                                                             monkeypatch):
+    """Two controllers, 2003 steps (a prime: two calls of 1001 steps, 1 left to finish), 3
+    realizations in blocks of 2, stopped after block 0 and resumed: the bar of each run moves by
+    a block's realizations per block (its controllers' shares together), the resumed bar starts
+    at the 2 stored realizations and ends at n, and realization_steps counts every step of the
+    realizations run (the remainder too) for every controller; the capacity column is that of
+    the pinned realization as it ran. Run again with block 0 lost, the bar starts at the 1
+    realization of the short last block, not at a whole block."""
+    import jax
+
+    import hydrojax as hj
+    from hydrojax import progress
+    bars, initials, made = fake_bars, [], progress.progress_bar
+    monkeypatch.setattr(progress, "progress_bar", lambda *a, **kw: initials.append(kw["initial"]) or made(*a, **kw))
+    cfg = hj.default_config().with_sim(duration=0.2003)
+    assert cfg.n_steps == 2003 and mc._chunking(2003) == (1001, 2)
+    pin = {2: {"fd_amp": [3000.0, 3000.0]}}
+    common = dict(config=cfg, distribution={"noise": {"enabled": False},
+                                            "plant": {"beta": {"law": "scale", "lo": 0.9, "hi": 1.1}},
+                                            "scenario": {"fd_amp": {"law": "scale", "lo": 0.5, "hi": 1.5}}},
+                  controllers="C1,C2", n=3, block=2, progress=True, traces=False, plots=False,
+                  devices=jax.devices()[:1], out=tmp_path, pin=pin)
+
+    class Stop(Exception):
+        pass
+
+    seen = []
+
+    def stop(j):
+        seen.append(bars[-1].n)
+        raise Stop
+
+    with pytest.raises(Stop):
+        mc.sweep(after_block=stop, **common)
+    assert seen == [pytest.approx(2)] and bars[0].total == 3  # not 3: C2's half of block 0 is not C1's
+    res = mc.sweep(after_block=lambda j: seen.append((j, bars[-1].n)), **common)
+    assert len(bars) == 2 and bars[1].total == 3 and seen[1] == (1, pytest.approx(3))
+    assert bars[1].n == pytest.approx(3) and bars[1].closed
+    assert res.timing["realization_steps"] == 1 * 2 * 2003  # block 1 alone: 1 realization x 2 controllers
+    # the capacity column is that of the realizations as they ran: realization 2 with its pinned fd_amp
+    pins = {2: {"fd_amp": np.array([3000.0, 3000.0])}}
+    np.testing.assert_array_equal(res.params["fd_amp"][2], [3000.0, 3000.0])
+    want = mc.capacity_ratios(res.config, res.distribution, res.seed, 3, pins)
+    np.testing.assert_array_equal(res.capacity_ratio, want)
+    assert not np.array_equal(want[2], mc.capacity_ratios(res.config, res.distribution, res.seed, 3)[2])
+    np.testing.assert_array_equal(mc.load_sweep(tmp_path).capacity_ratio, want)
+    # block 0 lost (the short last block kept): its 2 realizations are run again, the bar starting at 1
+    (tmp_path / "blocks" / "block_000000.npz").unlink()
+    ran = []
+    again = mc.sweep(after_block=ran.append, **common)
+    assert ran == [0] and len(bars) == 3 and bars[2].total == 3 and bars[2].n == pytest.approx(3)
+    assert initials == [0, 2, 1]
+    assert again.timing["realization_steps"] == 2 * 2 * 2003
+    for c in ("C1", "C2"):
+        for m in mc.METRICS:
+            np.testing.assert_array_equal(again.metrics[c][m], res.metrics[c][m])
+
+
+def test_load_sweep_reads_the_traces_back(tmp_path):
+    """A sweep's traces.npz comes back as its traces (the re-simulated trajectories plot_worst
+    draws), array for array."""
+    from test_sweep_summary import synthetic_result
+
+    from hydrojax import sweep_summary as ss
+    res, manifest = synthetic_result(tmp_path)
+    tr = {"C1_index": np.array([2, 0, 1]), "C1_role": np.array(["worst", "median", "first_failure"]),
+          "C1_e1": np.arange(18.0).reshape(3, 3, 2), "C1_fail_time": np.array([np.nan, np.nan, 0.004])}
+    ss.write_files(dataclasses.replace(res, traces=tr), manifest, 4, 5)
+    back = mc.load_sweep(tmp_path)
+    assert set(back.traces) == set(tr)
+    for k, v in tr.items():
+        assert back.traces[k].dtype == v.dtype and np.array_equal(back.traces[k], v, equal_nan=v.dtype.kind == "f"), k
+    assert json.loads((tmp_path / "sweep.json").read_text())["trace_every"] == 5
+
+
+def test_a_block_larger_than_the_sweep_is_the_sweep_and_so_recorded(tmp_path):
+    """--block 5 for 2 realizations runs (and records) one block of 2: the regenerate command
+    (which names the block where the numerics depend on the batch shape, as in a plain
+    process), the manifest and the timing all say 2, not the 5 asked for."""
+    import jax
+
+    import hydrojax as hj
+    cfg = hj.default_config().with_sim(duration=0.002)
+    res = mc.sweep(config=cfg, distribution={"noise": {"enabled": False},
+                                             "plant": {"beta": {"law": "scale", "lo": 0.9, "hi": 1.1}}},
+                   controllers="C1", n=2, block=5, out=tmp_path, traces=False, plots=False, devices=jax.devices()[:1])
+    assert res.timing["block"] == 2 and res.timing["devices"] == 1
+    info = json.loads((tmp_path / "sweep.json").read_text())
+    assert info["manifest"]["block"] == 2
+    from hydrojax.host import shape_independent
+    depends = not shape_independent(res.numerics)  # as in a plain process (FMA allowed) or on a GPU
+    assert (" --block 2 " in info["command"]) == depends == (" --block 2 " in (tmp_path / "summary.md").read_text())
+
+
+def test_the_call_overrides_the_configs_duration_dtype_and_seed():
+    import hydrojax as hj
+    base = hj.default_config()
+    cfg = mc._resolve_config(base, 0.5, "float32", 3)
+    assert (cfg.sim["duration"], cfg.sim["dtype"], cfg.sim["seed"]) == (0.5, "float32", 3)
+    assert mc._resolve_config(base, None, None, None).sim == base.sim
