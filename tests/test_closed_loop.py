@@ -848,3 +848,43 @@ def test_every_configured_arm_passes_its_own_shape_check_and_not_another_arms():
     check_shapes(P1, 2)
     with pytest.raises(ValueError, match=r"Params\.plant\.Aa: shape \(1,\), expected \(2,\)"):
         check_shapes(one.params("C1"), 2)
+
+
+def test_a_tuple_leaf_is_named_like_a_list():
+    from hydrojax.params import check_shapes
+    with pytest.raises(ValueError, match=r"Params\.gains\.k1: a tuple; expected an array"):
+        check_shapes(_with_leaf(P1, "gains", "k1", (80.0, 500.0)), 2)
+
+
+def test_keys_that_share_a_word_draw_different_noise():
+    """The draw hashes both words of the key: split keys that agree in one word (or a raw
+    key (0, seed) against (1, seed)) still get noise of their own."""
+    sc = P1.scenario
+    draws = [np.asarray(draw_noise(sc, jnp.asarray(w, jnp.uint32), jnp.int32(7), 2, jnp.float64).q)
+             for w in ([0, 5], [1, 5], [0, 6])]
+    for i in range(3):
+        for j in range(i + 1, 3):
+            assert np.all(draws[i] != draws[j]), (i, j)
+
+
+def test_noise_of_a_one_link_arm_is_one_value_per_channel():
+    """3 n = 3 normals (an odd count: two Box-Muller pairs, the last number dropped)."""
+    sc = hj.default_config("one_link").params("C1").scenario
+    n = draw_noise(sc, jax.random.PRNGKey(0), jnp.int32(3), 1, jnp.float64)
+    assert n.q.shape == n.Pa.shape == n.Pb.shape == (1,)
+    assert len({float(n.q[0]) / 2e-5, float(n.Pa[0]) / 2e4, float(n.Pb[0]) / 2e4}) == 3
+
+
+def test_typed_keys_of_the_wrong_shape_are_refused_like_raw_ones():
+    """A (3,) array of typed keys given to run, or (2, 3) typed keys to run_batch, would be
+    read as one key's first and last words: refused, as the raw (3, 2) keys are."""
+    from hydrojax.scenario import check_key
+    three = jax.random.split(jax.random.key(0), 3)
+    with pytest.raises(ValueError, match=r"key: shape \(3,\), dtype key<fry>; expected one PRNG key"):
+        check_key(three)
+    with pytest.raises(ValueError, match=r"keys: shape \(2, 3\)"):
+        check_key(jnp.stack([three, three]), batch=True)
+    with pytest.raises(ValueError, match=r"keys: shape \(\), .*this is a single key"):
+        check_key(jax.random.key(0), batch=True)
+    check_key(three, batch=True)
+    check_key(three[0])

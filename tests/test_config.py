@@ -725,3 +725,40 @@ def test_a_config_keeps_its_own_copy_of_a_callers_array():
     a[:] = 1e9
     assert cfg.gains["wc1"].tolist() == [80.0, 500.0]
     assert np.asarray(cfg.params("C1").gains.wc1).tolist() == [80.0, 500.0]
+
+
+@pytest.mark.parametrize("section,key,value", [
+    ("plant", "theta0", -0.1), ("nominal", "theta0", -0.1), ("scenario", "fd_amp", [-200.0, -150.0]),
+    ("scenario", "fd_phase", -1.0), ("scenario", "Qd_amp", [-1.2e-6, -8e-6]), ("scenario", "Qd_phase", -1.0),
+    ("scenario", "Fe_coef", [-0.5] * 6), ("scenario", "Qe1_coef", [-1e-6, -6e-20, -3.5e-9]),
+    ("scenario", "Qe2_coef", [-8e-6, -1e-20, -3.5e-9]), ("scenario", "cmd_amp", [-0.42, -0.22])])
+def test_signed_values_take_a_negative_one(section, key, value):
+    """A mounting angle, a disturbance's amplitude and phase, an unmodelled-term coefficient
+    or a command amplitude has a sign (MODEL.md sec. 6 "any"): a negative one is accepted as is."""
+    assert SCHEMA[section][key][2] == "any"
+    cfg = hj.load_config(overrides={section: {key: value}})
+    np.testing.assert_array_equal(getattr(cfg, section)[key], value)
+
+
+def test_scenario_and_leakage_defaults_are_model_md_tables():
+    """MODEL.md sec. 6's [scenario] values (chamber A's flow disturbance before B's, Fe's
+    six and Qe's three coefficients in the order of the formulas), sec. 1.8's noise and
+    sec. 2.8's leakages (g = 0.1 for all)."""
+    cfg = hj.default_config()
+    s = cfg.scenario
+    for key, val in {"fd_amp": (200, 150), "fd_freq": (1, 1), "fd_phase": (0, 0), "Qd_amp": (1.2e-6, 8e-6),
+                     "Fe_coef": (0.5, 2, 1.5, 0.5, 2, 1.5), "Qe1_coef": (1e-6, 6e-20, 3.5e-9),
+                     "Qe2_coef": (8e-6, 1e-20, 3.5e-9), "sigma_q": (2e-5, 2e-5), "cmd_amp": (0.42, 0.22),
+                     "cmd_freq": (1.25, 2.2), "cmd_offset": (1.05, 0.5), "qdot0": (0, 0)}.items():
+        np.testing.assert_array_equal(s[key], val, err_msg=key)
+    assert (float(s["Qd_freq"]), float(s["Qd_phase"]), float(s["sigma_P"]), float(s["cmd_rate"])) == (1, 0, 2e4, 0.5)
+    assert [float(cfg.gains[k]) for k in ("g_W2", "g_V2", "g_W3", "g_V3", "g_dc")] == [0.1] * 5
+
+
+def test_a_steady_flow_disturbance_is_allowed_and_a_negative_frequency_is_not():
+    """Qd_freq = 0 (with Qd_phase = pi/2: a constant leak into each chamber) is a valid
+    disturbance, like fd_freq = 0; a negative frequency is refused."""
+    assert SCHEMA["scenario"]["Qd_freq"][2] == "nonneg"
+    cfg = hj.load_config(overrides={"scenario": {"Qd_freq": 0.0, "Qd_phase": math.pi / 2}})
+    assert float(cfg.params("C1").scenario.Qd_freq) == 0.0
+    _raises({"scenario": {"Qd_freq": -1.0}}, "[scenario] Qd_freq", ">= 0")

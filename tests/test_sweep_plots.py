@@ -132,3 +132,132 @@ def test_paired_plot_draws_each_controller_against_the_first_on_the_common_reali
         assert ax.get_legend().get_texts()[0].get_text() == f"C2 (below C1 on {100 * share:.3g} %)"
         assert 0 < share < 1
         assert ax.get_xscale() == ax.get_yscale() == "log"
+
+
+def _record_scatter(monkeypatch):
+    """Every Axes.scatter call of a plot: (axes, x, y, kwargs), in order."""
+    from matplotlib.axes import Axes
+    calls, orig = [], Axes.scatter
+
+    def scatter(self, x, y, *a, **kw):
+        calls.append((self, np.asarray(x), np.asarray(y), kw))
+        return orig(self, x, y, *a, **kw)
+    monkeypatch.setattr(Axes, "scatter", scatter)
+    return calls
+
+
+def test_cdf_steps_up_from_zero_at_the_smallest_value_and_names_each_joint():
+    res = _result()
+    for j, ax in enumerate(sp.plot_cdf(res).get_axes()):
+        assert ax.get_xlabel() == f"rms_e1_late, joint {j + 1} [{ss.UNITS['rms_e1_late']}]"
+        for c, line in zip(res.controllers, ax.get_lines()):
+            want = np.sort(res.metrics[c]["rms_e1_late"][res.finite[c], j])
+            x, y = line.get_data()
+            assert x[0] == want[0] and y[0] == 0.0  # (not x = 0: off a log axis)
+            np.testing.assert_allclose(y[1:], np.arange(1, want.size + 1) / want.size)
+
+
+def test_log_axis_needs_every_controllers_healthy_values_positive_and_spanning_a_decade():
+    res = _result()
+    for c in res.controllers:  # C1 within a factor 1.5, C2 over two decades: log (C2's span)
+        m = res.metrics[c]["rms_e1_late"]
+        ok = res.finite[c]
+        m[ok] = (1e-3 if c == "C1" else 1e-4) * np.linspace(1, 1.5 if c == "C1" else 100, 2 * ok.sum()).reshape(-1, 2)
+    assert all(ax.get_xscale() == "log" for ax in sp.plot_cdf(res).get_axes())
+    res.metrics["C1"]["rms_e1_late"][0, 0] = 0.0  # one healthy 0: no log axis
+    assert all(ax.get_xscale() == "linear" for ax in sp.plot_cdf(res).get_axes())
+    assert all(ax.get_yscale() == "linear" for ax in sp.plot_sensitivity(res).get_axes() if ax.axison)
+
+
+def test_sensitivity_scatters_each_controller_and_joint_against_its_own_column(monkeypatch):
+    """Panel beta, Bv_1, Bv_2: per controller (colour C0, C1) joint 1 ("o") and joint 2 ("x")
+    at the healthy realizations, then its failed ones ("v") at the metric's largest value."""
+    calls = _record_scatter(monkeypatch)
+    res = _result()
+    fig = sp.plot_sensitivity(res, "rms_e1_late")
+    panels = [ax for ax in fig.get_axes() if ax.axison]
+    cols = {"beta": res.params["beta"], "Bv_1": res.params["Bv"][:, 0], "Bv_2": res.params["Bv"][:, 1]}
+    assert len(calls) == 3 * 2 * 3
+    for p, (name, px) in enumerate(cols.items()):
+        mine = [cl for cl in calls if cl[0] is panels[p]]
+        assert len(mine) == 6
+        for ci, c in enumerate(res.controllers):
+            ok = res.finite[c]
+            y = res.metrics[c]["rms_e1_late"]
+            for j in range(2):
+                _, x_, y_, kw = mine[3 * ci + j]
+                np.testing.assert_array_equal(x_, px[ok])
+                np.testing.assert_array_equal(y_, y[ok, j])
+                assert (kw["marker"], kw["color"], kw["label"]) == (("o", "x")[j], f"C{ci}", f"{c} j{j + 1}")
+            _, x_, y_, kw = mine[3 * ci + 2]
+            np.testing.assert_array_equal(x_, px[~ok])
+            np.testing.assert_array_equal(y_, [np.nanmax(y)])
+            assert kw["marker"] == "v" and kw["label"] == ("failed" if ci == 0 else None)
+
+
+def test_write_plots_draws_each_file_from_its_own_metric(monkeypatch, tmp_path):
+    res = _result()
+    seen = []
+    for name in ("plot_cdf", "plot_paired", "plot_sensitivity"):
+        orig = getattr(sp, name)
+        monkeypatch.setattr(sp, name, lambda r, m, _o=orig, _n=name: seen.append((_n, m)) or _o(r, m))
+    monkeypatch.setattr(sp, "save_figure", lambda fig, path, dpi: path)  # (no PNG to render)
+    sp.write_plots(res, tmp_path)
+    assert seen == [("plot_cdf", "rms_e1_late"), ("plot_paired", "rms_e1_late")] + [
+        ("plot_sensitivity", m) for m in ss.METRICS]
+
+
+def test_worst_trajectory_takes_time_pressures_and_failure_time_from_the_worst_row():
+    import dataclasses
+    res = _result()
+    rng = np.random.default_rng(2)
+    tr = {}
+    for c in res.controllers:
+        tr[f"{c}_index"] = np.asarray([5, 9])
+        tr[f"{c}_role"] = np.asarray(["median", "worst"])
+        tr[f"{c}_t"] = np.stack([np.linspace(0, 1, 6), np.linspace(0, 0.5, 6)])  # the worst failed at 0.5 s
+        for f in ("e1", "usat", "Pa", "Pb"):
+            tr[f"{c}_{f}"] = rng.normal(size=(2, 6, 2))
+        tr[f"{c}_fail_time"] = np.array([np.nan, 0.5])
+    axes = np.asarray(sp.plot_worst(dataclasses.replace(res, traces=tr)).get_axes()).reshape(3, 2)
+    for k, c in enumerate(res.controllers):
+        assert axes[0, k].get_title() == f"{c}: worst realization 9, failed at t = 0.5 s"
+        for row in range(3):
+            for line in axes[row, k].get_lines():
+                np.testing.assert_array_equal(line.get_xdata(), tr[f"{c}_t"][1])
+        pa1, pb1, pa2, pb2 = axes[2, k].get_lines()
+        for j, (pa, pb) in enumerate(((pa1, pb1), (pa2, pb2))):
+            np.testing.assert_array_equal(pa.get_ydata(), tr[f"{c}_Pa"][1][:, j] / 1e6)
+            np.testing.assert_array_equal(pb.get_ydata(), tr[f"{c}_Pb"][1][:, j] / 1e6)
+            assert (pa.get_label(), pb.get_label()) == (f"Pa{j + 1}", f"Pb{j + 1}")
+
+
+def test_paired_plot_axis_labels_name_the_reference_and_the_joint():
+    res = _result()
+    for j, ax in enumerate(sp.plot_paired(res).get_axes()):
+        unit = ss.UNITS["rms_e1_late"]
+        assert ax.get_xlabel() == f"C1: rms_e1_late, joint {j + 1} [{unit}]"
+        assert ax.get_ylabel() == f"other controller: rms_e1_late, joint {j + 1} [{unit}]"
+
+
+def test_sensitivity_lays_out_four_panels_a_row_and_blanks_the_unused_ones():
+    import dataclasses
+    res = _result()
+    rng = np.random.default_rng(3)
+    params = {**res.params, "Ps": rng.uniform(4e6, 6e6, res.n), "JL": rng.uniform(10, 20, res.n)}
+    res = dataclasses.replace(res, params=params, summary=ss.summaries(res.controllers, params, res.metrics, res.finite))
+    axes = sp.plot_sensitivity(res).get_axes()
+    assert len(axes) == 8 and [ax.axison for ax in axes] == [True] * 5 + [False] * 3
+    where = [(ax.get_subplotspec().rowspan.start, ax.get_subplotspec().colspan.start) for ax in axes[:5]]
+    assert where == [(0, 0), (0, 1), (0, 2), (0, 3), (1, 0)]
+    assert [ax.get_title().split()[0] for ax in axes[:5]] == ["beta", "Bv_1", "Bv_2", "Ps", "JL"]
+
+
+def test_paired_plot_colours_each_controller_as_the_other_plots_do(monkeypatch):
+    """C2 is colour C1 in the CDF and the sensitivity panels (controller index): so in the paired plot."""
+    calls = _record_scatter(monkeypatch)
+    sp.plot_paired(_result())
+    assert [kw["color"] for *_, kw in calls] == ["C1", "C1"]  # one panel per joint
+    import matplotlib.colors as mc
+    for ax in sp.plot_cdf(_result()).get_axes():
+        assert [mc.to_hex(line.get_color()) for line in ax.get_lines()] == [mc.to_hex("C0"), mc.to_hex("C1")]
