@@ -89,8 +89,9 @@ def configure_host(devices: Optional[int] = None, allow_fma: bool = False) -> di
 
     Adds ``--xla_force_host_platform_device_count`` (``devices``, default
     ``os.cpu_count()``), unless ``allow_fma`` ``--xla_cpu_max_isa=AVX`` on an
-    x86 host (elsewhere there is no such switch: see the module docstring), and ``--xla_cpu_experimental_ynn_fusion_type=``
-    (an empty list: no YNNPACK fusions) where the installed XLA has that flag,
+    x86 host (elsewhere there is no such switch: see the module docstring),
+    and ``--xla_cpu_experimental_ynn_fusion_type=`` (an empty list: no
+    YNNPACK fusions) where the installed XLA has that flag,
     each only when ``XLA_FLAGS`` does not already set it.  XLA:CPU hands the
     networks' small batched reductions (x^T V under vmap, (B, 7, 13) -> (B, 13))
     to YNNPACK, which first materializes the broadcast operand and is ~3x
