@@ -245,7 +245,8 @@ def test_sensitivity_lays_out_four_panels_a_row_and_blanks_the_unused_ones():
     res = _result()
     rng = np.random.default_rng(3)
     params = {**res.params, "Ps": rng.uniform(4e6, 6e6, res.n), "JL": rng.uniform(10, 20, res.n)}
-    res = dataclasses.replace(res, params=params, summary=ss.summaries(res.controllers, params, res.metrics, res.finite))
+    res = dataclasses.replace(res, params=params,
+                              summary=ss.summaries(res.controllers, params, res.metrics, res.finite))
     axes = sp.plot_sensitivity(res).get_axes()
     assert len(axes) == 8 and [ax.axison for ax in axes] == [True] * 5 + [False] * 3
     where = [(ax.get_subplotspec().rowspan.start, ax.get_subplotspec().colspan.start) for ax in axes[:5]]
