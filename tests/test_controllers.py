@@ -387,3 +387,83 @@ def test_unsaturated_input_leaves_esat_at_rest():
         seen_sat |= bool(np.any(~free))
         seen_free |= bool(np.any(free))
     assert seen_sat and seen_free
+
+
+@pytest.mark.parametrize("gains", list(CFGS))
+def test_paper_mode_rate_in_the_law_uses_z3_and_du(gains):
+    """esat_mode="paper" through controller_derivative (not only _esat_rate): both joints
+    outside e0 with a saturated valve, so the printed outer law's |z3 du| term acts; z3 =
+    e3 - phi3 with phi3 != 0 here, so a law fed e3 (or zeta3) instead of z3 differs."""
+    params = CFGS[gains].params("C1")
+    g = params.gains
+    e0, ke = np.asarray(g.e0, float), np.asarray(g.ke, float)
+    opts = ct.ControllerOptions(esat_mode="paper")
+    seen = 0
+    for seed in (2, 3):
+        rng = np.random.default_rng(seed)
+        cs, m = _random_state(rng, push=1e4), _measurement(rng)
+        cs = dataclasses.replace(cs, esat=jnp.asarray([1.5 * e0[0], -2.0 * e0[1]]))
+        cmd = command(params.scenario, jnp.asarray(1.3 + seed))
+        d, _, _ = ct.controller_derivative(ARM, params, opts, cs, m, cmd)
+        _, _, _, raux = _reference(params, cs, m, cmd)
+        nom = params.nominal
+        zeta3 = _np(nom.Aa) * _np(m.Pa) - _np(nom.Ab) * _np(m.Pb)
+        z3 = zeta3 - _np(cs.f2.a_c) - _np(cs.phi3)
+        e, du = _np(cs.esat), raux["du"]
+        expect = -ke * e - (np.abs(z3 * du) + du ** 2 / 2) / e ** 2 * e + du
+        np.testing.assert_allclose(np.asarray(d.esat), expect, rtol=1e-10)
+        seen += int(np.sum(du != 0))
+    assert seen > 0  # the saturated cases reach the |z3 du| term
+
+
+def test_paper_mode_boundary_belongs_to_the_outer_law():
+    """MODEL.md 2.7: the printed law holds for |esat| >= e0 (the boundary included)."""
+    g = CFGS["distinct"].params("C1").gains
+    e0, ke = np.asarray(g.e0, float), np.asarray(g.ke, float)
+    esat = jnp.asarray([e0[0], -e0[1]])
+    z3, du = jnp.array([40.0, -15.0]), jnp.array([-3e4, 2e3])
+    r = np.asarray(ct._esat_rate("paper", g, esat, z3, du))
+    e, zz, dd = np.asarray(esat), np.asarray(z3), np.asarray(du)
+    expect = -ke * e - (np.abs(zz * dd) + dd ** 2 / 2) / e ** 2 * e + dd
+    np.testing.assert_allclose(r, expect, rtol=1e-13)
+
+
+def test_init_controller_keeps_the_run_precision():
+    """A float32 run's controller state is float32 throughout, the networks included
+    (their dtype follows the measurements, not a float64 default)."""
+    params = CFG.params("C1", dtype=jnp.float32)
+    rng = np.random.default_rng(8)
+    m64 = _measurement(rng)
+    m0 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), m64)
+    cmd0 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32),
+                                  command(params.scenario, jnp.asarray(0.0, jnp.float32)))
+    cs = ct.init_controller(ARM, params, OPTS, m0, cmd0)
+    leaves = jax.tree_util.tree_leaves(cs)
+    assert leaves and all(leaf.dtype == jnp.float32 for leaf in leaves)
+
+
+def test_observer_ru_weights_the_applied_not_the_commanded_input():
+    """zhat3' uses Ru(w(usat)) usat (sec. 2.2-2.3): with Table 1's kw = 50 1/V, w(usat) and
+    w(tau) are both 0 or 1 to the last bit once saturated, so a soft spool (small nominal kw)
+    is what separates the applied input from the unsaturated command."""
+    params = CFG.with_values({"nominal": {"kw": 0.05}}).params("C1")
+    seen = 0
+    for seed in (2, 3):
+        rng = np.random.default_rng(seed)
+        cs, m = _random_state(rng, push=1e4), _measurement(rng)
+        cmd = command(params.scenario, jnp.asarray(1.3 + seed))
+        d, tau, aux = ct.controller_derivative(ARM, params, OPTS, cs, m, cmd)
+        rd, _, rusat, _ = _reference(params, cs, m, cmd)
+        np.testing.assert_allclose(np.asarray(d.obs.zhat3), rd["zhat3"], rtol=1e-10)
+        seen += int(np.sum(np.asarray(tau) != rusat))
+    assert seen > 0  # saturated joints, where tau and usat differ
+
+
+def test_options_defaults_are_the_spec_and_the_config_defaults():
+    """ControllerOptions() built directly (as in these tests) is the spec's default choice:
+    clamp esat (2.7), a_dc as adot_c (2.4), widths 10 and 13 (2.1), Ru floor at Ps/2 (2.3),
+    the same as a default Config's."""
+    o = ct.ControllerOptions()
+    assert (o.esat_mode, o.exact_filter_rate, o.hidden2, o.hidden3, o.ru_floor) == \
+        ("clamp", False, 10, 13, "half_supply")
+    assert o == hj.default_config().sim_config().controller
