@@ -60,7 +60,10 @@ def test_xla_flag_lookup_in_the_installed_jaxlib():
     # XLA applies the last of repeated flags; the resume digest must name what it ran
     ("--xla_cpu_max_isa=AVX512 --xla_cpu_max_isa=AVX", "cpu-no-fma"),
     ("--xla_cpu_max_isa=AVX --xla_cpu_max_isa=AVX2", "cpu-fma"),
-    ("--xla_cpu_experimental_ynn_fusion_type= --xla_cpu_experimental_ynn_fusion_type=+dot", "cpu-fma")])
+    ("--xla_cpu_experimental_ynn_fusion_type= --xla_cpu_experimental_ynn_fusion_type=+dot", "cpu-fma"),
+    # XLA upper-cases the max ISA (CpuFeatureFromString): 'avx' turns FMA off too
+    ("--xla_cpu_max_isa=avx", "cpu-no-fma"), ("--xla_cpu_max_isa=sse4_2", "cpu-no-fma"),
+    ("--xla_cpu_max_isa=avx2", "cpu-fma")])
 def test_numerics_digest_names_fma_and_ynnpack(monkeypatch, flags, expect):
     import jax
     monkeypatch.setattr(jax, "default_backend", lambda: "cpu")  # the XLA:CPU names, whatever runs the tests
@@ -203,16 +206,6 @@ def test_several_hosts_counts_must_be_whole_numbers_not_booleans(kw):
     from hydrojax import ConfigError
     with pytest.raises(ConfigError, match=r"expected a whole number"):
         host.distributed_options(**{"coordinator": "h:1", **kw})
-
-
-def test_numerics_reads_the_max_isa_as_xla_does_case_insensitively(monkeypatch):
-    """XLA upper-cases --xla_cpu_max_isa (CpuFeatureFromString): 'avx' turns FMA off too."""
-    import jax
-    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
-    for flags, expect in (("--xla_cpu_max_isa=avx", "cpu-no-fma"), ("--xla_cpu_max_isa=sse4_2", "cpu-no-fma"),
-                          ("--xla_cpu_max_isa=avx2", "cpu-fma")):
-        monkeypatch.setenv("XLA_FLAGS", flags)
-        assert host.numerics() == expect, flags
 
 
 def test_fma_allowed_names():

@@ -955,11 +955,12 @@ def test_progress_bar_counts_the_realizations_and_traces_of_healthy_runs_have_no
     """An in-process sweep with a padded last block (3 realizations in blocks of 2): the bar's
     total and final count are n (never the padding), realization_steps counts n runs, and the
     re-simulated traces of healthy realizations carry fail_time NaN."""
+    import warnings
+
     import jax
 
     import hydrojax as hj
     bars = fake_bars
-    import warnings
     cfg = hj.default_config().with_sim(duration=0.002)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -1235,8 +1236,7 @@ def test_a_block_larger_than_the_sweep_is_the_sweep_and_so_recorded(tmp_path):
     assert res.timing["block"] == 2 and res.timing["devices"] == 1
     info = json.loads((tmp_path / "sweep.json").read_text())
     assert info["manifest"]["block"] == 2
-    from hydrojax.host import shape_independent
-    depends = not shape_independent(res.numerics)  # as in a plain process (FMA allowed) or on a GPU
+    depends = not host.shape_independent(res.numerics)  # as in a plain process (FMA allowed) or on a GPU
     assert (" --block 2 " in info["command"]) == depends == (" --block 2 " in (tmp_path / "summary.md").read_text())
 
 
