@@ -202,3 +202,103 @@ def test_cem_refits_to_its_elite_inside_the_box():
         np.testing.assert_allclose(got[g + 1], np.clip(cand[best].mean(0), lo, hi), rtol=1e-12, err_msg=g)
         assert r.history[g + 1]["best_train_objective"] == pytest.approx(scores.min(), rel=1e-12)
     assert r.best_val < 0.25 * val([theta0])[0]  # 0.21 against Table 2's 3.61
+
+
+def _scripted_quadratic():
+    """A scripted problem (no simulation): loss |log-gains - target|^2 of each candidate on a
+    batch of 2; returns (problem, space, forward_many's seen candidate arrays, target)."""
+    from types import SimpleNamespace as NS
+
+    import jax.numpy as jnp
+
+    from tuning import objective as ob
+    from tuning.space import GainSpace
+    space = GainSpace(keys=("k1", "G"), lo={"k1": np.array([0.1, 0.1]), "G": np.array(0.5)},
+                      hi={"k1": np.array([10.0, 10.0]), "G": np.array(2.0)},
+                      init={"k1": np.array([1.0, 1.0]), "G": np.array(1.0)})
+    target = np.array([1.5, -1.0, 0.6])
+    seen = []
+
+    def forward_many(thetas, params_b, keys, refs, chunk):
+        flat = np.stack([np.asarray(space.ravel(t)) for t in thetas])
+        seen.append(flat)
+        loss = np.sum((flat - target) ** 2, axis=1)
+        return np.repeat(loss[:, None], 2, axis=1), {}
+
+    prob = NS(space=space, dtype=jnp.float64, spec=ob.ObjectiveSpec(n_steps=10, n_startup=0),
+              forward_many=forward_many)
+    return prob, space, seen, target
+
+
+def test_cem_draws_its_batches_in_order_caps_its_first_spread_and_keeps_a_floor():
+    """Generation g (1-based) scores on draw_batch(g - 1), the gradient run's batch of the same
+    index; the first spread is at most half the box (init_std 100 from the box's centre:
+    P(|z| > 1) = 32 % of the coordinates land on a bound, not the 62 % of a full box); and a
+    single elite (std 0) still leaves a spread of 0.01 in log-gain units."""
+    prob, space, seen, target = _scripted_quadratic()
+    lo, hi = (np.asarray(b) for b in space.flat_log_bounds())
+    asked = []
+
+    def draw(g):
+        asked.append(g)
+        return None, np.zeros((2, 2))
+
+    val = lambda thetas: [0.0] * len(thetas)  # noqa: E731
+    bl.cem(prob, space.init_theta(), 3, 4000, 1, 100.0, 1, draw, None, val, seed=0)
+    assert asked == [0, 1, 2]
+    first = seen[0]
+    on_bound = np.mean((first == lo) | (first == hi))
+    assert 0.28 < on_bound < 0.36, on_bound
+    for later in seen[1:]:
+        inside = np.all((later > lo) & (later < hi), axis=1)
+        np.testing.assert_allclose(later[inside].std(0), 0.01, rtol=0.1)
+
+
+def test_random_search_validates_at_most_every_candidate():
+    prob, space, seen, target = _scripted_quadratic()
+    got = []
+
+    def val(thetas):
+        got.append(len(thetas))
+        return [float(np.sum((np.asarray(space.ravel(t)) - target) ** 2)) for t in thetas]
+
+    r = bl.random_search(prob, space.init_theta(), 3, 5, (None, np.zeros((2, 2))), None, val, seed=0)
+    assert got == [3] and r.n_validations == 3 and r.n_forward == 3 * 2
+    assert r.best_val == min(h["val_score"] for h in r.history)
+
+
+def test_objective_of_leaves_out_non_finite_losses():
+    """A realization whose loss is NaN or inf gets weight 0: the mean (or CVaR) of the others."""
+    from tuning import objective as ob
+    spec = ob.ObjectiveSpec(n_steps=10, n_startup=0)
+    assert bl.objective_of(spec, np.array([1.0, np.nan, 3.0, np.inf])) == 2.0
+    cvar = ob.ObjectiveSpec(n_steps=10, n_startup=0, aggregate="cvar", alpha=0.5)
+    assert bl.objective_of(cvar, np.array([1.0, np.nan, 3.0, 2.0, 5.0])) == pytest.approx(4.0)
+    assert bl.objective_of(spec, np.array([np.nan, np.inf])) == np.inf  # never the best candidate
+
+
+def test_random_search_returns_the_best_on_validation_not_on_training():
+    """The validated candidates are the n_validate best by training score; the winner, its gains
+    and its score, is the best by validation even where training ranks it lower."""
+    prob, space, seen, target = _scripted_quadratic()
+
+    def val(thetas):  # validation disagrees with training: the farther from the target, the better
+        return [-float(np.sum((np.asarray(space.ravel(t)) - target) ** 2)) for t in thetas]
+
+    r = bl.random_search(prob, space.init_theta(), 6, 3, (None, np.zeros((2, 2))), None, val, seed=0)
+    train = np.array([h["train_objective"] for h in r.history])
+    top = np.argsort(train, kind="stable")[:3]
+    assert ["val_score" in h for h in r.history] == [c in top for c in range(6)]
+    won = top[2]  # the worst of the three by training
+    assert r.best_val == r.history[won]["val_score"] == pytest.approx(-train[won], rel=1e-12)
+    np.testing.assert_array_equal(np.asarray(space.ravel(r.best_theta)), seen[0][won])
+
+
+def test_cem_validates_the_generations_nearest_an_even_spacing():
+    """n_validate means of generations 0 .. n evenly spaced, each the nearest generation:
+    10 generations, 4 validations: 0, 3.33, 6.67, 10 -> 0, 3, 7, 10."""
+    prob, space, seen, target = _scripted_quadratic()
+    r = bl.cem(prob, space.init_theta(), 10, 6, 2, 0.5, 4, lambda g: (None, np.zeros((2, 2))), None,
+               lambda thetas: [1.0] * len(thetas), seed=0)
+    assert [h["generation"] for h in r.history if np.isfinite(h["val_score"])] == [0, 3, 7, 10]
+    assert r.n_validations == 4

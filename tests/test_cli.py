@@ -482,6 +482,96 @@ def test_figures_plot_the_named_signals():
     assert plots.figure_state_estimates(rs["C1"], 1).axes[2].get_ylabel().endswith("[N m]")
 
 
+def test_zoom_starts_at_2_s_or_at_half_a_run_not_longer_than_that():
+    from hydrojax import plots
+    assert plots.zoom_start(np.linspace(0.0, 3.0, 31)) == 2.0
+    assert plots.zoom_start(np.linspace(0.0, 2.0, 21)) == 1.0  # not longer than 2 s: half of it
+    assert plots.zoom_start(np.linspace(0.0, 1.0, 11)) == 0.5
+
+
+def test_figure_legends_labels_and_titles_carry_the_plotted_window_and_link():
+    """The numbers in the legends are those of the zoom window's samples, every panel's
+    unit is its channel's, the zoom panels of Fig. 6-7 show truth and estimate (not their
+    difference), and each title names its figure's number."""
+    from hydrojax import plots
+    rs = _fake_results()
+    r = rs["C1"].records
+    m = r["t"] >= 2.0
+    fig = plots.figure_tracking_error(rs, 1)
+    em = r["e1"][m, 1]
+    assert f"RMS {np.sqrt(np.mean(em ** 2)):.2e} rad, max {np.max(np.abs(em)):.2e} rad" in \
+        fig.axes[1].lines[0].get_label()
+    assert fig._suptitle.get_text().startswith("Fig. 3:")
+    fig = plots.figure_state_estimates(rs["C1"], 1)
+    assert fig._suptitle.get_text().startswith("Fig. 5:")
+    err = (r["zhat3"][:, 1] - (rs["C1"].config.plant["Aa"][1] * r["Pa"][:, 1]
+                               - rs["C1"].config.plant["Ab"][1] * r["Pb"][:, 1]))[m]
+    assert f"(RMS {np.sqrt(np.mean(err ** 2)):.3g} N m)" in fig.axes[3].lines[0].get_label()
+    fig = plots.figure_disturbance_estimates(rs["C1"], 0)
+    assert fig._suptitle.get_text().startswith("Fig. 6:")
+    est = (r["F2hat"][:, 0] + r["zhate2"][:, 0], r["F3hat"][:, 0] + r["Fdchat"][:, 0] + r["zhate3"][:, 0])
+    for row, (truth, e) in enumerate(zip((r["lumped2"][:, 0], r["lumped3"][:, 0]), est)):
+        zoom = fig.axes[2 * row + 1]
+        np.testing.assert_array_equal(zoom.lines[0].get_xydata(), np.column_stack([r["t"][m], truth[m]]))
+        np.testing.assert_array_equal(zoom.lines[1].get_xydata(), np.column_stack([r["t"][m], e[m]]))
+    assert fig.axes[1].get_ylabel() == "velocity channel, link 1 [rad/s$^2$]"
+    assert fig.axes[3].get_ylabel() == "pressure channel, link 1 [N/s]"
+    assert plots.figure_disturbance_estimates(rs["C1"], 1).axes[3].get_ylabel() == "pressure channel, link 2 [N m/s]"
+    fig = plots.figure_network_estimates(rs["C1"], 1)
+    assert fig._suptitle.get_text().startswith("Fig. 9:")
+    assert [fig.axes[k].get_ylabel() for k in (0, 2, 4)] == \
+        ["F2hat, link 2 [rad/s$^2$]", "F3hat, link 2 [N m/s]", "Fdchat, link 2 [N m/s]"]
+
+
+def test_control_input_figure_draws_each_links_limits_and_peak():
+    from hydrojax import plots
+    rs = _fake_results()
+    res = dataclasses.replace(rs["C1"], config=rs["C1"].config.with_values(
+        {"gains": {"u_lo": [-8.0, -10.0], "u_hi": [9.0, 10.0]}}))
+    fig = plots.figure_control_inputs(res)
+    tau = res.records["tau"]
+    for j, (lo, hi) in enumerate(((-8.0, 9.0), (-10.0, 10.0))):
+        assert [float(ln.get_ydata()[0]) for ln in fig.axes[j].lines[2:]] == [lo, hi]
+        assert fig.axes[j].get_ylim() == (-1.3 * max(-lo, hi), 1.3 * max(-lo, hi))
+        assert f"max |tau| {res.metrics['max_abs_tau'][j]:.3g} V over every step" in fig.axes[j].lines[0].get_label()
+    # without metrics (an older run): the peak of the plotted samples, of |tau|
+    bare = dataclasses.replace(res, metrics=None, records=dict(res.records, tau=-np.abs(tau)))
+    fig = plots.figure_control_inputs(bare)
+    for j in (0, 1):
+        assert f"max |tau| {np.abs(tau[:, j]).max():.3g} V over the plotted samples" in \
+            fig.axes[j].lines[0].get_label()
+
+
+def test_each_figure_file_draws_its_own_link():
+    """FIGURES' link-2 entries draw link 2 (index 1), the link-1 ones link 1."""
+    from hydrojax import plots
+    rs = _fake_results()
+    r = rs["C1"].records
+    for stem, draw in plots.FIGURES.items():
+        if stem == "fig10_control_inputs":
+            continue
+        j = 1 if stem.endswith("_link2") else 0
+        fig = draw(rs, "C1")
+        first = fig.axes[0].lines[0].get_ydata()
+        want = {"tracking": r["e1"], "state": r["qdot"], "disturbance": r["lumped2"],
+                "network": r["F2hat"]}[stem.split("_")[1]][:, j]
+        np.testing.assert_array_equal(first, want, err_msg=stem)
+
+
+def test_save_figure_writes_the_suffixs_format_at_its_dpi_without_a_version(tmp_path):
+    """A PNG at 130 dpi (the figure's inches x 130 pixels) with no Software entry (so the
+    bytes do not depend on the matplotlib version string); another suffix, that format."""
+    from hydrojax import plots
+    fig, axes = plots.new_figure(figsize=(4.0, 3.0))
+    axes[0, 0].plot([0.0, 1.0], [1.0, 0.0])
+    data = plots.save_figure(fig, tmp_path / "a.png").read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")) == (520, 390)
+    assert b"Software" not in data and b"matplotlib" not in data.lower()
+    svg = plots.save_figure(fig, tmp_path / "a.svg").read_text()
+    assert "<svg" in svg
+
+
 def test_paper_figures_writes_nine_pngs_and_checks_its_input(tmp_path):
     from hydrojax import plots
     paths = plots.paper_figures(_fake_results(), tmp_path / "f")

@@ -106,3 +106,22 @@ def test_an_empty_stratum_is_nan_per_joint_and_json_prints_the_comparison(tmp_pa
     np.savez(tmp_path / "c.npz", **{k: v for k, v in b.items() if k != "capacity_ratio"})
     assert cp.main([str(tmp_path / "a.npz"), str(tmp_path / "c.npz")]) == 2
     assert "capacity_ratio" in capsys.readouterr().err
+
+
+def test_deviations_of_two_float32_sweeps_are_computed_in_float64():
+    """Two float32 sweeps one ulp apart: the deviation is that of the stored values, not
+    float32's rounding of b / a (which would say 1.2e-7 for 8.0e-8)."""
+    a, b = _two_sweeps()
+    a["g_rms_e1_late"] = np.full((4, 2), 3.0, np.float32)
+    b["g_rms_e1_late"] = np.nextafter(a["g_rms_e1_late"], np.float32(np.inf))
+    want = float(np.float64(b["g_rms_e1_late"][0, 0]) / 3.0 - 1.0)
+    out = cp.compare_heldout(a, b)["g"]["within"]
+    np.testing.assert_allclose(out["worst"], [want, want], rtol=1e-12)
+    np.testing.assert_allclose(out["mean_change"], [want, want], rtol=1e-12)
+
+
+def test_the_table_gives_three_significant_digits_of_percent():
+    a, b = _two_sweeps()
+    b["g_rms_e1_late"] = np.full((4, 2), 1.01234)
+    lines = cp.format_comparison(cp.compare_heldout(a, b)).splitlines()
+    assert lines[2] == "| g | within | 3 | 0, 1, 0 | 1.23, 1.23 | 1.23, 1.23 | 1.23, 1.23 | 1.23, 1.23 |"

@@ -122,3 +122,58 @@ def test_measure_point_ratio_is_gradient_over_forward(monkeypatch):
     assert made["spec"].n_startup == made["n_steps"] // 2 == 50
     assert (made["block"], made["checkpoint"], made["grad_mode"]) == (7, False, "reverse")
     assert (row["steps"], row["batch"], row["block"], row["checkpoint"]) == (100, 1, 7, False)
+
+
+def test_measure_point_reports_the_problems_block_xla_buffers_and_peak_rss(monkeypatch):
+    """With block=None the row gives the block the problem picked; XLA's bytes are the
+    compiled gradient's temporaries + arguments + outputs; the peak RSS is in bytes
+    (getrusage's ru_maxrss is in KiB on Linux); a row without XLA's account prints '-'."""
+    import resource
+
+    import jax
+
+    import tuning.problem
+
+    shapes = []
+
+    def grad(theta, params, keys, refs):
+        shapes.append(jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
+                                             (theta, params, keys, refs)))
+        return jax.tree_util.tree_map(lambda x: 2 * x, theta)
+
+    class Prob:
+        block = 13
+
+        def per_realization_grad(self):
+            return grad
+
+        def forward_fn(self):
+            return lambda *a: 0.0
+
+    made = {}
+    monkeypatch.setattr(tuning.problem, "make_problem",
+                        lambda cfg, controller, space, spec, **kw: (made.update(kw), Prob())[1])
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    row = tm.measure_point(0.01, 1, block=None, repeats=1)
+    after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    assert made["block"] is None and row["block"] == 13
+    assert before <= row["peak_rss_bytes"] <= after
+    ma = jax.jit(grad).lower(*shapes[0]).compile().memory_analysis()
+    if ma is not None:
+        assert ma.output_size_in_bytes > 0 and ma.argument_size_in_bytes > 0
+        assert row["xla_gradient_bytes"] == (ma.temp_size_in_bytes + ma.argument_size_in_bytes
+                                             + ma.output_size_in_bytes)
+    line = tm.format_table([dict(row, xla_gradient_bytes=None)], header=False)
+    assert line.split(" | ")[-2] == "-"
+
+
+def test_measure_logs_each_row_as_one_table_line_without_the_header(monkeypatch):
+    row = {"horizon_s": 0.5, "steps": 5000, "batch": 4, "mode": "reverse", "checkpoint": True, "block": 100,
+           "compile_s": 20.0, "gradient_s": 2.5, "forward_s": 0.5, "ratio": 5.0, "xla_gradient_bytes": None,
+           "peak_rss_bytes": 1_800_000_000}
+    monkeypatch.setattr(tm.subprocess, "run", lambda cmd, **kw: types.SimpleNamespace(
+        returncode=0, stdout="noise\nROW " + json.dumps(row) + "\n", stderr=""))
+    logged = []
+    assert tm.measure([0.5, 1.0], [4], log=logged.append) == [row, row]
+    assert logged == [tm.format_table([row], header=False)] * 2
+    assert logged[0].count("\n") == 0 and logged[0].startswith("| 0.5 | 5000 |")

@@ -56,9 +56,13 @@ class BaselineResult:
 
 
 def objective_of(spec, losses) -> float:
-    """The aggregated objective (mean or CVaR, as the training) of one batch's losses (B,)."""
+    """The aggregated objective (mean or CVaR, as the training) of one batch's finite losses (B,);
+    +inf where none is finite, so that such a candidate never ranks first (the training's weights
+    are 0 there, a 0 that would rank it best)."""
     losses = jnp.asarray(losses)
     ok = jnp.isfinite(losses)
+    if not bool(jnp.any(ok)):
+        return float("inf")
     w = aggregate_weights(spec, losses, ok)
     return float(jnp.sum(jnp.where(ok, w * losses, 0.0)))
 
