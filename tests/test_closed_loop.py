@@ -888,3 +888,142 @@ def test_typed_keys_of_the_wrong_shape_are_refused_like_raw_ones():
         check_key(jax.random.key(0), batch=True)
     check_key(three, batch=True)
     check_key(three[0])
+
+
+# The health checks' reasons and their order, the metric accumulators, SimConfig's dt, a failed
+# realization's frozen state and the user accumulator's step: cases the paper's values do not reach.
+def _plant_with(x, **kw):
+    return dataclasses.replace(x, plant=dataclasses.replace(x.plant, **kw))
+
+
+def test_runaway_joint_rate_is_a_failure_in_either_direction_on_either_joint():
+    """|qdot| >= QDOT_MAX is reason 4: a link running away backwards as well as forwards."""
+    x0 = cl.init_state(P1, SHORT, jax.random.PRNGKey(0))
+    for j in (0, 1):
+        for v, want in ((-1.01 * cl.QDOT_MAX, 4), (1.01 * cl.QDOT_MAX, 4), (-0.99 * cl.QDOT_MAX, 0)):
+            fast = _plant_with(x0, qdot=jnp.zeros(2).at[j].set(v))
+            assert int(cl._check(P1, SHORT, fast)) == want, (j, v)
+
+
+def test_failure_reasons_rank_pressure_then_stroke_then_rate():
+    """With several checks broken at once the reason is the first of over centre (5), pressure
+    (2), stroke (3), runaway rate (4): the failure counts a sweep reports depend on the order.
+    (Pressure before stroke matters only with pressure_limits off: the relief valves' clip
+    runs before the check.)"""
+    x0 = cl.init_state(P1, SHORT, jax.random.PRNGKey(0))
+    p = P1.plant
+    q_stroke = x0.plant.q.at[1].set(1.01 * float(p.Vb0[1] / p.Ab[1]))  # Vb of the vane motor < 0
+    burst = x0.plant.Pa.at[0].set(2 * p.Ps)
+    fast = jnp.asarray([2 * cl.QDOT_MAX, 0.0])
+    assert int(cl._check(P1, SHORT, _plant_with(x0, q=q_stroke, Pa=burst, qdot=fast))) == 2
+    assert int(cl._check(P1, SHORT, _plant_with(x0, q=q_stroke, qdot=fast))) == 3
+    assert int(cl._check(P1, SHORT, _plant_with(x0, qdot=fast))) == 4
+
+
+def test_a_non_finite_controller_state_alone_is_a_failure():
+    """Reason 1 checks every leaf of the closed-loop state, the controller's (observers,
+    filters, esat, network weights) as well as the plant's."""
+    x0 = cl.init_state(P1, SHORT, jax.random.PRNGKey(0))
+    leaves, treedef = jax.tree_util.tree_flatten(x0.ctrl)
+    assert len(leaves) > 5
+    for i, leaf in enumerate(leaves):
+        bad = list(leaves)
+        bad[i] = jnp.ravel(leaf).at[0].set(jnp.nan).reshape(jnp.shape(leaf))
+        x = dataclasses.replace(x0, ctrl=jax.tree_util.tree_unflatten(treedef, bad))
+        assert int(cl._check(P1, SHORT, x)) == 1, i
+
+
+def test_pressure_limits_and_health_checks_are_the_true_plants():
+    """The relief / anti-cavitation valves (MODEL.md 1.3) and the health checks belong to the
+    true plant: a nominal model (the controller's belief) with another Ps, Pr and Vb0 moves
+    neither (the default config, where [nominal] = [plant], cannot tell them apart)."""
+    p = P1.plant
+    nom = dataclasses.replace(P1.nominal, Ps=1.2 * p.Ps, Pr=p.Pr + 1e5, Vb0=2.0 * p.Vb0)
+    pn = dataclasses.replace(P1, nominal=nom)
+    x0 = cl.init_state(P1, SHORT, jax.random.PRNGKey(0))
+    x = _plant_with(x0, Pa=jnp.array([5.3e6, -2e5]), Pb=jnp.array([-1e4, 5e6 + 1.0]))
+    y = cl._post_step(pn, SHORT, x)
+    np.testing.assert_array_equal(np.asarray(y.plant.Pa), [5e6, 0.0])
+    np.testing.assert_array_equal(np.asarray(y.plant.Pb), [0.0, 5e6])
+    assert int(cl._check(pn, SHORT, _plant_with(x0, Pa=x0.plant.Pa.at[0].set(1.1 * p.Ps)))) == 2
+    assert int(cl._check(pn, SHORT, _plant_with(x0, Pb=x0.plant.Pb.at[1].set(p.Pr + 5e4)))) == 0
+    q_stroke = x0.plant.q.at[1].set(1.01 * float(p.Vb0[1] / p.Ab[1]))
+    assert int(cl._check(pn, SHORT, _plant_with(x0, q=q_stroke))) == 3
+
+
+def test_accumulators_count_saturation_and_input_size_in_both_directions():
+    """sat_count counts usat != tau whichever limit is hit, max_tau is the largest |tau|, and
+    p_min / p_max take both chambers (here the extremes are chamber B's)."""
+    cfg = cl.SimConfig(n_steps=10, dt=1e-4)
+    m = cl._init_metrics(2, jnp.float64)
+    x = NS(plant=NS(q=jnp.asarray([0.1, -0.2]), Pa=jnp.asarray([3e6, 2e6]), Pb=jnp.asarray([1e6, 4e6])))
+    cmd = NS(q=jnp.zeros(2))
+    m = cl._accumulate(cfg, m, jnp.int32(0), x, {"cmd": cmd, "tau": jnp.asarray([-12.0, 3.0]),
+                                                   "usat": jnp.asarray([-10.0, 3.0])})
+    m = cl._accumulate(cfg, m, jnp.int32(1), x, {"cmd": cmd, "tau": jnp.asarray([5.0, 11.0]),
+                                                   "usat": jnp.asarray([5.0, 10.0])})
+    np.testing.assert_array_equal(np.asarray(m.sat_count), [1, 1])
+    np.testing.assert_array_equal(np.asarray(m.max_tau), [12.0, 11.0])
+    assert float(m.p_min) == 1e6 and float(m.p_max) == 4e6
+    np.testing.assert_allclose(np.asarray(m.sum_e2), [0.02, 0.08], rtol=1e-15)
+
+
+@pytest.mark.parametrize("dt", [0.0, True, float("inf")], ids=["zero", "bool", "inf"])
+def test_sim_config_refuses_a_dt_that_is_not_a_positive_finite_number(dt):
+    with pytest.raises(ValueError, match=r"SimConfig\.dt = .*: must be a finite number > 0"):
+        cl.SimConfig(dt=dt)
+
+
+def test_the_lower_pressure_limit_and_check_are_the_return_pressure():
+    """MODEL.md 1.3's anti-cavitation valve opens at Pr (0 in the paper, where a bound
+    hard-coded to 0 passes): with Pr = 0.3 MPa the clip lifts a chamber to Pr, and a
+    state below Pr beyond the check's tolerance (1e-6 Ps) is reason 2."""
+    pr = 3e5
+    pp = dataclasses.replace(P1, plant=dataclasses.replace(P1.plant, Pr=jnp.asarray(pr)))
+    x0 = cl.init_state(P1, SHORT, jax.random.PRNGKey(0))
+    y = cl._post_step(pp, SHORT, _plant_with(x0, Pa=jnp.array([1e5, 2e6]), Pb=jnp.array([3e6, -1e4])))
+    np.testing.assert_array_equal(np.asarray(y.plant.Pa), [pr, 2e6])
+    np.testing.assert_array_equal(np.asarray(y.plant.Pb), [3e6, pr])
+    ps = float(P1.plant.Ps)
+    for field, j in (("Pa", 0), ("Pb", 1)):
+        for value, want in ((pr - 1e-5 * ps, 2), (pr, 0), (0.5 * pr, 2)):
+            arr = getattr(x0.plant, field).at[j].set(value)
+            assert int(cl._check(pp, SHORT, _plant_with(x0, **{field: arr}))) == want, (field, value)
+
+
+def test_a_failed_realization_stays_failed_and_frozen_where_its_state_would_step_cleanly():
+    """alive is sticky: a realization flagged at an earlier step (here by hand, on a state
+    that steps cleanly) is not revived when its frozen state passes the check; its reason
+    and fail_step stay the first failure's and its state does not move."""
+    sim = dataclasses.replace(SHORT, record=False)
+    key = jax.random.PRNGKey(0)
+    c = cl.init_carry(P1, sim, key)._replace(k=jnp.int32(5))
+    stepf = jax.jit(lambda c: cl.step(P1, sim, key, c))
+    assert bool(stepf(c).health.alive)  # the same state, alive, steps cleanly
+    dead = c._replace(health=cl.Health(alive=jnp.asarray(False), fail_step=jnp.int32(3), reason=jnp.int32(2)))
+    out = dead
+    for _ in range(3):
+        out = stepf(out)
+    assert int(out.k) == 8
+    assert not bool(out.health.alive) and int(out.health.reason) == 2 and int(out.health.fail_step) == 3
+    for a, b in zip(jax.tree_util.tree_leaves(out.x), jax.tree_util.tree_leaves(dead.x)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_extra_fn_sees_step_k_its_time_and_the_state_x_k():
+    """run's user accumulator is called once per step k = 0..N-1 with k, t_k = k dt and the
+    state x_k (not x_{k+1}) beside x_k's stage-1 observables: its sum of e1^2 is the records'
+    over k < N (a tuning cost built on x and aux["cmd"] pairs the same instant)."""
+    cfg = dataclasses.replace(SHORT, n_steps=6, record_every=1)
+
+    def acc(params, k, t, x, aux, a):
+        e1 = x.plant.q - aux["cmd"].q
+        return a[0] + e1 * e1, a[1] + t, a[2] + k
+
+    with jax.disable_jit():
+        res = cl.run(P1, cfg, jax.random.PRNGKey(0), extra_init=(jnp.zeros(2), jnp.zeros(()), jnp.int32(0)),
+                     extra_fn=acc)
+    e1 = np.asarray(res.records["e1"])
+    assert e1.shape == (7, 2)
+    np.testing.assert_allclose(np.asarray(res.extra[0]), (e1[:6] ** 2).sum(0), rtol=1e-13)
+    assert float(res.extra[1]) == pytest.approx(15 * cfg.dt, rel=1e-13) and int(res.extra[2]) == 15

@@ -84,6 +84,18 @@ def test_safe_div_zero_denominator_has_no_nan_gradient():
     assert (float(g[0]), float(g[1])) == (0.5, -0.75)
 
 
+def test_safe_div_tests_the_magnitude_of_the_denominator():
+    """``|den| > eps``, not ``den > eps``: a negative denominator beyond the band divides
+    (value and gradient), one inside it on either side gives 0 with a zero gradient."""
+    f = lambda n, d: nx.safe_div(n, d, 1e-12)  # noqa: E731
+    assert float(f(jnp.asarray(3.0), jnp.asarray(-2.0))) == -1.5
+    g = jax.grad(f, argnums=(0, 1))(jnp.asarray(3.0), jnp.asarray(-2.0))
+    assert (float(g[0]), float(g[1])) == (-0.5, -0.75)
+    for d in (-1e-13, 1e-13):
+        assert float(f(jnp.asarray(3.0), jnp.asarray(d))) == 0.0
+        assert all(float(x) == 0.0 for x in jax.grad(f, argnums=(0, 1))(jnp.asarray(3.0), jnp.asarray(d)))
+
+
 def test_frobenius_project_radius_and_identity_inside():
     rng = np.random.default_rng(0)
     for shape, radius in [((11, 2), 50.0), ((5, 10), 20.0), ((7, 13), 20.0), ((14, 2), 1e5)]:
