@@ -215,8 +215,8 @@ def main(argv=None) -> int:
     if best.get("float64") and best.get("float32"):
         print(f"\nfloat32 / float64 best throughput: {best['float32'] / best['float64']:.2f}")
     if best.get("float64"):
-        t = 800e6 / best["float64"]
-        print(f"4096 x 20 s sweep of C1 (8e8 realization-steps) at the best float64 rate: {t / 60:.1f} min")
+        t = 4096 * 200_000 / best["float64"]  # 20 s at dt = 1e-4
+        print(f"4096 x 20 s sweep of C1 (8.19e8 realization-steps) at the best float64 rate: {t / 60:.1f} min")
     dev = f32_deviation(metrics)
     if dev:
         print("\nfloat32 vs float64 metrics on the same realizations (first block size; relative, max / median):")

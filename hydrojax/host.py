@@ -138,7 +138,7 @@ def distributed_options(distributed: bool = False, coordinator: Optional[str] = 
     None (one process) when none is given.  ``--coordinator HOST:PORT`` needs
     ``--num-processes P`` (>= 1) and ``--process-id I`` (0 <= I < P);
     ``--num-processes`` / ``--process-id`` without ``--coordinator`` need
-    ``--distributed`` (auto-detected settings, SLURM or TPU pods, which the
+    ``--distributed`` (auto-detected settings, SLURM, Open MPI or TPU pods, which the
     given ones override).  Raises ConfigError naming the option, before JAX
     starts anything.
     """
@@ -163,12 +163,12 @@ def distributed_options(distributed: bool = False, coordinator: Optional[str] = 
             given = " and ".join(f for f, v in (("--num-processes", num_processes), ("--process-id", process_id))
                                  if v is not None)
             raise ConfigError(f"{given} needs --coordinator HOST:PORT (the address of process 0), or "
-                              "--distributed to detect the other settings (SLURM, TPU pods)")
+                              "--distributed to detect the other settings (SLURM, Open MPI, TPU pods)")
         missing = [f for f, v in (("--num-processes P", num_processes), ("--process-id I", process_id))
                    if v is None]
         if missing:
             raise ConfigError(f"--coordinator needs {' and '.join(missing)} (P >= 1 processes, this one's "
-                              "index 0 <= I < P), or --distributed to detect them (SLURM, TPU pods)")
+                              "index 0 <= I < P), or --distributed to detect them (SLURM, Open MPI, TPU pods)")
     kw = {"coordinator_address": coordinator, "num_processes": num_processes, "process_id": process_id}
     return {k: v for k, v in kw.items() if v is not None}
 
@@ -197,7 +197,8 @@ def start_distributed(kw: dict) -> None:
         if len(msg) > 400:
             msg = msg[:400] + " ..."
         hint = ("" if kw.get("coordinator_address") else
-                "; off a SLURM cluster or TPU pod give --coordinator HOST:PORT --num-processes P --process-id I")
+                "; off a SLURM or Open MPI job or a TPU pod give --coordinator HOST:PORT"
+                " --num-processes P --process-id I")
         raise DistributedError(f"jax.distributed.initialize({what}) failed: {msg}{hint}") from None
 
 

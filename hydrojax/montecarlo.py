@@ -60,7 +60,7 @@ is refused (``overwrite=True`` / ``--overwrite`` discards them).
 
 Several hosts.  Start one process per host with the same command and
 ``--coordinator HOST0:PORT --num-processes P --process-id I`` (or, under
-SLURM or on a TPU pod, ``--distributed`` alone): each calls
+SLURM, Open MPI or on a TPU pod, ``--distributed`` alone): each calls
 ``jax.distributed.initialize``, ``jax.devices()`` then spans every host,
 blocks are split over all of them, and process 0 writes ``DIR`` (which must
 be reachable by process 0; resume decisions are broadcast from it)::

@@ -52,7 +52,7 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     g = p.add_argument_group("several hosts (jax.distributed)")
     g.add_argument("--distributed", action="store_true",
-                   help="call jax.distributed.initialize() with auto-detected settings (SLURM, TPU pods); "
+                   help="call jax.distributed.initialize() with auto-detected settings (SLURM, Open MPI, TPU pods); "
                         "--coordinator/--num-processes/--process-id then override what it detects")
     g.add_argument("--coordinator", metavar="HOST:PORT", default=None,
                    help="HOST:PORT of process 0 (needs --num-processes and --process-id)")

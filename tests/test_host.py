@@ -154,7 +154,7 @@ def test_several_hosts_options_give_initializes_arguments():
         coordinator_address="host0:8476", num_processes=2, process_id=1)
     assert host.distributed_options(coordinator="[::1]:8476", num_processes=1, process_id=0)["coordinator_address"] \
         == "[::1]:8476"
-    assert host.distributed_options(distributed=True) == {}  # auto-detected (SLURM, TPU pods)
+    assert host.distributed_options(distributed=True) == {}  # auto-detected (SLURM, Open MPI, TPU pods)
     # with --distributed the given ones override what is detected
     assert host.distributed_options(distributed=True, num_processes=4) == dict(num_processes=4)
 
@@ -228,7 +228,7 @@ def test_a_failed_distributed_start_hints_at_the_options_unless_a_coordinator_wa
         host.start_distributed(dict(num_processes=2, process_id=1))
     msg = str(err.value)
     assert msg.startswith("jax.distributed.initialize(num_processes=2, process_id=1) failed: ")
-    assert ": " + "x" * 400 + " ...; off a SLURM cluster or TPU pod give --coordinator HOST:PORT" in msg
+    assert ": " + "x" * 400 + " ...; off a SLURM or Open MPI job or a TPU pod give --coordinator HOST:PORT" in msg
     assert "x" * 401 not in msg
     with pytest.raises(host.DistributedError) as err:
         host.start_distributed(dict(coordinator_address="h:1", num_processes=2, process_id=1))

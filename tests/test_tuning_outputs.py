@@ -162,8 +162,12 @@ def test_a_scripted_tune_writes_what_the_readme_says(scripted, tmp_path, monkeyp
     for k, v in gains.items():
         np.testing.assert_array_equal(np.asarray(back.gains_for("C2")[k]), np.asarray(v), err_msg=k)
     assert hj.load_config(out / "start_config.toml").to_toml() == s.cfg.to_toml()
-    head = (out / "tuned_gains.toml").read_text().splitlines()[0]
-    assert "iteration 2, validation score 0.6; Table 2 = 1)" in head
+    for name, other in (("tuned_gains.toml", "tuned_config.toml"), ("tuned_config.toml", "tuned_gains.toml")):
+        head = (out / name).read_text().splitlines()
+        assert "iteration 2, validation score 0.6; Table 2 = 1)" in head[0]
+        use = [ln for ln in head if ln.startswith("# use: ")]  # each file says how it is used itself
+        assert len(use) == 1 and f"--config {name}" in use[0] and other in use[0], (name, use)
+    assert "--controller C2" in (out / "tuned_gains.toml").read_text()  # gains only: C1 unless told
 
     # report.md states these numbers
     text = (out / "report.md").read_text()

@@ -457,11 +457,14 @@ def tune(cfg: Config, tcfg: TuningConfig, out_dir, resume: bool = False, progres
               f"validation score {res.best_val:.6g}; {start} = {res.history[0]['val_score']:.6g})",
               f"command: {command or '(python API)'}",
               f"training: seed {tcfg['tuning']['seed']}, distribution {ctx.dist} ({ctx.backend}), "
-              f"{ctx.cfg.sim['duration']} s horizon, batch {tcfg['tuning']['batch']}",
-              f"use: hydrojax simulate --config tuned_gains.toml{use_controller} (gains only; tuned_config.toml "
-              "has the whole scenario)"]
-    rp.write_tuned_gains(out / "tuned_gains.toml", ctx.cfg, prob.controller, tuned, header)
-    rp.write_tuned_config(out / "tuned_config.toml", cfg, prob.controller, tuned, header)
+              f"{ctx.cfg.sim['duration']} s horizon, batch {tcfg['tuning']['batch']}"]
+    rp.write_tuned_gains(out / "tuned_gains.toml", ctx.cfg, prob.controller, tuned, header + [
+        f"use: hydrojax simulate --config tuned_gains.toml{use_controller} (gains only; tuned_config.toml "
+        "has the whole scenario)"])
+    # the whole config names its controller, so it needs no --controller
+    rp.write_tuned_config(out / "tuned_config.toml", cfg, prob.controller, tuned, header + [
+        "use: hydrojax simulate --config tuned_config.toml (the whole scenario, the tuned controller; "
+        "tuned_gains.toml has the gains only)"])
 
     # -- equal-budget baselines -------------------------------------------
     cost = baseline_cost(ctx, out, resume)
