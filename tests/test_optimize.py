@@ -650,3 +650,188 @@ def test_the_last_iteration_is_checkpointed_whatever_checkpoint_every_says(monke
         again = opt.train(setup, THETA0, checkpoint_dir=d, resume=True)
         assert again.iterations_done == end and _strip(again.history) == _strip(r.history)
         same(again.theta, r.theta)
+
+
+def _adam_steps(oc, total, grads, lrs):
+    """make_optimizer(oc, total)'s updates for ``grads`` against a numpy global-norm clip at
+    oc.clip_norm, Adam with oc.b1 and oc.b2 and the learning rates ``lrs``."""
+    o = opt.make_optimizer(oc, total)
+    theta = {k: jnp.zeros_like(jnp.asarray(v)) for k, v in grads[0].items()}
+    state = o.init(theta)
+    m = {k: np.zeros_like(v) for k, v in grads[0].items()}
+    v = {k: np.zeros_like(x) for k, x in grads[0].items()}
+    for k, g in enumerate(grads):
+        with jax.numpy_dtype_promotion("standard"):
+            upd, state = o.update({n: jnp.asarray(x) for n, x in g.items()}, state, theta)
+        norm = np.sqrt(sum(np.sum(x ** 2) for x in g.values()))
+        gc = {n: x * min(1.0, oc.clip_norm / norm) for n, x in g.items()}
+        for n in g:
+            m[n] = oc.b1 * m[n] + (1 - oc.b1) * gc[n]
+            v[n] = oc.b2 * v[n] + (1 - oc.b2) * gc[n] ** 2
+            want = -lrs[k] * (m[n] / (1 - oc.b1 ** (k + 1))) / (np.sqrt(v[n] / (1 - oc.b2 ** (k + 1))) + 1e-8)
+            np.testing.assert_allclose(np.asarray(upd[n]), want, rtol=1e-6, atol=1e-12, err_msg=f"{n} step {k}")
+
+
+def test_the_optimizer_takes_its_clip_norm_betas_and_constant_schedule_from_the_config():
+    """[optimizer] clip_norm, b1, b2 other than the defaults reach optax (a clip at 1 or
+    Adam's default b2 give other steps), and the 'constant' schedule warms up linearly from
+    10 % of the peak over ``warmup`` steps, then stays at the peak."""
+    oc = opt.OptimizerConfig(learning_rate=0.2, warmup=2, schedule="constant", clip_norm=0.5, b1=0.8, b2=0.9)
+    grads = [{"a": np.array([3.0, 0.0]), "b": np.array(4.0)}, {"a": np.array([0.3, -0.1]), "b": np.array(0.2)},
+             {"a": np.array([-2.0, 1.0]), "b": np.array(0.5)}, {"a": np.array([0.1, 0.1]), "b": np.array(-0.1)},
+             {"a": np.array([0.0, 5.0]), "b": np.array(0.0)}]
+    _adam_steps(oc, 5, grads, [0.02, 0.11, 0.2, 0.2, 0.2])
+
+
+def test_a_warmup_longer_than_the_run_reaches_the_peak_at_the_last_step():
+    """warmup >= iterations is cut to iterations - 1, so the cosine schedule's peak is the
+    last step's rate (not a warm-up the run never finishes); constant gradients make each
+    Adam step the rate itself."""
+    oc = opt.OptimizerConfig(learning_rate=0.1, warmup=10, schedule="cosine", final_fraction=0.1)
+    o = opt.make_optimizer(oc, 3)
+    theta = {"a": jnp.zeros(())}
+    state = o.init(theta)
+    rates = []
+    for _ in range(3):
+        with jax.numpy_dtype_promotion("standard"):
+            upd, state = o.update({"a": jnp.asarray(0.5)}, state, theta)
+        rates.append(-float(upd["a"]))
+    np.testing.assert_allclose(rates, [0.01, 0.055, 0.1], rtol=1e-6)
+
+
+def _flag_update(realization_clip=0.0, oc=None):
+    """A scripted update like _fake_update's, with the lost flags of its own (pb["lost"]), made
+    through _cached_update as train() makes it."""
+    space = GainSpace(keys=("k1",), lo={"k1": np.array([0.1, 0.1])}, hi={"k1": np.array([10.0, 10.0])},
+                      init={"k1": np.array([1.0, 1.0])})
+    spec = ob.ObjectiveSpec(n_steps=10, n_startup=0)
+
+    def vg(theta, pb, keys, refs):
+        B = pb["loss"].shape[0]
+        aux = {"excluded": pb["failed"] | pb["lost"], "failed": pb["failed"], "lost": pb["lost"],
+               "rms_e1_late": jnp.zeros((B, 2)), "sat_fraction": jnp.zeros((B, 2))}
+        return (pb["loss"] + 0.0 * jnp.sum(theta["k1"]), aux), {"k1": pb["g"]}
+
+    prob = NS(per_realization_grad=lambda: vg, spec=spec, space=space)
+    oc = oc or opt.OptimizerConfig(warmup=0, schedule="constant", realization_clip=realization_clip)
+    o = opt.make_optimizer(oc, 10)
+    return prob, oc, o, space
+
+
+def _flag_batch(loss, g, failed, lost):
+    return {"loss": jnp.asarray(loss, jnp.float64), "g": jnp.asarray(g, jnp.float64),
+            "failed": jnp.asarray(failed), "lost": jnp.asarray(lost)}
+
+
+def test_the_update_train_uses_caps_with_the_configs_realization_clip_and_counts_lost():
+    """[optimizer] realization_clip reaches the update train() compiles (_cached_update), which
+    is cached per optimizer config (a second config on the same problem is not given the
+    first one's update); n_lost counts the lost realizations, n_failed the failed ones."""
+    prob, oc0, o0, space = _flag_update(0.0)
+    oc2 = dataclasses.replace(oc0, realization_clip=2.0)
+    o2 = opt.make_optimizer(oc2, 10)
+    theta0 = space.init_theta()
+    keys = jnp.zeros((4, 2), jnp.uint32)
+    batch = _flag_batch([1.0, 1.0, 1.0, 1.0], [[1.0, 0.0], [1.0, 0.0], [1.0, 0.0], [100.0, 0.0]],
+                        [False, False, False, False], [False, False, False, False])
+    plain = opt._cached_update(prob, oc0, 10, o0)
+    _, _, info = plain(theta0, o0.init(theta0), batch, keys, None)
+    assert int(info["n_capped"]) == 0
+    np.testing.assert_allclose(info["grad"]["k1"], [103.0 / 4, 0.0], rtol=1e-15)
+    capped = opt._cached_update(prob, oc2, 10, o2)
+    _, _, info = capped(theta0, o2.init(theta0), batch, keys, None)
+    assert int(info["n_capped"]) == 1  # norms 1, 1, 1, 100: median 1, cap 2
+    np.testing.assert_allclose(info["grad"]["k1"], [5.0 / 4, 0.0], rtol=1e-15)
+    flags = _flag_batch([1.0, 2.0, 3.0, 4.0], [[1.0, 0.0]] * 4, [True, False, False, False],
+                        [False, True, True, False])
+    _, _, info = plain(theta0, o0.init(theta0), flags, keys, None)
+    assert (int(info["n_failed"]), int(info["n_lost"]), int(info["n_dropped"])) == (1, 2, 3)
+
+
+def test_the_reference_scales_are_each_terms_mean_over_the_usable_realizations():
+    """_refs_from_pass: each normalizer is its own raw term's mean over the realizations that
+    are not excluded; a term that is 0 for them is normalized by 1 (per joint for tracking);
+    ref_scale [rad] is squared into the tracking normalizer, sat_ref replaces the measured one."""
+    from tuning.optimize import _refs_from_pass
+    aux = {"excluded": np.asarray([False, True, False]),
+           "raw": {"track": np.asarray([[1.0, 0.0], [100.0, 100.0], [3.0, 0.0]]),
+                   "sat": np.asarray([[0.0, 0.0], [5.0, 5.0], [0.0, 0.0]]),
+                   "effort": np.asarray([[2.0, 4.0], [50.0, 50.0], [6.0, 8.0]]),
+                   "chatter": np.asarray([[0.5, 0.5], [70.0, 70.0], [2.5, 2.5]])}}
+    r = _refs_from_pass(aux, jnp.float64, None, None)
+    np.testing.assert_array_equal(r.track, [2.0, 1.0])  # joint 2's tracking term is 0: normalized by 1
+    assert (float(r.sat), float(r.effort), float(r.chatter)) == (1.0, 5.0, 1.5)
+    r = _refs_from_pass(aux, jnp.float64, [1e-3, 2e-3], 0.25)
+    np.testing.assert_allclose(r.track, [1e-6, 4e-6], rtol=1e-15)
+    assert float(r.sat) == 0.25 and float(r.effort) == 5.0
+
+
+def test_a_joint_whose_reference_rms_is_zero_is_scored_by_its_own_rms():
+    """validation_score: a reference late RMS of 0 on a joint divides by 1, not by 0 (which
+    made the whole score inf or NaN)."""
+    spec = ob.ObjectiveSpec(n_steps=100, n_startup=10, joint_weights=(1.0, 1.0))
+    ref = {"rms_e1_late": [0.0, 2e-3], "sat_fraction": [0.1, 0.1], "failure_rate": 0.0, "lost_rate": 0.0}
+    got = opt.validation_score(dict(ref, rms_e1_late=[1e-3, 1e-3]), "rms_e1_late", ref, spec)
+    assert got == pytest.approx(0.5 * 1e-3 + 0.5 * 0.5, rel=1e-12)
+
+
+def test_a_fresh_train_ignores_a_checkpoint_in_its_folder(monkeypatch, tmp_path):
+    """resume=False starts at iteration 0 even where a checkpoint of the same setup lies: a
+    run stopped early there, trained again without early stopping, runs all its iterations."""
+    r = opt.train(_scripted(monkeypatch), THETA0, checkpoint_dir=tmp_path)
+    assert (r.iterations_done, r.stopped_early) == (5, True)
+    again = opt.train(_scripted(monkeypatch, patience=0), THETA0, checkpoint_dir=tmp_path)
+    assert (again.iterations_done, again.stopped_early, again.best_iteration) == (8, False, 8)
+    assert len(again.history) == 9
+
+
+def test_history_rows_carry_the_updates_counts_and_the_batch_mean_per_joint(monkeypatch):
+    """Each history row takes n_capped and n_dropped from the update's own entries, and
+    train_rms_e1_late is the batch's mean per joint (over realizations, not over joints)."""
+    def update(theta, opt_state, params_b, keys, refs):
+        info = {"loss": 0.5, "grad_norm": 2.0, "applied": True, "n_dropped": 2, "n_capped": 1, "n_failed": 0,
+                "n_lost": 0, "rms_e1_late": np.asarray([[1.0, 10.0], [2.0, 20.0], [6.0, 60.0]])}
+        return {"k1": theta["k1"] + 1.0}, opt_state, info
+
+    setup = _scripted(monkeypatch, patience=0, iterations=2)
+    monkeypatch.setattr(opt, "_cached_update", lambda prob, oc, total, o: update)
+    r = opt.train(setup, THETA0)
+    for row in r.history[1:]:
+        assert (row["n_capped"], row["n_dropped"]) == (1, 2)
+        assert row["train_rms_e1_late"] == [3.0, 30.0]
+
+
+def test_validate_many_summarizes_each_gain_set_with_the_stratified_weights():
+    """validate_many (what the baselines choose with): gain set g's summaries are its own
+    losses and metrics, weighted as a stratified validation weights them, as TrainSetup's
+    validate_many passes its val_weights on."""
+    spec = ob.ObjectiveSpec(n_steps=100, n_startup=10, joint_weights=(1.0, 1.0))
+    losses = np.asarray([[1.0, 3.0], [5.0, 9.0]])
+    rms = np.asarray([[[1.0, 2.0], [3.0, 4.0]], [[10.0, 20.0], [30.0, 40.0]]])
+    aux = {"failed": np.zeros((2, 2), bool), "lost": np.asarray([[False, False], [False, True]]),
+           "rms_e1_late": rms, "sat_fraction": rms / 100, "raw": None}
+    prob = NS(forward_many=lambda thetas, pv, kv, refs, chunk: (losses, aux), spec=spec)
+    w = np.asarray([0.25, 0.75])
+    got = opt.validate_many(prob, ["a", "b"], None, None, None, 4, w)
+    assert [v["objective"] for v in got] == [2.0, 7.0]  # the mean aggregate of each gain set's own losses
+    np.testing.assert_allclose(got[0]["rms_e1_late"], [2.5, 3.5], rtol=1e-15)  # 0.25 x row 0 + 0.75 x row 1
+    np.testing.assert_allclose(got[1]["rms_e1_late"], [10.0, 20.0], rtol=1e-15)  # row 1 lost
+    assert got[1]["lost_rate"] == 0.75
+    setup = opt.TrainSetup(problem=prob, optimizer=OC, draw_batch=None, params_v=None, keys_v=None, refs=None,
+                           iterations=1, val_weights=w)
+    vs = setup.validate_many(["a", "b"], 4)
+    assert [v["score"] for v in vs] == [2.0, 7.0] and vs[0]["rms_e1_late"] == got[0]["rms_e1_late"]
+
+
+def test_a_plain_validations_means_leave_out_the_failed_and_lost_realizations():
+    """_summaries without weights: the late RMS and saturated share are plain means over the
+    realizations that neither fail nor lose the arm (finite losses are not enough), the
+    objective the aggregate over the finite losses."""
+    spec = ob.ObjectiveSpec(n_steps=100, n_startup=10, joint_weights=(1.0, 1.0))
+    rms = np.asarray([[1.0, 2.0], [30.0, 40.0], [3.0, 6.0], [70.0, 80.0]])
+    aux = {"failed": np.asarray([False, True, False, False]), "lost": np.asarray([False, False, False, True]),
+           "rms_e1_late": rms, "sat_fraction": rms / 100}
+    s = opt._summaries(np.asarray([0.5, 10.0, 1.5, 10.0]), aux, spec)
+    np.testing.assert_allclose(s["rms_e1_late"], [2.0, 4.0], rtol=1e-15)
+    np.testing.assert_allclose(s["sat_fraction"], [0.02, 0.04], rtol=1e-14)
+    assert (s["objective"], s["failure_rate"], s["lost_rate"]) == (5.5, 0.25, 0.25)

@@ -481,3 +481,90 @@ def test_the_baselines_get_the_iterations_done_at_the_gradients_cost(scripted, t
     assert s.seen["random"][2] == 6 and s.seen["cem"][2] == 1
     assert summary["budget"]["training_units"] == pytest.approx(11.6, rel=1e-15)
     assert summary["budget"]["iterations"] == 2 and summary["stopped_early"] is True
+
+
+def test_the_trajectories_are_realization_0s_recorded_to_at_most_4000_points(scripted, tmp_path, monkeypatch):
+    """tracking.npz: the trajectories of held-out realization 0 (validation realization 0 with
+    [evaluation] n = 0), recorded every max(1, n_steps // 4000) steps of the evaluation horizon."""
+    import dataclasses
+
+    s = scripted
+    calls = []
+    real = tr.ev.trajectories
+    monkeypatch.setattr(tr.ev, "trajectories", lambda prob, thetas, p, k, every: (
+        calls.append((p, k, every)), real(prob, thetas, p, k, every))[1])
+    tr.tune(s.cfg, s.tcfg, tmp_path / "o", progress=False)
+    every = max(1, s.ctx.cfg.n_steps // 4000)
+    assert every > 1  # the quick preset's 2 s: 20,000 steps
+    assert calls[-1] == ({"x": 0.0}, 0, every)  # the scripted sweep's params {"x": arange(n)}, keys arange(n)
+    tcfg = load_tuning(overrides={**s.tcfg.to_dict(), "evaluation": {**s.tcfg["evaluation"], "n": 0}})
+    monkeypatch.setattr(tr, "build", lambda cfg_, tcfg_, log=None: dataclasses.replace(s.ctx, tcfg=tcfg))
+    tr.tune(s.cfg, tcfg, tmp_path / "z", progress=False)
+    assert calls[-1] == ({"x": 0.0}, 0, every)  # the scripted validation's params_v and keys_v
+
+
+def test_the_summary_and_report_carry_the_baselines_gains_budget_and_validation(scripted, tmp_path, monkeypatch):
+    """summary.json's baseline_gains are each baseline's own best gains, its budget the
+    validations training ran (not one per iteration), its capacity window the longest horizon
+    (the validation's here); report.md states the validation interval and an early stop
+    at the last iteration."""
+    import dataclasses
+
+    s = scripted
+    tcfg = load_tuning(overrides={**s.tcfg.to_dict(), "validation": {**s.tcfg["validation"], "every": 3,
+                                                                       "duration": 4.0}})
+    monkeypatch.setattr(tr, "build", lambda cfg_, tcfg_, log=None: dataclasses.replace(s.ctx, tcfg=tcfg))
+    res = dataclasses.replace(s.res, n_validations=2, stopped_early=True)
+    monkeypatch.setattr(tr, "train", lambda setup_, theta0_, **kw: res)
+    summary = tr.tune(s.cfg, tcfg, tmp_path / "o", progress=False)
+    space = s.ctx.problem.space
+    want = space.gains({k: np.asarray(v) - 0.1 for k, v in s.theta0.items()})  # the scripted baselines' best
+    assert set(summary["baseline_gains"]) == {"random search", "CEM"}
+    for name in ("random search", "CEM"):
+        for k, v in want.items():
+            np.testing.assert_array_equal(summary["baseline_gains"][name][k], np.asarray(v), err_msg=k)
+    assert summary["budget"]["validations"] == 2 and s.seen["random"][3] == 2
+    assert summary["capacity_window_end"] == summary["val_duration"] == 4.0
+    text = (tmp_path / "o" / "report.md").read_text()
+    assert "validated on 2 realizations x 4.0 s every 3 iterations (stopped early on validation)" in text
+
+
+def test_a_measured_cost_with_no_baselines_asks_for_no_cost_ratio(scripted, tmp_path, monkeypatch):
+    """The Regenerate line asks for the measured `[baseline] cost_ratio` only where baselines
+    ran on it; a non-finite stored ratio sizes the baselines as 1 forward run per gradient."""
+    import dataclasses
+
+    s = scripted
+    monkeypatch.setattr(tr, "measure_ratio", lambda c: {"forward_seconds": 1.0, "gradient_seconds": 3.0,
+                                                       "ratio": 3.0, "batch": 2})
+    for methods, hint in (([], False), (["random"], True)):
+        tcfg = load_tuning(overrides={**s.tcfg.to_dict(), "baseline": {**s.tcfg["baseline"], "methods": methods,
+                                                                         "cost_ratio": "measured"}})
+        monkeypatch.setattr(tr, "build", lambda cfg_, tcfg_, log=None, t=tcfg: dataclasses.replace(s.ctx, tcfg=t))
+        out = tmp_path / f"o{len(methods)}"
+        tr.tune(s.cfg, tcfg, out, progress=False)
+        regen = (out / "report.md").read_text().split("## Regenerate", 1)[1].split("\n## ", 1)[0]
+        assert ("the same baselines need the measured ratio: `[baseline] cost_ratio = 3.0`" in regen) is hint
+    monkeypatch.setattr(tr, "baseline_cost", lambda ctx_, out_, resume: {
+        "forward_seconds": 1.0, "gradient_seconds": 1.0, "ratio": float("nan"), "batch": 2, "source": "measured"})
+    summary = tr.tune(s.cfg, tcfg, tmp_path / "nan", progress=False)
+    assert summary["budget"]["training_units"] == 6.0 and s.seen["random"][2] == 3  # 3 iterations x batch 2 x 1
+
+
+def test_a_resumed_run_without_a_heldout_sweep_removes_the_earlier_heldout_files(scripted, tmp_path, monkeypatch):
+    """Resumed with [evaluation] n = 0, a run keeps its folder's files until the end, then
+    removes the held-out files an earlier run left (this run wrote none) and does not list them."""
+    import dataclasses
+
+    s = scripted
+    monkeypatch.setattr(tr, "check_resumable", lambda *a: None)
+    tcfg = load_tuning(overrides={**s.tcfg.to_dict(), "evaluation": {**s.tcfg["evaluation"], "n": 0}})
+    monkeypatch.setattr(tr, "build", lambda cfg_, tcfg_, log=None: dataclasses.replace(s.ctx, tcfg=tcfg))
+    out = tmp_path / "o"
+    out.mkdir()
+    for name in ("heldout.npz", "cdf_rms_e1_late.png"):
+        (out / name).write_text("an earlier run's")
+    tr.tune(s.cfg, tcfg, out, resume=True, progress=False)
+    assert not (out / "heldout.npz").exists() and not (out / "cdf_rms_e1_late.png").exists()
+    files = (out / "report.md").read_text().split("## Files\n\n")[1]
+    assert "heldout.npz" not in files and "tracking.npz" in files

@@ -439,3 +439,89 @@ def test_a_problem_on_another_horizon_averages_its_terms_over_that_horizon():
         raw = ob.raw_terms(other.spec, acc)
         np.testing.assert_allclose(raw["track"], 1.0, rtol=1e-15)
         np.testing.assert_allclose(raw["sat"], 1.0, rtol=1e-15)
+
+
+def test_build_hands_every_tuning_setting_to_the_objective_the_problem_and_the_loop(monkeypatch):
+    """build: the [objective] weights, threshold and grad_mode reach the problem, ref_scale and
+    sat_ref the reference scales, and the [validation] / [tuning] / [optimizer] settings the
+    training loop's setup (the normalizers' pass and the setup itself are recorded here:
+    nothing is compiled)."""
+    import types
+
+    from tuning import run as tr
+    seen = {}
+    real_problem = tr.make_problem
+
+    def problem(cfg, controller, space, spec, **kw):
+        seen["spec"], seen["kw"] = spec, kw
+        return real_problem(cfg, controller, space, spec, **kw)
+
+    def refs(prob, theta0, params_v, keys_v, track_scale=None, sat_ref=None):
+        seen["refs"] = (track_scale, sat_ref)
+        return "refs"
+
+    monkeypatch.setattr(tr, "make_problem", problem)
+    monkeypatch.setattr(tr, "auto_refs", refs)
+    monkeypatch.setattr(tr, "TrainSetup", lambda **kw: types.SimpleNamespace(**kw))
+    over = {"tuning": {"duration": 0.03, "startup": 0.01, "batch": 2, "iterations": 7, "checkpoint_every": 3,
+                       "grad_mode": "forward", "keys": ["k1", "wo1"]},
+            "objective": {"lambda_effort": 0.2, "lambda_chatter": 0.3, "lost_threshold": 0.4, "sat_ref": 0.5,
+                          "ref_scale": [1e-3, 2e-3], "fail_penalty": 7.0},
+            "optimizer": {"clip_norm": 0.7, "realization_clip": 2.0, "b2": 0.99},
+            "validation": {"n": 2, "every": 2, "duration": 0.0, "patience": 3, "min_delta": 0.05,
+                           "metric": "objective"},
+            "evaluation": {"n": 0, "duration": 0.0}, "baseline": {"methods": []}}
+    ctx = tr.build(hj.default_config().with_values(Q0_ON_COMMAND), load_tuning(overrides=over))
+    spec = seen["spec"]
+    assert (spec.lambda_effort, spec.lambda_chatter, spec.lost_threshold, spec.fail_penalty) == (0.2, 0.3, 0.4, 7.0)
+    assert seen["kw"]["grad_mode"] == "forward" and ctx.problem.grad_mode == "forward"
+    np.testing.assert_array_equal(seen["refs"][0], [1e-3, 2e-3])
+    assert seen["refs"][1] == 0.5
+    st = ctx.setup
+    assert (st.iterations, st.val_every, st.patience, st.min_delta, st.checkpoint_every) == (7, 2, 3, 0.05, 3)
+    assert st.optimizer == opt.OptimizerConfig(clip_norm=0.7, realization_clip=2.0, b2=0.99)
+    assert st.refs == "refs" and st.val_metric == "objective" and st.val_ref is None
+
+
+def test_a_horizon_shorter_than_the_start_up_keeps_two_steps_in_the_window():
+    """horizon_problem on a horizon of no more steps than the start-up window: the window is
+    cut to leave two steps (the chatter term's difference needs them), not left past the end."""
+    from tuning import objective as ob
+    from tuning.problem import make_problem
+    from tuning.run import horizon_problem
+    from tuning.space import make_space
+    cfg = hj.default_config().with_sim(duration=0.03)
+    spec = ob.ObjectiveSpec(n_steps=cfg.n_steps, n_startup=100, joint_weights=(1.0, 1.0))
+    prob = make_problem(cfg, "C1", make_space(cfg, "C1", ["k1"]), spec)
+    other = horizon_problem(prob, 0.005)
+    assert (other.cfg.n_steps, other.spec.n_steps, other.spec.n_startup) == (50, 50, 48)
+
+
+def test_a_ref_scale_of_more_values_than_the_arm_has_joints_is_refused():
+    """[objective] ref_scale takes 1 value or one per joint: two values for the one-link arm, or
+    three for the 2-DOF arm, are refused before anything is built."""
+    from tuning.run import build
+    cases = ((hj.default_config().with_sim(arm="one_link"), [1.0], [1e-3, 2e-3],
+              r"\[0\.001, 0\.002\]: expected 1 value \(the arm has 1 joint\)$"),
+             (hj.default_config(), [1.0, 1.0], [1e-3, 2e-3, 3e-3],
+              r"\[0\.001, 0\.002, 0\.003\]: expected 1 value or 2, one per joint$"))
+    for cfg, weights, scale, msg in cases:
+        tcfg = load_tuning(overrides={"objective": {"joint_weights": weights, "ref_scale": scale}}, preset="quick")
+        with pytest.raises(hj.ConfigError, match=r"^\[objective\] ref_scale = " + msg):
+            build(cfg, tcfg)
+
+
+def test_the_training_config_takes_the_distributions_noise(tmp_path):
+    """A distribution whose [noise] is off trains (and validates) without sensor noise though
+    the --config has it on: the training config's [sim] noise is the distribution's."""
+    from tuning.run import _training_config
+    path = tmp_path / "quiet.toml"
+    path.write_text('[distribution]\nname = "quiet"\n[noise]\nenabled = false\n[plant.beta]\nlaw = "scale"\n'
+                    'lo = 0.8\nhi = 1.2\n')
+    cfg = hj.default_config()
+    assert cfg.sim["noise"]
+    cfg_t, backend = _training_config(cfg, load_tuning(overrides={"tuning": {"distribution": str(path)}},
+                                                        preset="quick"))
+    assert backend == "hydrojax.distributions" and cfg_t.sim["noise"] is False
+    cfg_t, _ = _training_config(cfg, load_tuning(preset="quick"))
+    assert cfg_t.sim["noise"] is True

@@ -225,7 +225,8 @@ def build(cfg: Config, tcfg: TuningConfig, log: Optional[Callable] = None) -> Tu
     if len(ob["joint_weights"]) != n:
         raise ConfigError(f"[objective] joint_weights has {len(ob['joint_weights'])} values; the arm has {n} joints")
     if ob["ref_scale"] != "auto" and len(np.atleast_1d(ob["ref_scale"])) not in (1, n):
-        raise ConfigError(f"[objective] ref_scale = {ob['ref_scale']!r}: expected 1 or {n} values")
+        want = "1 value (the arm has 1 joint)" if n == 1 else f"1 value or {n}, one per joint"
+        raise ConfigError(f"[objective] ref_scale = {ob['ref_scale']!r}: expected {want}")
     bounds = dict(tcfg["bounds"])
     factors = {k: bounds.pop(k) for k in list(bounds) if k.endswith("_factor")}
     space = make_space(cfg_t, t["controller"], t["keys"], bounds, factors)
