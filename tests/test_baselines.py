@@ -161,49 +161,6 @@ def test_cem_validates_its_generation_means_after_the_search(ctx):
     np.testing.assert_array_equal(space.ravel(a.best_theta), space.ravel(won))
 
 
-def test_cem_refits_to_its_elite_inside_the_box():
-    """CEM on a scripted quadratic (no simulation): every candidate lies in the box, each
-    generation's mean is the mean of its `elite` lowest-scoring candidates, and the search
-    closes in on the minimum."""
-    from types import SimpleNamespace as NS
-
-    import jax.numpy as jnp
-
-    from tuning import objective as ob
-    from tuning.space import GainSpace
-    space = GainSpace(keys=("k1", "G"), lo={"k1": np.array([0.1, 0.1]), "G": np.array(0.5)},
-                      hi={"k1": np.array([10.0, 10.0]), "G": np.array(2.0)},
-                      init={"k1": np.array([1.0, 1.0]), "G": np.array(1.0)})
-    lo, hi = (np.asarray(b) for b in space.flat_log_bounds())
-    target = np.array([1.5, -1.0, 0.6])  # inside the box (G: log 0.5 .. log 2)
-    seen = []
-
-    def forward_many(thetas, params_b, keys, refs, chunk):
-        flat = np.stack([np.asarray(space.ravel(t)) for t in thetas])
-        seen.append(flat)
-        loss = np.sum((flat - target) ** 2, axis=1)
-        return np.repeat(loss[:, None], 2, axis=1), {}
-
-    prob = NS(space=space, dtype=jnp.float64, spec=ob.ObjectiveSpec(n_steps=10, n_startup=0),
-              forward_many=forward_many)
-    got = []
-
-    def val(thetas):
-        got.extend(np.asarray(space.ravel(t)) for t in thetas)
-        return [float(np.sum((np.asarray(space.ravel(t)) - target) ** 2)) for t in thetas]
-
-    theta0 = space.init_theta()
-    r = bl.cem(prob, theta0, 8, 10, 3, 1.0, 9, lambda g: (None, np.zeros((2, 2))), None, val, seed=0)
-    assert len(seen) == 8 and len(got) == 9 and r.n_forward == 8 * 10 * 2
-    for g, cand in enumerate(seen):
-        assert np.all(cand >= lo) and np.all(cand <= hi), g
-        scores = np.sum((cand - target) ** 2, axis=1)
-        best = np.argsort(scores, kind="stable")[:3]
-        np.testing.assert_allclose(got[g + 1], np.clip(cand[best].mean(0), lo, hi), rtol=1e-12, err_msg=g)
-        assert r.history[g + 1]["best_train_objective"] == pytest.approx(scores.min(), rel=1e-12)
-    assert r.best_val < 0.25 * val([theta0])[0]  # 0.21 against Table 2's 3.61
-
-
 def _scripted_quadratic():
     """A scripted problem (no simulation): loss |log-gains - target|^2 of each candidate on a
     batch of 2; returns (problem, space, forward_many's seen candidate arrays, target)."""
@@ -228,6 +185,30 @@ def _scripted_quadratic():
     prob = NS(space=space, dtype=jnp.float64, spec=ob.ObjectiveSpec(n_steps=10, n_startup=0),
               forward_many=forward_many)
     return prob, space, seen, target
+
+
+def test_cem_refits_to_its_elite_inside_the_box():
+    """CEM on a scripted quadratic (no simulation): every candidate lies in the box, each
+    generation's mean is the mean of its `elite` lowest-scoring candidates, and the search
+    closes in on the minimum."""
+    prob, space, seen, target = _scripted_quadratic()  # target inside the box (G: log 0.5 .. log 2)
+    lo, hi = (np.asarray(b) for b in space.flat_log_bounds())
+    got = []
+
+    def val(thetas):
+        got.extend(np.asarray(space.ravel(t)) for t in thetas)
+        return [float(np.sum((np.asarray(space.ravel(t)) - target) ** 2)) for t in thetas]
+
+    theta0 = space.init_theta()
+    r = bl.cem(prob, theta0, 8, 10, 3, 1.0, 9, lambda g: (None, np.zeros((2, 2))), None, val, seed=0)
+    assert len(seen) == 8 and len(got) == 9 and r.n_forward == 8 * 10 * 2
+    for g, cand in enumerate(seen):
+        assert np.all(cand >= lo) and np.all(cand <= hi), g
+        scores = np.sum((cand - target) ** 2, axis=1)
+        best = np.argsort(scores, kind="stable")[:3]
+        np.testing.assert_allclose(got[g + 1], np.clip(cand[best].mean(0), lo, hi), rtol=1e-12, err_msg=g)
+        assert r.history[g + 1]["best_train_objective"] == pytest.approx(scores.min(), rel=1e-12)
+    assert r.best_val < 0.25 * val([theta0])[0]  # 0.21 against Table 2's 3.61
 
 
 def test_cem_draws_its_batches_in_order_caps_its_first_spread_and_keeps_a_floor():
