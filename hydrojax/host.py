@@ -27,6 +27,8 @@ __all__ = ["configure_host", "device_count", "numerics", "fma_allowed", "shape_i
            "NO_FMA_ISA", "fma_switchable", "distributed_options", "start_distributed", "DistributedError"]
 
 NO_FMA_ISA = "AVX"  # the widest x86 instruction set without FMA
+# the clusters jax.distributed.initialize() detects by itself (its jax/_src/clusters, not opt-in)
+AUTO_DETECTED = "SLURM, Open MPI, TPU pods"
 _X86 = ("x86_64", "amd64", "x86", "i386", "i686")
 
 
@@ -163,12 +165,12 @@ def distributed_options(distributed: bool = False, coordinator: Optional[str] = 
             given = " and ".join(f for f, v in (("--num-processes", num_processes), ("--process-id", process_id))
                                  if v is not None)
             raise ConfigError(f"{given} needs --coordinator HOST:PORT (the address of process 0), or "
-                              "--distributed to detect the other settings (SLURM, Open MPI, TPU pods)")
+                              f"--distributed to detect the other settings ({AUTO_DETECTED})")
         missing = [f for f, v in (("--num-processes P", num_processes), ("--process-id I", process_id))
                    if v is None]
         if missing:
             raise ConfigError(f"--coordinator needs {' and '.join(missing)} (P >= 1 processes, this one's "
-                              "index 0 <= I < P), or --distributed to detect them (SLURM, Open MPI, TPU pods)")
+                              f"index 0 <= I < P), or --distributed to detect them ({AUTO_DETECTED})")
     kw = {"coordinator_address": coordinator, "num_processes": num_processes, "process_id": process_id}
     return {k: v for k, v in kw.items() if v is not None}
 

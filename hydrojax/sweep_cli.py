@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from . import io
-from .host import configure_host, device_count
+from .host import AUTO_DETECTED, configure_host, device_count
 from .montecarlo import DEFAULT_BLOCK, TRACE_EVERY, SweepError, sweep
 from .sweep_summary import RATIO_PIVOTS, fmt, fmt_interval
 
@@ -52,7 +52,7 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     g = p.add_argument_group("several hosts (jax.distributed)")
     g.add_argument("--distributed", action="store_true",
-                   help="call jax.distributed.initialize() with auto-detected settings (SLURM, Open MPI, TPU pods); "
+                   help=f"call jax.distributed.initialize() with auto-detected settings ({AUTO_DETECTED}); "
                         "--coordinator/--num-processes/--process-id then override what it detects")
     g.add_argument("--coordinator", metavar="HOST:PORT", default=None,
                    help="HOST:PORT of process 0 (needs --num-processes and --process-id)")
