@@ -769,32 +769,44 @@ def test_rms_late_of_an_odd_step_count_is_over_t_at_or_after_half_the_duration()
     np.testing.assert_allclose(res.metrics.summary(cfg)["rms_e1_late"], np.sqrt((e1[late] ** 2).mean(0)), rtol=1e-12)
 
 
+def _plant_with(x, **kw):
+    return dataclasses.replace(x, plant=dataclasses.replace(x.plant, **kw))
+
+
 def test_failure_reason_priority_and_codes():
     x0 = cl.init_state(P1, SHORT, jax.random.PRNGKey(0))
     p = P1.plant
     # over centre AND a pressure outside [Pr, Ps]: the root cause (5) wins
-    both = dataclasses.replace(x0, plant=dataclasses.replace(x0.plant, q=jnp.asarray([2.6, 0.2]),
-                                                            Pa=x0.plant.Pa.at[0].set(2 * p.Ps)))
+    both = _plant_with(x0, q=jnp.asarray([2.6, 0.2]), Pa=x0.plant.Pa.at[0].set(2 * p.Ps))
     assert int(cl._check(P1, SHORT, both)) == 5
-    fast = dataclasses.replace(x0, plant=dataclasses.replace(x0.plant, qdot=jnp.asarray([2 * cl.QDOT_MAX, 0.0])))
+    fast = _plant_with(x0, qdot=jnp.asarray([2 * cl.QDOT_MAX, 0.0]))
     assert int(cl._check(P1, SHORT, fast)) == 4 and cl.FAIL_REASONS[4] == "runaway joint rate"
+    # |qdot| >= QDOT_MAX: a link running away backwards as well as forwards, on either joint
+    for j in (0, 1):
+        for v, want in ((-1.01 * cl.QDOT_MAX, 4), (1.01 * cl.QDOT_MAX, 4), (-0.99 * cl.QDOT_MAX, 0)):
+            assert int(cl._check(P1, SHORT, _plant_with(x0, qdot=jnp.zeros(2).at[j].set(v)))) == want, (j, v)
     # the vane motor turned past its stroke (yL = q2, Vb = Vb0 - Ab q2 <= 0; H = 1 > 0),
     # pressures still inside [Pr, Ps]: out of stroke (3); just inside the stroke: healthy
     q2_end = float(p.Vb0[1] / p.Ab[1])
     for q2, want in ((1.01 * q2_end, 3), (0.99 * q2_end, 0)):
-        stroke = dataclasses.replace(x0, plant=dataclasses.replace(x0.plant, q=x0.plant.q.at[1].set(q2)))
-        assert int(cl._check(P1, SHORT, stroke)) == want, q2
+        assert int(cl._check(P1, SHORT, _plant_with(x0, q=x0.plant.q.at[1].set(q2)))) == want, q2
     assert "stroke" in cl.FAIL_REASONS[3]
+    # several broken at once: over centre (5), then pressure (2), stroke (3), runaway rate (4),
+    # the counts a sweep reports depend on it (pressure before stroke matters only with
+    # pressure_limits off: the relief valves' clip runs before the check)
+    q_stroke = x0.plant.q.at[1].set(1.01 * q2_end)
+    burst = x0.plant.Pa.at[0].set(2 * p.Ps)
+    assert int(cl._check(P1, SHORT, _plant_with(x0, q=q_stroke, Pa=burst, qdot=fast.plant.qdot))) == 2
+    assert int(cl._check(P1, SHORT, _plant_with(x0, q=q_stroke, qdot=fast.plant.qdot))) == 3
     # each chamber's pressure against each bound, with the check's tolerance of 1e-6 Ps
     # (the clip to [Pr, Ps] leaves rounding only): 1e-5 Ps beyond a bound fails, 1e-7 does not
     Ps, Pr = float(p.Ps), float(p.Pr)
     for field in ("Pa", "Pb"):
         for value, want in ((Ps * (1 + 1e-5), 2), (Ps * (1 + 1e-7), 0), (Pr - 1e-5 * Ps, 2), (Pr - 1e-7 * Ps, 0)):
-            arr = getattr(x0.plant, field).at[0].set(value)
-            off = dataclasses.replace(x0, plant=dataclasses.replace(x0.plant, **{field: arr}))
+            off = _plant_with(x0, **{field: getattr(x0.plant, field).at[0].set(value)})
             assert int(cl._check(P1, SHORT, off)) == want, (field, value)
     # not finite wins over everything
-    nan = dataclasses.replace(both, plant=dataclasses.replace(both.plant, qdot=jnp.asarray([jnp.nan, 0.0])))
+    nan = _plant_with(both, qdot=jnp.asarray([jnp.nan, 0.0]))
     assert int(cl._check(P1, SHORT, nan)) == 1
 
 
@@ -890,36 +902,9 @@ def test_typed_keys_of_the_wrong_shape_are_refused_like_raw_ones():
     check_key(three[0])
 
 
-# The health checks' reasons and their order, the metric accumulators, SimConfig's dt, a failed
-# realization's frozen state and the user accumulator's step: cases the paper's values do not reach.
-def _plant_with(x, **kw):
-    return dataclasses.replace(x, plant=dataclasses.replace(x.plant, **kw))
-
-
-def test_runaway_joint_rate_is_a_failure_in_either_direction_on_either_joint():
-    """|qdot| >= QDOT_MAX is reason 4: a link running away backwards as well as forwards."""
-    x0 = cl.init_state(P1, SHORT, jax.random.PRNGKey(0))
-    for j in (0, 1):
-        for v, want in ((-1.01 * cl.QDOT_MAX, 4), (1.01 * cl.QDOT_MAX, 4), (-0.99 * cl.QDOT_MAX, 0)):
-            fast = _plant_with(x0, qdot=jnp.zeros(2).at[j].set(v))
-            assert int(cl._check(P1, SHORT, fast)) == want, (j, v)
-
-
-def test_failure_reasons_rank_pressure_then_stroke_then_rate():
-    """With several checks broken at once the reason is the first of over centre (5), pressure
-    (2), stroke (3), runaway rate (4): the failure counts a sweep reports depend on the order.
-    (Pressure before stroke matters only with pressure_limits off: the relief valves' clip
-    runs before the check.)"""
-    x0 = cl.init_state(P1, SHORT, jax.random.PRNGKey(0))
-    p = P1.plant
-    q_stroke = x0.plant.q.at[1].set(1.01 * float(p.Vb0[1] / p.Ab[1]))  # Vb of the vane motor < 0
-    burst = x0.plant.Pa.at[0].set(2 * p.Ps)
-    fast = jnp.asarray([2 * cl.QDOT_MAX, 0.0])
-    assert int(cl._check(P1, SHORT, _plant_with(x0, q=q_stroke, Pa=burst, qdot=fast))) == 2
-    assert int(cl._check(P1, SHORT, _plant_with(x0, q=q_stroke, qdot=fast))) == 3
-    assert int(cl._check(P1, SHORT, _plant_with(x0, qdot=fast))) == 4
-
-
+# The health checks on every state leaf and on the true plant, the metric accumulators, SimConfig's
+# dt, a failed realization's frozen state and the user accumulator's step: cases the paper's values
+# do not reach.
 def test_a_non_finite_controller_state_alone_is_a_failure():
     """Reason 1 checks every leaf of the closed-loop state, the controller's (observers,
     filters, esat, network weights) as well as the plant's."""

@@ -374,24 +374,36 @@ def test_tuning_batches_split_over_two_host_devices_equal_one_device(tiny, tmp_p
                                    atol=1e-10 if k.startswith("theta_") else 1e-14, err_msg=k)
 
 
-def _fake_update():
+def _scripted_problem():
+    """A problem whose per-realization losses, gradients and failed / lost flags are the batch's
+    own (pb["loss"], pb["g"], pb["failed"], pb["lost"]): nothing is simulated."""
     space = GainSpace(keys=("k1",), lo={"k1": np.array([0.1, 0.1])}, hi={"k1": np.array([10.0, 10.0])},
                       init={"k1": np.array([1.0, 1.0])})
     spec = ob.ObjectiveSpec(n_steps=10, n_startup=0)
 
-    def vg(theta, pb, keys, refs):  # scripted per-realization losses, gradients and exclusions
+    def vg(theta, pb, keys, refs):
         B = pb["loss"].shape[0]
-        aux = {"excluded": pb["excl"], "failed": pb["excl"], "lost": jnp.zeros(B, bool),
+        aux = {"excluded": pb["failed"] | pb["lost"], "failed": pb["failed"], "lost": pb["lost"],
                "rms_e1_late": jnp.zeros((B, 2)), "sat_fraction": jnp.zeros((B, 2))}
         return (pb["loss"] + 0.0 * jnp.sum(theta["k1"]), aux), {"k1": pb["g"]}
 
-    prob = NS(per_realization_grad=lambda: vg, spec=spec, space=space)
+    return NS(per_realization_grad=lambda: vg, spec=spec, space=space)
+
+
+def _fake_update():
+    prob = _scripted_problem()
     o = opt.make_optimizer(opt.OptimizerConfig(warmup=0, schedule="constant"), 10)
-    return opt.make_update(prob, o), o, space
+    return opt.make_update(prob, o), o, prob.space
+
+
+def _flag_batch(loss, g, failed, lost):
+    return {"loss": jnp.asarray(loss, jnp.float64), "g": jnp.asarray(g, jnp.float64),
+            "failed": jnp.asarray(failed), "lost": jnp.asarray(lost)}
 
 
 def _batch(loss, g, excl):
-    return {"loss": jnp.asarray(loss, jnp.float64), "g": jnp.asarray(g, jnp.float64), "excl": jnp.asarray(excl)}
+    """A batch whose excluded realizations are failed ones (none lost)."""
+    return _flag_batch(loss, g, excl, np.zeros(len(excl), bool))
 
 
 def test_excluded_realizations_give_no_gradient_and_a_skipped_update_changes_nothing():
@@ -700,27 +712,12 @@ def test_a_warmup_longer_than_the_run_reaches_the_peak_at_the_last_step():
 
 
 def _flag_update(realization_clip=0.0, oc=None):
-    """A scripted update like _fake_update's, with the lost flags of its own (pb["lost"]), made
-    through _cached_update as train() makes it."""
-    space = GainSpace(keys=("k1",), lo={"k1": np.array([0.1, 0.1])}, hi={"k1": np.array([10.0, 10.0])},
-                      init={"k1": np.array([1.0, 1.0])})
-    spec = ob.ObjectiveSpec(n_steps=10, n_startup=0)
-
-    def vg(theta, pb, keys, refs):
-        B = pb["loss"].shape[0]
-        aux = {"excluded": pb["failed"] | pb["lost"], "failed": pb["failed"], "lost": pb["lost"],
-               "rms_e1_late": jnp.zeros((B, 2)), "sat_fraction": jnp.zeros((B, 2))}
-        return (pb["loss"] + 0.0 * jnp.sum(theta["k1"]), aux), {"k1": pb["g"]}
-
-    prob = NS(per_realization_grad=lambda: vg, spec=spec, space=space)
+    """The scripted problem, an optimizer config (its realization_clip) and its optimizer, for an
+    update made through _cached_update as train() makes it."""
+    prob = _scripted_problem()
     oc = oc or opt.OptimizerConfig(warmup=0, schedule="constant", realization_clip=realization_clip)
     o = opt.make_optimizer(oc, 10)
-    return prob, oc, o, space
-
-
-def _flag_batch(loss, g, failed, lost):
-    return {"loss": jnp.asarray(loss, jnp.float64), "g": jnp.asarray(g, jnp.float64),
-            "failed": jnp.asarray(failed), "lost": jnp.asarray(lost)}
+    return prob, oc, o, prob.space
 
 
 def test_the_update_train_uses_caps_with_the_configs_realization_clip_and_counts_lost():

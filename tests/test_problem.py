@@ -49,12 +49,28 @@ def test_an_equal_problem_is_the_earlier_one_with_its_compiled_functions():
 
 
 def test_only_the_last_eight_are_kept():
+    a = _make(n_startup=450)
+    for k in range(7):  # a and seven others: the last eight made (8 itself, not just _MADE_MAX)
+        _make(n_startup=451 + k)
+    assert _make(n_startup=450) is a
     first = _make(n_startup=10)
     for k in range(pr._MADE_MAX):
         _make(n_startup=11 + k)
     again = _make(n_startup=10)
     assert again is not first and again.spec == first.spec
     assert len(pr._MADE) <= pr._MADE_MAX
+
+
+def test_the_cache_keeps_the_eight_last_used_and_puts_a_new_one_in():
+    for k in range(pr._MADE_MAX + 1):  # fill it with others
+        _make(n_startup=200 + k)
+    a = _make(n_startup=300)
+    assert _make(n_startup=300) is a  # the newest is kept, whatever was there
+    for k in range(pr._MADE_MAX - 1):
+        _make(n_startup=301 + k)
+    assert _make(n_startup=300) is a  # used again: the last used of eight
+    _make(n_startup=400)  # evicts the least recently used, which is not a
+    assert _make(n_startup=300) is a
 
 
 def test_default_block_is_the_nice_size_nearest_sqrt_n_in_ratio_and_at_least_10():
@@ -77,18 +93,6 @@ def test_the_problems_simulation_settings_and_grad_mode():
     assert recs["t"].shape == (1, 500 // 5 + 1)
     with pytest.raises(ValueError, match="grad_mode"):
         pr.Problem(cfg=p.cfg, controller="C1", space=p.space, spec=p.spec, block=25, grad_mode="backward")
-
-
-def test_the_cache_keeps_the_eight_last_used_and_puts_a_new_one_in():
-    for k in range(pr._MADE_MAX + 1):  # fill it with others
-        _make(n_startup=200 + k)
-    a = _make(n_startup=300)
-    assert _make(n_startup=300) is a  # the newest is kept, whatever was there
-    for k in range(pr._MADE_MAX - 1):
-        _make(n_startup=301 + k)
-    assert _make(n_startup=300) is a  # used again: the last used of eight
-    _make(n_startup=400)  # evicts the least recently used, which is not a
-    assert _make(n_startup=300) is a
 
 
 def test_forward_mode_gives_the_reverse_mode_loss_and_gradient():
@@ -176,10 +180,3 @@ def test_forward_many_pairs_every_gain_set_with_every_realization_in_calls_of_on
     np.testing.assert_array_equal(losses, 10.0 * np.arange(G)[:, None] + np.arange(B)[None, :])
     assert aux["pair"].shape == (G, B, 2)
     np.testing.assert_array_equal(aux["pair"][..., 0], np.repeat(np.arange(G)[:, None], B, 1))
-
-
-def test_eight_problems_are_kept():
-    a = _make(n_startup=450)
-    for k in range(7):  # a and seven others: the last eight made
-        _make(n_startup=451 + k)
-    assert _make(n_startup=450) is a

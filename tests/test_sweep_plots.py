@@ -1,4 +1,6 @@
 """Sweep plots: what they draw is the sweep's data; the files are reproducible bytes."""
+import dataclasses
+
 import numpy as np
 
 from hydrojax import sweep_plots as sp
@@ -65,7 +67,6 @@ def test_write_plots_files_and_same_bytes_twice(tmp_path):
     b = sp.write_plots(res, tmp_path / "b")
     assert [p.name for p in a] == ["cdf_rms_e1_late.png", "paired_rms_e1_late.png"] + [
         f"sensitivity_{m}.png" for m in ss.METRICS]
-    import dataclasses
     one = dataclasses.replace(res, controllers=("C1",))  # nothing to pair
     assert "paired_rms_e1_late.png" not in [p.name for p in sp.write_plots(one, tmp_path / "c")]
     for pa, pb in zip(a, b):
@@ -99,7 +100,6 @@ def test_worst_trajectory_draws_each_controllers_own_worst_trace():
         for f in ("e1", "usat", "Pa", "Pb"):
             tr[f"{c}_{f}"] = rng.normal(size=(2, 6, 2))
         tr[f"{c}_fail_time"] = np.array([np.nan, np.nan])
-    import dataclasses
     fig = sp.plot_worst(dataclasses.replace(res, traces=tr))
     axes = np.asarray(fig.get_axes()).reshape(3, 2)
     for k, (c, i) in enumerate((("C1", 0), ("C2", 11))):
@@ -208,7 +208,6 @@ def test_write_plots_draws_each_file_from_its_own_metric(monkeypatch, tmp_path):
 
 
 def test_worst_trajectory_takes_time_pressures_and_failure_time_from_the_worst_row():
-    import dataclasses
     res = _result()
     rng = np.random.default_rng(2)
     tr = {}
@@ -241,7 +240,6 @@ def test_paired_plot_axis_labels_name_the_reference_and_the_joint():
 
 
 def test_sensitivity_lays_out_four_panels_a_row_and_blanks_the_unused_ones():
-    import dataclasses
     res = _result()
     rng = np.random.default_rng(3)
     params = {**res.params, "Ps": rng.uniform(4e6, 6e6, res.n), "JL": rng.uniform(10, 20, res.n)}
