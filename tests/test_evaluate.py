@@ -274,3 +274,54 @@ def test_capacity_ratios_are_over_the_late_window_of_the_problems_arm():
                                     in_axes=(None, 0)), in_axes=(0, None))  # (realization, t, joint)
         want = np.max(np.asarray(on_grid(params, jnp.asarray(t))), axis=1)
         np.testing.assert_allclose(got, want, rtol=1e-12, err_msg=arm)
+
+
+def test_statistics_of_a_one_joint_arm_have_one_value_per_statistic():
+    """A 1-joint arm's metrics are (n, 1): every statistic, NaN ones of an empty subset
+    included, holds one value (not the two of a 2-link arm)."""
+    rng = np.random.default_rng(8)
+    n = 5
+    m = {"rms_e1_late": rng.lognormal(-8, 1, (n, 1)), "sat_fraction": rng.uniform(0, 0.1, (n, 1)),
+         "failed": np.ones(n, bool), "lost": np.zeros(n, bool)}
+    st = ev.statistics(m, np.full((n, 1), 0.5), np.zeros(n, bool))
+    for part in ("rms_e1_late", "rms_e1_late_tracking", "rms_e1_late_within_capacity", "rms_e1_late_common",
+                 "sat_fraction"):
+        for k, v in st[part].items():
+            assert len(v) == 1 and np.isnan(v[0]), (part, k)
+    ok = ev.statistics(dict(m, failed=np.zeros(n, bool)))
+    np.testing.assert_allclose(ok["rms_e1_late"]["mean"], [m["rms_e1_late"].mean()], rtol=1e-14)
+    assert len(ok["sat_fraction"]["p95"]) == 1
+
+
+def test_statistics_with_both_capacity_ratios_and_common_realizations_keep_both():
+    """tune passes both (its held-out table has a 'within capacity' and an 'alive under every
+    gain set' column): neither set of statistics may replace the other."""
+    rng = np.random.default_rng(9)
+    n = 20
+    rms = rng.lognormal(-8, 1, (n, 2))
+    failed = np.zeros(n, bool)
+    failed[3] = True
+    ratio = rng.uniform(0.3, 1.2, (n, 2))
+    common = np.ones(n, bool)
+    common[[3, 5]] = False
+    st = ev.statistics({"rms_e1_late": rms, "sat_fraction": np.zeros((n, 2)), "failed": failed,
+                        "lost": np.zeros(n, bool)}, ratio, common)
+    within = ~failed & np.all(ratio <= 1.0, axis=1)
+    np.testing.assert_allclose(st["rms_e1_late_within_capacity"]["mean"], rms[within].mean(0), rtol=1e-14)
+    assert st["beyond_capacity_rate"] == np.mean(np.any(ratio > 1.0, axis=1))
+    np.testing.assert_allclose(st["rms_e1_late_common"]["mean"], rms[common].mean(0), rtol=1e-14)
+    assert st["n_common"] == n - 2
+
+
+def test_trajectories_record_at_the_asked_for_decimation():
+    """trajectories asks the problem for records every ``record_every`` steps (tracking.npz's
+    decimation), not every step."""
+    asked = []
+
+    class Prob:
+        def records_fn(self, every):
+            asked.append(every)
+            return lambda th, params, key: {"e1": np.zeros((np.shape(th["k1"])[0], 4, 2))}
+
+    recs = ev.trajectories(Prob(), [{"k1": np.zeros(2)}], {"beta": np.ones(2)}, np.zeros(2), 25)
+    assert asked == [25] and recs[0]["e1"].shape == (4, 2)

@@ -173,12 +173,14 @@ def test_mean_weights_are_uniform_over_the_usable_and_no_usable_gives_zeros():
         np.testing.assert_array_equal(w, np.zeros(4))  # weights 0, not NaN: the update is skipped
 
 
-def test_objective_spec_refuses_a_window_of_one_step_and_alpha_zero_and_keeps_its_defaults():
+def test_objective_spec_refuses_a_window_of_one_step_and_alpha_outside_0_1_and_keeps_its_defaults():
     ob.ObjectiveSpec(n_steps=10, n_startup=8)  # 2 steps left: the chatter term has one difference
     with pytest.raises(ValueError, match="startup window of 9 steps must leave at least 2 of the 10 steps"):
         ob.ObjectiveSpec(n_steps=10, n_startup=9)
-    with pytest.raises(ValueError, match=r"alpha = 0.0: must be in \(0, 1\]"):
-        ob.ObjectiveSpec(n_steps=10, n_startup=0, aggregate="cvar", alpha=0.0)
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match=rf"alpha = {bad}: must be in \(0, 1\]"):
+            ob.ObjectiveSpec(n_steps=10, n_startup=0, aggregate="cvar", alpha=bad)
+    assert ob.ObjectiveSpec(n_steps=10, n_startup=0, aggregate="cvar", alpha=1.0).alpha == 1.0
     s = ob.ObjectiveSpec(n_steps=10, n_startup=0)
     assert (s.joint_weights, s.lambda_sat, s.lambda_effort, s.lambda_chatter, s.sat_scale, s.fail_penalty,
             s.aggregate, s.alpha, s.lost_threshold, s.transform) == ((1.0, 1.0), 1.0, 0.0, 0.0, 1.0, 10.0, "mean",
@@ -191,3 +193,57 @@ def test_unit_refs_are_ones_in_the_given_dtype():
         assert leaf.dtype == jnp.float32
         np.testing.assert_array_equal(leaf, 1.0)
     assert r.track.shape == (3,) and r.sat.shape == ()
+
+
+def test_each_term_weight_adds_its_own_term_alone():
+    """lambda_sat, lambda_effort and lambda_chatter each switch their own term: with only one
+    nonzero, the loss is the tracking term plus that term alone (a term gated by another
+    term's weight would vanish, or appear, here)."""
+    refs = ob.Refs(track=jnp.asarray([1.0, 1.0]), sat=jnp.asarray(1.0), effort=jnp.asarray(2.0),
+                   chatter=jnp.asarray(4.0))
+    raw = {"track": jnp.asarray([1.0, 3.0]), "sat": jnp.asarray([1.0, 5.0]), "effort": jnp.asarray([2.0, 6.0]),
+           "chatter": jnp.asarray([8.0, 16.0])}
+    track = 2.0  # mean of 1, 3 with unit weights
+    terms = {"lambda_sat": 3.0 * 3.0 / 1.0, "lambda_effort": 3.0 * 4.0 / 2.0, "lambda_chatter": 3.0 * 12.0 / 4.0}
+    for name, term in terms.items():
+        lam = {k: (3.0 if k == name else 0.0) for k in terms}
+        spec = ob.ObjectiveSpec(n_steps=11, n_startup=1, **lam)
+        assert float(ob.loss_from_raw(spec, refs, raw, jnp.asarray(False))) == pytest.approx(track + term, rel=1e-14), name
+
+
+def test_cvar_of_a_tail_shorter_than_one_realization_is_the_worst_loss():
+    """alpha * n_ok < 1 (alpha 0.25 of 2 usable realizations: half a realization): the tail is
+    the worst usable realization alone, its weight 1 (weights normalized by their sum, not
+    by max(sum, 1))."""
+    spec = ob.ObjectiveSpec(n_steps=10, n_startup=0, aggregate="cvar", alpha=0.25)
+    losses = jnp.asarray([1.0, 9.0, 4.0])
+    w = np.asarray(ob.aggregate_weights(spec, losses, jnp.asarray([True, False, True])))
+    np.testing.assert_allclose(w, [0.0, 0.0, 1.0], rtol=1e-15)
+    assert ob.cvar_numpy([1.0, 4.0], 0.25) == 4.0
+
+
+def test_cvar_tail_skips_unusable_realizations_when_losses_are_negative():
+    """With the logratio transform a loss below Table 2's is negative: an unusable
+    realization must rank after every usable one (key -inf), not at 0, where it would take a
+    tail slot above the negative losses and leave them out."""
+    losses = jnp.asarray([-3.0, -1.0, 5.0, -2.0, -0.5])
+    ok = jnp.asarray([True, True, False, True, True])
+    spec = ob.ObjectiveSpec(n_steps=10, n_startup=0, aggregate="cvar", alpha=0.5, transform="logratio")
+    w = np.asarray(ob.aggregate_weights(spec, losses, ok))
+    # 4 usable, tail of 2: -0.5 and -1.0
+    np.testing.assert_allclose(w, [0.0, 0.5, 0.0, 0.0, 0.5], rtol=1e-15)
+    assert float(w @ np.asarray(losses)) == pytest.approx(-0.75, rel=1e-15)
+
+
+@pytest.mark.parametrize("aggregate", ["mean", "cvar"])
+def test_aggregate_weights_of_float32_losses_are_float32(aggregate):
+    """A float32 run's batch weights are float32 (float64 weights times float32 losses would be
+    refused under strict promotion, or promote the batch loss), and the same numbers."""
+    spec = ob.ObjectiveSpec(n_steps=10, n_startup=0, aggregate=aggregate, alpha=0.5)
+    losses = np.array([1.0, 4.0, 2.0, 8.0, 3.0])
+    ok = jnp.asarray([True, True, True, False, True])
+    w32 = ob.aggregate_weights(spec, jnp.asarray(losses, jnp.float32), ok)
+    w64 = ob.aggregate_weights(spec, jnp.asarray(losses), ok)
+    assert w32.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(w32), np.asarray(w64), rtol=1e-7)
+    assert jnp.sum(w32 * jnp.asarray(losses, jnp.float32)).dtype == jnp.float32

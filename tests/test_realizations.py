@@ -3,12 +3,18 @@ only, and the within-capacity screening.
 """
 from __future__ import annotations
 
+from types import SimpleNamespace as NS
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import hydrojax as hj
-from tuning.realizations import draw
+from hydrojax import capacity
+from hydrojax import distributions as dd
+from tuning import realizations as tr
+from tuning.realizations import LOCAL_ROBUSTNESS, capacity_strata, draw, noise_enabled, resolve, within_capacity
 
 
 def test_realizations_depend_only_on_seed_and_index():
@@ -25,8 +31,6 @@ def test_realizations_depend_only_on_seed_and_index():
 
 
 def test_within_capacity_screens_realizations_by_seed_and_index_only():
-    from hydrojax import capacity
-    from tuning.realizations import within_capacity
     cfg = hj.default_config()
     params, _ = draw("robustness", cfg, 3, range(64))
     r = np.asarray(capacity.window_ratios(params.plant, params.scenario, "two_link", 1.0, 6.0)).max(axis=1)
@@ -49,8 +53,6 @@ def test_capacity_strata_takes_each_stratum_in_order_weighted_by_its_share():
     """A sample stratified on force capacity: the first realizations of each stratum in
     order, each stratum weighted by its share of the screened candidates, a pure function
     of its arguments (the screening chunk changes nothing)."""
-    from hydrojax import capacity
-    from tuning.realizations import capacity_strata
     cfg = hj.default_config().with_values({"scenario": {"fd_amp": [350.0, 150.0]}})
     window = (0.03, 0.06)
     params, _ = draw("robustness", cfg, 7, range(128))
@@ -75,7 +77,6 @@ def test_a_packaged_distribution_that_refuses_the_config_is_not_swapped_for_the_
     """'robustness' is shipped by hydrojax.distributions: when its laws refuse the config (here
     beta x 1.3 beyond float32's largest number), the error reaches the user instead of the
     tuning fallback's own robustness laws being drawn in its place."""
-    from tuning.realizations import resolve
     cfg = hj.load_config(overrides={"sim": {"dtype": "float32"}, "plant": {"beta": 3e38}})
     with pytest.raises(hj.ConfigError, match=r"\[plant.beta\] scale can draw .* beyond the largest float32"):
         resolve("robustness", cfg)
@@ -87,7 +88,6 @@ def test_the_local_fallback_draws_each_law_from_its_own_uniform_by_seed_and_inde
     """The fallback (a tuple of laws, or the 'nominal' name): "scale" multiplies by U(a, b),
     "uniform" replaces by U(a, b), "offset" adds U(a, b), each entry from its own uniform;
     realization i depends only on (seed, i), its noise key too."""
-    from tuning.realizations import LOCAL_ROBUSTNESS
     cfg = hj.default_config()
     p, k = draw(LOCAL_ROBUSTNESS, cfg, 5, range(16))
     beta = np.asarray(p.plant.beta) / cfg.plant["beta"]
@@ -110,7 +110,6 @@ def test_the_local_fallback_draws_each_law_from_its_own_uniform_by_seed_and_inde
     assert len({tuple(np.asarray(x).tolist()) for x in k}) == 16  # a noise key per realization
     # the noise of step k is drawn from fold_in(noise key, k) (hydrojax.scenario): no step's key is
     # one a perturbation drew from (beta, the first law, would be a function of step 0's noise)
-    import jax
     for kk in range(len(LOCAL_ROBUSTNESS)):
         u = np.asarray(jax.vmap(lambda key: jax.random.uniform(jax.random.fold_in(key, kk), (), jnp.float64))(k))
         assert np.abs(0.7 + 0.6 * u - beta).max() > 1e-3, kk
@@ -123,8 +122,6 @@ def test_draws_are_the_distributions_values_and_noise_keys_for_the_controller_as
     """A realization's values and noise key are the ones hydrojax.distributions (and so
     ``hydrojax sweep``) gives it, around the asked-for controller's gains; the fallback's noise
     is the config's [sim] noise; no realization asked for is refused."""
-    from hydrojax import distributions as dd
-    from tuning.realizations import noise_enabled
     cfg = hj.default_config()
     _, keys = draw("robustness", cfg, 5, [0, 1, 2, 3])
     want = dd.noise_keys(dd.load_distribution("robustness", config=cfg), 5, np.arange(4))
@@ -140,8 +137,6 @@ def test_draws_are_the_distributions_values_and_noise_keys_for_the_controller_as
             np.testing.assert_array_equal(np.asarray(getattr(getattr(p, part), f))[1], np.asarray(v), err_msg=f)
     assert noise_enabled("nominal", cfg.with_sim(noise=False)) is False
     assert noise_enabled("nominal", cfg.with_sim(noise=True)) is True
-    with pytest.raises(ValueError, match="non-empty 1-d list"):
-        draw("robustness", cfg, 5, [])
 
 
 def test_realizations_are_drawn_in_the_configs_dtype():
@@ -157,7 +152,6 @@ def test_capacity_strata_leaves_nan_ratios_out_and_refuses_an_empty_stratum(monk
     """A realization whose ratio is NaN is in neither stratum, and the shares are over the
     classified ones (the weights still sum to 1); a stratum of 0 realizations is refused.
     The screen is replaced by fixed ratios, so nothing is drawn or compiled."""
-    from tuning import realizations as tr
     ratios = np.array([0.5, np.nan, 2.0, 0.9, np.nan, 1.0, 3.0, 0.2])
 
     def screen(dist, base_cfg, seed, start, chunk, t_from, t_to, controller):
@@ -174,3 +168,95 @@ def test_capacity_strata_leaves_nan_ratios_out_and_refuses_an_empty_stratum(monk
     for n_within, n_beyond in ((0, 2), (2, 0)):
         with pytest.raises(ValueError, match="each stratum needs a realization"):
             tr.capacity_strata("robustness", None, 0, n_within, n_beyond, 0.0, 1.0)
+
+
+def test_draw_takes_every_index_its_message_allows_and_refuses_negative_nested_or_2_31():
+    """[0, 2^31), as the refusal says: the last realization numbers draw in the package's law
+    and the local fallback alike (each its own draw), and 2^31 is refused."""
+    cfg = hj.default_config()
+    top = [2 ** 31 - 10, 2 ** 31 - 1]
+    for dist in ("robustness", LOCAL_ROBUSTNESS):
+        p, k = draw(dist, cfg, 5, top)
+        assert np.all(np.isfinite(np.asarray(p.plant.beta))) and np.any(np.asarray(k)[0] != np.asarray(k)[1])
+        assert float(p.plant.beta[0]) != float(p.plant.beta[1])
+    for bad in ([], [-1], [3, -2], [[0, 1]], [2 ** 31]):
+        with pytest.raises(ValueError, match="non-empty 1-d list"):
+            draw("robustness", cfg, 5, bad)
+        with pytest.raises(ValueError, match="non-empty 1-d list"):
+            draw("nominal", cfg, 5, bad)
+
+
+def test_a_distributions_own_noise_setting_overrides_the_configs():
+    """A distribution whose [noise] says enabled = false has no sensor noise even where the
+    config's [sim] noise is on (and the other way round); without [noise] the config decides."""
+    law = {"plant": {"beta": {"law": "scale", "lo": 0.9, "hi": 1.1}}}
+    on, off = hj.default_config().with_sim(noise=True), hj.default_config().with_sim(noise=False)
+    assert resolve(dict(law, noise={"enabled": False}), on)[0] == "hydrojax.distributions"
+    assert noise_enabled(dict(law, noise={"enabled": False}), on) is False
+    assert noise_enabled(dict(law, noise={"enabled": True}), off) is True
+    assert noise_enabled(law, on) is True and noise_enabled(law, off) is False
+
+
+def _scripted_screen(monkeypatch, ratio_of):
+    """within_capacity with draw and capacity.window_ratios replaced: realization i's per-joint
+    ratios are ``ratio_of(i, arm)``; returns the list of arms the screen asked for."""
+
+    arms = []
+
+    def fake_draw(dist, base_cfg, seed, indices, controller="C1"):
+        return NS(plant=np.asarray(indices), scenario=None), None
+
+    def ratios(plant, scenario, arm, t_from, t_to):
+        arms.append(arm)
+        return np.array([ratio_of(int(i), arm) for i in plant])
+
+    monkeypatch.setattr(tr, "draw", fake_draw)
+    monkeypatch.setattr(capacity, "window_ratios", ratios)
+    return arms
+
+
+def test_within_capacity_judges_every_joint_on_the_configs_arm(monkeypatch):
+    """A realization passes only if no joint's ratio exceeds the limit (joint 2 alone beyond
+    fails it), and the screen asks hydrojax.capacity about the config's own arm."""
+    arms = _scripted_screen(monkeypatch, lambda i, arm: [0.5] if arm == "one_link" else
+                            [0.5, 2.0 if i % 3 == 1 else 0.5])
+    got = within_capacity("robustness", hj.default_config(), 0, 4, 1.0, 0.0, 1.0, chunk=4)
+    np.testing.assert_array_equal(got, [0, 2, 3, 5])  # 1 and 4: joint 2 beyond
+    assert set(arms) == {"two_link"}
+    arms.clear()
+    one = hj.default_config().with_values({"sim": {"arm": "one_link"}})
+    np.testing.assert_array_equal(within_capacity("robustness", one, 0, 4, 1.0, 0.0, 1.0, chunk=4), [0, 1, 2, 3])
+    assert set(arms) == {"one_link"}
+
+
+def test_within_capacity_screens_20_per_needed_realization_plus_a_chunk_before_giving_up(monkeypatch):
+    """count = 1, chunk = 16: the candidates screened go up to 20 x 1 + 16 = 36 (chunks at 0, 16,
+    32), so the one passing realization 40 is found; none passing: refused after 48."""
+    _scripted_screen(monkeypatch, lambda i, arm: [0.5 if i == 40 else 3.0, 0.5])
+    np.testing.assert_array_equal(within_capacity("robustness", hj.default_config(), 0, 1, 1.0, 0.0, 1.0,
+                                                  chunk=16), [40])
+    with pytest.raises(hj.ConfigError, match=r"only 0 of the first 48 realizations stay within it"):
+        within_capacity("robustness", hj.default_config(), 0, 1, 0.1, 0.0, 1.0, chunk=16)
+
+
+def test_the_local_fallback_draws_per_joint_and_per_seed():
+    """The fallback draws a per-joint key's joints from their own uniforms (q0's offsets and
+    the disturbance phases differ between the joints) and another seed gives other realizations."""
+    cfg = hj.default_config()
+    p5, k5 = draw(LOCAL_ROBUSTNESS, cfg, 5, range(16))
+    p6, k6 = draw(LOCAL_ROBUSTNESS, cfg, 6, range(16))
+    dq0 = np.asarray(p5.scenario.q0) - cfg.scenario["q0"]
+    phase = np.asarray(p5.scenario.fd_phase)
+    assert dq0.shape == phase.shape == (16, 2)
+    assert np.abs(dq0[:, 0] - dq0[:, 1]).min() > 0 and np.abs(dq0[:, 0] - dq0[:, 1]).max() > 0.02
+    assert np.abs(phase[:, 0] - phase[:, 1]).min() > 0 and np.abs(phase[:, 0] - phase[:, 1]).max() > 2.0
+    assert np.all(np.asarray(p5.plant.beta) != np.asarray(p6.plant.beta))
+    assert not np.any(np.all(np.asarray(k5) == np.asarray(k6), axis=1))
+
+
+def test_within_capacity_leaves_a_nan_ratio_out(monkeypatch):
+    """A realization whose capacity ratio is NaN (a reference the capacity model cannot judge)
+    does not pass the screen: 'no more than max_ratio' is not 'not more than'."""
+    _scripted_screen(monkeypatch, lambda i, arm: [np.nan if i in (1, 4) else 0.5, 0.5])
+    np.testing.assert_array_equal(within_capacity("robustness", hj.default_config(), 0, 3, 1.0, 0.0, 1.0,
+                                                  chunk=8), [0, 2, 3])

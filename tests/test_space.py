@@ -218,3 +218,61 @@ def test_a_per_joint_bound_is_checked_joint_by_joint():
         with pytest.raises(hj.ConfigError) as err:
             make_space(cfg, "C1", keys=["k1"], bounds={"k1": b})
         assert f"[bounds] k1 = {b!r}" in str(err.value) and text in str(err.value), str(err.value)
+
+
+def test_describe_rows_are_name_lo_start_hi():
+    """describe() feeds the report's gains table, read as (name, lo, g0, hi)."""
+    cfg = hj.default_config()
+    sp = make_space(cfg, "C1", keys=["k1", "G_W2"], bounds={"k1": [10.0, [600.0, 900.0]]})
+    assert sp.describe() == [("k1", [10.0, 10.0], [80.0, 500.0], [600.0, 900.0]), ("G_W2", 1.0, 100.0, 10000.0)]
+
+
+def test_a_gain_of_no_family_takes_other_factor():
+    """e0 and the M_* gains are neither rate gains, adaptation rates nor leakages: their box is
+    other_factor's (10 by default, as rate_factor: a non-default value tells them apart)."""
+    cfg = hj.default_config()
+    sp = make_space(cfg, "C1", keys=["e0", "M_W2", "k1"], factors={"other_factor": 3.0, "rate_factor": 5.0})
+    np.testing.assert_allclose(sp.lo["e0"], np.asarray(cfg.gains["e0"]) / 3.0, rtol=1e-15)
+    np.testing.assert_allclose(sp.hi["M_W2"], np.asarray(cfg.gains["M_W2"]) * 3.0, rtol=1e-15)
+    np.testing.assert_allclose(sp.hi["k1"], np.asarray(cfg.gains["k1"]) * 5.0, rtol=1e-15)
+
+
+def test_per_joint_bounds_may_start_on_a_bound_but_not_below_zero_or_one_joint_above_rk4():
+    """A box whose bound sits exactly on a joint's starting gain contains it (accepted, on either
+    side); lo = 0 is refused like lo < 0 (log(0 / g0) = -inf); a rate gain's lower bound above
+    the RK4 limit on ONE joint is refused as that, not as the lo >= hi its capped hi makes."""
+    cfg = hj.default_config()
+    sp = make_space(cfg, "C1", keys=["k1"], bounds={"k1": [[80.0, 10.0], 1000.0]})
+    np.testing.assert_array_equal(sp.lo["k1"], [80.0, 10.0])
+    sp = make_space(cfg, "C1", keys=["k1"], bounds={"k1": [10.0, [80.0, 500.0]]})
+    np.testing.assert_array_equal(sp.hi["k1"], [80.0, 500.0])
+    np.testing.assert_array_equal(sp.gains(sp.init_theta())["k1"], [80.0, 500.0])
+    with pytest.raises(hj.ConfigError, match=r"\[bounds\] k1 = \[0.0, 1000.0\]: bounds must be finite and > 0"):
+        make_space(cfg, "C1", keys=["k1"], bounds={"k1": [0.0, 1000.0]})
+    with pytest.raises(hj.ConfigError, match=r"k1 lower bound \[50.0, 20000.0\] exceeds the RK4 limit"):
+        make_space(cfg, "C1", keys=["k1"], bounds={"k1": [[50.0, 2e4], 3e4]})
+
+
+def test_a_factor_of_one_is_allowed_for_a_family_not_tuned():
+    """factors must be >= 1: 1 is allowed (a family not tuned may say it; a tuned key with it
+    has a box of no width, refused as lo < hi)."""
+    cfg = hj.default_config()
+    sp = make_space(cfg, "C1", keys=["k1"], factors={"adapt_factor": 1.0})
+    assert sp.keys == ("k1",)
+    with pytest.raises(hj.ConfigError, match=r"\[bounds\] adapt_factor = 0.5: must be a finite number >= 1"):
+        make_space(cfg, "C1", keys=["k1"], factors={"adapt_factor": 0.5})
+    with pytest.raises(hj.ConfigError, match=r"G_W2's bounds \(from its \[bounds\] factor\): need lo < hi"):
+        make_space(cfg, "C1", keys=["G_W2"], factors={"adapt_factor": 1.0})
+
+
+def test_flat_log_bounds_are_in_the_asked_for_dtype():
+    """The flat box (random search, CEM) of a float32 run is float32, keys in order, each
+    joint its own entry: the ravelled log_bounds of that dtype."""
+    sp = make_space(hj.default_config(), "C1", keys=["k1", "G_W2"])
+    for dtype in (jnp.float32, jnp.float64):
+        lo, hi = sp.flat_log_bounds(dtype)
+        assert lo.dtype == hi.dtype == dtype and lo.shape == hi.shape == (3,)
+        blo, bhi = sp.log_bounds(dtype)
+        np.testing.assert_array_equal(lo, np.concatenate([np.ravel(blo["k1"]), np.ravel(blo["G_W2"])]))
+        np.testing.assert_array_equal(hi, np.concatenate([np.ravel(bhi["k1"]), np.ravel(bhi["G_W2"])]))
+    np.testing.assert_allclose(sp.flat_log_bounds()[1], np.log([10.0, 10.0, 100.0]), rtol=1e-15)

@@ -138,7 +138,7 @@ def draw(dist, base_cfg: Config, seed: int, indices: Sequence[int], controller: 
     ``(params_b, keys)``; see the module docstring.
     """
     idx = np.asarray(list(indices) if not isinstance(indices, np.ndarray) else indices, dtype=np.int64)
-    if idx.ndim != 1 or idx.size == 0 or np.any(idx < 0) or np.any(idx >= 2 ** 31 - _NOISE_STREAM):
+    if idx.ndim != 1 or idx.size == 0 or np.any(idx < 0) or np.any(idx >= 2 ** 31):
         raise ValueError(f"indices must be a non-empty 1-d list of realization numbers in [0, 2^31), got {indices!r}")
     kind, d = resolve(dist, base_cfg)
     base = base_cfg.params(controller)
