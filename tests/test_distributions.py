@@ -68,6 +68,17 @@ def _law(**kw):
     ({"distribution": {"name": 5}}, r"\[distribution\] name = 5: expected a string"),
     ({"distribution": {"name": "  "}}, r"\[distribution\] name = '  ': expected a non-empty string"),
     ({"distribution": {"description": ["a"]}}, r"\[distribution\] description = \['a'\]: expected a string"),
+    ({"plant": {"Fc": {"law": "normal", "mean": 5.0, "std": 1.0, "max": [9.0, 4.5]}}},
+     r"\[plant.Fc\] \[element 1\] normal: mean = 5 must lie in \[min, max\] = \[-inf, 4\.5\]"),
+    ({"plant": {"Fc": {"law": "normal", "mean": 5.0, "std": 1.0, "min": 6.0}}},
+     r"\[plant.Fc\] normal: mean = 5 must lie in \[min, max\] = \[6, inf\]"),
+    ({"plant": {"Bv": {"law": "normal", "mean": [30.0, 10.0], "std": [1.0, -1.0]}}},
+     r"\[plant.Bv\] \[element 1\] normal: std = -1 must be >= 0"),
+    ({"plant": {"JL": {"law": "normal", "mean": 15.0, "std": 5.0}}},
+     r"\[plant.JL\] normal can draw -25 but JL must be >= 0; a normal law reaches it within 8 std: truncate it "
+     r"with min = 0"),
+    ({"plant": {"Bv": {"per_joint": [{"law": "scale", "lo": 0.5, "hi": 2.0, "common": True}, {"law": "nominal"}]}}},
+     r"\[plant.Bv\] per_joint\[0\] has unknown field 'common'"),
 ])
 def test_every_error_names_its_key(table, needle):
     with pytest.raises(ConfigError, match=needle):
@@ -159,7 +170,10 @@ def test_robustness_distribution_is_the_documented_one():
     for key, (law, lo, hi) in expect.items():
         for el in d.entry(key).laws:
             assert (el.law, el.a, el.b) == (law, lo, hi), key
-    assert d.noise.enabled is True
+    assert set(d.names) == set(expect)  # nothing else drawn
+    assert not any(e.common for e in d.entries)  # each element its own draw
+    assert d.name == "robustness" and d.description.startswith("beta x U(0.7,1.3)")
+    assert d.noise == dd.NoiseSpec(enabled=True)  # noise on, from the sweep's own seed
     assert "robustness" in dd.packaged_distributions()
     assert "cheap_encoder" not in dd.packaged_distributions()  # a config, not a distribution
 
@@ -495,7 +509,7 @@ def test_a_law_that_can_draw_a_huge_negative_value_is_refused():
     dd.load_distribution({"scenario": {"fd_amp": {"law": "uniform", "lo": -1e38, "hi": 0.0}}}, f32)
 
 
-@pytest.mark.parametrize("sec", ["sim", "C1", "C3"])
+@pytest.mark.parametrize("sec", ["sim", "C1", "C2", "C3"])
 def test_controller_and_sim_tables_cannot_be_perturbed(sec):
     with pytest.raises(ConfigError, match=rf"\[{sec}\] cannot be perturbed"):
         _dist({sec: {"dt": {"law": "scale", "lo": 0.5, "hi": 2}}})
@@ -506,6 +520,11 @@ def test_a_file_without_a_name_is_named_after_the_file(tmp_path):
     p.write_text('[plant.JL]\nlaw = "uniform"\nlo = 5.0\nhi = 45.0\n')
     d = dd.load_distribution(p, CFG)
     assert d.name == "wide_payload" and d.to_dict()["distribution"]["name"] == "wide_payload"
+    # a [distribution] table without a name too
+    p.write_text('[distribution]\ndescription = "a heavier payload"\n\n'
+                 '[plant.JL]\nlaw = "uniform"\nlo = 5.0\nhi = 45.0\n')
+    d = dd.load_distribution(p, CFG)
+    assert d.name == "wide_payload" and d.description == "a heavier payload"
 
 
 def test_per_joint_laws_draw_independently_unless_common():
@@ -524,3 +543,72 @@ def test_per_joint_laws_draw_independently_unless_common():
 def test_a_bad_per_element_value_is_named_by_its_index(lo, needle):
     with pytest.raises(ConfigError, match=needle):
         _dist({"plant": {"Bv": {"law": "scale", "lo": lo, "hi": 2.0}}})
+
+
+# --- per-joint bounds, one-sided truncation, each law's largest draw in the pressure and dtype checks,
+# [noise] seed 0, names and descriptions, the shipped distribution in full
+def test_a_per_joint_min_truncates_each_joint_by_its_own_bound():
+    d = _dist({"plant": {"Fc": {"law": "normal", "mean": 5.0, "std": 2.0, "min": [4.0, 1.0], "max": 9.0}}})
+    assert [law.lo for law in d.entry("Fc").laws] == [4.0, 1.0]
+    x = dd.draw(d, CFG, 2, np.arange(2000))["Fc"]
+    assert x[:, 0].min() >= 4.0 and 1.0 <= x[:, 1].min() < 2.0
+
+
+def test_a_normal_truncated_above_only_draws_the_truncated_law_not_a_clipped_one():
+    """N(0, 1) truncated to (-inf, 0.5] by inverse CDF has mean -phi(0.5) / Phi(0.5) = -0.509 and no
+    mass at 0.5; drawing N(0, 1) and clipping at 0.5 would put 31 % of the draws on 0.5."""
+    d = _dist({"scenario": {"fd_phase": {"law": "normal", "mean": 0.0, "std": 1.0, "max": 0.5}}})
+    x = dd.draw(d, CFG, 4, np.arange(4000))["fd_phase"]
+    m = -math.exp(-0.125) / math.sqrt(2 * math.pi) / (0.5 * (1 + math.erf(0.5 / math.sqrt(2))))
+    assert x.max() <= 0.5 and np.mean(x == 0.5) < 0.01
+    assert abs(x.mean() - m) < 0.04
+
+
+def test_a_truncated_normals_range_check_uses_its_max():
+    """The largest value a truncated normal can draw is its max (not mean + 8 std): it decides the
+    supply/return pressure check and the dtype's largest number."""
+    ps = {"law": "uniform", "lo": 3e5, "hi": 1e6}
+    _dist({"plant": {"Ps": ps, "Pr": {"law": "normal", "mean": 1e5, "std": 1e6, "min": 0.0, "max": 2e5}}})
+    with pytest.raises(ConfigError, match=r"\[plant.Ps\] / \[plant.Pr\].*\(3e\+05 <= 4e\+05 Pa\)"):
+        _dist({"plant": {"Ps": ps, "Pr": {"law": "normal", "mean": 1e5, "std": 1e6, "min": 0.0, "max": 4e5}}})
+    f32 = CFG.with_sim(dtype="float32")
+    wide = {"law": "normal", "mean": 0.0, "std": 1e38, "min": -1e30, "max": 1e30}
+    dd.load_distribution({"scenario": {"fd_amp": wide}}, f32)
+    with pytest.raises(ConfigError, match=r"\[scenario.fd_amp\] .*normal can draw 8e\+38, beyond the largest float32"):
+        dd.load_distribution({"scenario": {"fd_amp": {"law": "normal", "mean": 0.0, "std": 1e38, "min": -1e30}}}, f32)
+
+
+def test_an_offsets_upper_end_is_checked():
+    """x + hi is the largest value an offset draws: an offset return pressure can reach the drawn
+    supply pressure, and an offset can reach beyond the dtype's largest number."""
+    ps = {"law": "uniform", "lo": 2e5, "hi": 1e6}
+    with pytest.raises(ConfigError, match=r"\[plant.Ps\] / \[plant.Pr\].*\(2e\+05 <= 2e\+05 Pa\)"):
+        _dist({"plant": {"Ps": ps, "Pr": {"law": "offset", "lo": 0.0, "hi": 2e5}}})
+    _dist({"plant": {"Ps": ps, "Pr": {"law": "offset", "lo": 0.0, "hi": 1.9e5}}})
+    with pytest.raises(ConfigError, match=r"\[scenario.fd_amp\] .*offset can draw 1e\+39, beyond the largest float32"):
+        dd.load_distribution({"scenario": {"fd_amp": {"law": "offset", "lo": 0.0, "hi": 1e39}}},
+                             CFG.with_sim(dtype="float32"))
+
+
+def test_a_noise_seed_of_0_is_kept_through_distribution_toml():
+    """seed = 0 is a seed (the noise of seed 0 whatever the sweep's seed), not "no seed"."""
+    d = _dist({"noise": {"seed": 0}})
+    again = _dist(tomllib.loads(d.to_toml()))
+    assert again.noise.seed == 0 and again.noise == d.noise and again.digest() == d.digest()
+    assert d.digest() != _dist({}).digest()
+    assert np.array_equal(dd.noise_keys(again, 5, np.arange(3)), dd.noise_keys(_dist({}), 0, np.arange(3)))
+
+
+def test_a_table_without_a_description_has_none():
+    d = _dist({"plant": {"JL": {"law": "uniform", "lo": 5.0, "hi": 25.0}}})
+    assert d.name == "custom" and d.description == "" and "description" not in d.to_dict()["distribution"]
+    named = _dist({"distribution": {"name": "mine"}, "plant": {"JL": {"law": "uniform", "lo": 5.0, "hi": 25.0}}})
+    assert named.name == "mine" and named.description == "" and "description" not in named.to_toml()
+
+
+def test_a_lognormal_return_pressure_is_checked_at_its_upper_end():
+    """exp(mu + 8 sigma) is the largest value a lognormal draws: a lognormal return pressure that
+    can reach the (nominal) supply pressure is refused."""
+    with pytest.raises(ConfigError, match=r"\[plant.Ps\] / \[plant.Pr\].*\(5e\+06 <= 5\.46e\+06 Pa\)"):
+        _dist({"plant": {"Pr": {"law": "lognormal", "mu": math.log(1e5), "sigma": 0.5}}})  # up to 5.46e6 Pa
+    _dist({"plant": {"Pr": {"law": "lognormal", "mu": math.log(1e5), "sigma": 0.4}}})  # up to 2.45e6 Pa

@@ -8,16 +8,22 @@ check what they wrote.  Sizes are tiny (10 realizations x 200 steps).
 import dataclasses
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
+import warnings
 from pathlib import Path
 from types import SimpleNamespace as NS
 
+import jax
 import numpy as np
 import pytest
 
+import hydrojax as hj
 from hydrojax import ConfigError, host, montecarlo as mc
+from hydrojax import closed_loop as cl
+from hydrojax import distributions as dd
 
 N, DURATION, PINNED, OVER = 10, 0.02, 3, 7
 OVER_CENTRE = "link over centre (actuator moment arm H(q) <= 0)"  # the core's FAIL_REASONS[5]
@@ -1115,6 +1121,10 @@ def test_the_worst_trajectory_is_the_largest_error_over_both_joints():
     res = NS(finite={"C1": np.ones(5, bool)}, metrics={"C1": {"rms_e1_late": rms}})
     # norms 4.1, 5, 1.41, 2, 0.71: worst 1, median 3 (the third of five)
     assert dict(mc._chosen(res, "C1")) == {"worst": 1, "median": 3}
+    # by the norm, not the sum: (5, 0) has norm 5 > 4.24 of (3, 3), though its sum 5 is below 6
+    res = NS(finite={"C1": np.ones(3, bool)}, metrics={"C1": {"rms_e1_late": np.array([[5.0, 0.0], [3.0, 3.0],
+                                                                                        [1.0, 1.0]])}})
+    assert dict(mc._chosen(res, "C1")) == {"worst": 0, "median": 1}
 
 
 def test_block_inputs_apply_the_pins_and_the_run_dtype_to_drawn_and_fixed_fields():
@@ -1241,8 +1251,137 @@ def test_a_block_larger_than_the_sweep_is_the_sweep_and_so_recorded(tmp_path):
 
 
 def test_the_call_overrides_the_configs_duration_dtype_and_seed():
-    import hydrojax as hj
     base = hj.default_config()
     cfg = mc._resolve_config(base, 0.5, "float32", 3)
     assert (cfg.sim["duration"], cfg.sim["dtype"], cfg.sim["seed"]) == (0.5, "float32", 3)
     assert mc._resolve_config(base, None, None, None).sim == base.sim
+    # 0 is a value, not "not given": seed 0 is taken, duration 0 refused
+    assert mc._resolve_config(base.with_sim(seed=3), None, None, 0).sim["seed"] == 0
+    with pytest.raises(ConfigError, match=r"\[sim\] duration = 0\.0: must be a finite number > 0"):
+        mc._resolve_config(base, 0.0, None, None)
+
+
+# --- float32 and several controllers, pins, the capacity chunks, the traces' check and choice
+
+
+def test_capacity_ratios_are_host_float64_whatever_the_run_dtype_and_chunk():
+    """capacity_ratios is computed in float64 for a float32 sweep too (the same column as the
+    float64 sweep of the same realizations), and in chunks that end at n."""
+    cfg = hj.default_config().with_sim(duration=0.02)
+    dist = dd.load_distribution({"scenario": {"fd_amp": {"law": "scale", "lo": 0.5, "hi": 1.5},
+                                              "fd_phase": {"law": "uniform", "lo": 0.0, "hi": 6.0}}}, cfg)
+    ref = mc.capacity_ratios(cfg, dist, 0, 3, chunk=2)  # chunks of 2 and 1
+    assert ref.shape == (3, 2) and ref.dtype == np.float64 and np.ptp(ref[:, 0]) > 0
+    np.testing.assert_array_equal(mc.capacity_ratios(cfg.with_sim(dtype="float32"), dist, 0, 3, chunk=2), ref)
+
+
+def test_traces_that_differ_from_their_realizations_in_the_last_bit_are_warned_of(monkeypatch):
+    """_traces compares the re-simulated rms_e1_late with the sweep's bit for bit (a failed
+    realization's NaN excepted): one ulp off is warned of."""
+    finite = {"C1": np.array([True, False, True])}
+    metrics = {"C1": {"rms_e1_late": np.array([[1.0, 0.5], [np.nan, np.nan], [2.0, 0.1]])}}
+    res = NS(controllers=("C1",), finite=finite, metrics=metrics)
+
+    def fake(off):
+        def resim(res_, c, idx, every):
+            out = {f: np.zeros((len(idx), 3, 2)) for f in cl.RECORD_FIELDS}
+            out["fail_time"] = np.full(len(idx), np.nan)
+            ref = np.stack([metrics[c]["rms_e1_late"][i] for i in idx])
+            out["metrics"] = {"rms_e1_late": np.nextafter(ref, np.inf) if off else ref.copy()}
+            return out
+        return resim
+
+    monkeypatch.setattr(mc, "resimulate", fake(False))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        mc._traces(res, 5)  # the failure's NaN is no difference
+    monkeypatch.setattr(mc, "resimulate", fake(True))
+    with pytest.warns(RuntimeWarning, match=r"C1: the re-simulated trajectories differ .* \(max rel 2\.22e-16"):
+        mc._traces(res, 5)
+
+
+def test_a_float32_sweep_of_two_controllers_runs_and_is_retraced_in_float32():
+    """dtype float32, C1 and C3, noise from the distribution's own seed, a record interval past the
+    run's end: the blocks run float32 arithmetic with each controller's own gains (their torques
+    differ), the traces re-simulate each controller's own realizations in float32 (no warning
+    that they differ from the sweep's, in this process), and a record interval beyond the run
+    keeps the initial and the final record."""
+    cfg = hj.default_config().with_sim(duration=0.002, dtype="float32")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = mc.sweep(config=cfg, distribution={"plant": {"beta": {"law": "scale", "lo": 0.9, "hi": 1.1}},
+                                                 "noise": {"seed": 4}},
+                       controllers="C1,C3", n=3, block=2, traces=True, trace_every=1000, plots=False,
+                       devices=jax.devices()[:1])
+    assert not [w for w in caught if "re-simulated trajectories differ" in str(w.message)]
+    for c in ("C1", "C3"):
+        for m, v in res.metrics[c].items():  # float32 results (stored as float64)
+            assert np.array_equal(v.astype(np.float32).astype(np.float64), v), (c, m)
+    tau1, tau3 = res.metrics["C1"]["max_abs_tau"], res.metrics["C3"]["max_abs_tau"]
+    assert np.all(np.abs(tau3 / tau1 - 1) > 1e-3)  # each controller its own gains
+    tr = res.traces
+    assert tr["C1_e1"].dtype == tr["C3_tau"].dtype == np.float32
+    assert tr["C1_e1"].shape == tr["C3_e1"].shape == (2, 2, 2)  # worst and median x (t = 0, t = T)
+    assert np.array_equal(tr["C1_index"], tr["C3_index"]) and not np.array_equal(tr["C1_tau"], tr["C3_tau"])
+
+
+def test_block_inputs_take_the_noise_keys_the_distributions_noise_table_says():
+    """[noise] seed and common reach the blocks: a distribution's own noise seed gives the keys of
+    that seed (whatever the sweep's), a common noise one key for every realization."""
+    cfg = hj.default_config().with_sim(duration=0.02)
+    beta = {"beta": {"law": "scale", "lo": 0.9, "hi": 1.1}}
+    idx = np.array([4, 7, 2])
+    seeded = dd.load_distribution({"plant": beta, "noise": {"seed": 9}}, cfg)
+    keys = mc._block_inputs(cfg, seeded, 5, idx, "float64", {})[3]
+    np.testing.assert_array_equal(keys, np.asarray(dd.realization_keys(9, idx)[1]))
+    common = dd.load_distribution({"plant": beta, "noise": {"common": True}}, cfg)
+    keys = mc._block_inputs(cfg, common, 5, idx, "float64", {})[3]
+    assert (keys == keys[0]).all()
+    np.testing.assert_array_equal(keys[0], np.asarray(dd.realization_keys(5, [0])[1])[0])
+
+
+def test_a_sweep_where_every_realization_failed_still_traces_its_first_failure():
+    rms = np.full((3, 2), np.nan)
+    res = NS(finite={"C1": np.zeros(3, bool)}, metrics={"C1": {"rms_e1_late": rms}})
+    assert mc._chosen(res, "C1") == [("first_failure", 0)]
+
+
+def test_pins_are_keyed_by_python_ints_and_a_pin_of_no_whole_number_is_refused():
+    """A pin's realization given as a numpy integer (as np.flatnonzero gives it) or a whole float is
+    stored under the int: sweep.json writes it as "3" (not "3.0", which load_sweep cannot read back)."""
+    dist = dd.load_distribution({"plant": {"beta": {"law": "scale", "lo": 0.9, "hi": 1.1}}}, hj.default_config())
+    for i in (np.int64(3), 3.0):
+        pins = mc._check_pins({i: {"beta": 1e14}}, dist, 10)
+        assert list(pins) == [3] and type(next(iter(pins))) is int and str(next(iter(pins))) == "3"
+    for bad in (2.5, True, np.bool_(False), float("nan"), "3"):  # int() would read 2, 1, 0; fail; 3
+        with pytest.raises(ConfigError, match=rf"pin: realization {re.escape(repr(bad))} is not a whole number; "
+                                              r"expected one of 0\.\.9"):
+            mc._check_pins({bad: {"beta": 1e14}}, dist, 10)
+
+
+def test_resimulate_refuses_an_empty_list_of_realizations(tmp_path):
+    from test_sweep_summary import synthetic_result
+    res, _ = synthetic_result(tmp_path)
+    with pytest.raises(ValueError, match="resimulate: no realization given"):
+        mc.resimulate(res, "C1", [])
+
+
+def test_resimulate_records_every_step_of_a_short_run_by_default(tmp_path, monkeypatch):
+    """record_every None: as the sweep's traces (100 steps, or n_steps // 200 for a short run: 1 for
+    the 200 steps here); a given interval as given, one past the run's end the run's length."""
+    from test_sweep_summary import synthetic_result
+    res, _ = synthetic_result(tmp_path)
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def engine(scfg, mesh, n_calls):
+        seen.append((scfg.record, scfg.record_every))
+        raise Stop
+
+    monkeypatch.setattr(mc, "_engine", engine)
+    for every in (None, 7, 1000):
+        with pytest.raises(Stop):
+            mc.resimulate(res, "C2", [0, 2], record_every=every)
+    assert res.config.n_steps == 200 and seen == [(True, 1), (True, 7), (True, 200)]
