@@ -750,3 +750,36 @@ def test_quiet_turns_the_progress_bar_off_and_compare_takes_dtype(tmp_path, monk
             with pytest.raises(Reached):
                 cli.main([command, "--out", str(tmp_path / command), *extra])
     assert seen == [("float64", True), ("float32", False)] * 2
+
+
+def test_metrics_table_of_a_one_link_arm_and_of_a_run_that_failed_beside_one_that_did_not():
+    """One row per link the metrics have (a one_link arm: link 1 only), and the failure row
+    where any run failed: the failed run's reason and time, an empty cell for the other."""
+    ok = {"rms_e1": [1e-3], "rms_e1_late": [3e-4], "max_abs_e1_after_2s": [5e-4], "sat_fraction": [0.25],
+          "max_abs_tau": [12.0], "finite": True, "p_min": 1.5e5, "p_max": 4.25e6, "fail_reason": "ok",
+          "fail_time": None}
+    bad = dict(ok, finite=False, fail_reason="runaway joint rate", fail_time=0.0123)
+    table = cli.format_metrics_table({"C1": ok, "C2": bad})
+    assert "| RMS e1, whole run [rad] | 1 | 1.000e-03 | 1.000e-03 |" in table
+    assert "| 2 |" not in table
+    assert "| finite | | yes | **no** |" in table
+    assert "| failure | |  | runaway joint rate at t = 0.0123 s |" in table
+    assert "failure" not in cli.format_metrics_table({"C1": ok})
+
+
+def test_run_summary_says_each_sim_setting_away_from_its_default():
+    cfg = hj.default_config().with_sim(duration=0.5, dt=5e-5, noise=False, seed=7, dtype="float32", record_every=5)
+    assert cli._run_summary(cfg) == "duration 0.5 s, dt 5e-05 s, noise off, seed 7, float32, record every 5 step(s)"
+    assert "noise on, seed 0, float64, record every 1 step(s)" in cli._run_summary(hj.default_config())
+
+
+def test_paper_claim_flags_a_pressure_below_the_return_pressure():
+    """[Pr, Ps] has two ends: a chamber pressure below Pr is a violation as one above Ps is."""
+    good = {c: {"rms_e1_late": [v, v], "max_abs_e1_after_2s": [2 * v, 2 * v], "finite": True,
+                "p_min": 2e5, "p_max": 4e6} for c, v in (("C1", 1.0), ("C2", 2.0), ("C3", 3.0))}
+    assert cli.paper_claim(good, 1e5, 5e6) == (True, [])
+    low = json.loads(json.dumps(good))
+    low["C2"]["p_min"] = 5e4
+    holds, why = cli.paper_claim(low, 1e5, 5e6)
+    assert not holds and why == ["C2 pressures [5e+04, 4e+06] Pa leave [Pr, Ps] = [1e+05, 5e+06]"]
+    assert cli.paper_claim(dict(good, C2=dict(good["C2"], p_min=1e5)), 1e5, 5e6)[0]  # Pr itself is inside

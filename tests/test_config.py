@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 import hydrojax as hj
-from hydrojax.config import DT_MARGIN, RK4_REAL_LIMIT, SIM_DEFAULTS
+from hydrojax.config import DT_MARGIN, RK4_REAL_LIMIT, SIM_DEFAULTS, check_values
 from hydrojax.params import SCHEMA
+from hydrojax.simulation import stack_params
 
 
 def _raises(overrides, *needles, base=None):
@@ -125,7 +126,11 @@ def test_the_advised_dt_is_one_every_rate_gain_supports(dt):
 
 
 def test_dt_check_sees_controller_overrides():
+    """Every controller's merged gains meet the RK4 margin: C2's table and C3's."""
     _raises({"C2": {"k3": [2e4, 350.0]}}, "[C2]", "k3", "dt")
+    _raises({"C3": {"k3": [2e4, 300.0]}}, "[gains] with [C3] k3 = [20000.0, 300.0]", "dt")
+    _raises({"C3": {"wo1": 2e4}}, "[gains] with [C3] wo1", "use dt <=")
+    hj.load_config(overrides={"C3": {"k3": [2e4, 300.0]}, "sim": {"dt": 5e-5, "duration": 0.5}})
 
 
 @pytest.mark.parametrize("key,value", [("controller", "C4"), ("arm", "three_link"), ("esat_mode", "hard"),
@@ -682,7 +687,6 @@ def test_the_advised_dt_is_the_largest_three_digit_dt_the_gains_support(gains, d
     hj.load_config(overrides={"gains": gains, "sim": {"dt": got, "duration": 1000 * got}})
     above = advised + 10.0 ** (math.floor(math.log10(advised)) - 2)
     _raises({"gains": gains, "sim": {"dt": above, "duration": 1000 * above}}, "use dt <=")
-    from hydrojax.config import check_values
     with pytest.raises(ValueError, match=rf"use dt <= {got:.3g} s"):
         check_values(hj.default_config().with_values({"gains": gains}).params("C1"), dt)
 
@@ -762,3 +766,154 @@ def test_a_steady_flow_disturbance_is_allowed_and_a_negative_frequency_is_not():
     cfg = hj.load_config(overrides={"scenario": {"Qd_freq": 0.0, "Qd_phase": math.pi / 2}})
     assert float(cfg.params("C1").scenario.Qd_freq) == 0.0
     _raises({"scenario": {"Qd_freq": -1.0}}, "[scenario] Qd_freq", ">= 0")
+
+
+# --------------------------------------------------------------------------
+# the one_link arm, controller tables, float32 leaves, and hand-made Params
+# checked at the Config's boundaries and in a batch
+# --------------------------------------------------------------------------
+
+def test_a_one_link_config_keeps_its_values_through_later_edits(tmp_path):
+    """An arm that is not the default is rebuilt from its defaults only when the arm changes:
+    a one_link config edited again (with_sim, with_values, a file over it as base) keeps
+    every value set before."""
+    one = hj.default_config("one_link").with_values({"gains": {"k1": 70.0}, "plant": {"beta": 1.1e9},
+                                                     "C2": {"k3": 360.0}})
+    for again in (one.with_sim(seed=3), one.with_values({"scenario": {"sigma_q": 1e-4}}),
+                  hj.load_config(overrides={"sim": {"noise": False}}, base=one)):
+        assert again.n_joints == 1
+        assert again.gains["k1"].tolist() == [70.0] and float(again.plant["beta"]) == 1.1e9
+        assert again.gains_for("C2")["k3"].tolist() == [360.0]
+    (tmp_path / "one.toml").write_text(one.to_toml())
+    back = hj.load_config(tmp_path / "one.toml").with_sim(duration=0.5)
+    assert back.gains["k1"].tolist() == [70.0] and back.gains_for("C2")["k3"].tolist() == [360.0]
+    # the arm changed back: two_link's own defaults, not one_link's values
+    two = one.with_sim(arm="two_link")
+    assert two.gains["k1"].tolist() == [80.0, 500.0] and two.gains_for("C2")["k3"].tolist() == [350.0, 350.0]
+
+
+def test_an_edit_of_a_controller_table_leaves_the_config_it_started_from_unchanged():
+    """with_values builds new controller tables: the base's [C2] (MODEL.md's k3 = 350) and
+    its absent [C3] stay as they were after an edit, accepted or refused."""
+    base = hj.default_config()
+    edited = base.with_values({"C2": {"k3": 400.0}, "C3": {"wo1": 300.0}})
+    assert edited.gains_for("C2")["k3"].tolist() == [400.0, 400.0]
+    assert edited.gains_for("C3")["wo1"].tolist() == [300.0, 300.0]
+    with pytest.raises(hj.ConfigError):
+        base.with_values({"C3": {"k1": [-1.0, 1.0]}})
+    assert base.gains_for("C2")["k3"].tolist() == [350.0, 350.0]
+    assert base.gains_for("C3")["wo1"].tolist() == [350.0, 350.0] and "wo1" not in base.controllers.get("C3", {})
+    assert np.asarray(base.params("C2").gains.k3).tolist() == [350.0, 350.0]
+
+
+def test_a_valve_range_set_in_a_controller_table_must_be_ordered():
+    """[C3] u_lo / u_hi override [gains]' for C3 alone: that controller's range is checked."""
+    msg = _raises({"C3": {"u_lo": 10.0, "u_hi": -10.0}}, "[gains] with [C3] u_lo = [10.0, 10.0]", "need u_lo < u_hi")
+    assert "u_hi = [-10.0, -10.0]" in msg
+    _raises({"C2": {"u_hi": [10.0, -10.0]}}, "[gains] with [C2]", "u_lo < u_hi")
+    cfg = hj.load_config(overrides={"C3": {"u_lo": -8.0, "u_hi": 9.0}})
+    assert np.asarray(cfg.params("C3").gains.u_hi).tolist() == [9.0, 9.0]
+    assert np.asarray(cfg.params("C1").gains.u_hi).tolist() == [10.0, 10.0]
+
+
+def test_the_initial_state_is_checked_with_the_true_plant_not_the_nominal_model():
+    """The run's health check at t = 0 sees the true plant: a heavy payload there needs a
+    balancing pressure above Ps (refused); the same payload in the controller's [nominal]
+    model alone leaves the plant's start healthy."""
+    with pytest.raises(hj.ConfigError, match=r"pressure outside \[Pr, Ps\] = \[0, 5e\+06\] Pa"):
+        hj.default_config().with_values({"plant": {"JL": 200.0}}).check_initial_state()
+    hj.default_config().with_values({"nominal": {"JL": 200.0}}).check_initial_state()
+
+
+def test_float32_params_are_float32_in_every_leaf():
+    """[sim] dtype = 'float32' makes every leaf float32, the controller's variant flags too
+    (a float64 flag would promote the float32 step, or be refused by strict promotion)."""
+    for c in ("C1", "C2", "C3"):
+        p = hj.default_config().with_sim(dtype="float32").params(c)
+        assert {str(x.dtype) for x in jax.tree_util.tree_leaves(p)} == {"float32"}, c
+        p64 = hj.default_config().params(c)
+        assert {str(x.dtype) for x in jax.tree_util.tree_leaves(p64)} == {"float64"}, c
+        assert {str(x.dtype) for x in jax.tree_util.tree_leaves(hj.default_config().params(c, dtype=jnp.float32))} \
+            == {"float32"}, c
+
+
+def test_a_float32_refusal_in_a_c3_table_names_it_and_the_float64_way_out():
+    """Every controller table is held to the dtype's range, C3's too, and the float32
+    refusal names the way out."""
+    for table, needle in (({"C3": {"M_W2": 1e39}}, "[C3] M_W2 = "), ({"C3": {"e0": 1e-40}}, "[C3] e0 = ")):
+        hj.load_config(overrides=table)  # float64 holds it
+        msg = _raises({**table, "sim": {"dtype": "float32"}}, needle, "float32")
+        assert msg.endswith("(or [sim] dtype = 'float64')")
+    msg = _raises({"plant": {"beta": 1e39}, "sim": {"dtype": "float32"}}, "largest float32")
+    assert msg.endswith("(or [sim] dtype = 'float64')")
+    msg = _raises({"plant": {"kq": 1e-310}}, "[plant] kq", "smallest normal float64")  # float64: no way out named
+    assert "(or [sim] dtype" not in msg
+
+
+def test_check_values_holds_hand_made_params_to_the_configs_boundaries():
+    """check_values accepts what a Config accepts and refuses what it refuses, at the
+    boundaries: the nominal Pr = Ps/2 (accepted), an empty valve range u_lo = u_hi
+    (refused), and the floor's reference is the nominal model's Ps, not the plant's."""
+    half = hj.default_config().with_values({"nominal": {"Pr": 2.5e6}})
+    check_values(half.params("C1"), 1e-4)
+    p = hj.default_config().params("C1")
+    empty = dataclasses.replace(p, gains=dataclasses.replace(p.gains, u_lo=jnp.asarray([-10.0, 5.0]),
+                                                             u_hi=jnp.asarray([10.0, 5.0])))
+    with pytest.raises(ValueError,
+                       match=r"^Params\.gains\.u_hi = \[10\.0, 5\.0\]: must exceed u_lo = \[-10\.0, 5\.0\]$"):
+        check_values(empty, 1e-4)
+    # a plant supplied at 4 MPa (Ps/2 = 2 MPa) under a model with Ps = 5 MPa and Pr = 2.2 MPa:
+    # the Config accepts it, and so does check_values
+    mixed = hj.default_config().with_values({"plant": {"Ps": 4e6}, "nominal": {"Pr": 2.2e6}})
+    check_values(mixed.params("C1"), 1e-4)
+    nom = dataclasses.replace(p, nominal=dataclasses.replace(p.nominal, Ps=jnp.asarray(4e6), Pr=jnp.asarray(2.2e6)))
+    with pytest.raises(ValueError, match=r"nominal\.Pr = 2200000\.0: must be <= Ps/2.*\(Ps/2 = 2000000\.0\)$"):
+        check_values(nom, 1e-4)
+
+
+def test_check_values_of_a_batch_names_the_realization_beyond_the_rk4_margin():
+    """A rate gain beyond the margin (wc2 dt = 2, above 0.5 x 2.785 but inside RK4's own
+    limit) in realization 2 of three: that realization and its values are named."""
+    p = hj.default_config().params("C1")
+    fast = dataclasses.replace(p, gains=dataclasses.replace(p.gains, wc2=jnp.asarray([3200.0, 2e4])))
+    with pytest.raises(ValueError, match=r"^Params\.gains\.wc2 = \[3200\.0, 20000\.0\] in realization 2 of the "
+                                         r"batch: wc2\*dt exceeds 1\.39 .* at dt = 0\.0001"):
+        check_values(stack_params([p, p, fast]), 1e-4, batch=3)
+    check_values(stack_params([p, p, fast]), 5e-5, batch=3)  # 2e4 x 5e-5 = 1.0: inside
+
+
+def test_a_negative_value_beyond_the_float32_range_is_refused_too():
+    """A signed key ("any") holds a large negative value in float64, which float32 makes -inf."""
+    table = {"scenario": {"fd_amp": [-1e39, 1.0]}}
+    hj.load_config(overrides=table)
+    msg = _raises({**table, "sim": {"dtype": "float32"}}, "[scenario] fd_amp = [-1e+39, 1.0]", "largest float32")
+    assert "|value| <=" in msg
+
+
+def test_check_values_skips_params_with_any_traced_leaf():
+    """Under a transformation of some leaves only (a gradient in k1, the others closed over
+    as constants), the traced leaf has no value: the check is skipped, not a tracer error."""
+    p = hj.default_config().params("C1")
+
+    def f(k1):
+        check_values(dataclasses.replace(p, gains=dataclasses.replace(p.gains, k1=k1)), 1e-4)
+        return jnp.sum(k1)
+
+    assert float(jax.jit(f)(p.gains.k1)) == 580.0
+    np.testing.assert_array_equal(jax.grad(f)(p.gains.k1), [1.0, 1.0])
+
+
+@pytest.mark.parametrize("q0,qdot0,reason", [([2.6], [0.0], "link over centre"), ([1.0], [150.0], "runaway joint rate"),
+                                             (None, None, None), ([2.0], [0.0], None)])
+def test_the_initial_state_of_a_one_link_arm_is_checked_with_its_own_arm(q0, qdot0, reason):
+    """A one_link config is checked as one link (its own geometry, one joint): the defaults
+    and q0 = 2.0 (which fails for two links, link 2's load added) pass, a link over centre
+    or a runaway rate is refused naming q0."""
+    cfg = hj.default_config("one_link")
+    if q0 is not None:
+        cfg = cfg.with_values({"scenario": {"q0": q0, "qdot0": qdot0}})
+    if reason is None:
+        cfg.check_initial_state()
+    else:
+        with pytest.raises(hj.ConfigError, match=r"\[scenario\] q0 = \[.*\] rad.*" + reason):
+            cfg.check_initial_state()

@@ -10,7 +10,7 @@ import pytest
 import tomllib
 
 import hydrojax as hj
-from hydrojax import io, simulation
+from hydrojax import io, progress, simulation
 from hydrojax.scenario import draw_noise
 
 BASE = hj.default_config()
@@ -584,3 +584,45 @@ def test_the_progress_bar_ends_at_every_step_of_a_run_with_a_partial_last_block(
     assert bool(res.health.alive[0]) and res.records is None
     bars = fake_bars
     assert len(bars) == 1 and bars[0].desc == "mine" and bars[0].total == 25 and bars[0].n == 25 and bars[0].closed
+
+
+def test_the_progress_bar_advances_by_the_steps_of_each_chunk(monkeypatch):
+    """The bar counts steps, not record blocks, and a chunk holds at most chunk_steps steps:
+    25 steps recorded every 10 with chunk_steps = 10 advance it by 10, 10 (one block per
+    call), then the partial block's 5 (the run of the test above: its compile is shared)."""
+    updates = []
+
+    class Bar:
+        def __init__(self, total, **kw):
+            self.total, self.n = total, 0
+
+        def update(self, k):
+            updates.append(k)
+            self.n += k
+
+        def set_postfix_str(self, *a, **k):
+            pass
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(progress, "progress_bar", Bar)
+    cfg = dataclasses.replace(SHORT, n_steps=25, record=False)
+    hj.run_batch(hj.stack_params([SHORT_CFG.params("C1")]), cfg, _keys(0), progress=True, chunk_steps=10)
+    assert updates == [10, 10, 5]
+
+
+def test_a_result_written_and_loaded_keeps_its_controller_seed_and_metrics_apart(tmp_path):
+    """write_result names the Result's own controller and seed in config.toml (which
+    repeats the run) and in metrics.json; load_result gives the metrics back without them.
+    A Result made by hand (no run: nothing compiles) whose seed is not its config's."""
+    metrics = {"rms_e1": [1e-3, 2e-3], "finite": True, "p_min": 0.0, "p_max": 5e6, "fail_reason": "ok",
+               "fail_time": None}
+    r = hj.Result(controller="C3", records=None, metrics=metrics, config=BASE.with_sim(seed=2), seed=7)
+    out = hj.write_result(r, tmp_path / "run")
+    cfg = hj.load_config(out / "config.toml")
+    assert cfg.sim["seed"] == 7 and cfg.sim["controller"] == "C3"
+    assert json.loads((out / "metrics.json").read_text()) == {"controller": "C3", "seed": 7, **metrics}
+    back = hj.load_result(out)
+    assert (back.controller, back.seed, back.records) == ("C3", 7, None)
+    assert back.metrics == metrics
