@@ -253,3 +253,37 @@ def test_an_unknown_backend_state_counts_as_started_once_jax_is_imported(monkeyp
     assert host._backend_started() is True
     monkeypatch.setenv("XLA_FLAGS", "")
     assert host.configure_host() == {"xla_flags": "", "applied": False}
+
+
+# --- the default device count, empty and 400-character messages, the processes' range
+def test_the_default_device_count_is_one_per_core(monkeypatch):
+    """devices=None gives os.cpu_count() host devices (1 where the count is unknown)."""
+    monkeypatch.setattr(host, "_backend_started", lambda: False)
+    monkeypatch.setattr(host, "xla_knows", lambda flag: False)
+    for cores, want in ((7, 7), (None, 1)):
+        monkeypatch.setattr(os, "cpu_count", lambda: cores)
+        monkeypatch.setenv("XLA_FLAGS", "")
+        flags = host.configure_host(allow_fma=True)["xla_flags"].split()
+        assert flags == [f"--xla_force_host_platform_device_count={want}"]
+
+
+def test_a_failed_start_without_a_message_names_the_exception_and_one_of_400_is_kept_whole(monkeypatch):
+    import jax
+    monkeypatch.setattr(jax.config, "update", lambda name, value: None)
+    for exc, want in ((RuntimeError(), "RuntimeError"), (RuntimeError("..."), "RuntimeError"),
+                      (ValueError("y" * 400), "y" * 400), (ValueError("no coordinator."), "no coordinator")):
+        def fail(**kw):
+            raise exc
+
+        monkeypatch.setattr(jax.distributed, "initialize", fail)
+        with pytest.raises(host.DistributedError) as err:
+            host.start_distributed(dict(coordinator_address="h:1", num_processes=1, process_id=0))
+        assert str(err.value) == ("jax.distributed.initialize(coordinator_address='h:1', num_processes=1, "
+                                  f"process_id=0) failed: {want}")
+
+
+def test_a_process_id_past_the_count_names_the_processes_range():
+    from hydrojax import ConfigError
+    with pytest.raises(ConfigError, match=r"^--process-id 3: expected 0 <= I < 3 \(--num-processes 3: processes "
+                                          r"0 to 2\)$"):
+        host.distributed_options(coordinator="h:1", num_processes=3, process_id=3)

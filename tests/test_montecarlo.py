@@ -1385,3 +1385,68 @@ def test_resimulate_records_every_step_of_a_short_run_by_default(tmp_path, monke
         with pytest.raises(Stop):
             mc.resimulate(res, "C2", [0, 2], record_every=every)
     assert res.config.n_steps == 200 and seen == [(True, 1), (True, 7), (True, 200)]
+
+
+# --- the sweep command's edges: --trace-every 1, one-line errors, float64, process 1's block size
+def test_sweep_command_accepts_trace_every_1_joins_a_message_onto_one_line_and_turns_on_float64(monkeypatch,
+                                                                                                 capsys):
+    """--trace-every 1 (a record every step) is accepted; a multi-line error is one line on
+    stderr; the command turns on float64 before the sweep; the failure rate is printed to 4
+    significant digits (128 of 4096: 0.03125), the paired ratio and its interval to 3."""
+    from hydrojax import sweep_cli
+    seen, updates = [], []
+
+    def fake(**kw):
+        seen.append(kw)
+        if kw["n"] == 13:
+            raise ConfigError("[plant.beta] bad:\n    law 'scale'\n\n  needs lo < hi")
+        pr = {"reference": "C0", "n": 9, "rms_e1_late": {"ratio": [1.234, 0.5],
+                                                          "ratio_ci": {"lo": [1.125, 0.2514], "hi": [1.375, 0.7517]}}}
+        return NS(controllers=("C1",), summary={"C1": {"rms_e1_late": {"p50": [1e-4, 2e-5], "p95": [3e-3, 4e-4]},
+                                                       "failure_rate": 128 / 4096, "paired": pr}})
+
+    monkeypatch.setattr(sweep_cli, "sweep", fake)
+    monkeypatch.setattr(sweep_cli, "configure_host", lambda **kw: {})
+    monkeypatch.setattr(jax.config, "update", lambda name, value: updates.append((name, value)))
+    assert mc.main(["sweep", "--out", "o", "--trace-every", "1"]) == 0
+    assert seen[-1]["trace_every"] == 1 and updates == [("jax_enable_x64", True)]
+    assert capsys.readouterr().out.splitlines()[0].endswith(
+        "rad, failure rate 0.03125; mean / C0's 1.23, 0.5 (95 % [1.12, 1.38]; [0.251, 0.752]) on the 9 "
+        "realizations all kept healthy")
+    assert mc.main(["sweep", "--n", "13", "--out", "o", "-q"]) == 2
+    assert capsys.readouterr().err == "hydrojax sweep: error: [plant.beta] bad: law 'scale' needs lo < hi\n"
+
+
+def test_sweep_command_off_process_0_leaves_dir_alone_and_runs_process_0s_block(monkeypatch, tmp_path):
+    """Process 1 neither reads DIR's stored sweep (for its block size) nor notes the --block asked
+    for there: it runs the block size process 0 broadcasts."""
+    from jax.experimental import multihost_utils
+
+    from hydrojax import io, sweep_cli
+    from hydrojax import sweep_store as st
+    seen, sent = [], []
+
+    def fake(**kw):
+        seen.append(kw["block"])
+        kw["after_block"](0)
+
+    monkeypatch.setattr(sweep_cli, "sweep", fake)
+    monkeypatch.setattr(sweep_cli, "configure_host", lambda **kw: {})
+    monkeypatch.chdir(tmp_path)
+    cfg = hj.default_config()
+    m = st.manifest(cfg, dd.load_distribution("robustness", cfg), 1, ["C1"], 10, 6, "cpu-no-fma", {})
+    bdir = tmp_path / "o" / "blocks"
+    st.prepare_blocks_dir(bdir, m, overwrite=False, is_main=True)
+    io.save_json(bdir / st.REQUEST, {"manifest_sha256": st.digest(m), "requested_blocks": [4]})
+    monkeypatch.setattr(jax, "devices", lambda *a: [object()])  # process 0 would adopt the stored 6
+    monkeypatch.setattr(jax, "process_index", lambda: 1)
+    monkeypatch.setattr(jax, "process_count", lambda: 1)
+    assert mc.main(["sweep", "--n", "10", "--block", "4", "--out", "o", "--quiet"]) == 0
+    assert seen == [4]  # its own --block: not the stored sweep's, which it did not read
+    monkeypatch.setattr(io, "save_json", lambda *a, **k: (_ for _ in ()).throw(AssertionError("wrote DIR")))
+    assert mc.main(["sweep", "--n", "10", "--block", "5", "--out", "o", "--quiet"]) == 0
+    assert seen[-1] == 5
+    monkeypatch.setattr(jax, "process_count", lambda: 2)
+    monkeypatch.setattr(multihost_utils, "broadcast_one_to_all", lambda x: sent.append(int(x)) or np.int64(6))
+    assert mc.main(["sweep", "--n", "10", "--block", "5", "--out", "o", "--quiet"]) == 0
+    assert sent == [5] and seen[-1] == 6  # process 0's block size

@@ -101,3 +101,29 @@ def test_the_command_prints_the_table_or_json_and_refuses_a_folder_that_is_no_sw
     only_c2 = dataclasses.replace(a, controllers=("C2",))
     with pytest.raises(SweepError, match="share no controller"):
         sc.compare_sweeps(dataclasses.replace(a, controllers=("C1",)), only_c2)
+
+
+# --- each metric's own row, the entry's keys, the refusal's order
+def test_each_metric_row_of_the_table_carries_that_metrics_own_comparison(tmp_path):
+    """B = A with each per-joint metric of C1 scaled by its own factor: the table's row of a metric
+    holds that metric's ratio and interval (not another's); the entry has no "reference" (A is)."""
+    a, _ = synthetic_result(tmp_path)
+    scales = dict(zip(ss.JOINT_METRICS, (0.5, 0.25, 0.75, 2.0, 4.0)))
+    metrics = {c: dict(m) for c, m in a.metrics.items()}
+    metrics["C1"] = {k: (scales[k] * v if k in scales else v) for k, v in metrics["C1"].items()}
+    b = dataclasses.replace(a, metrics=metrics)
+    cmp = sc.compare_sweeps(a, b)
+    assert set(cmp["C1"]) == {"n", "n_failed", *ss.JOINT_METRICS}
+    lines = sc.format_comparison(cmp, "a", "b").splitlines()
+    for m, s in scales.items():
+        np.testing.assert_allclose(cmp["C1"][m]["ratio"], [s, s], rtol=1e-14)
+        row = [ln for ln in lines if ln.startswith(f"| C1 | 3 | 1, 1 | {m} |")]
+        assert row == [f"| C1 | 3 | 1, 1 | {m} | {ss.paired_cells(cmp['C1'][m])} |"]
+        cells = row[0].split(" | ")
+        assert cells[4] == f"{s:g}, {s:g}" and cells[6] == ("1, 1" if s < 1 else "0, 0")  # ratio, share below
+
+
+def test_sweeps_sharing_no_controller_are_named_a_first():
+    a, _ = synthetic_result(None)
+    with pytest.raises(SweepError, match=r"^the sweeps share no controller \(C1 against C2\)$"):
+        sc.compare_sweeps(dataclasses.replace(a, controllers=("C1",)), dataclasses.replace(a, controllers=("C2",)))

@@ -352,6 +352,11 @@ def test_range_boundaries_inside_are_accepted_outside_refused():
             t["baseline"]["cost_ratio"]) == (0.0, 0.0, 1.0, 1000.0)
     with pytest.raises(hj.ConfigError, match=r"^\[baseline\] cost_ratio = 0.0: expected"):
         load_tuning(overrides={"baseline": {"cost_ratio": 0.0}})
+    # limits set by another key: all but one validation realization beyond capacity, a
+    # population of two with one elite
+    assert load_tuning(overrides={"validation": {"n": 8, "beyond_capacity": 7}})["validation"]["beyond_capacity"] == 7
+    t = load_tuning(overrides={"baseline": {"cem_population": 2, "cem_elite": 1}})
+    assert (t["baseline"]["cem_population"], t["baseline"]["cem_elite"]) == (2, 1)
 
 
 def test_layers_apply_in_order_preset_then_file_then_overrides(tmp_path):
@@ -419,3 +424,71 @@ def test_sim_config_takes_the_training_or_the_given_horizon():
     assert t.sim_config(cfg).sim["duration"] == 2.0
     assert t.sim_config(cfg, 20.0).sim["duration"] == 20.0
     assert t.sim_config(cfg, t.eval_duration()).sim["duration"] == 2.0
+
+
+# --- each whole number's lowest value, float32 per element, misshapen tables, to_dict's copy
+@pytest.mark.parametrize("sec, key, lo", [
+    ("tuning", "batch", 1), ("tuning", "iterations", 0), ("tuning", "seed", 0), ("tuning", "block", 0),
+    ("tuning", "checkpoint_every", 0), ("optimizer", "warmup", 0), ("validation", "n", 1), ("validation", "every", 1),
+    ("validation", "patience", 0), ("validation", "beyond_capacity", 0), ("evaluation", "n", 0),
+    ("evaluation", "chunk", 1), ("baseline", "chunk", 1), ("baseline", "cem_elite", 1)])
+def test_each_whole_number_accepts_its_lowest_value_and_refuses_one_less(sec, key, lo):
+    """Written out (0 iterations: the starting gains evaluated; checkpoint_every 0: only the last
+    iteration; warmup 0: none; patience 0: never stop)."""
+    assert load_tuning(overrides={sec: {key: lo}})[sec][key] == lo
+    with pytest.raises(hj.ConfigError, match=rf"^\[{sec}\] {key} = {lo - 1}: expected a whole number (>= {lo}$|in)"):
+        load_tuning(overrides={sec: {key: lo - 1}})
+
+
+def test_float32_refuses_weights_that_all_underflow_and_one_ref_scale_of_a_list_that_does():
+    c64, c32 = hj.default_config(), hj.default_config().with_sim(dtype="float32")
+    for over, needle in (({"joint_weights": [1e-50, 0.0]}, r"^\[objective\] joint_weights = \[1e-50, 0.0\]: in "
+                                                              r"\[sim\] dtype = float32 .* one at least 1.18e-38$"),
+                         ({"ref_scale": [1e-3, 1e-25]}, r"^\[objective\] ref_scale = \[0.001, 1e-25\]: in \[sim\] "
+                                                        r"dtype = float32 expected values in \[1.08e-19, 1.84e\+19\]")):
+        t = load_tuning(overrides={"objective": over})
+        t.check_against(c64)
+        with pytest.raises(hj.ConfigError, match=needle):
+            t.check_against(c32)
+
+
+def test_a_horizon_between_steps_offers_0_only_where_0_means_the_training_duration():
+    cfg = hj.default_config()
+    for sec in ("tuning", "validation"):
+        over = {s: dict(v) for s, v in _SHORT.items()}
+        over.setdefault(sec, {})["duration"] = 0.20005
+        with pytest.raises(hj.ConfigError) as e:
+            load_tuning(overrides=over).check_against(cfg)
+        assert str(e.value).endswith("expected a multiple of dt" + ("" if sec == "tuning" else
+                                                                    ", or 0 (the training duration)"))
+
+
+@pytest.mark.parametrize("over, needle", [
+    ({"tuning": 3}, r"^\[tuning\] must be a table of key = value$"),
+    ({"objective": {"lamda_sat": 1}}, r"^unknown key \[objective\] lamda_sat \(did you mean 'lambda_sat'\?\); "
+                                      r"allowed: aggregate, alpha, "),
+    ({"tunning": {}}, r"^unknown tuning section \[tunning\]; allowed: \[tuning\], \[objective\], \[bounds\], "
+                      r"\[optimizer\], \[validation\], \[evaluation\], \[baseline\]$"),
+    ({"tuning": {"keys": ["k1", 2]}}, r"^\[tuning\] keys = \['k1', 2\]: expected a list of gain names$"),
+    ({"tuning": {"keys": "k1"}}, r"^\[tuning\] keys = 'k1': expected a list of gain names$"),
+    ({"tuning": {"distribution": 3}}, r"^\[tuning\] distribution = 3: expected a name or a file path$"),
+])
+def test_a_misshapen_table_key_or_value_is_refused_naming_it(over, needle):
+    with pytest.raises(hj.ConfigError, match=needle):
+        load_tuning(overrides=over)
+
+
+def test_sim_config_names_the_tuning_key_of_a_horizon_sim_refuses():
+    with pytest.raises(hj.ConfigError, match=r"^\[tuning\] duration = 0.20005: \[sim\] duration = 0.20005 is not a "
+                                             r"whole number of steps"):
+        load_tuning().sim_config(hj.default_config(), 0.20005)
+
+
+def test_to_dict_is_a_copy_that_shares_no_list_with_the_config():
+    t = load_tuning()
+    d = t.to_dict()
+    d["tuning"]["keys"].append("k9")
+    d["objective"]["joint_weights"][0] = 5.0
+    d["tuning"]["batch"] = 99
+    assert "k9" not in t["tuning"]["keys"] and t["objective"]["joint_weights"] == [1.0, 1.0]
+    assert t["tuning"]["batch"] == 4

@@ -340,6 +340,51 @@ def test_the_cdf_keeps_lost_realizations_and_drops_failed_ones(monkeypatch, tmp_
     x = lines[0].get_xdata()
     np.testing.assert_array_equal(x, [1.0, 3.0, 4.0])  # realization 1 failed, 2 and 3 (lost) stay
     np.testing.assert_allclose(lines[0].get_ydata(), [1 / 3, 2 / 3, 1.0])
+    np.testing.assert_array_equal(figs[0].axes[1].get_lines()[0].get_xdata(), [2.0, 3.0, 4.0])  # joint 2's own
+    assert lines[0].get_label() == "Table 2 (n=3)"  # the realizations drawn, not the 4 of the sweep
+
+
+def test_the_curves_plot_the_training_loss_the_validations_and_each_joints_late_rms(monkeypatch, tmp_path):
+    """Left: the batch loss from iteration 1 (iteration 0 is the starting gains' validation
+    only), the validation objective and, with metric rms_e1_late, its score, and the best
+    iteration; right: each joint's own validation late RMS at the validated iterations."""
+    from tuning import report as rp
+    figs = []
+    monkeypatch.setattr(rp, "save_figure", lambda fig, path, **kw: figs.append(fig))
+    history = [{"iteration": 0, "loss": 9.0, "val_objective": 2.0, "val_score": 1.0, "val_rms_e1_late": [1e-3, 2e-3]},
+               {"iteration": 1, "loss": 3.0},
+               {"iteration": 2, "loss": 2.5, "val_objective": 1.5, "val_score": 0.8, "val_rms_e1_late": [5e-4, 3e-3]}]
+    rp.plot_curves(tmp_path / "c.png", history, 2, metric="rms_e1_late", start="Table 2")
+    left, right = figs[0].axes
+    got = [(ln.get_label(), list(ln.get_xdata()), list(ln.get_ydata())) for ln in left.get_lines()]
+    assert got == [("training batch objective", [1, 2], [3.0, 2.5]), ("validation objective", [0, 2], [2.0, 1.5]),
+                   ("validation score (rms_e1_late, selects; Table 2 = 1)", [0, 2], [1.0, 0.8]),
+                   ("best (it 2)", [2, 2], [0, 1])]
+    got = [(ln.get_label(), list(ln.get_xdata()), list(ln.get_ydata())) for ln in right.get_lines()]
+    assert got == [("joint 1", [0, 2], [1e-3, 5e-4]), ("joint 2", [0, 2], [2e-3, 3e-3])]
+    figs.clear()
+    rp.plot_curves(tmp_path / "c.png", history, 0)  # metric "objective": the objective selects, no score line
+    assert [ln.get_label() for ln in figs[0].axes[0].get_lines()] == [
+        "training batch objective", "validation objective (selects)", "best (it 0)"]
+
+
+def test_the_tracking_plot_draws_each_joints_own_error_and_input_per_gain_set(monkeypatch, tmp_path):
+    from tuning import report as rp
+    figs = []
+    monkeypatch.setattr(rp, "save_figure", lambda fig, path, **kw: figs.append(fig))
+    t = np.array([0.0, 0.1, 0.2])
+    recs = [{"t": t, "e1": np.array([[-1e-3, 2e-3], [3e-3, -4e-3], [0.0, 6e-3]]) * s,
+             "usat": np.array([[1.0, -2.0], [3.0, 4.0], [5.0, -6.0]]) * s} for s in (1.0, 0.5)]
+    rp.plot_tracking(tmp_path / "t.png", recs, ["Table 2", "tuned"], "title")
+    ax = np.array(figs[0].axes).reshape(2, 2)
+    for j in range(2):
+        for k, (rec, lab) in enumerate(zip(recs, ["Table 2", "tuned"])):
+            e, u = ax[0, j].get_lines()[k], ax[1, j].get_lines()[k]
+            assert e.get_label() == u.get_label() == lab
+            np.testing.assert_array_equal(e.get_xdata(), t)
+            np.testing.assert_array_equal(e.get_ydata(), np.abs(rec["e1"][:, j]) + 1e-12)
+            np.testing.assert_array_equal(u.get_ydata(), rec["usat"][:, j])
+        assert ax[0, j].get_title() == f"joint {j + 1}"
 
 
 def test_the_heldout_sweep_draws_the_heldout_stream_and_compares_on_common_realizations(monkeypatch):
