@@ -166,13 +166,15 @@ def check_out_dir(path, option: str = "--out", command: str | None = None) -> Pa
     if owner is not None and owner != command:
         raise ConfigError(f"{option} {path} holds the results of `hydrojax {owner}`; `hydrojax {command}` "
                           "would mix its files with them: choose another folder")
-    # A run folder inside a compare folder is that comparison's: replacing it would leave
-    # the comparison's metrics and figures describing a run that is no longer there.
+    # A folder inside a compare folder is that comparison's: replacing a run there would leave
+    # the comparison's metrics and figures describing a run that is no longer there, and a
+    # comparison there (metrics.json beside config.toml) would be taken for one of its runs,
+    # half deleted when the outer comparison is run again.
     parent = out_dir_owner(path.parent) if command is not None and path.parent.is_dir() else None
-    if parent == "compare" and command != "compare":
+    if parent == "compare":
+        what = "be taken for one of its runs" if command == "compare" else "replace one of its runs"
         raise ConfigError(f"{option} {path} is inside {path.parent}, which holds the results of "
-                          f"`hydrojax compare`; `hydrojax {command}` would replace one of its runs: "
-                          "choose another folder")
+                          f"`hydrojax compare`; `hydrojax {command}` would {what}: choose another folder")
     return path
 
 

@@ -154,7 +154,8 @@ def prepare_blocks_dir(bdir: Path, manifest: dict, overwrite: bool, is_main: boo
     if isinstance(old, dict):
         diff = [k for k in sorted(set(old) | set(manifest)) if old.get(k) != manifest.get(k)]
         stored = old.get("block")
-        if (diff == ["block"] and isinstance(stored, int) and stored >= 1 and isinstance(manifest.get("n"), int)
+        whole = isinstance(stored, int) and not isinstance(stored, bool)  # True is an int to Python
+        if (diff == ["block"] and whole and stored >= 1 and isinstance(manifest.get("n"), int)
                 and manifest["n"] >= 1):
             raise SweepError(f"{bdir} holds blocks of this sweep of {stored} realizations each, but this run asks "
                              f"for blocks of {manifest['block']} (--block, at most --n, rounded up to whole blocks "

@@ -1,9 +1,11 @@
 """Atomic writes (hydrojax.io): a result is either the old file or the whole new one, never
 a half-written one; no temp file is left behind; results are ordinary files (umask);
 an output folder that cannot be written is refused naming the option."""
+import io as _stdio
 import os
 import stat
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -56,12 +58,13 @@ def test_the_data_is_on_disk_before_the_rename(tmp_path, monkeypatch):
 
 
 def test_written_files_are_ordinary_files_under_the_umask(tmp_path):
-    old = os.umask(0o022)
-    try:
-        p = io.atomic_write_text(tmp_path / "a" / "b.txt", "x")  # missing folders are created
-    finally:
-        os.umask(old)
-    assert stat.S_IMODE(p.stat().st_mode) == 0o644  # not mkstemp's 0600
+    for umask, mode in ((0o022, 0o644), (0o002, 0o664), (0o077, 0o600)):  # the umask's, not a fixed 0644
+        old = os.umask(umask)
+        try:
+            p = io.atomic_write_text(tmp_path / "a" / f"{umask:o}.txt", "x")  # missing folders are created
+        finally:
+            os.umask(old)
+        assert stat.S_IMODE(p.stat().st_mode) == mode, oct(umask)  # not mkstemp's 0600
 
 
 def _owner_bits_access(monkeypatch):
@@ -76,13 +79,15 @@ def _owner_bits_access(monkeypatch):
 def test_an_out_folder_that_cannot_be_written_is_refused_naming_the_option(tmp_path, monkeypatch):
     _owner_bits_access(monkeypatch)
     ro = tmp_path / "ro"
-    ro.mkdir()
+    (ro / "mine").mkdir(parents=True)
     ro.chmod(0o500)  # readable and enterable, not writable
     try:
         with pytest.raises(hj.ConfigError, match=r"--out .*ro/new: .*ro is not writable"):
             io.check_out_dir(ro / "new")
         with pytest.raises(hj.ConfigError, match=r"--where .*ro is not writable"):
             io.check_out_dir(ro, option="--where")
+        # the nearest existing folder decides: a writable one inside it is fine
+        assert io.check_out_dir(ro / "mine" / "new") == ro / "mine" / "new"
     finally:
         ro.chmod(0o700)
     assert io.check_out_dir(ro / "new") == ro / "new" and not (ro / "new").exists()
@@ -123,7 +128,8 @@ def test_an_empty_out_is_not_the_current_folder():
 
 @pytest.mark.parametrize("owner,marker", [("simulate", "trajectory.npz"), ("compare", "metrics.md"),
                                           ("sweep", "sweep.json"), ("sweep", "blocks/manifest.json"),
-                                          ("tune", "checkpoint.npz"), ("tune", "history.csv")])
+                                          ("sweep", "realizations.npz"), ("tune", "checkpoint.npz"),
+                                          ("tune", "history.csv"), ("tune", "tuned_gains.toml")])
 def test_a_folder_of_another_commands_results_is_refused(tmp_path, owner, marker):
     """Writing one command's results into another's folder would mix the files (and
     replace the config.toml that made them): refused, naming the owner; the same
@@ -179,6 +185,9 @@ def test_a_rerun_removes_its_own_earlier_files_it_does_not_write_again(tmp_path)
     assert _files(c) == ["C1/config.toml", "C1/metrics.json", "C1/trajectory.npz", "C2/mine.txt", "config.toml",
                          "fig02_tracking_errors.png", "figure.png", "metrics.json", "metrics.md", "other/data.csv"]
     assert not (c / "C3").exists()  # emptied, so removed; C2 keeps the user's file
+    # a run stopped after its first file (trajectory.npz, which write_result writes first) is a run too
+    _touch(c, "C4/trajectory.npz")
+    assert io.clear_outputs(c, "compare", keep=keep) == ["C4/trajectory.npz"] and not (c / "C4").exists()
     # a folder of the user's that is not a run (no metrics.json beside its config.toml) is not touched
     _touch(c, "mine/config.toml")
     io.clear_outputs(c, "compare", keep=keep)
@@ -233,9 +242,14 @@ def test_json_results_are_strict_json_with_null_for_non_finite_numbers(tmp_path)
                                            "d": {"e": 2}})
     text = p.read_text()
     assert "NaN" not in text and "Infinity" not in text
+    assert text == json.dumps({"a": [1.5, None], "b": None, "c": [None], "d": {"e": 2}}, indent=2) + "\n"  # a text file
     assert json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON {c}")) == {
         "a": [1.5, None], "b": None, "c": [None], "d": {"e": 2}}
     assert "NaN" in io.save_json(tmp_path / "n.json", {"a": float("nan")}, allow_nan=True).read_text()
+    # a tuple is a list (an interval's (lo, hi)), numpy scalars plain numbers, keys strings
+    p = io.save_json(tmp_path / "t.json",
+                     {"ci": (np.float32(0.25), float("nan")), 3: np.int64(7), "ok": np.bool_(True)})
+    assert json.loads(p.read_text()) == {"ci": [0.25, None], "3": 7, "ok": True}
 
 
 def test_results_configs_name_the_versions_that_made_them(tmp_path):
@@ -250,8 +264,9 @@ def test_results_configs_name_the_versions_that_made_them(tmp_path):
     import matplotlib
     import optax
     for part in (f"optax {optax.__version__}", f"matplotlib {matplotlib.__version__}",
-                 f"Python {platform.python_version()}"):
+                 f"Python {platform.python_version()} ({platform.machine()})"):
         assert part in first, part
+    assert io.versions()["machine"] == platform.machine() and io.versions()["python"] == platform.python_version()
     assert text.endswith(cfg.to_toml())  # a comment only: the values and digests are to_toml's
     p = io.atomic_write_text(tmp_path / "config.toml", text)
     assert hj.load_config(p).to_toml() == cfg.to_toml()
@@ -412,3 +427,52 @@ def test_npz_bytes_do_not_depend_on_the_order_of_the_names():
     """npz_bytes promises bytes that depend only on the arrays (sorted names)."""
     x, y = np.arange(3), np.ones(2)
     assert io.npz_bytes({"a": x, "b": y}) == io.npz_bytes({"b": y, "a": x})
+
+
+# ---------------------------------------------------------------- io: what a refused resume names
+
+def test_changed_settings_name_a_key_missing_on_either_side_and_count_past_the_limit():
+    assert io.changed_settings({"a": "1", "b": "2", "k": "0"}, {"b": "3", "c": "4", "k": "0"}) == (
+        "a: stored 1, now (none); b: stored 2, now 3; c: stored (none), now 4")
+    before, now = {f"k{i}": "0" for i in range(6)}, {f"k{i}": "1" for i in range(6)}
+    assert io.changed_settings(before, now, limit=2) == "k0: stored 0, now 1; k1: stored 0, now 1 (and 4 more)"
+    assert io.changed_settings(before, now, limit=6).count(": stored ") == 6 and "more" not in io.changed_settings(
+        before, now, limit=6)
+    assert io.changed_settings(before, dict(before)) == ""
+
+
+def test_an_object_array_is_refused_by_name_and_nothing_is_written(tmp_path):
+    with pytest.raises(TypeError, match="^reasons: object arrays are not stored$"):
+        io.save_npz(tmp_path / "r.npz", x=np.arange(2), reasons=np.array(["ok", None], dtype=object))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_npz_entries_are_deflated_ordinary_files_that_numpy_reads_back(tmp_path):
+    """npz_bytes' zip: each array one deflated .npy entry (a sweep's NaN-heavy columns shrink),
+    mode 0644 when unzipped, the fixed 1980 date, in name order."""
+    arrays = {"b": np.zeros(10_000), "a": np.arange(3)}
+    data = io.npz_bytes(arrays)
+    assert len(data) < 10_000  # 80 kB of zeros, deflated
+    with zipfile.ZipFile(_stdio.BytesIO(data)) as zf:
+        infos = zf.infolist()
+    assert [i.filename for i in infos] == ["a.npy", "b.npy"]
+    for i in infos:
+        assert (i.compress_type, i.external_attr >> 16, i.date_time) == (zipfile.ZIP_DEFLATED, 0o644,
+                                                                         (1980, 1, 1, 0, 0, 0)), i.filename
+    back = io.load_npz(io.save_npz(tmp_path / "z.npz", **arrays))
+    np.testing.assert_array_equal(back["b"], arrays["b"])
+    np.testing.assert_array_equal(back["a"], arrays["a"])
+
+
+def test_a_comparison_inside_a_comparison_is_refused(tmp_path):
+    """A comparison written inside another's folder would be taken for one of its runs (metrics.json
+    beside config.toml): the outer one's rerun would clear its metrics.json and config.toml and
+    leave the rest half deleted. It is refused, as a run there is."""
+    outer = tmp_path / "cmp"
+    _touch(outer, "metrics.md", "metrics.json", "config.toml", "C1/trajectory.npz", "C1/metrics.json",
+           "C1/config.toml")
+    with pytest.raises(hj.ConfigError, match=r"^--out .*cmp/nested is inside .*cmp, which holds the results of "
+                                             r"`hydrojax compare`; `hydrojax compare` would be taken for one of its "
+                                             r"runs: choose another folder$"):
+        io.check_out_dir(outer / "nested", command="compare")
+    assert not (outer / "nested").exists()

@@ -117,6 +117,7 @@ def test_a_block_record_drops_the_padding_and_blanks_failed_realizations():
     scfg = hj.default_config().with_sim(dt=1e-4).sim_config()
     m = 3  # three realizations, padded to four
     summ = {name: np.arange(4 * 2, dtype=float).reshape(4, 2) + 1 for name in st.METRICS}
+    summ["p_min"] = np.array([1e5, 2e5, 3e5, 4e5])  # a whole-arm metric: (n,)
     health = {"alive": np.array([True, False, True, True]), "fail_step": np.array([-1, 250, -1, 7]),
               "reason": np.array([0, code, 0, 0])}
     rec = st.block_record(["C1"], scfg, np.array([4, 5, 6]), {"beta": np.array([1.0, 2.0, 3.0, 4.0])},
@@ -126,8 +127,10 @@ def test_a_block_record_drops_the_padding_and_blanks_failed_realizations():
     name = st.METRICS[0]
     np.testing.assert_array_equal(rec[f"C1_{name}"][[0, 2]], summ[name][[0, 2]])
     assert np.all(np.isnan(rec[f"C1_{name}"][1]))
+    np.testing.assert_array_equal(rec["C1_p_min"], [1e5, np.nan, 3e5])
     np.testing.assert_array_equal(rec["C1_finite"], [True, False, True])
     assert list(rec["C1_fail_reason"]) == ["ok", "non-finite state", "ok"]
+    np.testing.assert_array_equal(rec["C1_fail_code"], [0, code, 0])  # the code, not the step (250)
     np.testing.assert_allclose(rec["C1_fail_time"][1], 250 * 1e-4, rtol=1e-15)
     assert np.isnan(rec["C1_fail_time"][[0, 2]]).all()
 
@@ -149,6 +152,16 @@ def test_another_block_size_only_is_refused_saying_what_resumes_it(tmp_path):
     with pytest.raises(SweepError, match=r"blocks of this sweep of 6 realizations each, but this run asks for blocks "
                                          r"of 5 .* resume with --block 6 on 1, 2, 3 or 6 devices .*--overwrite"):
         st.prepare_blocks_dir(bdir, _manifest(n=10, block=5), overwrite=False, is_main=True)
+    # one device count: "device"; twelve are listed whole, more elided to the first eleven and the last
+    for n, stored, asked, hint in ((10, 1, 2, "on 1 device (--devices N"),
+                                   (100, 60, 50, "on 1, 2, 3, 4, 5, 6, 10, 12, 15, 20, 30 or 60 devices (--devices N"),
+                                   (1000, 720, 700, "on 1, 2, 3, 4, 5, 6, 8, 9, 10, 12, 15, ... or 720 devices (")):
+        d = tmp_path / f"blocks_{stored}"
+        st.prepare_blocks_dir(d, _manifest(n=n, block=stored), overwrite=False, is_main=True)
+        io.save_npz(d / "block_0.npz", index=np.arange(stored))
+        with pytest.raises(SweepError) as e:
+            st.prepare_blocks_dir(d, _manifest(n=n, block=asked), overwrite=False, is_main=True)
+        assert f"they resume with --block {stored} {hint}" in str(e.value), (stored, str(e.value))
     # anything else different: a different sweep, named as before
     with pytest.raises(SweepError, match=r"different sweep \(block size: stored 6, now 5; seed: stored 1, now 2\)"):
         st.prepare_blocks_dir(bdir, _manifest(n=10, block=5, seed=2), overwrite=False, is_main=True)
@@ -163,7 +176,8 @@ def test_a_resume_on_another_device_count_adopts_the_stored_block_size_only_for_
     st.record_request(bdir, 5)
     assert json.loads((bdir / st.REQUEST).read_text()) == {"manifest_sha256": st.digest(m), "requested_blocks": [5]}
     block, note = st.resume_block(bdir, 10, 5, 1)  # the same --block on 1 device: blocks of 6 again
-    assert block == 6 and "resuming the stored blocks of 6" in note
+    assert block == 6 and note == ("resuming the stored blocks of 6 realizations (--block 5 on 1 device(s) would "
+                                   "make blocks of 5; results do not depend on the block size)")
     assert st.resume_block(bdir, 10, 5, 3) == (5, "")  # 3 devices round 5 up to 6 themselves
     assert st.resume_block(bdir, 10, 5, 4) == (5, "")  # 4 devices cannot run blocks of 6: refused later
     assert st.resume_block(bdir, 10, 4, 1) == (4, "")  # another --block: refused later
@@ -208,6 +222,10 @@ def test_a_changed_config_is_named_key_by_key():
             st.prepare_blocks_dir(bdir, _manifest(cfg=new), overwrite=False, is_main=True,
                                   config_toml=new.with_sim(seed=0).to_toml())
         (bdir / st.CONFIG_NAME).unlink()  # a sweep stored before the config was kept: the digest only
+        with pytest.raises(SweepError, match=r"different sweep \(config \(--config/--duration/--dtype\) differs\)"):
+            st.prepare_blocks_dir(bdir, _manifest(cfg=new), overwrite=False, is_main=True,
+                                  config_toml=new.with_sim(seed=0).to_toml())
+        (bdir / st.CONFIG_NAME).write_text("[sim\nduration = ")  # damaged outside hydrojax: the digest only too
         with pytest.raises(SweepError, match=r"different sweep \(config \(--config/--duration/--dtype\) differs\)"):
             st.prepare_blocks_dir(bdir, _manifest(cfg=new), overwrite=False, is_main=True,
                                   config_toml=new.with_sim(seed=0).to_toml())
@@ -310,3 +328,52 @@ def test_every_recorded_block_request_adopts_the_stored_block_size(tmp_path):
     st.record_request(bdir, 6)
     assert st.resume_block(bdir, 10, 5, 1)[0] == 6
     assert st.resume_block(bdir, 10, 6, 1) == (6, "")
+
+
+def test_a_refusal_names_the_stored_and_the_new_value_of_each_field_that_shows_one(tmp_path):
+    """n, numerics, the hydrojax version and the device count are named with both values
+    (the digests' fields by their name only): the user sees which run made the blocks."""
+    bdir = tmp_path / "blocks"
+    stored = _manifest(numerics="gpu", devices=2)
+    st.prepare_blocks_dir(bdir, stored, overwrite=False, is_main=True)
+    io.save_npz(bdir / "block_0.npz", index=np.arange(4))
+    for now, named in ((_manifest(numerics="gpu", devices=4, n=9),
+                        "device count (it moves the last bits under FMA contraction and on GPUs): stored 2, now 4; "
+                        "n: stored 8, now 9"),
+                       (_manifest(numerics="cpu-no-fma"),
+                        "device count (it moves the last bits under FMA contraction and on GPUs): stored 2, now None; "
+                        "numerics (XLA FMA setting / platform): stored 'gpu', now 'cpu-no-fma'"),
+                       (dict(stored, hydrojax="0.0.1", format=2),
+                        "file format differs; hydrojax version: stored '" + hj.__version__ + "', now '0.0.1'")):
+        with pytest.raises(SweepError) as e:
+            st.prepare_blocks_dir(bdir, now, overwrite=False, is_main=True)
+        assert f"holds blocks of a different sweep ({named})." in str(e.value), str(e.value)
+
+
+def test_a_float32_runs_block_is_stored_in_float64():
+    """A float32 sweep's metrics and draws come off the device as float32: the block holds them
+    as float64 (a float32 and a float64 sweep write one set of dtypes), exactly, NaN where failed."""
+    scfg = hj.default_config().with_sim(dt=1e-4, dtype="float32").sim_config()
+    summ = {name: np.full((2, 2), 0.1, np.float32) for name in st.METRICS}
+    summ["p_min"] = np.array([1e5, 2e5], np.float32)
+    health = {"alive": np.array([True, False]), "fail_step": np.array([-1, 3]), "reason": np.array([0, 1])}
+    rec = st.block_record(["C1"], scfg, np.arange(2), {"beta": np.array([1.1e9, 1.2e9], np.float32)},
+                          {"C1": (summ, health)})
+    for name in st.METRICS:
+        assert rec[f"C1_{name}"].dtype == np.float64, name
+    assert rec["param_beta"].dtype == rec["C1_fail_time"].dtype == np.float64
+    assert rec["C1_rms_e1"][0, 0] == float(np.float32(0.1)) and np.isnan(rec["C1_p_min"][1])
+
+
+@pytest.mark.parametrize("stored", [0, True])
+def test_a_stored_block_size_no_sweep_can_have_is_named_not_resumed(tmp_path, stored):
+    """A manifest edited outside hydrojax to block 0 or true: a different sweep named by its
+    values, not a resume hint over no device count (an IndexError) or "--block True" (a bool
+    is an int to Python)."""
+    bdir = tmp_path / "blocks"
+    m = _manifest()
+    st.prepare_blocks_dir(bdir, m, overwrite=False, is_main=True)
+    io.save_npz(bdir / "block_0.npz", index=np.arange(4))
+    (bdir / "manifest.json").write_text(json.dumps(dict(m, block=stored)))
+    with pytest.raises(SweepError, match=rf"different sweep \(block size: stored {stored!r}, now 4\)"):
+        st.prepare_blocks_dir(bdir, m, overwrite=False, is_main=True)

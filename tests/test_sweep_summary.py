@@ -6,6 +6,7 @@ import warnings
 import numpy as np
 import pytest
 
+from hydrojax import io
 from hydrojax import sweep_summary as ss
 
 
@@ -47,6 +48,7 @@ def test_summarize_handles_all_failed_and_reasons():
     s = ss.summarize(metrics, np.zeros(3, bool), np.array(["runaway joint rate"] * 3))
     assert s["failure_rate"] == 1.0 and s["failures"] == {"runaway joint rate": 3}
     assert s["rms_e1_late"]["mean"] == [None, None] and s["p_min"]["worst"] is None
+    assert s["rms_e1_late"]["worst_index"] == [-1, -1] and s["p_min"]["worst_index"] == -1  # no realization
     assert s["rms_e1_late"]["mean_ci"] == {"lo": [None, None], "hi": [None, None]}
     assert s["p_min"]["p95_ci"] == {"lo": None, "hi": None} and s["failure_rate_ci"]["hi"] == 1.0
     json.dumps(s, allow_nan=False)
@@ -63,6 +65,10 @@ def test_quantile_intervals_are_the_order_statistics_a_binomial_count_gives():
     lo, hi = ss.quantile_interval(np.arange(71.0), 0.95)
     assert lo == 62.0 and np.isnan(hi)
     assert ss.quantile_interval(np.arange(72.0), 0.95) == (63.0, 71.0)
+    # the median of 5 is bounded on neither side (P(B = 0) = 1/32 > 0.025), of 6 by its extremes
+    lo, hi = ss.quantile_interval(np.arange(5.0), 0.5)
+    assert np.isnan(lo) and np.isnan(hi)
+    assert ss.quantile_interval(np.arange(6.0), 0.5) == (0.0, 5.0)
     two = np.stack([np.arange(100.0), 10 * np.arange(100.0)], axis=1)  # per joint
     np.testing.assert_array_equal(ss.quantile_interval(two, 0.5), ([39.0, 390.0], [60.0, 600.0]))
     rng = np.random.default_rng(0)
@@ -139,6 +145,9 @@ def test_sensitivity_is_spearman_over_healthy_realizations():
     np.testing.assert_allclose(sens["Bv_1"], [1.0, -1.0], atol=1e-12)
     assert sens["const"] == [None, None]  # a constant column has no rank correlation
     assert abs(sens["Bv_2"][0]) < 0.9
+    # nor a constant metric (a share that never saturates): None, not NaN
+    m["sat_fraction"] = np.zeros((n, 2))
+    assert ss.sensitivity(params, m, finite)["sat_fraction"]["beta"] == [None, None]
 
 
 def _spearman_by_definition(x, y):
@@ -222,8 +231,10 @@ def test_written_files_hold_each_controllers_columns_the_seed_and_the_pins(tmp_p
     for c in res.controllers:
         np.testing.assert_array_equal(z[f"{c}_fail_time"], res.fail_time[c])
         np.testing.assert_array_equal(z[f"{c}_finite"], res.finite[c])
-        np.testing.assert_array_equal(z[f"{c}_rms_e1_late"], res.metrics[c]["rms_e1_late"])
+        for m in ss.METRICS:
+            np.testing.assert_array_equal(z[f"{c}_{m}"], res.metrics[c][m])
     np.testing.assert_array_equal(z["param_q0"], res.params["q0"])
+    np.testing.assert_array_equal(z["capacity_ratio"], res.capacity_ratio)
     np.testing.assert_array_equal(z["index"], np.arange(4))
     rows = (tmp_path / "realizations.csv").read_text().splitlines()
     header = rows[0].split(",")
@@ -278,6 +289,12 @@ def test_the_regenerate_command_carries_the_numerics_and_the_traces_decimation(t
     assert ss.regenerate_command(gpu, 7, 8) == base + " --block 8 --trace-every 7 --out NEW_DIR"
     text = ss.summary_md(gpu, {"config_sha256": "a" * 64, "distribution_sha256": "b" * 64, "numerics": "gpu"}, 8)
     assert "Regenerate (bitwise, on 2 gpu device(s)):" in text and "any block size" not in text
+    # under FMA on a CPU the devices are the host's; with no timing (a loaded sweep) the count is unknown
+    man = {"config_sha256": "a" * 64, "distribution_sha256": "b" * 64, "numerics": "cpu-fma-no-ynn"}
+    assert "Regenerate (bitwise, on 2 host device(s)):" in ss.summary_md(fma, man, 8)
+    assert "Regenerate (bitwise, on the same device count):" in ss.summary_md(
+        dataclasses.replace(fma, timing=None), man, 8)
+    assert "Regenerate (bitwise, any block size or device count):" in ss.summary_md(res, man, 8)
 
 
 def test_each_controllers_columns_and_tables_are_its_own(tmp_path):
@@ -466,6 +483,13 @@ def test_the_bootstrap_resamples_every_realization_and_needs_two():
     assert (lo, hi) == ([1.0], [3.0])
     lo, hi = ss.paired_ratio_interval(np.array([[1.0, 2.0]]), np.array([[2.0, 2.0]]))
     assert np.all(np.isnan(lo)) and np.all(np.isnan(hi))
+    # written out: the documented draws, each resample's ratio of means, its 2.5 % and 97.5 % points
+    rng = np.random.default_rng(9)
+    xb = rng.lognormal(0, 1, (30, 2))
+    x = xb * rng.lognormal(0, 0.5, (30, 2))
+    idx = np.random.default_rng(ss.BOOTSTRAP_SEED).integers(0, 30, size=(ss.BOOTSTRAP_RESAMPLES, 30))
+    want = np.percentile(x[idx].mean(1) / xb[idx].mean(1), [2.5, 97.5], axis=0)
+    np.testing.assert_array_equal(ss.paired_ratio_interval(x, xb), want.tolist())
     metrics, finite = _three_controllers()
     for c in finite:
         finite[c][1:] = False
@@ -533,13 +557,26 @@ def test_summary_md_prints_the_intervals_failures_capacity_and_ranking_it_is_giv
     summ = ss.summaries(res.controllers, res.params, res.metrics, res.finite, res.fail_reason, ratio, res.fail_time)
     half = ss.summary_md(dataclasses.replace(res, capacity_ratio=ratio, summary=summ), man, 4)
     assert "\n50 % of the realizations ask a joint" in half
+    for rate, shown in ((0.999996, "99.9996"), (1.0, "100"), (3e-6, "0.0003"), (0.0, "0")):  # all, none: exactly
+        s1 = {**summ, "C1": {**summ["C1"], "beyond_capacity_rate": rate}}
+        text = ss.summary_md(dataclasses.replace(res, capacity_ratio=ratio, summary=s1), man, 4)
+        assert f"\n{shown} % of the realizations ask a joint" in text, rate
     md = ss.summary_md(_with_summary(res, "C1", failure_rate_ci={"lo": 0.4, "hi": 0.49996}), man, 4)
     assert "| C1 | 0.25 | [0.4, 0.49996] |" in md
+    md = ss.summary_md(_with_summary(res, "C1", failure_rate=0.99996), man, 4)  # 1 in 25,000 survived: not "1"
+    assert "| C1 | 0.99996 | " in md
     ft = {**res.summary["C1"]["fail_times"], "min": 0.01234, "p50": 0.01234, "max": 0.01234}
     assert "| 0.01234 / 0.01234 / 0.01234 |" in ss.summary_md(_with_summary(res, "C1", fail_times=ft), man, 4)
-    sens = {**res.summary["C1"]["sensitivity"], "rms_e1_late": {"small": [0.1, -0.2], "big": [0.05, -0.9]}}
+    # a controller that failed nothing: no reasons, none before the start-up end, no times
+    none = {**ft, "min": None, "p50": None, "max": None, "before_startup_end": 0}
+    md = ss.summary_md(_with_summary(res, "C1", fail_times=none, failures={}, n_failed=0), man, 4)
+    assert next(r for r in md.splitlines() if r.startswith("| C1 | ")).endswith(" | 0 / 4 | - | 0 | - |")
+    sens = {**res.summary["C1"]["sensitivity"], "rms_e1_late": {"none": [None, None], "small": [0.1, -0.2],
+                                                                 "big": [0.05, -0.9], "odd": [0.123456, None]}}
     sec = _section(ss.summary_md(_with_summary(res, "C1", sensitivity=sens), man, 4), "C1")
-    assert sec.index("| big | 0.05, -0.9 |") < sec.index("| small | 0.1, -0.2 |")
+    rows = [r for r in sec if r.startswith("| ") and r.split(" | ")[0][2:] in sens["rms_e1_late"]]
+    # largest |rho| first, a parameter with no rho (constant) last; rho to 3 digits
+    assert rows == ["| big | 0.05, -0.9 |", "| small | 0.1, -0.2 |", "| odd | 0.123, - |", "| none | -, - |"]
 
 
 def test_summary_md_gives_each_later_controller_its_own_paired_rows(tmp_path):
@@ -559,3 +596,45 @@ def test_summary_md_gives_each_later_controller_its_own_paired_rows(tmp_path):
     for m in ss.JOINT_METRICS:
         assert f"| C3 | {m} | {ss.paired_cells(summ['C3']['paired'][m])} |" in lines, m
         assert summ["C3"]["paired"][m] != summ["C2"]["paired"][m]
+
+
+def test_summary_md_opens_with_the_sweeps_own_settings(tmp_path):
+    """The opening line names n, the distribution, the seed, the horizon, dt, the dtype and
+    whether the noise ran, each from the sweep (here none at its default); the closing line the
+    manifest's digests, numerics and the block size."""
+    res, man = synthetic_result(tmp_path)
+    for sim, words in (({}, "0.02 s at dt = 0.0001 s, float64, noise on."),
+                       ({"noise": False, "dt": 5e-5, "duration": 0.03, "dtype": "float32"},
+                        "0.03 s at dt = 5e-05 s, float32, noise off.")):
+        md = ss.summary_md(dataclasses.replace(res, config=res.config.with_sim(**sim)), man, 4)
+        assert md.splitlines()[2].startswith(f"4 realizations of distribution `tiny`, seed 11, {words} "), sim
+    # and closes with the definition's digests, each its own
+    man = {**man, "config_sha256": "c" * 12 + "0" * 52, "distribution_sha256": "d" * 12 + "1" * 52, "numerics": "gpu"}
+    assert ss.summary_md(res, man, 6).rstrip("\n").splitlines()[-1] == (
+        "Definition digest: config cccccccccccc, distribution dddddddddddd, numerics gpu, block 6.")
+
+
+def test_sweep_json_records_the_traces_decimation_only_with_traces_and_the_versions(tmp_path):
+    """sweep.json's trace_every is the decimation of the traces written, null when none were
+    (a --trace-every of a --no-traces run made nothing); its versions are io.versions()'."""
+    res, man = synthetic_result(tmp_path)
+    ss.write_files(res, man, 4, trace_every=5)
+    info = json.loads((tmp_path / "sweep.json").read_text())
+    assert info["trace_every"] is None and info["versions"] == io.versions()
+    assert info["distribution"] == "tiny"
+    traced = dataclasses.replace(res, traces={"C1_e1": np.zeros((1, 2, 2))})
+    ss.write_files(traced, man, 4, trace_every=5)
+    info = json.loads((tmp_path / "sweep.json").read_text())
+    assert info["trace_every"] == 5 and info["command"].endswith("--trace-every 5 --out NEW_DIR")
+
+
+def test_one_healthy_realization_has_statistics_and_no_intervals_quietly():
+    """k = 1: the mean, percentiles and worst are its values; the mean's interval (no standard
+    error from one value) and the percentiles' are open, with no RuntimeWarning."""
+    m = {k: np.array([[1.0, 2.0], [3.0, 4.0]]) if k in ss.JOINT_METRICS else np.array([5.0, 6.0]) for k in ss.METRICS}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        s = ss.summarize(m, np.array([False, True]))
+    assert s["rms_e1"]["mean"] == [3.0, 4.0] and s["rms_e1"]["std"] == [0.0, 0.0] and s["p_min"]["worst_index"] == 1
+    assert s["rms_e1"]["mean_ci"] == {"lo": [None, None], "hi": [None, None]}
+    assert s["p_max"]["mean_ci"] == s["p_max"]["p50_ci"] == {"lo": None, "hi": None}
