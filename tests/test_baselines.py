@@ -6,6 +6,7 @@ numerics at the shapes tested, to rounding in general).
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -166,7 +167,6 @@ def _scripted_quadratic():
     batch of 2; returns (problem, space, forward_many's seen candidate arrays, target)."""
     from types import SimpleNamespace as NS
 
-    import jax.numpy as jnp
 
     from tuning import objective as ob
     from tuning.space import GainSpace
@@ -283,3 +283,44 @@ def test_cem_validates_the_generations_nearest_an_even_spacing():
                lambda thetas: [1.0] * len(thetas), seed=0)
     assert [h["generation"] for h in r.history if np.isfinite(h["val_score"])] == [0, 3, 7, 10]
     assert r.n_validations == 4
+    # one validation (the gradient run's budget when it validated its start alone): generation 0's
+    r = bl.cem(prob, space.init_theta(), 10, 6, 2, 0.5, 1, lambda g: (None, np.zeros((2, 2))), None,
+               lambda thetas: [1.0] * len(thetas), seed=0)
+    assert [h["generation"] for h in r.history if np.isfinite(h["val_score"])] == [0] and r.n_validations == 1
+
+
+def test_random_search_of_one_candidate_validates_it_even_when_asked_for_none():
+    """A budget of one candidate is the starting gains alone (no random one added), and
+    n_validate 0 still validates one candidate: the result has a validation score."""
+    prob, space, seen, target = _scripted_quadratic()
+    logged = []
+    r = bl.random_search(prob, space.init_theta(), 1, 0, (None, np.zeros((2, 2))), None,
+                         lambda thetas: [float(len(thetas))] * len(thetas), seed=0, log=logged.append)
+    assert len(seen) == 1 and seen[0].shape == (1, 3) and np.all(seen[0] == 0.0)  # theta0 only
+    assert len(r.history) == 1 and r.n_forward == 2 and r.n_validations == 1 and r.best_val == 1.0
+    assert logged == ["random search: 1 candidates x 2 realizations, 1 validated; best candidate 0 (validation 1)"]
+
+
+def test_equal_validation_scores_keep_the_first():
+    """On a tie the earlier wins: random search's best by training among the validated, CEM's
+    earliest validated generation (generation 0: the starting gains)."""
+    prob, space, seen, target = _scripted_quadratic()
+    r = bl.random_search(prob, space.init_theta(), 6, 3, (None, np.zeros((2, 2))), None,
+                         lambda thetas: [1.0] * len(thetas), seed=0)
+    train = np.array([h["train_objective"] for h in r.history])
+    first = int(np.argsort(train, kind="stable")[0])
+    np.testing.assert_array_equal(np.asarray(space.ravel(r.best_theta)), seen[0][first])
+    logged = []
+    c = bl.cem(prob, space.init_theta(), 4, 6, 2, 0.5, 3, lambda g: (None, np.zeros((2, 2))), None,
+               lambda thetas: [1.0] * len(thetas), seed=0, log=logged.append)
+    np.testing.assert_array_equal(np.asarray(space.ravel(c.best_theta)), np.zeros(3))
+    assert logged == ["CEM: 4 generations x 6 candidates, 3 validations; best validation 1"]
+
+
+def test_random_candidates_are_in_the_runs_dtype():
+    prob, space, seen, target = _scripted_quadratic()
+    for dtype in (jnp.float32, jnp.float64):
+        c = bl.random_candidates(space, dtype, 0, 3)
+        lo, hi = space.flat_log_bounds(dtype)
+        assert c.dtype == dtype and c.shape == (3, 3)
+        assert np.all(np.asarray(c) >= np.asarray(lo)) and np.all(np.asarray(c) <= np.asarray(hi))

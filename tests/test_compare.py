@@ -125,3 +125,21 @@ def test_the_table_gives_three_significant_digits_of_percent():
     b["g_rms_e1_late"] = np.full((4, 2), 1.01234)
     lines = cp.format_comparison(cp.compare_heldout(a, b)).splitlines()
     assert lines[2] == "| g | within | 3 | 0, 1, 0 | 1.23, 1.23 | 1.23, 1.23 | 1.23, 1.23 | 1.23, 1.23 |"
+
+
+def test_a_realization_either_run_failed_is_left_out_of_the_deviations():
+    """Failed in the reference only, or in the other only: out of both strata alike."""
+    a, b = _two_sweeps()
+    a["g_failed"][1] = True  # the reference run's failure
+    b["g_failed"][3] = True  # the other run's
+    b["g_rms_e1_late"][1] = 5.0  # a failed realization's metric: never in the numbers
+    out = cp.compare_heldout(a, b)["g"]
+    assert (out["within"]["n"], out["beyond"]["n"], out["failed_changed"]) == (1, 1, 2)
+    np.testing.assert_allclose(out["within"]["worst"], [0.02, 0.02], rtol=1e-12)
+
+
+def test_sweeps_of_as_many_but_other_gain_sets_are_refused():
+    a, b = _two_sweeps()
+    b = {k.replace("g_", "h_"): v for k, v in b.items()}
+    with pytest.raises(ValueError, match=r"different gain sets: \['g'\] against \['h'\]"):
+        cp.compare_heldout(a, b)

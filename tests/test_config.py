@@ -57,7 +57,8 @@ def test_nested_list_is_refused_with_its_shape():
     assert "4 value" not in msg
 
 
-@pytest.mark.parametrize("key", ["k1", "k2", "k3", "ke", "wo1", "wo2", "wc1", "wc2", "G_W2", "G_dc", "e0", "M_V3"])
+@pytest.mark.parametrize("key", ["k1", "k2", "k3", "ke", "wo1", "wo2", "wc1", "wc2", "G_W2", "G_V2", "G_W3", "G_V3",
+                                 "G_dc", "e0", "M_W2", "M_V2", "M_W3", "M_V3", "M_Wdc"])
 @pytest.mark.parametrize("bad", [0.0, -1.0])
 def test_non_positive_gain_is_refused(key, bad):
     kind = SCHEMA["gains"][key][0]
@@ -230,7 +231,8 @@ def test_the_nominal_return_pressure_must_leave_the_valve_gain_floor_positive():
 
 @pytest.mark.parametrize("section,key", [("plant", "Pr"), ("nominal", "Pr"), ("plant", "JL"), ("plant", "Ctl"),
                                          ("plant", "Bv"), ("plant", "Fc"), ("scenario", "sigma_P"),
-                                         ("scenario", "fd_freq"), ("scenario", "cmd_freq"), ("gains", "g_dc")])
+                                         ("scenario", "fd_freq"), ("scenario", "cmd_freq"), ("gains", "g_dc"),
+                                         ("gains", "g_W2"), ("gains", "g_V2"), ("gains", "g_W3"), ("gains", "g_V3")])
 def test_physically_nonnegative_values_refuse_a_negative_one(section, key):
     """MODEL.md sec. 6: a return pressure, mass, leakage, friction, noise std or frequency
     is never negative (0 allowed): the schema says so, and the config refuses -1."""
@@ -735,7 +737,8 @@ def test_a_config_keeps_its_own_copy_of_a_callers_array():
     ("plant", "theta0", -0.1), ("nominal", "theta0", -0.1), ("scenario", "fd_amp", [-200.0, -150.0]),
     ("scenario", "fd_phase", -1.0), ("scenario", "Qd_amp", [-1.2e-6, -8e-6]), ("scenario", "Qd_phase", -1.0),
     ("scenario", "Fe_coef", [-0.5] * 6), ("scenario", "Qe1_coef", [-1e-6, -6e-20, -3.5e-9]),
-    ("scenario", "Qe2_coef", [-8e-6, -1e-20, -3.5e-9]), ("scenario", "cmd_amp", [-0.42, -0.22])])
+    ("scenario", "Qe2_coef", [-8e-6, -1e-20, -3.5e-9]), ("scenario", "cmd_amp", [-0.42, -0.22]),
+    ("scenario", "q0", [-0.1, -0.2]), ("scenario", "qdot0", [-0.1, -0.2]), ("scenario", "cmd_offset", [-0.1, -0.5])])
 def test_signed_values_take_a_negative_one(section, key, value):
     """A mounting angle, a disturbance's amplitude and phase, an unmodelled-term coefficient
     or a command amplitude has a sign (MODEL.md sec. 6 "any"): a negative one is accepted as is."""

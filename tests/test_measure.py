@@ -5,10 +5,13 @@ from __future__ import annotations
 import json
 import types
 
+import numpy as np
 import pytest
 
+import hydrojax as hj
 import tuning.measure as tm
 from hydrojax import io
+from tuning.space import make_space
 
 
 def test_out_file_keeps_rows_arguments_and_versions(tmp_path, monkeypatch, capsys):
@@ -152,11 +155,19 @@ def test_measure_point_reports_the_problems_block_xla_buffers_and_peak_rss(monke
 
     made = {}
     monkeypatch.setattr(tuning.problem, "make_problem",
-                        lambda cfg, controller, space, spec, **kw: (made.update(kw), Prob())[1])
+                        lambda cfg, controller, space, spec, **kw: (made.update(kw, controller=controller,
+                                                                                 space=space), Prob())[1])
+    real_ready, readied = jax.block_until_ready, []
+    monkeypatch.setattr(jax, "block_until_ready", lambda x: (readied.append(type(x).__name__), real_ready(x))[1])
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     row = tm.measure_point(0.01, 1, block=None, repeats=1)
     after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     assert made["block"] is None and row["block"] == 13
+    # C1's gains, a batch of the size asked for, and repeats=1: one timed gradient, one warm-up
+    # and one timed forward pass
+    want = make_space(hj.default_config(), "C1")  # C2's k3 differs
+    assert made["controller"] == "C1" and all(np.array_equal(made["space"].init[k], want.init[k]) for k in want.keys)
+    assert shapes[0][2].shape[0] == 1 and readied == ["dict", "float", "float"]
     assert before <= row["peak_rss_bytes"] <= after
     ma = jax.jit(grad).lower(*shapes[0]).compile().memory_analysis()
     if ma is not None:
@@ -177,3 +188,29 @@ def test_measure_logs_each_row_as_one_table_line_without_the_header(monkeypatch)
     assert tm.measure([0.5, 1.0], [4], log=logged.append) == [row, row]
     assert logged == [tm.format_table([row], header=False)] * 2
     assert logged[0].count("\n") == 0 and logged[0].startswith("| 0.5 | 5000 |")
+
+
+def test_measure_runs_modes_then_batches_then_horizons_each_with_its_timeout(monkeypatch):
+    got, timeouts = [], []
+    monkeypatch.setattr(tm, "measure_point", lambda *a: (got.append(a[:3]), {})[1])
+
+    def run(cmd, timeout=None, **kw):
+        import contextlib
+        import io as _io
+        timeouts.append(timeout)
+        buf = _io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            exec(cmd[2], {})
+        return types.SimpleNamespace(returncode=0, stdout=buf.getvalue(), stderr="")
+
+    monkeypatch.setattr(tm.subprocess, "run", run)
+    tm.measure([0.5, 1.0], [2, 4], modes=("reverse", "forward"), timeout=77)
+    assert got == [(h, b, m) for m in ("reverse", "forward") for b in (2, 4) for h in (0.5, 1.0)]
+    assert timeouts == [77] * 8
+
+
+def test_the_table_header_has_a_separator_and_a_cell_per_column(monkeypatch, capsys):
+    monkeypatch.setattr(tm, "measure", lambda *a, log=None: [])
+    assert tm.main(["--horizons", "0.2"]) == 0
+    head, sep = capsys.readouterr().out.splitlines()[:2]
+    assert head.count("|") == sep.count("|") == 12 and set(sep) == {"|", "-"}

@@ -180,3 +180,51 @@ def test_forward_many_pairs_every_gain_set_with_every_realization_in_calls_of_on
     np.testing.assert_array_equal(losses, 10.0 * np.arange(G)[:, None] + np.arange(B)[None, :])
     assert aux["pair"].shape == (G, B, 2)
     np.testing.assert_array_equal(aux["pair"][..., 0], np.repeat(np.arange(G)[:, None], B, 1))
+
+
+def test_make_problem_without_a_block_takes_the_default_for_its_step_count():
+    """2000 steps: sqrt 44.7 -> 50 (1000 steps would give 25)."""
+    cfg = hj.default_config().with_sim(duration=0.2)
+    space = make_space(cfg, "C1")
+    p = pr.make_problem(cfg, "C1", space, ob.ObjectiveSpec(n_steps=cfg.n_steps, n_startup=0))
+    assert cfg.n_steps == 2000 and p.block == pr.default_block(2000) == 50 and p.sim.record_every == 50
+
+
+def test_forward_many_gives_each_device_two_pairs_at_least():
+    """One gain set on one realization: a call of two pairs a device (the second the padding),
+    trimmed to losses (1, 1)."""
+    base = _make()
+    prob = pr.Problem(cfg=base.cfg, controller="C1", space=base.space, spec=base.spec, block=25)
+    sizes = []
+
+    def fake(th, pb, keys, refs):
+        sizes.append(keys.shape[0])
+        return th["k1"][:, 0] * 10.0 + pb, {}
+
+    object.__setattr__(prob, "_pairs", fake)
+    losses, _ = prob.forward_many([{"k1": jnp.asarray([3.0, 0.0])}], jnp.asarray([7.0]), jnp.zeros((1, 2)), None, 8)
+    assert sizes == [2 * len(jax.local_devices())]
+    np.testing.assert_array_equal(losses, [[37.0]])
+
+
+def test_forward_mode_gradient_in_float32():
+    """The jvp basis is in theta's dtype: a float32 theta differentiates in forward mode as in reverse."""
+
+    class Scripted(pr.Problem):
+        def loss_one(self, theta, params, key, refs):
+            flat = self.space.ravel(theta)
+            return jnp.sum(params * flat ** 2), {}
+
+    base = _make(keys=["k1", "G_W2"])
+    theta = jax.tree_util.tree_map(lambda x: (x + 0.25).astype(jnp.float32), base.space.init_theta())
+    params_b = jnp.asarray([1.0, 3.0], jnp.float32)
+    keys = jnp.zeros((2, 2), jnp.uint32)
+    got = []
+    for mode in pr.GRAD_MODES:
+        prob = Scripted(cfg=base.cfg, controller="C1", space=base.space, spec=base.spec, block=25, grad_mode=mode)
+        (loss, _), g = prob.per_realization_grad()(theta, params_b, keys, None)
+        flat = jax.vmap(base.space.ravel)(g)
+        assert flat.dtype == jnp.float32, mode
+        got.append(np.asarray(flat))
+    np.testing.assert_allclose(got[1], got[0], rtol=1e-6)
+    np.testing.assert_allclose(got[0], np.repeat([[0.5], [1.5]], 3, 1), rtol=1e-6)  # 2 p theta

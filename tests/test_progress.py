@@ -1,5 +1,6 @@
 """The progress bar: the text bar where ipywidgets is missing (tqdm.auto would warn in a notebook)."""
 import importlib.util
+import io
 
 from hydrojax import progress
 
@@ -12,6 +13,7 @@ def test_the_text_bar_without_ipywidgets_and_the_auto_bar_with_it(monkeypatch):
         monkeypatch.setattr(importlib.util, "find_spec",
                             lambda name, *a, present=present: (real("tqdm") if present else None)
                             if name == "ipywidgets" else real(name, *a))
-        bar = progress.progress_bar(total=3, disable=True)
+        bar = progress.progress_bar(total=3, desc="sweep", unit="block", file=io.StringIO(), mininterval=0)
         assert type(bar) is cls, present
+        assert (bar.total, bar.desc, bar.unit) == (3, "sweep", "block")  # every option reaches the bar
         bar.close()

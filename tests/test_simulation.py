@@ -413,6 +413,8 @@ def test_a_nominal_return_pressure_above_half_supply_passes_the_check_with_the_m
 @pytest.mark.parametrize("value, needle", [
     ([80.0, 500.0], r"Params\.gains\.k1: a list; expected an array"),
     (jnp.array([80, 500]), r"Params\.gains\.k1: dtype int(32|64); expected a floating dtype"),
+    (jnp.array([True, True]), r"Params\.gains\.k1: dtype bool; expected a floating dtype"),
+    (jnp.array([80.0, 500.0], jnp.complex64), r"Params\.gains\.k1: dtype complex64; expected a floating dtype"),
 ])
 def test_a_leaf_that_is_not_a_float_array_is_named(value, needle):
     """A list (no unary minus inside the step) or an integer array (an integer q0 made the

@@ -2,10 +2,14 @@
 value exits 2 with one line naming the key, before anything is drawn or compiled."""
 from __future__ import annotations
 
+import argparse
+
+import jax
 import pytest
 
 from tuning import cli as tcli
 from tuning import run as tr
+from tuning.config import DEFAULTS
 
 
 @pytest.fixture
@@ -68,7 +72,6 @@ def test_a_seed_whose_streams_leave_31_bits_exits_2(fake_tune, capsys, tmp_path,
     assert tcli.main(["--seed", str(SEED_LIMIT - 1), "--out", str(tmp_path / "p")]) == 0
     assert fake_tune[-1]["tcfg"]["tuning"]["seed"] == SEED_LIMIT - 1
     # --help states the same range
-    import argparse
     tune_parser = tcli.add_tune_parser(argparse.ArgumentParser(prog="hydrojax").add_subparsers())
     assert f"2^31 - {SEED_SPAN}" in " ".join(tune_parser.format_help().split())
 
@@ -164,6 +167,7 @@ def test_the_heldout_means_are_logged_per_gain_set(monkeypatch, tmp_path, capsys
     assert tcli.main(["-q", "--out", str(tmp_path / "o")]) == 0
     err = capsys.readouterr().err
     assert f"held-out mean rms_e1_late per joint: {start} 1.000e+00, 2.000e+00; tuned 3.000e+00, 4.000e+00" in err
+    assert err.endswith(f"hydrojax tune: report: {tmp_path / 'o' / 'report.md'}\n")
 
 
 def test_an_interrupted_tune_exits_130(monkeypatch, tmp_path, capsys):
@@ -210,3 +214,47 @@ def test_resume_without_a_checkpoint_says_it_starts_from_the_beginning(fake_tune
     assert tcli.main(["--resume", "-q", "--out", str(out)]) == 0
     assert "no checkpoint" not in capsys.readouterr().err
     assert [c["resume"] for c in fake_tune] == [True, True]
+
+
+def test_c3_is_a_controller_and_the_help_gives_each_options_default(fake_tune, tmp_path):
+    assert tcli.main(["--controller", "C3", "-q", "--out", str(tmp_path / "o")]) == 0
+    assert fake_tune[-1]["tcfg"]["tuning"]["controller"] == "C3"
+    parser = tcli.add_tune_parser(argparse.ArgumentParser(prog="hydrojax").add_subparsers())
+    text = " ".join(parser.format_help().split())
+    d = DEFAULTS["tuning"]
+    for key, shown in (("iterations", f"{d['iterations']};"), ("batch", f"{d['batch']})"),
+                       ("duration", f"{d['duration']:g})"), ("controller", f"{d['controller']})")):
+        assert f"([tuning] {key}; default {shown}" in text, key
+    assert d["iterations"] != d["batch"]  # else the check above could not tell them apart
+
+
+def test_tune_runs_in_float64_and_a_reader_that_left_at_the_last_flush_exits_141(fake_tune, monkeypatch, tmp_path):
+    """tune's numbers are float64 (x64 on before anything is drawn); a `| head` reader gone by
+    the final flush of stdout is exit 141, as in hydrojax.cli."""
+    updates = []
+    real_update = jax.config.update
+    monkeypatch.setattr(jax.config, "update", lambda k, v: (updates.append((k, v)), real_update(k, v))[1])
+    assert tcli.main(["-q", "--out", str(tmp_path / "o")]) == 0
+    assert ("jax_enable_x64", True) in updates
+
+    class Gone:
+        def write(self, s):
+            return len(s)
+
+        def flush(self):
+            raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr("sys.stdout", Gone())
+    with pytest.raises(SystemExit) as info:
+        tcli.main(["-q", "--out", str(tmp_path / "p")])
+    assert info.value.code == 141
+
+
+def test_zero_options_override_the_tuning_file(fake_tune, tmp_path):
+    """--seed 0 and --iterations 0 are values, not 'unset': they override the --tuning file's."""
+    path = _write(tmp_path, "[tuning]\nseed = 5\niterations = 7\n")
+    assert tcli.main(["--tuning", path, "--seed", "0", "--iterations", "0", "-q", "--out", str(tmp_path / "o")]) == 0
+    t = fake_tune[-1]["tcfg"]["tuning"]
+    assert (t["seed"], t["iterations"]) == (0, 0)
+    assert tcli.main(["--tuning", path, "-q", "--out", str(tmp_path / "p")]) == 0
+    assert (fake_tune[-1]["tcfg"]["tuning"]["seed"], fake_tune[-1]["tcfg"]["tuning"]["iterations"]) == (5, 7)
