@@ -983,14 +983,24 @@ def test_progress_bar_counts_the_realizations_and_traces_of_healthy_runs_have_no
     assert res.traces["C1_e1"].shape[:2] == (2, 20 // 5 + 1)  # a record every trace_every steps, and the last
 
 
+def _stored_sweep_of_blocks_of_6(out, requested):
+    """DIR/blocks of a 10-realization sweep stored in blocks of 6, asked for as --block ``requested``."""
+    from hydrojax import io
+    from hydrojax import sweep_store as st
+    cfg = hj.default_config()
+    m = st.manifest(cfg, dd.load_distribution("robustness", cfg), 1, ["C1"], 10, 6, "cpu-no-fma", {})
+    bdir = out / "blocks"
+    st.prepare_blocks_dir(bdir, m, overwrite=False, is_main=True)
+    io.save_json(bdir / st.REQUEST, {"manifest_sha256": st.digest(m), "requested_blocks": [requested]})
+    return bdir
+
+
 def test_sweep_command_hands_devices_and_fma_to_the_host_setup_and_records_the_asked_block(monkeypatch, tmp_path):
     """--devices and --allow-fma reach configure_host; on a resume that adopts the stored block
     size (the same --block on another device count), requested.json keeps the --block asked for."""
     import jax
 
-    import hydrojax as hj
-    from hydrojax import distributions as dd
-    from hydrojax import io, sweep_cli
+    from hydrojax import sweep_cli
     from hydrojax import sweep_store as st
     hosts, seen = [], []
     monkeypatch.setattr(sweep_cli, "configure_host", lambda **kw: hosts.append(kw) or {})
@@ -1004,11 +1014,7 @@ def test_sweep_command_hands_devices_and_fma_to_the_host_setup_and_records_the_a
     assert mc.main(["sweep", "--out", "a", "--quiet", "--devices", "3", "--allow-fma"]) == 0
     assert mc.main(["sweep", "--out", "a", "--quiet"]) == 0
     assert hosts == [dict(devices=3, allow_fma=True), dict(devices=None, allow_fma=False)]
-    cfg = hj.default_config()
-    m = st.manifest(cfg, dd.load_distribution("robustness", cfg), 1, ["C1"], 10, 6, "cpu-no-fma", {})
-    bdir = tmp_path / "o" / "blocks"
-    st.prepare_blocks_dir(bdir, m, overwrite=False, is_main=True)
-    io.save_json(bdir / st.REQUEST, {"manifest_sha256": st.digest(m), "requested_blocks": [5]})
+    bdir = _stored_sweep_of_blocks_of_6(tmp_path / "o", requested=5)
     monkeypatch.setattr(jax, "devices", lambda *a: [object()])  # one device: --block 5 stays 5, the stored is 6
     assert mc.main(["sweep", "--n", "10", "--block", "5", "--out", "o", "--quiet"]) == 0
     assert seen[-1] == 6
@@ -1071,21 +1077,14 @@ def test_sweep_command_with_overwrite_runs_the_block_asked_for_and_quiet_prints_
 
     import jax
 
-    import hydrojax as hj
-    from hydrojax import distributions as dd
-    from hydrojax import io, sweep_cli
-    from hydrojax import sweep_store as st
+    from hydrojax import sweep_cli
     seen = []
     stats = {"rms_e1_late": {"p50": [1e-4, 2e-5], "p95": [3e-3, 4e-4]}, "failure_rate": 0.0}
     res = types.SimpleNamespace(controllers=("C1",), summary={"C1": stats})
     monkeypatch.setattr(sweep_cli, "configure_host", lambda **kw: {})
     monkeypatch.setattr(sweep_cli, "sweep", lambda **kw: seen.append(kw["block"]) or res)
     monkeypatch.chdir(tmp_path)
-    cfg = hj.default_config()
-    m = st.manifest(cfg, dd.load_distribution("robustness", cfg), 1, ["C1"], 10, 6, "cpu-no-fma", {})
-    bdir = tmp_path / "o" / "blocks"
-    st.prepare_blocks_dir(bdir, m, overwrite=False, is_main=True)
-    io.save_json(bdir / st.REQUEST, {"manifest_sha256": st.digest(m), "requested_blocks": [5]})
+    _stored_sweep_of_blocks_of_6(tmp_path / "o", requested=5)
     monkeypatch.setattr(jax, "devices", lambda *a: [object()])  # one device: the stored 6 would be adopted
     capsys.readouterr()
     assert mc.main(["sweep", "--n", "10", "--block", "5", "--out", "o", "--overwrite", "--quiet"]) == 0
@@ -1423,7 +1422,6 @@ def test_sweep_command_off_process_0_leaves_dir_alone_and_runs_process_0s_block(
     from jax.experimental import multihost_utils
 
     from hydrojax import io, sweep_cli
-    from hydrojax import sweep_store as st
     seen, sent = [], []
 
     def fake(**kw):
@@ -1433,11 +1431,7 @@ def test_sweep_command_off_process_0_leaves_dir_alone_and_runs_process_0s_block(
     monkeypatch.setattr(sweep_cli, "sweep", fake)
     monkeypatch.setattr(sweep_cli, "configure_host", lambda **kw: {})
     monkeypatch.chdir(tmp_path)
-    cfg = hj.default_config()
-    m = st.manifest(cfg, dd.load_distribution("robustness", cfg), 1, ["C1"], 10, 6, "cpu-no-fma", {})
-    bdir = tmp_path / "o" / "blocks"
-    st.prepare_blocks_dir(bdir, m, overwrite=False, is_main=True)
-    io.save_json(bdir / st.REQUEST, {"manifest_sha256": st.digest(m), "requested_blocks": [4]})
+    _stored_sweep_of_blocks_of_6(tmp_path / "o", requested=4)
     monkeypatch.setattr(jax, "devices", lambda *a: [object()])  # process 0 would adopt the stored 6
     monkeypatch.setattr(jax, "process_index", lambda: 1)
     monkeypatch.setattr(jax, "process_count", lambda: 1)
