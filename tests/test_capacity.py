@@ -25,9 +25,11 @@ def _params(name):
 def test_required_torque_makes_the_plant_follow_the_reference(name, arm, t):
     """On q = q_d, qdot = qd_d with chamber pressures giving Tc = Tc_req, the
     plant's own vector field accelerates exactly as the reference does; with the
-    disturbance's phases nonzero, as the robustness distribution draws them."""
+    disturbance's phases nonzero, as the robustness distribution draws them, and a frequency
+    of its own per joint, not 1 rad/s (where sin(w t + phase) and sin(w (t + phase)) agree)."""
     p = _params(name)
-    p = dataclasses.replace(p, scenario=dataclasses.replace(p.scenario, fd_phase=jnp.asarray([0.7, 2.1][:arm.n])))
+    p = dataclasses.replace(p, scenario=dataclasses.replace(p.scenario, fd_phase=jnp.asarray([0.7, 2.1][:arm.n]),
+                                                            fd_freq=jnp.asarray([1.7, 0.6][:arm.n])))
     c = command(p.scenario, jnp.asarray(t))
     tau = cap.required_torque(arm, p.plant, p.scenario, t)
     _, H = arm.geometry(p.plant, c.q)
@@ -67,6 +69,15 @@ def test_limits_are_the_torque_at_the_pressure_bounds_and_the_ratio_reaches_one_
     np.testing.assert_allclose(hi, H * (P.Aa * P.Ps - P.Ab * P.Pr), rtol=1e-14)
     np.testing.assert_allclose(lo, H * (P.Aa * P.Pr - P.Ab * P.Ps), rtol=1e-14)
     assert np.all(np.asarray(lo) < 0) and np.all(np.asarray(hi) > 0)
+    # past the mounting's dead point (q1 + theta0 > pi) link 1's moment arm is negative: the
+    # pressure bounds' torques change places, and (lo, hi) is still (the lower, the upper)
+    q_over = jnp.asarray([3.0, 0.4])
+    H_over = np.asarray(arm.geometry(P, q_over)[1])
+    assert H_over[0] < 0
+    lo_o, hi_o = cap.torque_limits(arm, P, q_over)
+    np.testing.assert_allclose(lo_o[0], H_over[0] * (P.Aa[0] * P.Ps - P.Ab[0] * P.Pr), rtol=1e-14)
+    np.testing.assert_allclose(hi_o[0], H_over[0] * (P.Aa[0] * P.Pr - P.Ab[0] * P.Ps), rtol=1e-14)
+    assert float(lo_o[0]) < 0 < float(hi_o[0])
     # a disturbance that asks exactly the upper limit at t: ratio 1 on that joint
     t = 2.0
     sc0 = dataclasses.replace(p.scenario, fd_amp=0.0 * p.scenario.fd_amp)
@@ -89,6 +100,9 @@ def test_window_maximum_is_the_pointwise_maximum_and_vmaps():
     np.testing.assert_allclose(b, np.stack([got, got]), rtol=1e-14)
     with pytest.raises(ValueError, match="t_from = 5.0, t_to = 1.0"):
         cap.max_capacity_ratio(p.plant, p.scenario, "two_link", 5.0, 1.0)
+    for dt in (0.0, -0.01):  # a grid that does not advance is refused, not looped over
+        with pytest.raises(ValueError, match=rf"dt = {dt}: need 0 <= t_from <= t_to and dt > 0"):
+            cap.max_capacity_ratio(p.plant, p.scenario, "two_link", 1.0, 2.0, dt)
 
 
 def test_late_window_batch_is_the_per_realization_maximum():
@@ -143,6 +157,9 @@ def test_a_one_point_window_is_the_ratio_there():
     p = hj.default_config().params("C1")
     got = cap.max_capacity_ratio(p.plant, p.scenario, "two_link", 2.0, 2.0)
     np.testing.assert_allclose(got, cap.capacity_ratio(pl.TwoLinkArm(), p.plant, p.scenario, 2.0), rtol=1e-14)
+    # the window may start at t = 0 (0 <= t_from): the ratio at the start
+    got0 = cap.max_capacity_ratio(p.plant, p.scenario, "two_link", 0.0, 0.0)
+    np.testing.assert_allclose(got0, cap.capacity_ratio(pl.TwoLinkArm(), p.plant, p.scenario, 0.0), rtol=1e-14)
 
 
 def test_a_window_that_is_a_whole_number_of_grid_steps_keeps_its_end_point():
@@ -154,3 +171,45 @@ def test_a_window_that_is_a_whole_number_of_grid_steps_keeps_its_end_point():
     assert (0.3 - 0.1) / 0.2 < 1 and np.all(r[1] > r[0])
     got = cap.max_capacity_ratio(p.plant, p.scenario, "two_link", 0.1, 0.3, 0.2)
     np.testing.assert_allclose(got, r[1], rtol=1e-14)
+
+
+def test_a_float32_realization_keeps_its_precision_on_the_grid():
+    """The grid and the running maximum take the plant's dtype: a float32 realization gives
+    float32 ratios (the maximum over float32 grid points, within float32 of float64's)."""
+    p64 = hj.default_config().params("C1")
+    p32 = hj.default_config().params("C1", dtype=jnp.float32)
+    got = cap.max_capacity_ratio(p32.plant, p32.scenario, "two_link", 1.0, 1.5, 0.1)
+    assert got.dtype == jnp.float32
+    want = cap.max_capacity_ratio(p64.plant, p64.scenario, "two_link", 1.0, 1.5, 0.1)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-5)
+
+
+def test_a_window_that_is_no_whole_number_of_steps_stops_at_the_last_point_inside():
+    """[1.0, 1.27] on dt = 0.1 is the grid 1.0, 1.1, 1.2 (<= t_to): not rounded up to 1.3,
+    where the ratio is larger on both joints."""
+    p = hj.default_config().params("C1")
+    arm = pl.TwoLinkArm()
+    r = [np.asarray(cap.capacity_ratio(arm, p.plant, p.scenario, 1.0 + 0.1 * i)) for i in range(4)]
+    inside = np.max(r[:3], axis=0)
+    assert np.all(r[3] > inside)  # so a grid with 1.3 would show
+    got = cap.max_capacity_ratio(p.plant, p.scenario, "two_link", 1.0, 1.27, 0.1)
+    np.testing.assert_allclose(got, inside, rtol=1e-14)
+
+
+def test_every_window_function_defaults_to_the_same_millisecond_grid():
+    """max_capacity_ratio, window_ratios and late_window_ratios share dt = 1e-3 s when none is
+    given (the sweep's and the tuner's screens call them without one): on windows whose end is
+    on the millisecond grid only, with the ratio still rising there, a coarser default shows."""
+    p = hj.default_config().params("C1")
+    batch = jax.tree_util.tree_map(lambda a: a[None], p)
+    fine = cap.max_capacity_ratio(p.plant, p.scenario, "two_link", 1.0, 1.013, 1e-3)
+    coarse = cap.max_capacity_ratio(p.plant, p.scenario, "two_link", 1.0, 1.013, 1e-2)
+    assert np.all(np.asarray(fine) > np.asarray(coarse))  # the guard: 1.013 is on the fine grid only
+    np.testing.assert_array_equal(cap.max_capacity_ratio(p.plant, p.scenario, "two_link", 1.0, 1.013), fine)
+    np.testing.assert_allclose(cap.window_ratios(batch.plant, batch.scenario, "two_link", 1.0, 1.013)[0], fine,
+                               rtol=1e-14)
+    late = cap.max_capacity_ratio(p.plant, p.scenario, "two_link", 0.013, 0.026, 1e-3)
+    assert np.all(np.asarray(late) > np.asarray(cap.max_capacity_ratio(p.plant, p.scenario, "two_link", 0.013,
+                                                                        0.026, 1e-2)))
+    np.testing.assert_allclose(cap.late_window_ratios(batch.plant, batch.scenario, "two_link", 0.026)[0], late,
+                               rtol=1e-14)

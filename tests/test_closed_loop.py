@@ -19,7 +19,7 @@ import pytest
 import hydrojax as hj
 from hydrojax import closed_loop as cl
 from hydrojax.plant import get_arm
-from hydrojax.scenario import draw_noise
+from hydrojax.scenario import counter_normals, draw_noise
 
 BASE = hj.default_config()
 SHORT_CFG = BASE.with_sim(duration=0.02, record_every=10)
@@ -885,6 +885,30 @@ def test_noise_of_a_one_link_arm_is_one_value_per_channel():
     n = draw_noise(sc, jax.random.PRNGKey(0), jnp.int32(3), 1, jnp.float64)
     assert n.q.shape == n.Pa.shape == n.Pb.shape == (1,)
     assert len({float(n.q[0]) / 2e-5, float(n.Pa[0]) / 2e4, float(n.Pb[0]) / 2e4}) == 3
+
+
+def test_the_noise_stream_is_pinned():
+    """The draw of (key, k) is part of what a stored sweep regenerates from: a change of the
+    hash, the pair count or the uniforms' offset keeps the statistics and changes every number.
+    Values of this version (key 3, step 7), 6 normals (three pairs) and 3 (two pairs, one dropped)."""
+    key, k = jax.random.PRNGKey(3), jnp.int32(7)
+    np.testing.assert_allclose(np.asarray(counter_normals(key, k, 6, jnp.float64)),
+                               [-0.7747469426678784, -0.8619142477204897, 0.6858916045899087,
+                                1.5519669887847316, 0.250662407682713, 0.9962845152786556], rtol=1e-13)
+    np.testing.assert_allclose(np.asarray(counter_normals(key, k, 3, jnp.float64)),
+                               [-1.7224851598975774, -0.40091740332351755, 0.20464416283732473], rtol=1e-13)
+    z32 = counter_normals(key, k, 6, jnp.float32)
+    assert z32.dtype == jnp.float32  # a float32 run draws in float32 (its uniforms included)
+    np.testing.assert_allclose(np.asarray(z32), np.asarray(counter_normals(key, k, 6, jnp.float64)), rtol=2e-6)
+    # a typed key draws what its raw data (the same seed's PRNGKey) draws
+    np.testing.assert_array_equal(np.asarray(counter_normals(jax.random.key(3), k, 6, jnp.float64)),
+                                  np.asarray(counter_normals(key, k, 6, jnp.float64)))
+    # a step's 3 n normals go to the channels in the order q, Pa, Pb (joints within each)
+    z = np.asarray(counter_normals(key, k, 6, jnp.float64))
+    d = draw_noise(P1.scenario, key, k, 2, jnp.float64)
+    np.testing.assert_allclose(np.asarray(d.q), 2e-5 * z[0:2], rtol=1e-15)
+    np.testing.assert_allclose(np.asarray(d.Pa), 2e4 * z[2:4], rtol=1e-15)
+    np.testing.assert_allclose(np.asarray(d.Pb), 2e4 * z[4:6], rtol=1e-15)
 
 
 def test_typed_keys_of_the_wrong_shape_are_refused_like_raw_ones():

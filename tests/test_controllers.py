@@ -294,6 +294,12 @@ def test_controller_reads_only_nominal_model():
     out_b = ct.controller_derivative(ARM, dataclasses.replace(params, plant=other_plant), OPTS, cs, m, cmd)
     for a, b in zip(jax.tree_util.tree_leaves(out_a), jax.tree_util.tree_leaves(out_b)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # so does its initial state (zhat3(0) = zeta3 and a2(0)'s B^-1 from the nominal model)
+    cmd0 = command(params.scenario, jnp.asarray(0.0))
+    init_a = ct.init_controller(ARM, params, OPTS, m, cmd0)
+    init_b = ct.init_controller(ARM, dataclasses.replace(params, plant=other_plant), OPTS, m, cmd0)
+    for a, b in zip(jax.tree_util.tree_leaves(init_a), jax.tree_util.tree_leaves(init_b)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     other_nom = dataclasses.replace(params.nominal, beta=params.nominal.beta * 0.8)
     out_c = ct.controller_derivative(ARM, dataclasses.replace(params, nominal=other_nom), OPTS, cs, m, cmd)
     assert bool(jnp.any(out_c[1] != out_a[1]))
@@ -467,3 +473,13 @@ def test_options_defaults_are_the_spec_and_the_config_defaults():
     assert (o.esat_mode, o.exact_filter_rate, o.hidden2, o.hidden3, o.ru_floor) == \
         ("clamp", False, 10, 13, "half_supply")
     assert o == hj.default_config().sim_config().controller
+
+
+def test_options_refuse_an_unknown_mode_when_built():
+    """Both option names are checked where the options are built (not at trace time, where
+    a misspelt Ru floor would only fail inside valve_gain, under another name)."""
+    with pytest.raises(ValueError, match=r"^esat_mode = 'clip'; allowed: clamp, paper, linear, off$"):
+        ct.ControllerOptions(esat_mode="clip")
+    with pytest.raises(ValueError, match=r"^ru_floor = 'mid'; allowed: half_supply, mid_range$"):
+        ct.ControllerOptions(ru_floor="mid")
+    assert ct.ControllerOptions(ru_floor="mid_range").ru_floor == "mid_range"

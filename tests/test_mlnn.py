@@ -26,6 +26,9 @@ def test_network_shapes_for_two_joints():
     assert x2.shape == (5,) and x3.shape == (7,)
     np.testing.assert_allclose(np.asarray(x2), [1.0, 1.05, 0.5, 0.0, 0.11], rtol=1e-15)
     np.testing.assert_allclose(np.asarray(x3), [1.0, 1.05, 0.5, 0.0, 0.11, -0.2, 0.5], rtol=1e-15)
+    # the pressure inputs are scaled by the nominal supply given, not by Table 1's 5 MPa
+    _, x3b = mlnn.network_inputs(qd, qdd, pab, jnp.asarray(4e6))
+    np.testing.assert_allclose(np.asarray(x3b)[5:], [-0.25, 0.625], rtol=1e-15)
     F2, h2, d2 = mlnn.forward(nets.W2, nets.V2, x2)
     F3, h3, d3 = mlnn.forward(nets.W3, nets.V3, x3)
     assert F2.shape == (2,) and h2.shape == (11,) and d2.shape == (10,)
@@ -62,6 +65,11 @@ def test_explicit_v_replaces_the_draw():
     V2 = np.arange(50.0).reshape(5, 10) / 100
     nets = mlnn.init_networks(2, 10, 13, jnp.float64, V2=V2)
     np.testing.assert_array_equal(np.asarray(nets.V2), V2)
+    np.testing.assert_array_equal(np.asarray(nets.V3), mlnn.quasi_random_weights(7, 13))
+    V3 = np.arange(91.0).reshape(7, 13) / 300
+    nets = mlnn.init_networks(2, 10, 13, jnp.float64, V3=V3)
+    np.testing.assert_array_equal(np.asarray(nets.V3), V3)
+    np.testing.assert_array_equal(np.asarray(nets.V2), mlnn.quasi_random_weights(5, 10))
 
 
 def test_explicit_v_reaches_a_run_through_its_initial_state():

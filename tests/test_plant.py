@@ -287,6 +287,9 @@ def test_command_values():
     fade = 1 - math.exp(-0.5 * t)
     np.testing.assert_allclose(np.asarray(ct.q), [0.42 * math.sin(1.25 * t) * fade + 1.05,
                                                   0.22 * math.cos(2.2 * t) * fade + 0.5], rtol=1e-15)
+    # a one-link arm's only joint is joint 1: the sine command
+    c1 = command(CFG1.params("C1").scenario, jnp.asarray(t))
+    np.testing.assert_allclose(np.asarray(c1.q), [0.42 * math.sin(1.25 * t) * fade + 1.05], rtol=1e-15)
 
 
 def test_plant_state_is_a_pytree():
