@@ -123,7 +123,7 @@ def plot_paired(res: SweepResult, metric: str = "rms_e1_late"):
         if x.size:  # the diagonal across this panel's points
             lo, hi = np.min(np.concatenate(drawn)), np.max(np.concatenate(drawn))
             ax.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="equal")
-        if log:
+        if log and x.size:  # a log axis of no point makes tight_layout raise ("cannot be log-scaled")
             ax.set_xscale("log")
             ax.set_yscale("log")
         unit = UNITS.get(metric, "")

@@ -556,6 +556,9 @@ def test_each_figure_file_draws_its_own_link():
         want = {"tracking": r["e1"], "state": r["qdot"], "disturbance": r["lumped2"],
                 "network": r["F2hat"]}[stem.split("_")[1]][:, j]
         np.testing.assert_array_equal(first, want, err_msg=stem)
+    for stem, draw in plots.FIGURES.items():  # Fig. 4-10 draw the controller asked for
+        if not stem.startswith(("fig02", "fig03")):
+            assert draw(rs, "C2")._suptitle.get_text().endswith(" under C2"), stem
 
 
 def test_save_figure_writes_the_suffixs_format_at_its_dpi_without_a_version(tmp_path):
@@ -568,6 +571,7 @@ def test_save_figure_writes_the_suffixs_format_at_its_dpi_without_a_version(tmp_
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
     assert (int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")) == (520, 390)
     assert b"Software" not in data and b"matplotlib" not in data.lower()
+    assert plots.save_figure(fig, tmp_path / "b").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"  # no suffix: a PNG
     svg = plots.save_figure(fig, tmp_path / "a.svg").read_text()
     assert "<svg" in svg
 
@@ -584,6 +588,44 @@ def test_paper_figures_writes_nine_pngs_and_checks_its_input(tmp_path):
         plots.paper_figures(_fake_results(controllers=("C2", "C3")), tmp_path / "x")
     with pytest.raises(ValueError, match="fig99"):
         plots.paper_figures(_fake_results(), tmp_path / "x", names=["fig99"])
+
+
+def test_control_input_and_estimate_figures_take_the_limits_and_name_of_their_own_run():
+    """A C2 run: Fig. 10 draws C2's own [u_lo, u_hi] (its section over the shared gains), spans
+    1.3 x the larger of |u_lo| and |u_hi| (here |u_lo| on link 1), and every title names C2."""
+    from hydrojax import plots
+    rs = _fake_results()
+    cfg = rs["C2"].config.with_values({"C2": {"u_lo": [-12.0, -6.0], "u_hi": [9.0, 7.0]}})
+    fig = plots.figure_control_inputs(dataclasses.replace(rs["C2"], config=cfg))
+    assert fig._suptitle.get_text() == "Fig. 10: control inputs under C2"
+    for j, (lo, hi) in enumerate(((-12.0, 9.0), (-6.0, 7.0))):
+        assert [float(ln.get_ydata()[0]) for ln in fig.axes[j].lines[2:]] == [lo, hi]
+        assert fig.axes[j].get_ylim() == (-1.3 * max(-lo, hi), 1.3 * max(-lo, hi))
+    assert plots.figure_state_estimates(rs["C2"], 1)._suptitle.get_text() == \
+        "Fig. 5: state estimation of link 2 under C2"
+    assert plots.figure_disturbance_estimates(rs["C3"], 0)._suptitle.get_text() == \
+        "Fig. 6: disturbance estimation of link 1 under C3"
+    assert plots.figure_network_estimates(rs["C2"], 0)._suptitle.get_text() == \
+        "Fig. 8: function estimation of link 1 under C2"
+
+
+def test_zoom_panel_keeps_two_samples_and_shows_the_whole_run_with_fewer():
+    from hydrojax import plots
+    rs = _fake_results(T=4)  # t = 0, 1, 2, 3: the zoom after 2 s keeps t = 2 and 3
+    np.testing.assert_array_equal(plots.figure_tracking_error(rs, 0).axes[1].lines[0].get_xdata(), [2.0, 3.0])
+    t = np.array([0.0, 1.0, 1.5, 2.5])  # one sample after 2 s: the zoom panel shows the whole run
+    short = {c: dataclasses.replace(r, records=dict(r.records, t=t)) for c, r in rs.items()}
+    np.testing.assert_array_equal(plots.figure_tracking_error(short, 0).axes[1].lines[0].get_xdata(), t)
+    np.testing.assert_array_equal(plots.figure_network_estimates(short["C1"], 0).axes[1].lines[0].get_xdata(), t)
+
+
+def test_paper_figures_names_the_controller_whose_run_kept_no_records(tmp_path):
+    from hydrojax import plots
+    rs = _fake_results()
+    rs["C2"] = dataclasses.replace(rs["C2"], records=None)
+    with pytest.raises(ValueError, match=r"^C2: the run kept no records"):
+        plots.paper_figures(rs, tmp_path / "f")
+    assert not (tmp_path / "f").exists()
 
 
 def test_ctrl_c_in_the_process_itself_exits_130_at_once(tmp_path):

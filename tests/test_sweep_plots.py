@@ -59,6 +59,7 @@ def test_sensitivity_has_a_panel_per_perturbed_column():
     fig = sp.plot_sensitivity(_result())
     titles = [ax.get_title() for ax in fig.get_axes() if ax.axison]
     assert [t.split()[0] for t in titles] == ["beta", "Bv_1", "Bv_2"]
+    assert len(fig.get_axes()) == 3  # one row of three: no blank row below
 
 
 def test_write_plots_files_and_same_bytes_twice(tmp_path):
@@ -229,6 +230,7 @@ def test_worst_trajectory_takes_time_pressures_and_failure_time_from_the_worst_r
             np.testing.assert_array_equal(pa.get_ydata(), tr[f"{c}_Pa"][1][:, j] / 1e6)
             np.testing.assert_array_equal(pb.get_ydata(), tr[f"{c}_Pb"][1][:, j] / 1e6)
             assert (pa.get_label(), pb.get_label()) == (f"Pa{j + 1}", f"Pb{j + 1}")
+            assert (pa.get_linestyle(), pb.get_linestyle()) == ("-", "--")  # Pb dashed, told apart from Pa
 
 
 def test_paired_plot_axis_labels_name_the_reference_and_the_joint():
@@ -250,6 +252,8 @@ def test_sensitivity_lays_out_four_panels_a_row_and_blanks_the_unused_ones():
     where = [(ax.get_subplotspec().rowspan.start, ax.get_subplotspec().colspan.start) for ax in axes[:5]]
     assert where == [(0, 0), (0, 1), (0, 2), (0, 3), (1, 0)]
     assert [ax.get_title().split()[0] for ax in axes[:5]] == ["beta", "Bv_1", "Bv_2", "Ps", "JL"]
+    legend = axes[0].figure.legends[0]  # from the first panel's handles, not a blank one's
+    assert [t.get_text() for t in legend.get_texts()] == ["C1 j1", "C1 j2", "failed", "C2 j1", "C2 j2"]
 
 
 def test_paired_plot_colours_each_controller_as_the_other_plots_do(monkeypatch):
@@ -260,3 +264,89 @@ def test_paired_plot_colours_each_controller_as_the_other_plots_do(monkeypatch):
     import matplotlib.colors as mc
     for ax in sp.plot_cdf(_result()).get_axes():
         assert [mc.to_hex(line.get_color()) for line in ax.get_lines()] == [mc.to_hex("C0"), mc.to_hex("C1")]
+
+
+def test_log_axis_needs_more_than_exactly_a_decade():
+    res = _result()
+    for c in res.controllers:  # healthy values from 0.25 to 2.5: max exactly 10 x min, a linear axis
+        ok = res.finite[c]
+        res.metrics[c]["rms_e1_late"][ok] = np.linspace(0.25, 2.5, 2 * ok.sum()).reshape(-1, 2)
+    assert all(ax.get_xscale() == "linear" for ax in sp.plot_cdf(res).get_axes())
+    res.metrics["C2"]["rms_e1_late"][0, 1] = 2.5000001  # just over a decade: log
+    assert all(ax.get_xscale() == "log" for ax in sp.plot_cdf(res).get_axes())
+
+
+def test_cdf_of_a_whole_arm_metric_has_one_panel_its_unit_and_the_distributions_name():
+    res = _result()
+    (ax,) = sp.plot_cdf(res, "p_min").get_axes()
+    assert ax.get_xlabel() == "p_min [Pa]"  # no joint in the label
+    for c, line in zip(res.controllers, ax.get_lines()):
+        np.testing.assert_array_equal(line.get_xdata()[1:], np.sort(res.metrics[c]["p_min"][res.finite[c]]))
+    assert sp.plot_cdf(res, "p_min")._suptitle.get_text() == "CDF of p_min over 12 realizations (test)"
+    fig = sp.plot_sensitivity(res, "p_min")
+    assert fig._suptitle.get_text() == "p_min [Pa] against each perturbed value"
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == ["C1", "failed", "C2"]  # no joint either
+
+
+def test_cdf_with_every_realization_failed_names_each_controllers_failure_rate():
+    res = _result()
+    res = dataclasses.replace(res, finite={c: np.zeros(res.n, bool) for c in res.controllers})
+    res.summary["C1"]["failure_rate"], res.summary["C2"]["failure_rate"] = 1.0, 0.5
+    for ax in sp.plot_cdf(res).get_axes():
+        assert not ax.get_lines() and ax.get_legend() is None
+        assert [t.get_text() for t in ax.texts] == ["no healthy realization\n(C1: fail 100.0%, C2: fail 50.0%)"]
+
+
+def test_sensitivity_marks_a_controller_that_failed_everywhere_at_zero(monkeypatch):
+    calls = _record_scatter(monkeypatch)
+    res = _result()
+    res.finite["C2"][:] = False
+    for v in res.metrics["C2"].values():
+        v[...] = np.nan
+    sp.plot_sensitivity(res, "rms_e1_late")
+    failed = [(x, y) for _, x, y, kw in calls if kw["marker"] == "v"]
+    assert len(failed) == 2 * 3  # per panel: C1's failed ones, then all of C2's
+    for x, y in failed[1::2]:
+        assert x.size == res.n and np.all(y == 0.0)
+
+
+def _disjoint(res):
+    """C1 kept the even realizations, C2 the odd ones: none is common."""
+    finite = {"C1": np.arange(res.n) % 2 == 0, "C2": np.arange(res.n) % 2 == 1}
+    return dataclasses.replace(res, finite=finite, summary=ss.summaries(res.controllers, res.params, res.metrics,
+                                                                        finite))
+
+
+def test_paired_plot_without_a_common_realization_draws_no_diagonal_and_says_so():
+    res = _result()
+    for c in res.controllers:  # within a factor 2: linear axes
+        res.metrics[c]["rms_e1_late"][...] = np.linspace(1e-3, 2e-3, 2 * res.n).reshape(-1, 2)
+    fig = sp.plot_paired(_disjoint(res))
+    for ax in fig.get_axes():
+        assert not ax.get_lines() and ax.collections[0].get_offsets().shape[0] == 0
+        assert [t.get_text() for t in ax.get_legend().get_texts()] == ["C2 (below C1 on -)"]
+    assert fig._suptitle.get_text().startswith("rms_e1_late per realization against C1's (0 realizations no controller")
+    assert sp.plot_paired(_result())._suptitle.get_text().startswith(
+        "rms_e1_late per realization against C1's (10 realizations")
+
+
+def test_paired_plot_without_a_common_realization_on_log_axes():
+    """Healthy values over decades (log axes) and no common point: the empty panels stay linear
+    (a log axis of no point made tight_layout raise, and write_plots of such a sweep with it)."""
+    fig = sp.plot_paired(_disjoint(_result()))
+    for ax in fig.get_axes():
+        assert not ax.collections[0].get_offsets().size and (ax.get_xscale(), ax.get_yscale()) == ("linear", "linear")
+    assert {(ax.get_xscale(), ax.get_yscale()) for ax in sp.plot_paired(_result()).get_axes()} == {("log", "log")}
+
+
+def test_worst_trajectory_without_a_worst_row_shows_the_first_and_only_traced_controllers():
+    res = _result()
+    rng = np.random.default_rng(4)
+    tr = {"C2_index": np.asarray([6, 8]), "C2_role": np.asarray(["median", "best"]),
+          "C2_t": np.tile(np.linspace(0, 1, 6), (2, 1)), "C2_fail_time": np.array([np.nan, np.nan])}
+    for f in ("e1", "usat", "Pa", "Pb"):
+        tr[f"C2_{f}"] = rng.normal(size=(2, 6, 2))
+    axes = sp.plot_worst(dataclasses.replace(res, traces=tr)).get_axes()  # C1 kept no trace
+    assert len(axes) == 3
+    assert axes[0].get_title() == "C2: median realization 6"
+    np.testing.assert_array_equal(axes[0].get_lines()[1].get_ydata(), tr["C2_e1"][0][:, 1])
