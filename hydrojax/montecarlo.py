@@ -239,8 +239,8 @@ def _check_pins(pin, dist, n):
     out = {}
     for i, vals in (pin or {}).items():
         # int() would truncate 2.5 to realization 2 and read True as 1: a pin names one realization
-        whole = isinstance(i, (int, float, np.integer, np.floating)) and not isinstance(i, (bool, np.bool_))
-        if not (whole and math.isfinite(i) and float(i).is_integer()):
+        # (a numpy index, such as a sweep's worst_index, as its Python value)
+        if not _whole(i.item() if isinstance(i, np.generic) else i):
             raise ConfigError(f"pin: realization {i!r} is not a whole number; expected one of 0..{n - 1}")
         i = int(i)
         if not 0 <= i < n:

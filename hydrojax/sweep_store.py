@@ -154,8 +154,7 @@ def prepare_blocks_dir(bdir: Path, manifest: dict, overwrite: bool, is_main: boo
     if isinstance(old, dict):
         diff = [k for k in sorted(set(old) | set(manifest)) if old.get(k) != manifest.get(k)]
         stored = old.get("block")
-        whole = isinstance(stored, int) and not isinstance(stored, bool)  # True is an int to Python
-        if (diff == ["block"] and whole and stored >= 1 and isinstance(manifest.get("n"), int)
+        if (diff == ["block"] and _is_int(stored) and stored >= 1 and isinstance(manifest.get("n"), int)
                 and manifest["n"] >= 1):
             raise SweepError(f"{bdir} holds blocks of this sweep of {stored} realizations each, but this run asks "
                              f"for blocks of {manifest['block']} (--block, at most --n, rounded up to whole blocks "
@@ -190,12 +189,17 @@ def _read_json(path: Path):
         return None
 
 
+def _is_int(v) -> bool:
+    """An int read from a stored JSON file (true is an int to Python, and no block size)."""
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
 def _requested(bdir: Path, stored_manifest: dict) -> list[int]:
     """The --block values recorded for the sweep of ``stored_manifest`` (none for another one)."""
     rec = _read_json(bdir / REQUEST)
     if not isinstance(rec, dict) or rec.get("manifest_sha256") != digest(stored_manifest):
         return []
-    return [b for b in rec.get("requested_blocks", []) if isinstance(b, int) and not isinstance(b, bool)]
+    return [b for b in rec.get("requested_blocks", []) if _is_int(b)]
 
 
 def record_request(bdir: Path, block: int) -> None:
@@ -217,7 +221,7 @@ def resume_block(bdir: Path, n, block, ndev: int) -> tuple:
     count).  Returns (block, note); the note (empty: nothing adopted) says what was adopted.
     Anything else is left to ``prepare_blocks_dir``, which refuses it naming what resumes it."""
     def ok(v) -> bool:
-        return isinstance(v, int) and not isinstance(v, bool) and v >= 1
+        return _is_int(v) and v >= 1
 
     m = _read_json(Path(bdir) / "manifest.json")
     if not isinstance(m, dict) or not (ok(n) and ok(block) and ok(ndev)) or m.get("n") != n or not ok(m.get("block")):
