@@ -51,8 +51,10 @@ class _RecordingBar:
 
     def __init__(self, total, initial=0, **kw):
         self.total, self.n, self.closed, self.desc = total, initial, False, kw.get("desc")
+        self.updates = []
 
     def update(self, k):
+        self.updates.append(k)
         self.n += k
 
     def set_postfix_str(self, *a, **k):

@@ -10,7 +10,7 @@ import pytest
 import tomllib
 
 import hydrojax as hj
-from hydrojax import io, progress, simulation
+from hydrojax import io, simulation
 from hydrojax.scenario import draw_noise
 
 BASE = hj.default_config()
@@ -579,39 +579,15 @@ def test_simulate_and_compare_hand_their_progress_switch_to_the_batch(monkeypatc
 
 
 def test_the_progress_bar_ends_at_every_step_of_a_run_with_a_partial_last_block(fake_bars):
-    """25 steps recorded every 10: the chunks advance the bar by 10 and 10, the 5 steps of
-    the partial block (run by finish) complete it: the bar ends at its total, then closes."""
+    """25 steps recorded every 10: the chunks advance the bar by 10 and 10 (steps, not record
+    blocks, and at most chunk_steps a chunk), the 5 steps of the partial block (run by
+    finish) complete it: the bar ends at its total, then closes."""
     cfg = dataclasses.replace(SHORT, n_steps=25, record=False)
     res = hj.run_batch(hj.stack_params([SHORT_CFG.params("C1")]), cfg, _keys(0), progress="mine", chunk_steps=10)
     assert bool(res.health.alive[0]) and res.records is None
     bars = fake_bars
     assert len(bars) == 1 and bars[0].desc == "mine" and bars[0].total == 25 and bars[0].n == 25 and bars[0].closed
-
-
-def test_the_progress_bar_advances_by_the_steps_of_each_chunk(monkeypatch):
-    """The bar counts steps, not record blocks, and a chunk holds at most chunk_steps steps:
-    25 steps recorded every 10 with chunk_steps = 10 advance it by 10, 10 (one block per
-    call), then the partial block's 5 (the run of the test above: its compile is shared)."""
-    updates = []
-
-    class Bar:
-        def __init__(self, total, **kw):
-            self.total, self.n = total, 0
-
-        def update(self, k):
-            updates.append(k)
-            self.n += k
-
-        def set_postfix_str(self, *a, **k):
-            pass
-
-        def close(self):
-            pass
-
-    monkeypatch.setattr(progress, "progress_bar", Bar)
-    cfg = dataclasses.replace(SHORT, n_steps=25, record=False)
-    hj.run_batch(hj.stack_params([SHORT_CFG.params("C1")]), cfg, _keys(0), progress=True, chunk_steps=10)
-    assert updates == [10, 10, 5]
+    assert bars[0].updates == [10, 10, 5]
 
 
 def test_a_result_written_and_loaded_keeps_its_controller_seed_and_metrics_apart(tmp_path):

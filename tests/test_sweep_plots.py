@@ -328,11 +328,8 @@ def test_paired_plot_without_a_common_realization_draws_no_diagonal_and_says_so(
     assert fig._suptitle.get_text().startswith("rms_e1_late per realization against C1's (0 realizations no controller")
     assert sp.plot_paired(_result())._suptitle.get_text().startswith(
         "rms_e1_late per realization against C1's (10 realizations")
-
-
-def test_paired_plot_without_a_common_realization_on_log_axes():
-    """Healthy values over decades (log axes) and no common point: the empty panels stay linear
-    (a log axis of no point made tight_layout raise, and write_plots of such a sweep with it)."""
+    # healthy values over decades (log axes) and no common point: the empty panels stay linear
+    # (a log axis of no point made tight_layout raise, and write_plots of such a sweep with it)
     fig = sp.plot_paired(_disjoint(_result()))
     for ax in fig.get_axes():
         assert not ax.collections[0].get_offsets().size and (ax.get_xscale(), ax.get_yscale()) == ("linear", "linear")
