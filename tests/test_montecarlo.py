@@ -29,6 +29,11 @@ N, DURATION, PINNED, OVER = 10, 0.02, 3, 7
 OVER_CENTRE = "link over centre (actuator moment arm H(q) <= 0)"  # the core's FAIL_REASONS[5]
 CTRL = ("C1", "C2")
 
+
+class _Stop(Exception):
+    """Raised by a test's stand-in to end a run where it has seen what it checks."""
+
+
 SCRIPT = textwrap.dedent(r'''
     import json, sys
     from pathlib import Path
@@ -906,15 +911,12 @@ def test_a_sweep_stopped_while_writing_over_another_leaves_no_mixture_and_no_fin
     (out / "cdf_rms_e1_late.png").write_bytes(b"the seed-0 sweep's plot")
     first = (out / "realizations.npz").read_bytes()
 
-    class Stop(Exception):
-        pass
-
     def stop(res, out_dir):
         assert not (out_dir / "sweep.json").exists() and not (out_dir / "cdf_rms_e1_late.png").exists()
-        raise Stop
+        raise _Stop
 
     monkeypatch.setattr(sweep_plots, "write_plots", stop)
-    with pytest.raises(Stop):
+    with pytest.raises(_Stop):
         mc.sweep(out=out, seed=1, plots=True, overwrite=True, **common)
     assert not (out / "sweep.json").exists() and not (out / "cdf_rms_e1_late.png").exists()
     assert (out / "realizations.npz").read_bytes() != first  # the seed-1 sweep's, alone
@@ -1179,16 +1181,13 @@ def test_a_resumed_sweeps_bar_starts_at_its_stored_realizations_and_every_step_i
                   controllers="C1,C2", n=3, block=2, progress=True, traces=False, plots=False,
                   devices=jax.devices()[:1], out=tmp_path, pin=pin)
 
-    class Stop(Exception):
-        pass
-
     seen = []
 
     def stop(j):
         seen.append(bars[-1].n)
-        raise Stop
+        raise _Stop
 
-    with pytest.raises(Stop):
+    with pytest.raises(_Stop):
         mc.sweep(after_block=stop, **common)
     assert seen == [pytest.approx(2)] and bars[0].total == 3  # not 3: C2's half of block 0 is not C1's
     res = mc.sweep(after_block=lambda j: seen.append((j, bars[-1].n)), **common)
@@ -1372,16 +1371,13 @@ def test_resimulate_records_every_step_of_a_short_run_by_default(tmp_path, monke
     res, _ = synthetic_result(tmp_path)
     seen = []
 
-    class Stop(Exception):
-        pass
-
     def engine(scfg, mesh, n_calls):
         seen.append((scfg.record, scfg.record_every))
-        raise Stop
+        raise _Stop
 
     monkeypatch.setattr(mc, "_engine", engine)
     for every in (None, 7, 1000):
-        with pytest.raises(Stop):
+        with pytest.raises(_Stop):
             mc.resimulate(res, "C2", [0, 2], record_every=every)
     assert res.config.n_steps == 200 and seen == [(True, 1), (True, 7), (True, 200)]
 

@@ -182,7 +182,8 @@ def test_an_interrupted_tune_exits_130(monkeypatch, tmp_path, capsys):
 
 
 def test_a_reader_of_stdout_that_left_exits_tune_with_141(monkeypatch, tmp_path, capsys):
-    """As in hydrojax.cli: `python -m tuning.cli ... | head -1` ends with 141 and says nothing."""
+    """As in hydrojax.cli: `python -m tuning.cli ... | head -1` ends with 141 and says nothing,
+    whether the reader left while tune wrote or by the final flush of stdout."""
     def reader_left(*a, **k):
         raise BrokenPipeError(32, "Broken pipe")
 
@@ -190,6 +191,20 @@ def test_a_reader_of_stdout_that_left_exits_tune_with_141(monkeypatch, tmp_path,
     with pytest.raises(SystemExit) as info:
         tcli.main(["-q", "--out", str(tmp_path / "o")])
     assert info.value.code == 141 and capsys.readouterr().err == ""
+
+    # or a reader gone by the final flush of stdout, after tune has finished
+    class Gone:
+        def write(self, s):
+            return len(s)
+
+        def flush(self):
+            raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(tr, "tune", lambda *a, **k: {"heldout": {}})
+    monkeypatch.setattr("sys.stdout", Gone())
+    with pytest.raises(SystemExit) as info:
+        tcli.main(["-q", "--out", str(tmp_path / "p")])
+    assert info.value.code == 141
 
 
 def test_devices_reaches_the_host_setup_before_jax_starts(fake_tune, monkeypatch, tmp_path):
@@ -228,26 +243,13 @@ def test_c3_is_a_controller_and_the_help_gives_each_options_default(fake_tune, t
     assert d["iterations"] != d["batch"]  # else the check above could not tell them apart
 
 
-def test_tune_runs_in_float64_and_a_reader_that_left_at_the_last_flush_exits_141(fake_tune, monkeypatch, tmp_path):
-    """tune's numbers are float64 (x64 on before anything is drawn); a `| head` reader gone by
-    the final flush of stdout is exit 141, as in hydrojax.cli."""
+def test_tune_runs_in_float64(fake_tune, monkeypatch, tmp_path):
+    """tune's numbers are float64: x64 on before anything is drawn."""
     updates = []
     real_update = jax.config.update
     monkeypatch.setattr(jax.config, "update", lambda k, v: (updates.append((k, v)), real_update(k, v))[1])
     assert tcli.main(["-q", "--out", str(tmp_path / "o")]) == 0
     assert ("jax_enable_x64", True) in updates
-
-    class Gone:
-        def write(self, s):
-            return len(s)
-
-        def flush(self):
-            raise BrokenPipeError(32, "Broken pipe")
-
-    monkeypatch.setattr("sys.stdout", Gone())
-    with pytest.raises(SystemExit) as info:
-        tcli.main(["-q", "--out", str(tmp_path / "p")])
-    assert info.value.code == 141
 
 
 def test_zero_options_override_the_tuning_file(fake_tune, tmp_path):
