@@ -12,22 +12,34 @@ from pathlib import Path
 import numpy as np
 
 from .plots import new_figure, save_figure
-from .sweep_summary import METRICS, UNITS, SweepResult, columns, fmt, healthy_under_all
+from .sweep_summary import JOINT_METRICS, METRICS, UNITS, SweepResult, columns, fmt, healthy_under_all
 
 __all__ = ["plot_cdf", "plot_sensitivity", "plot_worst", "plot_paired", "write_plots"]
 
 DPI = 110
 
 
+def _metric(res: SweepResult, metric: str, allowed=METRICS) -> None:
+    """Refuse a metric the plot cannot draw, naming the ones it can (not a bare KeyError)."""
+    if metric not in allowed:
+        raise ValueError(f"metric {metric!r}: not one of {', '.join(allowed)}")
+
+
+def _healthy(res: SweepResult, metric: str) -> np.ndarray:
+    """Every healthy value of the metric, all controllers and joints, flat."""
+    return np.concatenate([np.ravel(np.asarray(res.metrics[c][metric])[np.asarray(res.finite[c], bool)])
+                           for c in res.controllers])
+
+
 def _log_scale(res: SweepResult, metric: str) -> bool:
     """A log axis only when the healthy values, all controllers and joints, are positive and span a decade."""
-    allv = np.concatenate([np.ravel(np.asarray(res.metrics[c][metric])[np.asarray(res.finite[c], bool)])
-                           for c in res.controllers])
+    allv = _healthy(res, metric)
     return bool(allv.size and np.all(allv > 0) and allv.max() > 10 * allv.min())
 
 
 def plot_cdf(res: SweepResult, metric: str = "rms_e1_late"):
     """Empirical CDF of a metric per controller (healthy realizations), one panel per joint."""
+    _metric(res, metric)
     y0 = np.asarray(res.metrics[res.controllers[0]][metric])
     nj = y0.shape[1] if y0.ndim > 1 else 1
     fig, axes = new_figure(1, nj, figsize=(4.2 * nj, 3.4))
@@ -58,7 +70,9 @@ def plot_cdf(res: SweepResult, metric: str = "rms_e1_late"):
 
 
 def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
-    """The metric against every perturbed value (one panel each), per controller (colour) and joint (marker)."""
+    """The metric against every perturbed value (one panel each), per controller (colour) and joint
+    (marker); the failed realizations as black triangles at the largest healthy value."""
+    _metric(res, metric)
     cols = []
     for k, v in res.params.items():
         cols += columns(k, np.asarray(v))
@@ -71,6 +85,10 @@ def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
     fig, axes = new_figure(nrow, ncol, figsize=(3.3 * ncol, 2.6 * nrow))
     markers = ("o", "x", "^", "s")
     log = _log_scale(res, metric)
+    # failed realizations are marked at the top of the healthy values (every controller's):
+    # a failed one's own value may be inf, or 0, which a log axis cannot show
+    healthy = _healthy(res, metric)
+    top = float(healthy.max()) if healthy.size else 0.0
     for a, (pname, px) in enumerate(cols):
         ax = axes[a // ncol, a % ncol]
         for ci, c in enumerate(res.controllers):
@@ -81,7 +99,7 @@ def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
                 ax.scatter(px[ok], yj[ok], s=6, alpha=0.5, marker=markers[j % 4], color=f"C{ci}",
                            label=f"{c}" + (f" j{j + 1}" if len(ys) > 1 else ""))
             if np.any(~ok):
-                ax.scatter(px[~ok], np.full(np.sum(~ok), np.nanmax(y) if np.any(np.isfinite(y)) else 0.0),
+                ax.scatter(px[~ok], np.full(np.sum(~ok), top),
                            s=14, marker="v", color="k", label="failed" if ci == 0 else None)
         rho = res.summary[res.controllers[0]]["sensitivity"][metric].get(pname)
         ax.set_title(f"{pname}  rho({res.controllers[0]}) = {fmt(rho, 2)}", fontsize=8)
@@ -101,7 +119,9 @@ def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
 def plot_paired(res: SweepResult, metric: str = "rms_e1_late"):
     """Each controller after the first against the first, one point per realization that no
     controller failed (summary.json's ``paired`` set), one panel per joint, with the
-    diagonal: above it the first controller is the better on that realization."""
+    diagonal: above it the first controller is the better on that realization. Per-joint
+    metrics only (``JOINT_METRICS``: the ones summary.json pairs)."""
+    _metric(res, metric, JOINT_METRICS)
     ref, others = res.controllers[0], res.controllers[1:]
     common = healthy_under_all(res.finite, res.controllers)
     x0 = np.asarray(res.metrics[ref][metric])

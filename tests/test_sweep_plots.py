@@ -2,6 +2,7 @@
 import dataclasses
 
 import numpy as np
+import pytest
 
 from hydrojax import sweep_plots as sp
 from hydrojax import sweep_summary as ss
@@ -172,7 +173,7 @@ def test_log_axis_needs_every_controllers_healthy_values_positive_and_spanning_a
 
 def test_sensitivity_scatters_each_controller_and_joint_against_its_own_column(monkeypatch):
     """Panel beta, Bv_1, Bv_2: per controller (colour C0, C1) joint 1 ("o") and joint 2 ("x")
-    at the healthy realizations, then its failed ones ("v") at the metric's largest value."""
+    at the healthy realizations, then its failed ones ("v") at the largest healthy value of any controller."""
     calls = _record_scatter(monkeypatch)
     res = _result()
     fig = sp.plot_sensitivity(res, "rms_e1_late")
@@ -192,7 +193,9 @@ def test_sensitivity_scatters_each_controller_and_joint_against_its_own_column(m
                 assert (kw["marker"], kw["color"], kw["label"]) == (("o", "x")[j], f"C{ci}", f"{c} j{j + 1}")
             _, x_, y_, kw = mine[3 * ci + 2]
             np.testing.assert_array_equal(x_, px[~ok])
-            np.testing.assert_array_equal(y_, [np.nanmax(y)])
+            top = max(np.max(res.metrics[o]["rms_e1_late"][res.finite[o]]) for o in res.controllers)
+            assert top == np.max(res.metrics["C2"]["rms_e1_late"][res.finite["C2"]])  # C1's are below it
+            np.testing.assert_array_equal(y_, [top])
             assert kw["marker"] == "v" and kw["label"] == ("failed" if ci == 0 else None)
 
 
@@ -297,17 +300,37 @@ def test_cdf_with_every_realization_failed_names_each_controllers_failure_rate()
         assert [t.get_text() for t in ax.texts] == ["no healthy realization\n(C1: fail 100.0%, C2: fail 50.0%)"]
 
 
-def test_sensitivity_marks_a_controller_that_failed_everywhere_at_zero(monkeypatch):
+def test_sensitivity_marks_failures_where_a_log_axis_shows_them(monkeypatch):
+    """A controller that failed everywhere (metrics nan), and failed realizations whose own
+    values are inf or 0: every triangle at the top of the healthy values, on the log axis."""
     calls = _record_scatter(monkeypatch)
     res = _result()
     res.finite["C2"][:] = False
     for v in res.metrics["C2"].values():
         v[...] = np.nan
-    sp.plot_sensitivity(res, "rms_e1_late")
+    res.metrics["C1"]["rms_e1_late"][3] = [np.inf, 0.0]  # C1's failed realization
+    top = np.max(res.metrics["C1"]["rms_e1_late"][res.finite["C1"]])
+    fig = sp.plot_sensitivity(res, "rms_e1_late")
+    assert all(ax.get_yscale() == "log" for ax in fig.get_axes() if ax.axison)
     failed = [(x, y) for _, x, y, kw in calls if kw["marker"] == "v"]
-    assert len(failed) == 2 * 3  # per panel: C1's failed ones, then all of C2's
-    for x, y in failed[1::2]:
-        assert x.size == res.n and np.all(y == 0.0)
+    assert len(failed) == 2 * 3  # per panel: C1's failed one, then all of C2's
+    for k, (x, y) in enumerate(failed):
+        assert x.size == (1, res.n)[k % 2] and np.all(y == top) and 0 < top < np.inf
+    res.finite["C1"][:] = False  # no healthy value anywhere: a linear axis, the triangles at 0
+    calls.clear()
+    fig = sp.plot_sensitivity(res, "rms_e1_late")
+    assert all(ax.get_yscale() == "linear" for ax in fig.get_axes() if ax.axison)
+    assert all(np.all(y == 0.0) for _, _, y, kw in calls if kw["marker"] == "v")
+
+
+def test_a_metric_a_plot_cannot_draw_is_refused_by_name():
+    res = _result()
+    for plot in (sp.plot_cdf, sp.plot_sensitivity, sp.plot_paired):
+        with pytest.raises(ValueError, match=r"metric 'rms_e2': not one of rms_e1, rms_e1_late, "):
+            plot(res, "rms_e2")
+    with pytest.raises(ValueError, match=r"metric 'p_min': not one of rms_e1, .*, max_abs_tau$"):
+        sp.plot_paired(res, "p_min")  # summary.json pairs the per-joint metrics only
+    assert len(sp.plot_paired(res, "max_abs_tau").get_axes()) == 2
 
 
 def _disjoint(res):
