@@ -154,8 +154,7 @@ def prepare_blocks_dir(bdir: Path, manifest: dict, overwrite: bool, is_main: boo
     if isinstance(old, dict):
         diff = [k for k in sorted(set(old) | set(manifest)) if old.get(k) != manifest.get(k)]
         stored = old.get("block")
-        if (diff == ["block"] and _is_int(stored) and stored >= 1 and isinstance(manifest.get("n"), int)
-                and manifest["n"] >= 1):
+        if diff == ["block"] and _is_count(stored) and _is_count(manifest.get("n")):
             raise SweepError(f"{bdir} holds blocks of this sweep of {stored} realizations each, but this run asks "
                              f"for blocks of {manifest['block']} (--block, at most --n, rounded up to whole blocks "
                              f"per device): {_resume_hint(stored, manifest['n'])}; or use another --out, or pass "
@@ -194,6 +193,11 @@ def _is_int(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
+def _is_count(v) -> bool:
+    """A whole number of realizations, blocks or devices: an int (no bool), at least 1."""
+    return _is_int(v) and v >= 1
+
+
 def _requested(bdir: Path, stored_manifest: dict) -> list[int]:
     """The --block values recorded for the sweep of ``stored_manifest`` (none for another one)."""
     rec = _read_json(bdir / REQUEST)
@@ -220,11 +224,9 @@ def resume_block(bdir: Path, n, block, ndev: int) -> tuple:
     size -- the stored block size (results are bitwise the same for any block size and device
     count).  Returns (block, note); the note (empty: nothing adopted) says what was adopted.
     Anything else is left to ``prepare_blocks_dir``, which refuses it naming what resumes it."""
-    def ok(v) -> bool:
-        return _is_int(v) and v >= 1
-
     m = _read_json(Path(bdir) / "manifest.json")
-    if not isinstance(m, dict) or not (ok(n) and ok(block) and ok(ndev)) or m.get("n") != n or not ok(m.get("block")):
+    if (not isinstance(m, dict) or not (_is_count(n) and _is_count(block) and _is_count(ndev)) or m.get("n") != n
+            or not _is_count(m.get("block"))):
         return block, ""
     stored = m["block"]
     now = effective_block(block, n, ndev)
