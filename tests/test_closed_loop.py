@@ -18,7 +18,8 @@ import pytest
 
 import hydrojax as hj
 from hydrojax import closed_loop as cl
-from hydrojax.plant import get_arm
+from hydrojax import valve
+from hydrojax.plant import chamber_volumes, get_arm
 from hydrojax.scenario import counter_normals, draw_noise
 
 BASE = hj.default_config()
@@ -311,6 +312,19 @@ def test_controller_starts_from_the_noisy_encoder_reading():
     n0 = draw_noise(P1.scenario, key, jnp.int32(0), 2, jnp.float64)
     assert np.all(np.asarray(n0.q) != 0)
     np.testing.assert_array_equal(np.asarray(x0.ctrl.obs.zhat1), np.asarray(P1.scenario.q0 + n0.q))
+
+
+def test_init_state_hands_both_hidden_layers_on():
+    """init_state's V2 and V3 (each optional) become the networks' initial hidden-layer
+    weights, each its own (the defaults are the quasi-random draw)."""
+    key = jax.random.PRNGKey(0)
+    x_def = cl.init_state(P1, SHORT, key)
+    V2 = 0.5 * np.asarray(x_def.ctrl.nets.V2)[::-1]
+    V3 = -0.25 * np.asarray(x_def.ctrl.nets.V3)[::-1]
+    for kw in (dict(V2=V2), dict(V3=V3), dict(V2=V2, V3=V3)):
+        nets = cl.init_state(P1, SHORT, key, **kw).ctrl.nets
+        np.testing.assert_array_equal(np.asarray(nets.V2), kw.get("V2", np.asarray(x_def.ctrl.nets.V2)))
+        np.testing.assert_array_equal(np.asarray(nets.V3), kw.get("V3", np.asarray(x_def.ctrl.nets.V3)))
 
 
 def test_the_input_applied_at_t0_uses_the_step_zero_draw():
@@ -742,7 +756,7 @@ def test_k_late_is_the_first_step_at_or_after_half_the_duration(N):
 
 
 @pytest.mark.parametrize("dt, N, want", [(1e-2, 300, 200), (1e-4, 30000, 20000), (3e-4, 10000, 6667),
-                                         (1e-3, 1500, 1500)])
+                                         (1e-3, 1500, 1500), (7e-4, 5000, 2858)])  # 2857 dt = 1.9999 s
 def test_k_after_2s_is_the_first_step_at_or_after_2s(dt, N, want):
     assert cl.SimConfig(n_steps=N, dt=dt).k_after_2s == want
 
@@ -779,11 +793,17 @@ def test_failure_reason_priority_and_codes():
     # over centre AND a pressure outside [Pr, Ps]: the root cause (5) wins
     both = _plant_with(x0, q=jnp.asarray([2.6, 0.2]), Pa=x0.plant.Pa.at[0].set(2 * p.Ps))
     assert int(cl._check(P1, SHORT, both)) == 5
+    # H(q) exactly 0 (q1 + theta0 = 0, where the sine is exactly 0) is over centre too: "H(q) <= 0"
+    q_flat = jnp.asarray([-float(p.theta0), 0.2])
+    assert float(get_arm("two_link").geometry(p, q_flat)[1][0]) == 0.0
+    assert int(cl._check(P1, SHORT, _plant_with(x0, q=q_flat))) == 5
     fast = _plant_with(x0, qdot=jnp.asarray([2 * cl.QDOT_MAX, 0.0]))
     assert int(cl._check(P1, SHORT, fast)) == 4 and cl.FAIL_REASONS[4] == "runaway joint rate"
     # |qdot| >= QDOT_MAX: a link running away backwards as well as forwards, on either joint
+    # (exactly QDOT_MAX included: the healthy rates are |qdot| < QDOT_MAX)
     for j in (0, 1):
-        for v, want in ((-1.01 * cl.QDOT_MAX, 4), (1.01 * cl.QDOT_MAX, 4), (-0.99 * cl.QDOT_MAX, 0)):
+        for v, want in ((-1.01 * cl.QDOT_MAX, 4), (1.01 * cl.QDOT_MAX, 4), (-0.99 * cl.QDOT_MAX, 0),
+                        (cl.QDOT_MAX, 4), (-cl.QDOT_MAX, 4), (0.99 * cl.QDOT_MAX, 0)):
             assert int(cl._check(P1, SHORT, _plant_with(x0, qdot=jnp.zeros(2).at[j].set(v)))) == want, (j, v)
     # the vane motor turned past its stroke (yL = q2, Vb = Vb0 - Ab q2 <= 0; H = 1 > 0),
     # pressures still inside [Pr, Ps]: out of stroke (3); just inside the stroke: healthy
@@ -791,6 +811,12 @@ def test_failure_reason_priority_and_codes():
     for q2, want in ((1.01 * q2_end, 3), (0.99 * q2_end, 0)):
         assert int(cl._check(P1, SHORT, _plant_with(x0, q=x0.plant.q.at[1].set(q2)))) == want, q2
     assert "stroke" in cl.FAIL_REASONS[3]
+    # exactly at either end of the vane's stroke (a chamber volume of 0, "<= 0"): out of stroke too
+    for field, vol0, q2 in (("Vb0", 0.5 * p.Ab[1], 0.5), ("Va0", 0.5 * p.Aa[1], -0.5)):
+        pz = dataclasses.replace(P1, plant=dataclasses.replace(p, **{field: getattr(p, field).at[1].set(vol0)}))
+        qz = x0.plant.q.at[1].set(q2)
+        assert 0.0 in [float(v[1]) for v in chamber_volumes(pz.plant, get_arm("two_link").geometry(pz.plant, qz)[0])]
+        assert int(cl._check(pz, SHORT, _plant_with(x0, q=qz))) == 3, field
     # several broken at once: over centre (5), then pressure (2), stroke (3), runaway rate (4),
     # the counts a sweep reports depend on it (pressure before stroke matters only with
     # pressure_limits off: the relief valves' clip runs before the check)
@@ -799,10 +825,12 @@ def test_failure_reason_priority_and_codes():
     assert int(cl._check(P1, SHORT, _plant_with(x0, q=q_stroke, Pa=burst, qdot=fast.plant.qdot))) == 2
     assert int(cl._check(P1, SHORT, _plant_with(x0, q=q_stroke, qdot=fast.plant.qdot))) == 3
     # each chamber's pressure against each bound, with the check's tolerance of 1e-6 Ps
-    # (the clip to [Pr, Ps] leaves rounding only): 1e-5 Ps beyond a bound fails, 1e-7 does not
+    # (the clip to [Pr, Ps] leaves rounding only): 1e-5 Ps beyond a bound fails, 1e-7 does not,
+    # and exactly 1e-6 Ps beyond it is still inside (the tolerance band is closed)
     Ps, Pr = float(p.Ps), float(p.Pr)
     for field in ("Pa", "Pb"):
-        for value, want in ((Ps * (1 + 1e-5), 2), (Ps * (1 + 1e-7), 0), (Pr - 1e-5 * Ps, 2), (Pr - 1e-7 * Ps, 0)):
+        for value, want in ((Ps * (1 + 1e-5), 2), (Ps * (1 + 1e-7), 0), (Pr - 1e-5 * Ps, 2), (Pr - 1e-7 * Ps, 0),
+                            (Ps + 1e-6 * Ps, 0), (Pr - 1e-6 * Ps, 0)):
             off = _plant_with(x0, **{field: getattr(x0.plant, field).at[0].set(value)})
             assert int(cl._check(P1, SHORT, off)) == want, (field, value)
     # not finite wins over everything
@@ -977,7 +1005,8 @@ def test_accumulators_count_saturation_and_input_size_in_both_directions():
     np.testing.assert_allclose(np.asarray(m.sum_e2), [0.02, 0.08], rtol=1e-15)
 
 
-@pytest.mark.parametrize("dt", [0.0, True, float("inf")], ids=["zero", "bool", "inf"])
+@pytest.mark.parametrize("dt", [0.0, True, float("inf"), "1e-4", 1e-4j, None],
+                         ids=["zero", "bool", "inf", "str", "complex", "none"])
 def test_sim_config_refuses_a_dt_that_is_not_a_positive_finite_number(dt):
     with pytest.raises(ValueError, match=r"SimConfig\.dt = .*: must be a finite number > 0"):
         cl.SimConfig(dt=dt)
@@ -993,7 +1022,11 @@ def test_the_lower_pressure_limit_and_check_are_the_return_pressure():
     y = cl._post_step(pp, SHORT, _plant_with(x0, Pa=jnp.array([1e5, 2e6]), Pb=jnp.array([3e6, -1e4])))
     np.testing.assert_array_equal(np.asarray(y.plant.Pa), [pr, 2e6])
     np.testing.assert_array_equal(np.asarray(y.plant.Pb), [3e6, pr])
+    # and the relief valve still opens at Ps (not at a range shifted by Pr), on both chambers
     ps = float(P1.plant.Ps)
+    y = cl._post_step(pp, SHORT, _plant_with(x0, Pa=jnp.array([ps + 1e5, 1e5]), Pb=jnp.array([ps + 2e5, ps + 4e5])))
+    np.testing.assert_array_equal(np.asarray(y.plant.Pa), [ps, pr])
+    np.testing.assert_array_equal(np.asarray(y.plant.Pb), [ps, ps])
     for field, j in (("Pa", 0), ("Pb", 1)):
         for value, want in ((pr - 1e-5 * ps, 2), (pr, 0), (0.5 * pr, 2)):
             arr = getattr(x0.plant, field).at[j].set(value)
@@ -1029,10 +1062,62 @@ def test_extra_fn_sees_step_k_its_time_and_the_state_x_k():
         e1 = x.plant.q - aux["cmd"].q
         return a[0] + e1 * e1, a[1] + t, a[2] + k
 
+    init = (jnp.zeros(2), jnp.zeros(()), jnp.int32(0))
     with jax.disable_jit():
-        res = cl.run(P1, cfg, jax.random.PRNGKey(0), extra_init=(jnp.zeros(2), jnp.zeros(()), jnp.int32(0)),
-                     extra_fn=acc)
+        res = cl.run(P1, cfg, jax.random.PRNGKey(0), extra_init=init, extra_fn=acc)
+        # records every 4 steps: one whole block and the 2 steps after it, which it sees too
+        res4 = cl.run(P1, dataclasses.replace(cfg, record_every=4), jax.random.PRNGKey(0), extra_init=init,
+                      extra_fn=acc)
     e1 = np.asarray(res.records["e1"])
     assert e1.shape == (7, 2)
     np.testing.assert_allclose(np.asarray(res.extra[0]), (e1[:6] ** 2).sum(0), rtol=1e-13)
     assert float(res.extra[1]) == pytest.approx(15 * cfg.dt, rel=1e-13) and int(res.extra[2]) == 15
+    assert int(res4.extra[2]) == 15 and float(res4.extra[1]) == pytest.approx(15 * cfg.dt, rel=1e-13)
+    np.testing.assert_allclose(np.asarray(res4.extra[0]), np.asarray(res.extra[0]), rtol=1e-13)
+
+
+def test_nominal_lumped_terms_take_the_nominal_geometry_flows_and_volumes_at_the_true_state():
+    """lumped = "nominal": lumped3's volumes come from the nominal mounting triangle (L11, L12,
+    theta0) at the true q, its flows from the nominal valve; lumped2 from the nominal J and
+    H at q_d.  (The simulation test's perturbed plant keeps the paper's geometry.)"""
+    sim = dataclasses.replace(SHORT, lumped="nominal")
+    nom = dataclasses.replace(P1.nominal, L11=jnp.asarray(0.23), L12=jnp.asarray(0.18), theta0=jnp.asarray(0.5),
+                              kq=1.1 * P1.nominal.kq, JL=1.3 * P1.nominal.JL)
+    pn = dataclasses.replace(P1, nominal=nom)
+    key, t0 = jax.random.PRNGKey(0), jnp.asarray(0.0)
+    x0 = cl.init_state(pn, sim, key)
+    d1, aux = cl.vector_field(pn, sim, x0, t0, draw_noise(pn.scenario, key, jnp.int32(0), 2, jnp.float64))
+    obs = cl.observables(pn, sim, x0, d1, aux, t0)
+    arm, pl = get_arm("two_link"), x0.plant
+    Va, Vb = chamber_volumes(nom, arm.geometry(nom, pl.q)[0])
+    Qa, Qb = valve.flows(nom, aux["usat"], pl.Pa, pl.Pb)
+    flow = nom.beta * (nom.Aa * Qa / Va + nom.Ab * Qb / Vb)
+    l3 = np.asarray((nom.Aa * d1.plant.Pa - nom.Ab * d1.plant.Pb) - flow)
+    np.testing.assert_allclose(np.asarray(obs["lumped3"]), l3, rtol=0, atol=1e-12 * np.abs(np.asarray(flow)).max())
+    qd = aux["cmd"].q
+    zeta3 = nom.Aa * pl.Pa - nom.Ab * pl.Pb
+    l2 = d1.plant.qdot - jnp.linalg.solve(arm.inertia(nom, qd), arm.geometry(nom, qd)[1] * zeta3)
+    np.testing.assert_allclose(np.asarray(obs["lumped2"]), np.asarray(l2), rtol=1e-12)
+    # teeth: the true plant's geometry in the volumes moves lumped3 well beyond that
+    Vp = chamber_volumes(nom, arm.geometry(P1.plant, pl.q)[0])
+    other = np.asarray(nom.beta * (nom.Aa * Qa / Vp[0] + nom.Ab * Qb / Vp[1]))
+    assert np.abs(other - np.asarray(flow))[0] > 1e-3 * np.abs(np.asarray(flow))[0]
+
+
+def test_checkpoint_stores_one_carry_per_block_and_only_when_asked():
+    """cfg.checkpoint wraps each block of record_every steps in jax.checkpoint: what reverse
+    mode keeps for the backward pass (the residuals of the vjp) is one carry per block and
+    the parameters, not every step's intermediates, which it keeps without checkpointing."""
+    sim = dataclasses.replace(SHORT, record=False)
+    key = jax.random.PRNGKey(0)
+    c = cl.init_carry(P1, sim, key)
+
+    def size(tree):
+        return sum(np.size(leaf) for leaf in jax.tree_util.tree_leaves(tree))
+
+    kept = {}
+    for checkpoint in (True, False):
+        s = dataclasses.replace(sim, checkpoint=checkpoint)
+        kept[checkpoint] = size(jax.vjp(lambda p: cl.advance(p, s, key, c, 2)[0], P1)[1])
+    assert kept[True] <= 2 * size(c) + size(P1)
+    assert kept[False] > 2 * sim.record_every * size(c)  # more than a carry a step

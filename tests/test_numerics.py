@@ -72,6 +72,11 @@ def test_clip_value_and_gradient():
     assert float(jax.grad(f)(jnp.asarray(3.0))) == 1.0
     assert float(jax.grad(f)(jnp.asarray(30.0))) == 0.0
     assert float(jax.grad(f)(jnp.asarray(-30.0))) == 0.0
+    # exactly on a bound (a chamber the relief valve has just set to Ps): the value is the bound
+    # and the derivative is split, 1/2, as the docstring says (not 1 from the inside, not 0)
+    for b in (-10.0, 10.0):
+        assert float(f(jnp.asarray(b))) == b
+        assert float(jax.grad(f)(jnp.asarray(b))) == 0.5, b
 
 
 def test_safe_div_zero_denominator_has_no_nan_gradient():
@@ -91,7 +96,7 @@ def test_safe_div_tests_the_magnitude_of_the_denominator():
     assert float(f(jnp.asarray(3.0), jnp.asarray(-2.0))) == -1.5
     g = jax.grad(f, argnums=(0, 1))(jnp.asarray(3.0), jnp.asarray(-2.0))
     assert (float(g[0]), float(g[1])) == (-0.5, -0.75)
-    for d in (-1e-13, 1e-13):
+    for d in (-1e-13, 1e-13, -1e-12, 1e-12):  # the band is closed: |den| = eps gives 0 too
         assert float(f(jnp.asarray(3.0), jnp.asarray(d))) == 0.0
         assert all(float(x) == 0.0 for x in jax.grad(f, argnums=(0, 1))(jnp.asarray(3.0), jnp.asarray(d)))
 

@@ -189,10 +189,11 @@ def _numpy_two_link_derivative(c, x, u, t):
 
 
 # The paper's values share numbers (L10 = L11 = L12, both joints' Ctl and fd_freq, Pr = 0,
-# zero phases), which would hide a swapped length, joint or term: a variant where they differ.
+# zero phases, Qd at 1 rad/s, where sin(w t + phase) = sin(w (t + phase))), which would hide a
+# swapped length, joint or term: a variant where they differ.
 CFG2_DISTINCT = CFG2.with_values({
     "plant": {"Pr": 3e5, "Ps": 6.5e6, "kw": 20.0, "L11": 0.23, "L12": 0.18, "Ctl": [2.8e-12, 3.7e-12]},
-    "scenario": {"fd_freq": [1.0, 1.3], "fd_phase": [0.4, 1.1], "Qd_phase": 0.7}})
+    "scenario": {"fd_freq": [1.0, 1.3], "fd_phase": [0.4, 1.1], "Qd_phase": 0.7, "Qd_freq": 1.7}})
 
 
 @pytest.mark.parametrize("cfg", [CFG2, CFG2_DISTINCT], ids=["paper", "distinct"])
@@ -232,9 +233,33 @@ def test_initial_state_balances_gravity():
         leak = p.plant.Ctl * (x0.Pa - x0.Pb)
         np.testing.assert_allclose(np.asarray(dx.Pa), np.asarray(-p.plant.beta / Va * leak), rtol=1e-13)
         np.testing.assert_allclose(np.asarray(dx.Pb), np.asarray(p.plant.beta / Vb * leak), rtol=1e-13)
+    # Pb(0) is 0.4 of the plant's own supply pressure (the paper's 5 MPa hides a constant)
+    for cfg, arm in ((CFG2, pl.TwoLinkArm()), (CFG1, pl.OneLinkArm())):
+        p = cfg.with_values({"plant": {"Ps": 6.5e6}}).params("C1")
+        x0 = pl.init_plant(arm, p.plant, p.scenario)
+        np.testing.assert_array_equal(np.asarray(x0.Pb), 0.4 * 6.5e6)
+        H = arm.geometry(p.plant, x0.q)[1]
+        np.testing.assert_allclose(np.asarray(H * (p.plant.Aa * x0.Pa - p.plant.Ab * x0.Pb)),
+                                   np.asarray(arm.gravity(p.plant, x0.q)), rtol=1e-14)
     # the paper's link-1 chamber A: Pa(0) = (G1/H1 + Ab Pb)/Aa, about 1.51 MPa
     x0 = pl.init_plant(pl.TwoLinkArm(), P2, CFG2.params("C1").scenario)
     assert float(x0.Pa[0]) == pytest.approx(1.5148e6, rel=1e-4)
+
+
+@pytest.mark.parametrize("cfg,arm", [(CFG2, pl.TwoLinkArm()), (CFG1, pl.OneLinkArm())], ids=IDS)
+def test_plant_derivative_of_a_float32_arm_is_float32(cfg, arm):
+    """Every term of the vector field keeps the arm's dtype (a float64 constant, say a Coriolis
+    matrix of zeros, would promote a float32 run, refused under strict promotion), and its
+    values are float64's to float32 rounding."""
+    out = {}
+    for dt in ("float32", "float64"):
+        p = cfg.params("C1", dtype=dt)
+        x = dataclasses.replace(pl.init_plant(arm, p.plant, p.scenario), qdot=jnp.full(arm.n, 0.3, dt))
+        out[dt] = pl.plant_derivative(arm, p.plant, p.scenario, x, jnp.full(arm.n, 2.0, dt), jnp.asarray(0.01, dt))
+    leaves32 = jax.tree_util.tree_leaves(out["float32"])
+    assert all(leaf.dtype == jnp.float32 for leaf in leaves32)
+    for a, b in zip(leaves32, jax.tree_util.tree_leaves(out["float64"])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-4 * np.abs(np.asarray(b)).max())
 
 
 def test_opening_the_valve_moves_pressures_the_right_way():
@@ -256,7 +281,8 @@ def test_one_link_unmodelled_torque_is_two_link_with_link2_at_rest():
 
 
 def test_get_arm_rejects_unknown():
-    with pytest.raises(ValueError, match="three_link"):
+    needle = r"^sim\.arm = 'three_link' is not a known arm; allowed: \['one_link', 'two_link'\]$"
+    with pytest.raises(ValueError, match=needle):
         pl.get_arm("three_link")
 
 

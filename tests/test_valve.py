@@ -134,6 +134,11 @@ def test_valve_gain_floor():
         ref = _hand_ru(1.0, half, half, va, vb, j)
         assert float(ru[j]) == pytest.approx(1e-3 * ref, rel=1e-13)
         assert float(ru[j]) > 0
+    # the floor's fraction is the argument's (1e-3 only by default)
+    ru = valve.valve_gain(P, jnp.asarray(1.0), jnp.asarray(pa), jnp.asarray(pb), jnp.asarray(va), jnp.asarray(vb),
+                          floor=0.02)
+    for j in range(2):
+        assert float(ru[j]) == pytest.approx(0.02 * _hand_ru(1.0, half, half, va, vb, j), rel=1e-13)
     # beyond the limits the unfloored gain would be negative: still floored
     ru = valve.valve_gain(P, jnp.asarray(1.0), jnp.asarray(pa + 1e5), jnp.asarray(pb - 1e5),
                           jnp.asarray(va), jnp.asarray(vb))
