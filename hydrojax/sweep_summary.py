@@ -29,7 +29,7 @@ from . import io
 from .capacity import beyond_capacity
 from .host import fma_allowed, shape_independent
 
-__all__ = ["METRICS", "JOINT_METRICS", "STATS", "UNITS", "SweepResult", "summarize", "summaries", "paired",
+__all__ = ["METRICS", "JOINT_METRICS", "STATS", "UNITS", "RANGES", "SweepResult", "summarize", "summaries", "paired",
            "healthy_under_all", "sensitivity", "quantile_interval", "wilson_interval", "paired_ratio_interval",
            "paired_stats", "fmt", "fmt_interval", "paired_cells", "realization_arrays", "summary_md", "write_files"]
 
@@ -37,6 +37,11 @@ METRICS = ("rms_e1", "rms_e1_late", "max_abs_e1_after_2s", "sat_fraction", "max_
 JOINT_METRICS = METRICS[:5]
 STATS = ("mean", "std", "p5", "p50", "p95", "p99", "worst")
 CONFIDENCE = 0.95  # of every interval in summary.json
+# The values a metric can take, where it has a bound (mean_ci is clipped to them):
+# RMS and largest magnitudes are >= 0, a share of steps in [0, 1]; the pressures are not
+# bounded here (a healthy realization stays in the config's [Pr, Ps], which this module does not see).
+RANGES = {"rms_e1": (0.0, math.inf), "rms_e1_late": (0.0, math.inf), "max_abs_e1_after_2s": (0.0, math.inf),
+          "sat_fraction": (0.0, 1.0), "max_abs_tau": (0.0, math.inf)}
 _Z = 1.959963984540054  # the standard normal's (1 + CONFIDENCE) / 2 quantile
 _LOWER_IS_WORSE = ("p_min",)  # every other metric is worse when larger
 BOOTSTRAP_RESAMPLES = 2000
@@ -218,13 +223,16 @@ def paired(metrics: Mapping[str, Mapping[str, np.ndarray]], finite: Mapping[str,
     return out
 
 
-def _intervals(x: np.ndarray) -> dict:
-    """mean_ci, p50_ci, p95_ci of the healthy sample x (k, ...) as summary.json holds them."""
+def _intervals(x: np.ndarray, bounds=(-math.inf, math.inf)) -> dict:
+    """mean_ci, p50_ci, p95_ci of the healthy sample x (k, ...) as summary.json holds them;
+    the mean's clipped to ``bounds``, the values the metric can take (``RANGES``)."""
     k = x.shape[0]
     nan = np.full(x.shape[1:], np.nan)
     half = _Z * np.std(x, axis=0, ddof=1) / math.sqrt(k) if k >= 2 else nan
     mean = np.mean(x, axis=0) if k else nan
-    out = {"mean_ci": (mean - half, mean + half)}
+    # the true mean lies in the metric's range, so the interval cut to it covers it as often,
+    # and never reads "an RMS between -3e-5 and 4e-4 rad" (np.clip keeps a NaN a NaN)
+    out = {"mean_ci": tuple(np.clip(v, *bounds) for v in (mean - half, mean + half))}
     for q in (50, 95):
         out[f"p{q}_ci"] = quantile_interval(x, q / 100)
     return {key: {"lo": _none_if_nan(lo), "hi": _none_if_nan(hi)} for key, (lo, hi) in out.items()}
@@ -238,7 +246,7 @@ def summarize(metrics: Mapping[str, np.ndarray], finite: np.ndarray, fail_reason
     (numpy's linear percentiles), worst (max; min for p_min) and worst_index
     (realization), per joint for per-joint metrics, and the uncertainty of these
     estimates as 95 % intervals: mean_ci (mean -+ 1.96 x the standard error
-    std_ddof1 / sqrt(k)), p50_ci and p95_ci (distribution-free, from order
+    std_ddof1 / sqrt(k), clipped to the metric's range, ``RANGES``), p50_ci and p95_ci (distribution-free, from order
     statistics: ``quantile_interval``), each {"lo": ..., "hi": ...} (None where k
     is too small); then failure_rate with failure_rate_ci (Wilson), n,
     n_failed and the failures by reason; with ``capacity_ratio`` (n, joints)
@@ -269,7 +277,7 @@ def summarize(metrics: Mapping[str, np.ndarray], finite: np.ndarray, fail_reason
                 st[s] = np.full(shape, np.nan)
             st["worst_index"] = np.full(shape, -1)
         out[name] = {k: (_none_if_nan(v) if k != "worst_index" else np.asarray(v).tolist()) for k, v in st.items()}
-        out[name].update(_intervals(x))
+        out[name].update(_intervals(x, RANGES.get(name, (-math.inf, math.inf))))
     n_failed = n - int(ok.size)
     out["failure_rate"] = n_failed / n if n else 0.0
     out["failure_rate_ci"] = dict(zip(("lo", "hi"), _none_if_nan(wilson_interval(n_failed, n))))

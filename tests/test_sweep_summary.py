@@ -628,6 +628,35 @@ def test_sweep_json_records_the_traces_decimation_only_with_traces_and_the_versi
     assert info["trace_every"] == 5 and info["command"].endswith("--trace-every 5 --out NEW_DIR")
 
 
+def test_the_means_interval_stops_at_the_values_a_metric_can_take():
+    """A heavy tail (one realization 100x the others) puts mean - 1.96 SE below 0: an RMS's,
+    a largest magnitude's and a saturated share's interval stops at 0, a share's at 1 above;
+    the other end and the pressures' (unbounded here) are mean -+ 1.96 SE."""
+    k = 20
+    x = np.full(k, 1e-4)
+    x[0] = 1e-2
+    share = np.full(k, 0.99)
+    share[0] = 0.05  # a light tail down: mean + 1.96 SE above 1
+    m = {name: np.stack([x, 2 * x], 1) for name in ss.JOINT_METRICS}
+    m["sat_fraction"] = np.stack([x, share], 1)
+    m["p_min"] = m["p_max"] = x - 5e-4
+    s = ss.summarize(m, np.ones(k, bool))
+    half = 1.959963984540054 * np.std(x, ddof=1) / np.sqrt(k)
+    assert np.mean(x) - half < 0
+    for name in ("rms_e1", "rms_e1_late", "max_abs_e1_after_2s", "max_abs_tau"):
+        assert s[name]["mean_ci"]["lo"] == [0.0, 0.0], name
+        np.testing.assert_allclose(s[name]["mean_ci"]["hi"], [np.mean(x) + half, 2 * (np.mean(x) + half)],
+                                   rtol=1e-14)
+    half_share = 1.959963984540054 * np.std(share, ddof=1) / np.sqrt(k)
+    assert np.mean(share) + half_share > 1
+    ci = s["sat_fraction"]["mean_ci"]
+    assert ci["lo"][0] == 0.0 and ci["hi"][1] == 1.0
+    assert ci["lo"][1] == pytest.approx(np.mean(share) - half_share, rel=1e-14)
+    for name in ("p_min", "p_max"):
+        assert s[name]["mean_ci"]["lo"] == pytest.approx(np.mean(x) - 5e-4 - half, rel=1e-14)
+    assert set(ss.RANGES) == set(ss.JOINT_METRICS)
+
+
 def test_one_healthy_realization_has_statistics_and_no_intervals_quietly():
     """k = 1: the mean, percentiles and worst are its values; the mean's interval (no standard
     error from one value) and the percentiles' are open, with no RuntimeWarning."""
