@@ -35,6 +35,7 @@ def test_a_write_that_fails_before_the_rename_keeps_the_old_file_and_no_temp(tmp
         io.atomic_write_text(path, "new contents")
     assert path.read_text() == "old"  # never a partial or direct write
     assert seen["dst"] == os.fspath(path) and os.path.dirname(seen["src"]) == os.fspath(tmp_path)
+    assert os.path.basename(seen["src"]).startswith(".summary.json.")  # hidden: no result-like name
     assert seen["data"] == b"new contents"
     assert _leftovers(tmp_path) == []  # the temp file is removed
     monkeypatch.undo()
@@ -234,6 +235,8 @@ def test_a_run_folder_inside_a_compare_folder_is_refused(tmp_path):
         with pytest.raises(hj.ConfigError, match="which holds the results of `hydrojax compare`"):
             io.check_out_dir(tmp_path / "cmp" / "new", command=command)
     assert io.check_out_dir(tmp_path / "cmp", command="compare") == tmp_path / "cmp"
+    # without a command only the folder itself is checked (no owner, no enclosing comparison)
+    assert io.check_out_dir(tmp_path / "cmp" / "C1") == tmp_path / "cmp" / "C1"
 
 
 def test_json_results_are_strict_json_with_null_for_non_finite_numbers(tmp_path):
@@ -250,6 +253,8 @@ def test_json_results_are_strict_json_with_null_for_non_finite_numbers(tmp_path)
     p = io.save_json(tmp_path / "t.json",
                      {"ci": (np.float32(0.25), float("nan")), 3: np.int64(7), "ok": np.bool_(True)})
     assert json.loads(p.read_text()) == {"ci": [0.25, None], "3": 7, "ok": True}
+    # a numpy integer key (json.dumps takes int keys, not np.int64 ones)
+    assert json.loads(io.save_json(tmp_path / "k.json", {np.int64(4): 1.0}).read_text()) == {"4": 1.0}
 
 
 def test_results_configs_name_the_versions_that_made_them(tmp_path):
@@ -270,6 +275,15 @@ def test_results_configs_name_the_versions_that_made_them(tmp_path):
     assert text.endswith(cfg.to_toml())  # a comment only: the values and digests are to_toml's
     p = io.atomic_write_text(tmp_path / "config.toml", text)
     assert hj.load_config(p).to_toml() == cfg.to_toml()
+
+
+def test_a_package_that_is_not_installed_is_left_out_of_the_versions_line(monkeypatch):
+    v = dict(io.versions(), optax=None, matplotlib=None)
+    monkeypatch.setattr(io, "versions", lambda: v)
+    line = io.versions_comment()
+    assert "optax" not in line and "matplotlib" not in line and "None" not in line
+    assert line == (f"# made by hydrojax {v['hydrojax']} with jax {v['jax']}, jaxlib {v['jaxlib']}, "
+                    f"numpy {v['numpy']}, Python {v['python']} ({v['machine']})\n")
 
 
 def test_load_result_refuses_a_folder_that_is_no_run_naming_what_it_holds(tmp_path):
@@ -383,6 +397,11 @@ def test_a_sweep_rerun_clears_every_file_an_earlier_sweep_wrote(tmp_path):
     (tmp_path / "notes.txt").write_text("the user's")
     io.clear_outputs(tmp_path, "sweep")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+    # a folder whose name matches a result's pattern is the user's: left, not unlinked (an error)
+    (tmp_path / "sensitivity_mine.png").mkdir()
+    (tmp_path / "summary.md").mkdir()
+    assert io.clear_outputs(tmp_path, "sweep") == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt", "sensitivity_mine.png", "summary.md"]
 
 
 def test_a_fresh_tune_run_clears_the_earlier_report(tmp_path):
@@ -445,6 +464,10 @@ def test_an_object_array_is_refused_by_name_and_nothing_is_written(tmp_path):
     with pytest.raises(TypeError, match="^reasons: object arrays are not stored$"):
         io.save_npz(tmp_path / "r.npz", x=np.arange(2), reasons=np.array(["ok", None], dtype=object))
     assert list(tmp_path.iterdir()) == []
+    # nor read back: an npz holding one (written by other means) is refused, not unpickled
+    np.savez(tmp_path / "o.npz", reasons=np.array(["ok", None], dtype=object))
+    with pytest.raises(ValueError, match="allow_pickle"):
+        io.load_npz(tmp_path / "o.npz")
 
 
 def test_npz_entries_are_deflated_ordinary_files_that_numpy_reads_back(tmp_path):

@@ -229,6 +229,10 @@ def test_a_changed_config_is_named_key_by_key():
         with pytest.raises(SweepError, match=r"different sweep \(config \(--config/--duration/--dtype\) differs\)"):
             st.prepare_blocks_dir(bdir, _manifest(cfg=new), overwrite=False, is_main=True,
                                   config_toml=new.with_sim(seed=0).to_toml())
+        # edited outside hydrojax to hold a key outside any table: the tables are still compared
+        (bdir / st.CONFIG_NAME).write_text("note = 1\n" + cfg.with_sim(seed=0).to_toml())
+        assert st._config_changes(bdir, new.with_sim(seed=0).to_toml()) == (
+            "[sim] dtype: stored 'float64', now 'float32'; [sim] duration: stored 0.05, now 0.1")
 
 
 # ---------------------------------------------------------------- sweep_store: digest
@@ -377,3 +381,16 @@ def test_a_stored_block_size_no_sweep_can_have_is_named_not_resumed(tmp_path, st
     (bdir / "manifest.json").write_text(json.dumps(dict(m, block=stored)))
     with pytest.raises(SweepError, match=rf"different sweep \(block size: stored {stored!r}, now 4\)"):
         st.prepare_blocks_dir(bdir, m, overwrite=False, is_main=True)
+
+
+def test_a_finished_sweeps_files_are_checked_only_by_the_digests_its_manifest_holds(tmp_path):
+    """check_files_made_it: a digest the manifest lacks is not a mismatch; one it holds is checked."""
+    cfg = hj.default_config()
+    dist = dd.load_distribution("robustness", cfg)
+    st.check_files_made_it(tmp_path, cfg, dist, {"manifest": {"hydrojax": hj.__version__}})
+    st.check_files_made_it(tmp_path, cfg, dist, {"manifest": {"hydrojax": hj.__version__,
+                                                             "config_sha256": st.config_digest(cfg)}})
+    with pytest.raises(SweepError, match="distribution.toml is not the file that made this sweep"):
+        st.check_files_made_it(tmp_path, cfg, dist, {"manifest": {"hydrojax": hj.__version__,
+                                                                 "config_sha256": st.config_digest(cfg),
+                                                                 "distribution_sha256": "0" * 64}})

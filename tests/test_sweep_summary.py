@@ -52,6 +52,11 @@ def test_summarize_handles_all_failed_and_reasons():
     assert s["rms_e1_late"]["mean_ci"] == {"lo": [None, None], "hi": [None, None]}
     assert s["p_min"]["p95_ci"] == {"lo": None, "hi": None} and s["failure_rate_ci"]["hi"] == 1.0
     json.dumps(s, allow_nan=False)
+    # no realization at all: nothing failed (rate 0), and the rate's interval is open
+    empty = ss.summarize({m: np.zeros((0, 2) if m in ss.JOINT_METRICS else (0,)) for m in ss.METRICS},
+                         np.zeros(0, bool))
+    assert empty["failure_rate"] == 0.0 and empty["failure_rate_ci"] == {"lo": None, "hi": None}
+    assert empty["n"] == 0 and empty["n_failed"] == 0
 
 
 def test_quantile_intervals_are_the_order_statistics_a_binomial_count_gives():
@@ -89,6 +94,9 @@ def test_wilson_interval_of_the_failure_rate():
     assert lo == 0.0 and hi == pytest.approx(z2 / (100 + z2), rel=1e-12)
     lo, hi = ss.wilson_interval(100, 100)
     assert hi == 1.0 and lo == pytest.approx(100 / (100 + z2), rel=1e-12)
+    # exactly 1 where mid + half rounds to 0.9999999999999999 (n = 10, 13, 4096), and no interval of nothing
+    assert [ss.wilson_interval(n, n)[1] for n in (10, 13, 4096)] == [1.0, 1.0, 1.0]
+    assert all(np.isnan(ss.wilson_interval(0, 0)))
 
 
 def test_summarize_equals_numpy_over_the_healthy_realizations():
@@ -444,6 +452,9 @@ def test_printed_statistics_never_read_as_a_landmark_they_are_not():
     assert ss.fmt(0.03, 3, (0.0, 100.0)) == "0.03" and ss.fmt(4.9996e6, 7) == "4999600"
     assert ss.fmt(0.126, 3, ss.SHARE_PIVOTS) == "0.126" and ss.fmt(0.49996, 3, ss.SHARE_PIVOTS) == "0.49996"
     assert ss.fmt(None) == "-" and ss.fmt([1.23456, 2.0]) == "1.235, 2"
+    assert ss.fmt([0.99996, 2.0], 3, ss.RATIO_PIVOTS) == "0.99996, 2"  # a per-joint ratio keeps its pivots
+    # outward for a negative interval too: lo toward -inf, hi toward +inf (not toward / away from 0)
+    assert ss.fmt_interval({"lo": [-1.23456], "hi": [-1.23454]}, 3) == "[-1.24, -1.23]"
 
 
 def test_failure_times_tell_the_start_up_from_the_tracking(tmp_path):
@@ -622,6 +633,10 @@ def test_sweep_json_records_the_traces_decimation_only_with_traces_and_the_versi
     info = json.loads((tmp_path / "sweep.json").read_text())
     assert info["trace_every"] is None and info["versions"] == io.versions()
     assert info["distribution"] == "tiny"
+    # pins listed by realization index, whatever order they were given in
+    pinned = dataclasses.replace(res, pins={3: {"beta": np.asarray(2e9)}, 1: {"beta": np.asarray(1e14)}})
+    ss.write_files(pinned, man, 4)
+    assert list(json.loads((tmp_path / "sweep.json").read_text())["pins"]) == ["1", "3"]
     traced = dataclasses.replace(res, traces={"C1_e1": np.zeros((1, 2, 2))})
     ss.write_files(traced, man, 4, trace_every=5)
     info = json.loads((tmp_path / "sweep.json").read_text())
