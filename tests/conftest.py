@@ -50,8 +50,8 @@ class _RecordingBar:
     """A stand-in for ``hydrojax.progress.progress_bar`` that records what a run tells its bar."""
 
     def __init__(self, total, initial=0, **kw):
-        self.total, self.n, self.closed, self.desc = total, initial, False, kw.get("desc")
-        self.updates = []
+        self.total, self.initial, self.n, self.closed, self.desc = total, initial, initial, False, kw.get("desc")
+        self.updates, self.posts = [], []
 
     def update(self, k):
         self.updates.append(k)
@@ -59,6 +59,9 @@ class _RecordingBar:
 
     def set_postfix_str(self, *a, **k):
         pass
+
+    def set_postfix(self, post, refresh=True):
+        self.posts.append(dict(post))
 
     def close(self):
         self.closed = True

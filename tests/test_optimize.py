@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 from types import SimpleNamespace as NS
 
 import jax
@@ -19,6 +20,7 @@ import numpy as np
 import pytest
 
 import hydrojax as hj
+from hydrojax import io
 from tuning import objective as ob
 from tuning import optimize as opt
 from tuning.config import load_tuning
@@ -92,6 +94,11 @@ def test_realization_clip_caps_an_exploding_gradient_at_a_multiple_of_the_median
     np.testing.assert_array_equal(np.asarray(out["a"])[[0, 1, 4]], np.asarray(g["a"])[[0, 1, 4]])
     assert np.isnan(np.asarray(out["a"])[3, 0])  # a dropped row is left for the mask to drop
     assert np.asarray(out["a"])[2, 1] == 0.0
+    # factor 1: the median realization sits exactly at the cap, is left as it is and is not counted
+    out, n = opt.cap_realization_grads({"a": jnp.asarray([[1.0, 0.0], [0.0, 2.0], [3.0, 0.0]])},
+                                       jnp.ones(3, bool), 1.0)
+    assert int(n) == 1
+    np.testing.assert_array_equal(np.asarray(out["a"]), [[1.0, 0.0], [0.0, 2.0], [2.0, 0.0]])
     with pytest.raises(ValueError, match="realization_clip"):
         opt.OptimizerConfig(realization_clip=-1.0)
     with pytest.raises(hj.ConfigError, match=r"\[optimizer\] realization_clip"):
@@ -430,6 +437,12 @@ def test_excluded_realizations_give_no_gradient_and_a_skipped_update_changes_not
     th4, s4, info = update(th1, s1, _batch([np.nan, np.inf], [[1.0, 2.0], [3.0, 4.0]], [False, False]), keys, None)
     assert not bool(info["applied"]) and np.isnan(float(info["loss"]))
     same(th4, th1)
+    # finite per-realization gradients whose aggregate's norm overflows (1e200^2): skipped too, state kept
+    th5, s5, info = update(th1, s1, _batch([1.0, 1.0], [[1e200, 1e200], [1e200, 1e200]], [False, False]), keys,
+                           None)
+    assert not bool(info["applied"]) and int(info["n_dropped"]) == 0 and float(info["grad_norm"]) == np.inf
+    same(th5, th1)
+    same(s5, s1)
 
 
 SCORES = [1.0, 0.5, 0.7, 0.4, 0.6, 0.6, 0.3, 0.2, 0.1]  # validation score after iteration i
@@ -532,7 +545,7 @@ def test_the_optimizer_clips_the_global_norm_then_adam_then_the_schedule():
                                        err_msg=f"{n} step {k}")
 
 
-def _recorded_train(monkeypatch, iterations, val_every, skip_at=(), **kw):
+def _recorded_train(monkeypatch, iterations, val_every, skip_at=(), log=None, **kw):
     """train() on a scripted update (theta k1 counts the applied updates; n_failed 1, n_lost 2)
     and validation scores SCORES[k1]."""
     calls = []
@@ -546,7 +559,7 @@ def _recorded_train(monkeypatch, iterations, val_every, skip_at=(), **kw):
 
     setup = _scripted(monkeypatch, iterations=iterations, **kw)  # its validation scores; our update
     monkeypatch.setattr(opt, "_cached_update", lambda prob, oc, total, o: update)
-    return opt.train(dataclasses.replace(setup, val_every=val_every), THETA0)
+    return opt.train(dataclasses.replace(setup, val_every=val_every), THETA0, log=log)
 
 
 def test_history_rows_skipped_updates_and_the_last_iterations_validation(monkeypatch):
@@ -695,20 +708,30 @@ def test_the_optimizer_takes_its_clip_norm_betas_and_constant_schedule_from_the_
     _adam_steps(oc, 5, grads, [0.02, 0.11, 0.2, 0.2, 0.2])
 
 
+def test_the_constant_schedule_without_warmup_starts_at_the_peak():
+    """[optimizer] warmup = 0 means no warm-up (OptimizerConfig: "iterations of linear warm-up"): as the
+    cosine schedule does, the constant one's first step is the peak, not 10 % of it (it was, until
+    2026-12-25)."""
+    grads = [{"a": np.array([0.3, -0.1])}, {"a": np.array([-0.2, 0.4])}, {"a": np.array([0.1, 0.1])}]
+    _adam_steps(opt.OptimizerConfig(learning_rate=0.2, warmup=0, schedule="constant"), 3, grads, [0.2, 0.2, 0.2])
+
+
 def test_a_warmup_longer_than_the_run_reaches_the_peak_at_the_last_step():
     """warmup >= iterations is cut to iterations - 1, so the cosine schedule's peak is the
     last step's rate (not a warm-up the run never finishes); constant gradients make each
     Adam step the rate itself."""
     oc = opt.OptimizerConfig(learning_rate=0.1, warmup=10, schedule="cosine", final_fraction=0.1)
-    o = opt.make_optimizer(oc, 3)
-    theta = {"a": jnp.zeros(())}
-    state = o.init(theta)
-    rates = []
-    for _ in range(3):
-        with jax.numpy_dtype_promotion("standard"):
-            upd, state = o.update({"a": jnp.asarray(0.5)}, state, theta)
-        rates.append(-float(upd["a"]))
-    np.testing.assert_allclose(rates, [0.01, 0.055, 0.1], rtol=1e-6)
+    # one iteration: no warm-up at all, its one step is the peak
+    for total, want in ((3, [0.01, 0.055, 0.1]), (1, [0.1])):
+        o = opt.make_optimizer(oc, total)
+        theta = {"a": jnp.zeros(())}
+        state = o.init(theta)
+        rates = []
+        for _ in range(total):
+            with jax.numpy_dtype_promotion("standard"):
+                upd, state = o.update({"a": jnp.asarray(0.5)}, state, theta)
+            rates.append(-float(upd["a"]))
+        np.testing.assert_allclose(rates, want, rtol=1e-6, err_msg=str(total))
 
 
 def _flag_update(realization_clip=0.0, oc=None):
@@ -832,3 +855,134 @@ def test_a_plain_validations_means_leave_out_the_failed_and_lost_realizations():
     np.testing.assert_allclose(s["rms_e1_late"], [2.0, 4.0], rtol=1e-15)
     np.testing.assert_allclose(s["sat_fraction"], [0.02, 0.04], rtol=1e-14)
     assert (s["objective"], s["failure_rate"], s["lost_rate"]) == (5.5, 0.25, 0.25)
+    # nor is neither failing nor losing the arm: a non-finite loss leaves its metrics out too, plain or weighted
+    none = np.zeros(4, bool)
+    for w in (None, np.full(4, 0.25)):
+        with np.errstate(invalid="ignore"):  # the objective's weight 0 x inf, masked out
+            s = opt._summaries(np.asarray([0.5, np.inf, 1.5, np.nan]), dict(aux, failed=none, lost=none), spec, w)
+        np.testing.assert_allclose(s["rms_e1_late"], [2.0, 4.0], rtol=1e-15)
+        assert (s["objective"], s["failure_rate"], s["lost_rate"]) == (1.0, 0.0, 0.0)
+
+
+def test_iteration_i_trains_on_batch_i_and_a_resume_goes_on_from_the_stored_iteration(monkeypatch, tmp_path):
+    """train() draws batch i for its iteration i + 1 (the batch depends on (seed, i) only), and a
+    run resumed from the checkpoint of iteration 2 draws batches 2 and 3, not 0 again."""
+    drawn = []
+
+    def recorded(setup):
+        def draw_batch(i):
+            drawn.append(i)
+            return setup.draw_batch(i)
+        return dataclasses.replace(setup, draw_batch=draw_batch)
+
+    with pytest.raises(KeyboardInterrupt):
+        opt.train(recorded(_scripted(monkeypatch, patience=0, iterations=4, crash_at=2)), THETA0,
+                  checkpoint_dir=tmp_path)
+    assert drawn == [0, 1, 2]
+    drawn.clear()
+    r = opt.train(recorded(_scripted(monkeypatch, patience=0, iterations=4)), THETA0, checkpoint_dir=tmp_path,
+                  resume=True)
+    assert drawn == [2, 3] and r.iterations_done == 4 and [h["iteration"] for h in r.history] == [0, 1, 2, 3, 4]
+    np.testing.assert_array_equal(r.theta["k1"], [4.0, 4.0])
+
+
+def test_the_progress_bar_counts_from_the_resumed_iteration_and_shows_each_validation(monkeypatch, tmp_path,
+                                                                                      fake_bars):
+    """progress=True: a bar of ``iterations`` steps, one step per iteration, each showing the
+    batch loss, the validation score on a validated iteration ("-" otherwise) and the best so
+    far; a resumed run's bar starts at the checkpoint's iteration."""
+    setup = dataclasses.replace(_scripted(monkeypatch, patience=0, iterations=4), val_every=2)
+    opt.train(setup, THETA0, progress=True)
+    (bar,) = fake_bars
+    assert (bar.total, bar.initial, bar.updates, bar.closed) == (4, 0, [1, 1, 1, 1], True)
+    assert [(p["loss"], p["|g|"], p["val"], p["best"]) for p in bar.posts] == [
+        ("0", "1", "-", "1"), ("0", "1", "0.7", "0.7"), ("0", "1", "-", "0.7"), ("0", "1", "0.6", "0.6")]
+    with pytest.raises(KeyboardInterrupt):
+        opt.train(dataclasses.replace(setup, draw_batch=_scripted(monkeypatch, crash_at=3).draw_batch), THETA0,
+                  checkpoint_dir=tmp_path)
+    opt.train(setup, THETA0, checkpoint_dir=tmp_path, resume=True, progress=True)
+    bar = fake_bars[-1]
+    assert (bar.total, bar.initial, bar.updates, bar.n, bar.closed) == (4, 3, [1], 4, True)
+    assert [(p["val"], p["best"]) for p in bar.posts] == [("0.6", "0.6")]
+
+
+def test_checkpoints_are_written_every_checkpoint_every_iterations_and_at_the_end(monkeypatch, tmp_path):
+    """checkpoint_every = 3 over 7 iterations: checkpoints of iterations 3, 6 and 7 (the last),
+    each holding the state of its own iteration and the setup's fingerprint and description (what
+    a refused --resume names); no checkpoint directory, none written."""
+    saved = []
+    real = opt._save_checkpoint
+    monkeypatch.setattr(opt, "_save_checkpoint", lambda path, st: (saved.append(
+        (st["iteration"], len(st["history"]), float(np.asarray(st["theta"]["k1"])[0]))), real(path, st)))
+    setup = dataclasses.replace(_scripted(monkeypatch, patience=0, iterations=7), checkpoint_every=3,
+                                setup_description={"[tuning] seed": "7"})
+    opt.train(setup, THETA0, checkpoint_dir=tmp_path)
+    assert saved == [(3, 4, 3.0), (6, 7, 6.0), (7, 8, 7.0)]
+    assert opt.checkpoint_setup(tmp_path / opt.CHECKPOINT_NAME) == {"fingerprint": "scripted",
+                                                                     "setup": {"[tuning] seed": "7"}}
+    saved.clear()
+    opt.train(setup, THETA0)
+    assert saved == []
+
+
+def test_the_log_names_a_skipped_iteration_with_its_dropped_count_and_a_resumes_iteration(monkeypatch, tmp_path):
+    """A skipped update is logged with its iteration and the batch's dropped count (2 here, not
+    its failed count 1); a resume names the checkpoint's iteration (4), not its best one (3)."""
+    lines = []
+    _recorded_train(monkeypatch, iterations=4, val_every=2, skip_at=(3,), patience=0, log=lines.append)
+    assert lines == ["iteration 3: no usable gradient (2 of the batch dropped: non-finite, failed or lost); "
+                     "update skipped"]
+    with pytest.raises(KeyboardInterrupt):
+        opt.train(_scripted(monkeypatch, crash_at=4), THETA0, checkpoint_dir=tmp_path)
+    lines.clear()
+    opt.train(_scripted(monkeypatch), THETA0, checkpoint_dir=tmp_path, resume=True, log=lines.append)
+    assert lines == [f"resuming from {tmp_path / opt.CHECKPOINT_NAME} at iteration 4"]
+
+
+def test_each_validated_row_carries_each_field_of_its_own_validation(monkeypatch):
+    """History rows 0 (the start, from validate_start) and 2 (a validation) take each val_* field
+    from its own entry of the validation; the best is chosen on the score, not the objective (the
+    start's objective 10 would make iteration 2's worse score 7 an improvement)."""
+    base = _scripted(monkeypatch, patience=0, iterations=2)
+
+    class Setup(opt.TrainSetup):
+        def validate(self, theta):
+            k = float(np.asarray(theta["k1"])[0])
+            return {"objective": 10.0 + k, "score": 5.0 + k, "rms_e1_late": [20.0 + k, 21.0 + k],
+                    "sat_fraction": [0.3 + k, 0.4 + k], "failure_rate": 0.05 + k, "lost_rate": 0.07 + k}
+
+    setup = Setup(**{f.name: getattr(base, f.name) for f in dataclasses.fields(base)})
+    setup = dataclasses.replace(setup, val_every=2)
+    r = opt.train(setup, THETA0)
+    for row, k in ((r.history[0], 0.0), (r.history[2], 2.0)):
+        assert (row["val_objective"], row["val_score"], row["val_rms_e1_late"], row["val_sat_fraction"],
+                row["val_failure_rate"], row["val_lost_rate"]) == \
+            (10.0 + k, 5.0 + k, [20.0 + k, 21.0 + k], [0.3 + k, 0.4 + k], 0.05 + k, 0.07 + k)
+    assert "val_score" not in r.history[1]
+    assert (r.best_val, r.best_iteration) == (5.0, 0)
+
+
+def test_a_crash_while_writing_a_checkpoint_leaves_the_previous_one(monkeypatch, tmp_path):
+    """The checkpoint is written atomically: killed while writing iteration 2's, the folder keeps
+    iteration 1's whole (no partial file, no temporary left over), and resuming it ends as an
+    uninterrupted run."""
+    setup = dataclasses.replace(_scripted(monkeypatch, patience=0, iterations=3), checkpoint_every=1)
+    full = opt.train(setup, THETA0)
+    real, calls = os.replace, []
+
+    def replace(src, dst):
+        calls.append(dst)
+        if len(calls) == 2:
+            raise Crash
+        return real(src, dst)
+
+    monkeypatch.setattr(io.os, "replace", replace)
+    with pytest.raises(Crash):
+        opt.train(setup, THETA0, checkpoint_dir=tmp_path)
+    monkeypatch.setattr(io.os, "replace", real)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [opt.CHECKPOINT_NAME]
+    meta = json.loads(str(np.load(tmp_path / opt.CHECKPOINT_NAME)["meta"]))
+    assert meta["iteration"] == 1 and len(meta["history"]) == 2
+    again = opt.train(setup, THETA0, checkpoint_dir=tmp_path, resume=True)
+    assert again.iterations_done == 3 and _strip(again.history) == _strip(full.history)
+    same(again.theta, full.theta)

@@ -133,6 +133,8 @@ def test_a_scripted_tune_writes_what_the_readme_says(scripted, tmp_path, monkeyp
     np.testing.assert_array_equal(rec["table2_e1"], np.full((3, 2), float(s.theta0["k1"].ravel()[0])))
     np.testing.assert_array_equal(rec["tuned_e1"], np.full((3, 2), float(s.best["k1"].ravel()[0])))
     assert s.seen["plots"]["plot_tracking"][1] == ["Table 2", "tuned"]
+    # loss.png marks the best-validation iteration (2 of 3) and scores with the run's metric
+    assert s.seen["plots"]["plot_curves"] == (s.res.history, 2, "rms_e1_late", "Table 2")
     # the held-out sweep scores the best-validation gains, not the last iterate
     held = s.seen["gainsets"]
     assert list(held)[:2] == ["Table 2", "tuned (gradient)"]
@@ -552,14 +554,14 @@ def test_the_summary_and_report_carry_the_baselines_gains_budget_and_validation(
     """summary.json's baseline_gains are each baseline's own best gains, its budget the
     validations training ran (not one per iteration), its capacity window the longest horizon
     (the validation's here); report.md states the validation interval and an early stop
-    at the last iteration."""
+    at the last iteration, and both list the skipped updates."""
     import dataclasses
 
     s = scripted
     tcfg = load_tuning(overrides={**s.tcfg.to_dict(), "validation": {**s.tcfg["validation"], "every": 3,
                                                                        "duration": 4.0}})
     monkeypatch.setattr(tr, "build", lambda cfg_, tcfg_, log=None: dataclasses.replace(s.ctx, tcfg=tcfg))
-    res = dataclasses.replace(s.res, n_validations=2, stopped_early=True)
+    res = dataclasses.replace(s.res, n_validations=2, stopped_early=True, skipped=[1, 3])
     monkeypatch.setattr(tr, "train", lambda setup_, theta0_, **kw: res)
     summary = tr.tune(s.cfg, tcfg, tmp_path / "o", progress=False)
     space = s.ctx.problem.space
@@ -572,6 +574,8 @@ def test_the_summary_and_report_carry_the_baselines_gains_budget_and_validation(
     assert summary["capacity_window_end"] == summary["val_duration"] == 4.0
     text = (tmp_path / "o" / "report.md").read_text()
     assert "validated on 2 realizations x 4.0 s every 3 iterations (stopped early on validation)" in text
+    assert summary["skipped_updates"] == [1, 3]
+    assert "Skipped updates (no usable gradient: every realization non-finite, failed or lost): [1, 3]." in text
 
 
 def test_a_measured_cost_with_no_baselines_asks_for_no_cost_ratio(scripted, tmp_path, monkeypatch):

@@ -56,10 +56,11 @@ def test_a_damaged_checkpoint_or_cost_file_is_one_error_line_or_measured_again(t
             check_resumable(path, cfg, tcfg)
     ctx = types.SimpleNamespace(tcfg=tcfg, setup=types.SimpleNamespace(fingerprint="fp"))
     monkeypatch.setattr(tr, "measure_ratio", lambda c: {"ratio": 7.0})
-    for stored in ("[1, 2]", "null", "{not json", json.dumps({"fingerprint": "fp", "ratio": 5.0})):
+    for stored in ("[1, 2]", "null", "{not json", json.dumps({"fingerprint": "fp", "ratio": 5.0}),
+                   json.dumps({"fingerprint": "fp", "gradient_seconds": 5.0})):  # this setup's, without a ratio
         (tmp_path / tr.COST_NAME).write_text(stored)
         cost = tr.baseline_cost(ctx, tmp_path, resume=True)
-        assert cost["ratio"] == (5.0 if "fp" in stored else 7.0)
+        assert cost["ratio"] == (5.0 if '"ratio"' in stored else 7.0), stored
 
 
 def test_resume_of_another_setup_is_refused_naming_what_changed(tmp_path):
@@ -336,8 +337,9 @@ def test_tune_resumed_after_a_crash_writes_the_files_of_an_uninterrupted_run(tmp
 
 
 def test_a_checkpoint_leaf_of_another_shape_is_one_error_line(tmp_path):
-    """A checkpoint whose fingerprint matches but whose theta has another shape (damaged or
-    written by hand) is refused naming the leaf, not broadcast into the run or a traceback."""
+    """A checkpoint whose fingerprint matches but whose theta has another shape or fewer leaves
+    (damaged or written by hand) is refused naming the leaf, not broadcast into the run or a
+    traceback; leaves of another dtype are read in the run's."""
     o = opt.make_optimizer(opt.OptimizerConfig(), 4)
     theta, wrong = {"k1": np.zeros(2)}, {"k1": np.zeros(3)}
     st = {"theta": wrong, "opt_state": o.init(wrong), "best_theta": wrong, "iteration": 1, "fingerprint": "fp"}
@@ -346,6 +348,17 @@ def test_a_checkpoint_leaf_of_another_shape_is_one_error_line(tmp_path):
     with pytest.raises(hj.ConfigError, match=r"--resume: .*checkpoint.npz is not a readable tune checkpoint "
                                              r"\(its theta leaf 0 has shape \(3,\), expected \(2,\)\)"):
         opt._load_checkpoint(path, {"theta": theta, "opt_state": o.init(theta), "best_theta": theta})
+    # leaves of another dtype (float64 for a float32 run) are read in the run's own dtype
+    f32 = {"k1": np.zeros(3, np.float32)}
+    st = opt._load_checkpoint(path, {"theta": f32, "opt_state": o.init(f32), "best_theta": f32})
+    assert [np.asarray(x).dtype for x in jax.tree_util.tree_leaves((st["theta"], st["best_theta"]))] == \
+        [np.float32, np.float32]
+    assert {np.asarray(x).dtype for x in jax.tree_util.tree_leaves(st["opt_state"])} == \
+        {np.asarray(x).dtype for x in jax.tree_util.tree_leaves(o.init(f32))}
+    # a theta of more leaves than the checkpoint holds: the first missing entry named, not a KeyError
+    two = {"k1": np.zeros(3), "k2": np.zeros(1)}
+    with pytest.raises(hj.ConfigError, match=r"not a readable tune checkpoint \(no 'theta/1' entry\)"):
+        opt._load_checkpoint(path, {"theta": two, "opt_state": o.init(wrong), "best_theta": wrong})
 
 
 def test_a_stratified_validation_on_the_training_horizon_scores_against_its_own_strata():
@@ -481,6 +494,12 @@ def test_build_hands_every_tuning_setting_to_the_objective_the_problem_and_the_l
     assert (st.iterations, st.val_every, st.patience, st.min_delta, st.checkpoint_every) == (7, 2, 3, 0.05, 3)
     assert st.optimizer == opt.OptimizerConfig(clip_norm=0.7, realization_clip=2.0, b2=0.99)
     assert st.refs == "refs" and st.val_metric == "objective" and st.val_ref is None
+    # iteration i's batch is training realizations 2i, 2i + 1, beyond the 7 iterations too (a baseline's)
+    seed = ctx.seeds["train"]
+    for i in (0, 6, 9, 3):
+        got, want = st.draw_batch(i), draw(ctx.dist, ctx.cfg, seed, [2 * i, 2 * i + 1], "C1")
+        np.testing.assert_array_equal(got[1], want[1], err_msg=str(i))
+        np.testing.assert_array_equal(got[0].plant.JL, want[0].plant.JL, err_msg=str(i))
 
 
 def test_a_horizon_shorter_than_the_start_up_keeps_two_steps_in_the_window():

@@ -88,8 +88,9 @@ def make_optimizer(oc: OptimizerConfig, total_steps: int) -> optax.GradientTrans
                                                    decay_steps=max(total_steps, warm + 1),
                                                    end_value=oc.final_fraction * lr)
     elif oc.schedule == "constant":
-        sched = optax.join_schedules([optax.linear_schedule(0.1 * lr, lr, max(warm, 1)), optax.constant_schedule(lr)],
-                                     [max(warm, 1)])
+        # warmup = 0 starts at the peak, as the cosine schedule does (not at 0.1 lr for one step)
+        sched = optax.constant_schedule(lr) if warm == 0 else optax.join_schedules(
+            [optax.linear_schedule(0.1 * lr, lr, warm), optax.constant_schedule(lr)], [warm])
     else:
         raise ValueError(f"[optimizer] schedule = {oc.schedule!r}; allowed: cosine, constant")
     return optax.chain(optax.clip_by_global_norm(oc.clip_norm), optax.scale_by_adam(b1=oc.b1, b2=oc.b2),
