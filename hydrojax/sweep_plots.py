@@ -19,7 +19,7 @@ __all__ = ["plot_cdf", "plot_sensitivity", "plot_worst", "plot_paired", "write_p
 DPI = 110
 
 
-def _metric(res: SweepResult, metric: str, allowed=METRICS) -> None:
+def _metric(metric: str, allowed=METRICS) -> None:
     """Refuse a metric the plot cannot draw, naming the ones it can (not a bare KeyError)."""
     if metric not in allowed:
         raise ValueError(f"metric {metric!r}: not one of {', '.join(allowed)}")
@@ -39,7 +39,7 @@ def _log_scale(res: SweepResult, metric: str) -> bool:
 
 def plot_cdf(res: SweepResult, metric: str = "rms_e1_late"):
     """Empirical CDF of a metric per controller (healthy realizations), one panel per joint."""
-    _metric(res, metric)
+    _metric(metric)
     y0 = np.asarray(res.metrics[res.controllers[0]][metric])
     nj = y0.shape[1] if y0.ndim > 1 else 1
     fig, axes = new_figure(1, nj, figsize=(4.2 * nj, 3.4))
@@ -72,7 +72,7 @@ def plot_cdf(res: SweepResult, metric: str = "rms_e1_late"):
 def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
     """The metric against every perturbed value (one panel each), per controller (colour) and joint
     (marker); the failed realizations as black triangles at the largest healthy value."""
-    _metric(res, metric)
+    _metric(metric)
     cols = []
     for k, v in res.params.items():
         cols += columns(k, np.asarray(v))
@@ -121,7 +121,7 @@ def plot_paired(res: SweepResult, metric: str = "rms_e1_late"):
     controller failed (summary.json's ``paired`` set), one panel per joint, with the
     diagonal: above it the first controller is the better on that realization. Per-joint
     metrics only (``JOINT_METRICS``: the ones summary.json pairs)."""
-    _metric(res, metric, JOINT_METRICS)
+    _metric(metric, JOINT_METRICS)
     ref, others = res.controllers[0], res.controllers[1:]
     common = healthy_under_all(res.finite, res.controllers)
     x0 = np.asarray(res.metrics[ref][metric])
