@@ -31,10 +31,9 @@ def _healthy(res: SweepResult, metric: str) -> np.ndarray:
                            for c in res.controllers])
 
 
-def _log_scale(res: SweepResult, metric: str) -> bool:
-    """A log axis only when the healthy values, all controllers and joints, are positive and span a decade."""
-    allv = _healthy(res, metric)
-    return bool(allv.size and np.all(allv > 0) and allv.max() > 10 * allv.min())
+def _log_scale(healthy: np.ndarray) -> bool:
+    """A log axis only when the healthy values (``_healthy``) are positive and span a decade."""
+    return bool(healthy.size and np.all(healthy > 0) and healthy.max() > 10 * healthy.min())
 
 
 def plot_cdf(res: SweepResult, metric: str = "rms_e1_late"):
@@ -43,7 +42,7 @@ def plot_cdf(res: SweepResult, metric: str = "rms_e1_late"):
     y0 = np.asarray(res.metrics[res.controllers[0]][metric])
     nj = y0.shape[1] if y0.ndim > 1 else 1
     fig, axes = new_figure(1, nj, figsize=(4.2 * nj, 3.4))
-    log = _log_scale(res, metric)
+    log = _log_scale(_healthy(res, metric))
     for j in range(nj):
         ax = axes[0, j]
         for c in res.controllers:
@@ -84,10 +83,10 @@ def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
     nrow = -(-len(cols) // ncol)
     fig, axes = new_figure(nrow, ncol, figsize=(3.3 * ncol, 2.6 * nrow))
     markers = ("o", "x", "^", "s")
-    log = _log_scale(res, metric)
+    healthy = _healthy(res, metric)
+    log = _log_scale(healthy)
     # failed realizations are marked at the top of the healthy values (every controller's):
     # a failed one's own value may be inf, or 0, which a log axis cannot show
-    healthy = _healthy(res, metric)
     top = float(healthy.max()) if healthy.size else 0.0
     for a, (pname, px) in enumerate(cols):
         ax = axes[a // ncol, a % ncol]
@@ -127,7 +126,7 @@ def plot_paired(res: SweepResult, metric: str = "rms_e1_late"):
     x0 = np.asarray(res.metrics[ref][metric])
     nj = x0.shape[1] if x0.ndim > 1 else 1
     fig, axes = new_figure(1, nj, figsize=(4.2 * nj, 4.0))
-    log = _log_scale(res, metric)
+    log = _log_scale(_healthy(res, metric))
     for j in range(nj):
         ax = axes[0, j]
         x = x0[common, j] if x0.ndim > 1 else x0[common]

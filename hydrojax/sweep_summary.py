@@ -223,7 +223,7 @@ def paired(metrics: Mapping[str, Mapping[str, np.ndarray]], finite: Mapping[str,
     return out
 
 
-def _intervals(x: np.ndarray, bounds=(-math.inf, math.inf)) -> dict:
+def _intervals(x: np.ndarray, bounds: tuple) -> dict:
     """mean_ci, p50_ci, p95_ci of the healthy sample x (k, ...) as summary.json holds them;
     the mean's clipped to ``bounds``, the values the metric can take (``RANGES``)."""
     k = x.shape[0]
