@@ -51,14 +51,14 @@ class _RecordingBar:
 
     def __init__(self, total, initial=0, **kw):
         self.total, self.initial, self.n, self.closed, self.desc = total, initial, initial, False, kw.get("desc")
-        self.updates, self.posts = [], []
+        self.updates, self.posts, self.post_strs = [], [], []
 
     def update(self, k):
         self.updates.append(k)
         self.n += k
 
-    def set_postfix_str(self, *a, **k):
-        pass
+    def set_postfix_str(self, s="", refresh=True):
+        self.post_strs.append(s)
 
     def set_postfix(self, post, refresh=True):
         self.posts.append(dict(post))

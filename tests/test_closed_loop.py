@@ -946,12 +946,23 @@ def test_typed_keys_of_the_wrong_shape_are_refused_like_raw_ones():
     three = jax.random.split(jax.random.key(0), 3)
     with pytest.raises(ValueError, match=r"key: shape \(3,\), dtype key<fry>; expected one PRNG key"):
         check_key(three)
-    with pytest.raises(ValueError, match=r"keys: shape \(2, 3\)"):
+    with pytest.raises(ValueError, match=r"keys: shape \(2, 3\)") as err:
         check_key(jnp.stack([three, three]), batch=True)
+    assert "single key" not in str(err.value)  # (2, 3) typed keys are no single key: no such hint
     with pytest.raises(ValueError, match=r"keys: shape \(\), .*this is a single key"):
         check_key(jax.random.key(0), batch=True)
     check_key(three, batch=True)
     check_key(three[0])
+
+
+def test_a_typed_key_of_wider_data_draws_from_its_first_and_last_words():
+    """An unsafe_rbg key holds four words: its noise is that of the raw key (first word, last word)."""
+    key = jax.random.split(jax.random.key(5, impl="unsafe_rbg"))[1]
+    words = np.asarray(jax.random.key_data(key), np.uint32)
+    assert words.shape == (4,) and len({int(w) for w in words}) == 4
+    k = jnp.int32(7)
+    np.testing.assert_array_equal(np.asarray(counter_normals(key, k, 6, jnp.float64)),
+                                  np.asarray(counter_normals(jnp.asarray(words[[0, 3]]), k, 6, jnp.float64)))
 
 
 # The health checks on every state leaf and on the true plant, the metric accumulators, SimConfig's

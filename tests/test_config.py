@@ -920,3 +920,36 @@ def test_the_initial_state_of_a_one_link_arm_is_checked_with_its_own_arm(q0, qdo
     else:
         with pytest.raises(hj.ConfigError, match=r"\[scenario\] q0 = \[.*\] rad.*" + reason):
             cfg.check_initial_state()
+
+
+# --------------------------------------------------------------------------
+# the parameter pytrees (_pytree.pytree_dataclass)
+# --------------------------------------------------------------------------
+
+def test_parameter_pytrees_are_frozen_and_flatten_in_field_order():
+    """Frozen: a Params shared by a Config's calls cannot be edited in place (replace makes a
+    new one). Their leaves come in field order, the order tuning's checkpoints store leaves in
+    (``name/j``), and unflatten puts each leaf back under its own field."""
+    p = hj.default_config().params("C1")
+    for tree in (p, p.plant, p.scenario, p.gains, p.variant):
+        field = dataclasses.fields(tree)[0].name
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(tree, field, getattr(tree, field))
+    v = hj.Variant(use_nn=jnp.asarray(1.0), use_zhate=jnp.asarray(2.0), use_esat=jnp.asarray(3.0))
+    leaves, treedef = jax.tree_util.tree_flatten(v)
+    assert [float(x) for x in leaves] == [1.0, 2.0, 3.0]
+    assert treedef.num_leaves == 3 and treedef.num_nodes == 4  # every field a child leaf, no static meta
+    back = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(7.0), jnp.asarray(8.0), jnp.asarray(9.0)])
+    assert (float(back.use_nn), float(back.use_zhate), float(back.use_esat)) == (7.0, 8.0, 9.0)
+    # fields (so leaves) in SCHEMA's order, the names' single source
+    for cls, group in ((hj.PlantParams, "plant"), (hj.ScenarioParams, "scenario"), (hj.Gains, "gains")):
+        assert [f.name for f in dataclasses.fields(cls)] == list(SCHEMA[group]), group
+    names = [f.name for f in dataclasses.fields(hj.Gains)]
+    leaves = jax.tree_util.tree_leaves(p.gains)
+    for name, leaf in zip(names, leaves, strict=True):
+        assert leaf is getattr(p.gains, name), name
+    # a Params' leaves: plant, nominal, scenario, gains, variant, each in its own field order
+    n_plant, n_sc = len(dataclasses.fields(hj.PlantParams)), len(dataclasses.fields(hj.ScenarioParams))
+    flat = jax.tree_util.tree_leaves(p)
+    assert flat[0] is p.plant.g and flat[n_plant] is p.nominal.g and flat[2 * n_plant] is p.scenario.fd_amp
+    assert flat[2 * n_plant + n_sc] is p.gains.k1 and flat[-3] is p.variant.use_nn

@@ -13,7 +13,8 @@ def test_the_text_bar_without_ipywidgets_and_the_auto_bar_with_it(monkeypatch):
         monkeypatch.setattr(importlib.util, "find_spec",
                             lambda name, *a, present=present: (real("tqdm") if present else None)
                             if name == "ipywidgets" else real(name, *a))
-        bar = progress.progress_bar(total=3, desc="sweep", unit="block", file=io.StringIO(), mininterval=0)
+        bar = progress.progress_bar(total=3, initial=1, desc="sweep", unit="block", file=io.StringIO(), mininterval=0)
         assert type(bar) is cls, present
-        assert (bar.total, bar.desc, bar.unit) == (3, "sweep", "block")  # every option reaches the bar
+        # every option reaches the bar (a resumed sweep or tune starts at its initial count)
+        assert (bar.total, bar.n, bar.desc, bar.unit) == (3, 1, "sweep", "block")
         bar.close()

@@ -2,6 +2,7 @@
 compare()'s shared noise draw, and a run repeated from its written config.toml."""
 import dataclasses
 import json
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -227,6 +228,11 @@ def test_stack_params_adds_a_leading_axis():
     assert pb.gains.k1.shape == (3, 2) and pb.gains.G_W2.shape == (3,)
     np.testing.assert_array_equal(np.asarray(pb.gains.k3[:, 0]), [300.0, 350.0, 300.0])
     np.testing.assert_array_equal(np.asarray(pb.variant.use_nn), [1.0, 1.0, 0.0])
+    # a float32 run's Params stack to float32 leaves (a float64 batch would run the loop in float64)
+    p32 = BASE.with_sim(dtype="float32").params("C1")
+    pb32 = hj.stack_params([p32, p32])
+    assert {str(x.dtype) for x in jax.tree_util.tree_leaves(pb32)} == {"float32"}
+    assert pb32.scenario.q0.shape == (2, 2) and pb32.scenario.cmd_rate.shape == (2,)
 
 
 SPREAD_SCRIPT = r'''
@@ -433,7 +439,10 @@ def test_keys_of_the_wrong_shape_are_refused():
         hj.run_batch(hj.stack_params([p, p]), SHORT, jax.random.PRNGKey(7))
     with pytest.raises(ValueError, match=r"keys: shape \(2, 3\)"):
         hj.run_batch(hj.stack_params([p, p]), SHORT, jnp.zeros((2, 3), jnp.uint32))
-    with pytest.raises(ValueError, match=r"key: shape \(3, 2\), dtype uint32; expected one PRNG key"):
+    with pytest.raises(ValueError, match=r"key: shape \(3, 2\), dtype uint32; expected one PRNG key: "
+                                         r"jax\.random\.PRNGKey\(seed\), \(2,\) uint32, "
+                                         r"or jax\.random\.key\(seed\), \(\) "
+                                         r"\(for a batch, hydrojax\.run_batch takes one per realization\)$"):
         hj.run(p, SHORT, jax.random.split(jax.random.PRNGKey(7), 3))
     with pytest.raises(ValueError, match=r"key: shape \(2,\), dtype int32"):
         hj.run(p, SHORT, jnp.array([0, 7], jnp.int32))
@@ -578,16 +587,21 @@ def test_simulate_and_compare_hand_their_progress_switch_to_the_batch(monkeypatc
     assert seen == ["simulate C2", False, "simulate C1,C3", False]
 
 
-def test_the_progress_bar_ends_at_every_step_of_a_run_with_a_partial_last_block(fake_bars):
+def test_the_progress_bar_ends_at_every_step_of_a_run_with_a_partial_last_block(fake_bars, monkeypatch):
     """25 steps recorded every 10: the chunks advance the bar by 10 and 10 (steps, not record
     blocks, and at most chunk_steps a chunk), the 5 steps of the partial block (run by
-    finish) complete it: the bar ends at its total, then closes."""
+    finish) complete it: the bar ends at its total, then closes. Its rate, from the second
+    chunk on (the first compiles), counts every realization's steps: 2 x 10 steps in 0.25 s."""
+    clock = iter([100.0, 100.25])
+    monkeypatch.setattr(simulation, "time", SimpleNamespace(perf_counter=lambda: next(clock)))
     cfg = dataclasses.replace(SHORT, n_steps=25, record=False)
-    res = hj.run_batch(hj.stack_params([SHORT_CFG.params("C1")]), cfg, _keys(0), progress="mine", chunk_steps=10)
-    assert bool(res.health.alive[0]) and res.records is None
+    res = hj.run_batch(hj.stack_params([SHORT_CFG.params("C1")] * 2), cfg, _keys(0, 1), progress="mine",
+                       chunk_steps=10)
+    assert bool(res.health.alive.all()) and res.records is None
     bars = fake_bars
     assert len(bars) == 1 and bars[0].desc == "mine" and bars[0].total == 25 and bars[0].n == 25 and bars[0].closed
     assert bars[0].updates == [10, 10, 5]
+    assert bars[0].post_strs == ["compiling", "compiled", "80 realization-steps/s"]
 
 
 def test_a_result_written_and_loaded_keeps_its_controller_seed_and_metrics_apart(tmp_path):
