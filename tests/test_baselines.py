@@ -162,17 +162,23 @@ def test_cem_validates_its_generation_means_after_the_search(ctx):
     np.testing.assert_array_equal(space.ravel(a.best_theta), space.ravel(won))
 
 
-def _scripted_quadratic():
+def _scripted_quadratic(lopsided=False):
     """A scripted problem (no simulation): loss |log-gains - target|^2 of each candidate on a
-    batch of 2; returns (problem, space, forward_many's seen candidate arrays, target)."""
+    batch of 2; returns (problem, space, forward_many's seen candidate arrays, target).
+    lopsided: a box not symmetric about the start in log space (as given [bounds] make it)."""
     from types import SimpleNamespace as NS
 
 
     from tuning import objective as ob
     from tuning.space import GainSpace
-    space = GainSpace(keys=("k1", "G"), lo={"k1": np.array([0.1, 0.1]), "G": np.array(0.5)},
-                      hi={"k1": np.array([10.0, 10.0]), "G": np.array(2.0)},
-                      init={"k1": np.array([1.0, 1.0]), "G": np.array(1.0)})
+    if lopsided:
+        space = GainSpace(keys=("k1", "G"), lo={"k1": np.array([0.5, 0.2]), "G": np.array(0.9)},
+                          hi={"k1": np.array([10.0, 4.0]), "G": np.array(3.0)},
+                          init={"k1": np.array([1.0, 1.0]), "G": np.array(1.0)})
+    else:
+        space = GainSpace(keys=("k1", "G"), lo={"k1": np.array([0.1, 0.1]), "G": np.array(0.5)},
+                          hi={"k1": np.array([10.0, 10.0]), "G": np.array(2.0)},
+                          init={"k1": np.array([1.0, 1.0]), "G": np.array(1.0)})
     target = np.array([1.5, -1.0, 0.6])
     seen = []
 
@@ -318,9 +324,94 @@ def test_equal_validation_scores_keep_the_first():
 
 
 def test_random_candidates_are_in_the_runs_dtype():
+    """In the run's dtype, log-uniform over the box itself: lo + (hi - lo) u of one uniform draw,
+    in a box not symmetric about the start (-hi is not lo there)."""
+    for lopsided in (False, True):
+        prob, space, seen, target = _scripted_quadratic(lopsided)
+        for dtype in (jnp.float32, jnp.float64):
+            c = bl.random_candidates(space, dtype, 0, 3)
+            lo, hi = space.flat_log_bounds(dtype)
+            assert c.dtype == dtype and c.shape == (3, 3)
+            assert np.all(np.asarray(c) >= np.asarray(lo)) and np.all(np.asarray(c) <= np.asarray(hi))
+            u = jax.random.uniform(jax.random.PRNGKey(0), (3, 3), dtype=dtype)
+            np.testing.assert_array_equal(np.asarray(c), np.asarray(lo + (hi - lo) * u))
+
+
+def test_cem_generations_are_the_documented_draws_from_their_own_keys():
+    """Each generation, replayed from the method's description: its own key (split from
+    PRNGKey(seed) once per generation), P standard normals, clip(mean + std z) to the box
+    (lopsided here, so -hi is not lo), the E lowest-scoring as elite, mean and std (ddof 0,
+    floored at 0.01) refitted to them; the first std is init_std capped at half the box
+    per coordinate (G's half-width 0.60 < 1.0 < k1's 1.50). The same seed draws the same
+    candidates, another seed others."""
+    prob, space, seen, target = _scripted_quadratic(lopsided=True)
+    lo, hi = (np.asarray(b) for b in space.flat_log_bounds())
+    theta0 = space.init_theta()
+    run = lambda seed: bl.cem(prob, theta0, 4, 10, 3, 1.0, 1, lambda g: (None, np.zeros((2, 2))),  # noqa: E731
+                              None, lambda thetas: [0.0] * len(thetas), seed=seed)
+    run(5)
+    key, mean = jax.random.PRNGKey(5), np.zeros(3)
+    std = np.minimum(1.0, 0.5 * (hi - lo))
+    assert std[0] == std[1] == 1.0 and std[2] == pytest.approx(0.5 * np.log(3.0 / 0.9))
+    assert len(seen) == 4
+    for g, cand in enumerate(seen):
+        key, sub = jax.random.split(key)
+        z = np.asarray(jax.random.normal(sub, (10, 3), dtype=jnp.float64))
+        want = np.clip(mean + std * z, lo, hi)
+        np.testing.assert_allclose(cand, want, rtol=1e-13, atol=1e-15, err_msg=g)
+        el = want[np.argsort(np.sum((want - target) ** 2, axis=1), kind="stable")[:3]]
+        mean, std = el.mean(0), np.maximum(el.std(0), 0.01)
+    first = [c.copy() for c in seen]
+    seen.clear()
+    run(5)
+    for a, b in zip(first, seen):
+        np.testing.assert_array_equal(a, b)
+    seen.clear()
+    run(6)
+    assert not np.allclose(first[0], seen[0])
+
+
+def test_both_baselines_start_from_the_given_gains_and_keep_them_when_nothing_validates():
+    """theta0 need not be the starting gains (theta = 0): random search's candidate 0 is theta0
+    itself and CEM's first generation is drawn around it (its generation 0 validates it). Where
+    every validation is +inf, neither picks a candidate it could not validate: both return
+    theta0, with best_val inf."""
+    prob, space, seen, target = _scripted_quadratic(lopsided=True)
+    theta0 = {"k1": jnp.asarray([0.3, -0.2]), "G": jnp.asarray(0.1)}
+    flat0 = np.array([0.3, -0.2, 0.1])
+    lo, hi = (np.asarray(b) for b in space.flat_log_bounds())
+    inf = lambda thetas: [float("inf")] * len(thetas)  # noqa: E731
+    r = bl.random_search(prob, theta0, 4, 4, (None, np.zeros((2, 2))), None, inf, seed=0)
+    np.testing.assert_array_equal(seen[0][0], flat0)
+    assert r.best_val == np.inf
+    np.testing.assert_array_equal(np.asarray(space.ravel(r.best_theta)), flat0)
+    got = []
+    c = bl.cem(prob, theta0, 2, 5, 2, 0.2, 3, lambda g: (None, np.zeros((2, 2))), None,
+               lambda thetas: (got.extend(thetas), inf(thetas))[1], seed=2)
+    np.testing.assert_array_equal(np.asarray(space.ravel(got[0])), flat0)
+    z = np.asarray(jax.random.normal(jax.random.split(jax.random.PRNGKey(2))[1], (5, 3), dtype=jnp.float64))
+    np.testing.assert_allclose(seen[1], np.clip(flat0 + 0.2 * z, lo, hi), rtol=1e-13, atol=1e-15)
+    assert c.best_val == np.inf
+    np.testing.assert_array_equal(np.asarray(space.ravel(c.best_theta)), flat0)
+
+
+def test_ties_in_training_scores_keep_the_earlier_candidates_among_many():
+    """Candidates tied on training score keep their index order (a stable sort: numpy's default
+    sort reorders ties beyond 16 elements): of 40 candidates whose last 10 tie for best, random
+    search validates 30, 31, 32 and CEM's elite is candidates 30, 31, 32 of its generation."""
     prob, space, seen, target = _scripted_quadratic()
-    for dtype in (jnp.float32, jnp.float64):
-        c = bl.random_candidates(space, dtype, 0, 3)
-        lo, hi = space.flat_log_bounds(dtype)
-        assert c.dtype == dtype and c.shape == (3, 3)
-        assert np.all(np.asarray(c) >= np.asarray(lo)) and np.all(np.asarray(c) <= np.asarray(hi))
+    pattern = np.r_[np.ones(30), np.zeros(10)]
+
+    def forward_many(thetas, params_b, keys, refs, chunk):
+        seen.append(np.stack([np.asarray(space.ravel(t)) for t in thetas]))
+        return np.repeat(pattern[:, None], 2, axis=1), {}
+
+    prob.forward_many = forward_many
+    r = bl.random_search(prob, space.init_theta(), 40, 3, (None, np.zeros((2, 2))), None,
+                         lambda thetas: [1.0] * len(thetas), seed=0)
+    assert [c for c, h in enumerate(r.history) if "val_score" in h] == [30, 31, 32]
+    np.testing.assert_array_equal(np.asarray(space.ravel(r.best_theta)), seen[0][30])
+    got = []
+    bl.cem(prob, space.init_theta(), 1, 40, 3, 0.5, 2, lambda g: (None, np.zeros((2, 2))), None,
+           lambda thetas: (got.extend(thetas), [1.0] * len(thetas))[1], seed=0)
+    np.testing.assert_allclose(np.asarray(space.ravel(got[1])), seen[1][30:33].mean(0), rtol=1e-14)

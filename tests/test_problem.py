@@ -91,7 +91,7 @@ def test_the_problems_simulation_settings_and_grad_mode():
     one = jax.tree_util.tree_map(lambda x: x[0], params_b)
     recs = jax.eval_shape(p.records_fn(5), theta, one, keys[0])  # traced, not compiled
     assert recs["t"].shape == (1, 500 // 5 + 1)
-    with pytest.raises(ValueError, match="grad_mode"):
+    with pytest.raises(ValueError, match=r"^grad_mode = 'backward'; allowed: reverse, forward$"):
         pr.Problem(cfg=p.cfg, controller="C1", space=p.space, spec=p.spec, block=25, grad_mode="backward")
 
 
@@ -173,13 +173,19 @@ def test_forward_many_pairs_every_gain_set_with_every_realization_in_calls_of_on
     G, B = 5, 4
     thetas = [{"k1": jnp.asarray([float(g), 0.0])} for g in range(G)]
     params_b = jnp.arange(B, dtype=jnp.float64)
-    keys = jnp.zeros((B, 2), jnp.float64)
+    # realization b's key goes with its params (100 b in the key's first column)
+    keys = jnp.stack([100.0 * jnp.arange(B, dtype=jnp.float64), jnp.zeros(B, jnp.float64)], 1)
     losses, aux = prob.forward_many(thetas, params_b, keys, None, 8)
     nd = len(jax.local_devices())
     assert len(sizes) == 3 and len(set(sizes)) == 1 and (nd > 1 or sizes[0] <= 8)
-    np.testing.assert_array_equal(losses, 10.0 * np.arange(G)[:, None] + np.arange(B)[None, :])
+    np.testing.assert_array_equal(losses, 10.0 * np.arange(G)[:, None] + 101.0 * np.arange(B)[None, :])
     assert aux["pair"].shape == (G, B, 2)
     np.testing.assert_array_equal(aux["pair"][..., 0], np.repeat(np.arange(G)[:, None], B, 1))
+    # 16 pairs in calls of 8: two calls, not a third of padding
+    sizes.clear()
+    losses, _ = prob.forward_many(thetas[:4], params_b, keys, None, 8)
+    assert sizes == [8, 8] or nd > 4
+    np.testing.assert_array_equal(losses, 10.0 * np.arange(4)[:, None] + 101.0 * np.arange(B)[None, :])
 
 
 def test_make_problem_without_a_block_takes_the_default_for_its_step_count():

@@ -10,7 +10,7 @@ import pytest
 
 import hydrojax as hj
 from hydrojax.config import DT_MARGIN, RATE_GAINS, RK4_REAL_LIMIT
-from tuning.space import DEFAULT_KEYS, make_space
+from tuning.space import DEFAULT_KEYS, make_space, rate_limit
 
 
 def test_space_box_defaults_and_rk4_limit():
@@ -153,6 +153,22 @@ def test_a_bounds_refusal_quotes_the_bounds_as_written_and_per_joint():
     with pytest.raises(hj.ConfigError) as err:
         make_space(cfg, "C1", keys=["k1"], bounds={"k1": [2000.0, 1e4]})
     assert "capped" not in str(err.value)  # k1 under the limit: nothing capped
+    # hi given exactly at the cap is not cut (capped means hi was above it)
+    cap = rate_limit(cfg.sim["dt"])
+    with pytest.raises(hj.ConfigError) as err:
+        make_space(cfg, "C1", keys=["wc1"], bounds={"wc1": [cap, cap]})
+    assert str(err.value).endswith(f"need lo < hi (lo = [{cap!r}, {cap!r}], hi = [{cap!r}, {cap!r}])"), str(err.value)
+
+
+def test_keys_empty_or_listed_twice_are_refused():
+    """keys = [] is refused (it does not mean the default keys, which keys None gives), and a key
+    listed twice is refused however many keys there are."""
+    cfg = hj.default_config()
+    with pytest.raises(hj.ConfigError, match=r"^\[tuning\] keys is empty: name at least one gain to tune$"):
+        make_space(cfg, "C1", keys=[])
+    with pytest.raises(hj.ConfigError, match=r"^\[tuning\] keys = \['k1', 'k2', 'k1'\]: a key is listed twice$"):
+        make_space(cfg, "C1", keys=["k1", "k2", "k1"])
+    assert make_space(cfg, "C1", keys=None).keys == DEFAULT_KEYS
 
 
 @pytest.mark.parametrize("dt, dtype", [(7.7e-5, "float64"), (1.29e-4, "float64"), (1.54e-4, "float64"),
@@ -163,7 +179,6 @@ def test_gains_tuned_onto_the_rk4_cap_are_accepted_by_the_config(dt, dtype):
     on the cap crashed writing tuned_config.toml.  The cap is the config's own test, and a
     clipped gain rounds into the box."""
     from tuning.report import gains_table
-    from tuning.space import rate_limit
     margin = DT_MARGIN * RK4_REAL_LIMIT
     assert rate_limit(dt) * dt <= margin and rate_limit(dt) > 0.999999 * margin / dt
     cfg = hj.load_config(None, {"sim": {"dt": dt, "dtype": dtype, "duration": dt * 100}})
@@ -180,7 +195,7 @@ def test_gains_tuned_onto_the_rk4_cap_are_accepted_by_the_config(dt, dtype):
 def test_a_bound_in_float32_rounds_into_the_box():
     """The float32 nearest to the RK4 cap at dt = 5.1e-5 lies above it (so a float32 gain
     clipped there, written out, would be refused); _inside rounds towards the box's inside."""
-    from tuning.space import _inside, rate_limit
+    from tuning.space import _inside
     hi = rate_limit(5.1e-5)
     assert float(np.float32(hi)) > hi  # what round-to-nearest gives
     assert float(_inside(hi, np.float32, up=False)) <= hi and float(_inside(hi, np.float32, up=False)) * 5.1e-5 <= \
@@ -231,10 +246,13 @@ def test_a_gain_of_no_family_takes_other_factor():
     """e0 and the M_* gains are neither rate gains, adaptation rates nor leakages: their box is
     other_factor's (10 by default, as rate_factor: a non-default value tells them apart)."""
     cfg = hj.default_config()
-    sp = make_space(cfg, "C1", keys=["e0", "M_W2", "k1"], factors={"other_factor": 3.0, "rate_factor": 5.0})
+    sp = make_space(cfg, "C1", keys=["e0", "M_W2", "k1", "wo1"], factors={"other_factor": 3.0, "rate_factor": 5.0})
     np.testing.assert_allclose(sp.lo["e0"], np.asarray(cfg.gains["e0"]) / 3.0, rtol=1e-15)
     np.testing.assert_allclose(sp.hi["M_W2"], np.asarray(cfg.gains["M_W2"]) * 3.0, rtol=1e-15)
     np.testing.assert_allclose(sp.hi["k1"], np.asarray(cfg.gains["k1"]) * 5.0, rtol=1e-15)
+    # an observer bandwidth is a rate gain too (RATE_GAINS), not one of no family
+    np.testing.assert_allclose(sp.lo["wo1"], np.asarray(cfg.gains["wo1"]) / 5.0, rtol=1e-15)
+    np.testing.assert_allclose(sp.hi["wo1"], np.asarray(cfg.gains["wo1"]) * 5.0, rtol=1e-15)
 
 
 def test_per_joint_bounds_may_start_on_a_bound_but_not_below_zero_or_one_joint_above_rk4():
@@ -276,3 +294,28 @@ def test_flat_log_bounds_are_in_the_asked_for_dtype():
         np.testing.assert_array_equal(lo, np.concatenate([np.ravel(blo["k1"]), np.ravel(blo["G_W2"])]))
         np.testing.assert_array_equal(hi, np.concatenate([np.ravel(bhi["k1"]), np.ravel(bhi["G_W2"])]))
     np.testing.assert_allclose(sp.flat_log_bounds()[1], np.log([10.0, 10.0, 100.0]), rtol=1e-15)
+
+
+def test_bounds_not_a_pair_or_of_the_wrong_joint_count_are_refused_saying_what_is_expected():
+    """[bounds] k = [lo, hi] exactly: three numbers are refused (not read as the first two), and a
+    per-joint bound of the wrong length names the joint count (2 for k1, a per-joint gain)."""
+    cfg = hj.default_config()
+    with pytest.raises(hj.ConfigError, match=r"^\[bounds\] k1 = \[10.0, 2000.0, 5.0\]: expected \[lo, hi\]"):
+        make_space(cfg, "C1", keys=["k1"], bounds={"k1": [10.0, 2000.0, 5.0]})
+    with pytest.raises(hj.ConfigError, match=r"^\[bounds\] k1 = \[\[1.0, 2.0, 3.0\], 1000.0\]: each bound must be a "
+                                             r"number or 2 per-joint numbers$"):
+        make_space(cfg, "C1", keys=["k1"], bounds={"k1": [[1.0, 2.0, 3.0], 1000.0]})
+
+
+def test_apply_keeps_the_params_dtype_whatever_thetas():
+    """A float64 theta applied to float32 Params (an evaluation in another dtype) gives float32
+    gains, as every other leaf: the tuned gains rounded, not a float64 leaf among float32 ones."""
+    cfg = hj.default_config()
+    sp = make_space(cfg, "C1", keys=["k1", "G_W2"])
+    params = cfg.params("C1", dtype=jnp.float32)
+    theta = {k: jnp.full(np.shape(sp.init[k]), 0.1, jnp.float64) for k in sp.keys}
+    p = sp.apply(params, theta)
+    for k in sp.keys:
+        got = getattr(p.gains, k)
+        assert got.dtype == jnp.float32 and got.shape == getattr(params.gains, k).shape, k
+        np.testing.assert_array_equal(got, np.asarray(sp.gains(theta)[k]).astype(np.float32), err_msg=k)

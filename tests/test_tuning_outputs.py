@@ -528,6 +528,14 @@ def test_the_baselines_get_the_iterations_done_at_the_gradients_cost(scripted, t
     assert s.seen["random"][2] == 6 and s.seen["cem"][2] == 1
     assert summary["budget"]["training_units"] == pytest.approx(11.6, rel=1e-15)
     assert summary["budget"]["iterations"] == 2 and summary["stopped_early"] is True
+    # units / batch rounded as a whole: 5.2 / 2 = 2.6 -> 3 (not round(5.2) / 2 = 2); and a budget
+    # under one candidate (0.4 / 2) and under one generation (0.4 / 8) still runs one of each
+    for ratio, n_random, units in ((1.3, 3, 5.2), (0.1, 1, 0.4)):
+        t = load_tuning(overrides={**s.tcfg.to_dict(), "baseline": {**s.tcfg["baseline"], "cost_ratio": ratio}})
+        monkeypatch.setattr(tr, "build", lambda cfg_, tcfg_, log=None, t=t: dataclasses.replace(s.ctx, tcfg=t))
+        summary = tr.tune(s.cfg, t, tmp_path / f"r{ratio}", progress=False)
+        assert (s.seen["random"][2], s.seen["cem"][2]) == (n_random, 1), ratio
+        assert summary["budget"]["training_units"] == pytest.approx(units, rel=1e-15)
 
 
 def test_the_trajectories_are_realization_0s_recorded_to_at_most_4000_points(scripted, tmp_path, monkeypatch):

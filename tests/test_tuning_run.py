@@ -500,6 +500,13 @@ def test_build_hands_every_tuning_setting_to_the_objective_the_problem_and_the_l
         got, want = st.draw_batch(i), draw(ctx.dist, ctx.cfg, seed, [2 * i, 2 * i + 1], "C1")
         np.testing.assert_array_equal(got[1], want[1], err_msg=str(i))
         np.testing.assert_array_equal(got[0].plant.JL, want[0].plant.JL, err_msg=str(i))
+    # the validation realizations are the first n of the validation stream (its own seed), not
+    # training realizations
+    assert ctx.seeds["validation"] != seed
+    want_v = draw(ctx.dist, ctx.cfg, ctx.seeds["validation"], [0, 1], "C1")
+    np.testing.assert_array_equal(st.keys_v, want_v[1])
+    np.testing.assert_array_equal(st.params_v.plant.JL, want_v[0].plant.JL)
+    assert not np.array_equal(st.keys_v, st.draw_batch(0)[1])
 
 
 def test_a_horizon_shorter_than_the_start_up_keeps_two_steps_in_the_window():
