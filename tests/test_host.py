@@ -39,8 +39,8 @@ def test_configure_host_devices_and_fma(monkeypatch):
     monkeypatch.setattr(host, "_backend_started", lambda: False)
     monkeypatch.setattr(host, "xla_knows", lambda flag: False)
     monkeypatch.setenv("XLA_FLAGS", "")
-    flags = host.configure_host(devices=5, allow_fma=True)["xla_flags"].split()
-    assert flags == ["--xla_force_host_platform_device_count=5"]
+    flags = host.configure_host(devices=5, allow_fma=True)["xla_flags"]
+    assert flags == os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=5"  # no leading blank
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=SSE4_2")
     flags = host.configure_host(devices=1)["xla_flags"].split()
     assert flags.count("--xla_cpu_max_isa=SSE4_2") == 1 and not any("=AVX" in f for f in flags)
@@ -77,6 +77,8 @@ def test_numerics_of_another_platform_is_its_name(monkeypatch):
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=AVX --xla_cpu_experimental_ynn_fusion_type=")
     assert host.numerics() == "gpu"
+    monkeypatch.setattr(jax, "default_backend", lambda: "tpu")
+    assert host.numerics() == "tpu"
     # ... and, as FMA contraction on CPU, does not free the bits from the batch shape
     assert not host.shape_independent("gpu") and not host.shape_independent("cpu-fma-no-ynn")
     assert host.shape_independent("cpu-no-fma-no-ynn") and host.shape_independent(None)
@@ -101,6 +103,8 @@ def test_fma_can_be_switched_off_on_x86_only(monkeypatch, machine, switchable):
     assert flags == ["--xla_force_host_platform_device_count=2"] + (["--xla_cpu_max_isa=AVX"] if switchable else [])
     assert host.numerics() == ("cpu-no-fma" if switchable else "cpu-fma")
     assert host.shape_independent(host.numerics()) is switchable
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=AVX")  # a user's cap names no ISA of an ARM host
+    assert host.numerics() == ("cpu-no-fma" if switchable else "cpu-fma")
 
 
 @pytest.mark.parametrize("bad", [0, -1, 1.5, True])
@@ -195,7 +199,7 @@ def test_coordinator_port_bounds_and_host_are_checked_exactly():
     assert host.distributed_options(coordinator="h:65535", num_processes=1, process_id=0)["coordinator_address"] \
         == "h:65535"
     assert host.distributed_options(coordinator="h:1", num_processes=1, process_id=0)["coordinator_address"] == "h:1"
-    for bad in ("h:65536", " :8476", "h:", "h:84x6"):
+    for bad in ("h:65536", " :8476", "h:", "h:84x6", "h: 8476", "h:8476 "):
         with pytest.raises(ConfigError, match=r"--coordinator .*expected HOST:PORT"):
             host.distributed_options(coordinator=bad, num_processes=1, process_id=0)
 
@@ -287,3 +291,10 @@ def test_a_process_id_past_the_count_names_the_processes_range():
     with pytest.raises(ConfigError, match=r"^--process-id 3: expected 0 <= I < 3 \(--num-processes 3: processes "
                                           r"0 to 2\)$"):
         host.distributed_options(coordinator="h:1", num_processes=3, process_id=3)
+
+
+def test_process_0s_index_and_an_auto_detected_count_reach_initialize():
+    """process_id=0 (process 0, which writes DIR) is an argument of its own, not a missing one."""
+    assert host.distributed_options(coordinator="h:1", num_processes=2, process_id=0) == dict(
+        coordinator_address="h:1", num_processes=2, process_id=0)
+    assert host.distributed_options(distributed=True, process_id=0) == dict(process_id=0)

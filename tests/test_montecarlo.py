@@ -1440,3 +1440,22 @@ def test_sweep_command_off_process_0_leaves_dir_alone_and_runs_process_0s_block(
     monkeypatch.setattr(multihost_utils, "broadcast_one_to_all", lambda x: sent.append(int(x)) or np.int64(6))
     assert mc.main(["sweep", "--n", "10", "--block", "5", "--out", "o", "--quiet"]) == 0
     assert sent == [5] and seen[-1] == 6  # process 0's block size
+
+
+def test_sweep_command_on_process_0_of_several_broadcasts_the_block_size_it_adopted(monkeypatch, tmp_path):
+    """Process 0 of two reads DIR's stored blocks of 6 (its own --block 5 on another device count)
+    and broadcasts 6, the size every process then runs, not the --block asked for."""
+    from jax.experimental import multihost_utils
+
+    from hydrojax import sweep_cli
+    seen, sent = [], []
+    monkeypatch.setattr(sweep_cli, "sweep", lambda **kw: seen.append(kw["block"]))
+    monkeypatch.setattr(sweep_cli, "configure_host", lambda **kw: {})
+    monkeypatch.chdir(tmp_path)
+    _stored_sweep_of_blocks_of_6(tmp_path / "o", requested=5)
+    monkeypatch.setattr(jax, "devices", lambda *a: [object()])
+    monkeypatch.setattr(jax, "process_index", lambda: 0)
+    monkeypatch.setattr(jax, "process_count", lambda: 2)
+    monkeypatch.setattr(multihost_utils, "broadcast_one_to_all", lambda x: sent.append(int(x)) or np.asarray(x))
+    assert mc.main(["sweep", "--n", "10", "--block", "5", "--out", "o", "--quiet"]) == 0
+    assert sent == [6] and seen == [6]

@@ -93,7 +93,9 @@ def test_the_command_prints_the_table_or_json_and_refuses_a_folder_that_is_no_sw
     out = capsys.readouterr().out
     assert out.startswith(f"B = {tmp_path / 'b'} against A = {tmp_path / 'a'}") and "| C1 | 3 | 1, 1 | rms_e1 |" in out
     assert sc.main([str(tmp_path / "a"), str(tmp_path / "b"), "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["C1"]["n"] == 3
+    c1 = json.loads(capsys.readouterr().out)["C1"]
+    assert c1["n"] == 3 and c1["rms_e1_late"]["lower_share"] == [1.0, 1.0]  # b (the second) against a
+    np.testing.assert_allclose(c1["rms_e1_late"]["ratio"], [0.5, 0.5], rtol=1e-14)
     (tmp_path / "empty").mkdir()
     assert sc.main([str(tmp_path / "a"), str(tmp_path / "empty")]) == 2
     err = capsys.readouterr().err
@@ -127,3 +129,9 @@ def test_sweeps_sharing_no_controller_are_named_a_first():
     a, _ = synthetic_result(None)
     with pytest.raises(SweepError, match=r"^the sweeps share no controller \(C1 against C2\)$"):
         sc.compare_sweeps(dataclasses.replace(a, controllers=("C1",)), dataclasses.replace(a, controllers=("C2",)))
+
+
+def test_the_controllers_are_compared_in_the_reference_sweeps_order():
+    a, _ = synthetic_result(None)
+    assert list(sc.compare_sweeps(a, dataclasses.replace(a, controllers=("C2", "C1")))) == ["C1", "C2"]
+    assert list(sc.compare_sweeps(dataclasses.replace(a, controllers=("C2", "C1")), a)) == ["C2", "C1"]
