@@ -56,7 +56,9 @@ def test_flags_and_deviations_within_and_beyond_capacity(tmp_path, capsys):
         cp.compare_heldout(a, other)
     np.savez(tmp_path / "c.npz", **other)
     assert cp.main([str(tmp_path / "a.npz"), str(tmp_path / "c.npz")]) == 2
-    assert "not the same realizations" in capsys.readouterr().err
+    # one line: the command and the reason (no exception's repr)
+    assert capsys.readouterr().err == ("python -m tuning.compare: the sweeps' capacity ratios differ: "
+                                       "not the same realizations\n")
     with pytest.raises(ValueError, match="different gain sets"):
         cp.compare_heldout(a, {k: v for k, v in b.items() if not k.startswith("tuned_")})
 
@@ -143,3 +145,29 @@ def test_sweeps_of_as_many_but_other_gain_sets_are_refused():
     b = {k.replace("g_", "h_"): v for k, v in b.items()}
     with pytest.raises(ValueError, match=r"different gain sets: \['g'\] against \['h'\]"):
         cp.compare_heldout(a, b)
+
+
+def test_gain_sets_stored_in_another_order_are_the_same_sets():
+    """The gain sets are compared as sets: a file that stores them in another order (npz
+    keeps its writer's order) is the same sweep, and the result is in name order either way."""
+    a, b = _two_sweeps()
+    for z in (a, b):
+        z.update({k.replace("g_", "f_"): np.array(v, copy=True) for k, v in z.items() if k.startswith("g_")})
+    b_rev = dict(reversed(list(b.items())))
+    order = [[k for k in z if k.endswith("_rms_e1_late")] for z in (a, b_rev)]
+    assert order == [["g_rms_e1_late", "f_rms_e1_late"], ["f_rms_e1_late", "g_rms_e1_late"]]
+    out = cp.compare_heldout(a, b_rev)
+    assert list(out) == ["f", "g"] and out == cp.compare_heldout(a, b)
+
+
+def test_an_empty_stratum_of_a_one_link_sweep_has_one_nan_per_statistic():
+    """A one-link arm's heldout.npz holds (n, 1) metrics: an empty stratum's NaNs are one per
+    statistic, as the stratum with realizations has one value (not the two of a two-link arm)."""
+    a, b = _two_sweeps()
+    for z in (a, b):
+        z["capacity_ratio"] = np.full((4, 1), 0.5)
+        z["g_rms_e1_late"] = z["g_rms_e1_late"][:, :1]
+    out = cp.compare_heldout(a, b)["g"]
+    for k in ("median", "p95", "worst", "mean_change"):
+        assert len(out["within"][k]) == 1 and len(out["beyond"][k]) == 1 and np.isnan(out["beyond"][k][0]), k
+    np.testing.assert_allclose(out["within"]["worst"], [0.02], rtol=1e-12)

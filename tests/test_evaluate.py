@@ -110,6 +110,12 @@ def test_alive_under_every_gain_set_is_one_set_of_realizations():
     assert st["tuned"]["n_common"] == n - 4
     last = rp.results_table(st).splitlines()[-1]
     assert "alive under every gain set / Table 2" in rp.results_table(st) and "| 0.25, 0.25 |" in last
+    # every gain set counts, not the first two (tune compares four: Table 2, tuned, random, CEM)
+    fc, fd = np.zeros(n, bool), np.zeros(n, bool)
+    fc[13], fd[[17, 4]] = True, True
+    four = dict(metrics, random=dict(metrics["tuned"], failed=fc), cem=dict(metrics["tuned"], failed=fd))
+    common4 = ev.alive_in_all(four)
+    assert np.flatnonzero(~common4).tolist() == [0, 4, 9, 11, 13, 17]
 
 
 def test_the_ratio_to_table_2_on_common_realizations_carries_a_paired_bootstrap_interval():
@@ -325,3 +331,40 @@ def test_trajectories_record_at_the_asked_for_decimation():
 
     recs = ev.trajectories(Prob(), [{"k1": np.zeros(2)}], {"beta": np.ones(2)}, np.zeros(2), 25)
     assert asked == [25] and recs[0]["e1"].shape == (4, 2)
+
+
+def test_cast_params_rounds_floating_leaves_only():
+    """cast_params rounds the floating leaves to the dtype; integer and bool leaves (indices,
+    counts, switches) keep theirs."""
+    import jax.numpy as jnp
+    tree = {"beta": np.array([1.0 + 2 ** -40, 2.0]), "n": np.array([3, 2 ** 40], np.int64), "on": np.array([True]),
+            "x32": np.array([0.5], np.float32)}
+    out = ev.cast_params(tree, jnp.float32)
+    assert {k: str(v.dtype) for k, v in out.items()} == {"beta": "float32", "n": "int64", "on": "bool",
+                                                          "x32": "float32"}
+    assert out["beta"].tolist() == [1.0, 2.0] and out["n"].tolist() == [3, 2 ** 40]
+
+
+def test_sweep_metrics_returns_each_metric_of_the_one_theta_swept():
+    """sweep_metrics sweeps the one theta over every realization in chunks of the size asked,
+    with unit reference scales in the problem's dtype, and returns each metric of it by name
+    (numpy, realization first)."""
+    import types
+
+    import jax.numpy as jnp
+    seen = {}
+    names = ("rms_e1_late", "sat_fraction", "max_abs_e1", "failed", "lost", "fail_reason")
+
+    def forward_many(thetas, params, keys, refs, chunk):
+        seen.update(thetas=thetas, params=params, keys=keys, refs=refs, chunk=chunk)
+        aux = {k: jnp.full((1, 3, 2), float(i)) for i, k in enumerate(names)}
+        aux["other"] = jnp.zeros((1, 3))
+        return jnp.zeros((1, 3)), aux
+
+    prob = types.SimpleNamespace(cfg=hj.default_config(), dtype=jnp.float32, forward_many=forward_many)
+    m = ev.sweep_metrics(prob, "theta", "params", "keys", chunk=7)
+    assert (seen["thetas"], seen["params"], seen["keys"], seen["chunk"]) == (["theta"], "params", "keys", 7)
+    assert seen["refs"].track.dtype == jnp.float32 and seen["refs"].track.tolist() == [1.0, 1.0]
+    assert list(m) == list(names)
+    for i, k in enumerate(names):
+        assert isinstance(m[k], np.ndarray) and m[k].tolist() == [[float(i)] * 2] * 3, k

@@ -48,13 +48,13 @@ def test_measure_runs_each_point_in_a_subprocess_with_its_arguments(monkeypatch)
 
     got = []
     monkeypatch.setattr(tm, "measure_point", lambda *a: (got.append(a), {"args": list(a)})[1])
-    status = [0]
+    status, err = [0], ["boom"]
 
     def run(cmd, **kw):
         buf = _io.StringIO()
         with contextlib.redirect_stdout(buf):
             exec(cmd[2], {})
-        return types.SimpleNamespace(returncode=status[0], stdout=buf.getvalue(), stderr="boom")
+        return types.SimpleNamespace(returncode=status[0], stdout=buf.getvalue(), stderr=err[0])
 
     monkeypatch.setattr(tm.subprocess, "run", run)
     rows = tm.measure([0.5, 1.0], [4], modes=("forward",), checkpoint=False, block=100, repeats=3)
@@ -63,6 +63,11 @@ def test_measure_runs_each_point_in_a_subprocess_with_its_arguments(monkeypatch)
     status[0] = 1
     with pytest.raises(RuntimeError, match=r"measure_point\(0.5, 4, reverse\) failed:\nboom"):
         tm.measure([0.5], [4])
+    # a long traceback: its last 2000 characters, where the reason is
+    err[0] = "x" * 5000 + "the reason"
+    with pytest.raises(RuntimeError) as e:
+        tm.measure([0.5], [4])
+    assert str(e.value).endswith("x" * 1990 + "the reason") and "x" * 1991 not in str(e.value)
 
 
 def test_measure_main_passes_modes_block_and_repeats(monkeypatch, capsys):
@@ -70,6 +75,8 @@ def test_measure_main_passes_modes_block_and_repeats(monkeypatch, capsys):
     monkeypatch.setattr(tm, "measure", lambda *a, log=None: (seen.append(a), [])[1])
     assert tm.main(["--horizons", "0.2", "--modes", "forward", "--block", "50", "--repeats", "5"]) == 0
     assert seen == [([0.2], [2], ["forward"], True, 50, 5)]
+    assert tm.main([]) == 0  # the defaults: the module docstring's horizons, batch 2, 2 repeats
+    assert seen[1] == ([0.1, 0.5, 1.0, 2.0], [2], ["reverse"], True, None, 2)
 
 
 def test_measure_point_ratio_is_gradient_over_forward(monkeypatch):
@@ -183,7 +190,8 @@ def test_measure_logs_each_row_as_one_table_line_without_the_header(monkeypatch)
            "compile_s": 20.0, "gradient_s": 2.5, "forward_s": 0.5, "ratio": 5.0, "xla_gradient_bytes": None,
            "peak_rss_bytes": 1_800_000_000}
     monkeypatch.setattr(tm.subprocess, "run", lambda cmd, **kw: types.SimpleNamespace(
-        returncode=0, stdout="noise\nROW " + json.dumps(row) + "\n", stderr=""))
+        returncode=0, stdout="ROW " + json.dumps(dict(row, batch=99)) + "\nnoise\nROW " + json.dumps(row) + "\n",
+        stderr=""))  # the row is the last ROW line (the subprocess's code prints it last)
     logged = []
     assert tm.measure([0.5, 1.0], [4], log=logged.append) == [row, row]
     assert logged == [tm.format_table([row], header=False)] * 2
@@ -214,3 +222,52 @@ def test_the_table_header_has_a_separator_and_a_cell_per_column(monkeypatch, cap
     assert tm.main(["--horizons", "0.2"]) == 0
     head, sep = capsys.readouterr().out.splitlines()[:2]
     assert head.count("|") == sep.count("|") == 12 and set(sep) == {"|", "-"}
+
+
+def test_the_table_rounds_each_column_to_its_own_digits_and_units():
+    """Under each header its own cell: the horizon as %g (2, not 2.0), the compile time in
+    whole seconds, the times and their ratio to 3 significant digits, XLA's buffers to 0.1 MB
+    and the peak RSS in whole MB (1e6 bytes)."""
+    row = {"horizon_s": 2.0, "steps": 20000, "batch": 2, "mode": "forward", "checkpoint": True, "block": 250,
+           "compile_s": 31.6, "gradient_s": 1.23456, "forward_s": 0.270271, "ratio": 4.56789,
+           "xla_gradient_bytes": 123_456_789, "peak_rss_bytes": 2_345_678_901}
+    head, sep, line = tm.format_table([row]).splitlines()
+    cells = dict(zip(head.split(" | "), line.split(" | ")))
+    assert cells == {"| horizon [s]": "| 2", "steps": "20000", "batch": "2", "mode": "forward", "block": "250",
+                     "compile [s]": "32", "gradient [s]": "1.23", "forward [s]": "0.27", "gradient / forward": "4.57",
+                     "XLA buffers [MB]": "123.5", "peak RSS [MB] |": "2346 |"}
+
+
+def test_the_peak_rss_and_xla_bytes_are_the_gradients(monkeypatch):
+    """The peak RSS is read once the gradient has run, before the forward pass compiles and
+    runs (its memory is not the gradient's); without XLA's account (memory_analysis() None)
+    the row holds None (the table's '-'), not 0 bytes."""
+    import resource
+
+    import jax
+
+    import tuning.problem
+
+    rss = [1000]  # KiB
+
+    class Prob:
+        block = 5
+
+        def per_realization_grad(self):
+            def grad(theta, params, keys, refs):
+                rss[0] = 2000  # the gradient's peak
+                return theta
+            return grad
+
+        def forward_fn(self):
+            def fwd(*a):
+                rss[0] = 7000  # the forward pass's: not the gradient's
+                return 0.0
+            return fwd
+
+    monkeypatch.setattr(tuning.problem, "make_problem", lambda *a, **kw: Prob())
+    monkeypatch.setattr(resource, "getrusage", lambda who: types.SimpleNamespace(ru_maxrss=rss[0]))
+    monkeypatch.setattr(jax.stages.Compiled, "memory_analysis", lambda self: None)
+    row = tm.measure_point(0.01, 1, repeats=1)
+    assert row["peak_rss_bytes"] == 2000 * 1024 and row["xla_gradient_bytes"] is None
+    assert tm.format_table([row], header=False).split(" | ")[-2] == "-"

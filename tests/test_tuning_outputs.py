@@ -346,6 +346,63 @@ def test_the_cdf_keeps_lost_realizations_and_drops_failed_ones(monkeypatch, tmp_
     assert lines[0].get_label() == "Table 2 (n=3)"  # the realizations drawn, not the 4 of the sweep
 
 
+def test_the_cdf_of_each_gain_set_drops_its_own_failures_on_log_axes(monkeypatch, tmp_path):
+    """Two gain sets: each line holds the realizations that gain set did not fail (not the
+    first set's), on a log x axis labelled with its 1-based joint, each with its own count."""
+    from tuning import report as rp
+    figs = []
+    monkeypatch.setattr(rp, "save_figure", lambda fig, path, **kw: figs.append(fig))
+    other = _metrics(10.0)
+    other["failed"] = np.array([False, False, False, True])  # realization 3, not 1
+    rp.plot_cdf(tmp_path / "c.png", {"Table 2": _metrics(1.0), "tuned": other}, "t")
+    for j, ax in enumerate(figs[0].axes):
+        assert ax.get_xscale() == "log" and ax.get_xlabel() == f"rms_e1_late joint {j + 1} [rad]"
+        (l0, l1) = ax.get_lines()
+        assert (l0.get_label(), l1.get_label()) == ("Table 2 (n=3)", "tuned (n=3)")
+        np.testing.assert_array_equal(l1.get_xdata(), np.sort(other["rms_e1_late"][[0, 1, 2], j]))
+        np.testing.assert_allclose(l1.get_ydata(), [1 / 3, 2 / 3, 1.0])
+    np.testing.assert_array_equal(figs[0].axes[0].get_lines()[1].get_xdata(), [10.0, 20.0, 40.0])
+
+
+def test_the_results_table_takes_its_ratios_to_the_base_wherever_it_stands():
+    """results_table(stats, base): every ratio column (mean, p50, within capacity, alive
+    under every gain set) is to ``base``'s statistics even where base is not the first gain
+    set or named 'Table 2'; base's own row has no interval and '-' for the share; the
+    separator has a cell for every header cell."""
+    from tuning import evaluate as ev
+    from tuning import report as rp
+    rng = np.random.default_rng(12)
+    n = 50
+    rms = rng.lognormal(-8, 1, (n, 2))
+    zeros = np.zeros(n, bool)
+    ratio = rng.uniform(0.3, 1.2, (n, 2))
+    metrics = {"tuned": {"rms_e1_late": 0.5 * rms * rng.lognormal(0, 0.3, (n, 2)), "sat_fraction": np.zeros((n, 2)),
+                         "failed": zeros, "lost": zeros},
+               "starting gains": {"rms_e1_late": rms, "sat_fraction": np.zeros((n, 2)), "failed": zeros,
+                                  "lost": zeros},
+               "Table 2": {"rms_e1_late": 3 * rms, "sat_fraction": np.zeros((n, 2)), "failed": zeros, "lost": zeros}}
+    common = ev.alive_in_all(metrics)
+    st = {k: ev.statistics(m, ratio, common, base=metrics["starting gains"]) for k, m in metrics.items()}
+    lines = rp.results_table(st, base="starting gains").splitlines()
+    head, sep = ([c.strip() for c in ln.split("|")[1:-1]] for ln in lines[:2])
+    assert len(head) == len(sep) == 15 and set(sep) == {"---"}
+    rows = {ln.split("|")[1].strip(): dict(zip(head, (c.strip() for c in ln.split("|")[1:-1]))) for ln in lines[2:]}
+    f = lambda a: ", ".join(f"{v:.3g}" for v in a)  # noqa: E731
+    within = np.all(ratio <= 1.0, axis=1)
+    t, b = metrics["tuned"]["rms_e1_late"], rms
+    c = st["tuned"]["rms_e1_late_common"]
+    assert rows["tuned"]["mean / starting gains"] == f(t.mean(0) / b.mean(0))
+    assert rows["tuned"]["p50 / starting gains"] == f(np.median(t, 0) / np.median(b, 0))
+    assert rows["tuned"]["within capacity / starting gains"] == f(t[within].mean(0) / b[within].mean(0))
+    assert rows["tuned"]["alive under every gain set / starting gains"] == ", ".join(
+        f"{r:.3g} [{lo:.3g}, {hi:.3g}]" for r, lo, hi in zip(t.mean(0) / b.mean(0), c["ratio_lo"], c["ratio_hi"]))
+    assert rows["Table 2"]["mean / starting gains"] == "3, 3"
+    base_row = rows["starting gains"]
+    assert base_row["alive under every gain set / starting gains"] == "1, 1"  # no interval of its own
+    assert base_row["share of those below starting gains"] == "-"
+    assert rows["Table 2"]["share of those below starting gains"] == "0, 0"
+
+
 def test_the_curves_plot_the_training_loss_the_validations_and_each_joints_late_rms(monkeypatch, tmp_path):
     """Left: the batch loss from iteration 1 (iteration 0 is the starting gains' validation
     only), the validation objective and, with metric rms_e1_late, its score, and the best
