@@ -90,6 +90,7 @@ def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
     top = float(healthy.max()) if healthy.size else 0.0
     for a, (pname, px) in enumerate(cols):
         ax = axes[a // ncol, a % ncol]
+        failed_labelled = False  # one legend entry for the triangles, whichever controller failed first
         for ci, c in enumerate(res.controllers):
             ok = np.asarray(res.finite[c], bool)
             y = np.asarray(res.metrics[c][metric])
@@ -99,7 +100,8 @@ def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
                            label=f"{c}" + (f" j{j + 1}" if len(ys) > 1 else ""))
             if np.any(~ok):
                 ax.scatter(px[~ok], np.full(np.sum(~ok), top),
-                           s=14, marker="v", color="k", label="failed" if ci == 0 else None)
+                           s=14, marker="v", color="k", label=None if failed_labelled else "failed")
+                failed_labelled = True
         rho = res.summary[res.controllers[0]]["sensitivity"][metric].get(pname)
         ax.set_title(f"{pname}  rho({res.controllers[0]}) = {fmt(rho, 2)}", fontsize=8)
         ax.tick_params(labelsize=7)

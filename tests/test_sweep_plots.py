@@ -73,6 +73,8 @@ def test_write_plots_files_and_same_bytes_twice(tmp_path):
     assert "paired_rms_e1_late.png" not in [p.name for p in sp.write_plots(one, tmp_path / "c")]
     for pa, pb in zip(a, b):
         assert pa.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and pa.read_bytes() == pb.read_bytes()
+    png = a[0].read_bytes()  # the CDF's 8.4 x 3.4 inches at 110 dpi
+    assert (int.from_bytes(png[16:20], "big"), int.from_bytes(png[20:24], "big")) == (924, 374)
 
 
 def test_cdf_legend_gives_each_controller_its_own_failure_rate():
@@ -157,6 +159,8 @@ def test_cdf_steps_up_from_zero_at_the_smallest_value_and_names_each_joint():
             x, y = line.get_data()
             assert x[0] == want[0] and y[0] == 0.0  # (not x = 0: off a log axis)
             np.testing.assert_allclose(y[1:], np.arange(1, want.size + 1) / want.size)
+            assert line.get_drawstyle() == "steps-post"  # up at each value, not before it
+        assert ax.get_ylabel() == "fraction of realizations"
 
 
 def test_log_axis_needs_every_controllers_healthy_values_positive_and_spanning_a_decade():
@@ -209,6 +213,22 @@ def test_write_plots_draws_each_file_from_its_own_metric(monkeypatch, tmp_path):
     sp.write_plots(res, tmp_path)
     assert seen == [("plot_cdf", "rms_e1_late"), ("plot_paired", "rms_e1_late")] + [
         ("plot_sensitivity", m) for m in ss.METRICS]
+    names = [p.name for p in sp.write_plots(dataclasses.replace(res, traces=_traces(res)), tmp_path)]
+    assert names[-1] == "worst_trajectory.png" and names.count("worst_trajectory.png") == 1  # with traces, last
+
+
+def _traces(res, fail_time=(np.nan, np.nan)):
+    """Traces of a median and a worst realization (5, 9) per controller."""
+    rng = np.random.default_rng(5)
+    tr = {}
+    for c in res.controllers:
+        tr[f"{c}_index"] = np.asarray([5, 9])
+        tr[f"{c}_role"] = np.asarray(["median", "worst"])
+        tr[f"{c}_t"] = np.tile(np.linspace(0, 1, 6), (2, 1))
+        for f in ("e1", "usat", "Pa", "Pb"):
+            tr[f"{c}_{f}"] = rng.normal(size=(2, 6, 2))
+        tr[f"{c}_fail_time"] = np.asarray(fail_time, float)
+    return tr
 
 
 def test_worst_trajectory_takes_time_pressures_and_failure_time_from_the_worst_row():
@@ -242,6 +262,9 @@ def test_paired_plot_axis_labels_name_the_reference_and_the_joint():
         unit = ss.UNITS["rms_e1_late"]
         assert ax.get_xlabel() == f"C1: rms_e1_late, joint {j + 1} [{unit}]"
         assert ax.get_ylabel() == f"other controller: rms_e1_late, joint {j + 1} [{unit}]"
+        assert ax.get_xscale() == "log"  # a grid at the minor ticks too: the decades' 2, 3, ... 9
+        for axis in (ax.xaxis, ax.yaxis):
+            assert all(tick.gridline.get_visible() for tick in axis.get_minor_ticks())
 
 
 def test_sensitivity_lays_out_four_panels_a_row_and_blanks_the_unused_ones():
@@ -370,3 +393,80 @@ def test_worst_trajectory_without_a_worst_row_shows_the_first_and_only_traced_co
     assert len(axes) == 3
     assert axes[0].get_title() == "C2: median realization 6"
     np.testing.assert_array_equal(axes[0].get_lines()[1].get_ydata(), tr["C2_e1"][0][:, 1])
+
+
+def test_worst_trajectory_labels_its_rows_and_units_and_gives_the_failure_time_to_four_digits():
+    res = _result()
+    tr = _traces(res, fail_time=(np.nan, 0.123456))
+    axes = np.asarray(sp.plot_worst(dataclasses.replace(res, traces=tr)).get_axes()).reshape(3, 2)
+    for k, c in enumerate(res.controllers):
+        assert axes[0, k].get_title() == f"{c}: worst realization 9, failed at t = 0.1235 s"
+        assert [a.get_ylabel() for a in axes[:, k]] == ["e1 = q - q_d [rad]", "usat (applied valve input) [V]",
+                                                        "pressure [MPa]"]
+        assert [a.get_xlabel() for a in axes[:, k]] == ["", "", "t [s]"]
+        for row in (0, 1):
+            assert [t.get_text() for t in axes[row, k].get_legend().get_texts()] == ["joint 1", "joint 2"]
+    # no trace at all: one blank column, not an error
+    axes = sp.plot_worst(res).get_axes()
+    assert len(axes) == 3 and not any(a.get_lines() for a in axes)
+
+
+def test_sensitivity_without_a_perturbed_parameter_says_so():
+    (ax,) = sp.plot_sensitivity(dataclasses.replace(_result(), params={})).get_axes()
+    assert [t.get_text() for t in ax.texts] == ["no perturbed parameters"] and not ax.collections
+
+
+def _one_joint(res):
+    """The same sweep on a one-joint arm: joint 1's column of every per-joint metric."""
+    metrics = {c: {k: (v[:, :1] if k in ss.JOINT_METRICS else v) for k, v in m.items()}
+               for c, m in res.metrics.items()}
+    return dataclasses.replace(res, metrics=metrics,
+                               summary=ss.summaries(res.controllers, res.params, metrics, res.finite))
+
+
+def test_paired_and_cdf_plots_of_a_one_joint_arm_name_no_joint():
+    res = _one_joint(_result())
+    unit = ss.UNITS["rms_e1_late"]
+    (ax,) = sp.plot_paired(res).get_axes()
+    assert ax.get_xlabel() == f"C1: rms_e1_late [{unit}]"
+    assert ax.get_ylabel() == f"other controller: rms_e1_late [{unit}]"
+    common = res.finite["C1"] & res.finite["C2"]
+    np.testing.assert_array_equal(ax.collections[0].get_offsets()[:, 1], res.metrics["C2"]["rms_e1_late"][common, 0])
+    (ax,) = sp.plot_cdf(res).get_axes()
+    assert ax.get_xlabel() == f"rms_e1_late [{unit}]"
+
+
+def test_paired_diagonal_spans_every_other_controllers_points():
+    """Three controllers: C2 and C3 against C1 in colours C1 and C2; the diagonal from the
+    smallest to the largest value of the three (here C3's largest, beyond C1's and C2's)."""
+    import matplotlib.colors as mc
+    res = _result()
+    cs = ("C1", "C2", "C3")
+    metrics = dict(res.metrics, C3={k: 100.0 * v for k, v in res.metrics["C1"].items()})
+    finite = dict(res.finite, C3=res.finite["C1"])
+    res = dataclasses.replace(res, controllers=cs, metrics=metrics, finite=finite,
+                              summary=ss.summaries(cs, res.params, metrics, finite))
+    common = res.finite["C1"] & res.finite["C2"]
+    for j, ax in enumerate(sp.plot_paired(res).get_axes()):
+        assert [np.asarray(col.get_offsets())[:, 1].tolist() for col in ax.collections] == [
+            metrics[c]["rms_e1_late"][common, j].tolist() for c in ("C2", "C3")]
+        assert [col.get_facecolor()[0][:3].tolist() for col in ax.collections] == [
+            list(mc.to_rgb(f"C{k}")) for k in (1, 2)]
+        drawn = np.concatenate([metrics[c]["rms_e1_late"][common, j] for c in cs])
+        (diag,) = ax.get_lines()
+        assert list(diag.get_xdata()) == list(diag.get_ydata()) == [drawn.min(), drawn.max()]
+        assert drawn.max() == metrics["C3"]["rms_e1_late"][common, j].max()
+
+
+def test_sensitivity_legend_names_the_failed_markers_when_only_a_later_controller_failed():
+    """The triangles were labelled for the first controller only: with no failure there, the
+    legend had no 'failed' entry. Now the first failed series of a panel carries it, once."""
+    res = _result()
+    finite = {"C1": np.ones(res.n, bool), "C2": res.finite["C2"]}  # C1 healthy everywhere, C2 failed one
+    metrics = dict(res.metrics, C1={k: np.nan_to_num(v, nan=1e-3) for k, v in res.metrics["C1"].items()})
+    res = dataclasses.replace(res, finite=finite, metrics=metrics,
+                              summary=ss.summaries(res.controllers, res.params, metrics, finite))
+    fig = sp.plot_sensitivity(res)
+    assert [t.get_text() for t in fig.legends[0].get_texts()].count("failed") == 1
+    # both controllers failed one (_result's C1 and C2): still one entry
+    assert [t.get_text() for t in sp.plot_sensitivity(_result()).legends[0].get_texts()].count("failed") == 1
