@@ -330,10 +330,12 @@ def paper_figures(results: Mapping, out_dir, controller: str = "C1",
         _records(r)
     n = _records(results[controller])["q"].shape[1]
     out = Path(out_dir)
-    paths = []
-    for stem in (names or list(FIGURES)):
+    for stem in names or ():
         if stem not in FIGURES:
             raise ValueError(f"unknown figure {stem!r}; allowed: {', '.join(FIGURES)}")
+    paths = []
+    wanted = set(names or FIGURES)
+    for stem in (s for s in FIGURES if s in wanted):  # figure order, each once, whatever names' order
         if stem.endswith("_link2") and n < 2:
             continue  # a one-joint arm has no link 2
         fig = FIGURES[stem](results, controller)

@@ -534,6 +534,9 @@ def test_control_input_figure_draws_each_links_limits_and_peak():
         assert [float(ln.get_ydata()[0]) for ln in fig.axes[j].lines[2:]] == [lo, hi]
         assert fig.axes[j].get_ylim() == (-1.3 * max(-lo, hi), 1.3 * max(-lo, hi))
         assert f"max |tau| {res.metrics['max_abs_tau'][j]:.3g} V over every step" in fig.axes[j].lines[0].get_label()
+        assert [t.get_text() for t in fig.axes[j].get_legend().get_texts()][1] == "usat"
+        assert fig.axes[j].get_ylabel() == f"valve input, link {j + 1} [V]"
+        assert [(ln.get_linestyle(), ln.get_color()) for ln in fig.axes[j].lines[2:]] == [("--", "tab:red")] * 2
     # without metrics (an older run): the peak of the plotted samples, of |tau|
     bare = dataclasses.replace(res, metrics=None, records=dict(res.records, tau=-np.abs(tau)))
     fig = plots.figure_control_inputs(bare)
@@ -571,6 +574,8 @@ def test_save_figure_writes_the_suffixs_format_at_its_dpi_without_a_version(tmp_
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
     assert (int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")) == (520, 390)
     assert b"Software" not in data and b"matplotlib" not in data.lower()
+    tagged = plots.save_figure(fig, tmp_path / "m.png", metadata={"Author": "hydrojax tests"}).read_bytes()
+    assert b"Author" in tagged and b"hydrojax tests" in tagged  # the caller's metadata, not replaced
     assert plots.save_figure(fig, tmp_path / "b").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"  # no suffix: a PNG
     svg = plots.save_figure(fig, tmp_path / "a.svg").read_text()
     assert "<svg" in svg
@@ -588,6 +593,13 @@ def test_paper_figures_writes_nine_pngs_and_checks_its_input(tmp_path):
         plots.paper_figures(_fake_results(controllers=("C2", "C3")), tmp_path / "x")
     with pytest.raises(ValueError, match="fig99"):
         plots.paper_figures(_fake_results(), tmp_path / "x", names=["fig99"])
+    with pytest.raises(ValueError, match="^no results to plot$"):
+        plots.paper_figures({}, tmp_path / "x")
+    # a subset, in figure order (as the docstring says) whatever the order asked, each once
+    stems = list(plots.FIGURES)
+    some = plots.paper_figures(_fake_results(), tmp_path / "s", names=[stems[4], stems[1], stems[4]])
+    assert [p.stem for p in some] == [stems[1], stems[4]]
+    assert sorted(p.name for p in (tmp_path / "s").iterdir()) == sorted(f"{s}.png" for s in (stems[1], stems[4]))
 
 
 def test_control_input_and_estimate_figures_take_the_limits_and_name_of_their_own_run():
@@ -626,6 +638,76 @@ def test_paper_figures_names_the_controller_whose_run_kept_no_records(tmp_path):
     with pytest.raises(ValueError, match=r"^C2: the run kept no records"):
         plots.paper_figures(rs, tmp_path / "f")
     assert not (tmp_path / "f").exists()
+
+
+def _short(rs, T=1.0):
+    """The same runs over [0, T] s (T <= 2 s: the zoom starts at T / 2)."""
+    return {c: dataclasses.replace(r, records=dict(r.records, t=np.linspace(0.0, T, r.records["t"].size)))
+            for c, r in rs.items()}
+
+
+def test_tracking_error_figure_names_each_controllers_line_its_link_and_window():
+    """Fig. 3: each line labelled and coloured as its controller (C1 blue, C2 orange, C3 green, the
+    sweep plots' order), both panels in rad of link 2, the time axis on the lower panel only, the
+    zoom's window in its title and the caption, and a constrained layout (the caption stays in)."""
+    from matplotlib.layout_engine import ConstrainedLayoutEngine
+
+    from hydrojax import plots
+    rs = _fake_results()
+    fig = plots.figure_tracking_error(rs, 1)
+    top, low = fig.axes
+    assert [t.get_text() for t in top.get_legend().get_texts()] == ["C1", "C2", "C3"]
+    colours = ["tab:blue", "tab:orange", "tab:green"]
+    for ax in (top, low):
+        assert [ln.get_color() for ln in ax.lines[:3]] == colours
+        assert ax.get_ylabel() == "e1 link 2 [rad]"
+    assert [plots.COLORS[c] for c in ("C1", "C2", "C3")] == colours
+    assert (top.get_xlabel(), low.get_xlabel()) == ("", "t [s]")
+    assert (top.get_title(), low.get_title()) == ("whole run", "zoom: t >= 2 s")
+    caption = fig._supxlabel.get_text()
+    assert caption.startswith("e1 = q2 - q2d of the true angle") and "Lower panel: t >= 2 s," in caption
+    assert isinstance(fig.get_layout_engine(), ConstrainedLayoutEngine)
+    assert plots.figure_tracking_error(_short(rs), 0).axes[1].get_title() == "zoom: t >= 0.5 s"
+
+
+def test_estimate_figures_label_their_error_panels_colours_titles_and_captions():
+    """Fig. 5 of a C2 run: the right panels are the estimation errors (their unit, a zero line
+    there only), the estimates in C2's colour, the titles on the top row with the run's own zoom
+    start, and each caption names its actuator and the figure of the same link."""
+    from hydrojax import plots
+    rs = _fake_results()
+    fig = plots.figure_state_estimates(rs["C2"], 1)
+    assert [ax.get_ylabel() for ax in fig.axes] == ["velocity, link 2 [rad/s]", "estimation error [rad/s]",
+                                                    "zeta3, link 2 [N m]", "estimation error [N m]"]
+    assert [ax.get_title() for ax in fig.axes] == ["whole run", "estimation error, t >= 2 s", "", ""]
+    assert [len(ax.lines) for ax in fig.axes] == [2, 2, 2, 2]
+    for k in (1, 3):  # the error, then its zero line
+        assert list(fig.axes[k].lines[1].get_ydata()) == [0.0, 0.0]
+    for ax, ln in ((0, 1), (1, 0), (2, 1), (3, 0)):
+        assert fig.axes[ax].lines[ln].get_color() == "tab:orange"
+    assert "(actuator torque)" in fig._supxlabel.get_text()
+    assert "(actuator force)" in plots.figure_state_estimates(rs["C2"], 0)._supxlabel.get_text()
+    assert plots.figure_state_estimates(_short(rs)["C1"], 0).axes[1].get_title() == "estimation error, t >= 0.5 s"
+    fig = plots.figure_disturbance_estimates(rs["C1"], 1)
+    assert [ax.get_title() for ax in fig.axes] == ["whole run", "zoom: t >= 2 s", "", ""]
+    assert "(the networks alone: Fig. 9)" in fig._supxlabel.get_text()
+    assert "(the networks alone: Fig. 8)" in plots.figure_disturbance_estimates(rs["C1"], 0)._supxlabel.get_text()
+    fig = plots.figure_network_estimates(rs["C1"], 1)
+    assert fig._supxlabel.get_text().endswith("Their sums with the extended states are in Fig. 7.")
+    assert [ax.get_title() for ax in fig.axes[:2]] == ["whole run", "zoom: t >= 2 s"]
+
+
+def test_figures_leave_no_pyplot_figure_open_and_new_figure_passes_its_subplot_options():
+    import matplotlib.pyplot as plt
+
+    from hydrojax import plots
+    before = plt.get_fignums()
+    rs = _fake_results()
+    for draw in plots.FIGURES.values():
+        draw(rs, "C1")
+    fig, axes = plots.new_figure(2, 1, sharex=True)
+    assert plt.get_fignums() == before  # no figure in pyplot's list: nothing to close, nothing leaks
+    assert axes.shape == (2, 1) and axes[0, 0].get_shared_x_axes().joined(axes[0, 0], axes[1, 0])
 
 
 def test_ctrl_c_in_the_process_itself_exits_130_at_once(tmp_path):
