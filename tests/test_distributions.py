@@ -128,6 +128,11 @@ def test_errors_from_files_and_names(tmp_path):
         dd.load_distribution(bad)
     bad.write_text('[distribution]\nname = "mine"\n')
     assert dd.load_distribution(bad).name == "mine"
+    # a packaged distribution's error is its table's alone (the user named no file)
+    f32 = hj.load_config(overrides={"sim": {"dtype": "float32"}, "plant": {"beta": 3e38}})
+    with pytest.raises(ConfigError) as err:
+        dd.load_distribution("robustness", f32)
+    assert str(err.value).startswith("[plant.beta] scale can draw ")
     with pytest.raises(TypeError, match="distribution: expected a packaged name, the path of a TOML file, "
                                         "a mapping of TOML tables or a Distribution; got int"):
         dd.load_distribution(3)  # was "expected str, bytes or os.PathLike object, not int"
@@ -197,13 +202,15 @@ def test_every_law_field_round_trips_and_the_description_is_not_in_the_digest():
              "plant": {"beta": {"law": "normal", "mean": 1.2e9, "std": 2e8, "min": 6e8, "max": 1.8e9},
                        "Ctl": {"law": "lognormal", "mu": -26.6, "sigma": 0.3},
                        "Bv": {"law": "scale", "lo": [0.5, 0.8], "hi": [2.0, 1.2], "common": True}},
-             "scenario": {"q0": {"per_joint": [{"law": "offset", "lo": -0.05, "hi": 0.05}, {"law": "nominal"}]}},
+             "scenario": {"q0": {"per_joint": [{"law": "offset", "lo": -0.05, "hi": 0.05}, {"law": "nominal"}]},
+                          "fd_phase": {"law": "normal", "mean": -1.0, "std": 0.5, "min": -2.0, "max": 0.0}},
              "noise": {"enabled": False, "seed": 7, "common": True}}
     d = _dist(table)
     again = _dist(tomllib.loads(d.to_toml()))
     assert again.entries == d.entries and again.noise == d.noise and again.digest() == d.digest()
     beta = again.entry("beta").laws[0]
     assert (beta.lo, beta.hi) == (6e8, 1.8e9) and again.entry("Bv").common
+    assert {(law.lo, law.hi) for law in again.entry("fd_phase").laws} == {(-2.0, 0.0)}  # bounds of <= 0 kept
     reworded = _dist({**table, "distribution": {"name": "x", "description": "second"}})
     assert reworded.digest() == d.digest()
     for change in ({"max": 1.7e9}, {"min": 7e8}):
@@ -226,6 +233,12 @@ def test_drawn_supply_pressure_may_not_reach_the_drawn_return_pressure():
     with pytest.raises(ConfigError, match=r"\[plant.Ps\] / \[plant.Pr\].*\(2e\+05 <= 2e\+05 Pa\)"):
         _dist(table(2e5))
     _dist(table(2.0001e5))
+    # Ps scaled from the config's [plant] value (2e5 x 0.7 = 1.4e5 <= 1.5e5), not from [nominal]'s 5e6
+    cfg = CFG.with_values({"plant": {"Ps": 2e5}})
+    laws = {"plant": {"Ps": {"law": "scale", "lo": 0.7, "hi": 1.0}, "Pr": {"law": "uniform", "lo": 0.0, "hi": 1.5e5}}}
+    with pytest.raises(ConfigError, match=r"\[plant.Ps\] / \[plant.Pr\].*\(1\.4e\+05 <= 1\.5e\+05 Pa\)"):
+        dd.load_distribution(laws, cfg)
+    dd.load_distribution(laws, CFG)
 
 
 # ----------------------------------------------------------------------------- draws
@@ -301,12 +314,21 @@ def test_a_normal_that_reaches_zero_is_told_a_truncation_that_works():
         _dist({"plant": {"kq": {**law, "min": 0.0}}})
     with pytest.raises(ConfigError, match=r"give it a mean > 0"):
         _dist({"plant": {"kq": {"law": "normal", "mean": -1e-8, "std": 1e-8}}})
+    with pytest.raises(ConfigError, match=r"kq must be > 0; .* within 8 std: truncate it with a min > 0 \(min = 0 "
+                                          r"can still draw 0\), or give it a mean > 0$"):  # no "min = 0 (a tenth)"
+        _dist({"plant": {"kq": {"law": "normal", "mean": 0.0, "std": 1e-8}}})
 
 
 def test_ranges_are_checked_against_the_configs_plant_value_not_the_nominal_one():
     cfg = CFG.with_values({"plant": {"Bv": [1.0, 1.0]}})  # [nominal] keeps (30, 10)
-    with pytest.raises(ConfigError, match=r"\[plant.Bv\] .*offset can draw -4 but Bv must be >= 0"):
+    with pytest.raises(ConfigError, match=r"\[plant.Bv\] .*offset can draw -4 but Bv must be >= 0; narrow the bounds$"):
         dd.load_distribution({"plant": {"Bv": {"law": "offset", "lo": -5.0, "hi": 5.0}}}, cfg)
+    # a scale or uniform law is told to narrow its bounds too (truncation is a normal's advice)
+    for law, drawn in (({"law": "scale", "lo": -0.5, "hi": 2.0}, "-0.5"),
+                       ({"law": "uniform", "lo": -2.0, "hi": 2.0}, "-2")):
+        with pytest.raises(ConfigError, match=rf"\[plant.Bv\] \[element 0\] {law['law']} can draw {drawn} but "
+                                              r"Bv must be >= 0; narrow the bounds$"):
+            dd.load_distribution({"plant": {"Bv": law}}, cfg)
 
 
 def test_scale_and_offset_use_the_configs_plant_value():
@@ -369,6 +391,11 @@ def test_every_law_of_a_positive_key_is_checked_against_the_dtypes_smallest_norm
         dd.load_distribution(scaled, CFG.with_sim(dtype="float32"))
     dd.load_distribution({"plant": {"Ctl": {"law": "uniform", "lo": 0.0, "hi": 1e-40}}},
                          CFG.with_sim(dtype="float32"))  # >= 0 keys may be 0
+    # so may a lognormal's draws on them (exp(-808) is 0 in float64, as the law's lower tail allows)
+    dd.load_distribution({"plant": {"Ctl": {"law": "lognormal", "mu": -800.0, "sigma": 1.0}}}, CFG)
+    tiny32 = float(np.finfo(np.float32).tiny)  # the smallest normal float32 number itself is accepted
+    dd.load_distribution({"plant": {"kq": {"law": "uniform", "lo": tiny32, "hi": 2 * tiny32}}},
+                         CFG.with_sim(dtype="float32"))
 
 
 # --- key derivation, truncations, per-element checks and names (pinned by a mutation audit)
@@ -384,10 +411,13 @@ def test_draws_follow_the_documented_key_derivation():
     idx = np.array([0, 5, 1000])
     x = dd.draw(d, CFG, 7, idx)
 
-    def u(i, name, e):
+    def key(i, name, e):
         pk = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(7), i))[0]
         k = jax.random.fold_in(pk, zlib.crc32(name.encode()) & 0x7FFFFFFF)
-        return float(jax.random.uniform(jax.random.fold_in(k, e), (), np.float64))
+        return jax.random.fold_in(k, e)
+
+    def u(i, name, e):
+        return float(jax.random.uniform(key(i, name, e), (), np.float64))
 
     for r, i in enumerate(idx):  # to rounding (XLA may contract lo + (hi - lo) * u)
         np.testing.assert_allclose(x["beta"][r], 1.26e9 * (0.7 + (1.3 - 0.7) * u(int(i), "plant.beta", 0)),
@@ -395,12 +425,32 @@ def test_draws_follow_the_documented_key_derivation():
         for e in (0, 1):
             np.testing.assert_allclose(x["fd_phase"][r, e], 2 * math.pi * u(int(i), "scenario.fd_phase", e),
                                        rtol=1e-14)
+    # the normal, lognormal and truncated normal take their standard variate from the same keys
+    d = _dist({"plant": {"Ctl": {"law": "lognormal", "mu": -26.6, "sigma": 0.25},
+                         "Fc": {"law": "normal", "mean": 5.0, "std": 2.0, "min": 4.0, "max": 9.0}},
+               "scenario": {"q0": {"law": "normal", "mean": [1.0, 0.2], "std": 0.01}}})
+    x = dd.draw(d, CFG, 7, idx)
+
+    def z(i, name, e):
+        return float(jax.random.normal(key(i, name, e), (), np.float64))
+
+    for r, i in enumerate(int(i) for i in idx):
+        for e, mean in enumerate((1.0, 0.2)):
+            np.testing.assert_allclose(x["Ctl"][r, e], math.exp(-26.6 + 0.25 * z(i, "plant.Ctl", e)), rtol=1e-13)
+            np.testing.assert_allclose(x["q0"][r, e], mean + 0.01 * z(i, "scenario.q0", e), rtol=1e-14)
+            t = jax.random.truncated_normal(key(i, "plant.Fc", e), -0.5, 2.0, (), np.float64)  # (4, 9) in std units
+            np.testing.assert_allclose(x["Fc"][r, e], 5.0 + 2.0 * float(t), rtol=1e-14)
 
 
 def test_a_normal_with_zero_std_draws_its_mean():
     d = _dist({"scenario": {"fd_phase": {"law": "normal", "mean": 0.5, "std": 0.0}}})
     x = dd.draw(d, CFG, 0, np.arange(5))["fd_phase"]
     assert x.shape == (5, 2) and (x == 0.5).all()
+    # truncated too (its bounds in std units would divide by the zero std), on a bound or inside
+    d = _dist({"scenario": {"fd_phase": {"law": "normal", "mean": 0.5, "std": 0.0, "min": 0.5, "max": 1.0}},
+               "plant": {"Fc": {"law": "normal", "mean": 3.0, "std": 0.0, "min": 1.0}}})
+    x = dd.draw(d, CFG, 0, np.arange(5))
+    assert (x["fd_phase"] == 0.5).all() and (x["Fc"] == 3.0).all()
 
 
 def test_normal_truncation_bounds_are_checked_at_their_edges():
@@ -489,6 +539,10 @@ def test_common_noise_is_one_sequence_in_every_block():
     b = dd.noise_keys(common, 3, np.arange(256, 260))
     assert (a == a[0]).all() and np.array_equal(a, b)
     assert np.array_equal(a[0], dd.noise_keys(_dist({}), 3, np.arange(1))[0])
+    # common with its own seed: one sequence, that seed's (not the sweep's)
+    own = dd.noise_keys(_dist({"noise": {"common": True, "seed": 9}}), 3, np.arange(256, 259))
+    assert (own == own[0]).all() and np.array_equal(own[0], dd.noise_keys(_dist({}), 9, np.arange(1))[0])
+    assert not np.array_equal(own[0], a[0])
 
 
 def test_two_distributions_with_the_same_keys_draw_their_own_laws():
@@ -507,6 +561,9 @@ def test_a_law_that_can_draw_a_huge_negative_value_is_refused():
     with pytest.raises(ConfigError, match=r"\[scenario.fd_amp\] .*scale can draw -2e\+39, beyond the largest"):
         dd.load_distribution({"scenario": {"fd_amp": {"law": "scale", "lo": -1e37, "hi": 1.0}}}, f32)
     dd.load_distribution({"scenario": {"fd_amp": {"law": "uniform", "lo": -1e38, "hi": 0.0}}}, f32)
+    # both ends equally far: the upper one is named (of a per-element law, each element by its own bounds)
+    with pytest.raises(ConfigError, match=r"\[scenario.fd_amp\] \[element 0\] uniform can draw 1e\+39, beyond"):
+        dd.load_distribution({"scenario": {"fd_amp": {"law": "uniform", "lo": -1e39, "hi": 1e39}}}, f32)
 
 
 @pytest.mark.parametrize("sec", ["sim", "C1", "C2", "C3"])

@@ -603,7 +603,9 @@ def test_each_controllers_traces_are_its_own_chosen_realizations(monkeypatch):
         return out
 
     monkeypatch.setattr(mc, "resimulate", fake)
-    tr = mc._traces(res, 5)
+    with warnings.catch_warnings():  # each controller's re-simulation is checked against its own metrics
+        warnings.simplefilter("error")
+        tr = mc._traces(res, 5)
     assert calls == [("C1", [1, 2]), ("C3", [0, 3, 2])]
     assert list(tr["C3_index"]) == [0, 3, 2] and list(tr["C3_role"]) == ["worst", "median", "first_failure"]
 
@@ -1230,7 +1232,7 @@ def test_load_sweep_reads_the_traces_back(tmp_path):
     assert json.loads((tmp_path / "sweep.json").read_text())["trace_every"] == 5
 
 
-def test_a_block_larger_than_the_sweep_is_the_sweep_and_so_recorded(tmp_path):
+def test_a_block_larger_than_the_sweep_is_the_sweep_and_so_recorded(tmp_path, monkeypatch):
     """--block 5 for 2 realizations runs (and records) one block of 2: the regenerate command
     (which names the block where the numerics depend on the batch shape, as in a plain
     process), the manifest and the timing all say 2, not the 5 asked for."""
@@ -1238,14 +1240,31 @@ def test_a_block_larger_than_the_sweep_is_the_sweep_and_so_recorded(tmp_path):
 
     import hydrojax as hj
     cfg = hj.default_config().with_sim(duration=0.002)
+    one = jax.devices()[:1]
+    monkeypatch.setattr(jax, "devices", lambda *a, **k: one * 2)  # the timing counts the devices it ran on
     res = mc.sweep(config=cfg, distribution={"noise": {"enabled": False},
                                              "plant": {"beta": {"law": "scale", "lo": 0.9, "hi": 1.1}}},
-                   controllers="C1", n=2, block=5, out=tmp_path, traces=False, plots=False, devices=jax.devices()[:1])
+                   controllers="C1", n=2, block=5, out=tmp_path, traces=False, plots=False, devices=one)
     assert res.timing["block"] == 2 and res.timing["devices"] == 1
     info = json.loads((tmp_path / "sweep.json").read_text())
     assert info["manifest"]["block"] == 2
     depends = not host.shape_independent(res.numerics)  # as in a plain process (FMA allowed) or on a GPU
     assert (" --block 2 " in info["command"]) == depends == (" --block 2 " in (tmp_path / "summary.md").read_text())
+
+
+def test_a_sweeps_trace_every_reaches_its_traces(monkeypatch):
+    """trace_every as given (3), else the automatic interval (1 for this 20-step run), is the
+    record interval the traces are re-simulated with."""
+    import hydrojax as hj
+    seen = []
+    monkeypatch.setattr(mc, "_traces", lambda res, every: seen.append(every) or {})
+    cfg = hj.default_config().with_sim(duration=0.002)
+    for every in (3, None):
+        mc.sweep(config=cfg, distribution={"noise": {"enabled": False},
+                                           "plant": {"beta": {"law": "scale", "lo": 0.9, "hi": 1.1}}},
+                 controllers="C1", n=2, block=2, traces=True, trace_every=every, plots=False,
+                 devices=jax.devices()[:1])
+    assert cfg.n_steps == 20 and seen == [3, 1]
 
 
 def test_the_call_overrides_the_configs_duration_dtype_and_seed():
@@ -1271,6 +1290,12 @@ def test_capacity_ratios_are_host_float64_whatever_the_run_dtype_and_chunk():
     ref = mc.capacity_ratios(cfg, dist, 0, 3, chunk=2)  # chunks of 2 and 1
     assert ref.shape == (3, 2) and ref.dtype == np.float64 and np.ptp(ref[:, 0]) > 0
     np.testing.assert_array_equal(mc.capacity_ratios(cfg.with_sim(dtype="float32"), dist, 0, 3, chunk=2), ref)
+    # over the late window [T/2, T] of each realization's own plant and scenario
+    from hydrojax import capacity
+    from hydrojax.params import PlantParams, ScenarioParams
+    _, pl, sc, _ = mc._block_inputs(cfg, dist, 0, np.arange(3), "float64", {})
+    own = capacity.window_ratios(PlantParams(**pl), ScenarioParams(**sc), cfg.sim["arm"], 0.01, 0.02)
+    np.testing.assert_array_equal(ref, np.asarray(own))
 
 
 def test_traces_that_differ_from_their_realizations_in_the_last_bit_are_warned_of(monkeypatch):
@@ -1342,6 +1367,18 @@ def test_a_sweep_where_every_realization_failed_still_traces_its_first_failure()
     rms = np.full((3, 2), np.nan)
     res = NS(finite={"C1": np.zeros(3, bool)}, metrics={"C1": {"rms_e1_late": rms}})
     assert mc._chosen(res, "C1") == [("first_failure", 0)]
+    # one healthy realization is both the worst and the median
+    finite = np.array([False, True, False])
+    res = NS(finite={"C1": finite}, metrics={"C1": {"rms_e1_late": np.where(finite[:, None], 1.0, np.nan)}})
+    assert mc._chosen(res, "C1") == [("worst", 1), ("median", 1), ("first_failure", 0)]
+
+
+def test_tied_scores_are_ordered_by_realization_index():
+    """Ties in the score are broken by index (a stable sort): the worst is the last of the largest,
+    the (lower) median the last of the lower half's ties, whatever numpy's default sort does."""
+    score = np.array([1.0, 2.0, 2.0, 1.0] * 10)  # 20 ones (0, 3, 4, 7, ..., 39), 20 twos (1, 2, 5, ..., 38)
+    res = NS(finite={"C1": np.ones(40, bool)}, metrics={"C1": {"rms_e1_late": np.stack([score, 0 * score], 1)}})
+    assert dict(mc._chosen(res, "C1")) == {"worst": 38, "median": 39}
 
 
 def test_pins_are_keyed_by_python_ints_and_a_pin_of_no_whole_number_is_refused():
