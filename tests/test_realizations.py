@@ -113,6 +113,9 @@ def test_the_local_fallback_draws_each_law_from_its_own_uniform_by_seed_and_inde
     for kk in range(len(LOCAL_ROBUSTNESS)):
         u = np.asarray(jax.vmap(lambda key: jax.random.uniform(jax.random.fold_in(key, kk), (), jnp.float64))(k))
         assert np.abs(0.7 + 0.6 * u - beta).max() > 1e-3, kk
+    # nor is the noise key itself one (it is folded from the realization's key apart from every law's)
+    u = np.asarray(jax.vmap(lambda key: jax.random.uniform(key, (), jnp.float64))(k))
+    assert np.abs(0.7 + 0.6 * u - beta).max() > 1e-3
     n, kn = draw("nominal", cfg, 5, [3, 1])  # no perturbation, the same noise keys
     np.testing.assert_array_equal(np.asarray(n.plant.beta), np.full(2, cfg.plant["beta"]))
     np.testing.assert_array_equal(np.asarray(kn), np.asarray(kq))
@@ -260,3 +263,34 @@ def test_within_capacity_leaves_a_nan_ratio_out(monkeypatch):
     _scripted_screen(monkeypatch, lambda i, arm: [np.nan if i in (1, 4) else 0.5, 0.5])
     np.testing.assert_array_equal(within_capacity("robustness", hj.default_config(), 0, 3, 1.0, 0.0, 1.0,
                                                   chunk=8), [0, 2, 3])
+
+
+def test_an_offset_law_adds_its_uniform_on_either_side_as_given():
+    """"offset" adds U(a, b) (not subtracts: a one-sided offset law stays on its side)."""
+    cfg = hj.default_config()
+    p, _ = draw((("scenario", "q0", "offset", 0.01, 0.02), ("plant", "JL", "offset", -3.0, -2.0)), cfg, 5, range(16))
+    dq0 = np.asarray(p.scenario.q0) - cfg.scenario["q0"]
+    djl = np.asarray(p.plant.JL) - cfg.plant["JL"]
+    assert 0.01 <= dq0.min() and dq0.max() <= 0.02 and dq0.max() - dq0.min() > 0.005
+    assert -3.0 <= djl.min() and djl.max() <= -2.0 and djl.max() - djl.min() > 0.5
+
+
+def test_within_capacity_keeps_a_ratio_equal_to_the_limit(monkeypatch):
+    """'No more than max_ratio': a realization whose largest ratio is exactly the limit passes."""
+    _scripted_screen(monkeypatch, lambda i, arm: [0.8 if i % 2 else 0.81, 0.5])
+    np.testing.assert_array_equal(within_capacity("robustness", hj.default_config(), 0, 3, 0.8, 0.0, 1.0,
+                                                  chunk=8), [1, 3, 5])
+
+
+def test_capacity_strata_screens_min_screened_candidates_beyond_its_give_up_count(monkeypatch):
+    """min_screened above 100 x (n_within + n_beyond) + chunk: every min_screened candidate is
+    screened (the share is over all of them), not refused at the smaller count."""
+    def screen(dist, base_cfg, seed, start, chunk, t_from, t_to, controller):
+        idx = np.arange(start, start + chunk)
+        return idx, np.where(idx % 4 == 1, 2.0, 0.5)
+
+    monkeypatch.setattr(tr, "_screen", screen)
+    idx, w, share = tr.capacity_strata("robustness", None, 0, 1, 1, 0.0, 1.0, chunk=8, min_screened=400)
+    np.testing.assert_array_equal(idx, [0, 1])
+    assert share == 100 / 400
+    np.testing.assert_allclose(w, [0.75, 0.25], rtol=1e-15)

@@ -152,6 +152,9 @@ def test_ref_scale_and_sat_ref_are_auto_or_finite_positive(key, bad):
     ("optimizer", "b2", 1.0, r"\[optimizer\] b2 = 1.0: must be a number in \[0, 1\)"),  # Adam's 0 / 0
     ("optimizer", "final_fraction", 1.5, r"\[optimizer\] final_fraction = 1.5: must be in \[0, 1\]"),
     ("objective", "alpha", float("nan"), r"\[objective\] alpha = nan: must be a number in \(0, 1\]"),
+    ("objective", "alpha", True, r"\[objective\] alpha = True: must be a number in \(0, 1\]"),  # not 1.0
+    ("baseline", "methods", "", r"\[baseline\] methods = '': a list of \"random\", \"cem\""),
+    ("baseline", "methods", {"random": 1}, r"\[baseline\] methods = \{'random': 1\}: a list of"),
     ("baseline", "cem_init_std", float("inf"), r"\[baseline\] cem_init_std = inf: must be a finite number > 0"),
     ("baseline", "cem_init_std", True, r"\[baseline\] cem_init_std = True: must be a finite number > 0"),
     ("baseline", "cost_ratio", float("inf"), r"\[baseline\] cost_ratio = inf: expected \"measured\" or a number "
