@@ -170,6 +170,28 @@ def test_control_law_and_rates_match_spec(controller, seed, push, gains):
         np.testing.assert_allclose(np.asarray(got[k]), ref, rtol=1e-10, atol=1e-11 * scale, err_msg=k)
 
 
+@pytest.mark.parametrize("flags", [(1.0, 1.0, 0.0), (0.0, 1.0, 1.0), (1.0, 0.0, 0.0), (0.0, 0.0, 1.0)])
+def test_each_variant_flag_switches_only_its_own_part(flags):
+    """Variant's flags are data, one part each (params.Variant): C1, C2 and C3 have
+    use_esat = use_nn, so a law that read one for the other agrees with the spec there;
+    mixed flags (an ablation built by hand) separate them."""
+    rng = np.random.default_rng(11)
+    base = CFGS["distinct"].params("C1")
+    var = hj.params.Variant(**{k: jnp.asarray(f) for k, f in zip(("use_nn", "use_zhate", "use_esat"), flags)})
+    params = dataclasses.replace(base, variant=var)
+    cs, m = _random_state(rng, push=1e4), _measurement(rng)
+    cmd = command(params.scenario, jnp.asarray(2.1))
+    d, tau, aux = ct.controller_derivative(ARM, params, OPTS, cs, m, cmd)
+    rd, rtau, _, raux = _reference(params, cs, m, cmd)
+    np.testing.assert_allclose(np.asarray(tau), rtau, rtol=1e-11)
+    got = _flatten(d)
+    for k, ref in rd.items():
+        scale = max(np.abs(ref).max(), 1e-300)
+        np.testing.assert_allclose(np.asarray(got[k]), ref, rtol=1e-10, atol=1e-11 * scale, err_msg=k)
+    assert np.any(raux["du"] != 0)  # a saturated joint, so the esat rate is nonzero where it is on
+    assert bool(jnp.any(d.esat != 0)) == bool(flags[2])
+
+
 @pytest.mark.parametrize("controller", ["C1", "C3"])
 def test_exact_filter_rate_option_matches_spec(controller):
     """ControllerOptions(exact_filter_rate=True): a2 and v take a_c' = a_dc + 2 wc (a - a_c)
@@ -435,7 +457,7 @@ def test_paper_mode_boundary_belongs_to_the_outer_law():
 
 
 def test_init_controller_keeps_the_run_precision():
-    """A float32 run's controller state is float32 throughout, the networks included
+    """A float32 run's controller state (and its rates) is float32 throughout, the networks included
     (their dtype follows the measurements, not a float64 default)."""
     params = CFG.params("C1", dtype=jnp.float32)
     rng = np.random.default_rng(8)
@@ -446,6 +468,15 @@ def test_init_controller_keeps_the_run_precision():
     cs = ct.init_controller(ARM, params, OPTS, m0, cmd0)
     leaves = jax.tree_util.tree_leaves(cs)
     assert leaves and all(leaf.dtype == jnp.float32 for leaf in leaves)
+    # and so is the law at a stage, away from the initial zeros: the networks' leading 1s
+    # (of x and of h) and the valve direction are made in the run's dtype, not float64
+    cs = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), _random_state(rng, push=1e4))
+    cmd = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32),
+                                 command(params.scenario, jnp.asarray(1.3, jnp.float32)))
+    out = ct.controller_derivative(ARM, params, OPTS, cs, m0, cmd)
+    post = ct.controller_post_step(params, OPTS, cs)
+    leaves = jax.tree_util.tree_leaves((out, post))
+    assert len(leaves) > 20 and all(leaf.dtype == jnp.float32 for leaf in leaves)
 
 
 def test_observer_ru_weights_the_applied_not_the_commanded_input():
