@@ -259,6 +259,9 @@ def test_paper_claim_check():
     holds, why = cli.paper_claim(bad, 0.0, 5e6)
     assert not holds and len(why) == 2
     assert "max_abs_e1_after_2s link 2: C1" in why[0] and "C3 pressures" in why[1]
+    # the order is C1 < C2 < C3 whatever order the metrics come in
+    shuffled = {c: good[c] for c in ("C3", "C1", "C2")}
+    assert cli.paper_claim(shuffled, 0.0, 5e6) == (True, [])
 
 
 # --- bad input: exit status 2, one line naming the key, nothing written -------------------
@@ -291,6 +294,7 @@ BAD_FLAGS = [
     # a separate negative value in exponent form reaches the range check ('[sim] dt = -0.0001:
     # must be a finite number > 0'), not argparse's 'expected one argument'
     ("negative dt as its own word", ["--dt", "-1e-4"], "[sim] dt = -0.0001: must be a finite number > 0"),
+    ("negative dt, signed exponent", ["--dt", "-1e+4"], "[sim] dt = -10000.0: must be a finite number > 0"),
     ("infinite dt", ["--dt", "inf"], "[sim] dt = inf: must be a finite number > 0"),
     ("negative duration as its own word", ["--duration", "-2E0"], "[sim] duration = -2.0: must be a finite number > 0"),
     ("not-a-number duration", ["--duration", "nan"], "[sim] duration = nan: must be a finite number > 0"),
@@ -404,13 +408,15 @@ def test_plugins_register_without_editing_the_cli(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "fake_plugin_mod", good)
     monkeypatch.setattr(cli, "PLUGINS", (("fake_plugin_mod", "add_fake_parser", "fake"),
                                          ("hydrojax._no_such_module", "add_x_parser", "absent"),
+                                         ("no_such_package_xyz.cli", "add_x_parser", "unwritten"),
                                          ("json", "add_json_parser", "broken")))
     with pytest.raises(SystemExit) as info:  # the handler's status is the exit status
         cli.main(["fake", "--duration", "0.5", "--seed", "11"])
     assert info.value.code == 3
     assert seen["cfg"].sim["duration"] == 0.5 and seen["cfg"].sim["seed"] == 11
     helptext = cli.build_parser().format_help()
-    assert "fake" in helptext and "broken" in helptext and "absent" not in helptext
+    # a plug-in whose package is not written yet (tuning.cli without tuning) is skipped too
+    assert "fake" in helptext and "broken" in helptext and "absent" not in helptext and "unwritten" not in helptext
     with pytest.raises(SystemExit) as info:  # a plug-in that fails to load says so, exit 1
         cli.main(["broken"])
     assert info.value.code == 1 and "json" in capsys.readouterr().err
@@ -770,7 +776,11 @@ def test_a_failure_that_is_not_bad_input_exits_1_and_ctrl_c_130(monkeypatch, cap
     def interrupted(args):
         raise KeyboardInterrupt
 
+    def bad_input(args):  # a handler's own refusal (the plug-in contract): status 2, one line
+        raise cli.CLIError("--block must be >= 1")
+
     for handler, code, needle in ((full_disk, 1, "hydrojax simulate: error: [Errno 28] No space left on device"),
+                                  (bad_input, 2, "hydrojax simulate: error: --block must be >= 1"),
                                   (interrupted, 130, "hydrojax simulate: interrupted")):
         monkeypatch.setattr(cli, "_simulate", handler)
         with pytest.raises(SystemExit) as info:
@@ -819,6 +829,18 @@ def test_a_compare_stopped_while_drawing_leaves_no_earlier_comparison_beside_it(
     assert (out / "notes.txt").read_text() == "the user's"
     assert json.loads((out / "C1" / "metrics.json").read_text())["controller"] == "C1"  # the new run's
     assert sorted(p.name for p in (out / "C1").iterdir()) == ["config.toml", "metrics.json", "trajectory.npz"]
+
+
+def test_sim_options_refuse_an_unknown_name_and_make_the_required_ones_required(capsys):
+    """add_sim_options (the plug-in contract): a [sim] key it does not expose is a ValueError
+    naming it; an option in ``required`` must be given (argparse: exit 2)."""
+    with pytest.raises(ValueError, match=r"unknown \[sim\] option\(s\) \['arm'\]"):
+        cli.add_sim_options(cli.ArgumentParser(), ("seed", "arm"))
+    p = cli.add_sim_options(cli.ArgumentParser(prog="x"), ("seed", "dt"), required=("seed",))
+    assert p.parse_args(["--seed", "0"]).seed == 0 and p.parse_args(["--seed", "0"]).dt is None
+    with pytest.raises(SystemExit) as info:
+        p.parse_args(["--dt", "1e-4"])
+    assert info.value.code == 2 and "--seed" in capsys.readouterr().err
 
 
 def test_paper_claim_needs_each_controller_strictly_below_the_next():

@@ -85,7 +85,8 @@ def test_non_positive_dt_or_duration(key, bad):
     _raises({"sim": {key: bad}}, key)
 
 
-@pytest.mark.parametrize("duration,dt", [(0.00015, 1e-4), (1.00005, 1e-4), (0.01, 3e-4)])
+# 1e-14 s is 1e-10 steps: within the rounding tolerance of 0 steps, which is no run either
+@pytest.mark.parametrize("duration,dt", [(0.00015, 1e-4), (1.00005, 1e-4), (0.01, 3e-4), (1e-14, 1e-4)])
 def test_duration_not_a_whole_number_of_steps(duration, dt):
     _raises({"sim": {"duration": duration, "dt": dt}}, "duration", "whole number of steps")
 
@@ -100,6 +101,8 @@ def test_duration_that_is_a_multiple_up_to_rounding_is_accepted():
     cfg = hj.load_config(overrides={"sim": {"duration": 0.3}})
     assert cfg.n_steps == 3000
     assert hj.load_config(overrides={"sim": {"duration": 20.0}}).n_steps == 200_000
+    # 1000 / 1e-5 = 99999999.99999999: 1.5e-8 steps off, inside the tolerance relative to 1e8 steps
+    assert hj.default_config().with_sim(duration=1000.0, dt=1e-5).n_steps == 100_000_000
 
 
 def test_dt_the_gains_cannot_support():
@@ -512,6 +515,10 @@ def test_a_misspelt_key_gets_a_suggestion():
     with pytest.raises(hj.ConfigError) as info:
         hj.default_config().with_values({"gains": {"zzz": 1.0}})
     assert "did you mean" not in str(info.value)  # nothing close: no guess
+    # 'record' is 0.67 alike 'record_every', under the 0.75 cutoff: no guess either (the allowed keys are listed)
+    with pytest.raises(hj.ConfigError) as info:
+        hj.default_config().with_sim(record=2)
+    assert "did you mean" not in str(info.value) and "record_every" in str(info.value)
 
 
 
@@ -716,6 +723,8 @@ def test_written_toml_names_every_key_even_at_its_default(tmp_path):
     cfg = hj.default_config()
     d = tomllib.loads(cfg.to_toml())
     assert set(d["sim"]) == set(SIM_DEFAULTS)
+    # a controller table only where it overrides [gains] (MODEL.md's C2: k3); C1 and C3 have none
+    assert set(d) == {"hydrojax", "sim", "plant", "nominal", "scenario", "gains", "C2"}
     for sec in ("plant", "nominal", "scenario", "gains"):
         assert set(d[sec]) == set(SCHEMA[sec]), sec
     (tmp_path / "c.toml").write_text(cfg.to_toml())

@@ -273,7 +273,7 @@ def test_batch_spread_over_two_host_devices_equals_one_device(tmp_path, chunk_ru
 
 
 def test_compare_names_its_controllers_or_refuses():
-    with pytest.raises(hj.ConfigError, match="at least one of C1, C2, C3"):
+    with pytest.raises(hj.ConfigError, match="^controllers needs at least one of C1, C2, C3"):  # the argument's name
         hj.compare(SHORT_CFG, ())
     with pytest.raises(hj.ConfigError, match="C4"):
         hj.compare(SHORT_CFG, "C1,C4")
@@ -495,6 +495,9 @@ def test_seed_and_controller_arguments_override_the_config_and_default_to_it(mon
     monkeypatch.setattr(simulation, "compare", compare)
     hj.simulate(cfg)
     assert called["controllers"] == ("C3",)
+    # an empty name is a controller asked for (and refused), not "none given": never the config's C3
+    with pytest.raises(hj.ConfigError, match=r"\[sim\] controller = ''; allowed: C1, C2, C3"):
+        hj.simulate(cfg, "")
 
 
 def test_result_metrics_reads_the_health_of_the_realization_asked_for():
@@ -618,3 +621,15 @@ def test_a_result_written_and_loaded_keeps_its_controller_seed_and_metrics_apart
     back = hj.load_result(out)
     assert (back.controller, back.seed, back.records) == ("C3", 7, None)
     assert back.metrics == metrics
+
+
+def test_record_every_beyond_the_run_keeps_its_first_and_final_states():
+    """record_every > n_steps: no whole record block runs (no chunk), and the records are the
+    initial state and the final one (T = ceil(5 / 10) + 1 = 2), nothing else."""
+    cfg = BASE.with_sim(duration=0.0005, record_every=10)
+    with jax.disable_jit():  # 5 steps eagerly: no compile
+        res = hj.run_batch(hj.stack_params([cfg.params("C1")]), cfg.sim_config(), _keys(0))
+    np.testing.assert_allclose(res.records["t"], [[0.0, 5e-4]], rtol=1e-12)
+    assert res.records["q"].shape == (1, 2, 2)
+    np.testing.assert_array_equal(res.records["q"][:, -1], res.final.plant.q)
+    np.testing.assert_array_equal(res.records["q"][0, 0], np.asarray(cfg.scenario["q0"]))
