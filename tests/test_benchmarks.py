@@ -238,6 +238,7 @@ def test_worker_best_of_trials_and_first_block_metrics(bs, monkeypatch, tmp_path
     assert out["metrics"]["float32"]["p_max"] == [7.5] * 16
 
 
+@pytest.mark.slow
 def test_worker_in_a_subprocess(bs, tmp_path):
     """One real worker run (~15 s, mostly JAX's compilation): the sweep's timing, summary and
     metric names that worker() and main() read are those hydrojax's sweep reports."""

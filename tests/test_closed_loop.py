@@ -304,13 +304,12 @@ def test_float32_within_tolerance_of_float64(gold64):
         assert np.abs(a["q"] - b["q"]).max() > 0
 
 
-def test_float32_with_the_noise_on_within_tolerance_of_float64():
+def test_float32_with_the_noise_on_within_tolerance_of_float64(gold64):
     """The same check with the sensor noise on (every sweep's and tuning run's case): a float32
     run draws its noise in float32 from the same counter stream, so over 0.1 s it stays as
     close to float64 as without noise, and both differ from the noise-free run by far more."""
     cfg = GOLD_CFG.with_sim(noise=True)
     r32, r64 = _compare_once(cfg.with_sim(dtype="float32")), _compare_once(cfg)
-    quiet = _compare_once(GOLD_CFG)
     for c in ("C1", "C2", "C3"):
         (a, m32), (b, m64) = r32[c], r64[c]
         assert a["q"].dtype == np.float32 and m32["finite"] and m64["finite"]
@@ -320,7 +319,8 @@ def test_float32_with_the_noise_on_within_tolerance_of_float64():
             assert rel < 1e-3, (c, f, rel)
         assert np.abs(a["Pa"] - b["Pa"]).max() < 2e3  # the measured pressures' noise (sigma_P 2e4 Pa) drives u
         # the noise is there: the noise-free run is 10x further off in the estimate (measured 30x)
-        assert np.abs(b["zhat2"] - quiet[c][0]["zhat2"]).max() > 10 * np.abs(a["zhat2"] - b["zhat2"]).max(), c
+        quiet = gold64[c].records["zhat2"]
+        assert np.abs(b["zhat2"] - quiet).max() > 10 * np.abs(a["zhat2"] - b["zhat2"]).max(), c
 
 
 def test_controller_starts_from_the_noisy_encoder_reading():

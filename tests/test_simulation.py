@@ -627,8 +627,7 @@ def test_record_every_beyond_the_run_keeps_its_first_and_final_states():
     """record_every > n_steps: no whole record block runs (no chunk), and the records are the
     initial state and the final one (T = ceil(5 / 10) + 1 = 2), nothing else."""
     cfg = BASE.with_sim(duration=0.0005, record_every=10)
-    with jax.disable_jit():  # 5 steps eagerly: no compile
-        res = hj.run_batch(hj.stack_params([cfg.params("C1")]), cfg.sim_config(), _keys(0))
+    res = hj.run_batch(hj.stack_params([cfg.params("C1")]), cfg.sim_config(), _keys(0))
     np.testing.assert_allclose(res.records["t"], [[0.0, 5e-4]], rtol=1e-12)
     assert res.records["q"].shape == (1, 2, 2)
     np.testing.assert_array_equal(res.records["q"][:, -1], res.final.plant.q)
