@@ -247,6 +247,8 @@ def _two_processes(tmp_path, command):
     return [log.read_text() for log in logs]
 
 
+# slow (~60 s): the command's two-process test below keeps the several-hosts path in CI
+@pytest.mark.slow
 def test_two_processes_through_jax_distributed_give_the_one_process_sweep(runs, tmp_path):
     """The several-hosts path run for real: two processes on this machine, one CPU device
     each, joined by ``jax.distributed`` (the gloo collectives) as `--coordinator` does,
