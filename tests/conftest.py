@@ -1,12 +1,29 @@
 """Test defaults as in diffrax: float64 and strict dtype promotion.
 
 float32 behaviour is tested explicitly (tests that build float32 Params)."""
+import atexit
 import os
+import shutil
+import tempfile
 
 # Several JAX processes share one GPU in a test run (two xdist workers, the notebooks'
 # kernels, which inherit this environment): by default each would preallocate 75 % of
 # its memory and the second would run out. Set before JAX starts; a user's value wins.
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+# One XLA compilation cache for the whole run. XLA's compiles are about half of the suite's
+# time (1070 of 2080 worker-seconds, 2026-12-25), and some programs come back: a test that
+# runs `tune` three times, the CLI's processes and the notebooks' kernels compiling what a
+# worker compiled before. Those are read back, not compiled again. The directory is
+# made by the first process that loads this file (pytest itself, or xdist's controller) and
+# inherited by every process started after it; it is removed when that process exits, so a
+# run never reads a cache another run wrote. A user's own JAX_COMPILATION_CACHE_DIR wins.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _xla_cache = tempfile.mkdtemp(prefix="hydrojax-tests-xla-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _xla_cache
+    atexit.register(shutil.rmtree, _xla_cache, ignore_errors=True)
+    # the closed loops take seconds to compile; the many small jits are not worth a file
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
