@@ -5,6 +5,7 @@ import atexit
 import os
 import shutil
 import tempfile
+from pathlib import Path
 
 # Several JAX processes share one GPU in a test run (two xdist workers, the notebooks'
 # kernels, which inherit this environment): by default each would preallocate 75 % of
@@ -41,12 +42,32 @@ def _module_of(item):
     return getattr(item, "module", None)
 
 
+# The costliest test files, costliest first (worker seconds in a CI run, 2026-12-25: the
+# closed loop ~410, the Monte Carlo engine ~290, the tuning run ~230, ...). xdist hands out
+# whole files in collection order (pyproject's ``--no-loadscope-reorder``; by default it
+# would order them by their number of tests, which put the notebooks' ~120 s last), so the
+# long files start first and the short ones fill in at the end, where they even out the
+# two workers. A file not named here keeps its place after them.
+_COSTLIEST_FIRST = ("test_closed_loop.py", "test_montecarlo.py", "test_tuning_run.py", "test_optimize.py",
+                    "test_cli.py", "test_simulation.py", "test_baselines.py", "test_golden.py",
+                    "test_evaluate.py", "test_realizations.py", "test_sweep_plots.py", "test_distributions.py")
+_renamed = [n for n in _COSTLIEST_FIRST if not (Path(__file__).parent / n).is_file()]
+assert not _renamed, f"tests/conftest.py orders files that are not there: {_renamed}"
+
+
+def _run_order(item):
+    name = item.path.name
+    starts_work = hasattr(_module_of(item), "start_beside_tests")
+    return (not starts_work, _COSTLIEST_FIRST.index(name) if name in _COSTLIEST_FIRST else len(_COSTLIEST_FIRST))
+
+
 def pytest_collection_modifyitems(session, config, items):
     """Under xdist, the files whose tests start work beside the others (``start_beside_tests``:
     the notebooks' kernels) go first, so that the worker given them starts that work at
-    once rather than last. Every worker collects and reorders alike (xdist checks that)."""
+    once rather than last; then the costliest files (above). Every worker collects and
+    reorders alike (xdist checks that); the order within a file is kept (a stable sort)."""
     if _IN_XDIST_WORKER:
-        items.sort(key=lambda i: not hasattr(_module_of(i), "start_beside_tests"))  # stable
+        items.sort(key=_run_order)
 
 
 def pytest_collection_finish(session):
