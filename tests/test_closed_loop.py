@@ -6,6 +6,7 @@ Compiles are the cost here (~10-20 s each on this machine), so every test
 reuses a few module-level static configurations:
   SHORT  noise on, 0.02 s, records every 10 steps  (jit(run) and run_batch, batch 3)
   GOLD   noise off, 0.1 s, records every 10 steps  (the golden case; shared with test_golden)
+and one jitted step of SHORT without records (_jstep) for every test that steps by hand.
 """
 import dataclasses
 import math
@@ -42,6 +43,15 @@ P_D = dataclasses.replace(P1, scenario=dataclasses.replace(P1.scenario, q0=jnp.a
 @jax.jit
 def _jrun(params, key):
     return cl.run(params, SHORT, key)
+
+
+SHORT_NOREC = dataclasses.replace(SHORT, record=False)
+
+
+@jax.jit
+def _jstep(params, key, carry):
+    """One step of SHORT without records: ONE compiled program for every test that steps by hand."""
+    return cl.step(params, SHORT_NOREC, key, carry)
 
 
 def _keys(*seeds):
@@ -165,10 +175,17 @@ def test_vmap_over_realizations_equals_a_python_loop(single_runs, batch_run):
 
 
 def test_same_seed_is_bitwise_reproducible(single_runs):
-    """The same executable twice, and a fresh trace and compile of the same run (which
-    would differ if anything drawn while tracing, not from the key, entered the program)."""
+    """The same executable twice, and a fresh trace of the same run (which would differ if
+    anything drawn while tracing, not from the key, entered the program).  The fresh function
+    has _jrun's name, so a program identical to _jrun's is read back from the tests' XLA
+    compilation cache (tests/conftest.py) instead of compiled again; a program that differed
+    would miss the cache, be compiled, and its run would differ."""
     assert _leaves_equal(single_runs[0], single_runs[3])
-    fresh = jax.jit(lambda params, key: cl.run(params, SHORT, key))
+
+    def _jrun(params, key):
+        return cl.run(params, SHORT, key)
+
+    fresh = jax.jit(_jrun)
     assert _leaves_equal(single_runs[0], jax.device_get(fresh(P1, jax.random.PRNGKey(0))))
 
 
@@ -247,13 +264,16 @@ def test_printed_saturation_law_is_inert_from_rest_and_diverges_from_e0():
 
     key = jax.random.PRNGKey(0)
     cfgs = {m: SHORT_CFG.sim_config(record=False, controller=ControllerOptions(esat_mode=m)) for m in ("paper", "off")}
-    paper, off = (jax.jit(lambda p, k, c=c: cl.run(p, c, k))(P1, key) for c in cfgs.values())
-    assert bool(paper.health.alive) and _leaves_equal(paper.final, off.final)
+    # both starts in one batch (one compile per law): from rest (x_0, esat = 0) and on |esat| = e0
     x0 = cl.init_state(P1, cfgs["paper"], key)
-    x0 = replace(x0, ctrl=replace(x0.ctrl, esat=jnp.asarray(P1.gains.e0)))
-    r = jax.jit(lambda p, k, x: cl.run(p, cfgs["paper"], k, x0=x))(P1, key, x0)
-    assert not bool(r.health.alive) and int(r.health.reason) == 1  # non-finite state
-    assert 0 < int(r.health.fail_step) < 200
+    assert np.all(np.asarray(x0.ctrl.esat) == 0.0)
+    x0s = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), x0,
+                                 replace(x0, ctrl=replace(x0.ctrl, esat=jnp.asarray(P1.gains.e0))))
+    paper, off = (jax.jit(jax.vmap(lambda x, c=c: cl.run(P1, c, key, x0=x)))(x0s) for c in cfgs.values())
+    first = lambda t: jax.tree_util.tree_map(lambda x: np.asarray(x)[0], t)  # noqa: E731
+    assert bool(paper.health.alive[0]) and _leaves_equal(first(paper.final), first(off.final))
+    assert not bool(paper.health.alive[1]) and int(paper.health.reason[1]) == 1  # non-finite state
+    assert 0 < int(paper.health.fail_step[1]) < 200
 
 
 def test_encoder_noise_per_joint():
@@ -360,11 +380,13 @@ def test_the_input_applied_at_t0_uses_the_step_zero_draw():
 def test_step_is_rk4_of_the_vector_field_with_step_k_noise_in_every_stage():
     """MODEL.md 1.8 / 4: step k integrates the closed loop by classical RK4 with the
     measurement noise of draw k held over all four stages, then the post-step operations.
-    Checked from x_5 (after five steps) against RK4 written out here."""
+    Checked from x_5 (after five steps) against RK4 written out here.  (The steps are the shared
+    _jstep; RK4 by hand is one program, vmapped over the three stage-noise choices.)"""
     key = jax.random.PRNGKey(4)
-    sim = dataclasses.replace(SHORT, record=False)
-    carry = jax.jit(lambda c: jax.lax.fori_loop(0, 5, lambda i, c: cl.step(P1, sim, key, c), c))(
-        cl.init_carry(P1, sim, key))
+    sim = SHORT_NOREC
+    carry = cl.init_carry(P1, sim, key)
+    for _ in range(5):
+        carry = _jstep(P1, key, carry)
     assert int(carry.k) == 5 and bool(carry.health.alive)
     x, k, dt = carry.x, 5, sim.dt
     t = jnp.asarray(k * dt)
@@ -381,17 +403,20 @@ def test_step_is_rk4_of_the_vector_field_with_step_k_noise_in_every_stage():
         return cl._post_step(P1, sim, y)
 
     nk = draw_noise(P1.scenario, key, jnp.int32(k), 2, jnp.float64)
-    got = jax.jit(lambda c: cl.step(P1, sim, key, c))(carry).x
-    want = jax.jit(by_hand)([nk] * 4)
+    got = _jstep(P1, key, carry).x
+    # stages 2-4 under draw k (the law), none, or draw k + 1 (the teeth below): one batch
+    zero = jax.tree_util.tree_map(jnp.zeros_like, nk)
+    nk1 = draw_noise(P1.scenario, key, jnp.int32(k + 1), 2, jnp.float64)
+    later = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), nk, zero, nk1)
+    hand = jax.jit(jax.vmap(lambda n: by_hand([nk, n, n, n])))(later)
+    want = jax.tree_util.tree_map(lambda x: x[0], hand)
     for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(got), jax.tree_util.tree_leaves(want)):
         a, b = np.asarray(a), np.asarray(b)
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * max(np.abs(b).max(), 1e-300),
                                    err_msg=jax.tree_util.keystr(path))
     # teeth: the noise of draw k + 1, or none, in stages 2-4 moves the step far more
-    zero = jax.tree_util.tree_map(jnp.zeros_like, nk)
-    nk1 = draw_noise(P1.scenario, key, jnp.int32(k + 1), 2, jnp.float64)
-    for other in (zero, nk1):
-        alt = jax.jit(by_hand)([nk, other, other, other])
+    for i in (1, 2):
+        alt = jax.tree_util.tree_map(lambda x: x[i], hand)
         dev = max(np.abs(np.asarray(a) - np.asarray(b)).max() / max(np.abs(np.asarray(b)).max(), 1e-300)
                   for a, b in zip(jax.tree_util.tree_leaves(alt), jax.tree_util.tree_leaves(want)))
         assert dev > 1e-9, dev
@@ -413,18 +438,23 @@ def test_post_step_clips_both_chambers_to_the_pressure_limits():
     np.testing.assert_array_equal(np.asarray(off.plant.Pb), np.asarray(Pb))
 
 
-def test_without_the_pressure_limits_the_paper_run_leaves_them_at_3_9_ms():
+def test_without_the_pressure_limits_the_paper_run_leaves_them_at_3_9_ms(gold64):
     """The README's account of `pressure_limits = false` (C1, the paper's scenario, noise
     off): a chamber leaves [Pr, Ps] at 3.9 ms, where the health check flags the run
-    (reason 2) and freezes it, so no recorded pressure is beyond the check's tolerance."""
+    (reason 2) and freezes it, so no recorded pressure is beyond the check's tolerance.  With the
+    limits the same run stays healthy: gold64's C1 shows it (the same start, noise off, 0.1 s)."""
     cfg = BASE.with_sim(duration=0.006, pressure_limits=False, noise=False)
     r = hj.simulate(cfg, "C1")
     m = r.metrics
     assert m["fail_reason"] == cl.FAIL_REASONS[2] and m["finite"] is False
     assert m["fail_time"] == pytest.approx(3.9e-3, abs=0.5e-4)
     assert 4.99e6 < m["p_max"] <= 5e6 and m["p_min"] >= 0.0
-    # with the limits (the default) the same run stays healthy
-    assert hj.simulate(cfg.with_sim(pressure_limits=True), "C1").metrics["fail_reason"] == "ok"
+    # with the limits (the default) the same run stays healthy: gold64's C1 is it over 0.1 s
+    # (alive is sticky, so healthy at 0.1 s is healthy at 6 ms), nothing to compile for it
+    assert _leaves_equal(cfg.params("C1"), GOLD_CFG.params("C1"))
+    assert dataclasses.replace(cfg.sim_config(), n_steps=1000, record_every=10,
+                               pressure_limits=True) == GOLD_CFG.sim_config()
+    assert gold64["C1"].metrics["fail_reason"] == "ok" and gold64["C1"].metrics["finite"] is True
 
 
 def test_pressure_limits_hold(gold64, batch_run):
@@ -525,9 +555,10 @@ def test_link_over_centre_is_a_failure_from_the_initial_state_on():
     burst = dataclasses.replace(x0, plant=dataclasses.replace(x0.plant, Pa=x0.plant.Pa.at[0].set(2 * p.Ps)))
     assert int(cl._check(P1, SHORT, burst)) == 2
     bad = dataclasses.replace(P1, scenario=dataclasses.replace(P1.scenario, q0=q_over))
-    res = hj.run_batch(hj.stack_params([P1, bad]), SHORT, _keys(0, 0))
-    assert res.health.alive.tolist() == [True, False]
-    assert res.health.reason.tolist() == [0, 5] and res.health.fail_step.tolist() == [-1, 0]
+    # a batch of 4 (batch_run's shape: its compiled run_batch programs are reused)
+    res = hj.run_batch(hj.stack_params([P1, bad, P_C, P_D]), SHORT, _keys(0, 0, 2, 3))
+    assert res.health.alive.tolist() == [True, False, True, True]
+    assert res.health.reason.tolist() == [0, 5, 0, 0] and res.health.fail_step.tolist() == [-1, 0, -1, -1]
     assert hj.result_metrics(res, SHORT, 1)["fail_time"] == 0.0
     x_init = jax.jit(lambda p, k: cl.init_state(p, SHORT, k))(bad, jax.random.PRNGKey(0))
     for got, want in zip(jax.tree_util.tree_leaves(res.final), jax.tree_util.tree_leaves(x_init)):
@@ -546,7 +577,8 @@ def test_a_disturbance_pushing_with_the_start_up_throws_link_1_over_centre_from_
     ps = [cfg.params("C1"), cfg.with_values({"scenario": {"q0": [1.05, 0.5]}}).params("C1"),
           cfg.with_values({"scenario": {"fd_phase": [0.5 * np.pi, 0.0]}}).params("C1")]
     scfg = cfg.sim_config()
-    res = hj.run_batch(hj.stack_params(ps), scfg, _keys(0, 0, 0))
+    # one jit(vmap(run)): run_batch would compile init, advance and finish, three programs
+    res = jax.device_get(jax.jit(jax.vmap(lambda p, k: cl.run(p, scfg, k)))(hj.stack_params(ps), _keys(0, 0, 0)))
     m = [hj.result_metrics(res, scfg, i) for i in range(3)]
     usat, t = np.asarray(res.records["usat"]), np.asarray(res.records["t"])[0]
     assert np.all(usat[0][t < 0.1] == 10.0)  # both valves at their upper limit at the start
@@ -626,6 +658,7 @@ def _cost(leaves, params, k_max):
 
 
 _value_and_grad = jax.jit(jax.vmap(jax.value_and_grad(_cost)))
+_value = jax.jit(jax.vmap(_cost))  # the differences' runs, all in one batch (forward only)
 
 
 def test_gradient_equals_central_finite_differences():
@@ -636,13 +669,33 @@ def test_gradient_equals_central_finite_differences():
     leaves = tuple(getattr(getattr(pb, g), n) for g, n in GRAD_LEAVES)
     value, grads = _value_and_grad(leaves, pb, k_max)
     assert np.all(np.isfinite(np.asarray(value))) and np.all(np.asarray(value) > 0)
-    f = lambda ls: np.asarray(_value_and_grad(ls, pb, k_max)[0])  # noqa: E731
 
-    def central(i, unit, rel_h):
+    # every perturbed run of the differences below (9 directions x 2 steps x +-, each C1 and C3)
+    # in one forward batch of 72: one compile and one call instead of 36 calls of value_and_grad
+    def shifted(i, unit, rel_h, sign):
         h = rel_h * np.asarray(leaves[i]) * unit
-        plus = tuple(v + h if k == i else v for k, v in enumerate(leaves))
-        minus = tuple(v - h if k == i else v for k, v in enumerate(leaves))
-        return (f(plus) - f(minus)) / (2 * np.sum(h, axis=tuple(range(1, h.ndim))))
+        return tuple(v + sign * h if k == i else v for k, v in enumerate(leaves)), h
+
+    directions = []
+    for i in range(len(GRAD_LEAVES)):
+        base = leaves[i]
+        for j in range(1 if base.ndim == 1 else base.shape[1]):  # (B,) scalars or (B, joints)
+            unit = np.ones(base.shape) if base.ndim == 1 else np.zeros(base.shape)
+            if base.ndim > 1:
+                unit[:, j] = 1.0
+            directions.append((i, j, unit))
+    which = [(d, rel_h, sign) for d in range(len(directions)) for rel_h in (1e-5, 2e-5) for sign in (1, -1)]
+    runs = [shifted(directions[d][0], directions[d][2], rel_h, sign)[0] for d, rel_h, sign in which]
+    n = len(runs)
+    values = np.asarray(_value(tuple(jnp.concatenate([r[k] for r in runs]) for k in range(len(leaves))),
+                               jax.tree_util.tree_map(lambda x: jnp.concatenate([x] * n), pb),
+                               jnp.concatenate([k_max] * n))).reshape(n, -1)
+    fd_value = dict(zip(which, values))  # (direction, rel_h, sign) -> cost of C1, C3
+
+    def central(d, rel_h):
+        i, _, unit = directions[d]
+        h = shifted(i, unit, rel_h, 1)[1]
+        return (fd_value[d, rel_h, 1] - fd_value[d, rel_h, -1]) / (2 * np.sum(h, axis=tuple(range(1, h.ndim))))
 
     # Central differences, Richardson-extrapolated from relative steps 2e-5 and 1e-5 (the h^2
     # term cancels).  The loop is only piecewise smooth (the valve gain switches with sign(v)),
@@ -651,16 +704,13 @@ def test_gradient_equals_central_finite_differences():
     # dynamics) leaves plain differences 3.4e-4 off at 1e-5 (C1) and 4e-2 at 1e-4.
     # Extrapolated, the worst of the 18 derivatives agrees to 9e-6 (beta, C1).  Tolerance 2e-5,
     # as for the gains before the plant constants joined.
-    for i, (group, name) in enumerate(GRAD_LEAVES):
-        base, grad = leaves[i], np.asarray(grads[i])
-        for j in range(1 if base.ndim == 1 else base.shape[1]):  # (B,) scalars or (B, joints)
-            unit = np.ones(base.shape) if base.ndim == 1 else np.zeros(base.shape)
-            if base.ndim > 1:
-                unit[:, j] = 1.0
-            fd = (4 * central(i, unit, 1e-5) - central(i, unit, 2e-5)) / 3
-            ad = grad if base.ndim == 1 else grad[:, j]
-            assert np.all(np.abs(ad) > 0), (name, j)
-            np.testing.assert_allclose(ad, fd, rtol=2e-5, err_msg=f"d cost / d {group}.{name}[{j}] (C1, C3)")
+    assert len(directions) == 9  # 18 derivatives: 9 per controller
+    for d, (i, j, unit) in enumerate(directions):
+        (group, name), base, grad = GRAD_LEAVES[i], leaves[i], np.asarray(grads[i])
+        fd = (4 * central(d, 1e-5) - central(d, 2e-5)) / 3
+        ad = grad if base.ndim == 1 else grad[:, j]
+        assert np.all(np.abs(ad) > 0), (name, j)
+        np.testing.assert_allclose(ad, fd, rtol=2e-5, err_msg=f"d cost / d {group}.{name}[{j}] (C1, C3)")
 
 
 @pytest.mark.slow
@@ -859,13 +909,12 @@ def test_failure_reason_priority_and_codes():
 
 def test_fail_step_is_the_index_of_the_first_broken_state_and_that_state_is_rejected():
     bad = dataclasses.replace(P1, gains=dataclasses.replace(P1.gains, wo1=jnp.array([5e4, 350.0])))
-    sim = dataclasses.replace(SHORT, record=False)
+    sim = SHORT_NOREC
     key = jax.random.PRNGKey(1)
-    stepf = jax.jit(lambda p, c: cl.step(p, sim, key, c))
     c = cl.init_carry(bad, sim, key)
     prev = c
     for _ in range(sim.n_steps):
-        prev, c = c, stepf(bad, c)
+        prev, c = c, _jstep(bad, key, c)
         if not bool(c.health.alive):
             break
     assert not bool(c.health.alive) and bool(prev.health.alive)
@@ -1067,10 +1116,10 @@ def test_a_failed_realization_stays_failed_and_frozen_where_its_state_would_step
     """alive is sticky: a realization flagged at an earlier step (here by hand, on a state
     that steps cleanly) is not revived when its frozen state passes the check; its reason
     and fail_step stay the first failure's and its state does not move."""
-    sim = dataclasses.replace(SHORT, record=False)
+    sim = SHORT_NOREC
     key = jax.random.PRNGKey(0)
     c = cl.init_carry(P1, sim, key)._replace(k=jnp.int32(5))
-    stepf = jax.jit(lambda c: cl.step(P1, sim, key, c))
+    stepf = lambda c: _jstep(P1, key, c)  # noqa: E731
     assert bool(stepf(c).health.alive)  # the same state, alive, steps cleanly
     dead = c._replace(health=cl.Health(alive=jnp.asarray(False), fail_step=jnp.int32(3), reason=jnp.int32(2)))
     out = dead
@@ -1137,17 +1186,21 @@ def test_nominal_lumped_terms_take_the_nominal_geometry_flows_and_volumes_at_the
 def test_checkpoint_stores_one_carry_per_block_and_only_when_asked():
     """cfg.checkpoint wraps each block of record_every steps in jax.checkpoint: what reverse
     mode keeps for the backward pass (the residuals of the vjp) is one carry per block and
-    the parameters, not every step's intermediates, which it keeps without checkpointing."""
-    sim = dataclasses.replace(SHORT, record=False)
+    the parameters, not every step's intermediates, which it keeps without checkpointing.
+    The residuals' shapes are those of the vjp traced under eval_shape: the same partial
+    evaluation as an eager vjp (measured: the same 668 and 122397 numbers), without compiling
+    and running the forward scan twice."""
+    sim = SHORT_NOREC
     key = jax.random.PRNGKey(0)
     c = cl.init_carry(P1, sim, key)
 
     def size(tree):
-        return sum(np.size(leaf) for leaf in jax.tree_util.tree_leaves(tree))
+        return sum(math.prod(np.shape(leaf)) for leaf in jax.tree_util.tree_leaves(tree))
 
     kept = {}
     for checkpoint in (True, False):
         s = dataclasses.replace(sim, checkpoint=checkpoint)
-        kept[checkpoint] = size(jax.vjp(lambda p: cl.advance(p, s, key, c, 2)[0], P1)[1])
+        vjp_fn = jax.eval_shape(lambda p: jax.vjp(lambda q: cl.advance(q, s, key, c, 2)[0], p)[1], P1)
+        kept[checkpoint] = size(vjp_fn)
     assert kept[True] <= 2 * size(c) + size(P1)
     assert kept[False] > 2 * sim.record_every * size(c)  # more than a carry a step
