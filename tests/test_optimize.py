@@ -176,11 +176,16 @@ def test_one_pass_gives_the_normalizers_and_the_validation_of_two(tiny):
     assert abs(unit["objective"] - got["objective"]) > 0.1 * abs(got["objective"])
 
 
-def test_gradient_with_and_without_checkpointing_agree(tiny):  # a second gradient compile (~30 s)
+def test_gradient_with_and_without_checkpointing_agree(tiny):  # a second gradient compile
     t = tiny
     _, _, info = t.update(t.theta0, t.state0, t.params_b, t.keys, t.refs)
-    nock = dataclasses.replace(t.prob, checkpoint=False)
+    # the plain reverse-mode gradient: no rematerialization, and blocks of one step, so that its
+    # scan is a flat one over the 500 steps: XLA compiles it in ~60 % of the time of blocks of 25
+    # (56 s against 97 s in a loaded plain run of this file, 2026-12-25). The steps, and the order
+    # the gradient sums them in, are the same either way.
+    nock = dataclasses.replace(t.prob, checkpoint=False, block=1)
     assert nock.sim.checkpoint is False and t.prob.sim.checkpoint is True
+    assert (nock.sim.record_every, t.prob.sim.record_every) == (1, BLOCK)
     (losses, _), grads = nock.grad_fn()(t.theta0, t.params_b, t.keys, t.refs)
     g_nock = np.asarray(t.space.ravel(jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), grads)))
     g_ck = np.asarray(t.space.ravel(info["grad"]))

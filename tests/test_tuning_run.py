@@ -253,6 +253,23 @@ def test_a_stratified_validation_draws_both_strata_and_keeps_the_training_path()
     assert st.fingerprint != plain.setup.fingerprint
 
 
+RESUME_CFG = hj.default_config().with_values(Q0_ON_COMMAND)
+# The resumed run's setup; test_the_heldout_sweep_runs_in_the_evaluation_dtype builds it too, so
+# that it reuses this run's compiled programs (the same Problem, make_problem) instead of its own.
+_RESUME_SMALL = {"tuning": {"duration": T, "startup": 0.01, "batch": 2, "iterations": 2, "checkpoint_every": 1},
+                 "validation": {"n": 2, "every": 1, "duration": 0.0, "patience": 0},
+                 "evaluation": {"n": 4, "duration": 0.0, "chunk": 4, "dtype": "float32"}}
+
+
+def _resume_tcfg(ratio):
+    # [baseline] chunk 2: the random search's calls (round(2 x ratio) candidates x 2 realizations)
+    # and its validation's (3 gain sets x 2) are all of 2 pairs, one compiled shape whatever the
+    # measured ratio (with 4 they were calls of 4 and of 3: two compiles). The held-out sweeps
+    # (float32, a program of their own) are 4 realizations in one call of 4.
+    return load_tuning(overrides=dict(_RESUME_SMALL, baseline={"methods": ["random"], "cost_ratio": ratio,
+                                                               "chunk": 2}), preset="quick")
+
+
 def test_tune_resumed_after_a_crash_writes_the_files_of_an_uninterrupted_run(tmp_path, monkeypatch):
     """`hydrojax tune --resume` (the whole run, not only the training loop): a run that
     dies in its baseline, resumed, ends with the files of an uninterrupted run.  The
@@ -262,16 +279,7 @@ def test_tune_resumed_after_a_crash_writes_the_files_of_an_uninterrupted_run(tmp
     given that ratio as `[baseline] cost_ratio` writes the same files."""
     from tuning import run as tr
 
-    cfg = hj.default_config().with_values(Q0_ON_COMMAND)
-    small = {"tuning": {"duration": T, "startup": 0.01, "batch": 2, "iterations": 2, "checkpoint_every": 1},
-             "validation": {"n": 2, "every": 1, "duration": 0.0, "patience": 0},
-             "evaluation": {"n": 4, "duration": 0.0, "chunk": 4}}
-
-    def tcfg(ratio):
-        # chunk 4: the baseline's, validations' and held-out calls share one compiled shape
-        return load_tuning(overrides=dict(small, baseline={"methods": ["random"], "cost_ratio": ratio, "chunk": 4}),
-                           preset="quick")
-
+    cfg, tcfg = RESUME_CFG, _resume_tcfg
     real = tr.bl.random_search
 
     def crash(*a, **k):
@@ -399,12 +407,14 @@ def test_the_heldout_sweep_runs_in_the_evaluation_dtype():
     """[evaluation] dtype = "float32": the held-out metrics are a float32 sweep of the
     realizations drawn, and capacity-screened, in the training's float64."""
     from tuning.run import _stats_and_metrics, build
-    cfg = hj.default_config().with_values(Q0_ON_COMMAND)
-    over = {"tuning": {"duration": 0.03, "startup": 0.01, "batch": 2, "iterations": 1, "keys": ["k1", "wo1"]},
-            "validation": {"n": 2, "every": 1, "duration": 0.0, "patience": 0},
-            "evaluation": {"n": 2, "duration": 0.0, "chunk": 2, "dtype": "float32"}, "baseline": {"methods": []}}
-    ctx = build(cfg, load_tuning(overrides=over))
-    params_h, _, metrics, _, ratio = _stats_and_metrics(ctx, {"Table 2": ctx.theta0}, 2, ctx.problem, None)
+    # the resume test's setup: after it (the file's order) its float64 training and float32 sweep
+    # programs are compiled already (4 realizations in one call of 4, as each of its held-out sweeps)
+    tcfg = _resume_tcfg("measured")
+    assert tcfg["evaluation"]["dtype"] == "float32"
+    ctx = build(RESUME_CFG, tcfg)
+    assert ctx.cfg.sim["dtype"] == "float64"
+    n = tcfg["evaluation"]["n"]
+    params_h, _, metrics, _, ratio = _stats_and_metrics(ctx, {"Table 2": ctx.theta0}, n, ctx.problem, None)
     assert np.asarray(params_h.plant.beta).dtype == ratio.dtype == np.float64
     m = metrics["Table 2"]
     assert m["rms_e1_late"].dtype == m["sat_fraction"].dtype == m["max_abs_e1"].dtype == np.float32
