@@ -377,14 +377,19 @@ def test_python_dash_m_help():
     assert "--controller" in r.stdout and "--record-every" in r.stdout and "--no-noise" in r.stdout
 
 
-def test_installed_command_runs_in_float64_in_a_fresh_process(tmp_path):
-    """The CLI enables x64 itself (no conftest in a user's shell)."""
+def test_installed_command_runs_in_float64_in_a_fresh_process(run_dir, tmp_path):
+    """The CLI enables x64 itself (no conftest in a user's shell): run_dir's command, run in a
+    fresh process, writes run_dir's trajectory bit for bit. (The fixture's own programs: the
+    process reads the closed loop the fixture compiled from the test run's XLA compilation
+    cache, tests/conftest.py, rather than compiling it again: most of its compile time.)"""
     out = tmp_path / "fresh"
-    r = subprocess.run([sys.executable, "-m", "hydrojax", "simulate", "--duration", "0.0005", "--no-noise", "-q",
-                        "--out", str(out)], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    r = subprocess.run([sys.executable, "-m", "hydrojax", "simulate", "--duration", str(DURATION), "--controller",
+                        "C1", "--seed", "3", "--noise", "-q", "--out", str(out)], capture_output=True, text=True,
+                       timeout=600, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    tr = io.load_npz(out / "trajectory.npz")
-    assert tr["q"].dtype == np.float64 and tr["q"].shape == (6, 2)
+    tr, ref = io.load_npz(out / "trajectory.npz"), io.load_npz(run_dir / "trajectory.npz")
+    assert tr["q"].dtype == np.float64 and tr["q"].shape == (N + 1, 2)
+    assert set(tr) == set(ref) and all(np.array_equal(tr[k], ref[k]) for k in ref)
     assert "| metric | link | C1 |" in r.stdout
 
 

@@ -49,7 +49,10 @@ SCRIPT = textwrap.dedent(r'''
     info = {"devices": len(jax.devices())}
     if mode == "two":
         mc.sweep(block=4, out=root / "b4", pin=pin, **common)        # 2 per device, last block padded
-        mc.sweep(block=8, out=root / "b8", pin=pin, **common)        # 4 per device
+        # 5 per device, one block of all 10: the realizations' draws (and noise keys) then have the
+        # shape of the capacity column's draws of all 10 just compiled above, so only the closed
+        # loop compiles again; an odd count per device, not a multiple of any SIMD width
+        mc.sweep(block=10, out=root / "b10", pin=pin, **common)
         mc.sweep(block=4, out=root / "b4_nopin", **common)
         class Stop(Exception):
             pass
@@ -194,7 +197,7 @@ shape_independent_host = pytest.mark.skipif(not host.fma_switchable(), reason="F
 @shape_independent_host
 def test_bitwise_across_block_sizes(runs):
     root, _ = runs
-    _assert_same_arrays(_npz(root / "b4" / "realizations.npz"), _npz(root / "b8" / "realizations.npz"))
+    _assert_same_arrays(_npz(root / "b4" / "realizations.npz"), _npz(root / "b10" / "realizations.npz"))
 
 
 @shape_independent_host

@@ -1,6 +1,7 @@
 """Batched runs and results (hydrojax.simulation): record counts, chunking,
 compare()'s shared noise draw, and a run repeated from its written config.toml."""
 import dataclasses
+import functools
 import json
 from types import SimpleNamespace
 
@@ -73,6 +74,7 @@ def test_run_batch_records_length(chunk_runs):
     assert whole.health.alive.shape == (3,) and bool(np.all(whole.health.alive))
 
 
+@functools.cache  # the two tests below read the same eager run (~10 s of op-by-op dispatch): run it once
 def _eager_records_t(n_steps, record_every):
     cfg = dataclasses.replace(SHORT, n_steps=n_steps, record_every=record_every)
     with jax.disable_jit():  # 5 steps eagerly: no compile
