@@ -65,8 +65,13 @@ def _compare_once(cfg):
     pb = hj.stack_params([cfg.params(c) for c in ("C1", "C2", "C3")])
     key = jax.random.PRNGKey(int(cfg.sim["seed"]))
     res = jax.device_get(jax.jit(jax.vmap(lambda p, k: cl.run(p, sim, k)))(pb, jnp.stack([key] * 3)))
-    return {c: (jax.tree_util.tree_map(lambda x: np.asarray(x)[i], res.records),
+    return {c: (_realization(res.records, i),
                 hj.result_metrics(res, sim, i)) for i, c in enumerate(("C1", "C2", "C3"))}
+
+
+def _realization(tree, i):
+    """Realization (or batch entry) i of a batched pytree, as numpy leaves."""
+    return jax.tree_util.tree_map(lambda x: np.asarray(x)[i], tree)
 
 
 def _leaves_equal(a, b):
@@ -216,7 +221,7 @@ def test_noise_depends_only_on_key_and_step():
     ks = jnp.arange(5, 10, dtype=jnp.int32)
     batch = jax.jit(jax.vmap(lambda k, kk: draw_noise(sc, kk, k, 2, jnp.float64)))(
         ks, jnp.stack([key] * 5))
-    b = jax.tree_util.tree_map(lambda x: x[2], batch)
+    b = _realization(batch, 2)
     c = draw_noise(sc, key, jnp.int32(8), 2, jnp.float64)
     assert _leaves_equal(a, b)
     assert np.all(np.asarray(a.q) != np.asarray(c.q))
@@ -270,8 +275,7 @@ def test_printed_saturation_law_is_inert_from_rest_and_diverges_from_e0():
     x0s = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), x0,
                                  replace(x0, ctrl=replace(x0.ctrl, esat=jnp.asarray(P1.gains.e0))))
     paper, off = (jax.jit(jax.vmap(lambda x, c=c: cl.run(P1, c, key, x0=x)))(x0s) for c in cfgs.values())
-    first = lambda t: jax.tree_util.tree_map(lambda x: np.asarray(x)[0], t)  # noqa: E731
-    assert bool(paper.health.alive[0]) and _leaves_equal(first(paper.final), first(off.final))
+    assert bool(paper.health.alive[0]) and _leaves_equal(_realization(paper.final, 0), _realization(off.final, 0))
     assert not bool(paper.health.alive[1]) and int(paper.health.reason[1]) == 1  # non-finite state
     assert 0 < int(paper.health.fail_step[1]) < 200
 
@@ -409,14 +413,14 @@ def test_step_is_rk4_of_the_vector_field_with_step_k_noise_in_every_stage():
     nk1 = draw_noise(P1.scenario, key, jnp.int32(k + 1), 2, jnp.float64)
     later = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), nk, zero, nk1)
     hand = jax.jit(jax.vmap(lambda n: by_hand([nk, n, n, n])))(later)
-    want = jax.tree_util.tree_map(lambda x: x[0], hand)
+    want = _realization(hand, 0)
     for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(got), jax.tree_util.tree_leaves(want)):
         a, b = np.asarray(a), np.asarray(b)
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * max(np.abs(b).max(), 1e-300),
                                    err_msg=jax.tree_util.keystr(path))
     # teeth: the noise of draw k + 1, or none, in stages 2-4 moves the step far more
     for i in (1, 2):
-        alt = jax.tree_util.tree_map(lambda x: x[i], hand)
+        alt = _realization(hand, i)
         dev = max(np.abs(np.asarray(a) - np.asarray(b)).max() / max(np.abs(np.asarray(b)).max(), 1e-300)
                   for a, b in zip(jax.tree_util.tree_leaves(alt), jax.tree_util.tree_leaves(want)))
         assert dev > 1e-9, dev
@@ -518,7 +522,7 @@ def test_failing_realization_is_flagged_and_does_not_touch_the_others(batch_run)
     fs = int(bad.health.fail_step[1])
     assert 1 <= fs <= SHORT.n_steps
     # frozen at its last healthy state: everything finite, records included
-    for leaf in jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda x: np.asarray(x)[1], bad.final)):
+    for leaf in jax.tree_util.tree_leaves(_realization(bad.final, 1)):
         assert np.all(np.isfinite(leaf))
     for name, arr in bad.records.items():
         assert np.all(np.isfinite(arr[1])), name
@@ -536,8 +540,7 @@ def test_failing_realization_is_flagged_and_does_not_touch_the_others(batch_run)
     for i in (0, 2, 3):
         for name in hj.RECORD_FIELDS:
             np.testing.assert_array_equal(bad.records[name][i], batch_run.records[name][i], err_msg=name)
-        assert _leaves_equal(jax.tree_util.tree_map(lambda x: np.asarray(x)[i], bad.final),
-                             jax.tree_util.tree_map(lambda x: np.asarray(x)[i], batch_run.final))
+        assert _leaves_equal(_realization(bad.final, i), _realization(batch_run.final, i))
         assert bool(bad.health.alive[i]) and int(bad.health.fail_step[i]) == -1
 
 
