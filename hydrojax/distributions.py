@@ -566,13 +566,33 @@ def _name_id(entry: Entry) -> int:
     return zlib.crc32(f"{entry.section}.{entry.key}".encode()) & 0x7FFFFFFF
 
 
+# Draws run in padded chunks of this many realizations, so that one compiled
+# program serves every batch size (a sweep's last block, a capacity screen, a
+# tuning batch) instead of one compile per length.  Realization i's values do
+# not depend on its neighbours (test_distributions checks it bit for bit), so
+# the padding changes nothing but the number of programs.
+_CHUNK = 256
+
+
+def _in_chunks(fn, idx: np.ndarray):
+    """``fn`` over ``idx`` (1-d) in zero-padded chunks of ``_CHUNK``; the outputs' leaves as numpy, cut to
+    ``len(idx)``."""
+    n = idx.shape[0]
+    padded = np.zeros(-(-max(n, 1) // _CHUNK) * _CHUNK, idx.dtype)
+    padded[:n] = idx
+    parts = [jax.tree_util.tree_map(np.asarray, fn(padded[s:s + _CHUNK])) for s in range(0, padded.size, _CHUNK)]
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:n], *parts)
+
+
 def realization_keys(seed: int, indices):
-    """(parameter_key, noise_key) of realizations ``indices``: each (len, 2) uint32.
+    """(parameter_key, noise_key) of realizations ``indices``: each (len, 2) uint32, numpy.
 
     ``key_i = fold_in(PRNGKey(seed), i)`` split in two: realization i's draws
     depend only on (seed, i).
     """
-    return _realization_keys(jnp.asarray(int(seed), jnp.uint32), jnp.asarray(indices, jnp.uint32))
+    s = jnp.asarray(int(seed), jnp.uint32)
+    idx = np.asarray(indices).astype(np.uint32).reshape(-1)
+    return _in_chunks(lambda c: _realization_keys(s, c), idx)
 
 
 @jax.jit
@@ -637,10 +657,10 @@ def draw(dist: Distribution, cfg: Config, seed: int, indices) -> dict[str, np.nd
     idx = np.asarray(indices)
     if not dist.entries:
         return {}
-    pkeys, _ = realization_keys(seed, idx)
+    s = jnp.asarray(int(seed), jnp.uint32)
     nominal = {e.key: jnp.asarray(getattr(cfg, e.section)[e.key], jnp.float64) for e in dist.entries}
     fn = _draw_fn(dist)
-    return {k: np.array(v) for k, v in fn(pkeys, nominal).items()}  # writable copies
+    return _in_chunks(lambda c: fn(_realization_keys(s, c)[0], nominal), idx.astype(np.uint32).reshape(-1))
 
 
 _DRAW_CACHE: dict = {}

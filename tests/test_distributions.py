@@ -295,6 +295,24 @@ def test_draw_depends_only_on_seed_and_index():
     assert all(np.array_equal(a[k], e[k]) for k in a) and "Jm1" in e
 
 
+def test_one_program_draws_every_length_and_chunk_boundaries_change_nothing():
+    """Draws run in padded chunks: lengths across a chunk boundary give the same values bit for bit as one
+    index at a time, and one compiled program serves them all."""
+    d = _dist({"plant": {"beta": {"law": "scale", "lo": 0.7, "hi": 1.3},
+                         "JL": {"law": "lognormal", "mu": 2.5, "sigma": 0.3}}})
+    n = 2 * dd._CHUNK + 3
+    a = dd.draw(d, CFG, 11, np.arange(n))
+    pick = np.array([n - 1, dd._CHUNK, dd._CHUNK - 1, 0])
+    b = dd.draw(d, CFG, 11, pick)
+    for k in a:
+        assert a[k].shape[0] == n and np.array_equal(a[k][pick], b[k]), k
+        assert all(np.array_equal(dd.draw(d, CFG, 11, [i])[k][0], a[k][i]) for i in pick), k
+    keys = dd.realization_keys(11, np.arange(n))
+    assert all(np.array_equal(dd.realization_keys(11, pick)[j], keys[j][pick]) for j in range(2))
+    assert dd._draw_fn(d)._cache_size() == 1
+    assert dd._realization_keys._cache_size() == 1
+
+
 def test_a_normal_is_checked_out_to_8_std():
     """An untruncated normal on a key that must be > 0: 8 std above 0 passes, 7.7 std is refused."""
     _dist({"plant": {"beta": {"law": "normal", "mean": 1e9, "std": 1.2e8}}})
