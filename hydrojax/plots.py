@@ -299,6 +299,23 @@ def new_figure(nrows: int = 1, ncols: int = 1, figsize=(6.4, 4.8), **subplots_kw
     return fig, fig.subplots(nrows, ncols, squeeze=False, **subplots_kw)
 
 
+def panel_figure(nrows: int, ncols: int, *, panel: tuple[float, float], left: float, right: float, bottom: float,
+                 top: float, wgap: float, hgap: float) -> tuple[Figure, np.ndarray]:
+    """A ``new_figure`` of (nrows, ncols) panels of ``panel`` = (width, height) each, with the
+    margins and gaps around them: all in inches, the figure sized to hold them.
+
+    The cheap stand-in for ``tight_layout`` on figures of many small panels whose text
+    has a known size: tight_layout measures every tick label of every axes (twice),
+    which costs as much as drawing the figure.
+    """
+    pw, ph = panel
+    w = left + right + ncols * pw + (ncols - 1) * wgap
+    h = bottom + top + nrows * ph + (nrows - 1) * hgap
+    grid = dict(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h, wspace=wgap / pw,
+                hspace=hgap / ph)
+    return new_figure(nrows, ncols, figsize=(w, h), gridspec_kw=grid)
+
+
 def save_figure(fig: Figure, path, dpi: int = DPI, **savefig_kw) -> Path:
     """Write ``fig`` as PNG (or the format of ``path``'s suffix) atomically.
 

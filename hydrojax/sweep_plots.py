@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .plots import new_figure, save_figure
+from .plots import new_figure, panel_figure, save_figure
 from .sweep_summary import JOINT_METRICS, METRICS, UNITS, SweepResult, columns, fmt, healthy_under_all
 
 __all__ = ["plot_cdf", "plot_sensitivity", "plot_worst", "plot_paired", "write_plots"]
@@ -81,7 +81,10 @@ def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
         return fig
     ncol = min(4, len(cols))
     nrow = -(-len(cols) // ncol)
-    fig, axes = new_figure(nrow, ncol, figsize=(3.3 * ncol, 2.6 * nrow))
+    # room for 7-pt tick labels (log ones included), an 8-pt title per panel, the 10-pt
+    # suptitle, the legend on the right and a linear axis's offset text ("1e9") below it
+    margins = dict(left=0.55, right=1.0, bottom=0.45, top=0.6, wgap=0.5, hgap=0.65)
+    fig, axes = panel_figure(nrow, ncol, panel=(2.5, 1.9), **margins)
     markers = ("o", "x", "^", "s")
     healthy = _healthy(res, metric)
     log = _log_scale(healthy)
@@ -111,9 +114,10 @@ def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
         axes[a // ncol, a % ncol].axis("off")
     h, lab = axes[0, 0].get_legend_handles_labels()
     if h:  # (matplotlib warns on a legend with nothing to label)
-        fig.legend(h, lab, loc="upper right", fontsize=7, markerscale=2)
+        # beside the first row, below the suptitle, which may be wider than one panel
+        fig.legend(h, lab, loc="upper right", bbox_to_anchor=(1, 1 - margins["top"] / fig.get_figheight()),
+                   fontsize=7, markerscale=2)
     fig.suptitle(f"{metric} [{UNITS.get(metric, '')}] against each perturbed value", fontsize=10)
-    fig.tight_layout(rect=(0, 0, 0.92, 0.97))
     return fig
 
 

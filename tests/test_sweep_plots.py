@@ -63,6 +63,31 @@ def test_sensitivity_has_a_panel_per_perturbed_column():
     assert len(fig.get_axes()) == 3  # one row of three: no blank row below
 
 
+@pytest.mark.parametrize("panels", [1, 7])
+def test_sensitivity_text_stays_inside_the_figure_and_clear_of_other_panels(panels):
+    """The fixed margins hold what tight_layout would have made room for: no panel's labels
+    reach another panel or the legend, and nothing leaves the figure."""
+    res = _result()
+    rng = np.random.default_rng(1)
+    params = {"beta": res.params["beta"]} if panels == 1 else {
+        **res.params, "JL": rng.uniform(5, 25, (res.n, 2)), "kq": rng.uniform(0.9, 1.1, (res.n, 2))}
+    res = dataclasses.replace(res, params=params, summary=ss.summaries(res.controllers, params, res.metrics,
+                                                                      res.finite))
+    fig = sp.plot_sensitivity(res)
+    r = fig.canvas.get_renderer()
+    fig.draw_without_rendering()
+    boxes = [ax.get_tightbbox(r) for ax in fig.get_axes() if ax.axison]
+    assert len(boxes) == panels
+    boxes += [fig.legends[0].get_window_extent(r)]
+    W, H = fig.bbox.width, fig.bbox.height
+    for i, a in enumerate(boxes):
+        assert a.x0 >= 0 and a.y0 >= 0 and a.x1 <= W and a.y1 <= H, (i, a)
+        for b in boxes[i + 1:]:
+            assert not a.overlaps(b), (a, b)
+    title = fig._suptitle.get_window_extent(r)
+    assert title.y1 <= H and not any(title.overlaps(b) for b in boxes)
+
+
 def test_write_plots_files_and_same_bytes_twice(tmp_path):
     res = _result()
     a = sp.write_plots(res, tmp_path / "a")
