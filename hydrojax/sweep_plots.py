@@ -106,7 +106,9 @@ def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
                            s=14, marker="v", color="k", label=None if failed_labelled else "failed")
                 failed_labelled = True
         rho = res.summary[res.controllers[0]]["sensitivity"][metric].get(pname)
-        ax.set_title(f"{pname}  rho({res.controllers[0]}) = {fmt(rho, 2)}", fontsize=8)
+        # y given: matplotlib then skips placing the title above the axis's tick labels, which
+        # measures every one of them at each draw; these panels have none on top
+        ax.set_title(f"{pname}  rho({res.controllers[0]}) = {fmt(rho, 2)}", fontsize=8, y=1.0)
         ax.tick_params(labelsize=7)
         if log:
             ax.set_yscale("log")
