@@ -301,6 +301,7 @@ def test_one_program_draws_every_length_and_chunk_boundaries_change_nothing():
     d = _dist({"plant": {"beta": {"law": "scale", "lo": 0.7, "hi": 1.3},
                          "JL": {"law": "lognormal", "mu": 2.5, "sigma": 0.3}}})
     n = 2 * dd._CHUNK + 3
+    keys_programs = dd._realization_keys._cache_size()  # other tests' programs, if this process ran them
     a = dd.draw(d, CFG, 11, np.arange(n))
     pick = np.array([n - 1, dd._CHUNK, dd._CHUNK - 1, 0])
     b = dd.draw(d, CFG, 11, pick)
@@ -310,7 +311,7 @@ def test_one_program_draws_every_length_and_chunk_boundaries_change_nothing():
     keys = dd.realization_keys(11, np.arange(n))
     assert all(np.array_equal(dd.realization_keys(11, pick)[j], keys[j][pick]) for j in range(2))
     assert dd._draw_fn(d)._cache_size() == 1
-    assert dd._realization_keys._cache_size() == 1
+    assert dd._realization_keys._cache_size() <= keys_programs + 1
 
 
 def test_a_normal_is_checked_out_to_8_std():
