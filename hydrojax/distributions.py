@@ -574,13 +574,16 @@ def _name_id(entry: Entry) -> int:
 _CHUNK = 256
 
 
-def _in_chunks(fn, idx: np.ndarray):
-    """``fn`` over ``idx`` (1-d) in zero-padded chunks of ``_CHUNK``; the outputs' leaves as numpy, cut to
-    ``len(idx)``."""
+def _by_realization(seed: int, indices, fn):
+    """``fn(parameter_keys, noise_keys)`` of realizations ``indices``, run in zero-padded chunks of
+    ``_CHUNK``; the outputs' leaves as numpy, cut to ``len(indices)``."""
+    s = jnp.asarray(int(seed), jnp.uint32)
+    idx = np.asarray(indices).astype(np.uint32).reshape(-1)
     n = idx.shape[0]
-    padded = np.zeros(-(-max(n, 1) // _CHUNK) * _CHUNK, idx.dtype)
+    padded = np.zeros(-(-max(n, 1) // _CHUNK) * _CHUNK, np.uint32)
     padded[:n] = idx
-    parts = [jax.tree_util.tree_map(np.asarray, fn(padded[s:s + _CHUNK])) for s in range(0, padded.size, _CHUNK)]
+    parts = [jax.tree_util.tree_map(np.asarray, fn(*_realization_keys(s, padded[i:i + _CHUNK])))
+             for i in range(0, padded.size, _CHUNK)]
     return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:n], *parts)
 
 
@@ -590,9 +593,7 @@ def realization_keys(seed: int, indices):
     ``key_i = fold_in(PRNGKey(seed), i)`` split in two: realization i's draws
     depend only on (seed, i).
     """
-    s = jnp.asarray(int(seed), jnp.uint32)
-    idx = np.asarray(indices).astype(np.uint32).reshape(-1)
-    return _in_chunks(lambda c: _realization_keys(s, c), idx)
+    return _by_realization(seed, indices, lambda pkeys, nkeys: (pkeys, nkeys))
 
 
 @jax.jit
@@ -654,13 +655,11 @@ def draw(dist: Distribution, cfg: Config, seed: int, indices) -> dict[str, np.nd
     Pure function of (dist, the config's values of the perturbed keys, seed, i).
     """
     require_x64()
-    idx = np.asarray(indices)
     if not dist.entries:
         return {}
-    s = jnp.asarray(int(seed), jnp.uint32)
     nominal = {e.key: jnp.asarray(getattr(cfg, e.section)[e.key], jnp.float64) for e in dist.entries}
     fn = _draw_fn(dist)
-    return _in_chunks(lambda c: fn(_realization_keys(s, c)[0], nominal), idx.astype(np.uint32).reshape(-1))
+    return _by_realization(seed, indices, lambda pkeys, _: fn(pkeys, nominal))
 
 
 _DRAW_CACHE: dict = {}
