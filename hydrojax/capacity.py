@@ -57,38 +57,62 @@ def capacity_ratio(arm, p: PlantParams, sc: ScenarioParams, t):
     return jnp.maximum(tau / hi, tau / lo)
 
 
+_TIME_CHUNK = 256  # grid points evaluated at once: one loop iteration per 256 points, not per point
+
+
+def _grid(t_from: float, t_to: float, dt: float) -> int:
+    """The number of points of the grid t_from, t_from + dt, ... <= t_to, after checking the window."""
+    if not (0.0 <= t_from <= t_to) or dt <= 0:
+        raise ValueError(f"capacity window t_from = {t_from}, t_to = {t_to}, dt = {dt}: need 0 <= t_from <= t_to "
+                         "and dt > 0")
+    return int((t_to - t_from) / dt + 1e-9) + 1
+
+
+def _window_max(arm_name: str, plant: PlantParams, scenario: ScenarioParams, t_from, dt, n_pts):
+    """(n,) the largest ``capacity_ratio`` at t_from + dt k, k = 0 .. n_pts - 1.
+
+    The window is data, not a static argument, so one compiled program serves every
+    window; the points go 256 at a time (vmapped), the ones past the grid masked out.
+    """
+    arm = get_arm(arm_name)
+    dtype = jnp.asarray(plant.Ps).dtype
+    t0, h = jnp.asarray(t_from, dtype), jnp.asarray(dt, dtype)
+    n_pts = jnp.asarray(n_pts, jnp.int32)
+    offsets = jnp.arange(_TIME_CHUNK, dtype=jnp.int32)
+    ratios_at = jax.vmap(lambda t: capacity_ratio(arm, plant, scenario, t))
+
+    def body(c, m):
+        k = c * _TIME_CHUNK + offsets
+        r = ratios_at(t0 + h * k.astype(dtype))
+        # jnp.max, like jnp.maximum, keeps a NaN: a ratio that is not a number is never
+        # taken for one within capacity (beyond_capacity)
+        return jnp.maximum(m, jnp.max(jnp.where((k < n_pts)[:, None], r, -jnp.inf), axis=0))
+
+    m0 = jnp.full((arm.n,), -jnp.inf, dtype)
+    n_chunks = (n_pts + (_TIME_CHUNK - 1)) // _TIME_CHUNK
+    return jax.lax.fori_loop(jnp.int32(0), n_chunks, body, m0)
+
+
 def max_capacity_ratio(plant: PlantParams, scenario: ScenarioParams, arm_name: str, t_from: float, t_to: float,
                        dt: float = 1e-3):
     """(n,) the largest ``capacity_ratio`` on the grid t_from, t_from + dt, ... <= t_to [s].
 
-    One realization (vmap it over a batch); a scan over the grid keeps the
+    One realization (vmap it over a batch); a loop over the grid keeps the
     running maximum, so memory does not grow with the window.  ``t_from =
     duration / 2`` matches the window of ``rms_e1_late``.
     """
-    if not (0.0 <= t_from <= t_to) or dt <= 0:
-        raise ValueError(f"capacity window t_from = {t_from}, t_to = {t_to}, dt = {dt}: need 0 <= t_from <= t_to "
-                         "and dt > 0")
-    arm = get_arm(arm_name)
-    dtype = jnp.asarray(plant.Ps).dtype
-    n_pts = int((t_to - t_from) / dt + 1e-9) + 1
-    ts = t_from + dt * jnp.arange(n_pts, dtype=dtype)
-
-    def body(m, t):
-        return jnp.maximum(m, capacity_ratio(arm, plant, scenario, t)), None
-
-    m0 = jnp.full((arm.n,), -jnp.inf, dtype)
-    return jax.lax.scan(body, m0, ts)[0]
+    return _window_max(arm_name, plant, scenario, t_from, dt, _grid(t_from, t_to, dt))
 
 
-_batched_max = jax.jit(jax.vmap(max_capacity_ratio, in_axes=(0, 0, None, None, None, None)),
-                       static_argnums=(2, 3, 4, 5))
+_batched_max = jax.jit(jax.vmap(_window_max, in_axes=(None, 0, 0, None, None, None)), static_argnums=0)
 
 
 def window_ratios(plant: PlantParams, scenario: ScenarioParams, arm_name: str, t_from: float, t_to: float,
                   dt: float = 1e-3):
     """(B, n) ``max_capacity_ratio`` over [t_from, t_to] [s] for a batch of realizations (a
-    leading axis on every leaf); jitted once per batch shape, window and arm."""
-    return _batched_max(plant, scenario, arm_name, float(t_from), float(t_to), float(dt))
+    leading axis on every leaf); jitted once per batch shape and arm, whatever the window."""
+    n_pts = _grid(float(t_from), float(t_to), float(dt))
+    return _batched_max(arm_name, plant, scenario, float(t_from), float(dt), n_pts)
 
 
 def late_window_ratios(plant: PlantParams, scenario: ScenarioParams, arm_name: str, duration: float,

@@ -105,6 +105,31 @@ def test_window_maximum_is_the_pointwise_maximum_and_vmaps():
             cap.max_capacity_ratio(p.plant, p.scenario, "two_link", 1.0, 2.0, dt)
 
 
+def test_one_program_serves_every_window_and_the_grid_ends_at_t_to():
+    """The window is data: windows of 1, 255, 256, 257 and 513 points (across the 256-point
+    chunks the loop takes) and other start times run one compiled program, and each is the
+    maximum over its own grid only, though the last chunk evaluates points past t_to.  The
+    ratios rise over these windows (the reference's acceleration grows from 3.5 s to 4.5 s),
+    so a point past t_to would raise the maximum."""
+    p = _params("two_link")
+    arm = pl.TwoLinkArm()
+    batch = jax.tree_util.tree_map(lambda a: jnp.stack([a, 1.1 * a]), p)
+    ratio_at = jax.jit(lambda q, ts: jax.vmap(lambda t: cap.capacity_ratio(arm, q.plant, q.scenario, t))(ts))
+    before = cap._batched_max._cache_size()
+    for t_from, n_pts in [(3.5, 1), (3.5, 255), (3.5, 256), (3.5, 257), (3.25, 513)]:
+        dt = 0.002
+        t_to = t_from + dt * (n_pts - 1)
+        got = cap.window_ratios(batch.plant, batch.scenario, "two_link", t_from, t_to, dt)
+        ts = t_from + dt * np.arange(n_pts)
+        for i in range(2):
+            q = jax.tree_util.tree_map(lambda a: a[i], batch)
+            pointwise = np.asarray(ratio_at(q, jnp.asarray(np.append(ts, t_to + dt))))
+            np.testing.assert_allclose(got[i], pointwise[:-1].max(axis=0), rtol=1e-14)
+            if n_pts % cap._TIME_CHUNK:  # the first point past the grid, in the last chunk, would change it
+                assert np.any(pointwise[-1] > pointwise[:-1].max(axis=0))
+    assert cap._batched_max._cache_size() <= before + 1
+
+
 def test_late_window_batch_is_the_per_realization_maximum():
     p = _params("two_link")
     sc2 = dataclasses.replace(p.scenario, fd_amp=1.3 * p.scenario.fd_amp)
