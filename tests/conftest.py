@@ -42,15 +42,16 @@ def _module_of(item):
     return getattr(item, "module", None)
 
 
-# The costliest test files, costliest first (worker seconds in a CI run, 2026-12-25: the
-# closed loop ~410, the Monte Carlo engine ~290, the tuning run ~230, ...). xdist hands out
-# whole files in collection order (pyproject's ``--no-loadscope-reorder``; by default it
-# would order them by their number of tests, which put the notebooks' ~120 s last), so the
-# long files start first and the short ones fill in at the end, where they even out the
-# two workers. A file not named here keeps its place after them.
+# The costliest test files, costliest first (worker seconds in a clean-clone CI run on the
+# evening of 2026-12-25: the closed loop ~320, the Monte Carlo engine ~190, the tuning run
+# ~185, ..., the distributions ~13). xdist hands out whole files in collection order
+# (pyproject's ``--no-loadscope-reorder``; by default it would order them by their number
+# of tests, which put the notebooks' ~140 s last), so the long files start first and the
+# short ones fill in at the end, where they even out the two workers. A file not named
+# here keeps its place after them.
 _COSTLIEST_FIRST = ("test_closed_loop.py", "test_montecarlo.py", "test_tuning_run.py", "test_optimize.py",
                     "test_cli.py", "test_simulation.py", "test_baselines.py", "test_golden.py",
-                    "test_evaluate.py", "test_realizations.py", "test_sweep_plots.py", "test_distributions.py")
+                    "test_evaluate.py", "test_sweep_plots.py", "test_realizations.py", "test_distributions.py")
 _renamed = [n for n in _COSTLIEST_FIRST if not (Path(__file__).parent / n).is_file()]
 assert not _renamed, f"tests/conftest.py orders files that are not there: {_renamed}"
 
