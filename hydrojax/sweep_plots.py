@@ -119,7 +119,10 @@ def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
         # beside the first row, below the suptitle, which may be wider than one panel
         fig.legend(h, lab, loc="upper right", bbox_to_anchor=(1, 1 - margins["top"] / fig.get_figheight()),
                    fontsize=7, markerscale=2)
-    fig.suptitle(f"{metric} [{UNITS.get(metric, '')}] against each perturbed value", fontsize=10)
+    # 0.1 in from the top, as the margins are in inches: matplotlib's default (2 % of the
+    # height down) brings it onto the first row's titles in a figure of six rows or more
+    fig.suptitle(f"{metric} [{UNITS.get(metric, '')}] against each perturbed value", fontsize=10,
+                 y=1 - 0.1 / fig.get_figheight(), va="top")
     return fig
 
 

@@ -63,14 +63,18 @@ def test_sensitivity_has_a_panel_per_perturbed_column():
     assert len(fig.get_axes()) == 3  # one row of three: no blank row below
 
 
-@pytest.mark.parametrize("panels", [1, 7])
+@pytest.mark.parametrize("panels", [1, 7, 22])
 def test_sensitivity_text_stays_inside_the_figure_and_clear_of_other_panels(panels):
     """The fixed margins hold what tight_layout would have made room for: no panel's labels
-    reach another panel or the legend, and nothing leaves the figure."""
+    reach another panel or the legend, and nothing leaves the figure, at one panel, at two
+    rows and at the robustness distribution's 22 (six rows: a suptitle placed as a share of
+    the figure's height comes down onto the first row's titles there)."""
     res = _result()
     rng = np.random.default_rng(1)
     params = {"beta": res.params["beta"]} if panels == 1 else {
         **res.params, "JL": rng.uniform(5, 25, (res.n, 2)), "kq": rng.uniform(0.9, 1.1, (res.n, 2))}
+    for i in range(panels - 7 if panels > 7 else 0):
+        params[f"Fc{i}"] = rng.uniform(1, 2, res.n)
     res = dataclasses.replace(res, params=params, summary=ss.summaries(res.controllers, params, res.metrics,
                                                                       res.finite))
     fig = sp.plot_sensitivity(res)
