@@ -55,7 +55,7 @@ def plot_cdf(res: SweepResult, metric: str = "rms_e1_late"):
         if log:
             ax.set_xscale("log")
         ax.set_xlabel(f"{metric}" + (f", joint {j + 1}" if nj > 1 else "") + f" [{UNITS.get(metric, '')}]")
-        ax.set_ylabel("fraction of realizations")
+        ax.set_ylabel("fraction of healthy realizations")
         ax.grid(True, alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)

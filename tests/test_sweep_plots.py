@@ -189,7 +189,7 @@ def test_cdf_steps_up_from_zero_at_the_smallest_value_and_names_each_joint():
             assert x[0] == want[0] and y[0] == 0.0  # (not x = 0: off a log axis)
             np.testing.assert_allclose(y[1:], np.arange(1, want.size + 1) / want.size)
             assert line.get_drawstyle() == "steps-post"  # up at each value, not before it
-        assert ax.get_ylabel() == "fraction of realizations"
+        assert ax.get_ylabel() == "fraction of healthy realizations"
 
 
 def test_log_axis_needs_every_controllers_healthy_values_positive_and_spanning_a_decade():

@@ -357,6 +357,7 @@ def test_the_cdf_of_each_gain_set_drops_its_own_failures_on_log_axes(monkeypatch
     rp.plot_cdf(tmp_path / "c.png", {"Table 2": _metrics(1.0), "tuned": other}, "t")
     for j, ax in enumerate(figs[0].axes):
         assert ax.get_xscale() == "log" and ax.get_xlabel() == f"rms_e1_late joint {j + 1} [rad]"
+        assert ax.get_ylabel() == "fraction of those not failed"  # each line's own n, not the sweep's
         (l0, l1) = ax.get_lines()
         assert (l0.get_label(), l1.get_label()) == ("Table 2 (n=3)", "tuned (n=3)")
         np.testing.assert_array_equal(l1.get_xdata(), np.sort(other["rms_e1_late"][[0, 1, 2], j]))

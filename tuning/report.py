@@ -138,7 +138,7 @@ def plot_cdf(path, metrics: Mapping[str, dict], title: str):
             ax[0, j].semilogx(v, np.arange(1, v.size + 1) / max(v.size, 1), label=f"{lab} (n={v.size})")
     for j in range(n):
         ax[0, j].set_xlabel(f"rms_e1_late joint {j + 1} [rad]")
-        ax[0, j].set_ylabel("fraction of realizations")
+        ax[0, j].set_ylabel("fraction of those not failed")
         ax[0, j].grid(True, which="both", alpha=0.3)
         ax[0, j].legend(fontsize=8)
     fig.suptitle(title)
