@@ -330,6 +330,25 @@ def test_the_resume_refusal_names_four_changes_and_counts_the_rest(tmp_path):
         tr.check_resumable(path, cfg, load_tuning(overrides={"objective": {"lambda_sat": 0.5}}, preset="quick"))
 
 
+def test_the_held_out_sweep_logs_each_gain_sets_mean_per_joint(monkeypatch):
+    """One line per gain set with its sweep's dtype and its mean per joint, written as the
+    command's closing line writes them (not a Python list at full precision)."""
+    cfg = hj.default_config()
+    monkeypatch.setattr(tr, "draw", lambda *a: ("params", "keys"))
+    monkeypatch.setattr(tr.ev, "capacity_ratios", lambda prob, p: np.zeros((N_EVAL, 2)))
+    monkeypatch.setattr(tr.ev, "cast_params", lambda p, dtype: p)
+    monkeypatch.setattr(tr.ev, "sweep_metrics", lambda prob, th, p, k, chunk: _metrics(th))
+    monkeypatch.setattr(tr, "dtype_problem", lambda prob, dtype: types.SimpleNamespace(
+        cfg=cfg.with_sim(dtype=dtype), dtype=dtype))
+    ctx = types.SimpleNamespace(dist=None, seeds={"heldout": 5}, problem=types.SimpleNamespace(controller="C1"),
+                                tcfg=load_tuning(overrides={"evaluation": {"dtype": "float32"}}))
+    lines = []
+    tr._stats_and_metrics(ctx, {"Table 2": 1.0, "tuned": 1 / 3}, N_EVAL, types.SimpleNamespace(cfg=cfg), lines.append)
+    assert [line.rsplit(" (", 1)[0] for line in lines] == [  # the realizations not failed: 0, 2, 3
+        "held-out Table 2 (float32): mean rms_e1_late 2.667e+00, 3.000e+00 rad",
+        "held-out tuned (float32): mean rms_e1_late 8.889e-01, 1.000e+00 rad"]
+
+
 # -- tuning.report ---------------------------------------------------------------------
 
 

@@ -408,9 +408,9 @@ def _stats_and_metrics(ctx, gainsets: dict, n_eval: int, eval_problem, log):
         m = ev.sweep_metrics(sweep_problem, th, params_s, keys_h, chunk)
         metrics[name] = m
         if log:
+            mean = ev.statistics(m)["rms_e1_late"]["mean"]
             log(f"held-out {name} ({sweep_problem.cfg.sim['dtype']}): mean rms_e1_late "
-                f"{ev.statistics(m)['rms_e1_late']['mean']} "
-                f"({time.perf_counter() - t0:.1f} s)")
+                + ", ".join(f"{x:.3e}" for x in mean) + f" rad ({time.perf_counter() - t0:.1f} s)")
     common = ev.alive_in_all(metrics)
     base = next(iter(gainsets))  # the starting gains come first: what every ratio is to
     stats = {name: ev.statistics(m, ratio, common, base=metrics[base]) for name, m in metrics.items()}
