@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from matplotlib.ticker import LogLocator
 
 from .plots import new_figure, panel_figure, save_figure
 from .sweep_summary import JOINT_METRICS, METRICS, UNITS, SweepResult, columns, fmt, healthy_under_all
@@ -110,8 +111,12 @@ def plot_sensitivity(res: SweepResult, metric: str = "rms_e1_late"):
         # measures every one of them at each draw; these panels have none on top
         ax.set_title(f"{pname}  rho({res.controllers[0]}) = {fmt(rho, 2)}", fontsize=8, y=1.0)
         ax.tick_params(labelsize=7)
+        ax.xaxis.get_offset_text().set_fontsize(7)  # a parameter's scale ("1e9"), as its tick labels
         if log:
             ax.set_yscale("log")
+            # minor ticks at 2 and 5 only: eight a decade are a dense comb on a 1.9 in panel
+            # spanning decades, and making their ticks took a third of the figure's drawing
+            ax.yaxis.set_minor_locator(LogLocator(subs=(2.0, 5.0)))
     for a in range(len(cols), nrow * ncol):
         axes[a // ncol, a % ncol].axis("off")
     h, lab = axes[0, 0].get_legend_handles_labels()

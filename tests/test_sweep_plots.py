@@ -53,7 +53,15 @@ def test_log_axes_only_over_a_decade():
         m[res.finite[c]] = 1e-3 * (1 + 0.5 * np.abs(np.sin(np.arange(m[res.finite[c]].size))).reshape(-1, 2))
     assert all(ax.get_xscale() == "linear" for ax in sp.plot_cdf(res).get_axes())
     assert all(ax.get_yscale() == "linear" for ax in sp.plot_sensitivity(res).get_axes() if ax.axison)
-    assert all(ax.get_yscale() == "log" for ax in sp.plot_sensitivity(_result()).get_axes() if ax.axison)
+    panels = [ax for ax in sp.plot_sensitivity(_result()).get_axes() if ax.axison]
+    assert all(ax.get_yscale() == "log" for ax in panels)
+    for ax in panels:  # minor ticks at 2 and 5 times each power of ten, none between
+        ax.figure.draw_without_rendering()
+        lo, hi = ax.get_ylim()
+        minor = np.asarray(ax.yaxis.get_minorticklocs())
+        mantissa = np.round(minor / 10.0 ** np.floor(np.log10(minor)), 6)
+        assert minor.size and set(mantissa) <= {2.0, 5.0} and np.log10(hi / lo) > 1
+        assert ax.xaxis.get_offset_text().get_fontsize() == 7  # as the tick labels, not 10 pt
 
 
 def test_sensitivity_has_a_panel_per_perturbed_column():
