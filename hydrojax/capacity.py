@@ -105,14 +105,33 @@ def max_capacity_ratio(plant: PlantParams, scenario: ScenarioParams, arm_name: s
 
 
 _batched_max = jax.jit(jax.vmap(_window_max, in_axes=(None, 0, 0, None, None, None)), static_argnums=0)
+_BATCH_CHUNK = 256  # realizations a call: a loop iteration holds B x 256 points, so memory stays bounded
+
+
+def _chunk_rows(start: int, stop: int) -> np.ndarray:
+    """Rows start .. stop - 1 (at most ``_BATCH_CHUNK``), padded with the last one to a power
+    of two from 8 up: a handful of compiled batch shapes serve every batch size."""
+    m = stop - start
+    size = max(8, 1 << (m - 1).bit_length())
+    return np.minimum(np.arange(start, start + size), stop - 1)
 
 
 def window_ratios(plant: PlantParams, scenario: ScenarioParams, arm_name: str, t_from: float, t_to: float,
                   dt: float = 1e-3):
     """(B, n) ``max_capacity_ratio`` over [t_from, t_to] [s] for a batch of realizations (a
-    leading axis on every leaf); jitted once per batch shape and arm, whatever the window."""
+    leading axis on every leaf), ``_BATCH_CHUNK`` realizations a call; compiled once per arm,
+    dtype and padded chunk size, whatever the window."""
     n_pts = _grid(float(t_from), float(t_to), float(dt))
-    return _batched_max(arm_name, plant, scenario, float(t_from), float(dt), n_pts)
+    batch = int(np.shape(jax.tree_util.tree_leaves(plant)[0])[0])
+    if batch == 0:
+        return _batched_max(arm_name, plant, scenario, float(t_from), float(dt), n_pts)
+    parts = []
+    for start in range(0, batch, _BATCH_CHUNK):
+        stop = min(start + _BATCH_CHUNK, batch)
+        rows = _chunk_rows(start, stop)
+        p, sc = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[rows], (plant, scenario))
+        parts.append(_batched_max(arm_name, p, sc, float(t_from), float(dt), n_pts)[:stop - start])
+    return jnp.concatenate(parts)
 
 
 def late_window_ratios(plant: PlantParams, scenario: ScenarioParams, arm_name: str, duration: float,

@@ -130,6 +130,29 @@ def test_one_program_serves_every_window_and_the_grid_ends_at_t_to():
     assert cap._batched_max._cache_size() <= before + 1
 
 
+def test_batches_run_in_padded_chunks_and_each_row_keeps_its_own_maximum():
+    """A batch goes 256 realizations a call (bounded memory), the last call padded to a power
+    of two: every size from 1 to past a chunk gives each realization its own maximum, the
+    same bits as one unpadded call over the whole batch, from a few compiled programs."""
+    p = _params("two_link")
+    n = 300
+    scale = jnp.linspace(0.5, 1.5, n)
+    plant = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + jnp.shape(a)), p.plant)
+    scen = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + jnp.shape(a)), p.scenario)
+    scen = dataclasses.replace(scen, fd_amp=scale[:, None] * p.scenario.fd_amp)  # each row its own disturbance
+    window = (10.0, 10.5, 0.01)
+    whole = np.asarray(cap._batched_max("two_link", plant, scen, window[0], window[2], 51))
+    assert np.unique(whole[:, 0]).size == n  # the rows differ, so a row shifted by the padding shows
+    before = cap._batched_max._cache_size()
+    for size in (1, 3, 9, 256, 257, n):
+        rows = np.arange(n - size, n)
+        sub = jax.tree_util.tree_map(lambda a: a[rows], (plant, scen))
+        got = np.asarray(cap.window_ratios(*sub, "two_link", *window))
+        np.testing.assert_array_equal(got, whole[rows], err_msg=f"{size} realizations")
+    assert cap._batched_max._cache_size() <= before + 4  # chunks of 8, 16, 64 and 256 rows
+    np.testing.assert_array_equal(cap._chunk_rows(256, 300), np.r_[np.arange(256, 300), np.full(20, 299)])
+
+
 def test_late_window_batch_is_the_per_realization_maximum():
     p = _params("two_link")
     sc2 = dataclasses.replace(p.scenario, fd_amp=1.3 * p.scenario.fd_amp)
