@@ -175,7 +175,8 @@ def plot_paired(res: SweepResult, metric: str = "rms_e1_late"):
 
 
 def plot_worst(res: SweepResult):
-    """Trajectory of each controller's worst realization (tracking error, valve input, pressures)."""
+    """Trajectory of each controller's worst realization (|tracking error| on a log axis, valve
+    input, pressures)."""
     tr = res.traces or {}
     cs = [c for c in res.controllers if f"{c}_index" in tr]
     fig, axes = new_figure(3, max(1, len(cs)), figsize=(4.6 * max(1, len(cs)), 7.5))
@@ -186,14 +187,16 @@ def plot_worst(res: SweepResult):
         e1, u, Pa, Pb = (tr[f"{c}_{f}"][r] for f in ("e1", "usat", "Pa", "Pb"))
         i = int(tr[f"{c}_index"][r])
         for j in range(e1.shape[-1]):
-            axes[0, k].plot(t, e1[:, j], label=f"joint {j + 1}")
+            # |e1| on a log axis: the worst realization is the worst late in the run, where its
+            # error is 1e-5..1e-2 rad, under a start-up transient of tenths of a radian
+            axes[0, k].semilogy(t, np.abs(e1[:, j]), label=f"joint {j + 1}")
             axes[1, k].plot(t, u[:, j], label=f"joint {j + 1}")
             axes[2, k].plot(t, Pa[:, j] / 1e6, label=f"Pa{j + 1}")
             axes[2, k].plot(t, Pb[:, j] / 1e6, "--", label=f"Pb{j + 1}")
         ft = tr[f"{c}_fail_time"][r]
         failed = "" if not np.isfinite(ft) else f", failed at t = {ft:.4g} s"
         axes[0, k].set_title(f"{c}: {roles[r]} realization {i}{failed}", fontsize=9)
-        axes[0, k].set_ylabel("e1 = q - q_d [rad]")
+        axes[0, k].set_ylabel("|e1| = |q - q_d| [rad]")
         axes[1, k].set_ylabel("usat (applied valve input) [V]")
         axes[2, k].set_ylabel("pressure [MPa]")
         axes[2, k].set_xlabel("t [s]")

@@ -145,9 +145,10 @@ def test_worst_trajectory_draws_each_controllers_own_worst_trace():
     axes = np.asarray(fig.get_axes()).reshape(3, 2)
     for k, (c, i) in enumerate((("C1", 0), ("C2", 11))):
         assert axes[0, k].get_title() == f"{c}: worst realization {i}"
-        for row, f in ((0, "e1"), (1, "usat")):
+        for row, f, shown in ((0, "e1", np.abs), (1, "usat", np.asarray)):  # |e1| on a log axis
             for j, line in enumerate(axes[row, k].get_lines()):
-                np.testing.assert_array_equal(line.get_ydata(), tr[f"{c}_{f}"][1][:, j])
+                np.testing.assert_array_equal(line.get_ydata(), shown(tr[f"{c}_{f}"][1][:, j]))
+        assert (axes[0, k].get_yscale(), axes[1, k].get_yscale()) == ("log", "linear")
         np.testing.assert_array_equal(axes[2, k].get_lines()[1].get_ydata(), tr[f"{c}_Pb"][1][:, 0] / 1e6)
 
 
@@ -429,7 +430,7 @@ def test_worst_trajectory_without_a_worst_row_shows_the_first_and_only_traced_co
     axes = sp.plot_worst(dataclasses.replace(res, traces=tr)).get_axes()  # C1 kept no trace
     assert len(axes) == 3
     assert axes[0].get_title() == "C2: median realization 6"
-    np.testing.assert_array_equal(axes[0].get_lines()[1].get_ydata(), tr["C2_e1"][0][:, 1])
+    np.testing.assert_array_equal(axes[0].get_lines()[1].get_ydata(), np.abs(tr["C2_e1"][0][:, 1]))
 
 
 def test_worst_trajectory_labels_its_rows_and_units_and_gives_the_failure_time_to_four_digits():
@@ -438,7 +439,7 @@ def test_worst_trajectory_labels_its_rows_and_units_and_gives_the_failure_time_t
     axes = np.asarray(sp.plot_worst(dataclasses.replace(res, traces=tr)).get_axes()).reshape(3, 2)
     for k, c in enumerate(res.controllers):
         assert axes[0, k].get_title() == f"{c}: worst realization 9, failed at t = 0.1235 s"
-        assert [a.get_ylabel() for a in axes[:, k]] == ["e1 = q - q_d [rad]", "usat (applied valve input) [V]",
+        assert [a.get_ylabel() for a in axes[:, k]] == ["|e1| = |q - q_d| [rad]", "usat (applied valve input) [V]",
                                                         "pressure [MPa]"]
         assert [a.get_xlabel() for a in axes[:, k]] == ["", "", "t [s]"]
         for row in (0, 1):
