@@ -441,6 +441,9 @@ def test_the_curves_plot_the_training_loss_the_validations_and_each_joints_late_
                    ("best (it 2)", [2, 2], [0, 1])]
     got = [(ln.get_label(), list(ln.get_xdata()), list(ln.get_ydata())) for ln in right.get_lines()]
     assert got == [("joint 1", [0, 2], [1e-3, 5e-4]), ("joint 2", [0, 2], [2e-3, 3e-3])]
+    for ax in (left, right):  # whole iterations only, though the run is two long
+        ticks = [x for x in ax.get_xticks() if ax.get_xlim()[0] <= x <= ax.get_xlim()[1]]
+        assert ticks and all(float(x).is_integer() for x in ticks), ticks
     figs.clear()
     rp.plot_curves(tmp_path / "c.png", history, 0)  # metric "objective": the objective selects, no score line
     assert [ln.get_label() for ln in figs[0].axes[0].get_lines()] == [

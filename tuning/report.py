@@ -8,6 +8,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 import tomli_w
+from matplotlib.ticker import MaxNLocator
 
 from hydrojax import io
 from hydrojax.config import Config
@@ -104,6 +105,8 @@ def plot_curves(path, history: list, best_iteration: int, metric: str = "objecti
     ax[1].set_xlabel("iteration")
     ax[1].set_ylabel("validation mean rms_e1_late [rad]")
     ax[1].legend()
+    for a in ax:  # iterations are whole numbers: no tick at 0.5 on a short run
+        a.xaxis.set_major_locator(MaxNLocator(integer=True))
     fig.suptitle("gain tuning: loss and validation")
     fig.tight_layout()  # the right panel's axis label otherwise overlaps the left panel
     save_figure(fig, path, dpi=110, bbox_inches="tight")
